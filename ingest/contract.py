@@ -1,0 +1,121 @@
+"""The test-cell recording contract (version 1), as files shipped with the project.
+
+The contract belongs to the test cell (`../shared/recording-format/` in the
+steering repository); copies live in ``ingest/contract/`` so that nothing is
+read from outside the project at run time:
+
+- ``testcell.proto``: protobuf schemas, and ``testcell.fds`` its compiled
+  ``FileDescriptorSet`` (what an MCAP ``protobuf`` schema record carries);
+- ``testcell.dbc``: the CAN database;
+- ``testpoint.schema.json``: the JSON schema of ``/automation/point``.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+from importlib import resources
+from pathlib import Path
+
+import cantools
+from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+
+CONTRACT_VERSION = 1
+
+PRESSURE_TOPIC = "/indicating/pressure"
+CAN_TOPIC = "/can/frames"
+AUTOMATION_TOPIC = "/automation/point"
+
+PRESSURE_SCHEMA = "testcell.v1.PressureCycle"
+CAN_SCHEMA = "testcell.v1.CanFrame"
+AUTOMATION_SCHEMA = "testcell.v1.TestPoint"
+
+DBC_ATTACHMENT_NAME = "testcell.dbc"
+DBC_MEDIA_TYPE = "application/x-dbc"
+
+TEST_METADATA_KEYS = ("test_id", "test_type", "egr_mode", "cell_id", "engine_id", "started_at")
+ENGINE_METADATA_KEYS = (
+    "cylinders",
+    "bore_mm",
+    "stroke_mm",
+    "conrod_mm",
+    "compression_ratio",
+    "firing_order",
+    "evo_deg",
+    "ivc_deg",
+)
+TEST_TYPES = ("steady", "steps", "wltp", "free")
+EGR_MODES = ("closed", "nominal")
+POINT_KINDS = ("nominal", "SOI", "EGR", "p_int", "p_rail")
+
+# Ids that carry a 4-bit AliveCounter (the engine ECU's, bus 0).
+ALIVE_COUNTER_IDS = (0x100, 0x101, 0x102, 0x200)
+# Nominal transmit period of each DBC id, seconds.
+CAN_PERIOD_S = {
+    0x100: 0.010,
+    0x101: 0.010,
+    0x102: 0.010,
+    0x200: 0.100,
+    0x300: 0.100,
+    0x301: 0.100,
+    0x302: 0.010,
+    0x303: 0.010,
+}
+
+
+def contract_file(name: str) -> Path:
+    """Path of one shipped contract file (``testcell.dbc``, ``testcell.proto`` ...)."""
+    return Path(str(resources.files("ingest").joinpath("contract", name)))
+
+
+def dbc_text() -> str:
+    """The project's copy of the DBC, as text (the contract says: plain ASCII)."""
+    return contract_file("testcell.dbc").read_text(encoding="ascii")
+
+
+@functools.cache
+def dbc_database() -> cantools.database.can.Database:
+    """The project's copy of the DBC parsed by cantools."""
+    return cantools.database.load_string(dbc_text(), database_format="dbc")
+
+
+def file_descriptor_set_bytes() -> bytes:
+    """Serialized ``FileDescriptorSet`` of ``testcell.proto`` (the MCAP schema data)."""
+    return contract_file("testcell.fds").read_bytes()
+
+
+def automation_schema_bytes() -> bytes:
+    """The JSON schema of ``/automation/point`` as bytes (the MCAP schema data)."""
+    return contract_file("testpoint.schema.json").read_bytes()
+
+
+@functools.cache
+def automation_schema() -> dict:
+    return json.loads(automation_schema_bytes())
+
+
+def message_classes_from_fds(fds_bytes: bytes) -> dict[str, type]:
+    """Build protobuf message classes from a serialized ``FileDescriptorSet``.
+
+    Returns a mapping from full message name (``testcell.v1.PressureCycle``) to class.
+    A fresh descriptor pool is used so that schemas from different files never clash.
+    """
+    fds = descriptor_pb2.FileDescriptorSet.FromString(fds_bytes)
+    pool = descriptor_pool.DescriptorPool()
+    for file_proto in fds.file:
+        pool.Add(file_proto)
+    classes = {}
+    for file_proto in fds.file:
+        package = file_proto.package
+        for message_proto in file_proto.message_type:
+            full_name = f"{package}.{message_proto.name}" if package else message_proto.name
+            classes[full_name] = message_factory.GetMessageClass(
+                pool.FindMessageTypeByName(full_name)
+            )
+    return classes
+
+
+@functools.cache
+def contract_message_classes() -> dict[str, type]:
+    """Message classes of the project's own copy of the contract."""
+    return message_classes_from_fds(file_descriptor_set_bytes())

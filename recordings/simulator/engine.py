@@ -1,0 +1,178 @@
+"""The simulated engine: public geometry and hidden constants derived from its name.
+
+Everything hidden (the effective Bessel constant and its crank-angle dependence, the
+exhaust thermal constants, the sensors' biases and lags ...) is drawn from a random
+generator seeded by the engine name alone, so that every recording of one engine shares
+them and a calibration carries over; ``--seed`` only varies a recording's randomness.
+The estimator must identify these from data: nothing outside ``recordings`` reads them.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from stages.physics import geometry
+
+
+@dataclass(frozen=True)
+class Geometry:
+    """The public geometry of the cell's engine (the ``engine`` metadata record)."""
+
+    cylinders: int = 4
+    bore_m: float = 0.0735
+    stroke_m: float = 0.0883
+    conrod_m: float = 0.1405
+    compression_ratio: float = 17.0
+    firing_order: tuple[int, ...] = (1, 3, 4, 2)
+    evo_deg: float = 150.0
+    ivc_deg: float = -150.0
+    ivo_deg: float = 355.0  # intake opens just before the gas-exchange TDC (+360)
+    evc_deg: float = -355.0  # exhaust closes just after it (-360 of this cycle)
+
+    @property
+    def swept_volume_m3(self) -> float:
+        return geometry.swept_volume_m3(self.bore_m, self.stroke_m)
+
+    @property
+    def displacement_m3(self) -> float:
+        return self.cylinders * self.swept_volume_m3
+
+    def tdc_offsets_deg(self) -> dict[int, float]:
+        """Crank angle of each cylinder's firing TDC within the 720 deg engine cycle."""
+        step = 720.0 / self.cylinders
+        return {cyl: i * step for i, cyl in enumerate(self.firing_order)}
+
+    def metadata(self) -> dict[str, str]:
+        return {
+            "cylinders": str(self.cylinders),
+            "bore_mm": f"{self.bore_m * 1e3:g}",
+            "stroke_mm": f"{self.stroke_m * 1e3:g}",
+            "conrod_mm": f"{self.conrod_m * 1e3:g}",
+            "compression_ratio": f"{self.compression_ratio:g}",
+            "firing_order": "-".join(str(c) for c in self.firing_order),
+            "evo_deg": f"{self.evo_deg:g}",
+            "ivc_deg": f"{self.ivc_deg:g}",
+        }
+
+
+def _uniform(rng: np.random.Generator, low: float, high: float) -> float:
+    return float(rng.uniform(low, high))
+
+
+@dataclass(frozen=True)
+class Hidden:
+    """Hidden constants of one simulated engine and its instrumentation (SI units)."""
+
+    # Acoustics: effective Bessel constant of the (1,0) mode far from TDC (real: about 2.2),
+    # its bowl departure near TDC, k_b(x) = k_eff (1 + bowl * exp(-x / bowl_x_m) + slope (x / S - 0.5)),
+    # with x the piston distance from TDC.
+    k_eff: float
+    bowl_shift: float  # relative rise at TDC, 0.25-0.40 in the first 40 deg on real traces
+    bowl_x_m: float
+    k_slope: float
+    acoustic_decay_s: float  # damping time of the chamber modes
+    mode20_ratio: float  # amplitude of (2,0) relative to (1,0)
+    mode01_ratio: float
+    poor_excitation_share: float  # share of cycles where combustion barely excites the mode
+    excitation_bar_per_bar_deg: float  # (1,0) amplitude per unit of peak premixed pressure-rise rate
+    mount_line_Hz: float  # fixed non-acoustic line (sensor passage / mount), every stroke
+    mount_line_bar: float
+    noise_band_Hz: float  # centre of the instrument noise band (15-17 kHz)
+    noise_band_bar: float
+    sensor_noise_bar: float
+    offset_bar: tuple[float, ...]  # charge-amplifier offset per cylinder
+    offset_walk_bar: float  # per-cycle random walk of the offset
+    gain: tuple[float, ...]  # pressure transducer sensitivity error per cylinder
+    # Combustion and gas exchange
+    injector_bias: tuple[float, ...]  # relative fuel-quantity error per cylinder
+    ve_scale: float  # volumetric-efficiency level
+    ve_speed_peak_rpm: float
+    indicated_efficiency: float
+    woschni_scale: float
+    ignition_delay_ms: float  # at 60 bar, 900 K
+    # Exhaust thermal model (eq. 9-12 with the corrected sign), SI units:
+    # k_w1 and k_w2 in W/K/(kg/s)^0.8, k_wg in 1/s/(kg/s)^0.8, k_amb in 1/s.
+    k_w1: float
+    k_w2: float
+    k_wg: float
+    k_amb: float
+    k_corr_speed: float  # k_corr = 1 + a (n/2000 - 1) + b (bmep/10 - 1) + c (n/2000 - 1)(bmep/10 - 1)
+    k_corr_load: float
+    k_corr_cross: float
+    # Sensors
+    tc_tau_s: float  # turbine-inlet thermocouple (first order, eq. 13)
+    tc_runner_tau_s: float
+    tc_noise_K: float
+    maf_gain: float  # hot-film relative error
+    maf_lag_s: float
+    maf_noise: float  # relative
+    lambda_tau_s: float
+    lambda_bias: float
+    p_int_bias_kPa: float
+    intake_temp_tau_s: float
+
+
+def engine_seed(name: str) -> int:
+    """A stable 128-bit seed from the engine name (sha256; not Python's salted hash)."""
+    return int.from_bytes(hashlib.sha256(f"resotherm-engine:{name}".encode()).digest()[:16], "little")
+
+
+@dataclass(frozen=True)
+class Engine:
+    name: str
+    geometry: Geometry = field(default_factory=Geometry)
+
+    @property
+    def hidden(self) -> Hidden:
+        return hidden_constants(self.name, self.geometry.cylinders)
+
+
+def hidden_constants(name: str, cylinders: int = 4) -> Hidden:
+    """Draw the hidden constants of engine ``name`` (deterministic in the name)."""
+    rng = np.random.default_rng(engine_seed(name))
+    u = lambda lo, hi: _uniform(rng, lo, hi)  # noqa: E731
+    return Hidden(
+        k_eff=u(2.05, 2.35),
+        bowl_shift=u(0.25, 0.40),
+        bowl_x_m=u(0.004, 0.007),
+        k_slope=u(-0.04, 0.04),
+        acoustic_decay_s=u(3.5e-3, 5.5e-3),
+        mode20_ratio=u(0.2, 0.4),
+        mode01_ratio=u(0.08, 0.2),
+        poor_excitation_share=u(0.12, 0.22),
+        excitation_bar_per_bar_deg=u(0.25, 0.45),
+        mount_line_Hz=u(7000.0, 8000.0),
+        mount_line_bar=u(0.012, 0.03),
+        noise_band_Hz=u(15500.0, 16500.0),
+        noise_band_bar=u(0.015, 0.035),
+        sensor_noise_bar=u(0.004, 0.008),
+        offset_bar=tuple(rng.uniform(-0.6, 0.6, cylinders)),
+        offset_walk_bar=u(0.005, 0.015),
+        gain=tuple(1.0 + rng.uniform(-0.01, 0.01, cylinders)),
+        injector_bias=tuple(rng.normal(0.0, 0.02, cylinders)),
+        ve_scale=u(0.86, 0.93),
+        ve_speed_peak_rpm=u(2000.0, 2600.0),
+        indicated_efficiency=u(0.42, 0.46),
+        woschni_scale=u(0.85, 1.25),
+        ignition_delay_ms=u(0.35, 0.55),
+        k_w1=u(45.0, 75.0),
+        k_w2=u(150.0, 300.0),
+        k_wg=u(0.08, 0.16),
+        k_amb=u(1.0e-3, 2.0e-3),
+        k_corr_speed=u(-0.15, 0.15),
+        k_corr_load=u(-0.30, -0.12),
+        k_corr_cross=u(-0.08, 0.08),
+        tc_tau_s=u(2.7, 3.5),
+        tc_runner_tau_s=u(1.5, 2.5),
+        tc_noise_K=u(0.3, 0.8),
+        maf_gain=u(-0.05, 0.05),
+        maf_lag_s=u(0.02, 0.06),
+        maf_noise=u(0.005, 0.015),
+        lambda_tau_s=u(0.11, 0.14),
+        lambda_bias=u(-0.01, 0.01),
+        p_int_bias_kPa=u(-1.0, 1.0),
+        intake_temp_tau_s=u(4.0, 8.0),
+    )

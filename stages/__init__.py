@@ -1,0 +1,1 @@
+"""Pipeline stages: pure functions on numpy arrays and polars tables (SI units)."""

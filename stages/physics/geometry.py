@@ -1,0 +1,52 @@
+"""Slider-crank kinematics of a reciprocating engine (SI units, angles in degrees)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def swept_volume_m3(bore_m: float, stroke_m: float) -> float:
+    """Displacement of one cylinder, m^3: pi/4 * D^2 * S."""
+    return np.pi / 4.0 * bore_m**2 * stroke_m
+
+
+def clearance_volume_m3(bore_m: float, stroke_m: float, compression_ratio: float) -> float:
+    """Clearance volume, m^3: V_d / (CR - 1), so that (V_c + V_d) / V_c = CR."""
+    return swept_volume_m3(bore_m, stroke_m) / (compression_ratio - 1.0)
+
+
+def piston_distance_m(theta_deg, stroke_m: float, conrod_m: float):
+    """Distance of the piston below its top dead centre position, m.
+
+    ``theta_deg`` is the crank angle from firing TDC (0 = TDC, +-180 = BDC).
+    x = l + a - (a cos(theta) + sqrt(l^2 - a^2 sin^2(theta))), a = S/2 (Heywood eq. 2.5).
+    """
+    a = 0.5 * stroke_m
+    theta = np.deg2rad(np.asarray(theta_deg, dtype=float))
+    return conrod_m + a - (a * np.cos(theta) + np.sqrt(conrod_m**2 - (a * np.sin(theta)) ** 2))
+
+
+def cylinder_volume_m3(theta_deg, bore_m: float, stroke_m: float, conrod_m: float, compression_ratio: float):
+    """In-cylinder volume V(theta), m^3 (Heywood eq. 2.4): V_c + pi/4 D^2 x(theta)."""
+    vc = clearance_volume_m3(bore_m, stroke_m, compression_ratio)
+    return vc + np.pi / 4.0 * bore_m**2 * piston_distance_m(theta_deg, stroke_m, conrod_m)
+
+
+def cylinder_volume_derivative_m3_per_deg(theta_deg, bore_m: float, stroke_m: float, conrod_m: float):
+    """dV/dtheta, m^3 per crank degree (analytic derivative of :func:`cylinder_volume_m3`)."""
+    a = 0.5 * stroke_m
+    theta = np.deg2rad(np.asarray(theta_deg, dtype=float))
+    s = np.sin(theta)
+    dx_drad = a * s * (1.0 + a * np.cos(theta) / np.sqrt(conrod_m**2 - (a * s) ** 2))
+    return np.pi / 4.0 * bore_m**2 * dx_drad * (np.pi / 180.0)
+
+
+def chamber_wall_area_m2(theta_deg, bore_m: float, stroke_m: float, conrod_m: float, compression_ratio: float,
+                         head_piston_factor: float = 1.0):
+    """Gas-side wall area, m^2: head + piston crown (``head_piston_factor`` times two bore
+    areas, >1 for a bowl) plus the liner exposed above the piston."""
+    vc = clearance_volume_m3(bore_m, stroke_m, compression_ratio)
+    area_bore = np.pi / 4.0 * bore_m**2
+    liner_clearance = vc / area_bore  # equivalent clearance height
+    x = piston_distance_m(theta_deg, stroke_m, conrod_m)
+    return 2.0 * head_piston_factor * area_bore + np.pi * bore_m * (x + liner_clearance)
