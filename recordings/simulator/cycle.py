@@ -68,6 +68,7 @@ class CycleSolution:
     lambda_: np.ndarray
     soc_deg: np.ndarray
     T_evo_K: np.ndarray
+    R_evo_J_per_kg_K: np.ndarray
     T_exh_cyl_K: np.ndarray  # mean in-cylinder gas temperature over 250-300 deg (the paper's outlet)
     T_exh_massavg_K: np.ndarray  # mass-averaged temperature of the gas leaving, EVO..360
     mass_exhausted_kg: np.ndarray  # gas pushed out EVO..360 (the rest stays as residual)
@@ -146,10 +147,14 @@ def woschni_h_W_per_m2_K(p_Pa, T_K, mean_piston_speed_m_s, p_motored_Pa, ref, bo
     return (scale * 3.26 * bore_m**-0.2) * np.exp(log_terms)
 
 
-def solve_cycles(engine: Engine, x: CycleInputs) -> CycleSolution:
-    """Solve a batch of cycles on the coarse crank-angle grid -360..360 deg."""
+def solve_cycles(engine: Engine, x: CycleInputs, heat_loss: bool = True) -> CycleSolution:
+    """Solve a batch of cycles on the coarse crank-angle grid -360..360 deg.
+
+    ``heat_loss=False`` removes the wall heat transfer (for closed-form checks).
+    """
     g = engine.geometry
     h = engine.hidden
+    wall_scale = h.woschni_scale if heat_loss else 0.0
     B = x.speed_rpm.shape[0]
     theta = np.arange(-360.0, 360.0 + 1e-9, COARSE_STEP_DEG)
     V = geometry.cylinder_volume_m3(theta, g.bore_m, g.stroke_m, g.conrod_m, g.compression_ratio)
@@ -211,7 +216,7 @@ def solve_cycles(engine: Engine, x: CycleInputs) -> CycleSolution:
     for _ in range(_N_ITERATIONS):
         cv = gas.cv_mixture_J_per_kg_K(T, y_b)
         gam = 1.0 + R / cv
-        hw = woschni_h_W_per_m2_K(p, T, piston_speed, p_mot, ref, g.bore_m, Vd, h.woschni_scale)
+        hw = woschni_h_W_per_m2_K(p, T, piston_speed, p_mot, ref, g.bore_m, Vd, wall_scale)
         q_wall = hw * Ac * (T - x.T_wall_K[:, None]) * dt_per_deg[:, None]  # J/deg
         Qw = _cumtrapz(q_wall, th)
         A = _cumtrapz(gam, lnV)  # integral of gamma dlnV
@@ -269,7 +274,7 @@ def solve_cycles(engine: Engine, x: CycleInputs) -> CycleSolution:
     A_post = area[post]
     for _ in range(2):
         cp = gas.cp_mixture_J_per_kg_K(T_post, y_post)
-        hw = woschni_h_W_per_m2_K(P[:, post], T_post, piston_speed, P[:, post], ref, g.bore_m, Vd, h.woschni_scale)
+        hw = woschni_h_W_per_m2_K(P[:, post], T_post, piston_speed, P[:, post], ref, g.bore_m, Vd, wall_scale)
         loss = hw * A_post * R_post * (T_post - x.T_wall_K[:, None]) * dt_per_deg[:, None] / (P[:, post] * V_post * cp)
         dlnT = (R_post / cp) * np.gradient(lnp, th_post, axis=-1) - loss
         T_post = T_evo[:, None] * np.exp(_cumtrapz(dlnT, th_post))
@@ -310,6 +315,6 @@ def solve_cycles(engine: Engine, x: CycleInputs) -> CycleSolution:
         theta_deg=theta, p_Pa=P, T_K=TT, gamma=G, R_J_per_kg_K=RR,
         mass_air_kg=m_air, mass_egr_kg=m_egr, mass_residual_kg=m_res, mass_fuel_kg=fuel,
         mass_trapped_kg=mass[:, i_evo - i_ivc], lambda_=lam, soc_deg=np.where(burns, soc, np.nan),
-        T_evo_K=T_evo, T_exh_cyl_K=T_exh_cyl, T_exh_massavg_K=T_massavg, mass_exhausted_kg=m_out,
+        T_evo_K=T_evo, R_evo_J_per_kg_K=R[:, i_evo - i_ivc], T_exh_cyl_K=T_exh_cyl, T_exh_massavg_K=T_massavg, mass_exhausted_kg=m_out,
         imep_Pa=imep, premixed_rise_bar_per_deg=premixed_rise, diffusion_rate=DIFF,
     )

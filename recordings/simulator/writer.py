@@ -112,7 +112,7 @@ def _segment_physics(task: dict) -> dict:
                                    layout, task["spike_rate"], task["noise_seed"])
         part = {
             "pressure": trace,
-            "mass_true_kg": sol.mass_trapped_kg, "t_evo_true_K": sol.T_evo_K, "t_exh_cyl_true_K": sol.T_exh_cyl_K,
+            "mass_true_kg": sol.mass_trapped_kg, "t_evo_true_K": sol.T_evo_K, "r_evo_J_per_kg_K": sol.R_evo_J_per_kg_K, "t_exh_cyl_true_K": sol.T_exh_cyl_K,
             "t_exh_massavg_true_K": sol.T_exh_massavg_K, "mass_exhausted_kg": sol.mass_exhausted_kg,
             "mass_air_kg": sol.mass_air_kg, "mass_egr_kg": sol.mass_egr_kg, "mass_residual_kg": sol.mass_residual_kg,
             "mass_fuel_kg": sol.mass_fuel_kg, "lambda": sol.lambda_, "imep_Pa": sol.imep_Pa, "soc_deg": sol.soc_deg,
@@ -337,7 +337,7 @@ def simulate(opt: SimulationOptions) -> dict:
                                        resolution_deg=0.1, duration_s=float(b.duration_s[j]),
                                        samples=phys["pressure"][j].astype("<f4").tobytes(), pegged=False)
                         messages.append((int(starts_ns[j]), 0, ch_p, msg.SerializeToString()))
-                    for k in ("mass_true_kg", "t_evo_true_K", "t_exh_cyl_true_K", "t_exh_massavg_true_K", "mass_exhausted_kg",
+                    for k in ("mass_true_kg", "t_evo_true_K", "r_evo_J_per_kg_K", "t_exh_cyl_true_K", "t_exh_massavg_true_K", "mass_exhausted_kg",
                               "mass_air_kg", "mass_egr_kg", "mass_residual_kg", "mass_fuel_kg", "lambda", "soc_deg",
                               "excitation_bar", "amplitude_window_bar", "poorly_excited", "spikes"):
                         truth_cols.setdefault(k, []).append(phys[k])
