@@ -50,6 +50,7 @@ def simulate(
     engine: Annotated[str, typer.Option(help="Engine name: derives all hidden engine constants.")] = "cell-A",
     egr_mode: Annotated[str, typer.Option(help="closed or nominal (the 'test' metadata).")] = "nominal",
     duration_s: Annotated[Optional[float], typer.Option(help="Length of the test, s (wltp: 1800 per WLTC, repeated).")] = None,
+    start_s: Annotated[float, typer.Option(help="Skip this much of the programme before recording starts, s (the engine runs).")] = 0.0,
     points: Annotated[Optional[int], typer.Option(help="steady: this many points spread over the 342-point campaign.")] = None,
     window_s: Annotated[Optional[float], typer.Option(help="steady: measurement window per point, s (20); steps: hold per step (120).")] = None,
     settle_s: Annotated[Optional[float], typer.Option(help="steady: settling time before each window, s (45).")] = None,
@@ -70,7 +71,7 @@ def simulate(
     try:
         with progress(f"simulate {out.name}", quiet) as update:
             record = run_simulation(SimulationOptions(
-                test=test, out=out, seed=seed, engine=engine, egr_mode=egr_mode, duration_s=duration_s, points=points,
+                test=test, out=out, seed=seed, engine=engine, egr_mode=egr_mode, duration_s=duration_s, start_s=start_s, points=points,
                 window_s=window_s, settle_s=settle_s, compression=compression, faults=tuple(fault or ()),
                 speed_rpm=speed_rpm, bmep_bar=bmep_bar, started_at=started_at, can=not no_can, jobs=max(1, jobs),
                 progress=update))

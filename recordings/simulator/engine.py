@@ -9,6 +9,7 @@ The estimator must identify these from data: nothing outside ``recordings`` read
 
 from __future__ import annotations
 
+import functools
 import hashlib
 from dataclasses import dataclass, field
 
@@ -122,14 +123,23 @@ def engine_seed(name: str) -> int:
 
 @dataclass(frozen=True)
 class Engine:
+    """A simulated engine: its name, public geometry and (derived from the name) hidden constants.
+
+    ``hidden_override`` replaces the derived constants, for closed-form checks in tests.
+    """
+
     name: str
     geometry: Geometry = field(default_factory=Geometry)
+    hidden_override: Hidden | None = None
 
     @property
     def hidden(self) -> Hidden:
+        if self.hidden_override is not None:
+            return self.hidden_override
         return hidden_constants(self.name, self.geometry.cylinders)
 
 
+@functools.cache
 def hidden_constants(name: str, cylinders: int = 4) -> Hidden:
     """Draw the hidden constants of engine ``name`` (deterministic in the name)."""
     rng = np.random.default_rng(engine_seed(name))

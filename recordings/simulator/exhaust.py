@@ -30,7 +30,14 @@ def k_corr(engine: Engine, speed_rpm, bmep_bar):
 
 @dataclass
 class ExhaustState:
+    """What the exhaust carries from one segment to the next.
+
+    ``warm_start``: the engine ran before the recording began, so the walls and sensors start
+    at the steady state of the first cycles; otherwise (a cold start) they start at ambient.
+    """
+
     cylinders: int
+    warm_start: bool = True
     T_wall2_K: float | None = None
     T_tc_K: float | None = None
     T_runner_tc_K: np.ndarray | None = None
@@ -69,6 +76,13 @@ def exhaust_segment(engine: Engine, state: ExhaustState, grid_t, speed_rpm, T_co
     C = state.cylinders
     order = np.argsort(events["t_s"], kind="stable")
     ev = {k: v[order] for k, v in events.items()}
+    if state.warm_start and np.all(np.isnan(state.hold_T_K)) and ev["t_s"].size:
+        # before the recording the engine ran at its first point: back-fill each cylinder's history
+        for key, hold in (("T_exh_K", state.hold_T_K), ("mass_kg", state.hold_mass_kg),
+                          ("imep_Pa", state.hold_imep_Pa), ("lambda", state.hold_lambda)):
+            for c in range(C):
+                mine = ev[key][ev["cylinder"] == c + 1]
+                hold[c] = mine[0] if mine.size else ev[key][0]
     args = (ev["t_s"], ev["cylinder"])
     T_c = _hold(*args, ev["T_exh_K"], grid_t, C, state.hold_T_K)
     m_c = _hold(*args, ev["mass_kg"], grid_t, C, state.hold_mass_kg)
@@ -93,20 +107,21 @@ def exhaust_segment(engine: Engine, state: ExhaustState, grid_t, speed_rpm, T_co
 
     cp_exp = gas.cp_J_per_kg_K(T_exp, lam)
     T_st = ex.heat_exchanger_outlet_K(T_exp, T_cool_K, h.k_w1 * k_corr(engine, speed_rpm, bmep), mdot, cp_exp)
-    if state.T_wall2_K is None:
-        # start from the wall's steady state at the first instant
-        a0 = max(mdot[0], 1e-6) ** 0.8 * h.k_wg if mdot.size else 0.0
-        state.T_wall2_K = float((a0 * T_st[0] + h.k_amb * T_amb_K[0]) / (a0 + h.k_amb)) if mdot.size else 300.0
+    if state.T_wall2_K is None and mdot.size:
+        # warm: the wall's steady state at the first instant; cold: ambient
+        a0 = max(mdot[0], 1e-6) ** 0.8 * h.k_wg
+        warm = float((a0 * T_st[0] + h.k_amb * T_amb_K[0]) / (a0 + h.k_amb))
+        state.T_wall2_K = warm if state.warm_start else float(T_amb_K[0])
     T_w2 = ex.wall_node_K(T_st, T_amb_K, mdot, h.k_wg, h.k_amb, DT_S, state.T_wall2_K)
     T_ti = ex.heat_exchanger_outlet_K(T_st, T_w2, h.k_w2, mdot, gas.cp_J_per_kg_K(T_st, lam))
     if state.T_tc_K is None:
-        state.T_tc_K = float(T_ti[0]) if T_ti.size else 300.0
+        state.T_tc_K = float(T_ti[0]) if (T_ti.size and state.warm_start) else float(T_amb_K[0]) if T_amb_K.size else 300.0
     T_tc = ex.first_order_sensor_K(T_ti, h.tc_tau_s, DT_S, state.T_tc_K)
     # runner thermocouples: each cylinder's gas after part of the cooled runner
     mdot_c = m_c * speed_rpm[:, None] / 120.0 * C
     T_run = ex.heat_exchanger_outlet_K(T_c, T_cool_K[:, None], 0.5 * h.k_w1, mdot_c, gas.cp_J_per_kg_K(T_c, lam[:, None]))
-    if state.T_runner_tc_K is None:
-        state.T_runner_tc_K = T_run[0].copy() if T_run.size else np.full(C, 300.0)
+    if state.T_runner_tc_K is None and T_run.size:
+        state.T_runner_tc_K = T_run[0].copy() if state.warm_start else np.full(C, float(T_amb_K[0]))
     T_run_tc = np.stack([ex.first_order_sensor_K(T_run[:, c], h.tc_runner_tau_s, DT_S, state.T_runner_tc_K[c]) for c in range(C)], axis=1)
     if grid_t.size:
         state.T_wall2_K, state.T_tc_K = float(T_w2[-1]), float(T_tc[-1])

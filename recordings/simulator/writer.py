@@ -61,6 +61,7 @@ class SimulationOptions:
     engine: str = DEFAULT_ENGINE
     egr_mode: str = "nominal"
     duration_s: float | None = None
+    start_s: float = 0.0
     points: int | None = None
     window_s: float | None = None
     settle_s: float | None = None
@@ -186,11 +187,16 @@ def simulate(opt: SimulationOptions) -> dict:
     streams = [np.random.default_rng(s) for s in _seed(opt.seed, 0x5EED).spawn(6)]
     rng_plant, rng_blocks, rng_signals, rng_exhaust, rng_can, rng_faults = streams
 
-    prog = programme.build(opt.test, egr_mode=opt.egr_mode, duration_s=opt.duration_s, points=opt.points,
+    if opt.start_s < 0:
+        raise ValueError("--start-s must not be negative")
+    rec0 = float(opt.start_s)  # the engine runs from 0; the logger records from rec0
+    total = None if opt.duration_s is None else rec0 + opt.duration_s
+    prog = programme.build(opt.test, egr_mode=opt.egr_mode, duration_s=total, points=opt.points,
                            window_s=opt.window_s, settle_s=opt.settle_s, speed_rpm=opt.speed_rpm, bmep_bar=opt.bmep_bar)
-    if prog.t_s.size < 2:
-        raise ValueError("the recording would be empty: give a longer --duration-s")
     duration = prog.duration_s
+    if prog.t_s.size < 2 or duration - rec0 < 0.1:
+        raise ValueError("the recording would be empty: give a longer --duration-s or a smaller --start-s")
+    span = duration - rec0
     plant = simulate_plant(engine, prog, opt.egr_mode, rng_plant)
     blocks = block_timeline(engine, plant)
     nb = len(blocks)
@@ -207,6 +213,9 @@ def simulate(opt: SimulationOptions) -> dict:
         walk = rng_blocks.normal(0.0, h.offset_walk_bar, sel.sum())
         offsets[sel] = mean + linear_recurrence(np.full(sel.sum(), 0.995), walk, x0=rng_blocks.normal(0.0, 0.1))
     counter0 = int(rng_blocks.integers(1_000, 2_000_000))
+    recorded = blocks.t_start_s >= rec0
+    first_cycle = np.array([blocks.cycle[recorded & (blocks.cylinder == c)].min(initial=0) if np.any(recorded & (blocks.cylinder == c)) else 0
+                            for c in range(1, g.cylinders + 1)])
     # cycle-to-cycle variability: shot-to-shot fuel, charge (manifold pulsation), timing
     jitter_fuel = 1.0 + CYCLIC_FUEL * rng_blocks.standard_normal(nb)
     jitter_charge = 1.0 + CYCLIC_CHARGE * rng_blocks.standard_normal(nb)
@@ -218,47 +227,47 @@ def simulate(opt: SimulationOptions) -> dict:
     record: dict = {"faults": faults.names}
     tc_drift = np.zeros(plant.t_s.size)
     if "thermocouple-drift" in faults:
-        onset = float(rng_faults.uniform(0.3, 0.45) * duration)
+        onset = rec0 + float(rng_faults.uniform(0.3, 0.45) * span)
         rate = faults.value("thermocouple-drift")
         tc_drift = np.clip((plant.t_s - onset) * rate, 0.0, 60.0)
-        record["thermocouple_drift"] = {"onset_s": onset, "rate_K_per_s": rate, "max_K": 60.0}
+        record["thermocouple_drift"] = {"onset_s": onset - rec0, "rate_K_per_s": rate, "max_K": 60.0}
     if "lambda-fault" in faults:
-        t0 = float(rng_faults.uniform(0.3, 0.6) * duration)
-        t1 = min(duration, t0 + faults.value("lambda-fault") * duration)
+        t0 = rec0 + float(rng_faults.uniform(0.3, 0.6) * span)
+        t1 = min(duration, t0 + faults.value("lambda-fault") * span)
         bad = (plant.t_s >= t0) & (plant.t_s < t1)
         grid["SensorStatus"] = np.where(bad, 2.0, grid["SensorStatus"])
         stuck = grid["Lambda"][np.argmax(bad)] if bad.any() else 0.0
         grid["Lambda"] = np.where(bad, stuck, grid["Lambda"])
-        record["lambda_fault"] = {"start_s": t0, "end_s": t1, "stuck_value": float(stuck)}
+        record["lambda_fault"] = {"start_s": t0 - rec0, "end_s": t1 - rec0, "stuck_value": float(stuck)}
 
     schedule = _can_schedule(duration, rng_can, faults) if opt.can else None
     unknown: dict[int, np.ndarray] = {}
     if opt.can and "unknown-can-id" in faults:
         rate = faults.value("unknown-can-id")
         for fid in UNKNOWN_IDS:
-            n = int(rng_faults.poisson(rate / len(UNKNOWN_IDS) * duration))
-            unknown[fid] = np.sort(rng_faults.uniform(0.0, duration, n))
+            n = int(rng_faults.poisson(rate / len(UNKNOWN_IDS) * span))
+            unknown[fid] = np.sort(rng_faults.uniform(rec0, duration, n))
         record["unknown_can_id"] = {"frames": {f"0x{fid:X}": int(v.size) for fid, v in unknown.items()}}
     step_at, step_s = None, 0.0
     if "clock-step" in faults:
-        step_at = float(rng_faults.uniform(0.35, 0.65) * duration)
+        step_at = rec0 + float(rng_faults.uniform(0.35, 0.65) * span)
         step_s = faults.value("clock-step")
 
     t0_ns = _parse_time_ns(opt.started_at)
-    firsts = [blocks.t_start_s[0]] if nb else []
+    firsts = list(blocks.t_start_s[blocks.t_start_s >= rec0][:1])
     if schedule is not None:
-        firsts += [t[0] for t in schedule.times_s.values() if t.size]
-    firsts += [t for t, _ in prog.events[:1]]
-    t_first = float(min(firsts)) if firsts else 0.0
+        firsts += [t[t >= rec0][0] for t in schedule.times_s.values() if np.any(t >= rec0)]
+    firsts += [t for t, _ in prog.events if t >= rec0][:1]
+    t_first = float(min(firsts)) if firsts else rec0
 
     def file_ns(t_true) -> np.ndarray:
         t = np.asarray(t_true, dtype=float)
         shifted = t + (step_s if step_at is not None else 0.0) * (t >= (step_at if step_at is not None else np.inf))
-        return t0_ns + np.round(shifted * 1e9).astype(np.int64)
+        return t0_ns + np.round((shifted - rec0) * 1e9).astype(np.int64)
 
     first_ns = int(file_ns(t_first))
     if step_at is not None:
-        record["clock_step"] = {"t_true_s": step_at, "step_s": step_s, "log_time_ns": int(file_ns(step_at))}
+        record["clock_step"] = {"t_s": step_at - rec0, "step_s": step_s, "log_time_ns": int(file_ns(step_at))}
 
     paths = truth_paths(Path(opt.out))
     out = Path(opt.out)
@@ -293,7 +302,7 @@ def simulate(opt: SimulationOptions) -> dict:
                 writer.add_attachment(create_time=t0_ns, log_time=t0_ns, name=contract.DBC_ATTACHMENT_NAME,
                                       media_type=contract.DBC_MEDIA_TYPE, data=contract.dbc_text().encode("ascii"))
             sequence = {"p": 0, "c": 0, "a": 0}
-            exh_state = ExhaustState(g.cylinders)
+            exh_state = ExhaustState(g.cylinders, warm_start=not prog.cold_start)
             pending = {k: np.zeros(0) for k in ("t_s", "cylinder", "T_exh_K", "mass_kg", "imep_Pa", "lambda")}
             edges = np.arange(0.0, duration + SEGMENT_S, SEGMENT_S)
             seg_blocks = np.searchsorted(blocks.t_start_s, edges)
@@ -329,29 +338,33 @@ def simulate(opt: SimulationOptions) -> dict:
                 T0, T1 = edges[i], edges[i + 1]
                 b = blocks.take(slice(seg_blocks[i], seg_blocks[i + 1]))
                 messages: list[tuple[int, int, int, bytes]] = []  # (log_time, order, channel, data)
-                if len(b):
-                    starts_ns = file_ns(b.t_start_s)
-                    counters = counter0 + b.cycle
-                    for j in range(len(b)):
-                        msg = Pressure(cylinder=int(b.cylinder[j]), cycle=int(counters[j]), start_angle_deg=-360.0,
-                                       resolution_deg=0.1, duration_s=float(b.duration_s[j]),
-                                       samples=phys["pressure"][j].astype("<f4").tobytes(), pegged=False)
+                rec = np.flatnonzero(b.t_start_s >= rec0)  # blocks before the logger started are not written
+                if rec.size:
+                    br = b.take(rec)
+                    starts_ns = file_ns(br.t_start_s)
+                    counters = counter0 + br.cycle
+                    for j, src in enumerate(rec):
+                        msg = Pressure(cylinder=int(br.cylinder[j]), cycle=int(counters[j]), start_angle_deg=-360.0,
+                                       resolution_deg=0.1, duration_s=float(br.duration_s[j]),
+                                       samples=phys["pressure"][src].astype("<f4").tobytes(), pegged=False)
                         messages.append((int(starts_ns[j]), 0, ch_p, msg.SerializeToString()))
-                    for k in ("mass_true_kg", "t_evo_true_K", "r_evo_J_per_kg_K", "t_exh_cyl_true_K", "t_exh_massavg_true_K", "mass_exhausted_kg",
-                              "mass_air_kg", "mass_egr_kg", "mass_residual_kg", "mass_fuel_kg", "lambda", "soc_deg",
-                              "excitation_bar", "amplitude_window_bar", "poorly_excited", "spikes"):
-                        truth_cols.setdefault(k, []).append(phys[k])
-                    truth_cols.setdefault("imep_bar", []).append(phys["imep_Pa"] * 1e-5)
-                    truth_cols.setdefault("cylinder", []).append(b.cylinder)
-                    truth_cols.setdefault("cycle", []).append(b.cycle)
+                    for k in ("mass_true_kg", "t_evo_true_K", "r_evo_J_per_kg_K", "t_exh_cyl_true_K", "t_exh_massavg_true_K",
+                              "mass_exhausted_kg", "mass_air_kg", "mass_egr_kg", "mass_residual_kg", "mass_fuel_kg",
+                              "lambda", "soc_deg", "excitation_bar", "amplitude_window_bar", "poorly_excited", "spikes"):
+                        truth_cols.setdefault(k, []).append(phys[k][rec])
+                    block_sel = seg_blocks[i] + rec
+                    truth_cols.setdefault("imep_bar", []).append(phys["imep_Pa"][rec] * 1e-5)
+                    truth_cols.setdefault("cylinder", []).append(br.cylinder)
+                    truth_cols.setdefault("cycle", []).append(br.cycle - first_cycle[br.cylinder - 1])
                     truth_cols.setdefault("cycle_counter", []).append(counters)
                     truth_cols.setdefault("t_s", []).append((starts_ns - first_ns) * 1e-9)
-                    truth_cols.setdefault("t_true_s", []).append(b.t_start_s)
-                    truth_cols.setdefault("speed_rpm", []).append(120.0 / b.duration_s)
-                    truth_cols.setdefault("misfire", []).append(misfire[seg_blocks[i]:seg_blocks[i + 1]])
-                    truth_cols.setdefault("offset_bar", []).append(offsets[seg_blocks[i]:seg_blocks[i + 1]])
-                    truth_cols.setdefault("egr_fraction", []).append(plant.egr_fraction[b.grid_index])
-                    truth_cols.setdefault("p_int_bar", []).append(plant.p_int_Pa[b.grid_index] * 1e-5)
+                    truth_cols.setdefault("t_true_s", []).append(br.t_start_s - rec0)
+                    truth_cols.setdefault("speed_rpm", []).append(120.0 / br.duration_s)
+                    truth_cols.setdefault("misfire", []).append(misfire[block_sel])
+                    truth_cols.setdefault("offset_bar", []).append(offsets[block_sel])
+                    truth_cols.setdefault("egr_fraction", []).append(plant.egr_fraction[br.grid_index])
+                    truth_cols.setdefault("p_int_bar", []).append(plant.p_int_Pa[br.grid_index] * 1e-5)
+                if len(b):
                     new = {"t_s": b.t_exhaust_s, "cylinder": b.cylinder.astype(float), "T_exh_K": phys["t_exh_cyl_true_K"],
                            "mass_kg": phys["mass_exhausted_kg"], "imep_Pa": phys["imep_Pa"], "lambda": phys["lambda"]}
                     pending = {k: np.concatenate([pending[k], new[k]]) for k in pending}
@@ -364,12 +377,12 @@ def simulate(opt: SimulationOptions) -> dict:
                                       plant.T_ambient_K[gs], fmep[gs], {**events, "cylinder": events["cylinder"].astype(int)},
                                       rng_exhaust, tc_drift[gs])
                 every = np.arange(i0, i1)
-                keep10 = every % TRUTH_SERIES_EVERY == 0
+                keep10 = (every % TRUTH_SERIES_EVERY == 0) & (plant.t_s[every] >= rec0)
                 series_cols.setdefault("t_s", []).append((file_ns(plant.t_s[every[keep10]]) - first_ns) * 1e-9)
                 for k in ("t_turbine_true_K", "t_turbine_thermocouple_K", "mdot_exh_true_kg_s", "t_exp_true_K", "t_wall2_true_K",
                           "t_st_true_K"):
                     series_cols.setdefault(k, []).append(exh[k][keep10])
-                series_cols.setdefault("t_true_s", []).append(plant.t_s[every[keep10]])
+                series_cols.setdefault("t_true_s", []).append(plant.t_s[every[keep10]] - rec0)
                 series_cols.setdefault("speed_rpm", []).append(plant.speed_rpm[every[keep10]])
 
                 if schedule is not None:
@@ -383,7 +396,8 @@ def simulate(opt: SimulationOptions) -> dict:
                         if a == z:
                             continue
                         t_frames = times[a:z]
-                        keep = schedule.keep[fid][a:z]
+                        recorded_frames = t_frames >= rec0
+                        keep = schedule.keep[fid][a:z] & recorded_frames
                         gi = grid_index(t_frames, plant.t_s.size)
                         li = np.clip(gi - i0, 0, max(i1 - i0 - 1, 0))
                         message = contract.dbc_database().get_message_by_frame_id(fid)
@@ -401,7 +415,7 @@ def simulate(opt: SimulationOptions) -> dict:
                         for j in np.flatnonzero(keep):
                             messages.append((int(ns[j]), 1, ch_c, Frame(bus=bus, id=fid, data=payload[j].tobytes()).SerializeToString()))
                         can_sent[fid] += int(keep.sum())
-                        can_dropped[fid] += int((~keep).sum())
+                        can_dropped[fid] += int((~keep & recorded_frames).sum())
                     for fid, times in unknown.items():
                         a, z = np.searchsorted(times, [T0, T1])
                         ns = file_ns(times[a:z])
@@ -410,7 +424,7 @@ def simulate(opt: SimulationOptions) -> dict:
                             messages.append((int(ns[j]), 1, ch_c, Frame(bus=0, id=fid, data=data).SerializeToString()))
                 if ch_a is not None:
                     for t_ev, ev in prog.events:
-                        if T0 <= t_ev < T1:
+                        if T0 <= t_ev < T1 and t_ev >= rec0:
                             messages.append((int(file_ns(t_ev)), 2, ch_a, json.dumps(ev, separators=(",", ":")).encode()))
                 messages.sort(key=lambda m: (m[0], m[1]))
                 for log_time, kind, channel, data in messages:
@@ -427,7 +441,7 @@ def simulate(opt: SimulationOptions) -> dict:
         size = os.path.getsize(tmp_name)
         if "truncate" in faults:
             record["truncate"] = _truncate(tmp_name, faults.value("truncate"), rng_faults)
-        os.replace(tmp_name, out)
+        _publish(tmp_name, out)
     except BaseException:
         if os.path.exists(tmp_name):
             os.unlink(tmp_name)
@@ -515,12 +529,20 @@ def _json_default(o):
     raise TypeError(type(o))
 
 
+def _publish(tmp: str, path: Path) -> None:
+    """Give a finished temporary file the usual permissions (mkstemp makes it 0600) and rename it into place."""
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)
+    os.replace(tmp, path)
+
+
 def _atomic(path: Path, write: Callable[[str], None]) -> None:
     fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".partial", dir=path.parent)
     os.close(fd)
     try:
         write(tmp)
-        os.replace(tmp, path)
+        _publish(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)

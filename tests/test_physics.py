@@ -1,0 +1,134 @@
+"""Closed forms of the shared physics (stages/physics) against their analytic values."""
+
+import numpy as np
+import pytest
+
+from stages.physics import exhaust, gas, geometry
+from stages.physics.recurrence import linear_recurrence
+from stages.physics.resonance import (
+    BESSEL_01,
+    BESSEL_10,
+    BESSEL_20,
+    draper_frequency_Hz,
+    gas_law_temperature_K,
+    polytropic_temperature_K,
+    trapped_mass_draper_kg,
+)
+
+BORE, STROKE, CONROD, CR = 0.0735, 0.0883, 0.1405, 17.0
+
+
+def test_volume_at_tdc_is_clearance_and_at_bdc_is_total():
+    vd = geometry.swept_volume_m3(BORE, STROKE)
+    vc = geometry.clearance_volume_m3(BORE, STROKE, CR)
+    assert vd == pytest.approx(374.65e-6, rel=1e-3)  # the paper's unit displacement, 374.65 cc
+    v = geometry.cylinder_volume_m3(np.array([0.0, 180.0, -180.0, 720.0]), BORE, STROKE, CONROD, CR)
+    np.testing.assert_allclose(v, [vc, vc + vd, vc + vd, vc], rtol=1e-12)
+    assert (vc + vd) / vc == pytest.approx(CR, rel=1e-12)
+
+
+def test_volume_derivative_matches_central_difference():
+    theta = np.linspace(-359.0, 359.0, 1001)
+    h = 1e-4
+    fd = (geometry.cylinder_volume_m3(theta + h, BORE, STROKE, CONROD, CR)
+          - geometry.cylinder_volume_m3(theta - h, BORE, STROKE, CONROD, CR)) / (2 * h)
+    dv = geometry.cylinder_volume_derivative_m3_per_deg(theta, BORE, STROKE, CONROD)
+    np.testing.assert_allclose(dv, fd, atol=1e-12 * 1e-3, rtol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "cp, T, expected",
+    [  # check values of ../shared/method-notes.md, printed to 0.1 J/(kg K)
+        (lambda T: gas.cv_air_J_per_kg_K(T) + gas.R_AIR_J_PER_KG_K, 300.0, 1001.7),
+        (lambda T: gas.cv_air_J_per_kg_K(T) + gas.R_AIR_J_PER_KG_K, 1000.0, 1139.6),
+        (lambda T: gas.cv_products_J_per_kg_K(T) + gas.R_PRODUCTS_J_PER_KG_K, 300.0, 1045.8),
+        (lambda T: gas.cv_products_J_per_kg_K(T) + gas.R_PRODUCTS_J_PER_KG_K, 1000.0, 1253.5),
+    ],
+)
+def test_lapuerta_heat_capacities_match_the_check_values(cp, T, expected):
+    assert cp(T) == pytest.approx(expected, abs=0.06)  # the notes round to 0.1
+
+
+def test_mixture_goes_from_air_to_products_with_lambda():
+    T = 900.0
+    air = gas.cv_air_J_per_kg_K(T) + gas.R_AIR_J_PER_KG_K
+    products = gas.cv_products_J_per_kg_K(T) + gas.R_PRODUCTS_J_PER_KG_K
+    assert gas.cp_J_per_kg_K(T, np.inf) == pytest.approx(air)
+    assert gas.cp_J_per_kg_K(T, 1.0) == pytest.approx(products)
+    cp2 = gas.cp_J_per_kg_K(T, 2.0)
+    assert air < cp2 < products
+    # Y_b = (1 + AF_st) / (1 + lambda AF_st) at lambda = 2
+    y = (1 + 1 / 0.069) / (1 + 2 / 0.069)
+    assert cp2 == pytest.approx(y * products + (1 - y) * air, rel=1e-12)
+    assert gas.gamma_from_lambda(300.0, np.inf) == pytest.approx(1.4, abs=0.002)
+
+
+def test_bessel_constants_are_the_derivative_zeros():
+    assert BESSEL_10 == pytest.approx(1.8412, abs=1e-4)
+    assert BESSEL_20 == pytest.approx(3.0542, abs=1e-4)
+    assert BESSEL_01 == pytest.approx(3.8317, abs=1e-4)
+
+
+def test_figure_1_numbers_reproduce_through_eq_3():
+    # k1 = 34.6, k2 = 1.347, p = 2.24 bar (in Pa): the method notes print 826.6 K, the exact
+    # value is 826.71 K (the notes truncate); the paper's 827.25 K lies within the rounding
+    # of k2 to three decimals (dT/dk2 = T ln(p) / k2^2 = 5.6e3 K, so +-0.0005 is +-2.8 K).
+    T = polytropic_temperature_K(2.24e5, 34.6, 1.347)
+    assert T == pytest.approx(34.6 * 224000.0 ** (0.347 / 1.347), rel=1e-14)
+    assert T == pytest.approx(826.6, abs=0.15)
+    assert T == pytest.approx(827.25, abs=2.8)
+
+
+def test_draper_inverted_on_a_known_temperature_gives_the_mass():
+    rng = np.random.default_rng(3)
+    T = rng.uniform(700.0, 1800.0, 50)
+    p = rng.uniform(3e5, 80e5, 50)
+    V = rng.uniform(3e-5, 3.5e-4, 50)
+    R, gamma = 286.0, gas.gamma_from_lambda(T, 1.6)
+    m_true = p * V / (R * T)
+    f = draper_frequency_Hz(T, gamma, R, BORE)
+    # eq. 1 inverts Draper exactly; 0.1 % is the issue's requirement, this is far tighter
+    np.testing.assert_allclose(trapped_mass_draper_kg(p, V, f, gamma, BORE), m_true, rtol=1e-12)
+    np.testing.assert_allclose(gas_law_temperature_K(p, V, m_true, R), T, rtol=1e-12)
+
+
+def test_linear_recurrence_equals_the_step_loop():
+    rng = np.random.default_rng(0)
+    a = rng.uniform(0.0, 1.0, (3, 5000))
+    a[:, ::97] = 0.0  # resets
+    a[1] = 0.9995  # long memory
+    b = rng.normal(size=a.shape)
+    x0 = np.array([1.0, -2.0, 3.0])
+    ref = np.empty_like(b)
+    s = x0.copy()
+    for k in range(a.shape[1]):
+        s = a[:, k] * s + b[:, k]
+        ref[:, k] = s
+    np.testing.assert_allclose(linear_recurrence(a, b, x0=x0), ref, rtol=1e-10, atol=1e-10)
+
+
+def test_heat_exchanger_limits_are_inlet_and_wall():
+    # eq. 4: hA -> 0 gives T_o = T_i; hA -> infinity gives T_o = T_w
+    assert exhaust.heat_exchanger_outlet_K(900.0, 360.0, 1e-12, 0.05, 1150.0) == pytest.approx(900.0, abs=1e-8)
+    assert exhaust.heat_exchanger_outlet_K(900.0, 360.0, 1e9, 0.05, 1150.0) == pytest.approx(360.0, abs=1e-8)
+    mid = exhaust.heat_exchanger_outlet_K(900.0, 360.0, 60.0, 0.05, 1150.0)
+    assert 360.0 < mid < 900.0  # the corrected sign: between wall and inlet
+
+
+def test_wall_node_converges_to_its_analytic_steady_state():
+    k_wg, k_amb, mdot, T_gas, T_amb = 0.12, 1.5e-3, 0.04, 820.0, 298.0
+    a = mdot**0.8 * k_wg
+    steady = (a * T_gas + k_amb * T_amb) / (a + k_amb)
+    t = np.arange(0, 3000.0, 0.1)
+    Tw = exhaust.wall_node_K(np.full(t.size, T_gas), np.full(t.size, T_amb), np.full(t.size, mdot), k_wg, k_amb, 0.1, 400.0)
+    assert Tw[-1] == pytest.approx(steady, abs=1e-6)
+    # and the approach is the exact exponential with rate a + k_amb
+    expected = steady + (400.0 - steady) * np.exp(-(a + k_amb) * (t[100] + 0.1))
+    assert Tw[100] == pytest.approx(expected, rel=1e-12)
+
+
+def test_thermocouple_model_step_response_reaches_63_percent_at_tau():
+    tau, dt = 3.1, 0.001
+    t = np.arange(1, 20001) * dt
+    y = exhaust.first_order_sensor_K(np.full(t.size, 1.0), tau, dt, 0.0)
+    assert np.interp(tau, t, y) == pytest.approx(1.0 - np.exp(-1.0), abs=1e-9)

@@ -1,0 +1,74 @@
+"""A simulated recording agrees with its own truth files through the gas law and the contract."""
+
+import numpy as np
+import polars as pl
+import pytest
+from mcap.reader import make_reader
+
+from ingest import contract
+from recordings.simulator.engine import hidden_constants
+from recordings.simulator.writer import SimulationOptions, simulate, truth_paths
+from stages.physics import geometry
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory):
+    out = tmp_path_factory.mktemp("rec") / "free.mcap"
+    record = simulate(SimulationOptions(test="free", out=out, duration_s=6.0, engine="truth-engine", seed=3))
+    return out, record
+
+
+def read_blocks(path):
+    Pressure = contract.contract_message_classes()[contract.PRESSURE_SCHEMA]
+    rows = []
+    with open(path, "rb") as f:
+        for _, _, message in make_reader(f).iter_messages(topics=[contract.PRESSURE_TOPIC]):
+            m = Pressure.FromString(message.data)
+            rows.append((m.cylinder, m.cycle, np.frombuffer(m.samples, "<f4")))
+    return rows
+
+
+def test_truth_mass_equals_the_gas_law_of_the_recorded_trace(recording):
+    out, _ = recording
+    truth = pl.read_parquet(truth_paths(out)["truth"]).sort(["cylinder", "cycle"])
+    blocks = {(c, k): s for c, k, s in read_blocks(out)}
+    h = hidden_constants("truth-engine")
+    g_bore, g_stroke, g_conrod, cr, evo = 0.0735, 0.0883, 0.1405, 17.0, 150.0
+    theta = -360.0 + 0.1 * np.arange(7200)
+    near_evo = np.abs(theta - evo) <= 1.0
+    V = geometry.cylinder_volume_m3(theta[near_evo], g_bore, g_stroke, g_conrod, cr)
+    ratios = []
+    for row in truth.iter_rows(named=True):
+        samples = blocks[(row["cylinder"], row["cycle_counter"])]
+        # undo the piezo chain: offset (truth) and gain (hidden); the in-block drift is < 0.01 bar
+        p_Pa = (samples[near_evo] - row["offset_bar"]) / h.gain[row["cylinder"] - 1] * 1e5
+        m = np.mean(p_Pa * V) / (row["r_evo_J_per_kg_K"] * row["t_evo_true_K"])
+        ratios.append(m / row["mass_true_kg"])
+    ratios = np.array(ratios)
+    # the resonance (up to ~0.1 bar on ~5 bar at EVO) and noise scatter single cycles by a few %
+    assert np.median(np.abs(ratios - 1.0)) < 0.005
+    assert np.quantile(np.abs(ratios - 1.0), 0.95) < 0.03
+
+
+def test_truth_tables_have_the_promised_columns(recording):
+    out, record = recording
+    paths = truth_paths(out)
+    truth = pl.read_parquet(paths["truth"])
+    for col in ("cylinder", "cycle", "t_s", "mass_true_kg", "t_evo_true_K", "t_exh_cyl_true_K"):
+        assert col in truth.columns
+    series = pl.read_parquet(paths["series"])
+    for col in ("t_s", "t_turbine_true_K", "t_turbine_thermocouple_K", "mdot_exh_true_kg_s"):
+        assert col in series.columns
+    assert truth.height == record["counts"]["pressure"]
+    # cycles count per cylinder from 0, t_s from the first message
+    for cyl in range(1, 5):
+        cycles = truth.filter(pl.col("cylinder") == cyl)["cycle"].to_numpy()
+        np.testing.assert_array_equal(np.sort(cycles), np.arange(cycles.size))
+    assert truth["t_s"].min() >= 0.0
+    assert series["t_s"].min() == pytest.approx(0.0, abs=0.011)
+    # mass flow through the exhaust is what four cylinders push out: m n / 120 each
+    mid = series.filter((pl.col("t_s") > 2.0) & (pl.col("t_s") < 5.0))
+    per_cycle = truth["mass_exhausted_kg"].mean()
+    assert mid["mdot_exh_true_kg_s"].mean() == pytest.approx(4 * per_cycle * 2000.0 / 120.0, rel=0.02)
+    # the thermocouple lags the gas; at a constant point both settle close to each other
+    assert mid["t_turbine_thermocouple_K"].mean() == pytest.approx(mid["t_turbine_true_K"].mean(), rel=0.03)
