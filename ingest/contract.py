@@ -5,7 +5,9 @@ steering repository); copies live in ``ingest/contract/`` so that nothing is
 read from outside the project at run time:
 
 - ``testcell.proto``: protobuf schemas, and ``testcell.fds`` its compiled
-  ``FileDescriptorSet`` (what an MCAP ``protobuf`` schema record carries);
+  ``FileDescriptorSet`` (what an MCAP ``protobuf`` schema record carries), made with
+  ``python -m grpc_tools.protoc -I. --descriptor_set_out=testcell.fds testcell.proto``
+  in ``ingest/contract/`` (``tests/test_architecture.py`` checks that they agree);
 - ``testcell.dbc``: the CAN database;
 - ``testpoint.schema.json``: the JSON schema of ``/automation/point``.
 """

@@ -53,3 +53,27 @@ def test_nothing_reads_the_shared_folder_at_run_time():
             text = path.read_text()
             assert not re.search(r"['\"]\.\./shared", text), f"{path} refers to ../shared"
             assert "/work/" not in text, f"{path} holds a machine path"
+
+
+SHARED = ROOT.parent / "shared" / "recording-format"
+
+
+@pytest.mark.parametrize("name", ["testcell.proto", "testcell.dbc", "testpoint.schema.json"])
+def test_contract_copies_equal_the_cells_contract(name):
+    if not SHARED.exists():
+        pytest.skip("../shared/recording-format is not beside this checkout")
+    assert (ROOT / "ingest" / "contract" / name).read_bytes() == (SHARED / name).read_bytes()
+
+
+def test_compiled_descriptor_set_matches_the_proto(tmp_path):
+    """testcell.fds is what protoc makes of testcell.proto (regenerate: see ingest/contract.py)."""
+    from google.protobuf import descriptor_pb2
+    from grpc_tools import protoc
+
+    contract_dir = ROOT / "ingest" / "contract"
+    out = tmp_path / "testcell.fds"
+    assert protoc.main(["protoc", f"-I{contract_dir}", f"--descriptor_set_out={out}", "testcell.proto"]) == 0
+    fresh = descriptor_pb2.FileDescriptorSet.FromString(out.read_bytes())
+    shipped = descriptor_pb2.FileDescriptorSet.FromString((contract_dir / "testcell.fds").read_bytes())
+    assert fresh == shipped
+    assert [m.name for m in shipped.file[0].message_type] == ["PressureCycle", "CanFrame"]

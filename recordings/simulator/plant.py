@@ -22,6 +22,7 @@ from .programme import DT_S, Programme, nominal_settings
 AMBIENT_K = 298.15
 AMBIENT_PA = 98.5e3
 COOLANT_WARM_K = 361.0
+FUEL_CUT_KG = 0.5e-6  # smaller shots than 0.5 mg are not injected
 
 
 def first_order(u: np.ndarray, tau_s, dt_s: float = DT_S, y0: float | None = None) -> np.ndarray:
@@ -82,6 +83,7 @@ def simulate_plant(engine: Engine, prog: Programme, egr_mode: str, rng: np.rando
     imep_demand = bmep + friction_mep_bar(n)
     fuel = np.where(bmep > -0.3, np.clip(imep_demand, 0.8, None) * 1e5 * g.swept_volume_m3 / (h.indicated_efficiency * LHV_J_PER_KG), 0.0)
     fuel = first_order(fuel, 0.03)
+    fuel = np.where(fuel < FUEL_CUT_KG, 0.0, fuel)  # the lag's tail below the smallest shot is a cut
 
     p_int_set = setting["p_int_bar"] * 1e5
     turbo_tau = 0.5 + 0.9 * (1500.0 / np.maximum(n, 800.0)) ** 1.5

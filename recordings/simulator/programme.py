@@ -238,7 +238,9 @@ def build(test: str, *, egr_mode: str = "nominal", duration_s: float | None = No
 
 
 def truncate(prog: Programme, duration_s: float) -> Programme:
+    """The first ``duration_s`` of a programme; a window cut by the end is dropped whole."""
     keep = prog.t_s < duration_s
+    ended = {m["point_id"] for t, m in prog.events if m["event"] == "end" and t < duration_s}
     return Programme(prog.t_s[keep], prog.speed_rpm[keep], prog.bmep_bar[keep],
                      {k: v[keep] for k, v in prog.settings.items()},
-                     [(t, m) for t, m in prog.events if t < duration_s], prog.cold_start)
+                     [(t, m) for t, m in prog.events if t < duration_s and m["point_id"] in ended], prog.cold_start)

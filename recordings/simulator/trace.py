@@ -34,6 +34,7 @@ NOISE_BAND_WIDTH_HZ = 1200.0
 TAPER_DEG = (280.0, 300.0)  # the acoustic synthesis fades out here (the gas has left)
 HIGHER_MODES_DEG = 90.0  # (2,0) and (0,1) decay twice as fast: synthesised this far past onset
 NOISE_TABLE_SIZE = 1 << 22
+MAX_EXCITATION_BAR = 2.0  # saturation of the (1,0) amplitude at combustion onset
 
 
 @dataclass
@@ -151,7 +152,9 @@ def synthesize(
     burning = np.isfinite(sol.soc_deg)
     soc = np.where(burning, sol.soc_deg, 1e9)
     poor = rng.random(B) < h.poor_excitation_share * (1.6 - np.clip(sol.mass_fuel_kg / 40e-6, 0.0, 1.0))
-    excitation = (h.excitation_bar_per_bar_deg * sol.premixed_rise_bar_per_deg * rng.lognormal(0.0, 0.45, B)
+    # the chamber rings harder with a steeper premixed burn, but saturates (as measured traces do)
+    drive = h.excitation_bar_per_bar_deg * sol.premixed_rise_bar_per_deg
+    excitation = (MAX_EXCITATION_BAR * np.tanh(drive / MAX_EXCITATION_BAR) * rng.lognormal(0.0, 0.45, B)
                   * np.where(poor, rng.uniform(0.02, 0.15, B), 1.0))
     psi = rng.uniform(0.0, 1.0, (3, B, 1))
     a20 = h.mode20_ratio * rng.uniform(0.5, 1.5, (B, 1))

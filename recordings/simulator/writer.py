@@ -35,7 +35,7 @@ from .exhaust import ExhaustState, exhaust_segment
 from .faults import BASELINE_SPIKE_RATE, FaultSet, parse_faults
 from .plant import friction_mep_bar, simulate_plant
 from .programme import DT_S
-from .sensors import KELVIN, displacement_torque_Nm, grid_index, grid_signals
+from .sensors import KELVIN, LAMBDA_WARMUP_S, displacement_torque_Nm, grid_index, grid_signals
 from .timeline import Blocks, block_timeline
 from .trace import TraceLayout, synthesize
 
@@ -232,7 +232,9 @@ def simulate(opt: SimulationOptions) -> dict:
         tc_drift = np.clip((plant.t_s - onset) * rate, 0.0, 60.0)
         record["thermocouple_drift"] = {"onset_s": onset - rec0, "rate_K_per_s": rate, "max_K": 60.0}
     if "lambda-fault" in faults:
-        t0 = rec0 + float(rng_faults.uniform(0.3, 0.6) * span)
+        # the fault strikes a warm sensor: after its warm-up, within the recording
+        warm_up = LAMBDA_WARMUP_S * (1.5 if prog.cold_start else 1.0)
+        t0 = max(rec0 + float(rng_faults.uniform(0.3, 0.6) * span), min(warm_up + 1.0, duration - 0.5))
         t1 = min(duration, t0 + faults.value("lambda-fault") * span)
         bad = (plant.t_s >= t0) & (plant.t_s < t1)
         grid["SensorStatus"] = np.where(bad, 2.0, grid["SensorStatus"])
@@ -337,7 +339,7 @@ def simulate(opt: SimulationOptions) -> dict:
                 phys = queue.popleft().result()
                 T0, T1 = edges[i], edges[i + 1]
                 b = blocks.take(slice(seg_blocks[i], seg_blocks[i + 1]))
-                messages: list[tuple[int, int, int, bytes]] = []  # (log_time, order, channel, data)
+                messages: list[tuple[float, int, int, bytes, int]] = []  # (true time, kind, channel, data, log_time)
                 rec = np.flatnonzero(b.t_start_s >= rec0)  # blocks before the logger started are not written
                 if rec.size:
                     br = b.take(rec)
@@ -347,7 +349,7 @@ def simulate(opt: SimulationOptions) -> dict:
                         msg = Pressure(cylinder=int(br.cylinder[j]), cycle=int(counters[j]), start_angle_deg=-360.0,
                                        resolution_deg=0.1, duration_s=float(br.duration_s[j]),
                                        samples=phys["pressure"][src].astype("<f4").tobytes(), pegged=False)
-                        messages.append((int(starts_ns[j]), 0, ch_p, msg.SerializeToString()))
+                        messages.append((float(br.t_start_s[j]), 0, ch_p, msg.SerializeToString(), int(starts_ns[j])))
                     for k in ("mass_true_kg", "t_evo_true_K", "r_evo_J_per_kg_K", "t_exh_cyl_true_K", "t_exh_massavg_true_K",
                               "mass_exhausted_kg", "mass_air_kg", "mass_egr_kg", "mass_residual_kg", "mass_fuel_kg",
                               "lambda", "soc_deg", "excitation_bar", "amplitude_window_bar", "poorly_excited", "spikes"):
@@ -413,7 +415,8 @@ def simulate(opt: SimulationOptions) -> dict:
                         ns = file_ns(t_frames)
                         bus = can.bus_of(fid)
                         for j in np.flatnonzero(keep):
-                            messages.append((int(ns[j]), 1, ch_c, Frame(bus=bus, id=fid, data=payload[j].tobytes()).SerializeToString()))
+                            frame = Frame(bus=bus, id=fid, data=payload[j].tobytes()).SerializeToString()
+                            messages.append((float(t_frames[j]), 1, ch_c, frame, int(ns[j])))
                         can_sent[fid] += int(keep.sum())
                         can_dropped[fid] += int((~keep & recorded_frames).sum())
                     for fid, times in unknown.items():
@@ -421,13 +424,14 @@ def simulate(opt: SimulationOptions) -> dict:
                         ns = file_ns(times[a:z])
                         for j in range(z - a):
                             data = rng_faults.integers(0, 256, 8, dtype=np.uint8).tobytes()
-                            messages.append((int(ns[j]), 1, ch_c, Frame(bus=0, id=fid, data=data).SerializeToString()))
+                            messages.append((float(times[a + j]), 1, ch_c, Frame(bus=0, id=fid, data=data).SerializeToString(), int(ns[j])))
                 if ch_a is not None:
                     for t_ev, ev in prog.events:
                         if T0 <= t_ev < T1 and t_ev >= rec0:
-                            messages.append((int(file_ns(t_ev)), 2, ch_a, json.dumps(ev, separators=(",", ":")).encode()))
+                            messages.append((float(t_ev), 2, ch_a, json.dumps(ev, separators=(",", ":")).encode(), int(file_ns(t_ev))))
+                # acquisition order (a logger writes what it acquires; a clock step shows in log_time only)
                 messages.sort(key=lambda m: (m[0], m[1]))
-                for log_time, kind, channel, data in messages:
+                for _, kind, channel, data, log_time in messages:
                     key = "pca"[kind]
                     writer.add_message(channel, log_time=log_time, data=data, publish_time=log_time, sequence=sequence[key])
                     sequence[key] += 1
