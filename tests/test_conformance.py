@@ -16,87 +16,44 @@ from datetime import datetime
 from pathlib import Path
 from types import SimpleNamespace
 
-import cantools
 import jsonschema
 import numpy as np
 import pytest
-from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
-from mcap.reader import make_reader
-from mcap.records import Attachment, Channel, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
 
+from plain_mcap import (
+    ALIVE_COUNTER_IDS,
+    AUTOMATION_TOPIC,
+    CAN_PERIOD_S,
+    CAN_TOPIC,
+    MCAP_MAGIC,
+    PRESSURE_TOPIC,
+    attached_dbc,
+    message_class,
+    message_classes,
+    read_recording,
+    schema_of,
+)
 from recordings.simulator.writer import SimulationOptions, simulate
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "recording-format"
-MCAP_MAGIC = b"\x89MCAP0\r\n"
 
 # ---- the contract, as its page states it
-PRESSURE_TOPIC, CAN_TOPIC, AUTOMATION_TOPIC = "/indicating/pressure", "/can/frames", "/automation/point"
 TEST_KEYS = {"test_id", "test_type", "egr_mode", "cell_id", "engine_id", "started_at"}
 ENGINE_KEYS = {"cylinders", "bore_mm", "stroke_mm", "conrod_mm", "compression_ratio", "firing_order", "evo_deg", "ivc_deg"}
 SETTINGS_KEYS = {"soi_deg", "egr_pct", "p_int_bar", "p_rail_bar"}
 POINT_KINDS = {"nominal", "SOI", "EGR", "p_int", "p_rail"}
-CAN_PERIOD_S = {0x100: 0.010, 0x101: 0.010, 0x102: 0.010, 0x200: 0.100,
-                0x300: 0.100, 0x301: 0.100, 0x302: 0.010, 0x303: 0.010}
-ALIVE_COUNTER_IDS = (0x100, 0x101, 0x102, 0x200)
 SAMPLES_PER_BLOCK = 7200
 
 
 # ---------------------------------------------------------------- reading (mcap, protobuf, cantools only)
-def read_recording(path: Path) -> SimpleNamespace:
-    """Every record of the file in file order (stream reader), plus its summary (seeking reader)."""
-    schemas: dict[int, Schema] = {}
-    channels: dict[int, Channel] = {}
-    metadata: dict[str, dict[str, str]] = {}
-    attachments: list[Attachment] = []
-    messages: dict[str, list[Message]] = defaultdict(list)
-    with open(path, "rb") as f:
-        for record in StreamReader(f, skip_magic=False, emit_chunks=False).records:
-            if isinstance(record, Schema):
-                schemas[record.id] = record
-            elif isinstance(record, Channel):
-                channels[record.id] = record
-            elif isinstance(record, Message):
-                messages[channels[record.channel_id].topic].append(record)
-            elif isinstance(record, Metadata):
-                metadata[record.name] = dict(record.metadata)
-            elif isinstance(record, Attachment):
-                attachments.append(record)
-    with open(path, "rb") as f:
-        summary = make_reader(f).get_summary()
-    by_topic = {ch.topic: ch for ch in channels.values()}
-    return SimpleNamespace(path=path, schemas=schemas, channels=by_topic, metadata=metadata,
-                           attachments=attachments, messages=dict(messages), summary=summary)
-
-
-def schema_of(rec: SimpleNamespace, topic: str) -> Schema:
-    return rec.schemas[rec.channels[topic].schema_id]
-
-
-def message_classes(fds_bytes: bytes) -> dict[str, type]:
-    fds = descriptor_pb2.FileDescriptorSet.FromString(fds_bytes)
-    pool = descriptor_pool.DescriptorPool()
-    for file_proto in fds.file:
-        pool.Add(file_proto)
-    return {f"{fp.package}.{m.name}": message_factory.GetMessageClass(pool.FindMessageTypeByName(f"{fp.package}.{m.name}"))
-            for fp in fds.file for m in fp.message_type}
-
-
 def decoded_pressure(rec: SimpleNamespace) -> list:
-    schema = schema_of(rec, PRESSURE_TOPIC)
-    cls = message_classes(schema.data)[schema.name]
+    cls = message_class(rec, PRESSURE_TOPIC)
     return [cls.FromString(m.data) for m in rec.messages[PRESSURE_TOPIC]]
 
 
 def decoded_frames(rec: SimpleNamespace) -> list:
-    schema = schema_of(rec, CAN_TOPIC)
-    cls = message_classes(schema.data)[schema.name]
+    cls = message_class(rec, CAN_TOPIC)
     return [cls.FromString(m.data) for m in rec.messages[CAN_TOPIC]]
-
-
-def attached_dbc(rec: SimpleNamespace):
-    (att,) = [a for a in rec.attachments if a.name == "testcell.dbc"]
-    return cantools.database.load_string(att.data.decode("ascii"), database_format="dbc")
 
 
 # ---------------------------------------------------------------- recordings

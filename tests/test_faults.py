@@ -8,61 +8,35 @@ DBC come from the file itself), as in ``test_conformance.py``; the record is wha
 from __future__ import annotations
 
 import json
-from collections import Counter, defaultdict
+from collections import Counter
 from datetime import datetime
 from pathlib import Path
 from types import SimpleNamespace
 
-import cantools
 import numpy as np
 import polars as pl
 import pytest
-from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from mcap.exceptions import EndOfFile, McapError
 from mcap.reader import make_reader
-from mcap.records import Attachment, Channel, Message, Metadata, Schema
+from mcap.records import Channel, Message
 from mcap.stream_reader import StreamReader
 
+from plain_mcap import (
+    ALIVE_COUNTER_IDS,
+    CAN_PERIOD_S,
+    CAN_TOPIC,
+    MCAP_MAGIC,
+    PRESSURE_TOPIC,
+    attached_dbc,
+    message_class,
+    read_recording,
+)
 from recordings.simulator.writer import SimulationOptions, simulate, truth_paths
 
-PRESSURE_TOPIC, CAN_TOPIC = "/indicating/pressure", "/can/frames"
-MCAP_MAGIC = b"\x89MCAP0\r\n"
-CAN_PERIOD_S = {0x100: 0.010, 0x101: 0.010, 0x102: 0.010, 0x200: 0.100,
-                0x300: 0.100, 0x301: 0.100, 0x302: 0.010, 0x303: 0.010}
-ALIVE_COUNTER_IDS = (0x100, 0x101, 0x102, 0x200)
 LAMBDA_WARMUP_S = 30.0  # the wide-band sensor reports 'warming up' (1) this long after a warm start
 
 
-# ---------------------------------------------------------------- reading (duplicated from test_conformance)
-def read_recording(path: Path) -> SimpleNamespace:
-    """All records in file order with the stream reader (healthy, footer-terminated files)."""
-    schemas, channels, metadata, attachments = {}, {}, {}, []
-    messages: dict[str, list[Message]] = defaultdict(list)
-    with open(path, "rb") as f:
-        for record in StreamReader(f, skip_magic=False, emit_chunks=False).records:
-            if isinstance(record, Schema):
-                schemas[record.id] = record
-            elif isinstance(record, Channel):
-                channels[record.id] = record
-            elif isinstance(record, Message):
-                messages[channels[record.channel_id].topic].append(record)
-            elif isinstance(record, Metadata):
-                metadata[record.name] = dict(record.metadata)
-            elif isinstance(record, Attachment):
-                attachments.append(record)
-    return SimpleNamespace(schemas=schemas, channels={c.topic: c for c in channels.values()}, metadata=metadata,
-                           attachments=attachments, messages=dict(messages))
-
-
-def message_class(rec: SimpleNamespace, topic: str) -> type:
-    schema = rec.schemas[rec.channels[topic].schema_id]
-    fds = descriptor_pb2.FileDescriptorSet.FromString(schema.data)
-    pool = descriptor_pool.DescriptorPool()
-    for file_proto in fds.file:
-        pool.Add(file_proto)
-    return message_factory.GetMessageClass(pool.FindMessageTypeByName(schema.name))
-
-
+# ---------------------------------------------------------------- reading
 def pressure_table(rec: SimpleNamespace) -> SimpleNamespace:
     """Per pressure block in file order: cylinder, cycle counter, log time (ns), duration."""
     cls = message_class(rec, PRESSURE_TOPIC)
@@ -77,8 +51,7 @@ def can_table(rec: SimpleNamespace) -> SimpleNamespace:
     """Per CAN frame in file order: id, log time (ns), and a decoder from the attached DBC."""
     cls = message_class(rec, CAN_TOPIC)
     frames = [cls.FromString(m.data) for m in rec.messages[CAN_TOPIC]]
-    (att,) = [a for a in rec.attachments if a.name == "testcell.dbc"]
-    db = cantools.database.load_string(att.data.decode("ascii"), database_format="dbc")
+    db = attached_dbc(rec)
     first = min(m.log_time for msgs in rec.messages.values() for m in msgs)
     return SimpleNamespace(db=db, frames=frames, ids=np.array([fr.id for fr in frames]),
                            log_time=np.array([m.log_time for m in rec.messages[CAN_TOPIC]], dtype=np.int64),

@@ -34,7 +34,6 @@ from .engine import Engine
 from .exhaust import ExhaustState, exhaust_segment
 from .faults import BASELINE_SPIKE_RATE, FaultSet, parse_faults
 from .plant import friction_mep_bar, simulate_plant
-from .programme import DT_S
 from .sensors import KELVIN, LAMBDA_WARMUP_S, displacement_torque_Nm, grid_index, grid_signals
 from .timeline import Blocks, block_timeline
 from .trace import TraceLayout, synthesize
@@ -131,7 +130,7 @@ class _InlineExecutor:
         f.set_result(fn(*args))
         return f
 
-    def shutdown(self, wait=True):
+    def shutdown(self, wait=True, cancel_futures=False):
         pass
 
 
@@ -173,299 +172,351 @@ def _can_schedule(duration_s: float, rng: np.random.Generator, faults: FaultSet)
 
 
 # ---------------------------------------------------------------- the recording
-def simulate(opt: SimulationOptions) -> dict:
-    """Write ``opt.out`` (MCAP) and its truth files; returns what was written and injected."""
+TRUTH_FROM_PHYSICS = ("mass_true_kg", "t_evo_true_K", "r_evo_J_per_kg_K", "t_exh_cyl_true_K", "t_exh_massavg_true_K",
+                      "mass_exhausted_kg", "mass_air_kg", "mass_egr_kg", "mass_residual_kg", "mass_fuel_kg",
+                      "lambda", "soc_deg", "excitation_bar", "amplitude_window_bar", "poorly_excited", "spikes")
+SERIES_FROM_EXHAUST = ("t_turbine_true_K", "t_turbine_thermocouple_K", "mdot_exh_true_kg_s", "t_exp_true_K",
+                       "t_wall2_true_K", "t_st_true_K")
+PRESSURE, CAN, AUTOMATION = 0, 1, 2  # message kinds, in this order at equal times
+
+
+def _validate(opt: SimulationOptions) -> None:
     if opt.test not in contract.TEST_TYPES:
         raise ValueError(f"unknown test {opt.test!r}: expected one of {', '.join(contract.TEST_TYPES)}")
     if opt.egr_mode not in contract.EGR_MODES:
         raise ValueError(f"unknown EGR mode {opt.egr_mode!r}: expected closed or nominal")
     if opt.compression not in COMPRESSION:
         raise ValueError(f"unknown compression {opt.compression!r}: expected zstd, lz4 or none")
-    faults = parse_faults(opt.faults)
-    engine = Engine(opt.engine)
-    g, h = engine.geometry, engine.hidden
-    streams = [np.random.default_rng(s) for s in _seed(opt.seed, 0x5EED).spawn(6)]
-    rng_plant, rng_blocks, rng_signals, rng_exhaust, rng_can, rng_faults = streams
-
     if opt.start_s < 0:
         raise ValueError("--start-s must not be negative")
-    rec0 = float(opt.start_s)  # the engine runs from 0; the logger records from rec0
-    total = None if opt.duration_s is None else rec0 + opt.duration_s
-    prog = programme.build(opt.test, egr_mode=opt.egr_mode, duration_s=total, points=opt.points,
-                           window_s=opt.window_s, settle_s=opt.settle_s, speed_rpm=opt.speed_rpm, bmep_bar=opt.bmep_bar)
-    duration = prog.duration_s
-    if prog.t_s.size < 2 or duration - rec0 < 0.1:
-        raise ValueError("the recording would be empty: give a longer --duration-s or a smaller --start-s")
-    span = duration - rec0
-    plant = simulate_plant(engine, prog, opt.egr_mode, rng_plant)
-    blocks = block_timeline(engine, plant)
-    nb = len(blocks)
-    grid = grid_signals(engine, plant, rng_signals, prog.cold_start)
-    fmep = friction_mep_bar(plant.speed_rpm)
 
-    # ---- per-block draws made up front (state across segments)
-    misfire_share = faults.value("misfire") if "misfire" in faults else 0.0
-    misfire = rng_blocks.random(nb) < misfire_share if misfire_share < 1.0 else np.ones(nb, dtype=bool)
-    offsets = np.empty(nb)
-    for c in range(1, g.cylinders + 1):
-        sel = blocks.cylinder == c
-        mean = h.offset_bar[c - 1]
-        walk = rng_blocks.normal(0.0, h.offset_walk_bar, sel.sum())
-        offsets[sel] = mean + linear_recurrence(np.full(sel.sum(), 0.995), walk, x0=rng_blocks.normal(0.0, 0.1))
-    counter0 = int(rng_blocks.integers(1_000, 2_000_000))
-    recorded = blocks.t_start_s >= rec0
-    first_cycle = np.array([blocks.cycle[recorded & (blocks.cylinder == c)].min(initial=0) if np.any(recorded & (blocks.cylinder == c)) else 0
-                            for c in range(1, g.cylinders + 1)])
-    # cycle-to-cycle variability: shot-to-shot fuel, charge (manifold pulsation), timing
-    jitter_fuel = 1.0 + CYCLIC_FUEL * rng_blocks.standard_normal(nb)
-    jitter_charge = 1.0 + CYCLIC_CHARGE * rng_blocks.standard_normal(nb)
-    jitter_soi = CYCLIC_SOI_DEG * rng_blocks.standard_normal(nb)
-    spike_rate = faults.value("spikes") if "spikes" in faults else BASELINE_SPIKE_RATE
-    noise_seed = int(_seed(opt.seed, 0xA015E).generate_state(1)[0])
 
-    # ---- faults on slow signals
-    record: dict = {"faults": faults.names}
-    tc_drift = np.zeros(plant.t_s.size)
-    if "thermocouple-drift" in faults:
-        onset = rec0 + float(rng_faults.uniform(0.3, 0.45) * span)
-        rate = faults.value("thermocouple-drift")
-        tc_drift = np.clip((plant.t_s - onset) * rate, 0.0, 60.0)
-        record["thermocouple_drift"] = {"onset_s": onset - rec0, "rate_K_per_s": rate, "max_K": 60.0}
-    if "lambda-fault" in faults:
-        # the fault strikes a warm sensor: after its warm-up, within the recording
-        warm_up = LAMBDA_WARMUP_S * (1.5 if prog.cold_start else 1.0)
-        t0 = max(rec0 + float(rng_faults.uniform(0.3, 0.6) * span), min(warm_up + 1.0, duration - 0.5))
-        t1 = min(duration, t0 + faults.value("lambda-fault") * span)
-        bad = (plant.t_s >= t0) & (plant.t_s < t1)
-        grid["SensorStatus"] = np.where(bad, 2.0, grid["SensorStatus"])
-        stuck = grid["Lambda"][np.argmax(bad)] if bad.any() else 0.0
-        grid["Lambda"] = np.where(bad, stuck, grid["Lambda"])
-        record["lambda_fault"] = {"start_s": t0 - rec0, "end_s": t1 - rec0, "stuck_value": float(stuck)}
+@dataclass
+class _Clock:
+    """The logger's clock: ns since the epoch for a true time (s since the programme start)."""
 
-    schedule = _can_schedule(duration, rng_can, faults) if opt.can else None
-    unknown: dict[int, np.ndarray] = {}
-    if opt.can and "unknown-can-id" in faults:
-        rate = faults.value("unknown-can-id")
-        for fid in UNKNOWN_IDS:
-            n = int(rng_faults.poisson(rate / len(UNKNOWN_IDS) * span))
-            unknown[fid] = np.sort(rng_faults.uniform(rec0, duration, n))
-        record["unknown_can_id"] = {"frames": {f"0x{fid:X}": int(v.size) for fid, v in unknown.items()}}
-    step_at, step_s = None, 0.0
-    if "clock-step" in faults:
-        step_at = rec0 + float(rng_faults.uniform(0.35, 0.65) * span)
-        step_s = faults.value("clock-step")
+    t0_ns: int
+    rec0: float  # when the logger started recording
+    step_at: float | None = None
+    step_s: float = 0.0
 
-    t0_ns = _parse_time_ns(opt.started_at)
-    firsts = list(blocks.t_start_s[blocks.t_start_s >= rec0][:1])
-    if schedule is not None:
-        firsts += [t[t >= rec0][0] for t in schedule.times_s.values() if np.any(t >= rec0)]
-    firsts += [t for t, _ in prog.events if t >= rec0][:1]
-    t_first = float(min(firsts)) if firsts else rec0
-
-    def file_ns(t_true) -> np.ndarray:
+    def ns(self, t_true) -> np.ndarray:
         t = np.asarray(t_true, dtype=float)
-        shifted = t + (step_s if step_at is not None else 0.0) * (t >= (step_at if step_at is not None else np.inf))
-        return t0_ns + np.round((shifted - rec0) * 1e9).astype(np.int64)
+        if self.step_at is not None:
+            t = t + self.step_s * (t >= self.step_at)
+        return self.t0_ns + np.round((t - self.rec0) * 1e9).astype(np.int64)
 
-    first_ns = int(file_ns(t_first))
-    if step_at is not None:
-        record["clock_step"] = {"t_s": step_at - rec0, "step_s": step_s, "log_time_ns": int(file_ns(step_at))}
 
-    paths = truth_paths(Path(opt.out))
-    out = Path(opt.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=out.name + ".", suffix=".partial", dir=out.parent)
-    classes = contract.contract_message_classes()
-    Pressure, Frame = classes[contract.PRESSURE_SCHEMA], classes[contract.CAN_SCHEMA]
-    truth_cols: dict[str, list] = {}
-    series_cols: dict[str, list] = {}
-    counts = {"pressure": 0, "can": 0, "automation": 0}
-    can_sent = {fid: 0 for fid in contract.CAN_PERIOD_S}
-    can_dropped = {fid: 0 for fid in contract.CAN_PERIOD_S}
-    chunk_pressure: list[int] = []
-    try:
-        with os.fdopen(fd, "wb") as stream:
-            writer = Writer(stream, chunk_size=opt.chunk_size, compression=COMPRESSION[opt.compression])
-            writer.start(profile="", library=LIBRARY)
-            fds = contract.file_descriptor_set_bytes()
-            ch_p = writer.register_channel(contract.PRESSURE_TOPIC, "protobuf",
-                                           writer.register_schema(contract.PRESSURE_SCHEMA, "protobuf", fds))
-            ch_c = writer.register_channel(contract.CAN_TOPIC, "protobuf",
-                                           writer.register_schema(contract.CAN_SCHEMA, "protobuf", fds)) if opt.can else None
-            ch_a = writer.register_channel(contract.AUTOMATION_TOPIC, "json",
-                                           writer.register_schema(contract.AUTOMATION_SCHEMA, "jsonschema",
-                                                                  contract.automation_schema_bytes())) if prog.events else None
-            writer.add_metadata("test", {
-                "test_id": f"{opt.test}-{opt.engine}-s{opt.seed}", "test_type": opt.test, "egr_mode": opt.egr_mode,
-                "cell_id": CELL_ID, "engine_id": opt.engine, "started_at": opt.started_at,
-            })
-            writer.add_metadata("engine", g.metadata())
-            if opt.can:
-                writer.add_attachment(create_time=t0_ns, log_time=t0_ns, name=contract.DBC_ATTACHMENT_NAME,
-                                      media_type=contract.DBC_MEDIA_TYPE, data=contract.dbc_text().encode("ascii"))
-            sequence = {"p": 0, "c": 0, "a": 0}
-            exh_state = ExhaustState(g.cylinders, warm_start=not prog.cold_start)
-            pending = {k: np.zeros(0) for k in ("t_s", "cylinder", "T_exh_K", "mass_kg", "imep_Pa", "lambda")}
-            edges = np.arange(0.0, duration + SEGMENT_S, SEGMENT_S)
-            seg_blocks = np.searchsorted(blocks.t_start_s, edges)
-            executor = cf.ProcessPoolExecutor(max_workers=opt.jobs) if opt.jobs > 1 else _InlineExecutor()
-            queue: deque = deque()
+class _Recording:
+    """Everything drawn before streaming, then the per-segment work of :func:`simulate`."""
 
-            def task(i: int) -> dict:
-                sl = slice(seg_blocks[i], seg_blocks[i + 1])
-                b = blocks.take(sl)
-                idx = b.grid_index
-                cyl = b.cylinder - 1
-                inputs = {
-                    "speed_rpm": 120.0 / b.duration_s,
-                    "p_int_Pa": plant.p_int_Pa[idx] * jitter_charge[sl], "T_int_K": plant.T_int_K[idx], "egr_fraction": plant.egr_fraction[idx],
-                    "fuel_kg": plant.fuel_demand_kg[idx] * (1.0 + np.asarray(h.injector_bias)[cyl]) * jitter_fuel[sl],
-                    "soi_deg": plant.soi_deg[idx] + jitter_soi[sl], "p_rail_Pa": plant.p_rail_Pa[idx], "p_exh_Pa": plant.p_exh_Pa[idx],
-                    "T_wall_K": plant.T_coolant_K[idx] + 60.0 + 4.0 * np.clip(plant.bmep_demand_bar[idx], 0.0, None),
-                    "T_residual_K": 620.0 + 18.0 * np.clip(plant.bmep_demand_bar[idx], 0.0, None),
-                    "misfire": misfire[sl],
-                }
-                return {"engine": opt.engine, "seed": opt.seed, "segment": i, "inputs": inputs, "cylinder": b.cylinder,
-                        "offset_bar": offsets[sl], "spike_rate": spike_rate,
-                        "noise_seed": noise_seed}
+    def __init__(self, opt: SimulationOptions):
+        _validate(opt)
+        self.opt = opt
+        self.faults = faults = parse_faults(opt.faults)
+        self.engine = engine = Engine(opt.engine)
+        g, h = engine.geometry, engine.hidden
+        streams = [np.random.default_rng(s) for s in _seed(opt.seed, 0x5EED).spawn(6)]
+        rng_plant, rng_blocks, rng_signals, self.rng_exhaust, rng_can, self.rng_faults = streams
 
-            n_segments = len(edges) - 1
-            ahead = 2 * max(1, opt.jobs)
-            next_submit = 0
-            for i in range(n_segments):
-                while next_submit < n_segments and next_submit < i + ahead:
-                    queue.append(executor.submit(_segment_physics, task(next_submit)))
+        self.rec0 = rec0 = float(opt.start_s)  # the engine runs from 0; the logger records from rec0
+        total = None if opt.duration_s is None else rec0 + opt.duration_s
+        self.prog = prog = programme.build(opt.test, egr_mode=opt.egr_mode, duration_s=total, points=opt.points,
+                                           window_s=opt.window_s, settle_s=opt.settle_s, speed_rpm=opt.speed_rpm,
+                                           bmep_bar=opt.bmep_bar)
+        self.duration = duration = prog.duration_s
+        if prog.t_s.size < 2 or duration - rec0 < 0.1:
+            raise ValueError("the recording would be empty: give a longer --duration-s or a smaller --start-s")
+        span = duration - rec0
+        self.plant = plant = simulate_plant(engine, prog, opt.egr_mode, rng_plant)
+        self.blocks = blocks = block_timeline(engine, plant)
+        nb = len(blocks)
+        self.grid = grid_signals(engine, plant, rng_signals, prog.cold_start)
+        self.fmep = friction_mep_bar(plant.speed_rpm)
+
+        # ---- per-block draws made up front (state that crosses segments)
+        self.misfire_share = faults.value("misfire") if "misfire" in faults else 0.0
+        self.misfire = rng_blocks.random(nb) < self.misfire_share if self.misfire_share < 1.0 else np.ones(nb, dtype=bool)
+        self.offsets = np.empty(nb)
+        for c in range(1, g.cylinders + 1):
+            sel = blocks.cylinder == c
+            walk = rng_blocks.normal(0.0, h.offset_walk_bar, sel.sum())
+            self.offsets[sel] = h.offset_bar[c - 1] + linear_recurrence(np.full(sel.sum(), 0.995), walk,
+                                                                        x0=rng_blocks.normal(0.0, 0.1))
+        self.counter0 = int(rng_blocks.integers(1_000, 2_000_000))
+        recorded = blocks.t_start_s >= rec0
+        self.first_cycle = np.array([blocks.cycle[recorded & (blocks.cylinder == c)].min(initial=0)
+                                     for c in range(1, g.cylinders + 1)])
+        # cycle-to-cycle variability: shot-to-shot fuel, charge (manifold pulsation), timing
+        self.jitter_fuel = 1.0 + CYCLIC_FUEL * rng_blocks.standard_normal(nb)
+        self.jitter_charge = 1.0 + CYCLIC_CHARGE * rng_blocks.standard_normal(nb)
+        self.jitter_soi = CYCLIC_SOI_DEG * rng_blocks.standard_normal(nb)
+        self.spike_rate = faults.value("spikes") if "spikes" in faults else BASELINE_SPIKE_RATE
+        self.noise_seed = int(_seed(opt.seed, 0xA015E).generate_state(1)[0])
+
+        # ---- faults on slow signals and on the logger
+        self.record: dict = {"faults": faults.names}
+        self.tc_drift = np.zeros(plant.t_s.size)
+        rng_f = self.rng_faults
+        if "thermocouple-drift" in faults:
+            onset = rec0 + float(rng_f.uniform(0.3, 0.45) * span)
+            rate = faults.value("thermocouple-drift")
+            self.tc_drift = np.clip((plant.t_s - onset) * rate, 0.0, 60.0)
+            self.record["thermocouple_drift"] = {"onset_s": onset - rec0, "rate_K_per_s": rate, "max_K": 60.0}
+        if "lambda-fault" in faults:
+            # the fault strikes a warm sensor: after its warm-up, within the recording
+            warm_up = LAMBDA_WARMUP_S * (1.5 if prog.cold_start else 1.0)
+            t0 = max(rec0 + float(rng_f.uniform(0.3, 0.6) * span), min(warm_up + 1.0, duration - 0.5))
+            t1 = min(duration, t0 + faults.value("lambda-fault") * span)
+            bad = (plant.t_s >= t0) & (plant.t_s < t1)
+            self.grid["SensorStatus"] = np.where(bad, 2.0, self.grid["SensorStatus"])
+            stuck = self.grid["Lambda"][np.argmax(bad)] if bad.any() else 0.0
+            self.grid["Lambda"] = np.where(bad, stuck, self.grid["Lambda"])
+            self.record["lambda_fault"] = {"start_s": t0 - rec0, "end_s": t1 - rec0, "stuck_value": float(stuck)}
+        self.schedule = _can_schedule(duration, rng_can, faults) if opt.can else None
+        self.unknown: dict[int, np.ndarray] = {}
+        if opt.can and "unknown-can-id" in faults:
+            rate = faults.value("unknown-can-id")
+            for fid in UNKNOWN_IDS:
+                n = int(rng_f.poisson(rate / len(UNKNOWN_IDS) * span))
+                self.unknown[fid] = np.sort(rng_f.uniform(rec0, duration, n))
+            self.record["unknown_can_id"] = {"frames": {f"0x{fid:X}": int(v.size) for fid, v in self.unknown.items()}}
+        self.clock = _Clock(_parse_time_ns(opt.started_at), rec0)
+        if "clock-step" in faults:
+            self.clock.step_at = rec0 + float(rng_f.uniform(0.35, 0.65) * span)
+            self.clock.step_s = faults.value("clock-step")
+        firsts = list(blocks.t_start_s[recorded][:1])
+        if self.schedule is not None:
+            firsts += [t[t >= rec0][0] for t in self.schedule.times_s.values() if np.any(t >= rec0)]
+        firsts += [t for t, _ in prog.events if t >= rec0][:1]
+        self.first_ns = int(self.clock.ns(min(firsts) if firsts else rec0))
+        if self.clock.step_at is not None:
+            self.record["clock_step"] = {"t_s": self.clock.step_at - rec0, "step_s": self.clock.step_s,
+                                         "log_time_ns": int(self.clock.ns(self.clock.step_at))}
+
+        # ---- streaming state
+        self.edges = np.arange(0.0, duration + SEGMENT_S, SEGMENT_S)
+        self.seg_blocks = np.searchsorted(blocks.t_start_s, self.edges)
+        self.exhaust = ExhaustState(g.cylinders, warm_start=not prog.cold_start)
+        self.pending = {k: np.zeros(0) for k in ("t_s", "cylinder", "T_exh_K", "mass_kg", "imep_Pa", "lambda")}
+        self.truth: dict[str, list] = {}
+        self.series: dict[str, list] = {}
+        self.counts = {"pressure": 0, "can": 0, "automation": 0}
+        self.can_sent = {fid: 0 for fid in contract.CAN_PERIOD_S}
+        self.can_dropped = {fid: 0 for fid in contract.CAN_PERIOD_S}
+        classes = contract.contract_message_classes()
+        self.Pressure, self.Frame = classes[contract.PRESSURE_SCHEMA], classes[contract.CAN_SCHEMA]
+
+    @property
+    def n_segments(self) -> int:
+        return len(self.edges) - 1
+
+    def physics_task(self, i: int) -> dict:
+        """The inputs of segment ``i``'s cycles, for :func:`_segment_physics` (picklable)."""
+        sl = slice(self.seg_blocks[i], self.seg_blocks[i + 1])
+        b, plant, h = self.blocks.take(sl), self.plant, self.engine.hidden
+        idx = b.grid_index
+        load = np.clip(plant.bmep_demand_bar[idx], 0.0, None)
+        inputs = {
+            "speed_rpm": 120.0 / b.duration_s,
+            "p_int_Pa": plant.p_int_Pa[idx] * self.jitter_charge[sl], "T_int_K": plant.T_int_K[idx],
+            "egr_fraction": plant.egr_fraction[idx],
+            "fuel_kg": plant.fuel_demand_kg[idx] * (1.0 + np.asarray(h.injector_bias)[b.cylinder - 1]) * self.jitter_fuel[sl],
+            "soi_deg": plant.soi_deg[idx] + self.jitter_soi[sl], "p_rail_Pa": plant.p_rail_Pa[idx],
+            "p_exh_Pa": plant.p_exh_Pa[idx],
+            "T_wall_K": plant.T_coolant_K[idx] + 60.0 + 4.0 * load,
+            "T_residual_K": 620.0 + 18.0 * load,
+            "misfire": self.misfire[sl],
+        }
+        return {"engine": self.opt.engine, "seed": self.opt.seed, "segment": i, "inputs": inputs, "cylinder": b.cylinder,
+                "offset_bar": self.offsets[sl], "spike_rate": self.spike_rate, "noise_seed": self.noise_seed}
+
+    def segment_messages(self, i: int, phys: dict, channels: dict[int, int]) -> list[tuple[float, int, int, bytes, int]]:
+        """All messages of segment ``i`` as (true time, kind, channel, payload, log time), and its truth rows."""
+        T0, T1 = self.edges[i], self.edges[i + 1]
+        first = self.seg_blocks[i]
+        b = self.blocks.take(slice(first, self.seg_blocks[i + 1]))
+        messages = self._pressure(b, first, phys, channels[PRESSURE])
+        exh, i0, i1 = self._exhaust(b, phys, T0, T1)
+        if self.schedule is not None:
+            messages += self._can(exh, T0, T1, i0, i1, channels[CAN])
+        if AUTOMATION in channels:
+            messages += [(float(t), AUTOMATION, channels[AUTOMATION], json.dumps(ev, separators=(",", ":")).encode(),
+                          int(self.clock.ns(t))) for t, ev in self.prog.events if T0 <= t < T1 and t >= self.rec0]
+        return messages
+
+    def _pressure(self, b: Blocks, first: int, phys: dict, channel: int) -> list:
+        rec = np.flatnonzero(b.t_start_s >= self.rec0)  # blocks before the logger started are not written
+        if rec.size == 0:
+            return []
+        br = b.take(rec)
+        starts_ns = self.clock.ns(br.t_start_s)
+        counters = self.counter0 + br.cycle
+        messages = []
+        for j, src in enumerate(rec):
+            msg = self.Pressure(cylinder=int(br.cylinder[j]), cycle=int(counters[j]), start_angle_deg=-360.0,
+                                resolution_deg=0.1, duration_s=float(br.duration_s[j]),
+                                samples=phys["pressure"][src].astype("<f4").tobytes(), pegged=False)
+            messages.append((float(br.t_start_s[j]), PRESSURE, channel, msg.SerializeToString(), int(starts_ns[j])))
+        rows = {k: phys[k][rec] for k in TRUTH_FROM_PHYSICS}
+        sel = first + rec
+        rows.update({
+            "imep_bar": phys["imep_Pa"][rec] * 1e-5, "cylinder": br.cylinder,
+            "cycle": br.cycle - self.first_cycle[br.cylinder - 1], "cycle_counter": counters,
+            "t_s": (starts_ns - self.first_ns) * 1e-9, "t_true_s": br.t_start_s - self.rec0,
+            "speed_rpm": 120.0 / br.duration_s, "misfire": self.misfire[sel], "offset_bar": self.offsets[sel],
+            "egr_fraction": self.plant.egr_fraction[br.grid_index], "p_int_bar": self.plant.p_int_Pa[br.grid_index] * 1e-5,
+        })
+        for k, v in rows.items():
+            self.truth.setdefault(k, []).append(v)
+        return messages
+
+    def _exhaust(self, b: Blocks, phys: dict, T0: float, T1: float):
+        """Advance the exhaust truth over [T0, T1) with the cycles whose gas has reached the runner."""
+        if len(b):
+            new = {"t_s": b.t_exhaust_s, "cylinder": b.cylinder.astype(float), "T_exh_K": phys["t_exh_cyl_true_K"],
+                   "mass_kg": phys["mass_exhausted_kg"], "imep_Pa": phys["imep_Pa"], "lambda": phys["lambda"]}
+            self.pending = {k: np.concatenate([self.pending[k], new[k]]) for k in self.pending}
+        due = self.pending["t_s"] < T1
+        events = {k: v[due] for k, v in self.pending.items()}
+        self.pending = {k: v[~due] for k, v in self.pending.items()}
+        plant = self.plant
+        i0, i1 = np.searchsorted(plant.t_s, [T0, T1])
+        gs = slice(i0, i1)
+        exh = exhaust_segment(self.engine, self.exhaust, plant.t_s[gs], plant.speed_rpm[gs], plant.T_coolant_K[gs],
+                              plant.T_ambient_K[gs], self.fmep[gs], {**events, "cylinder": events["cylinder"].astype(int)},
+                              self.rng_exhaust, self.tc_drift[gs])
+        every = np.arange(i0, i1)
+        keep = (every % TRUTH_SERIES_EVERY == 0) & (plant.t_s[every] >= self.rec0)
+        t = plant.t_s[every[keep]]
+        rows = {"t_s": (self.clock.ns(t) - self.first_ns) * 1e-9, **{k: exh[k][keep] for k in SERIES_FROM_EXHAUST},
+                "t_true_s": t - self.rec0, "speed_rpm": plant.speed_rpm[every[keep]]}
+        for k, v in rows.items():
+            self.series.setdefault(k, []).append(v)
+        return exh, i0, i1
+
+    def _can(self, exh: dict, T0: float, T1: float, i0: int, i1: int, channel: int) -> list:
+        g = self.engine.geometry
+        local = {  # the signals that depend on the cycle-resolved exhaust
+            "TurbineInletTemp": exh["t_turbine_measured_K"] - KELVIN,
+            "BrakeTorque": displacement_torque_Nm(exh["bmep_actual_bar"], g.displacement_m3),
+            **{f"RunnerTemp{c + 1}": exh["t_runner_measured_K"][:, c] - KELVIN for c in range(g.cylinders)},
+        }
+        messages = []
+        for fid, times in self.schedule.times_s.items():
+            a, z = np.searchsorted(times, [T0, T1])
+            if a == z:
+                continue
+            t_frames = times[a:z]
+            recorded = t_frames >= self.rec0
+            keep = self.schedule.keep[fid][a:z] & recorded
+            gi = grid_index(t_frames, self.plant.t_s.size)
+            li = np.clip(gi - i0, 0, max(i1 - i0 - 1, 0))
+            values = {}
+            for sig in contract.dbc_database().get_message_by_frame_id(fid).signals:
+                if sig.name == "AliveCounter":
+                    values[sig.name] = self.schedule.counters[fid][a:z]
+                else:
+                    values[sig.name] = local[sig.name][li] if sig.name in local else self.grid[sig.name][gi]
+            payload = can.encode(fid, values, t_frames.size)
+            ns = self.clock.ns(t_frames)
+            bus = can.bus_of(fid)
+            for j in np.flatnonzero(keep):
+                frame = self.Frame(bus=bus, id=fid, data=payload[j].tobytes()).SerializeToString()
+                messages.append((float(t_frames[j]), CAN, channel, frame, int(ns[j])))
+            self.can_sent[fid] += int(keep.sum())
+            self.can_dropped[fid] += int((~keep & recorded).sum())
+        for fid, times in self.unknown.items():
+            a, z = np.searchsorted(times, [T0, T1])
+            ns = self.clock.ns(times[a:z])
+            for j in range(z - a):
+                data = self.rng_faults.integers(0, 256, 8, dtype=np.uint8).tobytes()
+                messages.append((float(times[a + j]), CAN, channel, self.Frame(bus=0, id=fid, data=data).SerializeToString(),
+                                 int(ns[j])))
+        return messages
+
+    def write(self, stream) -> None:
+        """Write the whole MCAP to ``stream``, segment by segment."""
+        opt, prog = self.opt, self.prog
+        writer = Writer(stream, chunk_size=opt.chunk_size, compression=COMPRESSION[opt.compression])
+        writer.start(profile="", library=LIBRARY)
+        fds = contract.file_descriptor_set_bytes()
+        channels = {PRESSURE: writer.register_channel(contract.PRESSURE_TOPIC, "protobuf",
+                                                      writer.register_schema(contract.PRESSURE_SCHEMA, "protobuf", fds))}
+        if opt.can:
+            channels[CAN] = writer.register_channel(contract.CAN_TOPIC, "protobuf",
+                                                    writer.register_schema(contract.CAN_SCHEMA, "protobuf", fds))
+        if prog.events:
+            schema = writer.register_schema(contract.AUTOMATION_SCHEMA, "jsonschema", contract.automation_schema_bytes())
+            channels[AUTOMATION] = writer.register_channel(contract.AUTOMATION_TOPIC, "json", schema)
+        writer.add_metadata("test", {
+            "test_id": f"{opt.test}-{opt.engine}-s{opt.seed}", "test_type": opt.test, "egr_mode": opt.egr_mode,
+            "cell_id": CELL_ID, "engine_id": opt.engine, "started_at": opt.started_at,
+        })
+        writer.add_metadata("engine", self.engine.geometry.metadata())
+        if opt.can:
+            writer.add_attachment(create_time=self.clock.t0_ns, log_time=self.clock.t0_ns, name=contract.DBC_ATTACHMENT_NAME,
+                                  media_type=contract.DBC_MEDIA_TYPE, data=contract.dbc_text().encode("ascii"))
+        sequence = {PRESSURE: 0, CAN: 0, AUTOMATION: 0}
+        executor = cf.ProcessPoolExecutor(max_workers=opt.jobs) if opt.jobs > 1 else _InlineExecutor()
+        queue: deque = deque()
+        ahead, next_submit = 2 * max(1, opt.jobs), 0
+        try:
+            for i in range(self.n_segments):
+                while next_submit < self.n_segments and next_submit < i + ahead:
+                    queue.append(executor.submit(_segment_physics, self.physics_task(next_submit)))
                     next_submit += 1
-                phys = queue.popleft().result()
-                T0, T1 = edges[i], edges[i + 1]
-                b = blocks.take(slice(seg_blocks[i], seg_blocks[i + 1]))
-                messages: list[tuple[float, int, int, bytes, int]] = []  # (true time, kind, channel, data, log_time)
-                rec = np.flatnonzero(b.t_start_s >= rec0)  # blocks before the logger started are not written
-                if rec.size:
-                    br = b.take(rec)
-                    starts_ns = file_ns(br.t_start_s)
-                    counters = counter0 + br.cycle
-                    for j, src in enumerate(rec):
-                        msg = Pressure(cylinder=int(br.cylinder[j]), cycle=int(counters[j]), start_angle_deg=-360.0,
-                                       resolution_deg=0.1, duration_s=float(br.duration_s[j]),
-                                       samples=phys["pressure"][src].astype("<f4").tobytes(), pegged=False)
-                        messages.append((float(br.t_start_s[j]), 0, ch_p, msg.SerializeToString(), int(starts_ns[j])))
-                    for k in ("mass_true_kg", "t_evo_true_K", "r_evo_J_per_kg_K", "t_exh_cyl_true_K", "t_exh_massavg_true_K",
-                              "mass_exhausted_kg", "mass_air_kg", "mass_egr_kg", "mass_residual_kg", "mass_fuel_kg",
-                              "lambda", "soc_deg", "excitation_bar", "amplitude_window_bar", "poorly_excited", "spikes"):
-                        truth_cols.setdefault(k, []).append(phys[k][rec])
-                    block_sel = seg_blocks[i] + rec
-                    truth_cols.setdefault("imep_bar", []).append(phys["imep_Pa"][rec] * 1e-5)
-                    truth_cols.setdefault("cylinder", []).append(br.cylinder)
-                    truth_cols.setdefault("cycle", []).append(br.cycle - first_cycle[br.cylinder - 1])
-                    truth_cols.setdefault("cycle_counter", []).append(counters)
-                    truth_cols.setdefault("t_s", []).append((starts_ns - first_ns) * 1e-9)
-                    truth_cols.setdefault("t_true_s", []).append(br.t_start_s - rec0)
-                    truth_cols.setdefault("speed_rpm", []).append(120.0 / br.duration_s)
-                    truth_cols.setdefault("misfire", []).append(misfire[block_sel])
-                    truth_cols.setdefault("offset_bar", []).append(offsets[block_sel])
-                    truth_cols.setdefault("egr_fraction", []).append(plant.egr_fraction[br.grid_index])
-                    truth_cols.setdefault("p_int_bar", []).append(plant.p_int_Pa[br.grid_index] * 1e-5)
-                if len(b):
-                    new = {"t_s": b.t_exhaust_s, "cylinder": b.cylinder.astype(float), "T_exh_K": phys["t_exh_cyl_true_K"],
-                           "mass_kg": phys["mass_exhausted_kg"], "imep_Pa": phys["imep_Pa"], "lambda": phys["lambda"]}
-                    pending = {k: np.concatenate([pending[k], new[k]]) for k in pending}
-                due = pending["t_s"] < T1
-                events = {k: v[due] for k, v in pending.items()}
-                pending = {k: v[~due] for k, v in pending.items()}
-                i0, i1 = np.searchsorted(plant.t_s, [T0, T1])
-                gs = slice(i0, i1)
-                exh = exhaust_segment(engine, exh_state, plant.t_s[gs], plant.speed_rpm[gs], plant.T_coolant_K[gs],
-                                      plant.T_ambient_K[gs], fmep[gs], {**events, "cylinder": events["cylinder"].astype(int)},
-                                      rng_exhaust, tc_drift[gs])
-                every = np.arange(i0, i1)
-                keep10 = (every % TRUTH_SERIES_EVERY == 0) & (plant.t_s[every] >= rec0)
-                series_cols.setdefault("t_s", []).append((file_ns(plant.t_s[every[keep10]]) - first_ns) * 1e-9)
-                for k in ("t_turbine_true_K", "t_turbine_thermocouple_K", "mdot_exh_true_kg_s", "t_exp_true_K", "t_wall2_true_K",
-                          "t_st_true_K"):
-                    series_cols.setdefault(k, []).append(exh[k][keep10])
-                series_cols.setdefault("t_true_s", []).append(plant.t_s[every[keep10]] - rec0)
-                series_cols.setdefault("speed_rpm", []).append(plant.speed_rpm[every[keep10]])
-
-                if schedule is not None:
-                    local = {
-                        "TurbineInletTemp": exh["t_turbine_measured_K"] - KELVIN,
-                        "BrakeTorque": displacement_torque_Nm(exh["bmep_actual_bar"], g.displacement_m3),
-                        **{f"RunnerTemp{c + 1}": exh["t_runner_measured_K"][:, c] - KELVIN for c in range(g.cylinders)},
-                    }
-                    for fid, times in schedule.times_s.items():
-                        a, z = np.searchsorted(times, [T0, T1])
-                        if a == z:
-                            continue
-                        t_frames = times[a:z]
-                        recorded_frames = t_frames >= rec0
-                        keep = schedule.keep[fid][a:z] & recorded_frames
-                        gi = grid_index(t_frames, plant.t_s.size)
-                        li = np.clip(gi - i0, 0, max(i1 - i0 - 1, 0))
-                        message = contract.dbc_database().get_message_by_frame_id(fid)
-                        values = {}
-                        for sig in message.signals:
-                            if sig.name == "AliveCounter":
-                                values[sig.name] = schedule.counters[fid][a:z]
-                            elif sig.name in local:
-                                values[sig.name] = local[sig.name][li]
-                            else:
-                                values[sig.name] = grid[sig.name][gi]
-                        payload = can.encode(fid, values, t_frames.size)
-                        ns = file_ns(t_frames)
-                        bus = can.bus_of(fid)
-                        for j in np.flatnonzero(keep):
-                            frame = Frame(bus=bus, id=fid, data=payload[j].tobytes()).SerializeToString()
-                            messages.append((float(t_frames[j]), 1, ch_c, frame, int(ns[j])))
-                        can_sent[fid] += int(keep.sum())
-                        can_dropped[fid] += int((~keep & recorded_frames).sum())
-                    for fid, times in unknown.items():
-                        a, z = np.searchsorted(times, [T0, T1])
-                        ns = file_ns(times[a:z])
-                        for j in range(z - a):
-                            data = rng_faults.integers(0, 256, 8, dtype=np.uint8).tobytes()
-                            messages.append((float(times[a + j]), 1, ch_c, Frame(bus=0, id=fid, data=data).SerializeToString(), int(ns[j])))
-                if ch_a is not None:
-                    for t_ev, ev in prog.events:
-                        if T0 <= t_ev < T1 and t_ev >= rec0:
-                            messages.append((float(t_ev), 2, ch_a, json.dumps(ev, separators=(",", ":")).encode(), int(file_ns(t_ev))))
+                messages = self.segment_messages(i, queue.popleft().result(), channels)
                 # acquisition order (a logger writes what it acquires; a clock step shows in log_time only)
                 messages.sort(key=lambda m: (m[0], m[1]))
                 for _, kind, channel, data, log_time in messages:
-                    key = "pca"[kind]
-                    writer.add_message(channel, log_time=log_time, data=data, publish_time=log_time, sequence=sequence[key])
-                    sequence[key] += 1
-                counts["pressure"] += sum(1 for m in messages if m[1] == 0)
-                counts["can"] += sum(1 for m in messages if m[1] == 1)
-                counts["automation"] += sum(1 for m in messages if m[1] == 2)
+                    writer.add_message(channel, log_time=log_time, data=data, publish_time=log_time, sequence=sequence[kind])
+                    sequence[kind] += 1
                 if opt.progress is not None:
-                    opt.progress((i + 1) / n_segments)
-            executor.shutdown(wait=True)
-            writer.finish()
+                    opt.progress((i + 1) / self.n_segments)
+        finally:
+            executor.shutdown(wait=True, cancel_futures=True)
+        self.counts = {"pressure": sequence[PRESSURE], "can": sequence[CAN], "automation": sequence[AUTOMATION]}
+        writer.finish()
+
+    def finish_record(self, size_before_faults: int, file_bytes: int) -> tuple[dict, dict, dict]:
+        record, faults = self.record, self.faults
+        if self.opt.can:
+            record["can_frames"] = {f"0x{fid:X}": n for fid, n in self.can_sent.items()}
+            if "can-gap" in faults:
+                record["can_gap"] = {"gaps": [[a, b, [f"0x{f:X}" for f in ids]] for a, b, ids in self.schedule.gaps],
+                                     "dropped_frames": {f"0x{fid:X}": n for fid, n in self.can_dropped.items()}}
+        truth = {k: np.concatenate(v) for k, v in self.truth.items()}
+        record["spikes"] = {"rate_per_cycle": self.spike_rate,
+                            "cycles_with_spikes": int(np.count_nonzero(truth.get("spikes", []))),
+                            "spike_samples": int(np.sum(truth.get("spikes", 0)))}
+        if "misfire" in faults:
+            record["misfire"] = {"share": self.misfire_share, "cycles": int(self.misfire.sum())}
+        record.update({"options": {k: v for k, v in asdict(self.opt).items() if k not in ("progress", "out")},
+                       "counts": self.counts, "duration_s": self.duration, "file_bytes": file_bytes,
+                       "file_bytes_before_faults": size_before_faults, "first_log_time_ns": self.first_ns})
+        return record, truth, {k: np.concatenate(v) for k, v in self.series.items()}
+
+
+def simulate(opt: SimulationOptions) -> dict:
+    """Write ``opt.out`` (MCAP) and its truth files; returns what was written and injected."""
+    recording = _Recording(opt)
+    out = Path(opt.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp_name = tempfile.mkstemp(prefix=out.name + ".", suffix=".partial", dir=out.parent)
+    try:
+        with os.fdopen(fd, "wb") as stream:
+            recording.write(stream)
         size = os.path.getsize(tmp_name)
-        if "truncate" in faults:
-            record["truncate"] = _truncate(tmp_name, faults.value("truncate"), rng_faults)
+        if "truncate" in recording.faults:
+            recording.record["truncate"] = _truncate(tmp_name, recording.faults.value("truncate"), recording.rng_faults)
         _publish(tmp_name, out)
     except BaseException:
         if os.path.exists(tmp_name):
             os.unlink(tmp_name)
         raise
-
-    if opt.can:
-        record["can_frames"] = {f"0x{fid:X}": n for fid, n in can_sent.items()}
-        if "can-gap" in faults:
-            record["can_gap"] = {"gaps": [[a, b, [f"0x{f:X}" for f in ids]] for a, b, ids in schedule.gaps],
-                                 "dropped_frames": {f"0x{fid:X}": n for fid, n in can_dropped.items()}}
-    truth = {k: np.concatenate(v) for k, v in truth_cols.items()}
-    record["spikes"] = {"rate_per_cycle": spike_rate,
-                            "cycles_with_spikes": int(np.count_nonzero(truth.get("spikes", []))),
-                            "spike_samples": int(np.sum(truth.get("spikes", 0)))}
-    if "misfire" in faults:
-        record["misfire"] = {"share": misfire_share, "cycles": int(misfire.sum())}
-    record.update({"options": {k: v for k, v in asdict(opt).items() if k not in ("progress", "out")}, "counts": counts,
-                   "duration_s": duration, "file_bytes": int(os.path.getsize(out)), "file_bytes_before_faults": int(size),
-                   "first_log_time_ns": first_ns})
-    _write_truth(paths, truth, {k: np.concatenate(v) for k, v in series_cols.items()}, record)
+    record, truth, series = recording.finish_record(int(size), int(os.path.getsize(out)))
+    _write_truth(truth_paths(out), truth, series, record)
     return record
 
 
