@@ -88,6 +88,30 @@ def simulate(
         typer.echo(f"truth: {paths['truth']}, {paths['series']}, {paths['sim']}")
 
 
+@app.command()
+def inspect(
+    recording: Annotated[Path, typer.Argument(help="The MCAP recording to describe.")],
+    json_output: Annotated[bool, typer.Option("--json", help="Print the description as JSON.")] = False,
+    dbc: Annotated[Optional[Path], typer.Option(help="DBC to decode CAN with when the file has none attached.")] = None,
+) -> None:
+    """What a recording holds: channels, counts, time span, metadata, attachments and every problem found.
+
+    Exit status 0 when the file was read (problems are listed, not fatal), 1 when it cannot be read at all.
+    """
+    import json
+
+    from ingest.errors import IngestError
+    from ingest.inspect import format_report, inspect_recording
+
+    try:
+        info = inspect_recording(recording, dbc=dbc)
+    except IngestError as exc:
+        if _state["debug"]:
+            raise
+        fail(exc.file, exc.channel, exc.what, code=1)
+    typer.echo(json.dumps(info, indent=2, default=str) if json_output else format_report(info))
+
+
 def run() -> None:  # pragma: no cover - console entry point
     app()
 

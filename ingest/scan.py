@@ -1,0 +1,227 @@
+"""A tolerant, streaming scan of an MCAP file's records.
+
+Reads from the start to the end of the data section without needing the summary, the
+chunk indexes or the footer, so that what a broken logger leaves is still read:
+
+- a file that ends mid-record (an abrupt stop) yields every complete record before the
+  cut and reports the truncation with its byte offset;
+- a chunk whose CRC does not match its data is reported and skipped (what validates is
+  kept); an attachment with a bad CRC likewise;
+- a record whose declared length runs past the end of the file, or beyond a size limit,
+  ends the scan with a problem instead of an allocation;
+- chunks compressed with zstd, lz4 or not at all.
+
+Record layouts follow the MCAP specification; the rare records (schema, channel,
+metadata, attachment) are parsed by python-mcap's own record classes, messages inside
+chunks by a struct fast path (no object per message).
+"""
+
+from __future__ import annotations
+
+import io
+import struct
+import zlib
+from dataclasses import dataclass, field
+from typing import BinaryIO, Callable, Iterator
+
+import lz4.frame
+import zstandard
+from mcap.data_stream import ReadDataStream
+from mcap.exceptions import McapError
+from mcap.records import Attachment, Channel, Metadata, Schema
+
+MAGIC = b"\x89MCAP0\r\n"
+OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK = 0x01, 0x02, 0x03, 0x04, 0x05, 0x06
+OP_ATTACHMENT, OP_METADATA, OP_DATA_END = 0x09, 0x0C, 0x0F
+_RECORD_HEAD = struct.Struct("<BQ")
+_MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
+_CHUNK_HEAD = struct.Struct("<QQQI")  # start time, end time, uncompressed size, uncompressed crc
+DEFAULT_RECORD_LIMIT = 256 << 20  # no chunk or attachment of a test-cell recording comes near 256 MiB
+
+
+@dataclass
+class Problem:
+    """Something found while reading: ``kind`` is a short tag, ``detail`` a sentence."""
+
+    kind: str
+    detail: str
+    channel: str = "-"
+    offset: int | None = None
+    count: int = 1
+
+    def as_dict(self) -> dict:
+        return {"kind": self.kind, "channel": self.channel, "detail": self.detail, "offset": self.offset,
+                "count": self.count}
+
+
+@dataclass
+class ScanResult:
+    schemas: dict[int, Schema] = field(default_factory=dict)
+    channels: dict[int, Channel] = field(default_factory=dict)
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    attachments: list[Attachment] = field(default_factory=list)
+    problems: list[Problem] = field(default_factory=list)
+    truncated: bool = False
+    footer: bool = False
+    bytes_read: int = 0
+    chunks: int = 0
+    chunks_skipped: int = 0
+    compressions: set[str] = field(default_factory=set)
+
+
+MessageSink = Callable[[int, int, int, memoryview], None]  # channel id, sequence, log time, data
+
+
+def _decompress(compression: str, data: bytes, size: int) -> bytes:
+    if compression == "zstd":
+        return zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
+    if compression == "lz4":
+        return lz4.frame.decompress(data)
+    if compression == "":
+        return data
+    raise ValueError(f"unknown chunk compression {compression!r}")
+
+
+def _records(buf: bytes | memoryview, start: int, end: int) -> Iterator[tuple[int, int, int]]:
+    """(opcode, content start, content end) of complete records in buf[start:end]."""
+    pos = start
+    head = _RECORD_HEAD.size
+    while pos + head <= end:
+        opcode, length = _RECORD_HEAD.unpack_from(buf, pos)
+        body = pos + head
+        if body + length > end:
+            raise EOFError(pos)
+        yield opcode, body, body + length
+        pos = body + length
+    if pos != end:
+        raise EOFError(pos)
+
+
+def scan(f: BinaryIO, on_message: MessageSink, result: ScanResult, record_limit: int = DEFAULT_RECORD_LIMIT,
+         file_size: int | None = None) -> Iterator[None]:
+    """Read every record of ``f`` from its start; messages go to ``on_message`` as they come.
+
+    A generator: it yields after each top-level record (a chunk is about 1 MiB), so that a
+    caller can hand on what the sink collected while the scan goes on; ``result`` fills in.
+    """
+    magic = f.read(len(MAGIC))
+    if magic != MAGIC:
+        raise ValueError("the file is empty" if not magic else "not an MCAP file (bad magic)")
+    pos = len(MAGIC)
+    head_size = _RECORD_HEAD.size
+    while True:
+        head = f.read(head_size)
+        if not head:
+            result.truncated = True
+            result.problems.append(Problem("truncated", "the file ends without a footer", offset=pos))
+            break
+        if len(head) < head_size:
+            result.truncated = True
+            result.problems.append(Problem("truncated", "the file ends inside a record header", offset=pos))
+            break
+        opcode, length = _RECORD_HEAD.unpack(head)
+        remaining = None if file_size is None else file_size - pos - head_size
+        if length > record_limit or (remaining is not None and length > remaining):
+            kind = "truncated" if remaining is not None and length > remaining and length <= record_limit else "corrupt"
+            result.truncated = True
+            what = (f"record 0x{opcode:02x} of {length} bytes at offset {pos} runs past the end of the file"
+                    if kind == "truncated" else f"record 0x{opcode:02x} declares {length} bytes (limit {record_limit})")
+            result.problems.append(Problem(kind, what, offset=pos))
+            break
+        body = f.read(length)
+        if len(body) < length:
+            result.truncated = True
+            result.problems.append(Problem("truncated", f"the file ends inside record 0x{opcode:02x} at offset {pos}",
+                                           offset=pos))
+            break
+        try:
+            _record(opcode, body, pos, on_message, result)
+        except (struct.error, ValueError, EOFError, UnicodeDecodeError, zstandard.ZstdError, RuntimeError, McapError) as exc:
+            result.problems.append(Problem("corrupt", f"record 0x{opcode:02x} at offset {pos} does not parse: {exc}",
+                                           offset=pos))
+            if opcode == OP_CHUNK:
+                result.chunks_skipped += 1
+        pos += head_size + length
+        result.bytes_read = pos
+        if opcode == OP_FOOTER:
+            result.footer = True
+            break
+        yield
+
+
+def _record(opcode: int, body: bytes, pos: int, on_message: MessageSink, result: ScanResult) -> None:
+    if opcode == OP_CHUNK:
+        _chunk(body, pos, on_message, result)
+    elif opcode == OP_MESSAGE:
+        channel_id, sequence, log_time, _ = _MESSAGE_HEAD.unpack_from(body, 0)
+        on_message(channel_id, sequence, log_time, memoryview(body)[_MESSAGE_HEAD.size:])
+    elif opcode == OP_SCHEMA:
+        _schema(Schema.read(ReadDataStream(io.BytesIO(body))), result)
+    elif opcode == OP_CHANNEL:
+        _channel(Channel.read(ReadDataStream(io.BytesIO(body))), result)
+    elif opcode == OP_METADATA:
+        m = Metadata.read(ReadDataStream(io.BytesIO(body)))
+        result.metadata[m.name] = dict(m.metadata)
+    elif opcode == OP_ATTACHMENT:
+        _attachment(body, pos, result)
+    # header, indexes, statistics, summary offsets, data end and unknown opcodes carry nothing we need
+
+
+def _schema(schema: Schema, result: ScanResult) -> None:
+    if schema.id in result.schemas and result.schemas[schema.id] != schema:
+        result.problems.append(Problem("schema-conflict", f"schema id {schema.id} is defined twice, differently"))
+    result.schemas.setdefault(schema.id, schema)
+
+
+def _channel(channel: Channel, result: ScanResult) -> None:
+    if channel.id in result.channels and result.channels[channel.id] != channel:
+        result.problems.append(Problem("channel-conflict", f"channel id {channel.id} is defined twice, differently",
+                                       channel=channel.topic))
+    result.channels.setdefault(channel.id, channel)
+
+
+def _attachment(body: bytes, pos: int, result: ScanResult) -> None:
+    att = Attachment.read(ReadDataStream(io.BytesIO(body)))
+    (crc,) = struct.unpack_from("<I", body, len(body) - 4)
+    if crc != 0 and zlib.crc32(memoryview(body)[:-4]) != crc:
+        result.problems.append(Problem("crc", f"attachment {att.name!r} at offset {pos} fails its CRC: skipped",
+                                       offset=pos))
+        return
+    result.attachments.append(att)
+
+
+def _chunk(body: bytes, pos: int, on_message: MessageSink, result: ScanResult) -> None:
+    _start, _end, size, crc = _CHUNK_HEAD.unpack_from(body, 0)
+    off = _CHUNK_HEAD.size
+    (clen,) = struct.unpack_from("<I", body, off)
+    compression = bytes(body[off + 4 : off + 4 + clen]).decode("utf-8")
+    off += 4 + clen
+    (rlen,) = struct.unpack_from("<Q", body, off)
+    off += 8
+    if off + rlen > len(body):
+        raise ValueError("chunk records run past the chunk")
+    result.chunks += 1
+    result.compressions.add(compression or "none")
+    if compression not in ("zstd", "lz4", ""):
+        result.chunks_skipped += 1
+        result.problems.append(Problem("compression", f"chunk at offset {pos} uses unknown compression {compression!r}: "
+                                                      "skipped", offset=pos))
+        return
+    data = _decompress(compression, body[off : off + rlen], size)
+    if len(data) != size:
+        raise ValueError(f"chunk decompresses to {len(data)} bytes, not the declared {size}")
+    if crc != 0 and zlib.crc32(data) != crc:
+        result.chunks_skipped += 1
+        result.problems.append(Problem("crc", f"chunk at offset {pos} fails its CRC: its messages are skipped",
+                                       offset=pos))
+        return
+    view = memoryview(data)
+    msg_head = _MESSAGE_HEAD
+    for opcode, a, b in _records(data, 0, len(data)):
+        if opcode == OP_MESSAGE:
+            channel_id, sequence, log_time, _ = msg_head.unpack_from(data, a)
+            on_message(channel_id, sequence, log_time, view[a + msg_head.size : b])
+        elif opcode == OP_SCHEMA:
+            _schema(Schema.read(ReadDataStream(io.BytesIO(data[a:b]))), result)
+        elif opcode == OP_CHANNEL:
+            _channel(Channel.read(ReadDataStream(io.BytesIO(data[a:b]))), result)
