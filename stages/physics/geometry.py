@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 
@@ -50,3 +52,48 @@ def chamber_wall_area_m2(theta_deg, bore_m: float, stroke_m: float, conrod_m: fl
     liner_clearance = vc / area_bore  # equivalent clearance height
     x = piston_distance_m(theta_deg, stroke_m, conrod_m)
     return 2.0 * head_piston_factor * area_bore + np.pi * bore_m * (x + liner_clearance)
+
+
+@dataclass(frozen=True)
+class EngineGeometry:
+    """The ``engine`` metadata record of a recording, in SI units."""
+
+    cylinders: int
+    bore_m: float
+    stroke_m: float
+    conrod_m: float
+    compression_ratio: float
+    firing_order: tuple[int, ...]
+    evo_deg: float
+    ivc_deg: float
+
+    @classmethod
+    def from_metadata(cls, meta: dict[str, str]) -> "EngineGeometry":
+        """Parse the contract's ``engine`` record (all values are strings); ``ValueError`` names the key."""
+        def number(key: str) -> float:
+            try:
+                value = float(meta[key])
+            except KeyError:
+                raise ValueError(f"the 'engine' metadata has no {key!r}") from None
+            except ValueError:
+                raise ValueError(f"the 'engine' metadata {key!r} = {meta[key]!r} is not a number") from None
+            if not np.isfinite(value):
+                raise ValueError(f"the 'engine' metadata {key!r} is not finite")
+            return value
+
+        try:
+            order = tuple(int(c) for c in meta.get("firing_order", "").split("-"))
+        except ValueError:
+            raise ValueError(f"the 'engine' metadata 'firing_order' = {meta.get('firing_order')!r} is not like 1-3-4-2") from None
+        geo = cls(int(number("cylinders")), number("bore_mm") * 1e-3, number("stroke_mm") * 1e-3,
+                  number("conrod_mm") * 1e-3, number("compression_ratio"), order, number("evo_deg"), number("ivc_deg"))
+        if not (geo.bore_m > 0 and geo.stroke_m > 0 and geo.conrod_m > geo.stroke_m / 2 and geo.compression_ratio > 1):
+            raise ValueError("the 'engine' metadata describes no possible slider-crank (bore, stroke, conrod, CR)")
+        return geo
+
+    @property
+    def swept_volume_m3(self) -> float:
+        return swept_volume_m3(self.bore_m, self.stroke_m)
+
+    def volume_m3(self, theta_deg):
+        return cylinder_volume_m3(theta_deg, self.bore_m, self.stroke_m, self.conrod_m, self.compression_ratio)

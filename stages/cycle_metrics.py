@@ -1,0 +1,105 @@
+"""Cycle metrics from the raw (unpegged) block: IMEP, peak pressure and its angle, and the
+two references a consumer can peg with (first paper, section 2; standard indicating practice).
+
+Runs in the single pass over the recording, one pressure batch at a time, vectorised over
+the cycles of the batch. Nothing here needs the absolute pressure: IMEP is a closed
+integral (an offset integrates to zero), and the offset itself is decided later by the
+``pegging`` stage from the two references computed here.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from pydantic import Field, field_validator
+
+from .physics.geometry import EngineGeometry
+from .registry import Params, stage
+
+
+class CycleMetricsParams(Params):
+    smoothing_deg: float = Field(1.0, ge=0.0, le=10.0, description="moving-average width for pmax, crank deg")
+    bdc_deg: float = Field(-180.0, ge=-360.0, le=360.0, description="intake BDC relative to firing TDC, deg")
+    bdc_window_deg: float = Field(10.0, gt=0.0, le=60.0, description="width of the BDC average, deg")
+    polytropic_exponent: float = Field(1.36, gt=1.0, lt=1.7, description="compression polytrope for pegging without CAN")
+    polytropic_window_deg: tuple[float, float] = Field((-100.0, -60.0), description="compression window, deg")
+
+    @field_validator("polytropic_window_deg")
+    @classmethod
+    def _ordered(cls, v):
+        if not -360.0 <= v[0] < v[1] <= 0.0:
+            raise ValueError("must be two angles with -360 <= start < end <= 0 (compression)")
+        return v
+
+
+def imep_Pa(p_Pa: np.ndarray, V_m3: np.ndarray, swept_m3: float) -> np.ndarray:
+    """Indicated mean effective pressure of each row, Pa: the closed integral of p dV over the
+    720 deg block (trapezoid), divided by the swept volume. An offset of p integrates to zero."""
+    dV = np.diff(V_m3)
+    closing = V_m3[0] - V_m3[-1]  # from the last sample back to the first: the cycle closes
+    work = 0.5 * ((p_Pa[:, 1:] + p_Pa[:, :-1]) @ dV) + 0.5 * (p_Pa[:, -1] + p_Pa[:, 0]) * closing
+    return work / swept_m3
+
+
+def polytropic_offset_bar(p_raw_bar: np.ndarray, V_m3: np.ndarray, exponent: float) -> np.ndarray:
+    """Offset d with p_raw - d = C V^-n on a compression window, bar per row: the intercept of
+    the least-squares line of p_raw against V^-n (polytropic pegging)."""
+    return _intercept(p_raw_bar, V_m3 ** (-exponent))
+
+
+def _intercept(y: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Intercept of the least-squares line y = a + b x of every row of y against one x."""
+    xm = x.mean()
+    xc = x - xm
+    b = (y - y.mean(axis=1, keepdims=True)) @ xc / np.dot(xc, xc)
+    return y.mean(axis=1) - b * xm
+
+
+@stage("cycle_metrics", kind="cycle", params=CycleMetricsParams, inputs=("batch", "engine"),
+       outputs=("cycles",), version="1")
+def cycle_metrics(batch, engine: EngineGeometry, params: CycleMetricsParams) -> dict[str, np.ndarray]:
+    """Per block: time stamps, speed, IMEP, raw pmax and its angle, raw pressure at intake BDC,
+    and the polytropic-compression offset estimate (all pressures in bar)."""
+    theta = batch.theta_deg
+    p = batch.samples.astype(np.float64)
+    V = engine.volume_m3(theta)
+    span = batch.n_samples * batch.resolution_deg
+    full_cycle = abs(span - 720.0) < 2 * batch.resolution_deg
+    finite = np.isfinite(p).all(axis=1)
+    imep = imep_Pa(p * 1e5, V, engine.swept_volume_m3) * 1e-5 if full_cycle else np.full(len(batch), np.nan)
+
+    width = max(1, int(round(params.smoothing_deg / batch.resolution_deg)))
+    smooth = p if width == 1 else _moving_average(p, width)
+    k = np.argmax(smooth, axis=1)
+    rows = np.arange(len(batch))
+
+    bdc = np.abs(theta - params.bdc_deg) <= 0.5 * params.bdc_window_deg
+    lo, hi = params.polytropic_window_deg
+    comp = (theta >= lo) & (theta <= hi)
+    t_bdc = batch.log_time_ns + np.round(batch.duration_s * 1e9 * (params.bdc_deg - batch.start_angle_deg) / span)
+    out = {
+        "cylinder": np.full(len(batch), batch.cylinder, dtype=np.int64),
+        "cycle_counter": batch.cycle,
+        "log_time_ns": batch.log_time_ns,
+        "mid_time_ns": batch.mid_time_ns,
+        "bdc_time_ns": t_bdc.astype(np.int64),
+        "duration_s": batch.duration_s,
+        "speed_rpm": batch.speed_rpm,
+        "imep_bar": np.where(finite, imep, np.nan),
+        "pmax_raw_bar": np.where(finite, smooth[rows, k], np.nan),
+        "pmax_angle_deg": np.where(finite, theta[k], np.nan),
+        "p_bdc_raw_bar": p[:, bdc].mean(axis=1) if bdc.any() else np.full(len(batch), np.nan),
+        "offset_polytropic_bar": (polytropic_offset_bar(p[:, comp], V[comp], params.polytropic_exponent)
+                                  if comp.sum() >= 3 else np.full(len(batch), np.nan)),
+        "finite": finite,
+    }
+    return out
+
+
+def _moving_average(p: np.ndarray, width: int) -> np.ndarray:
+    """Centred moving average along each row (edges use the available samples)."""
+    c = np.cumsum(np.pad(p, ((0, 0), (1, 0))), axis=1)
+    n = p.shape[1]
+    half = width // 2
+    lo = np.clip(np.arange(n) - half, 0, n)
+    hi = np.clip(np.arange(n) + width - half, 0, n)
+    return (c[:, hi] - c[:, lo]) / (hi - lo)

@@ -1,0 +1,78 @@
+"""The stage registry: what ``pipeline.yaml`` may name, and nothing else.
+
+A stage is a pure function with a parameter model. Two kinds:
+
+- ``cycle``: called once per pressure batch (``ingest.recording.PressureBatch``) during the
+  runner's single pass over a recording, with the batch, the engine geometry and its
+  parameters; returns a dict of per-cycle columns (equal-length arrays). The runner
+  concatenates them into one table. Cycle stages reduce each block to a few numbers, so
+  the samples are never kept or cached.
+- ``table``: called once per recording with tables (polars) or plain values; returns a
+  dict of named outputs (polars tables or JSON-able values).
+
+``version`` is part of every cache key: bump it when a stage's results change. The hash
+of the function's source is part of the key as well, so an edit without a bump still
+invalidates the cache.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib
+import inspect
+from dataclasses import dataclass, field
+from typing import Callable
+
+from pydantic import BaseModel, ConfigDict
+
+STAGE_MODULES = ("stages.cycle_metrics", "stages.pegging")
+KINDS = ("cycle", "table")
+
+
+class Params(BaseModel):
+    """Base of every stage's parameter model: unknown parameters are errors."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+@dataclass(frozen=True)
+class StageSpec:
+    name: str
+    kind: str
+    function: Callable
+    params: type[Params]
+    inputs: tuple[str, ...]  # the function's input names, in order
+    outputs: tuple[str, ...]
+    version: str
+    doc: str = field(default="", compare=False)
+
+    @property
+    def code_hash(self) -> str:
+        source = inspect.getsource(inspect.getmodule(self.function))
+        return hashlib.sha256(source.encode()).hexdigest()[:16]
+
+
+_REGISTRY: dict[str, StageSpec] = {}
+
+
+def stage(name: str, *, kind: str, params: type[Params], inputs: tuple[str, ...], outputs: tuple[str, ...],
+          version: str = "1"):
+    """Register ``function`` under ``name`` (decorator)."""
+    if kind not in KINDS:
+        raise ValueError(f"stage {name}: kind must be one of {KINDS}")
+
+    def register(function: Callable) -> Callable:
+        if name in _REGISTRY and _REGISTRY[name].function is not function:
+            raise ValueError(f"stage {name!r} is registered twice")
+        _REGISTRY[name] = StageSpec(name, kind, function, params, tuple(inputs), tuple(outputs), version,
+                                    inspect.getdoc(function) or "")
+        return function
+
+    return register
+
+
+def registry() -> dict[str, StageSpec]:
+    """Every registered stage (imports the stage modules on first use)."""
+    for module in STAGE_MODULES:
+        importlib.import_module(module)
+    return dict(_REGISTRY)
