@@ -42,7 +42,7 @@ def main(
     _state["debug"] = debug
 
 
-@app.command()
+@app.command(name="simulate")
 def simulate(
     test: Annotated[str, typer.Option(help="Test programme: steady, steps, wltp or free.")],
     out: Annotated[Path, typer.Option(help="MCAP file to write; the truth files are written beside it.")],
@@ -112,8 +112,139 @@ def inspect(
     typer.echo(json.dumps(info, indent=2, default=str) if json_output else format_report(info))
 
 
-def run() -> None:  # pragma: no cover - console entry point
-    app()
+DEFAULT_PIPELINE = Path("pipeline.yaml")
+
+
+def _pipeline_path(pipeline: Optional[Path]) -> Path:
+    """The pipeline given, else ./pipeline.yaml, else the one shipped beside the package."""
+    if pipeline is not None:
+        return pipeline
+    if DEFAULT_PIPELINE.is_file():
+        return DEFAULT_PIPELINE
+    return Path(__file__).resolve().parents[1] / "pipeline.yaml"
+
+
+def _load_pipeline(path: Path, sets: list[str]):
+    from runner.pipeline import PipelineError, load, parse_set
+
+    try:
+        pipe = load(path)
+        if sets:
+            pipe = pipe.with_overrides(parse_set(sets))
+    except PipelineError as exc:
+        for issue in exc.issues:
+            typer.echo(f"error: {issue.file}:{issue.line}:{issue.column}: {issue.message}", err=True)
+        raise typer.Exit(2)
+    except ValueError as exc:
+        fail(str(path), "--set", str(exc))
+    return pipe
+
+
+@app.command()
+def validate(
+    pipeline: Annotated[Optional[Path], typer.Option(help="The pipeline file (default: ./pipeline.yaml).")] = None,
+    set_: Annotated[Optional[list[str]], typer.Option("--set", help="Override stage.param=value (repeatable).")] = None,
+) -> None:
+    """Check the pipeline without running it: every error with file:line:column; exit 2 if any."""
+    from runner.pipeline import describe
+
+    pipe = _load_pipeline(_pipeline_path(pipeline), set_ or [])
+    for w in pipe.warnings:
+        typer.echo(f"warning: {w.file}:{w.line}:{w.column}: {w.message}", err=True)
+    typer.echo(describe(pipe))
+
+
+@app.command()
+def run(
+    recordings: Annotated[Optional[list[Path]], typer.Argument(help="Recordings or folders (searched recursively); "
+                                                                   "none: the bundled samples.")] = None,
+    pipeline: Annotated[Optional[Path], typer.Option(help="The pipeline file (default: ./pipeline.yaml).")] = None,
+    out: Annotated[Path, typer.Option(help="Results folder: one subfolder per recording.")] = Path("results"),
+    set_: Annotated[Optional[list[str]], typer.Option("--set", help="Override stage.param=value (repeatable).")] = None,
+    jobs: Annotated[int, typer.Option(help="Workers for the process and dask executors.")] = 1,
+    executor: Annotated[Optional[str], typer.Option(help="local, process or dask (default: local, process when --jobs > 1).")] = None,
+    scheduler_file: Annotated[Optional[Path], typer.Option(help="Dask scheduler file of a running cluster.")] = None,
+    calibration: Annotated[Optional[Path], typer.Option(help="Calibration file (YAML) from resotherm calibrate.")] = None,
+    cache: Annotated[Optional[Path], typer.Option(help="Stage cache folder (default: $RESOTHERM_CACHE or ~/.cache/resotherm).")] = None,
+    no_cache: Annotated[bool, typer.Option("--no-cache", help="Do not read or write the stage cache.")] = False,
+    force: Annotated[bool, typer.Option(help="Ignore the cache and every previous result: recompute all.")] = False,
+    wait: Annotated[bool, typer.Option(help="Wait for another run writing the same output folder instead of failing.")] = False,
+    quiet: Annotated[bool, typer.Option(help="No progress and no per-recording lines.")] = False,
+) -> None:
+    """Run the pipeline on recordings; one line per recording (ok / cached / failed and why), RESULTS/batch.json.
+
+    Exit status: 0 when every recording was processed, 1 when at least one failed, 2 for a usage
+    or pipeline error.
+    """
+    import yaml
+
+    from recordings import SAMPLES_DIR
+    from runner.batch import EXECUTORS, find_recordings, run_batch
+    from runner.cache import default_root
+    from runner.execute import RunOptions
+
+    from . import __version__ as tool_version
+
+    pipe = _load_pipeline(_pipeline_path(pipeline), set_ or [])
+    executor = executor or ("process" if jobs > 1 else "local")
+    if executor not in EXECUTORS:
+        fail("-", "--executor", f"unknown executor {executor!r}: local, process or dask")
+    if scheduler_file is not None and executor != "dask":
+        fail(str(scheduler_file), "--scheduler-file", "only with --executor dask")
+    calib = None
+    if calibration is not None:
+        try:
+            calib = yaml.safe_load(calibration.read_text())
+        except (OSError, yaml.YAMLError) as exc:
+            fail(str(calibration), "--calibration", f"cannot read the calibration: {exc}")
+        if not isinstance(calib, dict):
+            fail(str(calibration), "--calibration", "the calibration file must be a YAML mapping")
+    paths = find_recordings(recordings) if recordings else find_recordings([SAMPLES_DIR])
+    if not paths:
+        fail(", ".join(str(r) for r in recordings or [SAMPLES_DIR]), "-", "no .mcap recording found")
+    opt = RunOptions(cache_root=None if no_cache else str(cache or default_root()), force=force, wait=wait,
+                     calibration=calib, tool_version=tool_version)
+    from .progress import RunProgress
+
+    bar = RunProgress(len(paths), quiet)
+    if executor == "local":
+        opt.progress = bar.step  # the process and dask executors report per recording only
+
+    def report(res) -> None:
+        bar.done(res.recording)
+        if not quiet:
+            typer.echo(res.line())
+        if res.status == "failed":
+            typer.echo(f"error: {res.recording}: {res.reason}", err=True)
+
+    try:
+        summary = run_batch(pipe, paths, out, opt, executor=executor, jobs=jobs,
+                            scheduler_file=str(scheduler_file) if scheduler_file else None, on_result=report)
+    except (ValueError, OSError) as exc:
+        if _state["debug"]:
+            raise
+        fail(str(out), "run", str(exc))
+    finally:
+        bar.close()
+    if not quiet:
+        c = summary["counts"]
+        typer.echo(f"{len(paths)} recordings: {c['ok']} ok, {c['cached']} cached, {c['failed']} failed "
+                   f"({summary['seconds']:.1f} s) -> {out / 'batch.json'}"
+                   + ("" if calib is not None else "; uncalibrated (no --calibration)"))
+    raise typer.Exit(1 if summary["counts"]["failed"] else 0)
+
+
+def run_cli() -> None:  # pragma: no cover - console entry point
+    """The console script: a bug shows as one ``error:`` line (the traceback with --debug)."""
+    try:
+        app(standalone_mode=True)
+    except SystemExit:
+        raise
+    except Exception as exc:
+        if "--debug" in sys.argv:
+            raise
+        typer.echo(f"error: -: internal: {type(exc).__name__}: {exc} (rerun with --debug for the traceback)", err=True)
+        raise SystemExit(2) from None
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -1,0 +1,110 @@
+"""A batch: every recording of a run, through the chosen executor, and the batch summary.
+
+Executors give identical results: ``local`` (in this process, one recording after the
+other), ``process`` (a process pool over recordings, ``--jobs N``) and ``dask`` (a
+distributed cluster: ``--scheduler-file`` connects to a running ``dask scheduler`` /
+``dask worker`` deployment, otherwise a ``LocalCluster`` of ``--jobs`` workers).
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import json
+import os
+import time
+from dataclasses import asdict
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Callable, Iterable
+
+from .execute import RecordingResult, RunOptions, run_recording
+from .outputs import safe_stem
+from .pipeline import Pipeline
+
+EXECUTORS = ("local", "process", "dask")
+
+
+def find_recordings(paths: Iterable[str | os.PathLike]) -> list[Path]:
+    """Every ``.mcap`` given, folders searched recursively; sorted, without duplicates."""
+    found: dict[Path, None] = {}
+    for p in paths:
+        p = Path(p)
+        if p.is_dir():
+            for f in sorted(p.rglob("*.mcap")):
+                if f.is_file() and not any(part.startswith(".") for part in f.relative_to(p).parts):
+                    found[f.resolve()] = None
+        else:
+            found[p.resolve() if p.exists() else p] = None
+    return list(found)
+
+
+def _task(pipeline: Pipeline, path: Path, out_root: Path, opt: RunOptions) -> RecordingResult:
+    opt = RunOptions(**{**asdict(opt), "progress": None})
+    return run_recording(pipeline, path, out_root, opt)
+
+
+def run_batch(pipeline: Pipeline, recordings: list[Path], out_root: Path, opt: RunOptions, executor: str = "local",
+              jobs: int = 1, scheduler_file: str | None = None,
+              on_result: Callable[[RecordingResult], None] | None = None) -> dict:
+    """Process ``recordings`` into ``out_root``; writes ``out_root/batch.json`` and returns it."""
+    if executor not in EXECUTORS:
+        raise ValueError(f"unknown executor {executor!r}: local, process or dask")
+    stems: dict[str, Path] = {}
+    for r in recordings:
+        stem = safe_stem(r)
+        if stem in stems and stems[stem] != r:
+            raise ValueError(f"{r} and {stems[stem]} would both write {out_root / stem}: rename one of them")
+        stems[stem] = r
+    out_root.mkdir(parents=True, exist_ok=True)
+    started = datetime.now(timezone.utc)
+    t0 = time.perf_counter()
+    results: list[RecordingResult] = []
+
+    def done(res: RecordingResult) -> None:
+        results.append(res)
+        if on_result:
+            on_result(res)
+
+    if executor == "local" or len(recordings) <= 1 and executor != "dask":
+        for r in recordings:
+            done(run_recording(pipeline, r, out_root, opt))
+    elif executor == "process":
+        with cf.ProcessPoolExecutor(max_workers=max(1, jobs)) as pool:
+            futures = [pool.submit(_task, pipeline, r, out_root, opt) for r in recordings]
+            for f in cf.as_completed(futures):
+                done(f.result())
+    else:
+        _run_dask(pipeline, recordings, out_root, opt, jobs, scheduler_file, done)
+    order = {str(r): i for i, r in enumerate(recordings)}
+    results.sort(key=lambda r: order.get(r.recording, 0))
+    summary = {
+        "started_at": started.isoformat(timespec="seconds"),
+        "seconds": round(time.perf_counter() - t0, 3),
+        "pipeline": str(pipeline.path), "pipeline_hash": pipeline.text_hash,
+        "executor": executor, "jobs": jobs,
+        "counts": {s: sum(1 for r in results if r.status == s) for s in ("ok", "cached", "failed")},
+        "recordings": [asdict(r) for r in results],
+    }
+    tmp = out_root / f".batch.json.{os.getpid()}.partial"
+    tmp.write_text(json.dumps(summary, indent=2) + "\n")
+    os.replace(tmp, out_root / "batch.json")
+    return summary
+
+
+def _run_dask(pipeline, recordings, out_root, opt, jobs, scheduler_file, done) -> None:
+    from dask.distributed import Client, LocalCluster, as_completed
+
+    cluster = None
+    if scheduler_file:
+        client = Client(scheduler_file=scheduler_file, timeout="30s")
+    else:
+        cluster = LocalCluster(n_workers=max(1, jobs), threads_per_worker=1, processes=True, dashboard_address=None)
+        client = Client(cluster)
+    try:
+        futures = [client.submit(_task, pipeline, r, out_root, opt, pure=False) for r in recordings]
+        for f in as_completed(futures):
+            done(f.result())
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()

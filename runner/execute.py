@@ -1,0 +1,294 @@
+"""Run the pipeline on one recording: cache keys, the single pass, table stages, outputs.
+
+The cache key of a stage is a hash of its function's name, version and source hash, its
+validated parameters and its inputs' keys; a recording input's key is the file's
+content hash and the ingest version. A second run on unchanged inputs does no work; a
+changed parameter reruns that stage and what depends on it, nothing else.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+import traceback
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import polars as pl
+
+from ingest.errors import IngestError
+from ingest.recording import Recording
+from stages.physics.geometry import EngineGeometry
+
+from .cache import Cache, make_key
+from .outputs import LockBusy, fsync_tree, lock, new_folder, publish, safe_stem, sweep_partials
+from .pipeline import Pipeline
+
+INGEST_VERSION = "1"
+RECORDING_TABLE_INPUTS = ("can", "automation", "metadata", "info", "engine")
+
+
+@dataclass
+class RunOptions:
+    cache_root: str | None = None  # None: no cache
+    force: bool = False
+    wait: bool = False
+    calibration: dict | None = None
+    tool_version: str = ""
+    progress: Callable[[str, str], None] | None = field(default=None, repr=False)  # (recording, message)
+
+
+@dataclass
+class RecordingResult:
+    recording: str
+    stem: str
+    status: str  # ok | cached | failed
+    reason: str = ""
+    out_dir: str = ""
+    executed: list[str] = field(default_factory=list)
+    from_cache: list[str] = field(default_factory=list)
+    seconds: float = 0.0
+    timings_s: dict[str, float] = field(default_factory=dict)
+
+    def line(self) -> str:
+        if self.status == "failed":
+            return f"failed {self.recording}: {self.reason}"
+        if self.status == "cached":
+            return f"cached {self.recording} -> {self.out_dir}"
+        return (f"ok {self.recording} -> {self.out_dir} ({len(self.executed)} stages run, "
+                f"{len(self.from_cache)} from cache, {self.seconds:.1f} s)")
+
+
+class StageFailure(Exception):
+    def __init__(self, stage: str, what: str):
+        super().__init__(f"{stage}: {what}")
+        self.stage, self.what = stage, what
+
+
+def file_hash(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 22), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def stage_keys(pipeline: Pipeline, recording_key: str) -> dict[str, str]:
+    """Cache key of every stage (topological order)."""
+    keys: dict[str, str] = {}
+    for name in pipeline.order:
+        st = pipeline.stages[name]
+        inputs = {arg: (f"{recording_key}:{ref}" if ref.startswith("recording.") else f"{keys[ref.split('.')[0]]}:{ref.split('.')[1]}")
+                  for arg, ref in sorted(st.inputs.items())}
+        keys[name] = make_key("stage", st.spec.name, st.spec.version, st.spec.code_hash,
+                              st.params.model_dump(mode="json"), inputs)
+    return keys
+
+
+def _output_frame(value: Any) -> pl.DataFrame:
+    if isinstance(value, pl.DataFrame):
+        return value
+    raise TypeError(f"{type(value).__name__} is not a table")
+
+
+def run_recording(pipeline: Pipeline, path: str | os.PathLike, out_root: str | os.PathLike, opt: RunOptions) -> RecordingResult:
+    """Process one recording into ``out_root/<stem>/``; never raises for a bad recording."""
+    path, out_root = Path(path), Path(out_root)
+    stem = safe_stem(path)
+    result = RecordingResult(str(path), stem, "failed", out_dir=str(out_root / stem))
+    start = time.perf_counter()
+    try:
+        with lock(out_root, stem, wait=opt.wait):
+            sweep_partials(out_root, stem)
+            _run_locked(pipeline, path, out_root, stem, opt, result)
+    except LockBusy as exc:
+        result.status, result.reason = "failed", str(exc)
+    result.seconds = time.perf_counter() - start
+    return result
+
+
+def _previous_manifest(folder: Path) -> dict | None:
+    try:
+        return json.loads((folder / "manifest.json").read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def _run_locked(pipeline, path, out_root, stem, opt, result) -> None:
+    final = out_root / stem
+    say = (lambda msg: opt.progress(str(path), msg)) if opt.progress else (lambda msg: None)
+    try:
+        stat = path.stat()
+    except OSError as exc:
+        _fail(final, out_root, stem, result, f"-: cannot read the recording: {exc.strerror or exc}")
+        return
+    previous = _previous_manifest(final)
+    fingerprint = {"pipeline_hash": pipeline.text_hash, "params": pipeline.params_json(),
+                   "calibration": opt.calibration, "tool_version": opt.tool_version}
+    if (not opt.force and previous and previous.get("status") == "ok"
+            and previous.get("input", {}).get("size") == stat.st_size
+            and previous.get("input", {}).get("mtime_ns") == stat.st_mtime_ns
+            and all(previous.get(k) == v for k, v in fingerprint.items())
+            and all((final / f).is_file() for f in previous.get("files", []))
+            and not (final / "error.txt").exists()):
+        result.status = "cached"
+        return
+    digest = file_hash(path)
+    recording_key = make_key("recording", digest, INGEST_VERSION)
+    keys = stage_keys(pipeline, recording_key)
+    cache = Cache(opt.cache_root) if opt.cache_root else None
+    values: dict[str, Any] = {}  # "stage.output" or "recording.x" -> value
+    try:
+        _execute(pipeline, path, keys, recording_key, cache, opt, values, result, say)
+        tmp = new_folder(out_root, stem)
+        files = []
+        for file_name, ref in pipeline.outputs.items():
+            _write_output(tmp / file_name, values[ref])
+            files.append(file_name)
+        manifest = {
+            "status": "ok", "recording": str(path), "stem": stem, **fingerprint,
+            "input": {"sha256": digest, "size": stat.st_size, "mtime_ns": stat.st_mtime_ns},
+            "stages": {n: {"function": s.spec.name, "version": s.spec.version, "code": s.spec.code_hash,
+                           "params": s.params.model_dump(mode="json"), "cache_key": keys[n],
+                           "executed": n in result.executed, "wall_s": result.timings_s.get(n, 0.0)}
+                       for n, s in pipeline.stages.items()},
+            "files": files,
+            "calibrated": opt.calibration is not None,
+        }
+        (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2, default=str) + "\n")
+        fsync_tree(tmp)
+        publish(tmp, final)
+        result.status = "ok"
+    except (IngestError, StageFailure) as exc:
+        _fail(final, out_root, stem, result, str(exc).split(": ", 1)[1] if isinstance(exc, IngestError) else str(exc))
+    except Exception as exc:  # a bug in a stage or the runner: this recording fails, the batch goes on
+        _fail(final, out_root, stem, result, f"-: internal error {type(exc).__name__}: {exc}",
+              traceback.format_exc())
+
+
+def _fail(final: Path, out_root: Path, stem: str, result: RecordingResult, reason: str, details: str = "") -> None:
+    """Keep the previous good set (if any) and put error.txt beside it, atomically."""
+    import shutil
+
+    result.status, result.reason = "failed", reason
+    tmp = new_folder(out_root, stem)
+    if final.is_dir():
+        for item in final.iterdir():
+            if item.name != "error.txt" and item.is_file():
+                shutil.copy2(item, tmp / item.name)
+    (tmp / "error.txt").write_text(f"error: {result.recording}: {reason}\n" + (f"\n{details}" if details else ""))
+    fsync_tree(tmp)
+    publish(tmp, final)
+
+
+def _write_output(path: Path, value: Any) -> None:
+    if path.suffix == ".json":
+        path.write_text(json.dumps(value, indent=2, default=str) + "\n")
+        return
+    table = _output_frame(value)
+    if path.suffix == ".parquet":
+        table.write_parquet(path)
+    else:
+        table.write_csv(path)
+
+
+def _execute(pipeline, path, keys, recording_key, cache, opt, values, result, say) -> None:
+    # what must run: stages whose entry is missing (or all with --force)
+    cached: dict[str, dict] = {}
+    missing: list[str] = []
+    for name in pipeline.order:
+        entry = None if (opt.force or cache is None) else cache.get(keys[name])
+        if entry is None:
+            missing.append(name)
+        else:
+            cached[name] = entry
+    for name, entry in cached.items():
+        for out, value in entry.items():
+            values[f"{name}.{out}"] = value
+    result.from_cache = [n for n in pipeline.order if n in cached]
+    needs_recording = [n for n in missing if any(r.startswith("recording.") for r in pipeline.stages[n].inputs.values())]
+    if needs_recording:
+        _read_recording(pipeline, path, recording_key, keys, cache, opt, values, missing, result, say)
+    for name in missing:
+        st = pipeline.stages[name]
+        if st.spec.kind == "cycle":
+            continue  # done in the pass
+        say(f"stage {name}")
+        t0 = time.perf_counter()
+        args = {arg: values[ref] for arg, ref in st.inputs.items()}
+        try:
+            out = st.spec.function(**args, params=st.params)
+        except (ValueError, KeyError, TypeError, ArithmeticError) as exc:
+            raise StageFailure(name, str(exc)) from exc
+        _store(name, out, st, keys, cache, values, result, time.perf_counter() - t0)
+
+
+def _store(name, out, st, keys, cache, values, result, seconds) -> None:
+    if set(out) != set(st.spec.outputs):
+        raise StageFailure(name, f"returned {sorted(out)}, its declaration says {sorted(st.spec.outputs)}")
+    for o, v in out.items():
+        values[f"{name}.{o}"] = v
+    if cache is not None:
+        cache.put(keys[name], out)
+    result.executed.append(name)
+    result.timings_s[name] = result.timings_s.get(name, 0.0) + seconds
+
+
+def _read_recording(pipeline, path, recording_key, keys, cache, opt, values, missing, result, say) -> None:
+    """The single pass: every missing cycle stage sees every pressure batch; then the recording tables."""
+    cycle_stages = [n for n in missing if pipeline.stages[n].spec.kind == "cycle"]
+    rec_entry = None if (opt.force or cache is None or cycle_stages) else cache.get(make_key("inputs", recording_key))
+    if rec_entry is not None:
+        values.update({f"recording.{k}": v for k, v in rec_entry.items()})
+        values["recording.engine"] = EngineGeometry.from_metadata(values["recording.metadata"].get("engine", {}))
+        return
+    say("reading")
+    rec = Recording(path)
+    columns: dict[str, dict[str, list[np.ndarray]]] = {n: {} for n in cycle_stages}
+    engine = None
+    t_stage = {n: 0.0 for n in cycle_stages}
+    for batch in rec.stream():
+        if engine is None:
+            engine = _engine(rec)
+            values["recording.engine"] = engine
+        for name in cycle_stages:
+            st = pipeline.stages[name]
+            args = {arg: (batch if ref == "recording.pressure" else values[ref]) for arg, ref in st.inputs.items()}
+            t0 = time.perf_counter()
+            try:
+                out = st.spec.function(**args, params=st.params)
+            except (ValueError, KeyError, TypeError, ArithmeticError) as exc:
+                raise StageFailure(name, str(exc)) from exc
+            t_stage[name] += time.perf_counter() - t0
+            for col, arr in out.items():
+                columns[name].setdefault(col, []).append(np.asarray(arr))
+    if engine is None:
+        engine = _engine(rec)
+    info = {"first_log_time_ns": rec.first_log_time_ns, "last_log_time_ns": rec.last_log_time_ns,
+            "sha256": recording_key, "problems": [p.as_dict() for p in rec.problems], "quality": rec.quality,
+            "message_counts": dict(rec.message_counts)}
+    tables = {"can": rec.can_tables(), "automation": rec.automation_windows(), "metadata": rec.metadata, "info": info}
+    values.update({f"recording.{k}": v for k, v in tables.items()})
+    values["recording.engine"] = engine
+    if cache is not None:
+        cache.put(make_key("inputs", recording_key), tables)
+    for name in cycle_stages:
+        st = pipeline.stages[name]
+        (output,) = st.spec.outputs
+        table = pl.DataFrame({c: np.concatenate(parts) for c, parts in columns[name].items()}) if columns[name] else pl.DataFrame()
+        _store(name, {output: table}, st, keys, cache, values, result, t_stage[name])
+
+
+def _engine(rec: Recording) -> EngineGeometry:
+    meta = rec.metadata.get("engine")
+    if meta is None:
+        raise IngestError(rec.name, "metadata engine", "the recording has no 'engine' metadata record "
+                                                       "(before its first pressure block)")
+    try:
+        return EngineGeometry.from_metadata(meta)
+    except ValueError as exc:
+        raise IngestError(rec.name, "metadata engine", str(exc)) from None
