@@ -152,8 +152,14 @@ def load(path: str | Path) -> Pipeline:
         raise PipelineError([Issue(file, 0, 0, "the pipeline is not UTF-8 text")]) from None
     issues: list[Issue] = []
     try:
+        for event in yaml.parse(text, Loader=yaml.SafeLoader):
+            if getattr(event, "anchor", None) is not None:  # an anchor or an alias: no YAML bombs
+                line, col = event.start_mark.line + 1, event.start_mark.column + 1
+                issues.append(Issue(file, line, col, "anchors and aliases are not allowed in a pipeline"))
+        if issues:
+            raise PipelineError(issues)
         root = yaml.compose(text, Loader=yaml.SafeLoader)
-        _reject_tags_and_aliases(root, file, issues)
+        _reject_tags(root, file, issues)
     except yaml.MarkedYAMLError as exc:
         mark = exc.problem_mark or exc.context_mark
         line, col = (mark.line + 1, mark.column + 1) if mark else (0, 0)
@@ -231,27 +237,25 @@ def load(path: str | Path) -> Pipeline:
     return Pipeline(path, hashlib.sha256(text.encode()).hexdigest(), stages, outputs, order, warnings)
 
 
-def _reject_tags_and_aliases(node, file: str, issues: list[Issue], depth: int = 0) -> None:
-    """Only plain YAML: no explicit tags (``!!python/object`` ...), no anchors or aliases (bombs)."""
+PLAIN_TAGS = {f"tag:yaml.org,2002:{t}" for t in ("map", "seq", "str", "int", "float", "bool", "null")}
+
+
+def _reject_tags(node, file: str, issues: list[Issue], depth: int = 0) -> None:
+    """Only plain YAML: no explicit tags (``!!python/object`` and the like)."""
     if node is None:
         return
     if depth > 50:
         issues.append(Issue(file, *_mark(node), "the pipeline is nested too deeply"))
         return
-    tag = node.tag or ""
-    if node.anchor if hasattr(node, "anchor") else False:
-        issues.append(Issue(file, *_mark(node), "anchors and aliases are not allowed in a pipeline"))
-    if not tag.startswith("tag:yaml.org,2002:") or tag.endswith(("python/object", "python/name", "python/module")):
-        issues.append(Issue(file, *_mark(node), f"tag {tag!r} is not allowed (plain YAML only)"))
-    if tag.startswith("tag:yaml.org,2002:") and tag.split(":")[-1] not in ("map", "seq", "str", "int", "float", "bool", "null"):
-        issues.append(Issue(file, *_mark(node), f"tag {tag!r} is not allowed (plain YAML only)"))
+    if node.tag not in PLAIN_TAGS:
+        issues.append(Issue(file, *_mark(node), f"tag {node.tag!r} is not allowed (plain YAML only)"))
     if isinstance(node, yaml.MappingNode):
         for k, v in node.value:
-            _reject_tags_and_aliases(k, file, issues, depth + 1)
-            _reject_tags_and_aliases(v, file, issues, depth + 1)
+            _reject_tags(k, file, issues, depth + 1)
+            _reject_tags(v, file, issues, depth + 1)
     elif isinstance(node, yaml.SequenceNode):
         for v in node.value:
-            _reject_tags_and_aliases(v, file, issues, depth + 1)
+            _reject_tags(v, file, issues, depth + 1)
 
 
 def _stage(key, body, known, file, issues, declared_inputs) -> Stage | None:

@@ -36,7 +36,8 @@ def imep_Pa(p_Pa: np.ndarray, V_m3: np.ndarray, swept_m3: float) -> np.ndarray:
     720 deg block (trapezoid), divided by the swept volume. An offset of p integrates to zero."""
     dV = np.diff(V_m3)
     closing = V_m3[0] - V_m3[-1]  # from the last sample back to the first: the cycle closes
-    work = 0.5 * ((p_Pa[:, 1:] + p_Pa[:, :-1]) @ dV) + 0.5 * (p_Pa[:, -1] + p_Pa[:, 0]) * closing
+    # sums, not BLAS products: the result must not depend on the machine's thread count
+    work = 0.5 * ((p_Pa[:, 1:] + p_Pa[:, :-1]) * dV).sum(axis=1) + 0.5 * (p_Pa[:, -1] + p_Pa[:, 0]) * closing
     return work / swept_m3
 
 
@@ -50,7 +51,7 @@ def _intercept(y: np.ndarray, x: np.ndarray) -> np.ndarray:
     """Intercept of the least-squares line y = a + b x of every row of y against one x."""
     xm = x.mean()
     xc = x - xm
-    b = (y - y.mean(axis=1, keepdims=True)) @ xc / np.dot(xc, xc)
+    b = ((y - y.mean(axis=1, keepdims=True)) * xc).sum(axis=1) / (xc * xc).sum()  # no BLAS: thread-count independent
     return y.mean(axis=1) - b * xm
 
 

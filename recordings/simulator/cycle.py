@@ -308,8 +308,8 @@ def solve_cycles(engine: Engine, x: CycleInputs, heat_loss: bool = True) -> Cycl
     dV_half = 0.5 * np.diff(V)
     weights = np.zeros_like(V)
     weights[:-1] += dV_half
-    weights[1:] += dV_half  # trapezoid weights: the closed integral as one matrix-vector product
-    imep = (P @ weights) / Vd
+    weights[1:] += dV_half  # trapezoid weights of the closed integral
+    imep = (P * weights).sum(axis=1) / Vd  # a sum, not a BLAS product: identical for any thread count
 
     return CycleSolution(
         theta_deg=theta, p_Pa=P, T_K=TT, gamma=G, R_J_per_kg_K=RR,

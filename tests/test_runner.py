@@ -1,0 +1,245 @@
+"""The DAG runner: validation with lines, caching counted in stage executions, isolation, atomicity."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import textwrap
+import threading
+import time
+from pathlib import Path
+
+import polars as pl
+import pytest
+from typer.testing import CliRunner
+
+import toy_stages  # noqa: F401  (registers the toy stages)
+from recordings import SAMPLES_DIR
+from resotherm.cli import app
+from runner.batch import find_recordings, run_batch
+from runner.execute import RunOptions, run_recording
+from runner.outputs import lock, safe_stem
+from runner.pipeline import PipelineError, load
+
+ROOT = Path(__file__).resolve().parents[1]
+STEADY = SAMPLES_DIR / "steady-2pt.mcap"
+WLTP = SAMPLES_DIR / "wltp-tipout.mcap"
+
+TOY = """\
+version: 1
+stages:
+  count:
+    function: toy_count
+    inputs: {batch: recording.pressure}
+    params: {threshold_bar: 20.0}
+  sum:
+    function: toy_sum
+    inputs: {counts: count.counts}
+    params: {scale: 2.0}
+  double:
+    function: toy_double
+    inputs: {total: sum.total}
+  windows:
+    function: toy_windows
+    inputs: {automation: recording.automation, info: recording.info}
+outputs:
+  doubled.parquet: double.doubled
+  windows.csv: windows.windows
+  spare.json: sum.spare
+"""
+
+
+def write(tmp_path, text, name="pipe.yaml") -> Path:
+    path = tmp_path / name
+    path.write_text(textwrap.dedent(text))
+    return path
+
+
+@pytest.fixture()
+def toy(tmp_path):
+    return load(write(tmp_path, TOY))
+
+
+def opts(tmp_path, **kw) -> RunOptions:
+    return RunOptions(cache_root=str(tmp_path / "cache"), **kw)
+
+
+def test_a_rerun_on_unchanged_inputs_executes_no_stage(toy, tmp_path):
+    first = run_recording(toy, STEADY, tmp_path / "out", opts(tmp_path))
+    assert first.status == "ok" and sorted(first.executed) == ["count", "double", "sum", "windows"]
+    again = run_recording(toy, STEADY, tmp_path / "out", opts(tmp_path))
+    assert again.status == "cached" and again.executed == []
+    # without the previous outputs the cache still answers: zero executions, every stage from the cache
+    shutil.rmtree(tmp_path / "out")
+    third = run_recording(toy, STEADY, tmp_path / "out", opts(tmp_path))
+    assert third.status == "ok" and third.executed == [] and sorted(third.from_cache) == ["count", "double", "sum", "windows"]
+    assert (tmp_path / "out" / "steady-2pt" / "doubled.parquet").read_bytes() == \
+        (tmp_path / "out" / "steady-2pt" / "doubled.parquet").read_bytes()
+
+
+def test_one_parameter_change_reruns_exactly_the_dependent_stages(toy, tmp_path):
+    run_recording(toy, STEADY, tmp_path / "out", opts(tmp_path))
+    changed = run_recording(toy.with_overrides({"sum": {"scale": 3.0}}), STEADY, tmp_path / "out", opts(tmp_path))
+    assert sorted(changed.executed) == ["double", "sum"]  # not count (upstream), not windows (independent)
+    upstream = run_recording(toy.with_overrides({"count": {"threshold_bar": 5.0}}), STEADY, tmp_path / "out", opts(tmp_path))
+    assert sorted(upstream.executed) == ["count", "double", "sum"]
+    doubled = pl.read_parquet(tmp_path / "out" / "steady-2pt" / "doubled.parquet")
+    assert (doubled["doubled"] == doubled["total"] * 2).all()
+
+
+def test_force_reruns_every_stage(toy, tmp_path):
+    run_recording(toy, STEADY, tmp_path / "out", opts(tmp_path))
+    forced = run_recording(toy, STEADY, tmp_path / "out", opts(tmp_path, force=True))
+    assert forced.status == "ok" and sorted(forced.executed) == ["count", "double", "sum", "windows"]
+
+
+def test_the_manifest_records_provenance(toy, tmp_path):
+    res = run_recording(toy, STEADY, tmp_path / "out", opts(tmp_path, tool_version="9.9"))
+    m = json.loads((tmp_path / "out" / "steady-2pt" / "manifest.json").read_text())
+    assert m["status"] == "ok" and m["tool_version"] == "9.9" and m["calibrated"] is False
+    assert m["pipeline_hash"] == toy.text_hash and len(m["input"]["sha256"]) == 64
+    assert m["stages"]["sum"]["params"] == {"scale": 2.0} and len(m["stages"]["sum"]["cache_key"]) == 64
+    assert set(m["files"]) == {"doubled.parquet", "windows.csv", "spare.json"}
+    assert all(m["stages"][n]["wall_s"] >= 0 for n in m["stages"]) and res.timings_s
+    assert json.loads((tmp_path / "out" / "steady-2pt" / "spare.json").read_text()) == {"rows": 530}
+    assert pl.read_csv(tmp_path / "out" / "steady-2pt" / "windows.csv").height == 2
+
+
+@pytest.mark.parametrize("text, line, column, words", [
+    ("version: 1\nstages:\n  a: [unclosed\n", 4, 1, "YAML"),
+    ("version: 1\nstages: {}\nextras: 1\n", 3, 1, "unknown top-level key 'extras'"),
+    ("version: 1\nstages:\n  a:\n    function: no_such_stage\n", 4, 15, "unknown function 'no_such_stage'"),
+    ("version: 1\nstages:\n  s:\n    function: toy_double\n    inputs: {total: nowhere.total}\n", 5, 21,
+     "'nowhere.total' is not produced"),
+    ("version: 1\nstages:\n  s:\n    function: toy_sum\n    inputs: {counts: recording.pressure}\n    params:\n"
+     "      scale: 1000\n", 7, 14, "less than or equal to 100"),
+    ("version: 1\nstages:\n  s:\n    function: toy_sum\n    inputs: {counts: recording.can}\n    params:\n"
+     "      scale: lots\n", 7, 14, "valid number"),
+    ("version: 1\nstages:\n  s:\n    function: toy_sum\n    inputs: {counts: recording.can}\n    params:\n"
+     "      colour: red\n", 7, 7, "params.colour: unknown parameter"),
+    ("version: 1\nstages:\n  s:\n    function: toy_double\n    inputs: {total: s.doubled}\n", 3, 1, "cycle: s -> s"),
+    ("version: 1\nstages:\n  s:\n    function: toy_double\n    inputs: {total: recording.nothing}\n", 5, 21,
+     "unknown recording input 'recording.nothing'"),
+    ("version: 1\nstages:\n  s:\n    function: toy_double\n  s:\n    function: toy_double\n", 5, 3, "'s' is given twice"),
+    ("version: 1\nstages:\n  s:\n    function: toy_double\n", 3, 3, "missing input total"),
+    ("version: 1\nstages:\n  s: !!python/object:os.system {}\n", 3, 6, "tag"),
+    ("version: 1\nbase: &b {function: toy_double}\nstages:\n  s: *b\n", 2, 7, "anchors"),
+    ("stages: {}\n", 1, 1, "no 'version'"),
+    ("version: 1\nstages:\n  s:\n    function: toy_sum\n    inputs: {counts: recording.pressure}\n", 5, 22,
+     "only cycle stages can take recording.pressure"),
+    ("version: 1\nstages:\n  s:\n    function: toy_double\n    inputs: {total: recording.can}\noutputs:\n"
+     "  ../escape.parquet: s.doubled\n", 7, 3, "plain file name"),
+])
+def test_validation_names_the_line_and_column_of_each_mistake(tmp_path, text, line, column, words):
+    with pytest.raises(PipelineError) as err:
+        load(write(tmp_path, text))
+    hits = [i for i in err.value.issues if words in i.message]
+    assert hits, [str(i) for i in err.value.issues]
+    assert (hits[0].line, hits[0].column) == (line, column), str(hits[0])
+
+
+def test_validation_reports_every_error_at_once_and_warns_on_unused_outputs(tmp_path):
+    text = ("version: 1\nstages:\n  a:\n    function: nope\n  b:\n    function: toy_sum\n    inputs: {counts: recording.can}\n"
+            "    params: {scale: -1}\n")
+    with pytest.raises(PipelineError) as err:
+        load(write(tmp_path, text))
+    assert len(err.value.issues) == 2
+    ok = load(write(tmp_path, "version: 1\nstages:\n  s:\n    function: toy_sum\n    inputs: {counts: recording.can}\n"))
+    assert {w.message for w in ok.warnings} == {"output 's.total' is never used", "output 's.spare' is never used"}
+
+
+def test_the_real_pipeline_validates_and_the_cli_exits_2_on_errors(tmp_path):
+    runner = CliRunner()
+    result = runner.invoke(app, ["validate", "--pipeline", str(ROOT / "pipeline.yaml")])
+    assert result.exit_code == 0, result.output
+    assert "cycle_metrics [cycle]" in result.stdout
+    bad = write(tmp_path, "version: 1\nstages:\n  a:\n    function: nope\n")
+    result = runner.invoke(app, ["validate", "--pipeline", str(bad)])
+    assert result.exit_code == 2
+    assert result.stderr.startswith(f"error: {bad}:4:15: stage a: unknown function 'nope'")
+    result = runner.invoke(app, ["validate", "--pipeline", str(ROOT / "pipeline.yaml"), "--set", "pegging.reference=sideways"])
+    assert result.exit_code == 2 and "pegging.reference" in result.stderr
+
+
+def test_the_real_pipeline_on_the_samples(tmp_path):
+    res = CliRunner().invoke(app, ["run", "--pipeline", str(ROOT / "pipeline.yaml"), "--out", str(tmp_path / "r"),
+                                   "--cache", str(tmp_path / "c"), "--quiet"])
+    assert res.exit_code == 0, res.output
+    for stem in ("steady-2pt", "wltp-tipout"):
+        table = pl.read_parquet(tmp_path / "r" / stem / "cycle_metrics.parquet")
+        truth = pl.read_parquet(SAMPLES_DIR / f"{stem}.truth.parquet")
+        assert table.height == truth.height
+        assert set(table["pegging"]) == {"intake"}
+    batch = json.loads((tmp_path / "r" / "batch.json").read_text())
+    assert batch["counts"] == {"ok": 2, "cached": 0, "failed": 0}
+
+
+def test_a_bad_recording_fails_alone_with_error_txt_and_exit_1(tmp_path):
+    incoming = tmp_path / "incoming"
+    incoming.mkdir()
+    shutil.copy(STEADY, incoming / "good.mcap")
+    (incoming / "sub").mkdir()
+    (incoming / "sub" / "broken.mcap").write_bytes(b"\x89MCAP0\r\n\x01garbage")
+    res = CliRunner().invoke(app, ["run", str(incoming), "--pipeline", str(ROOT / "pipeline.yaml"), "--out",
+                                   str(tmp_path / "r"), "--cache", str(tmp_path / "c")])
+    assert res.exit_code == 1
+    lines = res.stdout.splitlines()
+    assert any(line.startswith("ok ") and "good.mcap" in line for line in lines)
+    assert any(line.startswith("failed ") and "broken.mcap" in line for line in lines)
+    errors = [line for line in res.stderr.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1 and "broken.mcap" in errors[0]
+    assert (tmp_path / "r" / "broken" / "error.txt").is_file()
+    assert not list((tmp_path / "r" / "broken").glob("*.parquet"))
+    assert (tmp_path / "r" / "good" / "cycle_metrics.parquet").is_file()
+    batch = json.loads((tmp_path / "r" / "batch.json").read_text())
+    assert batch["counts"] == {"ok": 1, "cached": 0, "failed": 1}
+
+
+def test_a_failure_keeps_the_previous_good_outputs(toy, tmp_path):
+    rec = tmp_path / "rec.mcap"
+    shutil.copy(STEADY, rec)
+    run_recording(toy, rec, tmp_path / "out", opts(tmp_path))
+    good = (tmp_path / "out" / "rec" / "doubled.parquet").read_bytes()
+    rec.write_bytes(b"not a recording")
+    res = run_recording(toy, rec, tmp_path / "out", opts(tmp_path))
+    assert res.status == "failed"
+    assert (tmp_path / "out" / "rec" / "doubled.parquet").read_bytes() == good
+    assert "not an MCAP file" in (tmp_path / "out" / "rec" / "error.txt").read_text()
+
+
+def test_nightly_runs_process_new_or_changed_recordings_only(toy, tmp_path):
+    incoming = tmp_path / "incoming"
+    incoming.mkdir()
+    shutil.copy(STEADY, incoming / "a.mcap")
+    first = run_batch(toy, find_recordings([incoming]), tmp_path / "r", opts(tmp_path))
+    assert first["counts"] == {"ok": 1, "cached": 0, "failed": 0}
+    shutil.copy(WLTP, incoming / "b.mcap")
+    second = run_batch(toy, find_recordings([incoming]), tmp_path / "r", opts(tmp_path))
+    assert [r["status"] for r in second["recordings"]] == ["cached", "ok"]
+
+
+def test_a_second_run_on_the_same_output_waits_or_refuses(toy, tmp_path):
+    out = tmp_path / "out"
+    with lock(out, safe_stem(STEADY), wait=False):
+        busy = run_recording(toy, STEADY, out, opts(tmp_path))
+    assert busy.status == "failed" and "is being written by pid" in busy.reason and "--wait" in busy.reason
+    results = {}
+    holder = threading.Event()
+
+    def hold():
+        with lock(out, safe_stem(STEADY), wait=False):
+            holder.set()
+            time.sleep(0.5)
+
+    t = threading.Thread(target=hold)
+    t.start()
+    holder.wait()
+    results["waited"] = run_recording(toy, STEADY, out, opts(tmp_path, wait=True))
+    t.join()
+    assert results["waited"].status == "ok"
+
+
+def test_output_stems_are_sanitised():
+    assert safe_stem("/x/../evil<script>.mcap") == "evil_script"
+    assert safe_stem("..mcap") == "recording"
+    assert safe_stem("a b/c.d.mcap") == "c.d"

@@ -1,0 +1,116 @@
+"""The runner across processes: SIGKILL in the middle of writing, and a real Dask cluster."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+import pytest
+
+from recordings import SAMPLES_DIR
+from recordings.simulator.writer import SimulationOptions, simulate
+
+ROOT = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent
+RESOTHERM = [str(BIN / "resotherm")] if (BIN / "resotherm").exists() else [sys.executable, "-m", "resotherm.cli"]
+
+
+def run_cli(*args, **kw) -> subprocess.CompletedProcess:
+    return subprocess.run([*RESOTHERM, *args], capture_output=True, text=True, cwd=ROOT, **kw)
+
+
+def complete_or_absent(folder: Path) -> bool:
+    """Either no output folder, or a manifest whose every file is there and readable."""
+    if not folder.exists():
+        return True
+    manifest = json.loads((folder / "manifest.json").read_text())
+    for name in manifest["files"]:
+        if name.endswith(".parquet"):
+            pl.read_parquet(folder / name)
+    return manifest["status"] == "ok"
+
+
+@pytest.fixture(scope="module")
+def medium(tmp_path_factory):
+    out = tmp_path_factory.mktemp("kill") / "medium.mcap"
+    simulate(SimulationOptions(test="free", out=out, duration_s=12.0, seed=4))
+    return out
+
+
+def test_sigkill_during_a_run_never_leaves_a_half_written_output(medium, tmp_path):
+    reference = tmp_path / "ref"
+    assert run_cli("run", str(medium), "--out", str(reference), "--no-cache", "--quiet").returncode == 0
+    ref_table = pl.read_parquet(reference / "medium" / "cycle_metrics.parquet")
+    out, cache = tmp_path / "out", tmp_path / "cache"
+    rng = np.random.default_rng(9)
+    for trial in range(10):
+        proc = subprocess.Popen([*RESOTHERM, "run", str(medium), "--out", str(out), "--cache", str(cache), "--force",
+                                 "--quiet"], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        time.sleep(float(rng.uniform(0.4, 2.5)))
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        assert complete_or_absent(out / "medium"), f"trial {trial}"
+        visible = [p.name for p in out.iterdir() if not p.name.startswith(".")] if out.exists() else []
+        assert set(visible) <= {"medium", "batch.json"}
+    # a rerun recovers: the lock of the killed run is gone, outputs complete and correct, the cache sound
+    again = run_cli("run", str(medium), "--out", str(out), "--cache", str(cache), "--quiet")
+    assert again.returncode == 0, again.stderr
+    assert pl.read_parquet(out / "medium" / "cycle_metrics.parquet").equals(ref_table)
+    assert not list(out.glob(".medium~*.partial"))
+
+
+def _wait_for(path: Path, timeout: float = 30.0) -> None:
+    end = time.monotonic() + timeout
+    while not path.exists():
+        if time.monotonic() > end:
+            raise TimeoutError(f"{path} did not appear")
+        time.sleep(0.1)
+
+
+def test_a_real_dask_cluster_gives_the_in_process_results_bit_for_bit(tmp_path):
+    dask = str(BIN / "dask")
+    if not Path(dask).exists():
+        pytest.fail("the dask command is not installed with the project")
+    sf = tmp_path / "scheduler.json"
+    env = {**os.environ, "DASK_DISTRIBUTED__WORKER__DAEMON": "False"}
+    scheduler = subprocess.Popen([dask, "scheduler", "--host", "127.0.0.1", "--port", "0", "--scheduler-file", str(sf),
+                                  "--no-dashboard"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+    worker = None
+    try:
+        _wait_for(sf)
+        worker = subprocess.Popen([dask, "worker", "--scheduler-file", str(sf), "--nthreads", "1", "--nworkers", "1",
+                                   "--no-dashboard", "--host", "127.0.0.1"], stdout=subprocess.DEVNULL,
+                                  stderr=subprocess.DEVNULL, env=env, cwd=ROOT)
+        from dask.distributed import Client
+
+        with Client(scheduler_file=str(sf), timeout="30s") as client:
+            client.wait_for_workers(1, timeout=60)
+        recs = [str(SAMPLES_DIR / "steady-2pt.mcap"), str(SAMPLES_DIR / "wltp-tipout.mcap")]
+        distributed = run_cli("run", *recs, "--executor", "dask", "--scheduler-file", str(sf), "--out",
+                              str(tmp_path / "dask"), "--no-cache", "--quiet")
+        assert distributed.returncode == 0, distributed.stderr
+        local = run_cli("run", *recs, "--out", str(tmp_path / "local"), "--no-cache", "--quiet")
+        assert local.returncode == 0, local.stderr
+        for stem in ("steady-2pt", "wltp-tipout"):
+            a = (tmp_path / "dask" / stem / "cycle_metrics.parquet").read_bytes()
+            b = (tmp_path / "local" / stem / "cycle_metrics.parquet").read_bytes()
+            assert a == b
+            ma = json.loads((tmp_path / "dask" / stem / "manifest.json").read_text())
+            mb = json.loads((tmp_path / "local" / stem / "manifest.json").read_text())
+            assert {k: v["cache_key"] for k, v in ma["stages"].items()} == {k: v["cache_key"] for k, v in mb["stages"].items()}
+    finally:
+        for proc in (worker, scheduler):
+            if proc is not None:
+                proc.terminate()
+                try:
+                    proc.wait(timeout=20)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    proc.wait()
