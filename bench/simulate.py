@@ -10,6 +10,13 @@ parallel speed-up is measured in the same run. Run by hand, not in CI:
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
+# bench/ingest.py is named like the package it measures: keep this folder off the import path
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
+
+
 import argparse
 import os
 import resource

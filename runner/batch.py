@@ -9,6 +9,7 @@ distributed cluster: ``--scheduler-file`` connects to a running ``dask scheduler
 from __future__ import annotations
 
 import concurrent.futures as cf
+import multiprocessing
 import json
 import os
 import time
@@ -69,7 +70,8 @@ def run_batch(pipeline: Pipeline, recordings: list[Path], out_root: Path, opt: R
         for r in recordings:
             done(run_recording(pipeline, r, out_root, opt))
     elif executor == "process":
-        with cf.ProcessPoolExecutor(max_workers=max(1, jobs)) as pool:
+        # spawn, not fork: a fork of a process whose polars / BLAS thread pools already run can deadlock
+        with cf.ProcessPoolExecutor(max_workers=max(1, jobs), mp_context=multiprocessing.get_context("spawn")) as pool:
             futures = [pool.submit(_task, pipeline, r, out_root, opt) for r in recordings]
             for f in cf.as_completed(futures):
                 done(f.result())

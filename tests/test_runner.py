@@ -172,6 +172,17 @@ def test_the_real_pipeline_on_the_samples(tmp_path):
         assert set(table["pegging"]) == {"intake"}
     batch = json.loads((tmp_path / "r" / "batch.json").read_text())
     assert batch["counts"] == {"ok": 2, "cached": 0, "failed": 0}
+    # the real pipeline reruns nothing on unchanged inputs; with the outputs gone, the cache answers
+    again = CliRunner().invoke(app, ["run", "--pipeline", str(ROOT / "pipeline.yaml"), "--out", str(tmp_path / "r"),
+                                     "--cache", str(tmp_path / "c"), "--quiet"])
+    assert again.exit_code == 0
+    assert json.loads((tmp_path / "r" / "batch.json").read_text())["counts"] == {"ok": 0, "cached": 2, "failed": 0}
+    shutil.rmtree(tmp_path / "r")
+    CliRunner().invoke(app, ["run", "--pipeline", str(ROOT / "pipeline.yaml"), "--out", str(tmp_path / "r"),
+                             "--cache", str(tmp_path / "c"), "--quiet"])
+    runs = json.loads((tmp_path / "r" / "batch.json").read_text())["recordings"]
+    assert [r["executed"] for r in runs] == [[], []]
+    assert [sorted(r["from_cache"]) for r in runs] == [["cycle_metrics", "pegging"]] * 2
 
 
 def test_a_bad_recording_fails_alone_with_error_txt_and_exit_1(tmp_path):

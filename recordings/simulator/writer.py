@@ -11,6 +11,7 @@ byte-identical for any number of workers.
 from __future__ import annotations
 
 import concurrent.futures as cf
+import multiprocessing
 import json
 import os
 import struct
@@ -458,7 +459,9 @@ class _Recording:
             writer.add_attachment(create_time=self.clock.t0_ns, log_time=self.clock.t0_ns, name=contract.DBC_ATTACHMENT_NAME,
                                   media_type=contract.DBC_MEDIA_TYPE, data=contract.dbc_text().encode("ascii"))
         sequence = {PRESSURE: 0, CAN: 0, AUTOMATION: 0}
-        executor = cf.ProcessPoolExecutor(max_workers=opt.jobs) if opt.jobs > 1 else _InlineExecutor()
+        # spawn, not fork: forking a process whose thread pools (BLAS, polars) run can deadlock
+        executor = (cf.ProcessPoolExecutor(max_workers=opt.jobs, mp_context=multiprocessing.get_context("spawn"))
+                    if opt.jobs > 1 else _InlineExecutor())
         queue: deque = deque()
         ahead, next_submit = 2 * max(1, opt.jobs), 0
         try:
