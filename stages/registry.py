@@ -25,7 +25,7 @@ from typing import Callable
 
 from pydantic import BaseModel, ConfigDict
 
-STAGE_MODULES = ("stages.cycle_metrics", "stages.pegging")
+STAGE_MODULES = ("stages.cycle_metrics", "stages.pegging", "stages.resonance", "stages.trapped_mass")
 KINDS = ("cycle", "table")
 
 

@@ -72,3 +72,13 @@ def test_truth_tables_have_the_promised_columns(recording):
     assert mid["mdot_exh_true_kg_s"].mean() == pytest.approx(4 * per_cycle * 2000.0 / 120.0, rel=0.02)
     # the thermocouple lags the gas; at a constant point both settle close to each other
     assert mid["t_turbine_thermocouple_K"].mean() == pytest.approx(mid["t_turbine_true_K"].mean(), rel=0.03)
+
+
+def test_truth_cycles_count_from_zero_when_recording_starts_late(tmp_path):
+    out = tmp_path / "late.mcap"
+    simulate(SimulationOptions(test="free", out=out, duration_s=1.0, start_s=2.0))
+    truth = pl.read_parquet(truth_paths(out)["truth"])
+    for cyl in range(1, 5):
+        cycles = truth.filter(pl.col("cylinder") == cyl)["cycle"].to_numpy()
+        np.testing.assert_array_equal(np.sort(cycles), np.arange(cycles.size))
+    assert truth["t_s"].min() >= 0.0 and truth["t_true_s"].min() >= 0.0

@@ -170,6 +170,8 @@ def test_the_real_pipeline_on_the_samples(tmp_path):
         truth = pl.read_parquet(SAMPLES_DIR / f"{stem}.truth.parquet")
         assert table.height == truth.height
         assert set(table["pegging"]) == {"intake"}
+        mass = pl.read_parquet(tmp_path / "r" / stem / "resonance_mass.parquet")
+        assert mass.height == truth.height and not mass["calibrated"].any()
     batch = json.loads((tmp_path / "r" / "batch.json").read_text())
     assert batch["counts"] == {"ok": 2, "cached": 0, "failed": 0}
     # the real pipeline reruns nothing on unchanged inputs; with the outputs gone, the cache answers
@@ -182,7 +184,8 @@ def test_the_real_pipeline_on_the_samples(tmp_path):
                              "--cache", str(tmp_path / "c"), "--quiet"])
     runs = json.loads((tmp_path / "r" / "batch.json").read_text())["recordings"]
     assert [r["executed"] for r in runs] == [[], []]
-    assert [sorted(r["from_cache"]) for r in runs] == [["cycle_metrics", "pegging"]] * 2
+    every_stage = sorted(load(ROOT / "pipeline.yaml").stages)
+    assert [sorted(r["from_cache"]) for r in runs] == [every_stage] * 2
 
 
 def test_a_bad_recording_fails_alone_with_error_txt_and_exit_1(tmp_path):

@@ -246,7 +246,9 @@ class _Recording:
                                                                         x0=rng_blocks.normal(0.0, 0.1))
         self.counter0 = int(rng_blocks.integers(1_000, 2_000_000))
         recorded = blocks.t_start_s >= rec0
-        self.first_cycle = np.array([blocks.cycle[recorded & (blocks.cylinder == c)].min(initial=0)
+        # the truth numbers each cylinder's recorded cycles from 0 (cycles.parquet does the same)
+        self.first_cycle = np.array([int(blocks.cycle[recorded & (blocks.cylinder == c)].min())
+                                     if np.any(recorded & (blocks.cylinder == c)) else 0
                                      for c in range(1, g.cylinders + 1)])
         # cycle-to-cycle variability: shot-to-shot fuel, charge (manifold pulsation), timing
         self.jitter_fuel = 1.0 + CYCLIC_FUEL * rng_blocks.standard_normal(nb)

@@ -1,0 +1,113 @@
+"""Resonance tracking and the trapped mass (eq. 1): closed forms, then the simulator's truth."""
+
+import numpy as np
+import polars as pl
+import pytest
+from scipy.stats import mannwhitneyu
+
+from ingest.recording import PressureBatch, Recording
+from recordings import SAMPLES_DIR
+from recordings.simulator.engine import hidden_constants
+from recordings.simulator.writer import SimulationOptions, simulate
+from stages.cycle_metrics import CycleMetricsParams, cycle_metrics
+from stages.pegging import PeggingParams, pegging
+from stages.physics import gas
+from stages.physics.geometry import EngineGeometry
+from stages.physics.resonance import BESSEL_10, draper_frequency_Hz
+from stages.resonance import ResonanceParams, resonance
+from stages.trapped_mass import TrappedMassParams, draper_temperature_K, trapped_mass
+
+ENGINE = EngineGeometry.from_metadata({"cylinders": "4", "bore_mm": "73.5", "stroke_mm": "88.3", "conrod_mm": "140.5",
+                                       "compression_ratio": "17", "firing_order": "1-3-4-2", "evo_deg": "150",
+                                       "ivc_deg": "-150"})
+THETA = -360.0 + 0.1 * np.arange(7200)
+DURATION = 0.06  # 2000 rpm: 120 kHz sampling
+
+
+def synthetic_batch(expansion: np.ndarray) -> PressureBatch:
+    return PressureBatch(1, -360.0, 0.1, np.arange(expansion.shape[0]), np.zeros(expansion.shape[0], np.int64),
+                         np.full(expansion.shape[0], DURATION), np.zeros(expansion.shape[0], bool),
+                         expansion.astype(np.float32))
+
+
+def test_a_known_chirp_comes_back_to_half_a_percent():
+    t = np.arange(7200) * DURATION / 7200
+    win = (THETA >= 90) & (THETA < 140)
+    t0 = t[win][0]
+    # 7000 Hz falling by 600 Hz over the window: f(t) = f0 + a (t - t0)
+    f0, a = 7000.0, -600.0 / (t[win][-1] - t0)
+    phase = 2 * np.pi * (f0 * (t - t0) + 0.5 * a * (t - t0) ** 2)
+    p = 5.0 + np.where(THETA >= 20, 0.2 * np.sin(phase), 0.0)
+    out = resonance(synthetic_batch(p[None, :]), ENGINE, ResonanceParams())
+    t_c = (out["theta_slices_deg"][0] + 360.0) * DURATION / 720.0  # each slice's centre
+    expected = f0 + a * (t_c - t0)
+    np.testing.assert_allclose(out["f_slices_Hz"][0], expected, rtol=5e-3)
+    assert out["quality"][0] < 0.1
+    assert out["line_slope_Hz_per_deg"][0] < 0  # falls as the gas cools
+
+
+def test_the_fixed_line_of_every_stroke_does_not_win_over_a_weaker_chamber_mode():
+    t = np.arange(7200) * DURATION / 7200
+    line = 0.05 * np.sin(2 * np.pi * 7700.0 * t)  # in compression and expansion alike
+    mode = np.where(THETA >= 20, 0.02 * np.sin(2 * np.pi * 6000.0 * t), 0.0)  # only after combustion
+    p = 5.0 + line + mode
+    out = resonance(synthetic_batch(p[None, :]), ENGINE, ResonanceParams())
+    assert np.nanmedian(out["f_slices_Hz"][0]) == pytest.approx(6000.0, rel=5e-3)
+    assert out["excitation_ratio"][0] > 4.0
+    motored = resonance(synthetic_batch((5.0 + line)[None, :]), ENGINE, ResonanceParams())
+    assert motored["excitation_ratio"][0] < 2.0  # a clean line, but nothing combustion excited
+
+
+def test_draper_temperature_inverts_draper_with_gamma_of_t():
+    T = np.array([700.0, 1000.0, 1400.0, 1900.0])
+    gamma = gas.gamma_from_lambda(T, 1.6)
+    f = draper_frequency_Hz(T, gamma, 286.0, ENGINE.bore_m, BESSEL_10)
+    np.testing.assert_allclose(draper_temperature_K(f, ENGINE.bore_m, BESSEL_10, 286.0, 1.6, iterations=12), T, rtol=1e-6)
+
+
+def masses(path, k_b_factor=1.0):
+    rec = Recording(path)
+    cm, rs = [], []
+    for b in rec.stream():
+        cm.append(pl.DataFrame(cycle_metrics(b, ENGINE, CycleMetricsParams())))
+        rs.append(pl.DataFrame(resonance(b, ENGINE, ResonanceParams())))
+    can, info = rec.can_tables(), {"first_log_time_ns": rec.first_log_time_ns}
+    cycles = pegging(pl.concat(cm), can, info, PeggingParams())["cycles"]
+    mass = trapped_mass(pl.concat(rs), cycles, can, info, ENGINE, TrappedMassParams(k_b_factor=k_b_factor))["mass"]
+    truth = pl.read_parquet(str(path).replace(".mcap", ".truth.parquet"))
+    return mass.join(truth.select("cylinder", "cycle", "mass_true_kg", "poorly_excited", "misfire"), on=["cylinder", "cycle"])
+
+
+def auc(score, positive):
+    u = mannwhitneyu(score[positive], score[~positive]).statistic / (positive.sum() * (~positive).sum())
+    return float(u)
+
+
+def test_quality_and_excitation_separate_well_from_poorly_excited_cycles():
+    j = masses(SAMPLES_DIR / "steady-2pt.mcap")
+    poor = j["poorly_excited"].to_numpy()
+    assert 0.1 < poor.mean() < 0.4
+    assert 1.0 - auc(j["quality"].to_numpy(), ~poor) >= 0.9  # low quality index = well excited; the issue's goal 0.9
+    assert auc(j["excitation_ratio"].to_numpy(), ~poor) >= 0.9
+
+
+def test_uncalibrated_mass_is_off_like_on_a_real_engine_and_the_detector_is_sound():
+    j = masses(SAMPLES_DIR / "steady-2pt.mcap").filter(pl.col("resonance_valid"))
+    k_eff = hidden_constants("cell-A").k_eff
+    ratio = (j["mass_raw_kg"] / j["mass_true_kg"]).median()
+    assert 0.55 < ratio < 0.85  # measured traces: 0.69
+    assert ratio == pytest.approx((BESSEL_10 / k_eff) ** 2, rel=0.05)
+    # A check of the detector, not of the method: with the simulator's own k_eff the slices' median
+    # mass is within 3 % of the truth (the rest: k_b's slope along the stroke, R 286 vs the mixture's,
+    # the slice-mean pressure). Calibrating k_b from sensors is resotherm calibrate's job (issue 5).
+    oracle = masses(SAMPLES_DIR / "steady-2pt.mcap", k_eff / BESSEL_10).filter(pl.col("resonance_valid"))
+    err = (oracle["mass_raw_kg"] / oracle["mass_true_kg"] - 1.0).abs()
+    assert err.median() < 0.03
+
+
+def test_a_motored_recording_is_rated_invalid(tmp_path):
+    out = tmp_path / "motored.mcap"
+    simulate(SimulationOptions(test="free", out=out, duration_s=3.0, faults=("misfire=1",)))
+    j = masses(out)
+    assert j["misfire"].all()
+    assert (~j["resonance_valid"]).mean() >= 0.99
