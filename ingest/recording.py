@@ -267,18 +267,23 @@ class Recording:
             self.problems.append(Problem("schema", f"{exc.what}: channel not read", channel=topic))
             return None
 
+    def _parse(self, cls, topic: str, data):
+        """The message counted and decoded, or None (counted as unparsable)."""
+        self.message_counts[topic] += 1
+        try:
+            return cls.FromString(data)
+        except DecodeError:
+            self._tally("unparsable", topic)
+            return None
+
     def _pressure_handler(self, cls):
         topic = contract.PRESSURE_TOPIC
-        counts = self.message_counts
         buffers = self._buffers
         batch = self.batch_cycles
 
         def handle(log_time, data):
-            counts[topic] += 1
-            try:
-                m = cls.FromString(data)
-            except DecodeError:
-                self._tally("unparsable", topic)
+            m = self._parse(cls, topic, data)
+            if m is None:
                 return
             nbytes = len(m.samples)
             if nbytes % 4 or nbytes == 0:
@@ -336,14 +341,10 @@ class Recording:
     def _can_handler(self, cls):
         topic = contract.CAN_TOPIC
         rows = self._can_rows
-        counts = self.message_counts
 
         def handle(log_time, data):
-            counts[topic] += 1
-            try:
-                m = cls.FromString(data)
-            except DecodeError:
-                self._tally("unparsable", topic)
+            m = self._parse(cls, topic, data)
+            if m is None:
                 return
             payload = m.data
             if len(payload) > 8 or m.bus > 255 or m.id > 0x1FFFFFFF:
