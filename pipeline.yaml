@@ -52,6 +52,61 @@ stages:
       min_excitation_ratio: 4.0
       min_slice_share: 0.5
 
+  expansion:                     # per block: raw pressure in 1 deg bins where eq. 2 and 3 are used
+    function: expansion
+    inputs:
+      batch: recording.pressure
+      engine: recording.engine
+    params:
+      fit_window_deg: [100.0, 150.0]     # polytropic fit, valves closed (eq. 3)
+      exhaust_window_deg: [250.0, 300.0] # cylinder outlet (eq. 3)
+      bin_deg: 1.0
+
+  sensor_mass:                   # the paper's cross-check: MAF + lambda, blind to EGR
+    function: sensor_mass
+    inputs:
+      cycles: pegging.cycles
+      can: recording.can
+      engine: recording.engine
+
+  filtered_mass:                 # outliers (eq. 16-17) and the IIR filter (eq. 18-19)
+    function: filtered_mass
+    inputs:
+      mass: trapped_mass.mass
+      cycles: pegging.cycles
+      can: recording.can
+      engine: recording.engine
+    params:
+      max_change: 0.12                   # relative jump from the running median
+      median_cycles: 9
+      ve_range: [0.5, 1.4]
+
+  temperatures:                  # eq. 2 and eq. 3
+    function: temperatures
+    inputs:
+      bins: expansion.bins
+      cycles: pegging.cycles
+      mass: filtered_mass.mass
+    params:
+      R_J_per_kg_K: 286.0
+
+  cycle_table:
+    function: cycle_table
+    inputs:
+      cycles: pegging.cycles
+      mass: trapped_mass.mass
+      filtered: filtered_mass.mass
+      temperatures: temperatures.temperatures
+      sensor: sensor_mass.mass
+
+  steady_windows:
+    function: steady_windows
+    inputs:
+      automation: recording.automation
+      metadata: recording.metadata
+      info: recording.info
+
 outputs:
-  cycle_metrics.parquet: pegging.cycles
-  resonance_mass.parquet: trapped_mass.mass
+  cycles.parquet: cycle_table.cycles
+  windows.parquet: steady_windows.windows
+  recording.json: steady_windows.recording

@@ -197,8 +197,14 @@ def run(
             calib = yaml.safe_load(calibration.read_text())
         except (OSError, yaml.YAMLError) as exc:
             fail(str(calibration), "--calibration", f"cannot read the calibration: {exc}")
-        if not isinstance(calib, dict):
-            fail(str(calibration), "--calibration", "the calibration file must be a YAML mapping")
+        if not isinstance(calib, dict) or not isinstance(calib.get("stage_params"), dict):
+            fail(str(calibration), "--calibration", "not a resotherm calibration (a YAML mapping with stage_params)")
+        from runner.pipeline import PipelineError
+
+        try:
+            pipe = pipe.with_overrides(calib["stage_params"])
+        except PipelineError as exc:
+            fail(str(calibration), "--calibration", "; ".join(i.message for i in exc.issues))
     paths = find_recordings(recordings) if recordings else find_recordings([SAMPLES_DIR])
     if not paths:
         fail(", ".join(str(r) for r in recordings or [SAMPLES_DIR]), "-", "no .mcap recording found")
@@ -232,6 +238,37 @@ def run(
                    f"({summary['seconds']:.1f} s) -> {out / 'batch.json'}"
                    + ("" if calib is not None else "; uncalibrated (no --calibration)"))
     raise typer.Exit(1 if summary["counts"]["failed"] else 0)
+
+
+@app.command()
+def calibrate(
+    recordings: Annotated[list[Path], typer.Argument(help="Reference recordings or folders: steady, EGR closed.")],
+    out: Annotated[Path, typer.Option(help="The calibration file to write (YAML).")],
+    pipeline: Annotated[Optional[Path], typer.Option(help="The pipeline file (default: ./pipeline.yaml).")] = None,
+    cache: Annotated[Optional[Path], typer.Option(help="Stage cache folder.")] = None,
+) -> None:
+    """Identify the engine's resonance calibration (effective k_b) on steady EGR-closed windows against MAF + lambda.
+
+    Writes the stage parameters it sets, with units, the recordings used and the fit statistics.
+    """
+    from runner.batch import find_recordings
+    from runner.cache import default_root
+    from runner.calibrate import CalibrationError, calibrate as run_calibration
+
+    from . import __version__ as tool_version
+
+    pipe = _load_pipeline(_pipeline_path(pipeline), [])
+    paths = find_recordings(recordings)
+    if not paths:
+        fail(", ".join(map(str, recordings)), "-", "no .mcap recording found")
+    try:
+        doc = run_calibration(pipe, paths, out, str(cache or default_root()), tool_version)
+    except CalibrationError as exc:
+        fail(", ".join(map(str, recordings)), "calibrate", str(exc), code=1)
+    fit = doc["resonance"]["fit"]
+    typer.echo(f"{out}: k_b = {doc['resonance']['k_b_effective']['value']:.4f} "
+               f"(factor {doc['resonance']['k_b_factor']['value']:.4f} on 1.8412) from {fit['cycles']} cycles in "
+               f"{fit['windows']} windows; residual MAD {100 * fit['residual_mad']:.1f} %")
 
 
 def run_cli() -> None:  # pragma: no cover - console entry point

@@ -25,7 +25,9 @@ from typing import Callable
 
 from pydantic import BaseModel, ConfigDict
 
-STAGE_MODULES = ("stages.cycle_metrics", "stages.pegging", "stages.resonance", "stages.trapped_mass")
+STAGE_MODULES = ("stages.cycle_metrics", "stages.pegging", "stages.resonance", "stages.trapped_mass",
+                 "stages.sensor_mass", "stages.expansion", "stages.filtered_mass", "stages.temperatures", "stages.cycle_table",
+                 "stages.steady_windows")
 KINDS = ("cycle", "table")
 
 

@@ -33,7 +33,7 @@ from plain_mcap import (
 )
 from recordings.simulator.writer import SimulationOptions, simulate, truth_paths
 
-LAMBDA_WARMUP_S = 30.0  # the wide-band sensor reports 'warming up' (1) this long after a warm start
+LAMBDA_WARMUP_S = 0.0  # a warm engine's wide-band sensor is valid from the first frame (45 s after a cold start)
 
 
 # ---------------------------------------------------------------- reading

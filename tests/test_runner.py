@@ -166,12 +166,15 @@ def test_the_real_pipeline_on_the_samples(tmp_path):
                                    "--cache", str(tmp_path / "c"), "--quiet"])
     assert res.exit_code == 0, res.output
     for stem in ("steady-2pt", "wltp-tipout"):
-        table = pl.read_parquet(tmp_path / "r" / stem / "cycle_metrics.parquet")
+        table = pl.read_parquet(tmp_path / "r" / stem / "cycles.parquet")
         truth = pl.read_parquet(SAMPLES_DIR / f"{stem}.truth.parquet")
         assert table.height == truth.height
         assert set(table["pegging"]) == {"intake"}
-        mass = pl.read_parquet(tmp_path / "r" / stem / "resonance_mass.parquet")
-        assert mass.height == truth.height and not mass["calibrated"].any()
+        from stages.cycle_table import CONTRACT_COLUMNS
+
+        assert table.columns[: len(CONTRACT_COLUMNS)] == CONTRACT_COLUMNS  # the output interface, in order
+        assert not table["calibrated"].any()
+        assert (tmp_path / "r" / stem / "windows.parquet").is_file() and (tmp_path / "r" / stem / "recording.json").is_file()
     batch = json.loads((tmp_path / "r" / "batch.json").read_text())
     assert batch["counts"] == {"ok": 2, "cached": 0, "failed": 0}
     # the real pipeline reruns nothing on unchanged inputs; with the outputs gone, the cache answers
@@ -204,7 +207,7 @@ def test_a_bad_recording_fails_alone_with_error_txt_and_exit_1(tmp_path):
     assert len(errors) == 1 and "broken.mcap" in errors[0]
     assert (tmp_path / "r" / "broken" / "error.txt").is_file()
     assert not list((tmp_path / "r" / "broken").glob("*.parquet"))
-    assert (tmp_path / "r" / "good" / "cycle_metrics.parquet").is_file()
+    assert (tmp_path / "r" / "good" / "cycles.parquet").is_file()
     batch = json.loads((tmp_path / "r" / "batch.json").read_text())
     assert batch["counts"] == {"ok": 1, "cached": 0, "failed": 1}
 

@@ -47,7 +47,7 @@ def medium(tmp_path_factory):
 def test_sigkill_during_a_run_never_leaves_a_half_written_output(medium, tmp_path):
     reference = tmp_path / "ref"
     assert run_cli("run", str(medium), "--out", str(reference), "--no-cache", "--quiet").returncode == 0
-    ref_table = pl.read_parquet(reference / "medium" / "cycle_metrics.parquet")
+    ref_table = pl.read_parquet(reference / "medium" / "cycles.parquet")
     out, cache = tmp_path / "out", tmp_path / "cache"
     rng = np.random.default_rng(9)
     for trial in range(10):
@@ -62,7 +62,7 @@ def test_sigkill_during_a_run_never_leaves_a_half_written_output(medium, tmp_pat
     # a rerun recovers: the lock of the killed run is gone, outputs complete and correct, the cache sound
     again = run_cli("run", str(medium), "--out", str(out), "--cache", str(cache), "--quiet")
     assert again.returncode == 0, again.stderr
-    assert pl.read_parquet(out / "medium" / "cycle_metrics.parquet").equals(ref_table)
+    assert pl.read_parquet(out / "medium" / "cycles.parquet").equals(ref_table)
     assert not list(out.glob(".medium~*.partial"))
 
 
@@ -99,8 +99,8 @@ def test_a_real_dask_cluster_gives_the_in_process_results_bit_for_bit(tmp_path):
         local = run_cli("run", *recs, "--out", str(tmp_path / "local"), "--no-cache", "--quiet")
         assert local.returncode == 0, local.stderr
         for stem in ("steady-2pt", "wltp-tipout"):
-            a = (tmp_path / "dask" / stem / "cycle_metrics.parquet").read_bytes()
-            b = (tmp_path / "local" / stem / "cycle_metrics.parquet").read_bytes()
+            a = (tmp_path / "dask" / stem / "cycles.parquet").read_bytes()
+            b = (tmp_path / "local" / stem / "cycles.parquet").read_bytes()
             assert a == b
             ma = json.loads((tmp_path / "dask" / stem / "manifest.json").read_text())
             mb = json.loads((tmp_path / "local" / stem / "manifest.json").read_text())

@@ -19,7 +19,7 @@ from .programme import DT_S
 
 KELVIN = 273.15
 LAMBDA_MAX = 16.0  # the wide-band sensor saturates in overrun
-LAMBDA_WARMUP_S = 30.0
+LAMBDA_WARMUP_S = 45.0  # after a cold start; a warm engine's sensor is valid from the first frame
 
 
 def grid_signals(engine: Engine, plant: PlantState, rng: np.random.Generator, cold_start: bool) -> dict[str, np.ndarray]:
@@ -36,7 +36,7 @@ def grid_signals(engine: Engine, plant: PlantState, rng: np.random.Generator, co
         lam_true = np.where(fuel > 0.0, ch.air_kg / (fuel * gas.AF_STOICH), LAMBDA_MAX)
     lam_true = np.clip(lam_true, 0.7, LAMBDA_MAX)
     lam = np.clip(first_order(lam_true, h.lambda_tau_s) * (1.0 + h.lambda_bias) + 0.003 * rng.standard_normal(N), 0.0, LAMBDA_MAX)
-    warm = LAMBDA_WARMUP_S * (1.5 if cold_start else 1.0)
+    warm = LAMBDA_WARMUP_S if cold_start else 0.0
     status = np.where(plant.t_s < warm, 1, 0)
     lam = np.where(status == 1, 0.0, lam)
     o2 = np.where(status == 1, 0.0, np.clip(20.95 * (1.0 - 1.0 / np.maximum(lam, 0.5)) * 0.96, 0.0, 20.95))

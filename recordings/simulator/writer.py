@@ -268,7 +268,7 @@ class _Recording:
             self.record["thermocouple_drift"] = {"onset_s": onset - rec0, "rate_K_per_s": rate, "max_K": 60.0}
         if "lambda-fault" in faults:
             # the fault strikes a warm sensor: after its warm-up, within the recording
-            warm_up = LAMBDA_WARMUP_S * (1.5 if prog.cold_start else 1.0)
+            warm_up = LAMBDA_WARMUP_S if prog.cold_start else 0.0
             t0 = max(rec0 + float(rng_f.uniform(0.3, 0.6) * span), min(warm_up + 1.0, duration - 0.5))
             t1 = min(duration, t0 + faults.value("lambda-fault") * span)
             bad = (plant.t_s >= t0) & (plant.t_s < t1)

@@ -1,0 +1,132 @@
+"""``resotherm calibrate``: identify the engine's constants from reference recordings.
+
+The resonance calibration (the first paper's reference [28]; ``../shared/method-notes.md``):
+on steady windows of recordings with the EGR valve closed, the sensors' mass m_air (1 + F_st /
+lambda) is a valid reference, and the effective Bessel constant k_b = factor * 1.8412 is chosen
+so that the median resonance mass over those windows equals it. The mass scales with
+gamma(T) k_b^2, T itself with 1 / (gamma k_b^2), so the factor is solved (brentq) rather than
+taken as a square root. The calibration file carries the stage parameters it sets, its units,
+the recordings used and the fit statistics; ``resotherm run --calibration`` applies it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import tempfile
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+import yaml
+from scipy.optimize import brentq
+
+from stages.physics import gas
+from stages.physics.resonance import BESSEL_10
+
+from .batch import run_batch
+from .execute import RunOptions, file_hash
+from .pipeline import Pipeline
+
+CALIBRATION_VERSION = 1
+MASS_STAGE = "trapped_mass"
+
+
+class CalibrationError(Exception):
+    pass
+
+
+def _rescaled_mass(m1, T1, lam, factor: float, iterations: int = 6):
+    """The resonance mass at k_b * factor from the one at k_b: m ~ gamma(T) k_b^2, T ~ 1 / (gamma k_b^2)."""
+    g1 = gas.gamma_from_lambda(T1, lam)
+    T = T1 / factor**2
+    for _ in range(iterations):
+        T = T1 * g1 / (gas.gamma_from_lambda(np.clip(T, 250.0, 4000.0), lam) * factor**2)
+    return m1 * factor**2 * gas.gamma_from_lambda(np.clip(T, 250.0, 4000.0), lam) / g1
+
+
+def reference_cycles(out_root: Path, stems: list[str]) -> tuple[pl.DataFrame, list[dict]]:
+    """Valid cycles inside the steady windows of EGR-closed recordings, with their sensor mass."""
+    rows, used = [], []
+    for stem in stems:
+        folder = out_root / stem
+        info = json.loads((folder / "recording.json").read_text())
+        test = info["metadata"].get("test", {})
+        windows = pl.read_parquet(folder / "windows.parquet")
+        if test.get("egr_mode") != "closed" or windows.height == 0:
+            used.append({"recording": stem, "used": False,
+                         "why": "EGR not closed" if test.get("egr_mode") != "closed" else "no steady window"})
+            continue
+        cycles = pl.read_parquet(folder / "cycles.parquet")
+        cycles = cycles.join_where(windows.select("point_id", "t_start_s", "t_end_s"),
+                                   pl.col("t_s") >= pl.col("t_start_s"), pl.col("t_s") <= pl.col("t_end_s"))
+        cycles = cycles.filter(pl.col("resonance_valid") & pl.col("mass_sensor_kg").is_not_null()
+                               & pl.col("mass_raw_kg").is_finite())
+        rows.append(cycles.select("cylinder", "cycle", "point_id", "mass_raw_kg", "t_res_K", "lambda", "mass_sensor_kg",
+                                  "k_b").with_columns(pl.lit(stem).alias("recording")))
+        used.append({"recording": stem, "used": True, "engine_id": test.get("engine_id"), "windows": windows.height,
+                     "cycles": cycles.height})
+    if not rows or sum(r.height for r in rows) == 0:
+        raise CalibrationError("no valid cycle in a steady window of an EGR-closed recording: nothing to calibrate on")
+    return pl.concat(rows), used
+
+
+def solve_factor(ref: pl.DataFrame) -> dict:
+    m1, T1, lam = (ref[c].to_numpy() for c in ("mass_raw_kg", "t_res_K", "lambda"))
+    m_ref = ref["mass_sensor_kg"].to_numpy()
+    base = float(ref["k_b"][0]) / BESSEL_10
+
+    def residual(f):
+        return float(np.median(m_ref / _rescaled_mass(m1, T1, lam, f))) - 1.0
+
+    factor = brentq(residual, 0.5, 2.0, xtol=1e-9)
+    ratio = m_ref / _rescaled_mass(m1, T1, lam, factor)
+    per_point = (pl.DataFrame({"point": (ref["recording"] + "/" + ref["point_id"]).to_list(), "r": ratio})
+                 .group_by("point").agg(pl.col("r").median()))
+    point_factors = [brentq(lambda f, s=s: float(np.median(m_ref[s] / _rescaled_mass(m1[s], T1[s], lam[s], f))) - 1.0,
+                            0.5, 2.0) for s in [(ref["recording"] + "/" + ref["point_id"]).to_numpy() == p
+                                                 for p in per_point["point"].to_list()]]
+    return {
+        "k_b_factor": float(factor * base),
+        "k_b_effective": float(factor * base * BESSEL_10),
+        "cycles": int(ref.height),
+        "windows": int(per_point.height),
+        "residual_mad": float(1.4826 * np.median(np.abs(ratio - 1.0))),
+        "window_ratio_std": float(per_point["r"].std()) if per_point.height > 1 else None,
+        "factor_window_std": float(np.std(point_factors, ddof=1)) if len(point_factors) > 1 else None,
+    }
+
+
+def calibrate(pipeline: Pipeline, recordings: list[Path], out: Path, cache_root: str | None, tool_version: str) -> dict:
+    """Run the uncalibrated pipeline on ``recordings``, solve the calibration, write ``out`` (YAML)."""
+    uncal = pipeline.with_overrides({MASS_STAGE: {"k_b_factor": 1.0}}) if MASS_STAGE in pipeline.stages else pipeline
+    with tempfile.TemporaryDirectory() as tmp:
+        summary = run_batch(uncal, recordings, Path(tmp), RunOptions(cache_root=cache_root, tool_version=tool_version))
+        failed = [r for r in summary["recordings"] if r["status"] == "failed"]
+        if failed:
+            raise CalibrationError("; ".join(f"{r['recording']}: {r['reason']}" for r in failed))
+        ref, used = reference_cycles(Path(tmp), [r["stem"] for r in summary["recordings"]])
+    fit = solve_factor(ref)
+    engines = sorted({u["engine_id"] for u in used if u.get("used") and u.get("engine_id")})
+    doc = {
+        "calibration_version": CALIBRATION_VERSION,
+        "created_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "tool_version": tool_version,
+        "engine_ids": engines,
+        "stage_params": {MASS_STAGE: {"k_b_factor": round(fit["k_b_factor"], 6)}},
+        "resonance": {
+            "k_b_factor": {"value": fit["k_b_factor"], "unit": "-", "meaning": "k_b = factor * 1.8412 (the (1,0) root)"},
+            "k_b_effective": {"value": fit["k_b_effective"], "unit": "-"},
+            "reference": "m_air (1 + F_st / lambda) from the hot-film meter and lambda, steady windows, EGR closed",
+            "fit": {k: fit[k] for k in ("cycles", "windows", "residual_mad", "window_ratio_std", "factor_window_std")},
+        },
+        "recordings": [{**u, "sha256": file_hash(p)} for u, p in zip(used, recordings)],
+    }
+    text = yaml.safe_dump(doc, sort_keys=False)
+    doc["id"] = hashlib.sha256(text.encode()).hexdigest()[:16]
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp_out = out.with_name(out.name + ".partial")
+    tmp_out.write_text(f"# resotherm calibration {doc['id']}\n" + yaml.safe_dump(doc, sort_keys=False))
+    tmp_out.replace(out)
+    return doc

@@ -1,0 +1,96 @@
+"""Outlier rejection (eq. 16-17) and the IIR filter (eq. 18-19) of the resonance mass, per cylinder.
+
+An outlier is a cycle whose resonance was not valid (not excited, too few slices), whose raw mass
+jumps from its neighbours (relative to a running median of the valid raw masses), or whose
+volumetric efficiency is implausible (when CAN gives intake pressure and temperature). It takes
+the previous valid mass scaled by the intake-pressure ratio (eq. 16) and the previous quality
+index (eq. 17). The filter: m_f[k] = a m_f[k-1] + (1 - a) m[k] with a = I_q (eq. 18-19), a
+vectorised first-order recurrence.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import polars as pl
+from pydantic import Field, field_validator
+from scipy.ndimage import median_filter
+
+from ingest.resample import sample_at
+
+from .physics import gas
+from .physics.geometry import EngineGeometry
+from .physics.recurrence import linear_recurrence
+from .registry import Params, stage
+
+INTAKE_TABLE, INTAKE_T_TABLE, INTAKE_T_COLUMN = "ECU_AirPath", "TC_Dyno", "IntakeAirTempTC_degC"
+
+
+class FilteredMassParams(Params):
+    max_change: float = Field(0.12, gt=0.0, le=1.0, description="largest relative jump from the running median")
+    median_cycles: int = Field(9, ge=3, le=201, description="length of the running median, cycles (odd)")
+    ve_range: tuple[float, float] = Field((0.5, 1.4), description="plausible volumetric efficiency of the raw mass")
+
+    @field_validator("ve_range")
+    @classmethod
+    def _ordered(cls, v):
+        if not 0.0 < v[0] < v[1]:
+            raise ValueError("must be (low, high) with 0 < low < high")
+        return v
+
+
+def _forward_fill_index(ok: np.ndarray) -> np.ndarray:
+    """For each position the index of the last True at or before it (-1 before the first)."""
+    idx = np.where(ok, np.arange(ok.size), -1)
+    return np.maximum.accumulate(idx) if idx.size else idx
+
+
+def reject_and_filter(m_raw: np.ndarray, quality: np.ndarray, outlier: np.ndarray, p_int: np.ndarray):
+    """Eq. 16-19 for one cylinder in cycle order: (mass used, quality used, filtered mass)."""
+    last = _forward_fill_index(~outlier)
+    have = last >= 0
+    src = np.clip(last, 0, None)
+    ratio = np.where(np.isfinite(p_int) & np.isfinite(p_int[src]) & (p_int[src] > 0), p_int / p_int[src], 1.0)
+    m = np.where(have, np.where(outlier, m_raw[src] * ratio, m_raw), np.nan)  # eq. 16
+    q = np.where(have, quality[src], 1.0)  # eq. 17 (and "no information" before the first valid cycle)
+    a = np.clip(np.where(np.isfinite(q), q, 1.0), 0.0, 1.0)  # eq. 19: a = I_q
+    first = int(np.argmax(have)) if have.any() else m.size
+    filt = np.full(m.size, np.nan)
+    if first < m.size:
+        filt[first:] = linear_recurrence(a[first:], (1.0 - a[first:]) * m[first:], x0=m[first])  # eq. 18
+    return m, q, filt
+
+
+@stage("filtered_mass", kind="table", params=FilteredMassParams, inputs=("mass", "cycles", "can", "engine"),
+       outputs=("mass",), version="1")
+def filtered_mass(mass: pl.DataFrame, cycles: pl.DataFrame, can: dict, engine: EngineGeometry,
+                  params: FilteredMassParams) -> dict:
+    """Per cycle: ``outlier``, ``mass_kg`` (after replacement and the IIR filter), ``quality_used``, ``ve_raw``."""
+    table = mass.join(cycles.select("cylinder", "cycle", "p_int_bar", "speed_rpm"), on=["cylinder", "cycle"]).sort(
+        ["cylinder", "cycle"])
+    T_int = np.full(table.height, np.nan)
+    t_table = can.get(INTAKE_T_TABLE) if can else None
+    if t_table is not None and t_table.height:
+        T_int = sample_at(t_table["t_s"].to_numpy(), t_table[INTAKE_T_COLUMN].to_numpy(), table["t_s"].to_numpy()) + 273.15
+    p_int = table["p_int_bar"].to_numpy() * 1e5
+    rho = p_int / (gas.R_AIR_J_PER_KG_K * T_int)
+    m_raw = table["mass_raw_kg"].to_numpy()
+    ve = m_raw / (rho * engine.swept_volume_m3)
+    cols = {k: np.empty(table.height) for k in ("m", "q", "f")}
+    outlier_all = np.zeros(table.height, dtype=bool)
+    size = params.median_cycles | 1
+    for cyl in np.unique(table["cylinder"].to_numpy()):
+        rows = np.flatnonzero(table["cylinder"].to_numpy() == cyl)
+        mr = m_raw[rows]
+        valid = table["resonance_valid"].to_numpy()[rows] & np.isfinite(mr)
+        filled = mr[np.clip(_forward_fill_index(valid), 0, None)] if valid.any() else mr
+        ref = median_filter(np.nan_to_num(filled), size=size, mode="nearest")
+        jump = np.abs(mr / np.where(ref > 0, ref, np.nan) - 1.0) > params.max_change
+        implausible = np.isfinite(ve[rows]) & ((ve[rows] < params.ve_range[0]) | (ve[rows] > params.ve_range[1]))
+        outlier = ~valid | np.nan_to_num(jump, nan=True).astype(bool) | implausible
+        m, q, f = reject_and_filter(mr, table["quality"].to_numpy()[rows], outlier, p_int[rows])
+        cols["m"][rows], cols["q"][rows], cols["f"][rows] = m, q, f
+        outlier_all[rows] = outlier
+    out = table.select("cylinder", "cycle").with_columns(
+        pl.Series("outlier", outlier_all), pl.Series("mass_used_kg", cols["m"]),
+        pl.Series("quality_used", cols["q"]), pl.Series("mass_kg", cols["f"]), pl.Series("ve_raw", ve))
+    return {"mass": out}

@@ -1,0 +1,67 @@
+"""In-cylinder and cylinder-outlet temperature of each cycle (first paper, eq. 2 and 3).
+
+T_cyl = p V / (m R) (eq. 2) with the filtered mass over the fit window (default 100-150 deg
+aTDC, valves closed, combustion over); ln T = ln k1 + ((k2 - 1) / k2) ln p fitted there by least
+squares (eq. 3, p in Pa); the cylinder-outlet temperature is eq. 3 averaged over the exhaust
+window (default 250-300 deg), where expansion is finished and the exhaust valve still open.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import polars as pl
+from pydantic import Field
+
+from .physics import gas
+from .physics.resonance import gas_law_temperature_K, polytropic_temperature_K
+from .registry import Params, stage
+
+
+class TemperatureParams(Params):
+    R_J_per_kg_K: float = Field(gas.R_MIXTURE_PAPER_J_PER_KG_K, gt=250.0, lt=320.0, description="eq. 2")
+    min_pressure_bar: float = Field(0.2, gt=0.0, description="bins below this absolute pressure are not fitted")
+
+
+def polytropic_fit(p_Pa: np.ndarray, T_K: np.ndarray):
+    """Least squares of ln T on ln p per row (eq. 3): returns (k1, k2) with T = k1 p^((k2 - 1) / k2)."""
+    x, y = np.log(p_Pa), np.log(T_K)
+    ok = np.isfinite(x) & np.isfinite(y)
+    w = ok.astype(float)
+    n = w.sum(axis=1)
+    xm = np.where(ok, x, 0).sum(axis=1) / np.maximum(n, 1)
+    ym = np.where(ok, y, 0).sum(axis=1) / np.maximum(n, 1)
+    dx = np.where(ok, x - xm[:, None], 0.0)
+    slope = (dx * np.where(ok, y - ym[:, None], 0.0)).sum(axis=1) / np.where((dx * dx).sum(axis=1) > 0, (dx * dx).sum(axis=1), np.nan)
+    slope = np.where(n >= 3, slope, np.nan)
+    k1 = np.exp(ym - slope * xm)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        k2 = 1.0 / (1.0 - slope)
+    return k1, k2
+
+
+@stage("temperatures", kind="table", params=TemperatureParams, inputs=("bins", "cycles", "mass"), outputs=("temperatures",),
+       version="1")
+def temperatures(bins: pl.DataFrame, cycles: pl.DataFrame, mass: pl.DataFrame, params: TemperatureParams) -> dict:
+    """Per cycle: ``t_cyl_evo_K`` (eq. 2 at the end of the fit window), ``k1``, ``k2``, ``t_exh_cyl_K``."""
+    table = cycles.select("cylinder", "cycle", "log_time_ns", "offset_bar").join(
+        bins, on=["cylinder", "log_time_ns"], how="left").join(mass.select("cylinder", "cycle", "mass_kg"),
+                                                               on=["cylinder", "cycle"], how="left")
+    offset = table["offset_bar"].to_numpy()[:, None]
+    p_fit = (np.asarray(table["p_fit_raw_bar"].to_list(), dtype=float) - offset) * 1e5
+    V = np.asarray(table["v_fit_m3"].to_list(), dtype=float)
+    p_exh = (np.asarray(table["p_exh_raw_bar"].to_list(), dtype=float) - offset) * 1e5
+    m = table["mass_kg"].to_numpy()[:, None]
+    p_fit = np.where(p_fit > params.min_pressure_bar * 1e5, p_fit, np.nan)
+    T = gas_law_temperature_K(p_fit, V, m, params.R_J_per_kg_K)  # eq. 2
+    k1, k2 = polytropic_fit(p_fit, T)
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # cycles without a mass yet: NaN
+        t_exh = np.nanmean(polytropic_temperature_K(np.where(p_exh > 0, p_exh, np.nan), k1[:, None], k2[:, None]), axis=1) \
+            if p_exh.size else np.full(table.height, np.nan)
+    last = np.where(np.isfinite(T), np.arange(T.shape[1])[None, :], -1).max(axis=1) if T.size else np.zeros(0, int)
+    t_evo = np.where(last >= 0, T[np.arange(T.shape[0]), np.clip(last, 0, None)], np.nan) if T.size else np.zeros(0)
+    out = table.select("cylinder", "cycle").with_columns(
+        pl.Series("t_cyl_evo_K", t_evo), pl.Series("k1", k1), pl.Series("k2", k2), pl.Series("t_exh_cyl_K", t_exh))
+    return {"temperatures": out}

@@ -1,0 +1,121 @@
+"""The rest of the per-cycle chain: eq. 16-19, eq. 2-3 fits, the sensor comparator, the calibration."""
+
+import numpy as np
+import polars as pl
+import pytest
+import yaml
+from typer.testing import CliRunner
+
+from recordings.simulator.engine import hidden_constants
+from recordings.simulator.writer import SimulationOptions, simulate
+from resotherm.cli import app
+from runner.calibrate import _rescaled_mass
+from stages.filtered_mass import reject_and_filter
+from stages.physics.resonance import BESSEL_10, polytropic_temperature_K
+from stages.sensor_mass import air_per_cycle_kg
+from stages.temperatures import polytropic_fit
+
+
+def test_outliers_take_the_previous_valid_mass_scaled_by_intake_pressure_and_its_quality():
+    m_raw = np.array([1.0, 1.1, 9.9, 9.9, 1.2])
+    q = np.array([0.2, 0.3, 0.9, 0.8, 0.1])
+    outlier = np.array([False, False, True, True, False])
+    p_int = np.array([1.0, 1.0, 1.1, 1.2, 1.2])
+    m, q_used, filt = reject_and_filter(m_raw, q, outlier, p_int)
+    np.testing.assert_allclose(m, [1.0, 1.1, 1.1 * 1.1, 1.1 * 1.2, 1.2])  # eq. 16 from the last valid cycle
+    np.testing.assert_allclose(q_used, [0.2, 0.3, 0.3, 0.3, 0.1])  # eq. 17
+    expected = [1.0]
+    for k in range(1, 5):  # eq. 18 with a = I_q (eq. 19)
+        expected.append(q_used[k] * expected[-1] + (1 - q_used[k]) * m[k])
+    np.testing.assert_allclose(filt, expected, rtol=1e-12)
+
+
+def test_the_filter_follows_a_clean_cycle_and_holds_through_noise():
+    m, _, f = reject_and_filter(np.array([1.0, 2.0, 2.0]), np.array([0.0, 0.0, 1.0]), np.zeros(3, bool), np.ones(3))
+    np.testing.assert_allclose(f, [1.0, 2.0, 2.0])  # quality 0: the new value; 1: the filter ignores it
+
+
+def test_the_polytropic_fit_recovers_k1_and_k2_of_an_exact_polytrope():
+    p = np.linspace(3e5, 8e5, 50)[None, :]
+    T = polytropic_temperature_K(p, 34.6, 1.347)
+    k1, k2 = polytropic_fit(p, T)
+    assert k1[0] == pytest.approx(34.6, rel=1e-9) and k2[0] == pytest.approx(1.347, rel=1e-9)
+
+
+def test_the_sensor_mass_is_air_per_cycle_and_cylinder():
+    # 100 kg/h at 2000 rpm on 4 cylinders: 100/3600 kg/s over 2000/120 cycles/s and 4 cylinders
+    assert air_per_cycle_kg(100.0, 2000.0, 4) == pytest.approx(100 / 3600 / (2000 / 120) / 4)
+
+
+def test_the_rescaled_mass_matches_recomputing_draper():
+    from stages.trapped_mass import draper_temperature_K
+
+    f, lam = np.array([6000.0, 7000.0]), 1.6
+    T1 = draper_temperature_K(f, 0.0735, BESSEL_10, 286.0, lam, iterations=20)
+    Tc = draper_temperature_K(f, 0.0735, 1.2 * BESSEL_10, 286.0, lam, iterations=20)
+    m1 = 1.0 / T1  # m = pV/(RT) for fixed p V R
+    np.testing.assert_allclose(_rescaled_mass(m1, T1, lam, 1.2, iterations=20), 1.0 / Tc, rtol=1e-6)
+
+
+@pytest.fixture(scope="module")
+def campaign(tmp_path_factory):
+    """One engine (never used elsewhere), a reference campaign with EGR closed and a held-out one
+    with EGR nominal and another seed."""
+    d = tmp_path_factory.mktemp("chain")
+    opts = dict(test="steady", points=6, window_s=2.5, settle_s=1.5, engine="held-out-engine-5")
+    simulate(SimulationOptions(out=d / "ref.mcap", egr_mode="closed", seed=11, **opts))
+    simulate(SimulationOptions(out=d / "eval.mcap", egr_mode="nominal", seed=12, **opts))
+    runner = CliRunner()
+    res = runner.invoke(app, ["calibrate", str(d / "ref.mcap"), "--out", str(d / "cal.yaml"), "--cache", str(d / "cache")])
+    assert res.exit_code == 0, res.output
+    res = runner.invoke(app, ["run", str(d / "eval.mcap"), str(d / "ref.mcap"), "--out", str(d / "res"), "--calibration", str(d / "cal.yaml"),
+                              "--cache", str(d / "cache"), "--quiet"])
+    assert res.exit_code == 0, res.output
+    return d
+
+
+def in_windows(d, stem):
+    cycles = pl.read_parquet(d / "res" / stem / "cycles.parquet")
+    truth = pl.read_parquet(d / f"{stem}.truth.parquet")
+    windows = pl.read_parquet(d / "res" / stem / "windows.parquet")
+    j = cycles.join(truth.select("cylinder", "cycle", "mass_true_kg", "t_exh_cyl_true_K", "egr_fraction"),
+                    on=["cylinder", "cycle"])
+    return j.join_where(windows.select("point_id", "t_start_s", "t_end_s"), pl.col("t_s") >= pl.col("t_start_s"),
+                        pl.col("t_s") <= pl.col("t_end_s"))
+
+
+def reference_bias(d) -> float:
+    """How far the calibration's own reference (MAF + lambda, EGR closed) is from the true trapped mass:
+    the hot-film's gain error and the residual gas it cannot see (a few % each, per engine)."""
+    j = in_windows(d, "ref").filter(pl.col("mass_sensor_kg").is_not_null())
+    return float((j["mass_sensor_kg"] / j["mass_true_kg"]).median())
+
+
+def test_calibration_file_carries_units_recordings_and_fit_statistics(campaign):
+    doc = yaml.safe_load((campaign / "cal.yaml").read_text())
+    assert doc["stage_params"]["trapped_mass"]["k_b_factor"] > 1.0
+    assert doc["resonance"]["k_b_factor"]["unit"] == "-"
+    assert doc["recordings"][0]["used"] and len(doc["recordings"][0]["sha256"]) == 64
+    fit = doc["resonance"]["fit"]
+    assert fit["windows"] == 6 and fit["cycles"] > 300 and 0.0 < fit["residual_mad"] < 0.05
+    # identified from MAF + lambda only. The mass goes with k_b^2, so the identified k_b is the
+    # hidden one scaled by the square root of the reference's own bias: checked to 1 %.
+    k_eff = hidden_constants("held-out-engine-5").k_eff
+    assert doc["resonance"]["k_b_effective"]["value"] == pytest.approx(k_eff * reference_bias(campaign) ** 0.5, rel=0.01)
+
+
+def test_calibrated_mass_on_a_held_out_recording_with_egr(campaign):
+    j = in_windows(campaign, "eval")
+    manifest = (campaign / "res" / "eval" / "manifest.json").read_text()
+    assert '"calibrated": true' in manifest
+    # The method's error once the reference's bias is taken out: the issue's 2 %. (Against the
+    # truth itself the error is that bias too: -7 % for this engine's hot-film; see the closing note.)
+    ratio = j["mass_kg"] / j["mass_true_kg"] / reference_bias(campaign)
+    assert (ratio - 1.0).abs().median() <= 0.02
+    # the hot-film + lambda comparator cannot see EGR: its error grows with the EGR rate
+    per_point = j.group_by("point_id").agg(pl.col("egr_fraction").mean(),
+                                           (pl.col("mass_sensor_kg") / pl.col("mass_true_kg") - 1.0).median().alias("e"))
+    low, high = per_point.filter(pl.col("egr_fraction") < 0.02), per_point.filter(pl.col("egr_fraction") > 0.1)
+    assert low.height and high.height
+    assert high["e"].mean() < low["e"].mean() - 0.05
+    assert j["resonance_valid"].mean() > 0.7
