@@ -18,6 +18,7 @@ from .registry import Params, stage
 
 class CycleMetricsParams(Params):
     smoothing_deg: float = Field(1.0, ge=0.0, le=10.0, description="moving-average width for pmax, crank deg")
+    pmax_window_deg: tuple[float, float] = Field((-60.0, 90.0), description="where pmax is searched, deg aTDC")
     bdc_deg: float = Field(-180.0, ge=-360.0, le=360.0, description="intake BDC relative to firing TDC, deg")
     bdc_window_deg: float = Field(10.0, gt=0.0, le=60.0, description="width of the BDC average, deg")
     polytropic_exponent: float = Field(1.36, gt=1.0, lt=1.7, description="compression polytrope for pegging without CAN")
@@ -31,14 +32,13 @@ class CycleMetricsParams(Params):
         return v
 
 
-def imep_Pa(p_Pa: np.ndarray, V_m3: np.ndarray, swept_m3: float) -> np.ndarray:
-    """Indicated mean effective pressure of each row, Pa: the closed integral of p dV over the
+def imep(p: np.ndarray, V_m3: np.ndarray, swept_m3: float) -> np.ndarray:
+    """Indicated mean effective pressure of each row, in the unit of ``p``: the closed integral of p dV over the
     720 deg block (trapezoid), divided by the swept volume. An offset of p integrates to zero."""
-    dV = np.diff(V_m3)
-    closing = V_m3[0] - V_m3[-1]  # from the last sample back to the first: the cycle closes
-    # sums, not BLAS products: the result must not depend on the machine's thread count
-    work = 0.5 * ((p_Pa[:, 1:] + p_Pa[:, :-1]) * dV).sum(axis=1) + 0.5 * (p_Pa[:, -1] + p_Pa[:, 0]) * closing
-    return work / swept_m3
+    # trapezoid weights of the closed loop: sample i carries (V[i+1] - V[i-1]) / 2, cyclically
+    w = 0.5 * (np.roll(V_m3, -1) - np.roll(V_m3, 1))
+    # einsum in float64, not a BLAS product: identical whatever the thread count, no float64 copy of p
+    return np.einsum("ij,j->i", p, w, dtype=np.float64, optimize=False) / swept_m3
 
 
 def polytropic_offset_bar(p_raw_bar: np.ndarray, V_m3: np.ndarray, exponent: float) -> np.ndarray:
@@ -61,16 +61,21 @@ def cycle_metrics(batch, engine: EngineGeometry, params: CycleMetricsParams) -> 
     """Per block: time stamps, speed, IMEP, raw pmax and its angle, raw pressure at intake BDC,
     and the polytropic-compression offset estimate (all pressures in bar)."""
     theta = batch.theta_deg
-    p = batch.samples.astype(np.float64)
+    p = batch.samples  # float32 bar; windows are taken before any float64 copy
     V = engine.volume_m3(theta)
     span = batch.n_samples * batch.resolution_deg
     full_cycle = abs(span - 720.0) < 2 * batch.resolution_deg
     finite = np.isfinite(p).all(axis=1)
-    imep = imep_Pa(p * 1e5, V, engine.swept_volume_m3) * 1e-5 if full_cycle else np.full(len(batch), np.nan)
+    imep_bar = imep(p, V, engine.swept_volume_m3) if full_cycle else np.full(len(batch), np.nan)
 
     width = max(1, int(round(params.smoothing_deg / batch.resolution_deg)))
-    smooth = p if width == 1 else _moving_average(p, width)
+    pw = (theta >= params.pmax_window_deg[0]) & (theta <= params.pmax_window_deg[1])
+    if not pw.any():
+        pw = np.ones(theta.size, dtype=bool)
+    near = p[:, pw].astype(np.float64)
+    smooth = near if width == 1 else _moving_average(near, width)
     k = np.argmax(smooth, axis=1)
+    theta_pw = theta[pw]
     rows = np.arange(len(batch))
 
     bdc = np.abs(theta - params.bdc_deg) <= 0.5 * params.bdc_window_deg
@@ -85,11 +90,11 @@ def cycle_metrics(batch, engine: EngineGeometry, params: CycleMetricsParams) -> 
         "bdc_time_ns": t_bdc.astype(np.int64),
         "duration_s": batch.duration_s,
         "speed_rpm": batch.speed_rpm,
-        "imep_bar": np.where(finite, imep, np.nan),
+        "imep_bar": np.where(finite, imep_bar, np.nan),
         "pmax_raw_bar": np.where(finite, smooth[rows, k], np.nan),
-        "pmax_angle_deg": np.where(finite, theta[k], np.nan),
-        "p_bdc_raw_bar": p[:, bdc].mean(axis=1) if bdc.any() else np.full(len(batch), np.nan),
-        "offset_polytropic_bar": (polytropic_offset_bar(p[:, comp], V[comp], params.polytropic_exponent)
+        "pmax_angle_deg": np.where(finite, theta_pw[k], np.nan),
+        "p_bdc_raw_bar": p[:, bdc].mean(axis=1, dtype=np.float64) if bdc.any() else np.full(len(batch), np.nan),
+        "offset_polytropic_bar": (polytropic_offset_bar(p[:, comp].astype(np.float64), V[comp], params.polytropic_exponent)
                                   if comp.sum() >= 3 else np.full(len(batch), np.nan)),
         "finite": finite,
     }

@@ -32,7 +32,10 @@ def bin_means(p: np.ndarray, theta: np.ndarray, window: tuple[float, float], bin
     """Means of each row over consecutive bins of ``bin_deg`` in ``window``, and the bin centres (deg)."""
     edges = np.arange(window[0], window[1] + 1e-9, bin_deg)
     idx = np.searchsorted(theta, edges)
-    c = np.concatenate([np.zeros((p.shape[0], 1)), np.cumsum(p, axis=1)], axis=1)
+    lo = int(idx[0])
+    idx = idx - lo
+    part = p[:, lo : lo + int(idx[-1])].astype(np.float64)  # only the window, in float64
+    c = np.concatenate([np.zeros((p.shape[0], 1)), np.cumsum(part, axis=1)], axis=1)
     counts = np.diff(idx)
     means = (c[:, idx[1:]] - c[:, idx[:-1]]) / np.where(counts > 0, counts, 1)
     means[:, counts == 0] = np.nan
@@ -43,7 +46,7 @@ def bin_means(p: np.ndarray, theta: np.ndarray, window: tuple[float, float], bin
 def expansion(batch, engine: EngineGeometry, params: ExpansionParams) -> dict[str, np.ndarray]:
     """Per block: raw pressure bin means (bar) and volumes (m^3) over the fit and exhaust windows."""
     theta = batch.theta_deg
-    p = batch.samples.astype(np.float64)
+    p = batch.samples
     fit, th_fit = bin_means(p, theta, params.fit_window_deg, params.bin_deg)
     exh, th_exh = bin_means(p, theta, params.exhaust_window_deg, params.bin_deg)
     n = len(batch)

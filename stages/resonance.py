@@ -23,6 +23,7 @@ mass (eq. 1) is formed after pegging by ``stages.trapped_mass``.
 
 from __future__ import annotations
 
+import functools
 import warnings
 
 import numpy as np
@@ -55,6 +56,16 @@ class ResonanceParams(Params):
         return v
 
 
+@functools.lru_cache(maxsize=512)
+def _highpass_sos(order: int, wn: float) -> np.ndarray:
+    return signal.butter(order, wn, btype="highpass", output="sos")
+
+
+@functools.lru_cache(maxsize=512)
+def _notch_ba(w0: float, q: float) -> tuple[np.ndarray, np.ndarray]:
+    return signal.iirnotch(w0, q, fs=2.0)
+
+
 def _highpassed(x: np.ndarray, fs_Hz: np.ndarray, cutoff_Hz: float, order: int) -> np.ndarray:
     """Zero-phase Butterworth high-pass of each row, designed per group of similar sampling rates."""
     out = np.empty_like(x)
@@ -62,8 +73,7 @@ def _highpassed(x: np.ndarray, fs_Hz: np.ndarray, cutoff_Hz: float, order: int) 
     for g in np.unique(group):
         rows = group == g
         fs = float(np.exp(g * _FS_GROUP))
-        sos = signal.butter(order, min(cutoff_Hz / (0.5 * fs), 0.95), btype="highpass", output="sos")
-        out[rows] = signal.sosfiltfilt(sos, x[rows], axis=-1)
+        out[rows] = signal.sosfiltfilt(_highpass_sos(order, round(min(cutoff_Hz / (0.5 * fs), 0.95), 4)), x[rows], axis=-1)
     return out
 
 
@@ -105,7 +115,7 @@ def _notched(x: np.ndarray, fs_Hz: np.ndarray, lines_Hz: list[float], q: float) 
         y = x[rows]
         for f0 in lines_Hz:
             if f0 < 0.45 * fs:
-                b, a = signal.iirnotch(f0, q, fs=fs)
+                b, a = _notch_ba(round(f0 / (0.5 * fs), 4), q)
                 y = signal.filtfilt(b, a, y, axis=-1)
         out[rows] = y
     return out

@@ -6,7 +6,7 @@ import pytest
 
 from ingest.recording import PressureBatch, Recording
 from recordings import SAMPLES_DIR
-from stages.cycle_metrics import CycleMetricsParams, cycle_metrics, imep_Pa, polytropic_offset_bar
+from stages.cycle_metrics import CycleMetricsParams, cycle_metrics, imep, polytropic_offset_bar
 from stages.pegging import PeggingParams, pegging
 from stages.physics.geometry import EngineGeometry
 
@@ -18,10 +18,10 @@ V = ENGINE.volume_m3(THETA)
 
 
 def test_imep_of_a_constant_pressure_is_zero_and_of_a_rectangle_is_its_height():
-    assert imep_Pa(np.full((1, THETA.size), 3e5), V, ENGINE.swept_volume_m3)[0] == pytest.approx(0.0, abs=1e-6)
+    assert imep(np.full((1, THETA.size), 3e5), V, ENGINE.swept_volume_m3)[0] == pytest.approx(0.0, abs=1e-6)
     # an ideal loop: 10 bar while the piston goes down on expansion (0..180), 1 bar elsewhere
     p = np.where((THETA >= 0) & (THETA < 180), 10e5, 1e5)[None, :]
-    assert imep_Pa(p, V, ENGINE.swept_volume_m3)[0] == pytest.approx(9e5, rel=2e-3)  # the steps fall between samples
+    assert imep(p, V, ENGINE.swept_volume_m3)[0] == pytest.approx(9e5, rel=2e-3)  # the steps fall between samples
 
 
 def test_polytropic_offset_is_recovered_from_an_exact_polytrope():
