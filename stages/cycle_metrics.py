@@ -19,6 +19,7 @@ from .registry import Params, stage
 class CycleMetricsParams(Params):
     smoothing_deg: float = Field(1.0, ge=0.0, le=10.0, description="moving-average width for pmax, crank deg")
     pmax_window_deg: tuple[float, float] = Field((-60.0, 90.0), description="where pmax is searched, deg aTDC")
+    spike_threshold_bar: float = Field(5.0, gt=0.0, description="|second difference| above which a sample is a spike")
     bdc_deg: float = Field(-180.0, ge=-360.0, le=360.0, description="intake BDC relative to firing TDC, deg")
     bdc_window_deg: float = Field(10.0, gt=0.0, le=60.0, description="width of the BDC average, deg")
     polytropic_exponent: float = Field(1.36, gt=1.0, lt=1.7, description="compression polytrope for pegging without CAN")
@@ -97,8 +98,17 @@ def cycle_metrics(batch, engine: EngineGeometry, params: CycleMetricsParams) -> 
         "offset_polytropic_bar": (polytropic_offset_bar(p[:, comp].astype(np.float64), V[comp], params.polytropic_exponent)
                                   if comp.sum() >= 3 else np.full(len(batch), np.nan)),
         "finite": finite,
+        "spike_count": spike_count(p, params.spike_threshold_bar),
     }
     return out
+
+
+def spike_count(p: np.ndarray, threshold_bar: float) -> np.ndarray:
+    """Samples per row whose second difference exceeds the threshold: a one-sample spike of height h
+    gives |p[k+1] - 2 p[k] + p[k-1]| = 2 h, while combustion and the resonance stay far below
+    (at 0.1 deg a 10 kHz, 2 bar ring gives about 2 bar)."""
+    d2 = np.abs(p[:, 2:] - 2.0 * p[:, 1:-1] + p[:, :-2])
+    return (np.nan_to_num(d2, nan=0.0) > threshold_bar).sum(axis=1)
 
 
 def _moving_average(p: np.ndarray, width: int) -> np.ndarray:

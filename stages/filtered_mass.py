@@ -1,7 +1,7 @@
 """Outlier rejection (eq. 16-17) and the IIR filter (eq. 18-19) of the resonance mass, per cylinder.
 
-An outlier is a cycle whose resonance was not valid (not excited, too few slices), whose raw mass
-jumps from its neighbours (relative to a running median of the valid raw masses), or whose
+An outlier is a cycle whose resonance was not valid (not excited, too few slices), whose block
+holds a spike (``cycle_metrics``' second-difference test), whose raw mass jumps from its neighbours (relative to a running median of the valid raw masses), or whose
 volumetric efficiency is implausible (when CAN gives intake pressure and temperature). It takes
 the previous valid mass scaled by the intake-pressure ratio (eq. 16) and the previous quality
 index (eq. 17). The filter: m_f[k] = a m_f[k-1] + (1 - a) m[k] with a = I_q (eq. 18-19), a
@@ -65,7 +65,8 @@ def reject_and_filter(m_raw: np.ndarray, quality: np.ndarray, outlier: np.ndarra
 def filtered_mass(mass: pl.DataFrame, cycles: pl.DataFrame, can: dict, engine: EngineGeometry,
                   params: FilteredMassParams) -> dict:
     """Per cycle: ``outlier``, ``mass_kg`` (after replacement and the IIR filter), ``quality_used``, ``ve_raw``."""
-    table = mass.join(cycles.select("cylinder", "cycle", "p_int_bar", "speed_rpm"), on=["cylinder", "cycle"]).sort(
+    table = mass.join(cycles.select("cylinder", "cycle", "p_int_bar", "speed_rpm", "spike_count"),
+                      on=["cylinder", "cycle"]).sort(
         ["cylinder", "cycle"])
     T_int = np.full(table.height, np.nan)
     t_table = can.get(INTAKE_T_TABLE) if can else None
@@ -86,7 +87,8 @@ def filtered_mass(mass: pl.DataFrame, cycles: pl.DataFrame, can: dict, engine: E
         ref = median_filter(np.nan_to_num(filled), size=size, mode="nearest")
         jump = np.abs(mr / np.where(ref > 0, ref, np.nan) - 1.0) > params.max_change
         implausible = np.isfinite(ve[rows]) & ((ve[rows] < params.ve_range[0]) | (ve[rows] > params.ve_range[1]))
-        outlier = ~valid | np.nan_to_num(jump, nan=True).astype(bool) | implausible
+        spiked = table["spike_count"].to_numpy()[rows] > 0
+        outlier = ~valid | np.nan_to_num(jump, nan=True).astype(bool) | implausible | spiked
         m, q, f = reject_and_filter(mr, table["quality"].to_numpy()[rows], outlier, p_int[rows])
         cols["m"][rows], cols["q"][rows], cols["f"][rows] = m, q, f
         outlier_all[rows] = outlier

@@ -197,7 +197,9 @@ def resonance(batch, engine: EngineGeometry, params: ResonanceParams) -> dict[st
     V_c = engine.volume_m3(theta_c)
     # slice-mean raw pressure (the mass needs p at the slice: averaged over its own length)
     p_mean = _window_means(p[:, win], centres, params.slice_samples)
-    tracked = np.nanmedian(np.where(np.isfinite(f_slice), f_slice, np.nan), axis=1) if n else np.zeros(0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # a cycle without any line: NaN
+        tracked = np.nanmedian(f_slice, axis=1) if n else np.zeros(0)
     ok = np.isfinite(f_slice)
     slope = _slope(theta_c, f_slice)
     return {

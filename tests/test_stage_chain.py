@@ -119,3 +119,29 @@ def test_calibrated_mass_on_a_held_out_recording_with_egr(campaign):
     assert low.height and high.height
     assert high["e"].mean() < low["e"].mean() - 0.05
     assert j["resonance_valid"].mean() > 0.7
+
+
+def test_the_outlier_stage_flags_spikes_and_misfires_and_spares_clean_cycles(tmp_path):
+    out = tmp_path / "faulty.mcap"
+    simulate(SimulationOptions(test="free", out=out, duration_s=8.0, seed=24, faults=("spikes=0.08", "misfire=0.04")))
+    res = CliRunner().invoke(app, ["run", str(out), "--out", str(tmp_path / "r"), "--no-cache", "--quiet"])
+    assert res.exit_code == 0, res.output
+    cycles = pl.read_parquet(tmp_path / "r" / "faulty" / "cycles.parquet")
+    truth = pl.read_parquet(tmp_path / "faulty.truth.parquet")
+    j = cycles.join(truth.select("cylinder", "cycle", "spikes", "misfire", "poorly_excited"), on=["cylinder", "cycle"])
+    injected = (j["spikes"] > 0) | j["misfire"]
+    assert injected.sum() > 40
+    assert j.filter(injected)["outlier"].mean() >= 0.95  # the 95 %
+    clean = j.filter(~injected & ~pl.col("poorly_excited"))
+    assert clean["outlier"].mean() <= 0.02  # and at most 2 % false positives
+
+
+def test_a_one_sample_spike_is_counted_and_the_resonance_is_not():
+    from stages.cycle_metrics import spike_count
+
+    theta = -360.0 + 0.1 * np.arange(7200)
+    t = np.arange(7200) * 0.06 / 7200
+    p = 5.0 + np.where(theta > 0, 2.0 * np.sin(2 * np.pi * 10000.0 * t), 0.0)  # a hard 2 bar ring at 10 kHz
+    assert spike_count(p[None, :], 5.0)[0] == 0
+    p[4000] += 3.0
+    assert spike_count(p[None, :], 5.0)[0] >= 1
