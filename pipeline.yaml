@@ -106,7 +106,15 @@ stages:
       metadata: recording.metadata
       info: recording.info
 
+  summary:
+    function: summary
+    inputs:
+      cycles: cycle_table.cycles
+      metadata: recording.metadata
+      info: recording.info
+
 outputs:
   cycles.parquet: cycle_table.cycles
+  summary.json: summary.summary
   windows.parquet: steady_windows.windows
   recording.json: steady_windows.recording

@@ -138,7 +138,7 @@ def _run_locked(pipeline, path, out_root, stem, opt, result) -> None:
         result.status = "cached"
         return
     digest = file_hash(path)
-    recording_key = make_key("recording", digest, INGEST_VERSION)
+    recording_key = make_key("recording", digest, INGEST_VERSION, stem)  # the stem is part of info
     keys = stage_keys(pipeline, recording_key)
     cache = Cache(opt.cache_root) if opt.cache_root else None
     values: dict[str, Any] = {}  # "stage.output" or "recording.x" -> value
@@ -268,7 +268,7 @@ def _read_recording(pipeline, path, recording_key, keys, cache, opt, values, mis
                 columns[name].setdefault(col, []).append(np.asarray(arr))
     if engine is None:
         engine = _engine(rec)
-    info = {"first_log_time_ns": rec.first_log_time_ns, "last_log_time_ns": rec.last_log_time_ns,
+    info = {"recording": safe_stem(path), "first_log_time_ns": rec.first_log_time_ns, "last_log_time_ns": rec.last_log_time_ns,
             "sha256": recording_key, "problems": [p.as_dict() for p in rec.problems], "quality": rec.quality,
             "message_counts": dict(rec.message_counts)}
     tables = {"can": rec.can_tables(), "automation": rec.automation_windows(), "metadata": rec.metadata, "info": info}

@@ -175,6 +175,13 @@ def test_the_real_pipeline_on_the_samples(tmp_path):
         assert table.columns[: len(CONTRACT_COLUMNS)] == CONTRACT_COLUMNS  # the output interface, in order
         assert not table["calibrated"].any()
         assert (tmp_path / "r" / stem / "windows.parquet").is_file() and (tmp_path / "r" / stem / "recording.json").is_file()
+        summary = json.loads((tmp_path / "r" / stem / "summary.json").read_text())
+        keys = {"recording", "test_type", "cycles", "valid_share", "outlier_share", "can_gaps", "mean_abs_err_model_pct",
+                "max_abs_err_model_pct", "mean_abs_err_lut_pct", "max_abs_err_lut_pct", "mae_model_K", "iae_K_s",
+                "ise_K2_s", "correlation"}
+        assert keys <= set(summary)  # the output interface's keys, at least
+        assert summary["recording"] == stem and summary["cycles"] == truth.height
+        assert 0.0 < summary["valid_share"] <= 1.0 and summary["can_gaps"] == 0 and summary["calibrated"] is False
     batch = json.loads((tmp_path / "r" / "batch.json").read_text())
     assert batch["counts"] == {"ok": 2, "cached": 0, "failed": 0}
     # the real pipeline reruns nothing on unchanged inputs; with the outputs gone, the cache answers
