@@ -4,14 +4,10 @@ from __future__ import annotations
 
 import polars as pl
 
-from .registry import Params, stage
+from .registry import NoParams, stage
 
 CONTRACT_COLUMNS = ["cylinder", "cycle", "t_s", "speed_rpm", "imep_bar", "pmax_bar", "mass_raw_kg", "quality", "outlier",
                     "mass_kg", "t_cyl_evo_K", "k1", "k2", "t_exh_cyl_K", "mass_sensor_kg"]
-
-
-class NoParams(Params):
-    pass
 
 
 @stage("cycle_table", kind="table", params=NoParams, inputs=("cycles", "mass", "filtered", "temperatures", "sensor"),

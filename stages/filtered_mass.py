@@ -76,7 +76,7 @@ def filtered_mass(mass: pl.DataFrame, cycles: pl.DataFrame, can: dict, engine: E
     rho = p_int / (gas.R_AIR_J_PER_KG_K * T_int)
     m_raw = table["mass_raw_kg"].to_numpy()
     ve = m_raw / (rho * engine.swept_volume_m3)
-    cols = {k: np.empty(table.height) for k in ("m", "q", "f")}
+    cols = {k: np.empty(table.height) for k in ("m", "q", "f", "u")}
     outlier_all = np.zeros(table.height, dtype=bool)
     size = params.median_cycles | 1
     for cyl in np.unique(table["cylinder"].to_numpy()):
@@ -91,8 +91,15 @@ def filtered_mass(mass: pl.DataFrame, cycles: pl.DataFrame, can: dict, engine: E
         outlier = ~valid | np.nan_to_num(jump, nan=True).astype(bool) | implausible | spiked
         m, q, f = reject_and_filter(mr, table["quality"].to_numpy()[rows], outlier, p_int[rows])
         cols["m"][rows], cols["q"][rows], cols["f"][rows] = m, q, f
+        # standard uncertainty after the filter: the slice scatter of the cycle whose mass is used,
+        # times the noise gain of a first-order filter with constant a, sqrt((1 - a) / (1 + a))
+        u_raw = table["mass_raw_u_kg"].to_numpy()[rows]
+        src = np.clip(_forward_fill_index(~outlier), 0, None)
+        a = np.clip(q, 0.0, 1.0)
+        cols["u"][rows] = u_raw[src] * np.sqrt((1.0 - a) / (1.0 + a))
         outlier_all[rows] = outlier
     out = table.select("cylinder", "cycle").with_columns(
         pl.Series("outlier", outlier_all), pl.Series("mass_used_kg", cols["m"]),
-        pl.Series("quality_used", cols["q"]), pl.Series("mass_kg", cols["f"]), pl.Series("ve_raw", ve))
+        pl.Series("quality_used", cols["q"]), pl.Series("mass_kg", cols["f"]), pl.Series("mass_u_kg", cols["u"]),
+        pl.Series("ve_raw", ve))
     return {"mass": out}

@@ -37,6 +37,10 @@ class Params(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
+class NoParams(Params):
+    """For stages without parameters."""
+
+
 @dataclass(frozen=True)
 class StageSpec:
     name: str

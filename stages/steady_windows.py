@@ -4,11 +4,7 @@ from __future__ import annotations
 
 import polars as pl
 
-from .registry import Params, stage
-
-
-class NoParams(Params):
-    pass
+from .registry import NoParams, stage
 
 
 @stage("steady_windows", kind="table", params=NoParams, inputs=("automation", "metadata", "info"),

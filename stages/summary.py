@@ -9,14 +9,10 @@ from __future__ import annotations
 import numpy as np
 import polars as pl
 
-from .registry import Params, stage
+from .registry import NoParams, stage
 
 THERMAL_KEYS = ("mean_abs_err_model_pct", "max_abs_err_model_pct", "mean_abs_err_lut_pct", "max_abs_err_lut_pct",
                 "mae_model_K", "iae_K_s", "ise_K2_s", "correlation")
-
-
-class NoParams(Params):
-    pass
 
 
 def _share(values: pl.Series) -> float | None:

@@ -44,9 +44,10 @@ def polytropic_fit(p_Pa: np.ndarray, T_K: np.ndarray):
 @stage("temperatures", kind="table", params=TemperatureParams, inputs=("bins", "cycles", "mass"), outputs=("temperatures",),
        version="1")
 def temperatures(bins: pl.DataFrame, cycles: pl.DataFrame, mass: pl.DataFrame, params: TemperatureParams) -> dict:
-    """Per cycle: ``t_cyl_evo_K`` (eq. 2 at the end of the fit window), ``k1``, ``k2``, ``t_exh_cyl_K``."""
+    """Per cycle: ``t_cyl_evo_K`` (eq. 2 at the end of the fit window), ``k1``, ``k2``, ``t_exh_cyl_K`` and
+    their standard uncertainties from the mass's (``*_u_K``)."""
     table = cycles.select("cylinder", "cycle", "log_time_ns", "offset_bar").join(
-        bins, on=["cylinder", "log_time_ns"], how="left").join(mass.select("cylinder", "cycle", "mass_kg"),
+        bins, on=["cylinder", "log_time_ns"], how="left").join(mass.select("cylinder", "cycle", "mass_kg", "mass_u_kg"),
                                                                on=["cylinder", "cycle"], how="left")
     offset = table["offset_bar"].to_numpy()[:, None]
     p_fit = (np.asarray(table["p_fit_raw_bar"].to_list(), dtype=float) - offset) * 1e5
@@ -62,6 +63,9 @@ def temperatures(bins: pl.DataFrame, cycles: pl.DataFrame, mass: pl.DataFrame, p
             if p_exh.size else np.full(table.height, np.nan)
     last = np.where(np.isfinite(T), np.arange(T.shape[1])[None, :], -1).max(axis=1) if T.size else np.zeros(0, int)
     t_evo = np.where(last >= 0, T[np.arange(T.shape[0]), np.clip(last, 0, None)], np.nan) if T.size else np.zeros(0)
+    # both temperatures go as 1 / m (eq. 2, and k1 of eq. 3): the mass's relative uncertainty carries over
+    rel_u = (table["mass_u_kg"] / table["mass_kg"]).to_numpy()
     out = table.select("cylinder", "cycle").with_columns(
-        pl.Series("t_cyl_evo_K", t_evo), pl.Series("k1", k1), pl.Series("k2", k2), pl.Series("t_exh_cyl_K", t_exh))
+        pl.Series("t_cyl_evo_K", t_evo), pl.Series("k1", k1), pl.Series("k2", k2), pl.Series("t_exh_cyl_K", t_exh),
+        pl.Series("t_cyl_evo_u_K", t_evo * rel_u), pl.Series("t_exh_cyl_u_K", t_exh * rel_u))
     return {"temperatures": out}

@@ -145,3 +145,12 @@ def test_a_one_sample_spike_is_counted_and_the_resonance_is_not():
     assert spike_count(p[None, :], 5.0)[0] == 0
     p[4000] += 3.0
     assert spike_count(p[None, :], 5.0)[0] >= 1
+
+
+def test_the_filters_noise_gain_is_the_one_its_uncertainty_assumes():
+    rng = np.random.default_rng(2)
+    a = 0.6
+    m_raw = 1.0 + 0.01 * rng.standard_normal(200_000)
+    _, _, filt = reject_and_filter(m_raw, np.full(m_raw.size, a), np.zeros(m_raw.size, bool), np.ones(m_raw.size))
+    # a first-order filter with constant a leaves sqrt((1 - a) / (1 + a)) of white noise
+    assert filt[1000:].std() / 0.01 == pytest.approx(np.sqrt((1 - a) / (1 + a)), rel=0.02)  # 2 %: 200k samples
