@@ -31,7 +31,7 @@ stages:
       engine: recording.engine
     params:
       window_deg: [90.0, 140.0]          # after combustion, before EVO, away from the bowl near TDC
-      reference_window_deg: [-130.0, -40.0]  # compression: the non-acoustic background of the same cycle
+      reference_window_deg: [-110.0, -40.0]  # compression: the non-acoustic background of the same cycle
       band_Hz: [3000.0, 14000.0]         # below the instrument noise band
       slice_samples: 128
       hop_samples: 32

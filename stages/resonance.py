@@ -38,7 +38,7 @@ _FS_GROUP = 0.04  # cycles whose sampling rates differ by < 4 % share one filter
 
 class ResonanceParams(Params):
     window_deg: tuple[float, float] = Field((90.0, 140.0), description="analysis window, deg aTDC")
-    reference_window_deg: tuple[float, float] = Field((-130.0, -40.0), description="compression window, deg")
+    reference_window_deg: tuple[float, float] = Field((-110.0, -40.0), description="compression window, deg")
     band_Hz: tuple[float, float] = Field((3000.0, 14000.0), description="where the (1,0) line may be, Hz")
     slice_samples: int = Field(128, ge=16, le=4096)
     hop_samples: int = Field(32, ge=1, le=4096)
@@ -46,7 +46,7 @@ class ResonanceParams(Params):
     peak_exclusion_Hz: float = Field(600.0, gt=0.0, description="half-width around the first peak ignored for the second")
     notch_background_lines: int = Field(1, ge=0, le=3, description="strongest compression-stroke lines notched out")
     notch_q: float = Field(12.0, gt=1.0, le=100.0, description="quality factor of those notches")
-    notch_prominence: float = Field(4.0, ge=1.0, description="a line must stand this far above the compression median")
+    notch_prominence: float = Field(4.0, ge=1.0, description="a line must stand this far above the band's mean level")
 
     @field_validator("window_deg", "reference_window_deg", "band_Hz")
     @classmethod
@@ -66,14 +66,27 @@ def _notch_ba(w0: float, q: float) -> tuple[np.ndarray, np.ndarray]:
     return signal.iirnotch(w0, q, fs=2.0)
 
 
-def _highpassed(x: np.ndarray, fs_Hz: np.ndarray, cutoff_Hz: float, order: int) -> np.ndarray:
-    """Zero-phase Butterworth high-pass of each row, designed per group of similar sampling rates."""
+@functools.lru_cache(maxsize=512)
+def _cascade(order: int, wn: float, notches: tuple[float, ...], q: float) -> np.ndarray:
+    """High-pass sections followed by one notch section per line (normalised frequencies)."""
+    sections = [_highpass_sos(order, wn)]
+    for w0 in notches:
+        b, a = _notch_ba(w0, q)
+        sections.append(signal.tf2sos(b, a))
+    return np.concatenate(sections)
+
+
+def _filtered(x: np.ndarray, fs_Hz: np.ndarray, cutoff_Hz: float, order: int, lines_Hz: list[float], q: float) -> np.ndarray:
+    """Zero-phase Butterworth high-pass and notches at ``lines_Hz`` of each row (one sos cascade,
+    scipy sosfiltfilt), designed per group of similar sampling rates."""
     out = np.empty_like(x)
     group = np.round(np.log(fs_Hz) / _FS_GROUP)
     for g in np.unique(group):
         rows = group == g
         fs = float(np.exp(g * _FS_GROUP))
-        out[rows] = signal.sosfiltfilt(_highpass_sos(order, round(min(cutoff_Hz / (0.5 * fs), 0.95), 4)), x[rows], axis=-1)
+        notches = tuple(round(f0 / (0.5 * fs), 4) for f0 in lines_Hz if f0 < 0.45 * fs)
+        sos = _cascade(order, round(min(cutoff_Hz / (0.5 * fs), 0.95), 4), notches, q)
+        out[rows] = signal.sosfiltfilt(sos, x[rows], axis=-1)
     return out
 
 
@@ -88,9 +101,8 @@ def background_lines_Hz(x_ref: np.ndarray, fs_Hz: np.ndarray, band_Hz, count: in
     lines: list[float] = []
     in_band = (f >= band_Hz[0]) & (f <= band_Hz[1])
     work = np.where(in_band, spec, 0.0)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # a row with no bin in the band: no floor, no line
-        floor = np.nan_to_num(np.nanmedian(np.where(in_band, spec, np.nan), axis=1), nan=np.inf)
+    bins = in_band.sum(axis=1)
+    floor = np.where(bins > 0, work.sum(axis=1) / np.maximum(bins, 1), np.inf)  # the band's mean level
     for _ in range(count):
         k = np.argmax(work, axis=1)
         rows = np.arange(x_ref.shape[0])
@@ -101,24 +113,6 @@ def background_lines_Hz(x_ref: np.ndarray, fs_Hz: np.ndarray, band_Hz, count: in
         lines.append(f_line)
         work = np.where(np.abs(f - f_line) < 0.05 * f_line, 0.0, work)
     return lines
-
-
-def _notched(x: np.ndarray, fs_Hz: np.ndarray, lines_Hz: list[float], q: float) -> np.ndarray:
-    """Zero-phase notches at ``lines_Hz`` (scipy iirnotch), designed per group of similar sampling rates."""
-    if not lines_Hz:
-        return x
-    out = np.empty_like(x)
-    group = np.round(np.log(fs_Hz) / _FS_GROUP)
-    for g in np.unique(group):
-        rows = group == g
-        fs = float(np.exp(g * _FS_GROUP))
-        y = x[rows]
-        for f0 in lines_Hz:
-            if f0 < 0.45 * fs:
-                b, a = _notch_ba(round(f0 / (0.5 * fs), 4), q)
-                y = signal.filtfilt(b, a, y, axis=-1)
-        out[rows] = y
-    return out
 
 
 def _slices(x: np.ndarray, slice_samples: int, hop: int):
@@ -148,7 +142,7 @@ def resonance(batch, engine: EngineGeometry, params: ResonanceParams) -> dict[st
     slice centres, the quality index, the excitation ratio and the tracked line's frequency and slope."""
     theta = batch.theta_deg
     fs = 1.0 / (batch.duration_s / batch.n_samples)  # samples per second of each block
-    p = batch.samples.astype(np.float64)
+    p = batch.samples  # float32; the windows are converted, not the block
     n = len(batch)
     win = (theta >= params.window_deg[0]) & (theta < params.window_deg[1])
     ref = (theta >= params.reference_window_deg[0]) & (theta < params.reference_window_deg[1])
@@ -156,11 +150,12 @@ def resonance(batch, engine: EngineGeometry, params: ResonanceParams) -> dict[st
         raise ValueError(f"the windows hold fewer than {params.slice_samples} samples at "
                          f"{batch.resolution_deg} deg resolution")
     cutoff = 0.7 * params.band_Hz[0]
-    x = _highpassed(np.nan_to_num(p[:, win]), fs, cutoff, params.highpass_order)
-    xr = _highpassed(np.nan_to_num(p[:, ref]), fs, cutoff, params.highpass_order)
+    p_win = np.nan_to_num(p[:, win].astype(np.float64))
+    xr = _filtered(np.nan_to_num(p[:, ref].astype(np.float64)), fs, cutoff, params.highpass_order, [], params.notch_q)
     lines = background_lines_Hz(xr, fs, params.band_Hz, params.notch_background_lines, params.notch_prominence)
-    x = _notched(x, fs, lines, params.notch_q)
-    xr = _notched(xr, fs, lines, params.notch_q)
+    x = _filtered(p_win, fs, cutoff, params.highpass_order, lines, params.notch_q)
+    if lines:
+        xr = _filtered(np.nan_to_num(p[:, ref].astype(np.float64)), fs, cutoff, params.highpass_order, lines, params.notch_q)
     spec, f_norm, centres = _slices(x, params.slice_samples, params.hop_samples)  # (n, F, S)
     spec_ref, _, _ = _slices(xr, params.slice_samples, params.hop_samples)
     background = spec_ref.mean(axis=2, keepdims=True)  # the cycle's non-acoustic lines
@@ -196,7 +191,7 @@ def resonance(batch, engine: EngineGeometry, params: ResonanceParams) -> dict[st
     theta_c = theta[idx]
     V_c = engine.volume_m3(theta_c)
     # slice-mean raw pressure (the mass needs p at the slice: averaged over its own length)
-    p_mean = _window_means(p[:, win], centres, params.slice_samples)
+    p_mean = _window_means(p_win, centres, params.slice_samples)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # a cycle without any line: NaN
         tracked = np.nanmedian(f_slice, axis=1) if n else np.zeros(0)
