@@ -69,6 +69,15 @@ stages:
       can: recording.can
       engine: recording.engine
 
+  speed_density:                 # the other comparator: VE(n, p_int) rho_int V_d, VE identified by calibrate
+    function: speed_density
+    inputs:
+      cycles: pegging.cycles
+      can: recording.can
+      engine: recording.engine
+    params:
+      ve_coefficients: []                # set by resotherm calibrate
+
   filtered_mass:                 # outliers (eq. 16-17) and the IIR filter (eq. 18-19)
     function: filtered_mass
     inputs:
@@ -98,6 +107,7 @@ stages:
       filtered: filtered_mass.mass
       temperatures: temperatures.temperatures
       sensor: sensor_mass.mass
+      speed_density: speed_density.mass
 
   steady_windows:
     function: steady_windows

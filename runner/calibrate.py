@@ -31,6 +31,7 @@ from .pipeline import Pipeline
 
 CALIBRATION_VERSION = 1
 MASS_STAGE = "trapped_mass"
+VE_STAGE = "speed_density"
 
 
 class CalibrationError(Exception):
@@ -64,7 +65,7 @@ def reference_cycles(out_root: Path, stems: list[str]) -> tuple[pl.DataFrame, li
         cycles = cycles.filter(pl.col("resonance_valid") & pl.col("mass_sensor_kg").is_not_null()
                                & pl.col("mass_raw_kg").is_finite())
         rows.append(cycles.select("cylinder", "cycle", "point_id", "mass_raw_kg", "t_res_K", "lambda", "mass_sensor_kg",
-                                  "k_b").with_columns(pl.lit(stem).alias("recording")))
+                                  "k_b", "speed_rpm", "p_int_bar", "rho_int_kg_m3").with_columns(pl.lit(stem).alias("recording")))
         used.append({"recording": stem, "used": True, "engine_id": test.get("engine_id"), "windows": windows.height,
                      "cycles": cycles.height})
     if not rows or sum(r.height for r in rows) == 0:
@@ -98,29 +99,67 @@ def solve_factor(ref: pl.DataFrame) -> dict:
     }
 
 
+def fit_volumetric_efficiency(ref: pl.DataFrame, swept_m3: float) -> dict:
+    """Least squares of VE = m_air / (rho_int V_d) on the terms of ``stages.speed_density`` over the
+    steady windows (one median per window: the windows weigh alike), EGR closed so m_air is the charge."""
+    from stages.speed_density import TERMS, ve_terms
+
+    per = (ref.filter(pl.col("rho_int_kg_m3").is_not_null())
+           .with_columns((pl.col("mass_sensor_kg") / (1.0 + gas.F_STOICH / pl.col("lambda"))
+                          / (pl.col("rho_int_kg_m3") * swept_m3)).alias("ve"))
+           .group_by("recording", "point_id").agg(pl.col("ve").median(), pl.col("speed_rpm").median(),
+                                                  pl.col("p_int_bar").median()))
+    if per.height < len(TERMS):
+        return {"identified": False, "why": f"{per.height} steady windows with intake density, {len(TERMS)} needed"}
+    X = ve_terms(per["speed_rpm"].to_numpy(), per["p_int_bar"].to_numpy())
+    y = per["ve"].to_numpy()
+    coef, *_ = np.linalg.lstsq(X, y, rcond=None)
+    resid = y - (X * coef).sum(axis=1)
+    return {"identified": True, "terms": list(TERMS), "coefficients": [float(c) for c in coef],
+            "windows": int(per.height), "rms_residual": float(np.sqrt(np.mean(resid**2))),
+            "ve_range": [float(y.min()), float(y.max())]}
+
+
 def calibrate(pipeline: Pipeline, recordings: list[Path], out: Path, cache_root: str | None, tool_version: str) -> dict:
     """Run the uncalibrated pipeline on ``recordings``, solve the calibration, write ``out`` (YAML)."""
-    uncal = pipeline.with_overrides({MASS_STAGE: {"k_b_factor": 1.0}}) if MASS_STAGE in pipeline.stages else pipeline
+    from stages.physics.geometry import EngineGeometry
+
+    reset = {st: {"k_b_factor": 1.0} if st == MASS_STAGE else {"ve_coefficients": ()}
+             for st in (MASS_STAGE, VE_STAGE) if st in pipeline.stages}
+    uncal = pipeline.with_overrides(reset)
     with tempfile.TemporaryDirectory() as tmp:
         summary = run_batch(uncal, recordings, Path(tmp), RunOptions(cache_root=cache_root, tool_version=tool_version))
         failed = [r for r in summary["recordings"] if r["status"] == "failed"]
         if failed:
             raise CalibrationError("; ".join(f"{r['recording']}: {r['reason']}" for r in failed))
-        ref, used = reference_cycles(Path(tmp), [r["stem"] for r in summary["recordings"]])
+        stems = [r["stem"] for r in summary["recordings"]]
+        ref, used = reference_cycles(Path(tmp), stems)
+        first = next(s for s, u in zip(stems, used) if u.get("used"))
+        meta = json.loads((Path(tmp) / first / "recording.json").read_text())["metadata"]
+    try:
+        swept = EngineGeometry.from_metadata(meta.get("engine", {})).swept_volume_m3
+    except ValueError as exc:
+        raise CalibrationError(f"{first}: {exc}") from None
     fit = solve_factor(ref)
+    ve = fit_volumetric_efficiency(ref, swept)
     engines = sorted({u["engine_id"] for u in used if u.get("used") and u.get("engine_id")})
+    stage_params = {MASS_STAGE: {"k_b_factor": round(fit["k_b_factor"], 6)}}
+    if ve["identified"] and VE_STAGE in pipeline.stages:
+        stage_params[VE_STAGE] = {"ve_coefficients": [round(c, 8) for c in ve["coefficients"]]}
     doc = {
         "calibration_version": CALIBRATION_VERSION,
         "created_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "tool_version": tool_version,
         "engine_ids": engines,
-        "stage_params": {MASS_STAGE: {"k_b_factor": round(fit["k_b_factor"], 6)}},
+        "stage_params": stage_params,
         "resonance": {
             "k_b_factor": {"value": fit["k_b_factor"], "unit": "-", "meaning": "k_b = factor * 1.8412 (the (1,0) root)"},
             "k_b_effective": {"value": fit["k_b_effective"], "unit": "-"},
             "reference": "m_air (1 + F_st / lambda) from the hot-film meter and lambda, steady windows, EGR closed",
             "fit": {k: fit[k] for k in ("cycles", "windows", "residual_mad", "window_ratio_std", "factor_window_std")},
         },
+        "volumetric_efficiency": {**ve, "unit": "-", "speed_unit": "krpm", "pressure_unit": "bar",
+                                  "reference": "m_air / (rho_int V_d), hot-film air mass, EGR closed"},
         "recordings": [{**u, "sha256": file_hash(p)} for u, p in zip(used, recordings)],
     }
     text = yaml.safe_dump(doc, sort_keys=False)

@@ -121,6 +121,20 @@ def test_calibrated_mass_on_a_held_out_recording_with_egr(campaign):
     assert j["resonance_valid"].mean() > 0.7
 
 
+def test_speed_density_with_the_identified_ve_table_sees_the_egr(campaign):
+    doc = yaml.safe_load((campaign / "cal.yaml").read_text())
+    ve = doc["volumetric_efficiency"]
+    assert ve["identified"] and len(doc["stage_params"]["speed_density"]["ve_coefficients"]) == len(ve["terms"])
+    assert ve["rms_residual"] < 0.02  # the VE of 6 windows fitted with 5 terms: nearly exact by construction
+    j = in_windows(campaign, "eval").filter(pl.col("mass_speed_density_kg").is_not_null())
+    per_point = j.group_by("point_id").agg(pl.col("egr_fraction").mean(),
+                                           (pl.col("mass_speed_density_kg") / pl.col("mass_true_kg")).median().alias("r"))
+    # the intake density includes the recirculated gas: unlike the hot-film, no fall with EGR beyond the
+    # reference's own bias (it shares the hot-film's gain through the VE table) and the VE table's error
+    bias = reference_bias(campaign)
+    assert (per_point["r"] / bias - 1.0).abs().max() < 0.06
+
+
 def test_the_outlier_stage_flags_spikes_and_misfires_and_spares_clean_cycles(tmp_path):
     out = tmp_path / "faulty.mcap"
     simulate(SimulationOptions(test="free", out=out, duration_s=8.0, seed=24, faults=("spikes=0.08", "misfire=0.04")))
