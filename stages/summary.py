@@ -24,6 +24,9 @@ def summary(cycles: pl.DataFrame, metadata: dict, info: dict, params: NoParams) 
     """Cycles seen, the valid and outlier shares, CAN gaps, calibration state; thermal keys null."""
     quality = info.get("quality", {}) or {}
     can = quality.get("can", {}) or {}
+    has_can = bool((info.get("message_counts") or {}).get("/can/frames"))
+    not_done = [] if has_can else ["pegging to intake pressure (polytropic instead)", "lambda (default used)",
+                                   "mass_sensor_kg", "mass_speed_density_kg", "volumetric-efficiency outlier test"]
     out = {
         "recording": info.get("recording"),
         "test_type": (metadata.get("test") or {}).get("test_type"),
@@ -36,6 +39,8 @@ def summary(cycles: pl.DataFrame, metadata: dict, info: dict, params: NoParams) 
         "k_b": float(cycles["k_b"][0]) if "k_b" in cycles.columns and cycles.height else None,
         "pegging": sorted(set(cycles["pegging"].to_list())) if "pegging" in cycles.columns else [],
         "problems": len(info.get("problems", [])),
+        "can": has_can,
+        "not_computed_without_can": not_done,
         "mass_kg_median": float(np.nanmedian(cycles["mass_kg"].to_numpy())) if cycles.height else None,
     }
     return {"summary": out}
