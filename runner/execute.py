@@ -128,7 +128,9 @@ def _run_locked(pipeline, path, out_root, stem, opt, result) -> None:
         return
     previous = _previous_manifest(final)
     fingerprint = {"pipeline_hash": pipeline.text_hash, "params": pipeline.params_json(),
-                   "calibration": opt.calibration, "tool_version": opt.tool_version}
+                   "calibration": opt.calibration, "tool_version": opt.tool_version,
+                   # a stage's code is part of its results: an edited stage invalidates the outputs too
+                   "code": {n: f"{s.spec.version}:{s.spec.code_hash}" for n, s in pipeline.stages.items()}}
     if (not opt.force and previous and previous.get("status") == "ok"
             and previous.get("input", {}).get("size") == stat.st_size
             and previous.get("input", {}).get("mtime_ns") == stat.st_mtime_ns

@@ -267,3 +267,14 @@ def test_output_stems_are_sanitised():
     assert safe_stem("/x/../evil<script>.mcap") == "evil_script"
     assert safe_stem("..mcap") == "recording"
     assert safe_stem("a b/c.d.mcap") == "c.d"
+
+
+def test_a_changed_stage_version_invalidates_up_to_date_outputs(toy, tmp_path):
+    import dataclasses
+
+    run_recording(toy, STEADY, tmp_path / "out", opts(tmp_path))
+    st = toy.stages["double"]
+    bumped = dataclasses.replace(st, spec=dataclasses.replace(st.spec, version="2"))
+    changed = dataclasses.replace(toy, stages={**toy.stages, "double": bumped})
+    res = run_recording(changed, STEADY, tmp_path / "out", opts(tmp_path))
+    assert res.status == "ok" and res.executed == ["double"]  # not "cached": the code changed
