@@ -17,6 +17,7 @@ from pydantic import Field
 from .physics import gas
 from .physics.resonance import gas_law_temperature_K, polytropic_temperature_K
 from .registry import Params, stage
+from .tables import array_column
 
 
 class TemperatureParams(Params):
@@ -50,9 +51,9 @@ def temperatures(bins: pl.DataFrame, cycles: pl.DataFrame, mass: pl.DataFrame, p
         bins, on=["cylinder", "log_time_ns"], how="left").join(mass.select("cylinder", "cycle", "mass_kg", "mass_u_kg"),
                                                                on=["cylinder", "cycle"], how="left")
     offset = table["offset_bar"].to_numpy()[:, None]
-    p_fit = (np.asarray(table["p_fit_raw_bar"].to_list(), dtype=float) - offset) * 1e5
-    V = np.asarray(table["v_fit_m3"].to_list(), dtype=float)
-    p_exh = (np.asarray(table["p_exh_raw_bar"].to_list(), dtype=float) - offset) * 1e5
+    p_fit = (array_column(table["p_fit_raw_bar"]) - offset) * 1e5
+    V = array_column(table["v_fit_m3"])
+    p_exh = (array_column(table["p_exh_raw_bar"]) - offset) * 1e5
     m = table["mass_kg"].to_numpy()[:, None]
     p_fit = np.where(p_fit > params.min_pressure_bar * 1e5, p_fit, np.nan)
     T = gas_law_temperature_K(p_fit, V, m, params.R_J_per_kg_K)  # eq. 2

@@ -23,6 +23,7 @@ from .physics import gas
 from .physics.geometry import EngineGeometry
 from .physics.resonance import BESSEL_10
 from .registry import Params, stage
+from .tables import array_column
 
 LAMBDA_TABLE, LAMBDA_COLUMN, STATUS_COLUMN = "TC_Lambda", "Lambda", "SensorStatus"
 
@@ -54,9 +55,9 @@ def trapped_mass(resonance: pl.DataFrame, cycles: pl.DataFrame, can: dict, info:
     the paper's ``quality`` index, the excitation ratio and ``resonance_valid``."""
     table = cycles.select("cylinder", "cycle", "log_time_ns", "t_s", "offset_bar").join(
         resonance, on=["cylinder", "log_time_ns"], how="left")
-    f = np.asarray(table["f_slices_Hz"].to_list(), dtype=float)
-    p_raw = np.asarray(table["p_raw_slices_bar"].to_list(), dtype=float)
-    V = np.asarray(table["v_slices_m3"].to_list(), dtype=float)
+    f = array_column(table["f_slices_Hz"])
+    p_raw = array_column(table["p_raw_slices_bar"])
+    V = array_column(table["v_slices_m3"])
     lam = np.full(table.height, params.lambda_default)
     lam_table = can.get(LAMBDA_TABLE) if can else None
     if lam_table is not None and lam_table.height:
