@@ -58,7 +58,7 @@ class PressureBatch:
     log_time_ns: np.ndarray  # time of samples[0] (int64)
     duration_s: np.ndarray
     pegged: np.ndarray
-    samples: np.ndarray  # (n, n_samples) float32, bar
+    samples: np.ndarray  # (n, n_samples) float32, bar, read-only
 
     def __len__(self) -> int:
         return int(self.cycle.size)
@@ -326,9 +326,8 @@ class Recording:
         if not buf:
             return
         cylinder, n, start, res = layout
+        # one copy (the join); the array stays read-only: stages read samples, they never write them
         samples = np.frombuffer(b"".join(buf.samples), dtype="<f4").reshape(len(buf), n)
-        if not samples.flags.writeable:
-            samples = samples.copy()
         bad = ~np.isfinite(samples).all(axis=1)
         if bad.any():
             self._tally("non-finite", contract.PRESSURE_TOPIC, int(bad.sum()))

@@ -78,23 +78,25 @@ def solve_factor(ref: pl.DataFrame) -> dict:
     m_ref = ref["mass_sensor_kg"].to_numpy()
     base = float(ref["k_b"][0]) / BESSEL_10
 
-    def residual(f):
-        return float(np.median(m_ref / _rescaled_mass(m1, T1, lam, f))) - 1.0
+    def solve(sel) -> float:
+        """The factor whose rescaled resonance mass has the reference's median over the cycles ``sel``."""
+        return brentq(lambda f: float(np.median(m_ref[sel] / _rescaled_mass(m1[sel], T1[sel], lam[sel], f))) - 1.0,
+                      0.5, 2.0, xtol=1e-9)
 
-    factor = brentq(residual, 0.5, 2.0, xtol=1e-9)
+    factor = solve(np.ones(m1.size, dtype=bool))
     ratio = m_ref / _rescaled_mass(m1, T1, lam, factor)
-    per_point = (pl.DataFrame({"point": (ref["recording"] + "/" + ref["point_id"]).to_list(), "r": ratio})
-                 .group_by("point").agg(pl.col("r").median()))
-    point_factors = [brentq(lambda f, s=s: float(np.median(m_ref[s] / _rescaled_mass(m1[s], T1[s], lam[s], f))) - 1.0,
-                            0.5, 2.0) for s in [(ref["recording"] + "/" + ref["point_id"]).to_numpy() == p
-                                                 for p in per_point["point"].to_list()]]
+    # the same solve per steady window: how much the windows disagree on the factor
+    point = (ref["recording"] + "/" + ref["point_id"]).to_numpy()
+    windows = [point == p for p in np.unique(point)]
+    point_ratios = [float(np.median(ratio[s])) for s in windows]
+    point_factors = [solve(s) for s in windows]
     return {
         "k_b_factor": float(factor * base),
         "k_b_effective": float(factor * base * BESSEL_10),
         "cycles": int(ref.height),
-        "windows": int(per_point.height),
+        "windows": len(point_factors),
         "residual_mad": float(1.4826 * np.median(np.abs(ratio - 1.0))),
-        "window_ratio_std": float(per_point["r"].std()) if per_point.height > 1 else None,
+        "window_ratio_std": float(np.std(point_ratios, ddof=1)) if len(point_ratios) > 1 else None,
         "factor_window_std": float(np.std(point_factors, ddof=1)) if len(point_factors) > 1 else None,
     }
 

@@ -15,14 +15,11 @@ import polars as pl
 from pydantic import Field, field_validator
 from scipy.ndimage import median_filter
 
-from ingest.resample import sample_at
-
 from .physics import gas
 from .physics.geometry import EngineGeometry
 from .physics.recurrence import linear_recurrence
 from .registry import Params, stage
-
-INTAKE_TABLE, INTAKE_T_TABLE, INTAKE_T_COLUMN = "ECU_AirPath", "TC_Dyno", "IntakeAirTempTC_degC"
+from .tables import INTAKE_TEMP_TC_DEGC, signal_at
 
 
 class FilteredMassParams(Params):
@@ -68,10 +65,8 @@ def filtered_mass(mass: pl.DataFrame, cycles: pl.DataFrame, can: dict, engine: E
     table = mass.join(cycles.select("cylinder", "cycle", "p_int_bar", "speed_rpm", "spike_count"),
                       on=["cylinder", "cycle"]).sort(
         ["cylinder", "cycle"])
-    T_int = np.full(table.height, np.nan)
-    t_table = can.get(INTAKE_T_TABLE) if can else None
-    if t_table is not None and t_table.height:
-        T_int = sample_at(t_table["t_s"].to_numpy(), t_table[INTAKE_T_COLUMN].to_numpy(), table["t_s"].to_numpy()) + 273.15
+    T_tc = signal_at(can, INTAKE_TEMP_TC_DEGC, table["t_s"].to_numpy())
+    T_int = np.full(table.height, np.nan) if T_tc is None else T_tc + 273.15
     p_int = table["p_int_bar"].to_numpy() * 1e5
     rho = p_int / (gas.R_AIR_J_PER_KG_K * T_int)
     m_raw = table["mass_raw_kg"].to_numpy()

@@ -13,11 +13,8 @@ from typing import Literal
 import numpy as np
 import polars as pl
 
-from ingest.resample import sample_at
-
 from .registry import Params, stage
-
-INTAKE_TABLE, INTAKE_COLUMN = "ECU_AirPath", "IntakePressure_kPa"
+from .tables import INTAKE_PRESSURE_KPA, signal_at
 
 
 class PeggingParams(Params):
@@ -29,14 +26,12 @@ def pegging(cycles: pl.DataFrame, can: dict, info: dict, params: PeggingParams) 
     """Adds ``offset_bar``, ``pegging`` (intake / polytropic), ``p_int_bar``, ``pmax_bar``; numbers the
     cycles from 0 per cylinder in time order and gives ``t_s`` from the recording's first message."""
     cycles = cycles.sort(["cylinder", "log_time_ns"])
-    intake = can.get(INTAKE_TABLE) if can else None
-    has_intake = intake is not None and intake.height > 0
-    if params.reference == "intake" and not has_intake:
-        raise ValueError("reference 'intake' needs CAN intake pressure, and this recording has none")
-    use_intake = has_intake and params.reference in ("auto", "intake")
     t_bdc = (cycles["bdc_time_ns"].to_numpy() - info["first_log_time_ns"]) * 1e-9
-    if use_intake:
-        p_int = sample_at(intake["t_s"].to_numpy(), intake[INTAKE_COLUMN].to_numpy() * 1e-2, t_bdc)
+    p_int_kPa = signal_at(can, INTAKE_PRESSURE_KPA, t_bdc)
+    if params.reference == "intake" and p_int_kPa is None:
+        raise ValueError("reference 'intake' needs CAN intake pressure, and this recording has none")
+    if p_int_kPa is not None and params.reference in ("auto", "intake"):
+        p_int = p_int_kPa * 1e-2
         offset = cycles["p_bdc_raw_bar"].to_numpy() - p_int
         method = "intake"
     else:

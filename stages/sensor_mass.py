@@ -11,14 +11,10 @@ import numpy as np
 import polars as pl
 from pydantic import Field
 
-from ingest.resample import sample_at
-
 from .physics import gas
 from .physics.geometry import EngineGeometry
 from .registry import Params, stage
-
-AIR_TABLE, MAF_COLUMN = "ECU_AirPath", "MassAirFlow_kg_per_h"
-LAMBDA_TABLE, LAMBDA_COLUMN, STATUS_COLUMN = "TC_Lambda", "Lambda", "SensorStatus"
+from .tables import MASS_AIR_FLOW_KG_H, lambda_at, signal_at
 
 
 class SensorMassParams(Params):
@@ -35,18 +31,12 @@ def air_per_cycle_kg(maf_kg_per_h, speed_rpm, cylinders: int):
 def sensor_mass(cycles: pl.DataFrame, can: dict, engine: EngineGeometry, params: SensorMassParams) -> dict:
     """Per cycle: ``mass_sensor_kg`` = m_air (1 + F_st / lambda), with MAF and lambda at the block's mid time
     (lambda only while the sensor reports valid); null without CAN or a valid lambda."""
-    air = can.get(AIR_TABLE) if can else None
-    lam = can.get(LAMBDA_TABLE) if can else None
     t = ((cycles["mid_time_ns"] - cycles["log_time_ns"]).to_numpy() * 1e-9 + cycles["t_s"].to_numpy())
-    n = cycles.height
-    mass = np.full(n, np.nan)
-    if air is not None and air.height and lam is not None and lam.height:
-        valid = lam.filter(pl.col(STATUS_COLUMN) == 0)
-        if valid.height:
-            maf = sample_at(air["t_s"].to_numpy(), air[MAF_COLUMN].to_numpy(), t)
-            lam_t = sample_at(valid["t_s"].to_numpy(), valid[LAMBDA_COLUMN].to_numpy(), t)
-            status = sample_at(lam["t_s"].to_numpy(), lam[STATUS_COLUMN].to_numpy(), t)
-            m_air = air_per_cycle_kg(maf, cycles["speed_rpm"].to_numpy(), engine.cylinders)
-            mass = np.where((status == 0) & (lam_t > 0.5), m_air * (1.0 + params.F_stoich / np.maximum(lam_t, 0.5)), np.nan)
+    mass = np.full(cycles.height, np.nan)
+    maf = signal_at(can, MASS_AIR_FLOW_KG_H, t)
+    if maf is not None:
+        lam = lambda_at(can, t)  # NaN where not valid: so is the mass
+        m_air = air_per_cycle_kg(maf, cycles["speed_rpm"].to_numpy(), engine.cylinders)
+        mass = m_air * (1.0 + params.F_stoich / np.maximum(lam, 0.5))
     out = cycles.select("cylinder", "cycle").with_columns(pl.Series("mass_sensor_kg", mass).fill_nan(None))
     return {"mass": out}

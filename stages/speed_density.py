@@ -11,14 +11,11 @@ import numpy as np
 import polars as pl
 from pydantic import Field
 
-from ingest.resample import sample_at
-
 from .physics import gas
 from .physics.geometry import EngineGeometry
 from .registry import Params, stage
+from .tables import INTAKE_PRESSURE_KPA, INTAKE_TEMP_DEGC, lambda_at, signal_at
 
-AIR_TABLE, P_COLUMN, T_COLUMN = "ECU_AirPath", "IntakePressure_kPa", "IntakeTemp_degC"
-LAMBDA_TABLE, LAMBDA_COLUMN, STATUS_COLUMN = "TC_Lambda", "Lambda", "SensorStatus"
 TERMS = ("1", "n", "n^2", "p_int", "n*p_int")  # n in krpm, p_int in bar
 
 
@@ -43,23 +40,17 @@ def intake_density_kg_m3(p_int_Pa, T_int_K):
 def speed_density(cycles: pl.DataFrame, can: dict, engine: EngineGeometry, params: SpeedDensityParams) -> dict:
     """Per cycle: ``rho_int_kg_m3`` and ``mass_speed_density_kg`` (null until the VE table is identified,
     or without CAN)."""
-    air = can.get(AIR_TABLE) if can else None
     n = cycles.height
     rho = np.full(n, np.nan)
     mass = np.full(n, np.nan)
-    if air is not None and air.height:
-        t = cycles["t_s"].to_numpy()
-        p = sample_at(air["t_s"].to_numpy(), air[P_COLUMN].to_numpy(), t) * 1e3
-        T = sample_at(air["t_s"].to_numpy(), air[T_COLUMN].to_numpy(), t) + 273.15
-        rho = intake_density_kg_m3(p, T)
+    t = cycles["t_s"].to_numpy()
+    p_kPa, T_degC = signal_at(can, INTAKE_PRESSURE_KPA, t), signal_at(can, INTAKE_TEMP_DEGC, t)
+    if p_kPa is not None and T_degC is not None:
+        p = p_kPa * 1e3
+        rho = intake_density_kg_m3(p, T_degC + 273.15)
         if params.ve_coefficients:
             ve = (ve_terms(cycles["speed_rpm"].to_numpy(), p * 1e-5) * np.asarray(params.ve_coefficients)).sum(axis=1)
-            lam = np.full(n, np.inf)
-            lt = can.get(LAMBDA_TABLE)
-            if lt is not None and lt.height:
-                valid = lt.filter(pl.col(STATUS_COLUMN) == 0)
-                if valid.height:
-                    lam = np.clip(sample_at(valid["t_s"].to_numpy(), valid[LAMBDA_COLUMN].to_numpy(), t), 1.0, 20.0)
+            lam = np.clip(lambda_at(can, t), 1.0, 20.0)  # NaN where lambda is not valid: so is the mass
             mass = ve * rho * engine.swept_volume_m3 * (1.0 + gas.F_STOICH / lam)
     out = cycles.select("cylinder", "cycle").with_columns(
         pl.Series("rho_int_kg_m3", rho).fill_nan(None), pl.Series("mass_speed_density_kg", mass).fill_nan(None))

@@ -15,3 +15,31 @@ def array_column(series: pl.Series) -> np.ndarray:
     width = series.dtype.size if isinstance(series.dtype, pl.Array) else max(len(v) for v in series.drop_nulls())
     filled = series.fill_null(pl.Series([[np.nan] * width], dtype=series.dtype))
     return np.asarray(filled.to_numpy(), dtype=np.float64)
+
+
+# The CAN signals the stages use: (DBC message, column of ``Recording.can_tables``)
+INTAKE_PRESSURE_KPA = ("ECU_AirPath", "IntakePressure_kPa")
+INTAKE_TEMP_DEGC = ("ECU_AirPath", "IntakeTemp_degC")
+INTAKE_TEMP_TC_DEGC = ("TC_Dyno", "IntakeAirTempTC_degC")
+MASS_AIR_FLOW_KG_H = ("ECU_AirPath", "MassAirFlow_kg_per_h")
+LAMBDA = ("TC_Lambda", "Lambda")
+LAMBDA_STATUS = ("TC_Lambda", "SensorStatus")
+
+
+def signal_at(can: dict | None, signal: tuple[str, str], t_s: np.ndarray) -> np.ndarray | None:
+    """A decoded CAN signal held at the times ``t_s`` (s since the first message); None without it."""
+    from ingest.resample import sample_at
+
+    table = (can or {}).get(signal[0])
+    if table is None or table.height == 0 or signal[1] not in table.columns:
+        return None
+    return sample_at(table["t_s"].to_numpy(), table[signal[1]].to_numpy(), t_s)
+
+
+def lambda_at(can: dict | None, t_s: np.ndarray) -> np.ndarray:
+    """Exhaust lambda at ``t_s``, NaN wherever the sensor does not report valid (status 0) or is absent."""
+    lam = signal_at(can, LAMBDA, t_s)
+    status = signal_at(can, LAMBDA_STATUS, t_s)
+    if lam is None or status is None:
+        return np.full(np.shape(t_s), np.nan)
+    return np.where((status == 0) & (lam > 0.0), lam, np.nan)

@@ -13,19 +13,17 @@ Its standard uncertainty is 1.4826 MAD / sqrt(slices).
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import polars as pl
 from pydantic import Field
-
-from ingest.resample import sample_at
 
 from .physics import gas
 from .physics.geometry import EngineGeometry
 from .physics.resonance import BESSEL_10
 from .registry import Params, stage
-from .tables import array_column
-
-LAMBDA_TABLE, LAMBDA_COLUMN, STATUS_COLUMN = "TC_Lambda", "Lambda", "SensorStatus"
+from .tables import array_column, lambda_at
 
 
 class TrappedMassParams(Params):
@@ -58,27 +56,19 @@ def trapped_mass(resonance: pl.DataFrame, cycles: pl.DataFrame, can: dict, info:
     f = array_column(table["f_slices_Hz"])
     p_raw = array_column(table["p_raw_slices_bar"])
     V = array_column(table["v_slices_m3"])
-    lam = np.full(table.height, params.lambda_default)
-    lam_table = can.get(LAMBDA_TABLE) if can else None
-    if lam_table is not None and lam_table.height:
-        valid = lam_table.filter(pl.col(STATUS_COLUMN) == 0)
-        if valid.height:
-            t = table["t_s"].to_numpy()
-            lam = np.clip(sample_at(valid["t_s"].to_numpy(), valid[LAMBDA_COLUMN].to_numpy(), t), 1.0, 20.0)
+    lam = lambda_at(can, table["t_s"].to_numpy())
+    lam = np.where(np.isfinite(lam), np.clip(lam, 1.0, 20.0), params.lambda_default)
     k_b = params.k_b * params.k_b_factor
     T = draper_temperature_K(f, engine.bore_m, k_b, params.R_J_per_kg_K, lam[:, None], params.gamma_iterations)
     p_Pa = (p_raw - table["offset_bar"].to_numpy()[:, None]) * 1e5
     m = p_Pa * V / (params.R_J_per_kg_K * T)
     m = np.where(np.isfinite(m) & (m > 0), m, np.nan)
     found = np.isfinite(m).sum(axis=1)
-    with np.errstate(all="ignore"):
-        import warnings
-
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)  # cycles without any slice: NaN, flagged invalid
-            mass = np.nanmedian(m, axis=1)
-            mad = np.nanmedian(np.abs(m - mass[:, None]), axis=1)
-            t_res = np.nanmedian(T, axis=1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # cycles without any slice: NaN, flagged invalid
+        mass = np.nanmedian(m, axis=1)
+        mad = np.nanmedian(np.abs(m - mass[:, None]), axis=1)
+        t_res = np.nanmedian(T, axis=1)
     share = found / max(f.shape[1], 1)
     valid = (table["excitation_ratio"].to_numpy() >= params.min_excitation_ratio) & (share >= params.min_slice_share)
     out = table.select("cylinder", "cycle", "t_s", "quality", "excitation_ratio", "line_Hz", "line_slope_Hz_per_deg").with_columns(

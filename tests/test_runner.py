@@ -69,12 +69,14 @@ def test_a_rerun_on_unchanged_inputs_executes_no_stage(toy, tmp_path):
     assert first.status == "ok" and sorted(first.executed) == ["count", "double", "sum", "windows"]
     again = run_recording(toy, STEADY, tmp_path / "out", opts(tmp_path))
     assert again.status == "cached" and again.executed == []
-    # without the previous outputs the cache still answers: zero executions, every stage from the cache
+    # without the previous outputs the cache still answers: zero executions, every stage from the cache,
+    # and the outputs it gives back are the ones computed the first time
+    computed = pl.read_parquet(tmp_path / "out" / "steady-2pt" / "doubled.parquet")
     shutil.rmtree(tmp_path / "out")
     third = run_recording(toy, STEADY, tmp_path / "out", opts(tmp_path))
     assert third.status == "ok" and third.executed == [] and sorted(third.from_cache) == ["count", "double", "sum", "windows"]
-    assert (tmp_path / "out" / "steady-2pt" / "doubled.parquet").read_bytes() == \
-        (tmp_path / "out" / "steady-2pt" / "doubled.parquet").read_bytes()
+    assert pl.read_parquet(tmp_path / "out" / "steady-2pt" / "doubled.parquet").equals(computed)
+    assert computed.height == 4 and (computed["total"] > 0).all()
 
 
 def test_one_parameter_change_reruns_exactly_the_dependent_stages(toy, tmp_path):

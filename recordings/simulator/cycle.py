@@ -225,7 +225,6 @@ def solve_cycles(engine: Engine, x: CycleInputs, heat_loss: bool = True) -> Cycl
         p = np.exp(-A) * (p_ivc[:, None] + _cumtrapz(src * dQnet, th))
         T = p * Vc / (mass * R)
 
-    gamma_closed = gam
     # rate of pressure rise from the premixed burn, bar/deg (the acoustic excitation)
     dq_p = np.gradient((COMBUSTION_EFFICIENCY * LHV_J_PER_KG * fuel * beta)[:, None] * xb_p, th, axis=-1)
     premixed_rise = np.max((gam - 1.0) / Vc * dq_p, axis=-1) * 1e-5 * burns
@@ -241,7 +240,7 @@ def solve_cycles(engine: Engine, x: CycleInputs, heat_loss: bool = True) -> Cycl
     DIFF = np.zeros((B, nt))
     P[:, i_ivc : i_bdc + 1] = p
     TT[:, i_ivc : i_bdc + 1] = T
-    G[:, i_ivc : i_bdc + 1] = gamma_closed
+    G[:, i_ivc : i_bdc + 1] = gam
     RR[:, i_ivc : i_bdc + 1] = R
     DIFF[:, i_ivc : i_bdc + 1] = diffusion_rate
 
