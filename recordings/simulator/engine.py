@@ -114,6 +114,11 @@ class Hidden:
     lambda_bias: float
     p_int_bias_kPa: float
     intake_temp_tau_s: float
+    # Turbine-inlet thermocouple beyond the first-order model (drawn last, so the constants above keep their values):
+    # its time constant falls with the flow, tau = tc_tau_s (m_dot / 0.05 kg/s)^-tc_flow_exponent, and it reads
+    # low by radiation and conduction to the cooler manifold wall, by tc_wall_error (T_gas - T_w2).
+    tc_flow_exponent: float = 0.0
+    tc_wall_error: float = 0.0
 
 
 def engine_seed(name: str) -> int:
@@ -185,4 +190,6 @@ def hidden_constants(name: str, cylinders: int = 4) -> Hidden:
         lambda_bias=u(-0.01, 0.01),
         p_int_bias_kPa=u(-1.0, 1.0),
         intake_temp_tau_s=u(4.0, 8.0),
+        tc_flow_exponent=u(0.35, 0.6),
+        tc_wall_error=u(0.01, 0.03),
     )

@@ -3,7 +3,8 @@
 The structure is the first paper's model (eq. 9-11, sign corrected, via
 ``stages.physics.exhaust``) driven by this engine's hidden constants and a hidden
 speed/load correction k_corr(n, BMEP) (eq. 12); the thermocouples are first-order
-sensors (eq. 13) with noise. State is carried from one segment to the next.
+sensors (eq. 13) with noise; the turbine-inlet one also has a flow-dependent time constant and a
+wall (radiation and conduction) error, as real thermocouples do. State is carried from one segment to the next.
 """
 
 from __future__ import annotations
@@ -116,7 +117,9 @@ def exhaust_segment(engine: Engine, state: ExhaustState, grid_t, speed_rpm, T_co
     T_ti = ex.heat_exchanger_outlet_K(T_st, T_w2, h.k_w2, mdot, gas.cp_J_per_kg_K(T_st, lam))
     if state.T_tc_K is None:
         state.T_tc_K = float(T_ti[0]) if (T_ti.size and state.warm_start) else float(T_amb_K[0]) if T_amb_K.size else 300.0
-    T_tc = ex.first_order_sensor_K(T_ti, h.tc_tau_s, DT_S, state.T_tc_K)
+    # the thermocouple: faster in a faster flow, and low by what it loses to the wall (real sensors; eq. 13 has neither)
+    seen = T_ti - h.tc_wall_error * (T_ti - T_w2)
+    T_tc = ex.first_order_sensor_K(seen, ex.thermocouple_tau_s(h.tc_tau_s, mdot, h.tc_flow_exponent), DT_S, state.T_tc_K)
     # runner thermocouples: each cylinder's gas after part of the cooled runner
     mdot_c = m_c * speed_rpm[:, None] / 120.0 * C
     T_run = ex.heat_exchanger_outlet_K(T_c, T_cool_K[:, None], 0.5 * h.k_w1, mdot_c, gas.cp_J_per_kg_K(T_c, lam[:, None]))

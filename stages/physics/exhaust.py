@@ -38,8 +38,64 @@ def wall_node_K(T_gas_K, T_amb_K, mdot_kg_s, k_wg, k_amb_per_s, dt_s: float, T_w
     return linear_recurrence(decay, (1.0 - decay) * steady, x0=T_wall0_K)
 
 
-def first_order_sensor_K(T_K, tau_s: float, dt_s: float, T0_K, gain: float = 1.0):
-    """A first-order sensor K / (1 + tau s) sampled every ``dt_s`` (eq. 13), exact for held inputs."""
-    a = np.exp(-dt_s / tau_s)
+def first_order_sensor_K(T_K, tau_s, dt_s: float, T0_K, gain: float = 1.0):
+    """A first-order sensor K / (1 + tau s) sampled every ``dt_s`` (eq. 13), exact for held inputs.
+
+    ``tau_s`` may vary from step to step (a thermocouple is faster in a faster flow)."""
     T = np.asarray(T_K, dtype=float)
-    return linear_recurrence(np.full(T.shape, a), (1.0 - a) * gain * T, x0=T0_K)
+    a = np.broadcast_to(np.exp(-dt_s / np.asarray(tau_s, dtype=float)), T.shape)
+    return linear_recurrence(a, (1.0 - a) * gain * T, x0=T0_K)
+
+
+def thermocouple_tau_s(tau_ref_s: float, mdot_kg_s, flow_exponent: float, mdot_ref_kg_s: float = 0.05):
+    """A thermocouple's time constant at the mass flow m_dot: tau_ref (m_dot / m_dot_ref)^-exponent, s.
+
+    Its heat transfer coefficient grows with the flow (Nu ~ Re^0.5-0.6 for a wire in cross flow),
+    so it is faster at high load; exponent 0 is the first paper's time-invariant eq. 13."""
+    if flow_exponent == 0.0:
+        return tau_ref_s
+    return tau_ref_s * (np.maximum(np.asarray(mdot_kg_s, dtype=float), 2e-3) / mdot_ref_kg_s) ** -flow_exponent
+
+
+def wall_steady_state_K(T_gas_K, T_amb_K, mdot_kg_s, k_wg, k_amb_per_s):
+    """The steady state of eq. 10: the wall where gas heating and ambient loss balance, K."""
+    a = np.maximum(np.asarray(mdot_kg_s, dtype=float), 0.0) ** 0.8 * k_wg
+    return (a * np.asarray(T_gas_K) + k_amb_per_s * np.asarray(T_amb_K)) / (a + k_amb_per_s)
+
+
+def turbine_inlet_K(T_exp_K, mdot_kg_s, lambda_, T_cool_K, T_amb_K, k_w1_eff, k_w2, k_wg, k_amb_per_s, dt_s: float,
+                    T_wall0_K=None):
+    """The two-node chain from the cylinder outlet to the turbine inlet (eq. 9, 10, 11), K.
+
+    ``k_w1_eff`` is k_w1 k_corr(n, N) of eq. 12 at every step (W/K/(kg/s)^0.8). c_p(T, lambda)
+    after Lapuerta at each node's inlet temperature. ``T_wall0_K``: the manifold wall before the
+    first step (None: the steady state of the first step). Returns (T_st, T_w2, T_ti).
+    """
+    from . import gas
+
+    T_st = heat_exchanger_outlet_K(T_exp_K, T_cool_K, k_w1_eff, mdot_kg_s, gas.cp_J_per_kg_K(T_exp_K, lambda_))  # eq. 9
+    if T_wall0_K is None:
+        T_wall0_K = float(np.ravel(wall_steady_state_K(T_st, T_amb_K, mdot_kg_s, k_wg, k_amb_per_s))[0]) if T_st.size else 0.0
+    T_w2 = wall_node_K(T_st, T_amb_K, mdot_kg_s, k_wg, k_amb_per_s, dt_s, T_wall0_K)  # eq. 10
+    T_ti = heat_exchanger_outlet_K(T_st, T_w2, k_w2, mdot_kg_s, gas.cp_J_per_kg_K(T_st, lambda_))  # eq. 11
+    return T_st, T_w2, T_ti
+
+
+def wall_matching_outlet_K(T_ti_K, T_st_K, k_w2, mdot_kg_s, cp_J_per_kg_K, T_amb_K):
+    """The wall temperature for which eq. 11 gives ``T_ti_K`` from ``T_st_K``, kept between ambient and T_st.
+
+    Starts the wall node from a thermocouple reading: after a cold start it gives ambient, on a
+    warm engine the wall the gas has already heated."""
+    e = np.exp(-k_w2 * max(float(mdot_kg_s), 1e-6) ** -0.2 / cp_J_per_kg_K)
+    T_w = (T_ti_K - T_st_K * e) / max(1.0 - e, 1e-9)
+    return float(np.clip(T_w, min(T_amb_K, T_st_K), max(T_amb_K, T_st_K)))
+
+
+def heat_exchanger_constant(T_in_K, T_out_K, T_wall_K, mdot_kg_s, cp_J_per_kg_K):
+    """Eq. 4 solved for k: the k m_dot^0.8 (W/K/(kg/s)^0.8) that takes the gas from T_in to T_out.
+
+    The first paper's step 1 on steady points (eq. 14: ambient loss neglected, so T_ti = T_st and
+    eq. 9 alone gives k_w1 k_corr). NaN where T_out does not lie between wall and inlet."""
+    ratio = (np.asarray(T_out_K) - T_wall_K) / (np.asarray(T_in_K) - T_wall_K)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where((ratio > 0) & (ratio < 1), -np.log(ratio) * cp_J_per_kg_K * np.asarray(mdot_kg_s) ** 0.2, np.nan)
