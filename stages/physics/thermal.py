@@ -1,0 +1,251 @@
+"""The exhaust thermal model on a time series, its identification and on-line adaptation.
+
+First paper: the chain of eq. 9-11 with k_w1 k_corr(n, N) (eq. 12) and the thermocouple (eq. 13);
+its calibration in two steps (section 4, "Model calibration": k_w1 k_corr from the steady map
+points with the ambient loss neglected, eq. 14, then the whole model on the dynamic test).
+Second paper: least-squares identification with bounds, an extended Kalman filter for a slowly
+varying parameter, and the validation criteria (IAE, ISE, correlation).
+
+SI units throughout: K, kg/s, s, J/(kg K); k_w1 and k_w2 in W/K/(kg/s)^0.8, k_wg in
+1/s/(kg/s)^0.8, k_amb in 1/s (``stages.physics.exhaust``). A series is a dict of equal-length
+arrays on a uniform time grid: ``t_s``, ``t_exp_K``, ``mdot_exh_kg_s``, ``lambda``, ``speed_rpm``,
+``load_bar`` (the load axis of the k_corr map), ``t_cool_K``, ``t_amb_K`` and, where the
+thermocouple is recorded, ``t_measured_K``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from . import exhaust as ex
+from . import gas
+from .maps import Map2D, fit_map, smoothness_operator
+
+
+@dataclass(frozen=True)
+class ThermalConstants:
+    """The exhaust's constants: the k_w1 k_corr(n, N) map (eq. 12), k_w2, k_wg, k_amb (eq. 10-11), tau (eq. 13)."""
+
+    k_w1_map: Map2D
+    k_w2: float
+    k_wg: float
+    k_amb_per_s: float
+    tau_s: float
+    gain: float = 1.0
+    tau_flow_exponent: float = 0.0  # tau = tau_s (m_dot / 0.05 kg/s)^-exponent; 0 is the paper's eq. 13
+
+
+def time_step_s(t_s: np.ndarray) -> float:
+    """The grid's step (uniform by construction of the series), s."""
+    return float(np.median(np.diff(t_s))) if len(t_s) > 1 else 0.1
+
+
+def _initial_states(s: dict, c: ThermalConstants, T_st0: float, k_w1_0: float) -> tuple[float | None, float | None]:
+    """The wall and the sensor before the first step, from the first thermocouple reading when there is one."""
+    meas = s.get("t_measured_K")
+    if meas is None or not np.isfinite(meas[0]):
+        return None, None
+    cp = float(gas.cp_J_per_kg_K(T_st0, s["lambda"][0]))
+    T_w0 = ex.wall_matching_outlet_K(float(meas[0]), T_st0, c.k_w2, float(s["mdot_exh_kg_s"][0]), cp, float(s["t_amb_K"][0]))
+    return T_w0, float(meas[0])
+
+
+def predict(s: dict, c: ThermalConstants) -> dict[str, np.ndarray]:
+    """The model over the series: T_st (eq. 9), T_w2 (eq. 10), T_ti (eq. 11) and the thermocouple's view of T_ti (eq. 13)."""
+    dt = time_step_s(s["t_s"])
+    k_w1 = c.k_w1_map(s["speed_rpm"], s["load_bar"])
+    if len(s["t_s"]) == 0:
+        empty = np.zeros(0)
+        return {"t_st_K": empty, "t_wall2_K": empty, "t_ti_K": empty, "t_sensor_K": empty, "k_w1_eff": empty}
+    T_st0 = float(ex.heat_exchanger_outlet_K(s["t_exp_K"][:1], s["t_cool_K"][:1], k_w1[:1], s["mdot_exh_kg_s"][:1],
+                                             gas.cp_J_per_kg_K(s["t_exp_K"][:1], s["lambda"][:1]))[0])
+    T_w0, T_tc0 = _initial_states(s, c, T_st0, float(k_w1[0]))
+    T_st, T_w2, T_ti = ex.turbine_inlet_K(s["t_exp_K"], s["mdot_exh_kg_s"], s["lambda"], s["t_cool_K"], s["t_amb_K"], k_w1,
+                                          c.k_w2, c.k_wg, c.k_amb_per_s, dt, T_w0)
+    tau = ex.thermocouple_tau_s(c.tau_s, s["mdot_exh_kg_s"], c.tau_flow_exponent)
+    T_sensor = ex.first_order_sensor_K(T_ti, tau, dt, T_ti[0] if T_tc0 is None else T_tc0, c.gain)
+    return {"t_st_K": T_st, "t_wall2_K": T_w2, "t_ti_K": T_ti, "t_sensor_K": T_sensor, "k_w1_eff": k_w1}
+
+
+def window_means(s: dict, windows: list[tuple[float, float]], keys: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """Mean of each of ``keys`` over each window [t0, t1] of the series (NaN for an empty window)."""
+    t = s["t_s"]
+    out = {k: np.full(len(windows), np.nan) for k in keys}
+    for w, (t0, t1) in enumerate(windows):
+        sel = (t >= t0) & (t <= t1)
+        for k in keys:
+            v = s[k][sel]
+            v = v[np.isfinite(v)]
+            if v.size:
+                out[k][w] = v.mean()
+    return out
+
+
+def steady_k_w1(s: dict, windows: list[tuple[float, float]]) -> dict[str, np.ndarray]:
+    """Step 1 of the paper's calibration: k_w1 k_corr per steady window from eq. 9 with T_ti = T_st (eq. 14)."""
+    m = window_means(s, windows, ("t_exp_K", "t_measured_K", "t_cool_K", "mdot_exh_kg_s", "lambda", "speed_rpm", "load_bar"))
+    cp = gas.cp_J_per_kg_K(m["t_exp_K"], m["lambda"])
+    m["k_w1_eff"] = ex.heat_exchanger_constant(m["t_exp_K"], m["t_measured_K"], m["t_cool_K"], m["mdot_exh_kg_s"], cp)
+    return m
+
+
+@dataclass(frozen=True)
+class Identification:
+    constants: ThermalConstants
+    step1_points: int
+    residual_rms_K: float
+    samples: int
+    std: dict[str, float]  # relative standard deviation of each scalar constant (from the Jacobian)
+    correlation: dict[str, float]  # strongest correlation of each scalar constant with another parameter
+    cost_evaluations: int
+    status: str
+
+
+SCALARS = ("k_w2", "k_wg", "k_amb_per_s", "tau_s", "tau_flow_exponent")
+BOUNDS = {"k_w1": (1.0, 5000.0), "k_w2": (1.0, 5000.0), "k_wg": (1e-4, 10.0), "k_amb_per_s": (1e-6, 0.1), "tau_s": (0.1, 60.0),
+          "tau_flow_exponent": (0.0, 1.5)}
+LINEAR = ("tau_flow_exponent",)  # identified as is; the others as logarithms (positive, scaled alike)
+
+
+def identify(series: list[dict], steady: list[list[tuple[float, float]]], x_nodes, y_nodes, initial: ThermalConstants,
+             smoothing: float = 1.0, stride: int = 5) -> Identification:
+    """Identify the thermal constants on recorded series against the thermocouple (first paper, section 4).
+
+    Step 1 (the paper's): k_w1 k_corr per steady window of ``steady`` with the ambient loss neglected
+    (eq. 14), smoothed onto the (speed, load) grid: the starting map. Step 2: every constant at once
+    by bounded least squares (``scipy.optimize.least_squares``, trust-region reflective, in
+    logarithms so the constants stay positive and scale alike) on the thermocouple residual of the
+    whole model (eq. 9-13) over all series, every ``stride``-th sample, with a curvature penalty on
+    the map (``smoothing``). ``initial`` gives the start of the scalar constants.
+    """
+    nx, ny = len(x_nodes), len(y_nodes)
+    pts = [steady_k_w1(s, w) for s, w in zip(series, steady) if w]
+    step1 = {k: np.concatenate([p[k] for p in pts]) for k in pts[0]} if pts else {}
+    good = np.isfinite(step1["k_w1_eff"]) if step1 else np.zeros(0, bool)
+    if good.sum() >= 3:
+        map0 = fit_map(x_nodes, y_nodes, step1["speed_rpm"][good], step1["load_bar"][good], step1["k_w1_eff"][good], smoothing)
+    else:
+        map0 = Map2D.constant(x_nodes, y_nodes, float(np.mean(initial.k_w1_map.values)))
+    used = [s for s in series if s.get("t_measured_K") is not None and np.isfinite(s["t_measured_K"]).sum() > 10]
+    if not used:
+        raise ValueError("no series with a turbine-inlet thermocouple to identify against")
+    fwd = lambda k, v: v if k in LINEAR else np.log(v)  # noqa: E731
+    lo = np.array([np.log(BOUNDS["k_w1"][0])] * (nx * ny) + [fwd(k, BOUNDS[k][0]) for k in SCALARS])
+    hi = np.array([np.log(BOUNDS["k_w1"][1])] * (nx * ny) + [fwd(k, BOUNDS[k][1]) for k in SCALARS])
+    x0 = np.clip(np.concatenate([np.log(np.clip(np.ravel(map0.values), 2.0, None)),
+                                 [fwd(k, getattr(initial, k)) for k in SCALARS]]), lo + 1e-9, hi - 1e-9)
+    D = smoothness_operator(nx, ny)
+    n_data = sum(int(np.isfinite(s["t_measured_K"][::stride]).sum()) for s in used)
+    reg_weight = np.sqrt(smoothing * n_data / max(D.shape[0], 1)) * 0.05
+
+    def constants(p: np.ndarray) -> ThermalConstants:
+        e = np.exp(p[: nx * ny])
+        return replace(initial, k_w1_map=Map2D(tuple(map(float, x_nodes)), tuple(map(float, y_nodes)),
+                                               tuple(tuple(r) for r in e.reshape(nx, ny).tolist())),
+                       **{k: float(v if k in LINEAR else np.exp(v)) for k, v in zip(SCALARS, p[nx * ny:])})
+
+    def residuals(p: np.ndarray) -> np.ndarray:
+        c = constants(p)
+        parts = []
+        for s in used:
+            r = (predict(s, c)["t_sensor_K"] - s["t_measured_K"])[::stride]
+            parts.append(r[np.isfinite(r)])
+        parts.append(reg_weight * (D @ p[: nx * ny]))
+        return np.concatenate(parts)
+
+    fit = least_squares(residuals, x0, bounds=(lo, hi), method="trf", x_scale=1.0, diff_step=1e-4, max_nfev=200)
+    data_r = fit.fun[:n_data]
+    rms = float(np.sqrt(np.mean(data_r**2))) if data_r.size else float("nan")
+    std, corr = _parameter_statistics(fit.jac, rms, nx * ny)
+    return Identification(constants(fit.x), int(good.sum()), rms, n_data, std, corr, int(fit.nfev), fit.message)
+
+
+def _parameter_statistics(J: np.ndarray, rms: float, n_map: int) -> tuple[dict, dict]:
+    """Standard deviations (relative for the logarithms, absolute for ``LINEAR``) and strongest correlations of the scalars."""
+    try:
+        cov = np.linalg.pinv(J.T @ J) * rms**2
+    except np.linalg.LinAlgError:
+        return {k: float("nan") for k in SCALARS}, {k: float("nan") for k in SCALARS}
+    sd = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        R = cov / np.outer(sd, sd)
+    std, corr = {}, {}
+    for i, k in enumerate(SCALARS):
+        j = n_map + i
+        std[k] = float(sd[j])
+        others = np.abs(np.delete(R[j], j))
+        corr[k] = float(np.nanmax(others)) if others.size else float("nan")
+    return std, corr
+
+
+def ekf_k_w1_scale(s: dict, c: ThermalConstants, event_s: float = 1.0, q_log_per_s: float = 1e-5,
+                   r_K2: float = 1.0, p0_log: float = 0.01) -> dict[str, np.ndarray]:
+    """Extended Kalman filter (second paper, section "on-line adaptation") for a slowly varying parameter.
+
+    State x = (T_w2, T_tc, theta): the manifold wall (eq. 10), the thermocouple (eq. 13) and the
+    logarithm of a factor on k_w1 k_corr (a random walk of variance ``q_log_per_s`` per second,
+    ageing or fouling of the runner); measurement: the thermocouple. Runs at one event every
+    ``event_s`` seconds (inputs averaged over the event), the Jacobians by finite differences.
+    Returns per event: ``t_s``, ``theta``, its standard deviation, and the adapted gas ``t_ti_K``.
+    """
+    dt = time_step_s(s["t_s"])
+    m = max(1, int(round(event_s / dt)))
+    n_ev = len(s["t_s"]) // m
+    keys = ("t_exp_K", "mdot_exh_kg_s", "lambda", "t_cool_K", "t_amb_K", "speed_rpm", "load_bar", "t_measured_K")
+    ev = {k: np.nanmean(np.asarray(s[k][: n_ev * m], dtype=float).reshape(n_ev, m), axis=1) for k in keys}
+    ev["t_s"] = s["t_s"][: n_ev * m].reshape(n_ev, m)[:, -1]
+    k_w1 = c.k_w1_map(ev["speed_rpm"], ev["load_bar"])
+    h = m * dt
+
+    def step(x: np.ndarray, i: int) -> tuple[np.ndarray, float]:
+        T_w, T_tc, theta = x
+        cp = gas.cp_J_per_kg_K(ev["t_exp_K"][i], ev["lambda"][i])
+        T_st = ex.heat_exchanger_outlet_K(ev["t_exp_K"][i], ev["t_cool_K"][i], k_w1[i] * np.exp(theta), ev["mdot_exh_kg_s"][i], cp)
+        T_w = float(ex.wall_node_K(np.array([T_st]), np.array([ev["t_amb_K"][i]]), np.array([ev["mdot_exh_kg_s"][i]]),
+                                   c.k_wg, c.k_amb_per_s, h, T_w)[0])
+        T_ti = float(ex.heat_exchanger_outlet_K(T_st, T_w, c.k_w2, ev["mdot_exh_kg_s"][i], gas.cp_J_per_kg_K(T_st, ev["lambda"][i])))
+        a = np.exp(-h / ex.thermocouple_tau_s(c.tau_s, ev["mdot_exh_kg_s"][i], c.tau_flow_exponent))
+        return np.array([T_w, a * T_tc + (1 - a) * c.gain * T_ti, theta]), T_ti
+
+    out = {"t_s": ev["t_s"], "theta": np.full(n_ev, np.nan), "theta_std": np.full(n_ev, np.nan), "t_ti_K": np.full(n_ev, np.nan)}
+    if n_ev == 0:
+        return out
+    pred0 = predict({k: s[k][:m] for k in s}, c)
+    x = np.array([pred0["t_wall2_K"][-1], pred0["t_sensor_K"][-1], 0.0])
+    P = np.diag([25.0, 4.0, p0_log])
+    Q = np.diag([1e-2 * h, 1e-3 * h, q_log_per_s * h])
+    H = np.array([0.0, 1.0, 0.0])
+    eps = np.array([0.05, 0.05, 1e-4])
+    for i in range(n_ev):
+        x_new, T_ti = step(x, i)
+        F = np.empty((3, 3))
+        for j in range(3):
+            d = np.zeros(3)
+            d[j] = eps[j]
+            F[:, j] = (step(x + d, i)[0] - x_new) / eps[j]
+        x, P = x_new, F @ P @ F.T + Q
+        y = ev["t_measured_K"][i]
+        if np.isfinite(y):
+            S = H @ P @ H + r_K2
+            K = P @ H / S
+            x = x + K * (y - x[1])
+            P = P - np.outer(K, H @ P)
+        out["theta"][i], out["theta_std"][i], out["t_ti_K"][i] = x[2], np.sqrt(max(P[2, 2], 0.0)), T_ti
+    return out
+
+
+def criteria(t_s, measured, model) -> dict[str, float | None]:
+    """Validation criteria of the second paper on a transient: MAE (K), IAE (K s), ISE (K^2 s) and the
+    correlation between measured and modelled; None without two valid samples."""
+    t_s, measured, model = (np.asarray(a, dtype=float) for a in (t_s, measured, model))
+    ok = np.isfinite(measured) & np.isfinite(model)
+    if ok.sum() < 2:
+        return {"mae_K": None, "iae_K_s": None, "ise_K2_s": None, "correlation": None, "max_abs_err_K": None}
+    e = model[ok] - measured[ok]
+    dt = time_step_s(t_s[ok])
+    corr = np.corrcoef(measured[ok], model[ok])[0, 1] if np.std(measured[ok]) > 0 and np.std(model[ok]) > 0 else None
+    return {"mae_K": float(np.mean(np.abs(e))), "iae_K_s": float(np.sum(np.abs(e)) * dt), "ise_K2_s": float(np.sum(e**2) * dt),
+            "correlation": None if corr is None else float(corr), "max_abs_err_K": float(np.max(np.abs(e)))}
