@@ -116,15 +116,70 @@ stages:
       metadata: recording.metadata
       info: recording.info
 
+  exhaust_flow:                  # per-cycle masses and outlet temperatures onto the time grid, with the CAN signals
+    function: exhaust_flow
+    inputs:
+      cycles: cycle_table.cycles
+      can: recording.can
+      engine: recording.engine
+    params:
+      grid_hz: 10.0
+      residual: gas_law                  # residual gas p_exh V_c / (R T) stays in the cylinder
+
+  thermal_model:                 # eq. 9-13: runners, manifold wall, manifold gas, thermocouple
+    function: thermal_model
+    inputs:
+      series: exhaust_flow.series
+    params:                              # uncalibrated: pipe-flow estimates; resotherm calibrate sets them
+      k_w1_W_per_K: 74.0
+      k_w2_W_per_K: 55.0
+      k_wg: 0.037
+      k_amb_per_s: 6.7e-4
+      sensor_tau_s: 3.1
+      adaptation: none                   # or ekf: follow a slow factor on k_w1 k_corr against the thermocouple
+
+  lut_baseline:                  # eq. 15 and its adaptation (sigma): the conventional model
+    function: lut_baseline
+    inputs:
+      series: exhaust_flow.series
+    params:
+      sigma: 0.995
+      event_s: 1.0
+
+  turbine_table:
+    function: turbine_table
+    inputs:
+      series: exhaust_flow.series
+      model: thermal_model.model
+      lut: lut_baseline.lut
+
+  points:                        # Table 3 and the transient criteria
+    function: points
+    inputs:
+      temperatures: turbine_table.temperatures
+      windows: steady_windows.windows
+
+  thermocouple_check:            # drift or failure of the turbine-inlet thermocouple
+    function: thermocouple_check
+    inputs:
+      temperatures: turbine_table.temperatures
+
   summary:
     function: summary
     inputs:
       cycles: cycle_table.cycles
       metadata: recording.metadata
       info: recording.info
+      points: points.points
+      errors: points.errors
+      thermocouple: thermocouple_check.thermocouple
+      temperatures: turbine_table.temperatures
 
 outputs:
   cycles.parquet: cycle_table.cycles
   summary.json: summary.summary
   windows.parquet: steady_windows.windows
   recording.json: steady_windows.recording
+  temperatures.parquet: turbine_table.temperatures
+  points.parquet: points.points
+  points.csv: points.points

@@ -27,7 +27,9 @@ from pydantic import BaseModel, ConfigDict
 
 STAGE_MODULES = ("stages.cycle_metrics", "stages.pegging", "stages.resonance", "stages.trapped_mass",
                  "stages.sensor_mass", "stages.expansion", "stages.filtered_mass", "stages.temperatures", "stages.cycle_table",
-                 "stages.steady_windows", "stages.summary", "stages.speed_density")
+                 "stages.steady_windows", "stages.summary", "stages.speed_density", "stages.exhaust_flow",
+                 "stages.thermal_model", "stages.lut_baseline", "stages.turbine_table", "stages.points",
+                 "stages.thermocouple_check")
 KINDS = ("cycle", "table")
 
 

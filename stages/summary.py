@@ -1,7 +1,8 @@
 """``summary.json``: the run's figures for one recording (keys of the output interface).
 
-The error-table keys (model and look-up table against the thermocouple) need the exhaust
-thermal model, which is not built yet: they are present with value null.
+The error-table keys come from the ``points`` stage: the percentages from the steady windows
+(null without any), the K, K s and K^2 s criteria from the whole time series against the
+turbine-inlet thermocouple (null without one).
 """
 
 from __future__ import annotations
@@ -19,9 +20,25 @@ def _share(values: pl.Series) -> float | None:
     return float(values.mean()) if values.len() else None
 
 
-@stage("summary", kind="table", params=NoParams, inputs=("cycles", "metadata", "info"), outputs=("summary",), version="1")
-def summary(cycles: pl.DataFrame, metadata: dict, info: dict, params: NoParams) -> dict:
-    """Cycles seen, the valid and outlier shares, CAN gaps, calibration state; thermal keys null."""
+def thermal_keys(errors: dict, points: pl.DataFrame) -> dict:
+    """The interface's error keys from the points table and the criteria of the series."""
+    def stat(col: str, how: str):
+        x = points[col].drop_nulls().drop_nans().abs() if points.height and col in points.columns else pl.Series([], dtype=pl.Float64)
+        return (float(x.mean()) if how == "mean" else float(x.max())) if x.len() else None
+
+    model = errors.get("model") or {}
+    return {"mean_abs_err_model_pct": stat("err_model_pct", "mean"), "max_abs_err_model_pct": stat("err_model_pct", "max"),
+            "mean_abs_err_lut_pct": stat("err_lut_pct", "mean"), "max_abs_err_lut_pct": stat("err_lut_pct", "max"),
+            "mae_model_K": model.get("mae_K"), "iae_K_s": model.get("iae_K_s"), "ise_K2_s": model.get("ise_K2_s"),
+            "correlation": model.get("correlation")}
+
+
+@stage("summary", kind="table", params=NoParams, inputs=("cycles", "metadata", "info", "points", "errors", "thermocouple",
+                                                         "temperatures"), outputs=("summary",), version="2")
+def summary(cycles: pl.DataFrame, metadata: dict, info: dict, points: pl.DataFrame, errors: dict, thermocouple: dict,
+            temperatures: pl.DataFrame, params: NoParams) -> dict:
+    """Cycles seen, the valid and outlier shares, CAN gaps, calibration state, the error table's totals,
+    the transient criteria and the thermocouple's diagnosis."""
     quality = info.get("quality", {}) or {}
     can = quality.get("can", {}) or {}
     has_can = bool((info.get("message_counts") or {}).get("/can/frames"))
@@ -34,7 +51,7 @@ def summary(cycles: pl.DataFrame, metadata: dict, info: dict, params: NoParams) 
         "valid_share": _share(cycles["resonance_valid"]) if "resonance_valid" in cycles.columns else None,
         "outlier_share": _share(cycles["outlier"]) if "outlier" in cycles.columns else None,
         "can_gaps": can.get("can_gaps"),
-        **{k: None for k in THERMAL_KEYS},
+        **thermal_keys(errors, points),
         "calibrated": bool(cycles["calibrated"].any()) if "calibrated" in cycles.columns and cycles.height else False,
         "k_b": float(cycles["k_b"][0]) if "k_b" in cycles.columns and cycles.height else None,
         "pegging": sorted(set(cycles["pegging"].to_list())) if "pegging" in cycles.columns else [],
@@ -42,5 +59,17 @@ def summary(cycles: pl.DataFrame, metadata: dict, info: dict, params: NoParams) 
         "can": has_can,
         "not_computed_without_can": not_done,
         "mass_kg_median": float(np.nanmedian(cycles["mass_kg"].to_numpy())) if cycles.height else None,
+        "thermal_calibrated": bool(temperatures["thermal_calibrated"].any())
+        if "thermal_calibrated" in temperatures.columns and temperatures.height else False,
+        "points": points.height,
+        "error_table": errors.get("table3"),
+        "clusters": errors.get("clusters"),
+        "points_mae_model_K": errors.get("points_mae_model_K"),
+        "points_max_abs_err_model_K": errors.get("points_max_abs_err_model_K"),
+        "points_mae_lut_K": errors.get("points_mae_lut_K"),
+        "mean_rel_err_model_series_pct": errors.get("relative_mean_abs_err_model_pct"),
+        "criteria": {k: errors.get(k) for k in ("model", "lut", "lut_adapted", "ekf")},
+        "thermocouple": thermocouple,
     }
+    assert set(THERMAL_KEYS) <= set(out)
     return {"summary": out}

@@ -1,0 +1,105 @@
+"""Turbine-inlet temperature from the cylinder-outlet temperature: the first paper's thermal model.
+
+Eq. 9 (the water-cooled runners, k_w1 k_corr(n, N) of eq. 12), eq. 10 (the manifold wall node,
+an ODE integrated exactly for inputs held over each grid step), eq. 11 (the manifold gas) and the
+thermocouple seen as a first-order lag (eq. 13), with c_p(T, lambda) after Lapuerta. The k_corr
+map's load axis is the IMEP from the pressure trace, so the model needs pressure, speed and lambda
+only, as in the paper. Without a calibration the constants are estimates from pipe-flow heat
+transfer (Dittus-Boelter for a 35 mm x 250 mm runner per cylinder and a 45 mm x 300 mm collector,
+a 3 kg steel manifold with 10 W/(m^2 K) to the cell) and the paper's tau = 3.1 s, and the outputs
+say "uncalibrated". ``adaptation: ekf`` adds an extended Kalman filter that follows a slowly
+varying factor on k_w1 k_corr against the thermocouple (second paper).
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+import polars as pl
+from pydantic import Field
+
+from .physics import exhaust as ex
+from .physics import thermal
+from .physics.maps import Map2D
+from .registry import Params, stage
+
+SPEED_NODES_RPM = (1000.0, 1500.0, 2000.0, 2500.0, 3000.0, 3500.0)
+LOAD_NODES_BAR = (0.0, 5.0, 10.0, 15.0, 20.0, 25.0)
+
+
+class ThermalModelParams(Params):
+    speed_nodes_rpm: tuple[float, ...] = Field(SPEED_NODES_RPM, min_length=1, description="k_corr map, speed axis")
+    load_nodes_bar: tuple[float, ...] = Field(LOAD_NODES_BAR, min_length=1, description="k_corr map, IMEP axis")
+    k_w1_map_W_per_K: tuple[tuple[float, ...], ...] = Field((), description="k_w1 k_corr per node, W/K/(kg/s)^0.8; "
+                                                                           "empty: k_w1_W_per_K everywhere")
+    k_w1_W_per_K: float = Field(74.0, gt=0.0, description="eq. 9, W/K/(kg/s)^0.8")
+    k_w2_W_per_K: float = Field(55.0, gt=0.0, description="eq. 11, W/K/(kg/s)^0.8")
+    k_wg: float = Field(0.037, gt=0.0, description="eq. 10, 1/s/(kg/s)^0.8")
+    k_amb_per_s: float = Field(6.7e-4, ge=0.0, description="eq. 10, 1/s")
+    sensor_tau_s: float = Field(3.1, gt=0.0, description="eq. 13")
+    sensor_gain: float = Field(1.0, gt=0.0, description="eq. 13, K")
+    sensor_flow_exponent: float = Field(0.0, ge=0.0, le=1.5, description="tau = sensor_tau_s (m_dot / 0.05 kg/s)^-exponent; "
+                                                                          "0: the paper's time-invariant eq. 13")
+    calibrated: bool = Field(False, description="set by resotherm calibrate")
+    adaptation: Literal["none", "ekf"] = "none"
+    ekf_event_s: float = Field(1.0, gt=0.0)
+    ekf_q_log_per_s: float = Field(1e-5, gt=0.0, description="random walk of ln(factor on k_w1 k_corr), 1/s")
+    ekf_r_K2: float = Field(1.0, gt=0.0, description="thermocouple noise variance, K^2")
+
+
+def constants(params: ThermalModelParams) -> thermal.ThermalConstants:
+    """The parameter set as the physics' constants (a flat map when none was calibrated)."""
+    nodes = (tuple(params.speed_nodes_rpm), tuple(params.load_nodes_bar))
+    if params.k_w1_map_W_per_K:
+        shape = np.shape(params.k_w1_map_W_per_K)
+        if shape != (len(nodes[0]), len(nodes[1])):
+            raise ValueError(f"k_w1_map_W_per_K is {shape}, the nodes ask for {(len(nodes[0]), len(nodes[1]))}")
+        k_map = Map2D(*nodes, tuple(tuple(r) for r in params.k_w1_map_W_per_K))
+    else:
+        k_map = Map2D.constant(*nodes, params.k_w1_W_per_K)
+    return thermal.ThermalConstants(k_map, params.k_w2_W_per_K, params.k_wg, params.k_amb_per_s, params.sensor_tau_s,
+                                    params.sensor_gain, params.sensor_flow_exponent)
+
+
+def series_arrays(series: pl.DataFrame, load: str = "imep_bar") -> dict[str, np.ndarray]:
+    """The exhaust_flow table as the physics' series (``load_bar`` from the column ``load``)."""
+    s = {k: series[k].to_numpy().astype(float) for k in ("t_s", "t_exp_K", "mdot_exh_kg_s", "lambda", "speed_rpm",
+                                                          "t_cool_K", "t_amb_K")}
+    s["load_bar"] = series[load].to_numpy().astype(float)
+    measured = series["t_turbine_measured_K"]
+    s["t_measured_K"] = None if measured.null_count() == measured.len() else measured.to_numpy().astype(float)
+    return s
+
+
+@stage("thermal_model", kind="table", params=ThermalModelParams, inputs=("series",), outputs=("model",), version="1")
+def thermal_model(series: pl.DataFrame, params: ThermalModelParams) -> dict:
+    """``model``: ``t_s``, ``t_turbine_model_K`` (eq. 11), ``t_turbine_sensor_model_K`` (eq. 13), ``t_st_K``,
+    ``t_wall2_K``, ``k_w1_eff``, the standard uncertainty ``t_turbine_model_u_K`` carried from the
+    cylinder-outlet temperature's, and with ``adaptation: ekf`` the adapted ``t_turbine_model_ekf_K`` and
+    ``k_w1_factor`` (the EKF is fed by the thermocouple: its error against it is a filter's, not a prediction's)."""
+    if series.height == 0 or "t_exp_K" not in series.columns:
+        return {"model": pl.DataFrame(schema={"t_s": pl.Float64, "t_turbine_model_K": pl.Float64,
+                                              "t_turbine_sensor_model_K": pl.Float64})}
+    c = constants(params)
+    s = series_arrays(series)
+    out = thermal.predict(s, c)
+    # sensitivity of T_ti to T_exp at fixed wall: the product of the two nodes' exp(-NTU)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        sens = np.clip((out["t_st_K"] - s["t_cool_K"]) / (s["t_exp_K"] - s["t_cool_K"]), 0.0, 1.0) \
+            * np.clip((out["t_ti_K"] - out["t_wall2_K"]) / (out["t_st_K"] - out["t_wall2_K"]), 0.0, 1.0)
+    model = pl.DataFrame({"t_s": s["t_s"], "t_turbine_model_K": out["t_ti_K"], "t_turbine_sensor_model_K": out["t_sensor_K"],
+                          "t_st_K": out["t_st_K"], "t_wall2_K": out["t_wall2_K"], "k_w1_eff": out["k_w1_eff"],
+                          "t_turbine_model_u_K": series["t_exp_u_K"].to_numpy() * sens,
+                          "thermal_calibrated": np.full(series.height, params.calibrated)})
+    if params.adaptation == "ekf" and s["t_measured_K"] is not None:
+        ekf = thermal.ekf_k_w1_scale(s, c, params.ekf_event_s, params.ekf_q_log_per_s, params.ekf_r_K2)
+        idx = np.clip(np.searchsorted(ekf["t_s"], s["t_s"], side="left"), 0, max(ekf["t_s"].size - 1, 0))
+        if ekf["t_s"].size:
+            adapted = ekf["t_ti_K"][idx]
+            model = model.with_columns(
+                pl.Series("t_turbine_model_ekf_K", adapted), pl.Series("k_w1_factor", np.exp(ekf["theta"][idx])),
+                pl.Series("t_turbine_sensor_model_ekf_K", ex.first_order_sensor_K(
+                    adapted, ex.thermocouple_tau_s(c.tau_s, s["mdot_exh_kg_s"], c.tau_flow_exponent),
+                    thermal.time_step_s(s["t_s"]), adapted[0], c.gain)))
+    return {"model": model}
