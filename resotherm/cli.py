@@ -242,12 +242,15 @@ def run(
 
 @app.command()
 def calibrate(
-    recordings: Annotated[list[Path], typer.Argument(help="Reference recordings or folders: steady, EGR closed.")],
+    recordings: Annotated[list[Path], typer.Argument(help="Reference recordings or folders: steady EGR closed (resonance, "
+                                                           "map points), steps test (thermal dynamics).")],
     out: Annotated[Path, typer.Option(help="The calibration file to write (YAML).")],
     pipeline: Annotated[Optional[Path], typer.Option(help="The pipeline file (default: ./pipeline.yaml).")] = None,
     cache: Annotated[Optional[Path], typer.Option(help="Stage cache folder.")] = None,
 ) -> None:
-    """Identify the engine's resonance calibration (effective k_b) on steady EGR-closed windows against MAF + lambda.
+    """Identify the engine's constants: the resonance calibration (effective k_b) on steady EGR-closed windows
+    against MAF + lambda, then the exhaust thermal model (k_w1 k_corr map, k_w2, k_wg, k_amb, thermocouple tau)
+    and the look-up table against the turbine-inlet thermocouple.
 
     Writes the stage parameters it sets, with units, the recordings used and the fit statistics.
     """
@@ -269,6 +272,15 @@ def calibrate(
     typer.echo(f"{out}: k_b = {doc['resonance']['k_b_effective']['value']:.4f} "
                f"(factor {doc['resonance']['k_b_factor']['value']:.4f} on 1.8412) from {fit['cycles']} cycles in "
                f"{fit['windows']} windows; residual MAD {100 * fit['residual_mad']:.1f} %")
+    thermal = doc.get("thermal", {})
+    if thermal.get("identified"):
+        tf = thermal["fit"]
+        typer.echo(f"{out}: exhaust k_w2 {thermal['k_w2']['value']:.1f} W/K/(kg/s)^0.8, k_wg {thermal['k_wg']['value']:.4g}, "
+                   f"k_amb {thermal['k_amb_per_s']['value']:.3g} 1/s, tau {thermal['tau_s']['value']:.2f} s; "
+                   f"thermocouple residual {tf['residual_rms_K']:.2f} K rms over {len(tf['recordings'])} recordings "
+                   f"({tf['seconds']:.1f} s)" + (f"; LUT from {thermal['lut']['windows']} windows" if "lut" in thermal else ""))
+    else:
+        typer.echo(f"{out}: exhaust thermal model not identified: {thermal.get('why', 'no thermocouple')}")
 
 
 def run_cli() -> None:  # pragma: no cover - console entry point
