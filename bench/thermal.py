@@ -1,0 +1,151 @@
+"""Benchmark: the exhaust thermal model, its identification and the error tables on an engine never tuned on.
+
+Simulates (once, into ``bench/out/thermal/ENGINE/``) the first paper's calibration set, the 39
+nominal map points with EGR closed (held 45 s + 20 s) and the steps test with EGR closed, and the
+evaluation set: the 342-point steady campaign with EGR nominal (another seed) and a WLTP. Then
+``resotherm calibrate`` on the calibration set, ``resotherm run --calibration`` on the evaluation
+set (and the WLTP again with the extended Kalman filter), and prints: the time of the
+identification, the identified constants beside the simulator's hidden ones, Table 3 (model, LUT,
+adapted LUT by kind), the maxima, and on the WLTP the MAE, IAE, ISE and correlation of each
+model against the thermocouple, and of the model's gas temperature against the simulator's truth.
+
+    .venv/bin/python bench/thermal.py [--engine NAME] [--points 342] [--settle-s 30] [--window-s 5]
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+# bench/ingest.py is named like the package it measures: keep this folder off the import path
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import subprocess  # noqa: E402
+import time  # noqa: E402
+
+import numpy as np  # noqa: E402
+import polars as pl  # noqa: E402
+import yaml  # noqa: E402
+
+OUT = Path(__file__).resolve().parent / "out" / "thermal"
+RESOTHERM = [str(Path(sys.executable).parent / "resotherm")]
+MAP_POINTS, RAMP_S = 39, 3.0
+PAPER = {"model": 2.08, "lut": 4.76, "lut_kinds": {"SOI": 4.84, "EGR": 4.91, "p_int": 7.28, "p_rail": 3.17}, "wltp_mae_K": 9.62}
+
+
+def recordings(args) -> dict[str, list[str]]:
+    cal_s = MAP_POINTS * (RAMP_S + 45.0 + 20.0)  # the campaign starts with the map points: keep just them
+    return {
+        "cal-steady": ["--test", "steady", "--egr-mode", "closed", "--duration-s", f"{cal_s:g}", "--seed", "41"],
+        "cal-steps": ["--test", "steps", "--egr-mode", "closed", "--seed", "42"],
+        "eval-steady": ["--test", "steady", "--egr-mode", "nominal", "--points", str(args.points), "--settle-s",
+                        f"{args.settle_s:g}", "--window-s", f"{args.window_s:g}", "--seed", "43"],
+        "eval-wltp": ["--test", "wltp", "--egr-mode", "nominal", "--duration-s", f"{args.wltp_s:g}", "--seed", "44"],
+    }
+
+
+def fmt(x, spec=".2f") -> str:
+    return "  -  " if x is None else format(x, spec)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--engine", default="eval-engine-9")
+    parser.add_argument("--points", type=int, default=342)
+    parser.add_argument("--settle-s", type=float, default=30.0)
+    parser.add_argument("--window-s", type=float, default=5.0)
+    parser.add_argument("--wltp-s", type=float, default=1800.0)
+    args = parser.parse_args()
+    d = OUT / args.engine
+    d.mkdir(parents=True, exist_ok=True)
+    recs = recordings(args)
+    for name, options in recs.items():
+        if not (d / f"{name}.mcap").exists():
+            t0 = time.perf_counter()
+            subprocess.run([*RESOTHERM, "simulate", "--engine", args.engine, "--out", str(d / f"{name}.mcap"), "--quiet",
+                            "--jobs", "2", *options], check=True)
+            print(f"simulated {name}: {time.perf_counter() - t0:.0f} s")
+    cache = ["--cache", str(d / "cache")]
+    t0 = time.perf_counter()
+    subprocess.run([*RESOTHERM, "calibrate", str(d / "cal-steady.mcap"), str(d / "cal-steps.mcap"), "--out", str(d / "cal.yaml"),
+                    *cache], check=True)
+    t_cal = time.perf_counter() - t0
+    evals = [n for n in recs if n.startswith("eval")]
+    subprocess.run([*RESOTHERM, "run", *(str(d / f"{n}.mcap") for n in evals), "--out", str(d / "res"), "--calibration",
+                    str(d / "cal.yaml"), *cache, "--quiet"], check=True)
+    subprocess.run([*RESOTHERM, "run", str(d / "eval-wltp.mcap"), "--out", str(d / "res-ekf"), "--calibration", str(d / "cal.yaml"),
+                    "--set", "thermal_model.adaptation=ekf", *cache, "--quiet"], check=True)
+    cal = yaml.safe_load((d / "cal.yaml").read_text())
+    th = cal["thermal"]
+    print(f"\nengine {args.engine}; calibrate {t_cal:.0f} s in all, of which the thermal identification "
+          f"{th['fit']['seconds']:.1f} s ({th['fit']['evaluations']} model evaluations, {th['fit']['samples']} samples, "
+          f"residual {th['fit']['residual_rms_K']:.2f} K rms)")
+    report_constants(args.engine, th, d)
+    report_steady(d / "res" / "eval-steady")
+    report_wltp(d, args)
+
+
+def report_constants(engine: str, th: dict, d: Path) -> None:
+    from recordings.simulator.engine import Engine
+    from recordings.simulator.exhaust import k_corr
+    from stages.physics.maps import Map2D
+
+    h = Engine(engine).hidden
+    print("\nidentified vs hidden (the simulator's):")
+    for key, hidden in (("k_w2", h.k_w2), ("k_wg", h.k_wg), ("k_amb_per_s", h.k_amb), ("tau_s", h.tc_tau_s),
+                        ("tau_flow_exponent", h.tc_flow_exponent)):
+        v = th[key]["value"]
+        print(f"  {key:18s} {v:10.5g}  hidden {hidden:10.5g}  {100 * (v / hidden - 1):+6.1f} %  "
+              f"(std {th[key]['relative_std']:.3g}, max |corr| {th[key]['max_abs_correlation']:.2f})")
+    kw = th["k_w1_k_corr"]
+    m = Map2D(tuple(kw["speed_nodes_rpm"]), tuple(kw["load_nodes_bar"]), tuple(map(tuple, kw["values"])))
+    pts = pl.read_parquet(d / "res" / "eval-steady" / "points.parquet").filter(pl.col("kind") == "nominal")
+    series = pl.read_parquet(d / "res" / "eval-steady" / "temperatures.parquet")
+    joined = series.join_where(pts.select("point_id", "t_start_s", "t_end_s", "bmep_bar"), pl.col("t_s") >= pl.col("t_start_s"),
+                               pl.col("t_s") <= pl.col("t_end_s")).group_by("point_id").agg(
+        pl.col("speed_rpm").mean(), pl.col("imep_bar").mean(), pl.col("bmep_bar").first())
+    est = m(joined["speed_rpm"].to_numpy(), joined["imep_bar"].to_numpy())
+    true = h.k_w1 * k_corr(Engine(engine), joined["speed_rpm"].to_numpy(), joined["bmep_bar"].to_numpy())
+    rel = 100 * (est / true - 1)
+    print(f"  k_w1 k_corr(n, N) at the {rel.size} nominal points: median {np.median(rel):+.1f} %, "
+          f"range {rel.min():+.1f} .. {rel.max():+.1f} % (absorbs the mass calibration's bias)")
+
+
+def report_steady(folder: Path) -> None:
+    s = json.loads((folder / "summary.json").read_text())
+    t3 = s["error_table"]
+    print(f"\nsteady campaign, {s['points']} points (held out): mean |relative error| in % of kelvin (paper's in brackets)")
+    print("  " + " ".join(f"{c:>9s}" for c in ["", *t3["columns"]]))
+    for row, paper in (("model", {"all": PAPER["model"]}), ("lut", {**PAPER["lut_kinds"], "all": PAPER["lut"]}), ("lut_adapted", {})):
+        cells = [f"{fmt(t3[row][c]):>5s}" + (f" [{paper[c]:.2f}]" if c in paper else "") for c in t3["columns"]]
+        print(f"  {row:>9s} " + " ".join(f"{c:>9s}" for c in cells))
+    print("  count     " + " ".join(f"{t3['count'][c]:>9d}" for c in t3["columns"]))
+    print(f"  model: max {fmt(s['max_abs_err_model_pct'])} % (paper 7.4), MAE {fmt(s['points_mae_model_K'])} K, max "
+          f"{fmt(s['points_max_abs_err_model_K'])} K; LUT: max {fmt(s['max_abs_err_lut_pct'])} % (paper 22.42), "
+          f"MAE {fmt(s['points_mae_lut_K'])} K")
+
+
+def report_wltp(d: Path, args) -> None:
+    s = json.loads((d / "res" / "eval-wltp" / "summary.json").read_text())
+    ekf = json.loads((d / "res-ekf" / "eval-wltp" / "summary.json").read_text())["criteria"]["ekf"]
+    print(f"\nWLTP, {args.wltp_s:g} s (held out), against the thermocouple:")
+    print(f"  {'':22s} {'MAE K':>8s} {'max K':>8s} {'IAE K s':>10s} {'ISE K2 s':>11s} {'corr':>7s}")
+    for name, c in (("model (eq. 9-13)", s["criteria"]["model"]), ("LUT (eq. 15)", s["criteria"]["lut"]),
+                    ("LUT adapted (sigma)", s["criteria"]["lut_adapted"]), ("model + EKF (fed TC)", ekf)):
+        if c:
+            print(f"  {name:22s} {fmt(c['mae_K']):>8s} {fmt(c['max_abs_err_K']):>8s} {fmt(c['iae_K_s'], '.0f'):>10s} "
+                  f"{fmt(c['ise_K2_s'], '.0f'):>11s} {fmt(c['correlation'], '.4f'):>7s}")
+    print(f"  model mean relative error {fmt(s['mean_rel_err_model_series_pct'])} % (paper 1.88 %, MAE {PAPER['wltp_mae_K']} K)")
+    t = pl.read_parquet(d / "res" / "eval-wltp" / "temperatures.parquet")
+    truth = pl.read_parquet(d / "eval-wltp.truth-series.parquet").sort("t_s")
+    j = t.join_asof(truth.select("t_s", "t_turbine_true_K", "t_exp_true_K", "mdot_exh_true_kg_s"), on="t_s")
+    gas = (j["t_turbine_model_K"] - j["t_turbine_true_K"]).drop_nulls().drop_nans()
+    print(f"  model gas temperature vs the simulator's true gas: MAE {gas.abs().mean():.2f} K, bias {gas.mean():+.2f} K; "
+          f"T_exp bias {(j['t_exp_K'] - j['t_exp_true_K']).mean():+.1f} K, m_dot bias "
+          f"{100 * ((j['mdot_exh_kg_s'] / j['mdot_exh_true_kg_s']).median() - 1):+.1f} %")
+
+
+if __name__ == "__main__":
+    main()

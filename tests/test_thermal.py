@@ -1,0 +1,216 @@
+"""The exhaust thermal model (first paper eq. 4-15), its identification and adaptation (second paper)."""
+
+import json
+
+import numpy as np
+import polars as pl
+import pytest
+from scipy.interpolate import RegularGridInterpolator
+from typer.testing import CliRunner
+
+from exhaust_truth import estimator_series, exhaust_truth
+from recordings.simulator.exhaust import k_corr
+from resotherm.cli import app
+from stages.physics import exhaust as ex
+from stages.physics import gas
+from stages.physics.maps import Map2D, adapt_lut, bilinear_weights, correction_at, fit_map, nearest_node
+from stages.physics.thermal import ThermalConstants, criteria, ekf_k_w1_scale, identify, predict
+
+SPEEDS = (1000.0, 1500.0, 2000.0, 2500.0, 3000.0)
+LOADS = (0.0, 5.0, 10.0, 15.0, 20.0, 25.0)
+
+
+# ---------------------------------------------------------------- closed forms
+def test_heat_exchanger_limits_are_inlet_and_wall():
+    """Eq. 4: no exchange leaves the gas as it came; an infinite one brings it to the wall."""
+    T_in, T_w, mdot, cp = 900.0, 360.0, 0.05, 1150.0
+    assert ex.heat_exchanger_outlet_K(T_in, T_w, 1e-9, mdot, cp) == pytest.approx(T_in, abs=1e-6)
+    assert ex.heat_exchanger_outlet_K(T_in, T_w, 1e9, mdot, cp) == pytest.approx(T_w, abs=1e-6)
+    T_out = ex.heat_exchanger_outlet_K(T_in, T_w, 70.0, mdot, cp)
+    assert T_w < T_out < T_in  # the corrected sign: the outlet between wall and inlet
+    assert ex.heat_exchanger_constant(T_in, T_out, T_w, mdot, cp) == pytest.approx(70.0, rel=1e-12)
+
+
+def test_wall_node_converges_to_its_analytic_steady_state():
+    """Eq. 10 at constant inputs: T_w2 -> (a T_gas + k_amb T_amb) / (a + k_amb), exponentially at rate a + k_amb."""
+    dt, mdot, k_wg, k_amb = 0.1, 0.04, 0.1, 1.5e-3
+    t = np.arange(1, 40001) * dt  # 4000 s: 36 time constants
+    T = ex.wall_node_K(np.full(t.size, 800.0), np.full(t.size, 298.0), np.full(t.size, mdot), k_wg, k_amb, dt, 298.0)
+    a = k_wg * mdot**0.8
+    steady = (a * 800.0 + k_amb * 298.0) / (a + k_amb)
+    assert T[-1] == pytest.approx(steady, abs=1e-6)
+    assert ex.wall_steady_state_K(800.0, 298.0, mdot, k_wg, k_amb) == pytest.approx(steady, rel=1e-12)
+    # exact for held inputs: the solution of the ODE at every step, not only in the limit
+    np.testing.assert_allclose(T, steady + (298.0 - steady) * np.exp(-(a + k_amb) * t), rtol=1e-10)
+
+
+def test_thermocouple_step_reaches_63_percent_at_tau():
+    """Eq. 13: a unit step through K / (1 + tau s) is at 1 - 1/e after tau, also with a flow-dependent tau at the reference flow."""
+    dt, tau = 0.01, 3.1
+    t = np.arange(1, 1001) * dt
+    for tau_s in (tau, ex.thermocouple_tau_s(tau, np.full(t.size, 0.05), 0.5)):
+        y = ex.first_order_sensor_K(np.ones(t.size), tau_s, dt, 0.0)
+        assert y[np.argmin(np.abs(t - tau))] == pytest.approx(1.0 - np.exp(-1.0), abs=1e-9)
+    fast = ex.first_order_sensor_K(np.ones(t.size), ex.thermocouple_tau_s(tau, np.full(t.size, 0.2), 0.5), dt, 0.0)
+    assert fast[np.argmin(np.abs(t - tau / 2.0))] == pytest.approx(1.0 - np.exp(-1.0), abs=1e-9)  # 4x the flow: tau / 2
+
+
+def test_chain_at_steady_state_matches_the_nodes_in_closed_form():
+    """Eq. 9-11 held long enough: T_ti from T_st through the wall's steady state, each node per eq. 4."""
+    n = 30000
+    s = {k: np.full(n, v) for k, v in (("T_exp_K", 850.0), ("mdot", 0.06), ("lam", 1.8), ("T_cool", 363.0), ("T_amb", 298.0))}
+    T_st, T_w2, T_ti = ex.turbine_inlet_K(s["T_exp_K"], s["mdot"], s["lam"], s["T_cool"], s["T_amb"], 60.0, 200.0, 0.1, 1.5e-3, 0.1,
+                                          T_wall0_K=298.0)
+    st = ex.heat_exchanger_outlet_K(850.0, 363.0, 60.0, 0.06, gas.cp_J_per_kg_K(850.0, 1.8))
+    w = ex.wall_steady_state_K(st, 298.0, 0.06, 0.1, 1.5e-3)
+    assert T_st[-1] == pytest.approx(st, rel=1e-12)
+    assert T_w2[-1] == pytest.approx(w, abs=1e-6)
+    assert T_ti[-1] == pytest.approx(ex.heat_exchanger_outlet_K(st, w, 200.0, 0.06, gas.cp_J_per_kg_K(st, 1.8)), abs=1e-6)
+
+
+# ---------------------------------------------------------------- maps
+def test_bilinear_map_equals_scipy_inside_and_clamps_outside():
+    rng = np.random.default_rng(0)
+    values = rng.uniform(40.0, 90.0, (len(SPEEDS), len(LOADS)))
+    m = Map2D(SPEEDS, LOADS, tuple(map(tuple, values)))
+    x, y = rng.uniform(1000.0, 3000.0, 500), rng.uniform(0.0, 25.0, 500)
+    np.testing.assert_allclose(m(x, y), RegularGridInterpolator((SPEEDS, LOADS), values)(np.column_stack([x, y])), rtol=1e-12)
+    assert m(5000.0, 40.0) == pytest.approx(values[-1, -1])  # the edge value, not an extrapolation
+    idx, w = bilinear_weights(SPEEDS, LOADS, x, y)
+    np.testing.assert_allclose(w.sum(axis=1), 1.0)
+
+
+def test_fit_map_recovers_a_bilinear_surface():
+    """Data from a surface the grid can represent exactly, noise-free: the fit returns it (smoothing does not bend a plane)."""
+    rng = np.random.default_rng(1)
+    x, y = rng.uniform(1000.0, 3000.0, 400), rng.uniform(0.0, 25.0, 400)
+    plane = lambda x, y: 70.0 - 0.004 * (x - 2000.0) - 1.2 * y  # noqa: E731
+    m = fit_map(SPEEDS, LOADS, x, y, plane(x, y), smoothing=1.0)
+    np.testing.assert_allclose(m(x, y), plane(x, y), rtol=2e-3)  # the weak anchor to the mean costs < 0.2 %
+
+
+def test_lut_adaptation_is_the_papers_recursion_per_element():
+    """delta(i,j) <- sigma delta(i,j) + (1 - sigma) delta, each element on its own events (a loop is the oracle)."""
+    rng = np.random.default_rng(2)
+    node = rng.integers(0, 5, 300)
+    err = rng.normal(10.0, 3.0, 300)
+    sigma = 0.98
+    got = adapt_lut(node, err, sigma)
+    table = np.zeros(5)
+    for i, (k, e) in enumerate(zip(node, err)):
+        table[k] = sigma * table[k] + (1.0 - sigma) * e
+        assert got[i] == pytest.approx(table[k], rel=1e-12)
+    t = np.arange(300.0)
+    # in force at t + 0.5 for element k: the value after its last event at or before t
+    at = correction_at(t, node, got, t + 0.5, node)
+    np.testing.assert_allclose(at, got)
+    assert correction_at(t, node, got, np.array([-1.0]), node[:1])[0] == 0.0
+    assert nearest_node(SPEEDS, LOADS, 1740.0, 11.0) == 1 * len(LOADS) + 2
+
+
+# ---------------------------------------------------------------- identification against the simulator's exhaust
+@pytest.fixture(scope="module")
+def identified():
+    engine, truth, windows = exhaust_truth("thermal-test-engine", seed=3)
+    s = estimator_series(truth)
+    initial = ThermalConstants(Map2D.constant(SPEEDS, LOADS, 74.0), 55.0, 0.037, 6.7e-4, 3.1)
+    return engine, s, windows, identify([s], [windows], SPEEDS, LOADS, initial)
+
+
+def test_identification_recovers_the_hidden_exhaust_constants(identified):
+    """Fed the simulator's true T_exp and m_dot, least squares finds its hidden constants within 10 %.
+
+    k_w1 and k_corr(n, N) are identifiable only as their product (k_w1 is a normalisation of the map);
+    the thermocouple's wall (radiation) error, which eq. 13 does not model, is absorbed mostly by k_w2."""
+    engine, s, windows, ident = identified
+    h, c = engine.hidden, ident.constants
+    assert c.k_wg == pytest.approx(h.k_wg, rel=0.10)
+    assert c.k_amb_per_s == pytest.approx(h.k_amb, rel=0.10)
+    assert c.tau_s == pytest.approx(h.tc_tau_s, rel=0.10)
+    assert c.k_w2 == pytest.approx(h.k_w2, rel=0.10)
+    assert c.tau_flow_exponent == pytest.approx(h.tc_flow_exponent, abs=0.1)
+    ops = np.array([(n, b) for n, b in zip(s["speed_rpm"], s["load_bar"])])[::50]
+    ratio = c.k_w1_map(ops[:, 0], ops[:, 1]) / (h.k_w1 * k_corr(engine, ops[:, 0], ops[:, 1]))
+    assert np.all(np.abs(ratio - 1.0) < 0.10)
+    assert ident.residual_rms_K < 1.5  # the thermocouple's noise (0.3-0.8 K) and its 0.1 K quantisation, and the wall error
+
+
+def test_identified_model_follows_the_thermocouple_through_the_steps(identified):
+    engine, s, windows, ident = identified
+    out = predict(s, ident.constants)
+    c = criteria(s["t_s"], s["t_measured_K"], out["t_sensor_K"])
+    assert c["mae_K"] < 1.5 and c["correlation"] > 0.999
+
+
+def test_ekf_follows_a_slow_change_of_the_runner_heat_transfer(identified):
+    """A runner fouling by 15 % halfway through (the model's own response as data): the EKF's factor moves to 1.15."""
+    engine, s, windows, ident = identified
+    c = ident.constants
+    fouled = Map2D(c.k_w1_map.x_nodes, c.k_w1_map.y_nodes, tuple(tuple(1.15 * v for v in row) for row in c.k_w1_map.values))
+    half = s["t_s"].size // 2
+    first = predict(s, c)["t_sensor_K"]
+    second = predict(s, ThermalConstants(fouled, c.k_w2, c.k_wg, c.k_amb_per_s, c.tau_s, c.gain, c.tau_flow_exponent))["t_sensor_K"]
+    data = dict(s, t_measured_K=np.concatenate([first[:half], second[half:]]) + np.random.default_rng(4).normal(0.0, 0.5, s["t_s"].size))
+    out = ekf_k_w1_scale(data, c, q_log_per_s=1e-4, r_K2=0.25)
+    factor = np.exp(out["theta"])
+    assert np.median(factor[: factor.size // 2 - 60]) == pytest.approx(1.0, abs=0.02)
+    assert np.median(factor[-600:]) == pytest.approx(1.15, abs=0.03)
+
+
+# ---------------------------------------------------------------- the pipeline's outputs
+def test_run_writes_the_thermal_outputs_with_the_interface_columns(tmp_path):
+    result = CliRunner().invoke(app, ["run", "--out", str(tmp_path), "--cache", str(tmp_path / "cache"), "--quiet"])
+    assert result.exit_code == 0, result.output
+    steady, wltp = tmp_path / "steady-2pt", tmp_path / "wltp-tipout"
+    temps = pl.read_parquet(steady / "temperatures.parquet")
+    assert temps.columns[:6] == ["t_s", "t_turbine_model_K", "t_turbine_sensor_model_K", "t_turbine_lut_K", "t_turbine_measured_K",
+                                 "mdot_exh_kg_s"]
+    assert np.allclose(np.diff(temps["t_s"].to_numpy()), 0.1)  # the default 10 Hz grid
+    truth = pl.read_parquet("recordings/samples/steady-2pt.truth-series.parquet").sort("t_s")
+    j = temps.join_asof(truth, on="t_s").filter(pl.col("t_s") > 1.0)
+    # m_dot from the uncalibrated resonance mass: the sum over cylinders of m n / 120 within the mass's own error
+    assert float((j["mdot_exh_kg_s"] / j["mdot_exh_true_kg_s"]).median()) == pytest.approx(1.0, abs=0.5)
+    pts = pl.read_parquet(steady / "points.parquet")
+    assert pts.columns[:10] == ["point_id", "kind", "cluster", "speed_rpm", "bmep_bar", "measured_K", "model_K", "lut_K",
+                                "err_model_pct", "err_lut_pct"]
+    assert pts["point_id"].to_list() == ["M01", "C12-p_int-6"]
+    csv = pl.read_csv(steady / "points.csv")
+    np.testing.assert_allclose(csv["measured_K"].to_numpy(), pts["measured_K"].to_numpy())
+    err = 100 * (pts["model_K"] - pts["measured_K"]) / pts["measured_K"]
+    np.testing.assert_allclose(pts["err_model_pct"].to_numpy(), err.to_numpy())
+    summary = json.loads((steady / "summary.json").read_text())
+    assert summary["mean_abs_err_model_pct"] == pytest.approx(float(err.abs().mean()))
+    assert summary["mean_abs_err_lut_pct"] is None  # no look-up table without a calibration
+    assert summary["thermal_calibrated"] is False
+    w = json.loads((wltp / "summary.json").read_text())
+    assert w["mean_abs_err_model_pct"] is None and w["mae_model_K"] is not None  # no steady window, a thermocouple
+    assert pl.read_parquet(wltp / "points.parquet").height == 0
+
+
+@pytest.fixture(scope="module")
+def drift_runs(tmp_path_factory):
+    d = tmp_path_factory.mktemp("drift")
+    runner = CliRunner()
+    for name, extra in (("drift", ["--fault", "thermocouple-drift=0.1"]), ("clean", [])):
+        r = runner.invoke(app, ["simulate", "--test", "free", "--duration-s", "240", "--seed", "5", "--engine", "drift-engine",
+                                "--out", str(d / f"{name}.mcap"), "--quiet", "--jobs", "2", *extra])
+        assert r.exit_code == 0, r.output
+    r = runner.invoke(app, ["run", str(d / "drift.mcap"), str(d / "clean.mcap"), "--out", str(d / "res"), "--cache",
+                            str(d / "cache"), "--quiet"])
+    assert r.exit_code == 0, r.output
+    return d
+
+
+def test_drifting_thermocouple_is_flagged_with_its_onset(drift_runs):
+    """--fault thermocouple-drift: detected, onset within 60 s of the simulator's (the issue's criterion)."""
+    d = drift_runs
+    onset = json.loads((d / "drift.sim.json").read_text())["thermocouple_drift"]["onset_s"]
+    tc = json.loads((d / "res" / "drift" / "summary.json").read_text())["thermocouple"]
+    assert tc["status"] == "drift"
+    assert abs(tc["onset_s"] - onset) < 60.0
+    assert tc["rate_K_per_s"] == pytest.approx(0.1, rel=0.3)
+
+
+def test_healthy_thermocouple_is_not_flagged(drift_runs):
+    tc = json.loads((drift_runs / "res" / "clean" / "summary.json").read_text())["thermocouple"]
+    assert tc["status"] == "ok", tc
