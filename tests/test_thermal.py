@@ -214,3 +214,46 @@ def test_drifting_thermocouple_is_flagged_with_its_onset(drift_runs):
 def test_healthy_thermocouple_is_not_flagged(drift_runs):
     tc = json.loads((drift_runs / "res" / "clean" / "summary.json").read_text())["thermocouple"]
     assert tc["status"] == "ok", tc
+
+
+def test_calibration_file_sets_the_thermal_model_and_the_table(tmp_path):
+    """``run --calibration`` applies a thermal section like the one calibrate writes: maps as nested lists."""
+    import yaml
+
+    cal = {"calibration_version": 1, "stage_params": {
+        "thermal_model": {"speed_nodes_rpm": list(SPEEDS), "load_nodes_bar": list(LOADS),
+                          "k_w1_map_W_per_K": [[60.0 + i + j for j in range(len(LOADS))] for i in range(len(SPEEDS))],
+                          "k_w2_W_per_K": 200.0, "k_wg": 0.1, "k_amb_per_s": 1.5e-3, "sensor_tau_s": 3.0,
+                          "sensor_flow_exponent": 0.5, "calibrated": True},
+        "lut_baseline": {"speed_nodes_rpm": [1000.0, 3000.0], "load_nodes_bar": [0.0, 20.0],
+                         "delta_T_K": [[150.0, 450.0], [200.0, 500.0]], "sensor_tau_s": 3.0}}}
+    path = tmp_path / "cal.yaml"
+    path.write_text(yaml.safe_dump(cal))
+    result = CliRunner().invoke(app, ["run", "recordings/samples/steady-2pt.mcap", "--out", str(tmp_path / "res"), "--cache",
+                                      str(tmp_path / "cache"), "--calibration", str(path), "--quiet"])
+    assert result.exit_code == 0, result.output
+    summary = json.loads((tmp_path / "res" / "steady-2pt" / "summary.json").read_text())
+    assert summary["thermal_calibrated"] is True
+    t = pl.read_parquet(tmp_path / "res" / "steady-2pt" / "temperatures.parquet")
+    # eq. 15 by hand at one instant: T_int + the bilinear Delta T at that speed and BMEP
+    row = t.row(len(t) // 2, named=True)
+    dT = Map2D((1000.0, 3000.0), (0.0, 20.0), ((150.0, 450.0), (200.0, 500.0)))(row["speed_rpm"], row["bmep_bar"])
+    assert row["t_turbine_lut_K"] == pytest.approx(row["t_int_K"] + dT, rel=1e-12)
+    assert summary["mean_abs_err_lut_pct"] is not None
+    assert t["k_w1_eff"].min() >= 60.0 and t["k_w1_eff"].max() <= 60.0 + len(SPEEDS) + len(LOADS) - 2
+
+
+def test_flat_or_implausible_thermocouple_is_reported_failed():
+    from stages.thermocouple_check import ThermocoupleParams, thermocouple_check
+
+    t = np.arange(0.0, 600.0, 0.1)
+    model = 800.0 + 60.0 * np.sin(2 * np.pi * t / 120.0)
+    stuck = np.where(t < 200.0, model, model[np.searchsorted(t, 200.0)])  # the reading freezes at 200 s
+    table = pl.DataFrame({"t_s": t, "t_turbine_measured_K": stuck, "t_turbine_sensor_model_K": model})
+    out = thermocouple_check(table, ThermocoupleParams())["thermocouple"]
+    assert out["status"] == "failed" and 200.0 <= out["failed_from_s"] <= 200.0 + ThermocoupleParams().flat_s
+    broken = table.with_columns(pl.when(pl.col("t_s") > 300.0).then(-50.0).otherwise(pl.col("t_turbine_measured_K"))
+                                .alias("t_turbine_measured_K"))  # an open circuit reads far below ambient
+    assert thermocouple_check(broken, ThermocoupleParams())["thermocouple"]["status"] == "failed"
+    assert thermocouple_check(table.with_columns(pl.col("t_turbine_sensor_model_K").alias("t_turbine_measured_K")),
+                              ThermocoupleParams())["thermocouple"]["status"] == "ok"
