@@ -83,6 +83,7 @@ def main() -> None:
           f"{th['fit']['seconds']:.1f} s ({th['fit']['evaluations']} model evaluations, {th['fit']['samples']} samples, "
           f"residual {th['fit']['residual_rms_K']:.2f} K rms)")
     report_constants(args.engine, th, d)
+    time_identification_on_campaign(d / "res" / "eval-steady")
     report_steady(d / "res" / "eval-steady")
     report_wltp(d, args)
 
@@ -111,6 +112,23 @@ def report_constants(engine: str, th: dict, d: Path) -> None:
     rel = 100 * (est / true - 1)
     print(f"  k_w1 k_corr(n, N) at the {rel.size} nominal points: median {np.median(rel):+.1f} %, "
           f"range {rel.min():+.1f} .. {rel.max():+.1f} % (absorbs the mass calibration's bias)")
+
+
+def time_identification_on_campaign(folder: Path) -> None:
+    """The same identification on the whole 342-point campaign (its nominal windows start the map): its time."""
+    from stages.physics.thermal import identify
+    from stages.thermal_model import ThermalModelParams, constants, series_arrays
+
+    table = pl.read_parquet(folder / "temperatures.parquet")
+    windows = pl.read_parquet(folder / "windows.parquet").filter(pl.col("kind") == "nominal")
+    p = ThermalModelParams()
+    t0 = time.perf_counter()
+    ident = identify([series_arrays(table)], [list(zip(windows["t_start_s"], windows["t_end_s"]))], p.speed_nodes_rpm,
+                     p.load_nodes_bar, constants(p))
+    c = ident.constants
+    print(f"\nidentification on the {table['t_s'][-1] / 3600:.2f} h campaign itself ({ident.samples} samples): "
+          f"{time.perf_counter() - t0:.1f} s, {ident.cost_evaluations} evaluations, residual {ident.residual_rms_K:.2f} K rms; "
+          f"k_w2 {c.k_w2:.1f}, k_wg {c.k_wg:.4f}, k_amb {c.k_amb_per_s:.3g}, tau {c.tau_s:.2f} s")
 
 
 def report_steady(folder: Path) -> None:
