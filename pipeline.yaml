@@ -164,6 +164,25 @@ stages:
     inputs:
       temperatures: turbine_table.temperatures
 
+  trace_blocks:                  # per block, in the pass: the samples and spectrogram of a few cycles, for inspection
+    function: trace_blocks
+    inputs:
+      batch: recording.pressure
+      engine: recording.engine
+    params:
+      every_cycles: 250                  # one cycle in 250 per cylinder (resotherm run --rrd full: all)
+
+  traces:                        # traces.rrd for the Rerun viewer
+    function: traces
+    inputs:
+      cycles: cycle_table.cycles
+      blocks: trace_blocks.blocks
+      resonance: resonance.resonance
+      temperatures: turbine_table.temperatures
+      windows: steady_windows.windows
+      info: recording.info
+      engine: recording.engine
+
   summary:
     function: summary
     inputs:
@@ -183,3 +202,5 @@ outputs:
   temperatures.parquet: turbine_table.temperatures
   points.parquet: points.points
   points.csv: points.points
+  traces.rrd: traces.rrd
+  blocks.parquet: trace_blocks.blocks

@@ -140,6 +140,26 @@ def _load_pipeline(path: Path, sets: list[str]):
     return pipe
 
 
+def _load_pipeline_sets(pipe, sets: list[str]):
+    from runner.pipeline import parse_set
+
+    return pipe.with_overrides(parse_set(sets))
+
+
+RRD_FILE, RRD_BLOCKS = "traces.rrd", "trace_blocks"
+
+
+def _rrd_mode(pipe, mode: str):
+    """``--rrd``: none drops traces.rrd (and the stages only it needs), full keeps every block."""
+    if mode not in ("none", "summary", "full"):
+        fail("-", "--rrd", f"unknown mode {mode!r}: none, summary or full")
+    if mode == "none":
+        return pipe.without_outputs({RRD_FILE})
+    if mode == "full" and RRD_BLOCKS in pipe.stages:
+        return pipe.with_overrides({RRD_BLOCKS: {"every_cycles": 1}})
+    return pipe
+
+
 @app.command()
 def validate(
     pipeline: Annotated[Optional[Path], typer.Option(help="The pipeline file (default: ./pipeline.yaml).")] = None,
@@ -170,6 +190,8 @@ def run(
     force: Annotated[bool, typer.Option(help="Ignore the cache and every previous result: recompute all.")] = False,
     wait: Annotated[bool, typer.Option(help="Wait for another run writing the same output folder instead of failing.")] = False,
     quiet: Annotated[bool, typer.Option(help="No progress and no per-recording lines.")] = False,
+    rrd: Annotated[str, typer.Option(help="traces.rrd: none, summary (one kept block in 250 per cylinder) or full "
+                                          "(every block).")] = "summary",
 ) -> None:
     """Run the pipeline on recordings; one line per recording (ok / cached / failed and why), RESULTS/batch.json.
 
@@ -205,6 +227,9 @@ def run(
             pipe = pipe.with_overrides(calib["stage_params"])
         except PipelineError as exc:
             fail(str(calibration), "--calibration", "; ".join(i.message for i in exc.issues))
+        if set_:  # --set wins over the calibration
+            pipe = _load_pipeline_sets(pipe, set_)
+    pipe = _rrd_mode(pipe, rrd)
     paths = find_recordings(recordings) if recordings else find_recordings([SAMPLES_DIR])
     if not paths:
         fail(", ".join(str(r) for r in recordings or [SAMPLES_DIR]), "-", "no .mcap recording found")

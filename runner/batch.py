@@ -87,10 +87,28 @@ def run_batch(pipeline: Pipeline, recordings: list[Path], out_root: Path, opt: R
         "counts": {s: sum(1 for r in results if r.status == s) for s in ("ok", "cached", "failed")},
         "recordings": [asdict(r) for r in results],
     }
-    tmp = out_root / f".batch.json.{os.getpid()}.partial"
-    tmp.write_text(json.dumps(summary, indent=2) + "\n")
-    os.replace(tmp, out_root / "batch.json")
+    _replace(out_root / "batch.json", json.dumps(summary, indent=2) + "\n")
+    _replace(out_root / "index.html", _index(summary, out_root))
     return summary
+
+
+def _replace(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.partial")
+    tmp.write_text(text, encoding="utf-8")
+    os.replace(tmp, path)
+
+
+def _index(summary: dict, out_root: Path) -> str:
+    """``index.html``: the batch's recordings with their key figures (from each summary.json that exists)."""
+    from reports.html_report import render_index
+
+    summaries = {}
+    for r in summary["recordings"]:
+        try:
+            summaries[r["stem"]] = json.loads((out_root / r["stem"] / "summary.json").read_text())
+        except (OSError, ValueError):
+            pass  # failed before any result: the index says so
+    return render_index(summary, summaries)
 
 
 def _run_dask(pipeline, recordings, out_root, opt, jobs, scheduler_file, done) -> None:

@@ -58,6 +58,8 @@ class Cache:
             for name, kind in entry["outputs"].items():
                 if kind == "table":
                     out[name] = pl.read_parquet(folder / f"{name}.parquet")
+                elif kind == "bytes":
+                    out[name] = (folder / f"{name}.bin").read_bytes()
                 elif kind == "tables":
                     sub = folder / name
                     out[name] = {p.stem: pl.read_parquet(p) for p in sorted(sub.glob("*.parquet"))}
@@ -85,6 +87,9 @@ class Cache:
                 if isinstance(value, pl.DataFrame):
                     value.write_parquet(tmp / f"{name}.parquet")
                     kinds[name] = "table"
+                elif isinstance(value, bytes):
+                    (tmp / f"{name}.bin").write_bytes(value)
+                    kinds[name] = "bytes"
                 elif isinstance(value, dict) and value and all(isinstance(v, pl.DataFrame) for v in value.values()):
                     (tmp / name).mkdir()
                     for sub, table in value.items():

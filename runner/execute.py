@@ -69,6 +69,14 @@ class StageFailure(Exception):
         self.stage, self.what = stage, what
 
 
+def _report_code_hash() -> str:
+    """The report writers' source: an edited report renders again even where the results are unchanged."""
+    import reports
+
+    folder = Path(reports.__file__).parent
+    return hashlib.sha256(b"".join(p.read_bytes() for p in sorted(folder.glob("*.py")))).hexdigest()[:16]
+
+
 def file_hash(path: Path) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
@@ -130,7 +138,8 @@ def _run_locked(pipeline, path, out_root, stem, opt, result) -> None:
     fingerprint = {"pipeline_hash": pipeline.text_hash, "params": pipeline.params_json(),
                    "calibration": opt.calibration, "tool_version": opt.tool_version,
                    # a stage's code is part of its results: an edited stage invalidates the outputs too
-                   "code": {n: f"{s.spec.version}:{s.spec.code_hash}" for n, s in pipeline.stages.items()}}
+                   "code": {n: f"{s.spec.version}:{s.spec.code_hash}" for n, s in pipeline.stages.items()},
+                   "report_code": _report_code_hash()}
     if (not opt.force and previous and previous.get("status") == "ok"
             and previous.get("input", {}).get("size") == stat.st_size
             and previous.get("input", {}).get("mtime_ns") == stat.st_mtime_ns
@@ -161,6 +170,9 @@ def _run_locked(pipeline, path, out_root, stem, opt, result) -> None:
             "files": files,
             "calibrated": opt.calibration is not None,
         }
+        manifest["report_error"] = _write_report(tmp, {f: values[ref] for f, ref in pipeline.outputs.items()}, manifest)
+        if manifest["report_error"] is None:
+            files.append(REPORT_FILE)
         (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2, default=str) + "\n")
         fsync_tree(tmp)
         publish(tmp, final)
@@ -170,6 +182,21 @@ def _run_locked(pipeline, path, out_root, stem, opt, result) -> None:
     except Exception as exc:  # a bug in a stage or the runner: this recording fails, the batch goes on
         _fail(final, out_root, stem, result, f"-: internal error {type(exc).__name__}: {exc}",
               traceback.format_exc())
+
+
+REPORT_FILE = "report.html"
+
+
+def _write_report(folder: Path, outputs: dict[str, Any], manifest: dict) -> str | None:
+    """``report.html`` beside the outputs; a failure to render costs the report, not the results (returned, and in
+    the manifest)."""
+    from reports.html_report import render_report
+
+    try:
+        (folder / REPORT_FILE).write_text(render_report(outputs, manifest), encoding="utf-8")
+    except Exception as exc:  # a report bug must not lose a night's results
+        return f"{type(exc).__name__}: {exc}"
+    return None
 
 
 def _fail(final: Path, out_root: Path, stem: str, result: RecordingResult, reason: str, details: str = "") -> None:
@@ -188,6 +215,12 @@ def _fail(final: Path, out_root: Path, stem: str, result: RecordingResult, reaso
 
 
 def _write_output(path: Path, value: Any) -> None:
+    if isinstance(value, bytes):
+        path.write_bytes(value)
+        return
+    if isinstance(value, str):
+        path.write_text(value, encoding="utf-8")
+        return
     if path.suffix == ".json":
         path.write_text(json.dumps(value, indent=2, default=str) + "\n")
         return

@@ -42,7 +42,7 @@ RECORDING_INPUTS = {
 }
 TOP_KEYS = {"version", "stages", "outputs"}
 STAGE_KEYS = {"function", "inputs", "params"}
-OUTPUT_SUFFIXES = (".parquet", ".csv", ".json")
+OUTPUT_SUFFIXES = (".parquet", ".csv", ".json", ".rrd", ".html")
 
 
 @dataclass(frozen=True)
@@ -98,6 +98,21 @@ class Pipeline:
         if issues:
             raise PipelineError(issues)
         return Pipeline(self.path, self.text_hash, stages, self.outputs, self.order, self.warnings)
+
+
+    def without_outputs(self, files: set[str]) -> "Pipeline":
+        """A copy that writes none of ``files`` and runs only the stages the remaining outputs need."""
+        outputs = {f: ref for f, ref in self.outputs.items() if f not in files}
+        needed: set[str] = set()
+        todo = [ref.split(".")[0] for ref in outputs.values()]
+        while todo:
+            name = todo.pop()
+            if name in needed or name not in self.stages:
+                continue
+            needed.add(name)
+            todo += [ref.split(".")[0] for ref in self.stages[name].inputs.values() if not ref.startswith("recording.")]
+        stages = {n: st for n, st in self.stages.items() if n in needed}
+        return Pipeline(self.path, self.text_hash, stages, outputs, [n for n in self.order if n in needed], self.warnings)
 
 
 class PipelineError(Exception):

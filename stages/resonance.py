@@ -76,7 +76,7 @@ def _cascade(order: int, wn: float, notches: tuple[float, ...], q: float) -> np.
     return np.concatenate(sections)
 
 
-def _filtered(x: np.ndarray, fs_Hz: np.ndarray, cutoff_Hz: float, order: int, lines_Hz: list[float], q: float) -> np.ndarray:
+def filtered_window(x: np.ndarray, fs_Hz: np.ndarray, cutoff_Hz: float, order: int, lines_Hz: list[float], q: float) -> np.ndarray:
     """Zero-phase Butterworth high-pass and notches at ``lines_Hz`` of each row (one sos cascade,
     scipy sosfiltfilt), designed per group of similar sampling rates."""
     out = np.empty_like(x)
@@ -115,7 +115,7 @@ def background_lines_Hz(x_ref: np.ndarray, fs_Hz: np.ndarray, band_Hz, count: in
     return lines
 
 
-def _slices(x: np.ndarray, slice_samples: int, hop: int):
+def stft_slices(x: np.ndarray, slice_samples: int, hop: int):
     """|STFT| of each row over slices that lie wholly inside it: (rows, freqs, slices), and the slice centres."""
     sft = signal.ShortTimeFFT(signal.windows.hann(slice_samples, sym=False), hop, fs=1.0)
     n = x.shape[-1]
@@ -151,13 +151,13 @@ def resonance(batch, engine: EngineGeometry, params: ResonanceParams) -> dict[st
                          f"{batch.resolution_deg} deg resolution")
     cutoff = 0.7 * params.band_Hz[0]
     p_win = np.nan_to_num(p[:, win].astype(np.float64))
-    xr = _filtered(np.nan_to_num(p[:, ref].astype(np.float64)), fs, cutoff, params.highpass_order, [], params.notch_q)
+    xr = filtered_window(np.nan_to_num(p[:, ref].astype(np.float64)), fs, cutoff, params.highpass_order, [], params.notch_q)
     lines = background_lines_Hz(xr, fs, params.band_Hz, params.notch_background_lines, params.notch_prominence)
-    x = _filtered(p_win, fs, cutoff, params.highpass_order, lines, params.notch_q)
+    x = filtered_window(p_win, fs, cutoff, params.highpass_order, lines, params.notch_q)
     if lines:
-        xr = _filtered(np.nan_to_num(p[:, ref].astype(np.float64)), fs, cutoff, params.highpass_order, lines, params.notch_q)
-    spec, f_norm, centres = _slices(x, params.slice_samples, params.hop_samples)  # (n, F, S)
-    spec_ref, _, _ = _slices(xr, params.slice_samples, params.hop_samples)
+        xr = filtered_window(np.nan_to_num(p[:, ref].astype(np.float64)), fs, cutoff, params.highpass_order, lines, params.notch_q)
+    spec, f_norm, centres = stft_slices(x, params.slice_samples, params.hop_samples)  # (n, F, S)
+    spec_ref, _, _ = stft_slices(xr, params.slice_samples, params.hop_samples)
     background = spec_ref.mean(axis=2, keepdims=True)  # the cycle's non-acoustic lines
     excited = np.clip(spec - background, 0.0, None)
 

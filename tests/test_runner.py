@@ -101,7 +101,7 @@ def test_the_manifest_records_provenance(toy, tmp_path):
     assert m["status"] == "ok" and m["tool_version"] == "9.9" and m["calibrated"] is False
     assert m["pipeline_hash"] == toy.text_hash and len(m["input"]["sha256"]) == 64
     assert m["stages"]["sum"]["params"] == {"scale": 2.0} and len(m["stages"]["sum"]["cache_key"]) == 64
-    assert set(m["files"]) == {"doubled.parquet", "windows.csv", "spare.json"}
+    assert set(m["files"]) == {"doubled.parquet", "windows.csv", "spare.json", "report.html"}  # every run writes its report
     assert all(m["stages"][n]["wall_s"] >= 0 for n in m["stages"]) and res.timings_s
     assert json.loads((tmp_path / "out" / "steady-2pt" / "spare.json").read_text()) == {"rows": 530}
     assert pl.read_csv(tmp_path / "out" / "steady-2pt" / "windows.csv").height == 2

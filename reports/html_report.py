@@ -1,0 +1,273 @@
+"""``report.html``: one self-contained page per recording (inline SVG and CSS, no script, no network).
+
+What an engineer expects from the first paper: a pressure trace with T_cyl and the eq. 3 fit
+(its Fig. 1), the resonance window's spectrogram with the detected line, the mass per cycle raw
+and filtered with the quality index, measured against estimated steady temperatures (parity) with
+the error table laid out as Table 3, the error histograms of model and look-up table, the
+turbine-inlet temperature over time with the model's band, the data quality, and the provenance.
+Everything taken from the recording or the results is HTML-escaped. ``render_index`` makes the
+batch's ``index.html``.
+"""
+
+from __future__ import annotations
+
+import json
+from html import escape
+from typing import Any
+
+import numpy as np
+import polars as pl
+
+from . import svg
+
+KINDS = ("nominal", "SOI", "EGR", "p_int", "p_rail", "all")
+CSS = """
+body{font-family:system-ui,-apple-system,'Segoe UI',sans-serif;margin:24px;color:#222;max-width:1400px}
+h1{font-size:22px}h2{font-size:17px;border-bottom:1px solid #ddd;padding-bottom:3px;margin-top:28px}
+table{border-collapse:collapse;font-size:13px;margin:8px 0}td,th{border:1px solid #ccc;padding:3px 8px;text-align:right}
+th{background:#f1f1f1}td.l,th.l{text-align:left}.grid{display:flex;flex-wrap:wrap;gap:12px}.note{color:#555;font-size:12px}
+.bad{color:#b00020;font-weight:bold}.ok{color:#1b7f3b;font-weight:bold}code{font-size:12px}
+"""
+
+
+def _num(v: Any, spec: str = ".2f") -> str:
+    if v is None or (isinstance(v, float) and not np.isfinite(v)):
+        return "-"
+    return format(v, spec) if isinstance(v, (int, float)) else escape(str(v))
+
+
+def _col(t: pl.DataFrame, name: str) -> np.ndarray:
+    if name not in t.columns or t.height == 0:
+        return np.full(t.height, np.nan)
+    return t[name].cast(pl.Float64).fill_null(np.nan).to_numpy()
+
+
+def _kv_table(rows: list[tuple[str, Any]]) -> str:
+    body = "".join(f'<tr><th class="l">{escape(k)}</th><td class="l">{v if isinstance(v, _Raw) else escape(str(v))}</td></tr>'
+                   for k, v in rows)
+    return f"<table>{body}</table>"
+
+
+class _Raw(str):
+    """Markup already escaped."""
+
+
+def figure_pressure(blocks: pl.DataFrame, cycles: pl.DataFrame, volume_m3=None) -> list[str]:
+    """Fig. 1 of the paper: a kept block's pegged pressure, its T_cyl = p V / (m R) and the eq. 3 fit."""
+    if blocks.height == 0 or cycles.height == 0:
+        return [svg.render(svg.Chart("Pressure trace (no kept block)", "crank angle (deg)", "p (bar)"), "fig-pressure")]
+    kept = blocks.join(cycles.select("cylinder", "log_time_ns", "cycle", "offset_bar", "mass_kg", "k1", "k2", "t_s"),
+                       on=["cylinder", "log_time_ns"], how="inner").filter(pl.col("mass_kg").is_finite())
+    if kept.height == 0:
+        return [svg.render(svg.Chart("Pressure trace (no kept block with a mass)", "crank angle (deg)", "p (bar)"), "fig-pressure")]
+    row = kept.sort("t_s").row(0, named=True)
+    p = np.asarray(row["samples_bar"], dtype=float) - row["offset_bar"]
+    theta = row["theta0_deg"] + row["resolution_deg"] * np.arange(p.size)
+    title = f"cylinder {row['cylinder']}, cycle {row['cycle']} at {row['t_s']:.2f} s"
+    out = [svg.render(svg.Chart(f"Pegged pressure: {title}", "crank angle (deg aTDC)", "p (bar)",
+                                [svg.Series(theta, p, "pegged pressure")]), "fig-pressure")]
+    T = svg.Chart(f"In-cylinder temperature: {title}", "crank angle (deg aTDC)", "T (K)")
+    if volume_m3 is not None:
+        closed = (theta >= -150.0) & (theta <= 150.0)
+        T.series.append(svg.Series(theta[closed], p[closed] * 1e5 * volume_m3(theta[closed]) / (row["mass_kg"] * 286.0),
+                                   "eq. 2: pV/(mR)"))
+    late = (theta >= 100.0) & (theta <= 300.0)
+    k1, k2 = row["k1"], row["k2"]
+    if k1 and k2 and np.isfinite(k1) and np.isfinite(k2):
+        T.series.append(svg.Series(theta[late], k1 * np.clip(p[late] * 1e5, 1.0, None) ** ((k2 - 1.0) / k2),
+                                   f"eq. 3 fit: k1 {k1:.1f}, k2 {k2:.3f}"))
+    out.append(svg.render(T, "fig-tcyl"))
+    return out
+
+
+def figure_spectrogram(blocks: pl.DataFrame, cycles: pl.DataFrame) -> str:
+    if blocks.height == 0 or "spectrogram" not in blocks.columns or int(blocks["spec_bins"][0]) == 0:
+        return svg.heatmap(np.zeros((0, 0)), np.zeros(0), np.zeros(0), "Spectrogram (no kept block)", "", "", "fig-spectrogram")
+    j = blocks.join(cycles.select("cylinder", "log_time_ns", "line_Hz", "cycle"), on=["cylinder", "log_time_ns"], how="left")
+    row = j.row(0, named=True)
+    bins = int(row["spec_bins"])
+    z = np.asarray(row["spectrogram"], dtype=float).reshape(bins, -1)
+    f = np.asarray(row["spec_f_Hz"], dtype=float) / 1e3
+    th = np.asarray(row["spec_theta_deg"], dtype=float)
+    line = row.get("line_Hz")
+    marks = [(th, np.full(th.size, line / 1e3), f"tracked line {line / 1e3:.2f} kHz")] if line and np.isfinite(line) else []
+    return svg.heatmap(z, th, f, f"Resonance window, cylinder {row['cylinder']} cycle {row['cycle']}: |STFT|",
+                       "crank angle (deg aTDC)", "frequency (kHz)", "fig-spectrogram", marks)
+
+
+def figure_mass(cycles: pl.DataFrame) -> list[str]:
+    m = svg.Chart("Trapped mass per cycle: raw (points) and filtered (lines)", "cycle", "mass (mg)")
+    q = svg.Chart("Quality index per cycle (0 clean .. 1 noise)", "cycle", "quality")
+    for i, c in enumerate(sorted(set(cycles["cylinder"].to_list())) if cycles.height else []):
+        t = cycles.filter(pl.col("cylinder") == c).sort("cycle")
+        color = svg.PALETTE[i % len(svg.PALETTE)]
+        x = _col(t, "cycle")
+        m.series.append(svg.Series(x, _col(t, "mass_raw_kg") * 1e6, f"cyl {c} raw", "points", color))
+        m.series.append(svg.Series(x, _col(t, "mass_kg") * 1e6, f"cyl {c} filtered", "line", color))
+        q.series.append(svg.Series(x, _col(t, "quality"), f"cyl {c}", "points", color))
+    return [svg.render(m, "fig-mass"), svg.render(q, "fig-quality")]
+
+
+def figure_parity(points: pl.DataFrame) -> str:
+    c = svg.Chart("Steady points: estimated against measured", "measured (K)", "estimated (K)", diagonal=True)
+    if points.height:
+        c.series.append(svg.Series(_col(points, "measured_K"), _col(points, "model_K"), "pressure-based model", "points"))
+        if np.isfinite(_col(points, "lut_K")).any():
+            c.series.append(svg.Series(_col(points, "measured_K"), _col(points, "lut_K"), "look-up table", "points"))
+    return svg.render(c, "fig-parity")
+
+
+def figure_histograms(points: pl.DataFrame) -> str:
+    values = {"model": _col(points, "err_model_pct")}
+    if np.isfinite(_col(points, "err_lut_pct")).any():
+        values["look-up table"] = _col(points, "err_lut_pct")
+    return svg.histogram(values, "Relative errors at the steady points", "error (% of measured K)", "fig-histogram")
+
+
+def figure_turbine(t: pl.DataFrame) -> str:
+    c = svg.Chart("Turbine-inlet temperature", "time (s)", "T (K)", width=1100, height=340)
+    if t.height:
+        x = _col(t, "t_s")
+        model, u = _col(t, "t_turbine_model_K"), _col(t, "t_turbine_model_u_K")
+        sensor = _col(t, "t_turbine_sensor_model_K")
+        c.series.append(svg.Series(x, sensor - 2 * u, "model +- 2 u (seen by sensor)", "band", "#1f77b4", sensor + 2 * u))
+        c.series.append(svg.Series(x, model, "model (gas)", color="#9467bd"))
+        c.series.append(svg.Series(x, sensor, "model seen by thermocouple", color="#1f77b4"))
+        if np.isfinite(_col(t, "t_turbine_lut_sensor_K")).any():
+            c.series.append(svg.Series(x, _col(t, "t_turbine_lut_sensor_K"), "look-up table", color="#ff7f0e"))
+        c.series.append(svg.Series(x, _col(t, "t_turbine_measured_K"), "thermocouple", color="#d62728"))
+    return svg.render(c, "fig-turbine")
+
+
+def table3(summary: dict) -> str:
+    t3 = summary.get("error_table")
+    if not t3:
+        return '<p class="note">No steady window in this recording: no error table.</p>'
+    head = "".join(f"<th>{escape(k)}</th>" for k in KINDS)
+    rows = ""
+    for name, label in (("model", "pressure-based model"), ("lut", "look-up table"), ("lut_adapted", "look-up table, adapted")):
+        rows += f'<tr><th class="l">{label}</th>' + "".join(f"<td>{_num(t3[name].get(k))}</td>" for k in KINDS) + "</tr>"
+    rows += '<tr><th class="l">points</th>' + "".join(f"<td>{_num(t3['count'].get(k), 'd')}</td>" for k in KINDS) + "</tr>"
+    return (f'<table id="table3"><tr><th class="l">mean |relative error| (%)</th>{head}</tr>{rows}</table>'
+            f'<p class="note">Maximum |error|: model {_num(summary.get("max_abs_err_model_pct"))} %, look-up table '
+            f'{_num(summary.get("max_abs_err_lut_pct"))} %; MAE over the points: model {_num(summary.get("points_mae_model_K"))} K, '
+            f'look-up table {_num(summary.get("points_mae_lut_K"))} K.</p>')
+
+
+def points_table(points: pl.DataFrame) -> str:
+    if points.height == 0:
+        return ""
+    cols = ["point_id", "kind", "cluster", "speed_rpm", "bmep_bar", "measured_K", "model_K", "lut_K", "err_model_pct", "err_lut_pct"]
+    head = "".join(f"<th>{escape(c)}</th>" for c in cols)
+    body = "".join("<tr>" + "".join(f'<td class="l">{escape(str(r[c]))}</td>' if c in ("point_id", "kind") else f"<td>{_num(r[c])}</td>"
+                                    for c in cols) + "</tr>" for r in points.iter_rows(named=True))
+    return f'<details><summary>All {points.height} points</summary><table id="points">{head}{body}</table></details>'
+
+
+def criteria_table(summary: dict) -> str:
+    crit = summary.get("criteria") or {}
+    rows = ""
+    for name, label in (("model", "model"), ("lut", "look-up table"), ("lut_adapted", "look-up table, adapted"), ("ekf", "model + EKF")):
+        c = crit.get(name)
+        if c and c.get("mae_K") is not None:
+            rows += (f'<tr><th class="l">{label}</th><td>{_num(c["mae_K"])}</td><td>{_num(c["max_abs_err_K"])}</td>'
+                     f'<td>{_num(c["iae_K_s"], ".0f")}</td><td>{_num(c["ise_K2_s"], ".0f")}</td><td>{_num(c["correlation"], ".4f")}</td></tr>')
+    if not rows:
+        return '<p class="note">No turbine-inlet thermocouple: no transient criteria.</p>'
+    return ('<table id="criteria"><tr><th class="l">against the thermocouple</th><th>MAE (K)</th><th>max (K)</th><th>IAE (K s)</th>'
+            f"<th>ISE (K² s)</th><th>correlation</th></tr>{rows}</table>")
+
+
+def quality_section(summary: dict, recording: dict) -> str:
+    tc = summary.get("thermocouple") or {}
+    status = tc.get("status", "absent")
+    cls = "ok" if status == "ok" else "bad"
+    tc_text = f'<span class="{cls}">{escape(status)}</span>'
+    if status == "drift":
+        tc_text += escape(f" from {tc.get('onset_s', 0):.0f} s at {tc.get('rate_K_per_s', 0):.3f} K/s")
+    problems = recording.get("problems") or []
+    rows = [("cycles", summary.get("cycles")), ("valid share", _num(summary.get("valid_share"), ".3f")),
+            ("outlier share", _num(summary.get("outlier_share"), ".3f")), ("CAN gaps", summary.get("can_gaps")),
+            ("problems found by ingest", len(problems)), ("turbine-inlet thermocouple", _Raw(tc_text)),
+            ("pegging", ", ".join(summary.get("pegging") or [])),
+            ("not computed without CAN", ", ".join(summary.get("not_computed_without_can") or []) or "-")]
+    plist = "".join(f"<li><code>{escape(json.dumps(p, default=str))}</code></li>" for p in problems[:200])
+    more = f"<li>... and {len(problems) - 200} more</li>" if len(problems) > 200 else ""
+    return _kv_table(rows) + (f"<details><summary>Problems</summary><ul>{plist}{more}</ul></details>" if problems else "")
+
+
+def provenance_section(manifest: dict) -> str:
+    cal = manifest.get("calibration") or {}
+    rows = [("tool version", manifest.get("tool_version")), ("pipeline hash", manifest.get("pipeline_hash")),
+            ("recording", manifest.get("recording")), ("recording sha256", (manifest.get("input") or {}).get("sha256")),
+            ("calibration", f"{cal.get('id', '?')} ({cal.get('created_at', '?')}, engines {cal.get('engine_ids', [])})"
+             if cal else "none: uncalibrated defaults")]
+    params = escape(json.dumps(manifest.get("params", {}), indent=1, default=str))
+    return _kv_table(rows) + f"<details><summary>Stage parameters</summary><pre>{params}</pre></details>"
+
+
+def _volume(recording: dict):
+    """V(theta) of the recording's engine (None if its metadata does not describe one)."""
+    from stages.physics.geometry import EngineGeometry
+
+    try:
+        return EngineGeometry.from_metadata((recording.get("metadata") or {}).get("engine") or {}).volume_m3
+    except ValueError:
+        return None
+
+
+def render_report(outputs: dict[str, Any], manifest: dict) -> str:
+    """The page for one recording from its output files' values (by file name) and its manifest."""
+    empty = pl.DataFrame()
+    cycles = outputs.get("cycles.parquet", empty)
+    temps = outputs.get("temperatures.parquet", empty)
+    points = outputs.get("points.parquet", empty)
+    blocks = outputs.get("blocks.parquet", empty)
+    summary = outputs.get("summary.json", {}) or {}
+    recording = outputs.get("recording.json", {}) or {}
+    meta = recording.get("metadata") or {}
+    volume_m3 = _volume(recording)
+    test = meta.get("test") or {}
+    name = summary.get("recording") or manifest.get("stem") or "recording"
+    calibrated = "calibrated" if summary.get("calibrated") else "uncalibrated resonance"
+    thermal = "calibrated" if summary.get("thermal_calibrated") else "uncalibrated thermal model"
+    head = _kv_table([("test", f"{test.get('test_id', '-')} ({test.get('test_type', '-')}, EGR {test.get('egr_mode', '-')})"),
+                      ("cell / engine", f"{test.get('cell_id', '-')} / {test.get('engine_id', '-')}"),
+                      ("started at", test.get("started_at", "-")), ("state", f"{calibrated}; {thermal}"),
+                      ("mean |error| model / LUT (steady, %)", f"{_num(summary.get('mean_abs_err_model_pct'))} / "
+                                                               f"{_num(summary.get('mean_abs_err_lut_pct'))}"),
+                      ("MAE model against the thermocouple (K)", _num(summary.get("mae_model_K")))])
+    body = [f"<h1>resotherm report: {escape(str(name))}</h1>", head,
+            "<h2>Pressure, in-cylinder temperature and the eq. 3 fit</h2>",
+            '<div class="grid">' + "".join(figure_pressure(blocks, cycles, volume_m3)) + "</div>",
+            "<h2>Resonance</h2>", '<div class="grid">' + figure_spectrogram(blocks, cycles) + "</div>",
+            "<h2>Trapped mass and quality</h2>", '<div class="grid">' + "".join(figure_mass(cycles)) + "</div>",
+            "<h2>Steady points: Table 3</h2>", table3(summary),
+            '<div class="grid">' + figure_parity(points) + figure_histograms(points) + "</div>", points_table(points),
+            "<h2>Turbine-inlet temperature over time</h2>", figure_turbine(temps), criteria_table(summary),
+            "<h2>Data quality</h2>", quality_section(summary, recording),
+            "<h2>Provenance</h2>", provenance_section(manifest)]
+    return ("<!DOCTYPE html><html lang=\"en\"><head><meta charset=\"utf-8\">"
+            f"<title>resotherm: {escape(str(name))}</title><style>{CSS}</style></head><body>" + "".join(body) + "</body></html>")
+
+
+def render_index(batch: dict, summaries: dict[str, dict]) -> str:
+    """``RESULTS/index.html``: every recording of the batch with its status, key figures and a link to its report."""
+    rows = ""
+    for r in batch.get("recordings", []):
+        stem = str(r.get("stem", ""))
+        s = summaries.get(stem) or {}
+        status = str(r.get("status", ""))
+        link = f'<a href="{escape(stem, quote=True)}/report.html">{escape(stem)}</a>' if s else escape(stem)
+        why = escape(str(r.get("reason", ""))) if status == "failed" else ""
+        cls = "bad" if status == "failed" else "ok"
+        rows += (f'<tr><td class="l">{link}</td><td class="l {cls}">{escape(status)}</td><td class="l">{why}</td>'
+                 f"<td>{_num(s.get('cycles'), 'd') if s.get('cycles') is not None else '-'}</td>"
+                 f"<td>{_num(s.get('valid_share'), '.3f')}</td><td>{_num(s.get('mean_abs_err_model_pct'))}</td>"
+                 f"<td>{_num(s.get('mean_abs_err_lut_pct'))}</td><td>{_num(s.get('mae_model_K'))}</td>"
+                 f"<td class=\"l\">{escape(str((s.get('thermocouple') or {}).get('status', '-')))}</td></tr>")
+    head = ("<tr><th class=\"l\">recording</th><th class=\"l\">status</th><th class=\"l\">why</th><th>cycles</th><th>valid share</th>"
+            "<th>model |err| %</th><th>LUT |err| %</th><th>MAE K</th><th class=\"l\">thermocouple</th></tr>")
+    return ("<!DOCTYPE html><html lang=\"en\"><head><meta charset=\"utf-8\"><title>resotherm results</title>"
+            f"<style>{CSS}</style></head><body><h1>resotherm results</h1>"
+            f"<p>{len(batch.get('recordings', []))} recordings</p><table id=\"recordings\">{head}{rows}</table></body></html>")

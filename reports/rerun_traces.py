@@ -1,0 +1,168 @@
+"""``traces.rrd``: the run's traces as a Rerun recording, with a blueprint that opens on a useful layout.
+
+Two timelines: ``time`` (seconds since the recording's first message) and ``engine_cycle`` (each
+cylinder's cycle number). Everything is sent by columns (``send_columns``), one call per entity,
+never one log call per sample. Entities:
+
+- ``cylinders/<c>/mass/{raw,filtered,upper,lower,outliers}``, ``cylinders/<c>/quality``,
+  ``cylinders/<c>/temperature/{t_cyl_evo,t_exh_cyl}``, ``cylinders/<c>/resonance/line_Hz``: per cycle;
+- ``cylinders/<c>/pressure/{raw,pegged}`` (bar over crank angle), ``cylinders/<c>/t_cyl/{gas_law,eq3_fit}``
+  (K over crank angle), ``cylinders/<c>/spectrogram`` (resonance window, frequency x slice) and
+  ``cylinders/<c>/resonance/slices`` (the tracked frequency per slice): for the kept blocks;
+- ``engine/t_turbine/{model,sensor_model,lut,measured,model_upper,model_lower}``, ``engine/mdot_exh_kg_s``,
+  ``engine/can/<signal>``, ``engine/windows`` (the steady windows' start and end as text).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import polars as pl
+import rerun as rr
+import rerun.blueprint as rrb
+
+APP_ID = "resotherm"
+TIME, CYCLE = "time", "engine_cycle"
+CAN_SERIES = ("speed_rpm", "imep_bar", "bmep_bar", "lambda", "t_cool_K", "t_amb_K", "t_int_K")
+
+
+def _f(series: pl.Series) -> np.ndarray:
+    return series.cast(pl.Float64).fill_null(np.nan).to_numpy()
+
+
+def _scalars(rec, path: str, t_s: np.ndarray, values: np.ndarray, cycle: np.ndarray | None = None) -> None:
+    ok = np.isfinite(values)
+    if not ok.any():
+        return
+    indexes = [rr.TimeColumn(TIME, duration=t_s[ok])]
+    if cycle is not None:
+        indexes.append(rr.TimeColumn(CYCLE, sequence=cycle[ok]))
+    rec.send_columns(path, indexes=indexes, columns=rr.Scalars.columns(scalars=values[ok]))
+
+
+def blueprint(cylinders: list[int]) -> rrb.Blueprint:
+    """Pressure and spectrum on the left, mass and temperatures on the right (first cylinder in front)."""
+    c = cylinders[0] if cylinders else 1
+    left = rrb.Vertical(
+        rrb.Spatial2DView(name="pressure (bar over deg)", origin=f"/cylinders/{c}/pressure"),
+        rrb.TensorView(name="resonance window spectrogram", origin=f"/cylinders/{c}/spectrogram"),
+        rrb.Spatial2DView(name="T_cyl and eq. 3 fit (K over deg)", origin=f"/cylinders/{c}/t_cyl"),
+    )
+    right = rrb.Vertical(
+        rrb.TimeSeriesView(name="trapped mass (kg)", origin="/cylinders", contents=[f"/cylinders/{k}/mass/**" for k in cylinders]),
+        rrb.TimeSeriesView(name="quality index", origin="/cylinders", contents=[f"/cylinders/{k}/quality" for k in cylinders]),
+        rrb.TimeSeriesView(name="turbine-inlet temperature (K)", origin="/engine/t_turbine"),
+        rrb.TimeSeriesView(name="exhaust mass flow (kg/s)", origin="/engine/mdot_exh_kg_s"),
+    )
+    return rrb.Blueprint(rrb.Horizontal(left, right, column_shares=[2, 3]), collapse_panels=True)
+
+
+def build_rrd(cycles: pl.DataFrame, blocks: pl.DataFrame, resonance: pl.DataFrame, temperatures: pl.DataFrame,
+              windows: pl.DataFrame, first_log_time_ns: int, volume_m3, recording_id: str) -> bytes:
+    """The recording as RRD bytes (``volume_m3(theta_deg)`` gives the cylinder volume for T_cyl = p V / (m R))."""
+    rec = rr.RecordingStream(APP_ID, recording_id=recording_id)
+    memory = rec.memory_recording()
+    cylinders = sorted(set(cycles["cylinder"].to_list())) if cycles.height else []
+    for c in cylinders:
+        _per_cycle(rec, cycles.filter(pl.col("cylinder") == c).sort("cycle"), c)
+    if blocks.height and cycles.height:
+        kept = blocks.join(cycles.select("cylinder", "log_time_ns", "cycle", "t_s", "offset_bar", "mass_kg", "k1", "k2"),
+                           on=["cylinder", "log_time_ns"], how="inner")
+        if resonance.height:
+            kept = kept.join(resonance.select("cylinder", "log_time_ns", "f_slices_Hz", "theta_slices_deg"),
+                             on=["cylinder", "log_time_ns"], how="left")
+        for c in cylinders:
+            _blocks(rec, kept.filter(pl.col("cylinder") == c).sort("cycle"), c, volume_m3)
+    _engine(rec, temperatures)
+    _windows(rec, windows)
+    rec.send_blueprint(blueprint(cylinders))
+    return memory.drain_as_bytes()
+
+
+def _per_cycle(rec, t: pl.DataFrame, c: int) -> None:
+    ts, cyc = _f(t["t_s"]), t["cycle"].to_numpy()
+    base = f"cylinders/{c}"
+    mass, u = _f(t["mass_kg"]), _f(t["mass_u_kg"]) if "mass_u_kg" in t.columns else np.full(t.height, np.nan)
+    _scalars(rec, f"{base}/mass/raw", ts, _f(t["mass_raw_kg"]), cyc)
+    _scalars(rec, f"{base}/mass/filtered", ts, mass, cyc)
+    _scalars(rec, f"{base}/mass/upper", ts, mass + 2.0 * u, cyc)
+    _scalars(rec, f"{base}/mass/lower", ts, mass - 2.0 * u, cyc)
+    out = t["outlier"].fill_null(False).to_numpy()
+    _scalars(rec, f"{base}/mass/outliers", ts[out], _f(t["mass_raw_kg"])[out], cyc[out])
+    rec.log(f"{base}/mass/outliers", rr.SeriesPoints(markers="cross", marker_sizes=4.0), static=True)
+    rec.log(f"{base}/mass/raw", rr.SeriesLines(widths=0.5), static=True)
+    _scalars(rec, f"{base}/quality", ts, _f(t["quality"]), cyc)
+    _scalars(rec, f"{base}/temperature/t_cyl_evo", ts, _f(t["t_cyl_evo_K"]), cyc)
+    _scalars(rec, f"{base}/temperature/t_exh_cyl", ts, _f(t["t_exh_cyl_K"]), cyc)
+    if "line_Hz" in t.columns:
+        _scalars(rec, f"{base}/resonance/line_Hz", ts, _f(t["line_Hz"]), cyc)
+
+
+def _strips(rec, path: str, t_s, cyc, strips: list[np.ndarray]) -> None:
+    if strips:
+        rec.send_columns(path, indexes=[rr.TimeColumn(TIME, duration=t_s), rr.TimeColumn(CYCLE, sequence=cyc)],
+                         columns=rr.LineStrips2D.columns(strips=strips).partition([1] * len(strips)))
+
+
+def _blocks(rec, k: pl.DataFrame, c: int, volume_m3) -> None:
+    if k.height == 0:
+        return
+    base = f"cylinders/{c}"
+    ts, cyc = _f(k["t_s"]), k["cycle"].to_numpy()
+    raw = np.asarray(k["samples_bar"].to_numpy(), dtype=np.float64)
+    theta = k["theta0_deg"][0] + k["resolution_deg"][0] * np.arange(raw.shape[1])
+    pegged = raw - _f(k["offset_bar"])[:, None]
+    # y grows downwards in a 2D view: plot -p so that pressure rises upwards
+    _strips(rec, f"{base}/pressure/raw", ts, cyc, [np.column_stack([theta, -p]) for p in raw])
+    _strips(rec, f"{base}/pressure/pegged", ts, cyc, [np.column_stack([theta, -p]) for p in pegged])
+    # eq. 2 on the valves-closed part and the eq. 3 fit over 100-300 deg, from the cycle's own mass and (k1, k2)
+    closed = (theta >= -150.0) & (theta <= 150.0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        T_gas = pegged[:, closed] * 1e5 * volume_m3(theta[closed])[None, :] / (_f(k["mass_kg"])[:, None] * 286.0)
+        late = (theta >= 100.0) & (theta <= 300.0)
+        k1, k2 = _f(k["k1"])[:, None], _f(k["k2"])[:, None]
+        T_fit = k1 * np.clip(pegged[:, late] * 1e5, 1.0, None) ** ((k2 - 1.0) / k2)
+    _strips(rec, f"{base}/t_cyl/gas_law", ts, cyc, [np.column_stack([theta[closed], -T]) for T in T_gas])
+    _strips(rec, f"{base}/t_cyl/eq3_fit", ts, cyc, [np.column_stack([theta[late], -T]) for T in T_fit])
+    bins = int(k["spec_bins"][0])
+    if bins:
+        spec = np.asarray(k["spectrogram"].to_numpy(), dtype=np.float32).reshape(k.height, bins, -1)
+        f_top = float(np.asarray(k["spec_f_Hz"][0])[-1])
+        for i in range(k.height):  # one tensor per kept block (a tensor is one row; the per-cycle series go by columns)
+            rec.set_time(TIME, duration=float(ts[i]))
+            rec.set_time(CYCLE, sequence=int(cyc[i]))
+            rec.log(f"{base}/spectrogram", rr.Tensor(spec[i][::-1], dim_names=[f"frequency ({f_top / 1e3:.0f} kHz at top)", "slice"]))
+        rec.reset_time()
+    if "f_slices_Hz" in k.columns and k["f_slices_Hz"].null_count() < k.height:
+        f = np.asarray(k["f_slices_Hz"].to_numpy(), dtype=np.float64)
+        th = np.asarray(k["theta_slices_deg"].to_numpy(), dtype=np.float64)
+        pts = [np.column_stack([a[np.isfinite(b)], -b[np.isfinite(b)] / 100.0]) for a, b in zip(th, f)]
+        rec.send_columns(f"{base}/resonance/slices", indexes=[rr.TimeColumn(TIME, duration=ts), rr.TimeColumn(CYCLE, sequence=cyc)],
+                         columns=rr.Points2D.columns(positions=np.concatenate(pts)).partition([len(p) for p in pts]))
+
+
+def _engine(rec, t: pl.DataFrame) -> None:
+    if t.height == 0:
+        return
+    ts = _f(t["t_s"])
+    for name, col in (("model", "t_turbine_model_K"), ("sensor_model", "t_turbine_sensor_model_K"), ("lut", "t_turbine_lut_K"),
+                      ("measured", "t_turbine_measured_K")):
+        if col in t.columns:
+            _scalars(rec, f"engine/t_turbine/{name}", ts, _f(t[col]))
+    if "t_turbine_model_u_K" in t.columns:
+        u = _f(t["t_turbine_model_u_K"])
+        _scalars(rec, "engine/t_turbine/model_upper", ts, _f(t["t_turbine_model_K"]) + 2.0 * u)
+        _scalars(rec, "engine/t_turbine/model_lower", ts, _f(t["t_turbine_model_K"]) - 2.0 * u)
+    _scalars(rec, "engine/mdot_exh_kg_s", ts, _f(t["mdot_exh_kg_s"]))
+    for col in CAN_SERIES:
+        if col in t.columns:
+            _scalars(rec, f"engine/can/{col}", ts, _f(t[col]))
+
+
+def _windows(rec, w: pl.DataFrame) -> None:
+    if w.height == 0:
+        return
+    t = np.concatenate([_f(w["t_start_s"]), _f(w["t_end_s"])])
+    text = [f"{p} ({k}) start" for p, k in zip(w["point_id"], w["kind"])] + [f"{p} ({k}) end" for p, k in zip(w["point_id"], w["kind"])]
+    order = np.argsort(t, kind="stable")
+    rec.send_columns("engine/windows", indexes=[rr.TimeColumn(TIME, duration=t[order])],
+                     columns=rr.TextLog.columns(text=[text[i] for i in order]))

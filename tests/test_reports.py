@@ -1,0 +1,148 @@
+"""What engineers open: traces.rrd read back with Rerun's own reader, report.html drawn in headless Chromium,
+the batch index, and hostile strings escaped."""
+
+import json
+import shutil
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+import pytest
+from typer.testing import CliRunner
+
+from reports.html_report import render_index, render_report
+from resotherm.cli import app
+
+SAMPLE = "recordings/samples/steady-2pt.mcap"
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+
+
+@pytest.fixture(scope="module")
+def results(tmp_path_factory):
+    out = tmp_path_factory.mktemp("reports")
+    r = CliRunner().invoke(app, ["run", "--out", str(out / "res"), "--no-cache", "--quiet"])
+    assert r.exit_code == 0, r.output
+    return out / "res"
+
+
+def rrd_rows(path: Path) -> tuple[Counter, dict, list]:
+    import rerun.chunk as rc
+
+    reader = rc.RrdReader(str(path))
+    rows, first = Counter(), {}
+    for chunk in reader.stream():
+        if chunk.is_static:  # the series' styles
+            continue
+        rows[chunk.entity_path] += chunk.num_rows
+        batch = chunk.to_record_batch()
+        if "Scalars:scalars" in batch.schema.names and chunk.entity_path not in first:
+            times = batch.column("time").cast("int64").to_pylist() if "time" in batch.schema.names else None  # ns
+            first[chunk.entity_path] = (times, [v[0] for v in batch.column("Scalars:scalars").to_pylist()])
+    return rows, first, reader.blueprints()
+
+
+def test_rrd_holds_the_per_cycle_and_engine_traces(results):
+    rows, first, blueprints = rrd_rows(results / "steady-2pt" / "traces.rrd")
+    cycles = pl.read_parquet(results / "steady-2pt" / "cycles.parquet")
+    for c in range(1, 5):
+        mine = cycles.filter(pl.col("cylinder") == c)
+        assert rows[f"/cylinders/{c}/mass/filtered"] == mine["mass_kg"].is_finite().sum()
+        assert rows[f"/cylinders/{c}/mass/outliers"] == mine["outlier"].sum()
+        assert rows[f"/cylinders/{c}/pressure/raw"] >= 1 and rows[f"/cylinders/{c}/spectrogram"] >= 1
+    temps = pl.read_parquet(results / "steady-2pt" / "temperatures.parquet")
+    assert rows["/engine/t_turbine/measured"] == temps["t_turbine_measured_K"].is_finite().sum()
+    assert rows["/engine/windows"] == 2 * 2  # two windows, start and end
+    # a value: cylinder 1's filtered mass, in time order, equals cycles.parquet's
+    times, values = first["/cylinders/1/mass/filtered"]
+    mine = cycles.filter((pl.col("cylinder") == 1) & pl.col("mass_kg").is_finite()).sort("t_s")
+    got = np.array(values)[np.argsort(times, kind="stable")]
+    np.testing.assert_allclose(got, mine["mass_kg"].to_numpy()[: got.size], rtol=1e-12)
+    assert len(blueprints) == 1  # the default layout travels with the data
+
+
+def test_rrd_modes_none_and_full(tmp_path):
+    runner = CliRunner()
+    r = runner.invoke(app, ["run", SAMPLE, "--out", str(tmp_path / "none"), "--no-cache", "--quiet", "--rrd", "none"])
+    assert r.exit_code == 0, r.output
+    assert not (tmp_path / "none" / "steady-2pt" / "traces.rrd").exists()
+    assert (tmp_path / "none" / "steady-2pt" / "report.html").exists()
+    r = runner.invoke(app, ["run", SAMPLE, "--out", str(tmp_path / "full"), "--no-cache", "--quiet", "--rrd", "full"])
+    assert r.exit_code == 0, r.output
+    rows, _, _ = rrd_rows(tmp_path / "full" / "steady-2pt" / "traces.rrd")
+    cycles = pl.read_parquet(tmp_path / "full" / "steady-2pt" / "cycles.parquet")
+    assert rows["/cylinders/1/pressure/raw"] == cycles.filter(pl.col("cylinder") == 1).height  # every block
+    r = runner.invoke(app, ["run", SAMPLE, "--out", str(tmp_path / "bad"), "--no-cache", "--quiet", "--rrd", "some"])
+    assert r.exit_code == 2 and "--rrd" in r.output
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="Debian's chromium is not installed here (.ci/run installs it where apt can)")
+def test_report_renders_in_headless_chromium(results):
+    from playwright.sync_api import sync_playwright
+
+    page_file = results / "steady-2pt" / "report.html"
+    points = pl.read_parquet(results / "steady-2pt" / "points.parquet")
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=[
+            "--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update", "--disable-sync",
+            "--no-first-run"])
+        try:
+            page = browser.new_page()
+            errors = []
+            page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+            page.on("pageerror", lambda e: errors.append(str(e)))
+            page.on("request", lambda r: errors.append(f"network: {r.url}") if not r.url.startswith("file:") else None)
+            page.goto(page_file.as_uri())
+            assert errors == []
+            ids = {"fig-pressure", "fig-tcyl", "fig-spectrogram", "fig-mass", "fig-quality", "fig-parity", "fig-histogram",
+                   "fig-turbine"}
+            for fig in ids:
+                box = page.locator(f"#{fig}").bounding_box()
+                assert box and box["width"] > 100 and box["height"] > 100, fig
+                assert page.locator(f"#{fig} polyline, #{fig} circle, #{fig} rect").count() > 1, fig  # something drawn
+            t3 = page.locator("#table3 tr").nth(1).locator("td").all_inner_texts()
+            assert float(t3[-1]) == pytest.approx(points["err_model_pct"].abs().mean(), abs=0.005)  # Table 3's 'all'
+            page.locator("#points").evaluate("e => e.closest('details').open = true")
+            cells = page.locator("#points tr").nth(1).locator("td").all_inner_texts()
+            assert cells[0] == points["point_id"][0]
+            assert float(cells[5]) == pytest.approx(points["measured_K"][0], abs=0.005)
+            index = results / "index.html"
+            page.goto(index.as_uri())
+            assert page.locator("#recordings a").count() == 2
+            assert errors == []
+        finally:
+            browser.close()
+
+
+def test_report_and_index_escape_what_comes_from_the_recording(results):
+    hostile = '<script>alert("x")</script>'
+    outputs = {
+        "summary.json": json.loads((results / "steady-2pt" / "summary.json").read_text()) | {"recording": hostile},
+        "recording.json": {"metadata": {"test": {"test_id": hostile, "cell_id": '"><img src=x onerror=alert(1)>'},
+                                        "engine": {"cylinders": "4"}}, "problems": [{"what": hostile}]},
+        "points.parquet": pl.read_parquet(results / "steady-2pt" / "points.parquet").with_columns(
+            pl.lit("../../etc/passwd<b>").alias("point_id")),
+        "cycles.parquet": pl.read_parquet(results / "steady-2pt" / "cycles.parquet"),
+        "temperatures.parquet": pl.read_parquet(results / "steady-2pt" / "temperatures.parquet"),
+        "blocks.parquet": pl.read_parquet(results / "steady-2pt" / "blocks.parquet"),
+    }
+    page = render_report(outputs, {"tool_version": hostile, "params": {"x": hostile}})
+    assert "<script" not in page and "<img" not in page and "<b>" not in page
+    assert "&lt;script&gt;" in page and "../../etc/passwd&lt;b&gt;" in page
+    index = render_index({"recordings": [{"stem": '"><script>x</script>', "status": "failed", "reason": hostile}]}, {})
+    assert "<script" not in index
+
+
+def test_a_report_failure_keeps_the_results(tmp_path, monkeypatch):
+    """A bug in the report writer costs the report, not the night's tables; the manifest says why."""
+    import reports.html_report
+
+    def broken(*a, **k):
+        raise RuntimeError("boom")
+
+    monkeypatch.setattr(reports.html_report, "render_report", broken)
+    r = CliRunner().invoke(app, ["run", SAMPLE, "--out", str(tmp_path), "--no-cache", "--quiet"])
+    assert r.exit_code == 0, r.output
+    manifest = json.loads((tmp_path / "steady-2pt" / "manifest.json").read_text())
+    assert manifest["report_error"] == "RuntimeError: boom"
+    assert (tmp_path / "steady-2pt" / "cycles.parquet").exists() and not (tmp_path / "steady-2pt" / "report.html").exists()
