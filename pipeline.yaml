@@ -183,6 +183,13 @@ stages:
       info: recording.info
       engine: recording.engine
 
+  mdf4_export:                   # results.mf4, only with resotherm run --export mdf4
+    function: mdf4_export
+    inputs:
+      cycles: cycle_table.cycles
+      temperatures: turbine_table.temperatures
+      info: recording.info
+
   summary:
     function: summary
     inputs:
@@ -204,3 +211,4 @@ outputs:
   points.csv: points.points
   traces.rrd: traces.rrd
   blocks.parquet: trace_blocks.blocks
+  results.mf4: mdf4_export.mf4             # written with --export mdf4

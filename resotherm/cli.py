@@ -160,6 +160,17 @@ def _rrd_mode(pipe, mode: str):
     return pipe
 
 
+EXPORTS = {"mdf4": "results.mf4"}
+
+
+def _exports(pipe, formats: list[str]):
+    """``--export``: the export files are written only when asked for."""
+    unknown = sorted(set(formats) - set(EXPORTS))
+    if unknown:
+        fail("-", "--export", f"unknown format {', '.join(unknown)}: {', '.join(EXPORTS)}")
+    return pipe.without_outputs({f for k, f in EXPORTS.items() if k not in formats})
+
+
 @app.command()
 def validate(
     pipeline: Annotated[Optional[Path], typer.Option(help="The pipeline file (default: ./pipeline.yaml).")] = None,
@@ -192,6 +203,7 @@ def run(
     quiet: Annotated[bool, typer.Option(help="No progress and no per-recording lines.")] = False,
     rrd: Annotated[str, typer.Option(help="traces.rrd: none, summary (one kept block in 250 per cylinder) or full "
                                           "(every block).")] = "summary",
+    export: Annotated[Optional[list[str]], typer.Option(help="Also write: mdf4 (results.mf4, repeatable for more formats).")] = None,
 ) -> None:
     """Run the pipeline on recordings; one line per recording (ok / cached / failed and why), RESULTS/batch.json.
 
@@ -230,6 +242,7 @@ def run(
         if set_:  # --set wins over the calibration
             pipe = _load_pipeline_sets(pipe, set_)
     pipe = _rrd_mode(pipe, rrd)
+    pipe = _exports(pipe, export or [])
     paths = find_recordings(recordings) if recordings else find_recordings([SAMPLES_DIR])
     if not paths:
         fail(", ".join(str(r) for r in recordings or [SAMPLES_DIR]), "-", "no .mcap recording found")
@@ -285,7 +298,7 @@ def calibrate(
 
     from . import __version__ as tool_version
 
-    pipe = _load_pipeline(_pipeline_path(pipeline), [])
+    pipe = _exports(_rrd_mode(_load_pipeline(_pipeline_path(pipeline), []), "none"), [])  # tables only
     paths = find_recordings(recordings)
     if not paths:
         fail(", ".join(map(str, recordings)), "-", "no .mcap recording found")

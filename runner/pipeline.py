@@ -42,7 +42,7 @@ RECORDING_INPUTS = {
 }
 TOP_KEYS = {"version", "stages", "outputs"}
 STAGE_KEYS = {"function", "inputs", "params"}
-OUTPUT_SUFFIXES = (".parquet", ".csv", ".json", ".rrd", ".html")
+OUTPUT_SUFFIXES = (".parquet", ".csv", ".json", ".rrd", ".html", ".mf4")
 
 
 @dataclass(frozen=True)

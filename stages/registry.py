@@ -29,7 +29,8 @@ STAGE_MODULES = ("stages.cycle_metrics", "stages.pegging", "stages.resonance", "
                  "stages.sensor_mass", "stages.expansion", "stages.filtered_mass", "stages.temperatures", "stages.cycle_table",
                  "stages.steady_windows", "stages.summary", "stages.speed_density", "stages.exhaust_flow",
                  "stages.thermal_model", "stages.lut_baseline", "stages.turbine_table", "stages.points",
-                 "stages.thermocouple_check", "stages.trace_blocks", "stages.traces")
+                 "stages.thermocouple_check", "stages.trace_blocks", "stages.traces",
+                 "stages.mdf4_export")
 KINDS = ("cycle", "table")
 
 

@@ -146,3 +146,25 @@ def test_a_report_failure_keeps_the_results(tmp_path, monkeypatch):
     manifest = json.loads((tmp_path / "steady-2pt" / "manifest.json").read_text())
     assert manifest["report_error"] == "RuntimeError: boom"
     assert (tmp_path / "steady-2pt" / "cycles.parquet").exists() and not (tmp_path / "steady-2pt" / "report.html").exists()
+
+
+def test_mdf4_export_reads_back_with_asammdf(tmp_path):
+    from asammdf import MDF
+
+    r = CliRunner().invoke(app, ["run", SAMPLE, "--out", str(tmp_path), "--no-cache", "--quiet", "--rrd", "none", "--export", "mdf4"])
+    assert r.exit_code == 0, r.output
+    folder = tmp_path / "steady-2pt"
+    mdf = MDF(str(folder / "results.mf4"))
+    cycles = pl.read_parquet(folder / "cycles.parquet").filter(pl.col("cylinder") == 2).sort("t_s")
+    mass = mdf.get("mass_kg_cyl2")
+    assert mass.unit == "kg"
+    np.testing.assert_array_equal(mass.samples, cycles["mass_kg"].fill_null(np.nan).to_numpy())
+    np.testing.assert_array_equal(mass.timestamps, cycles["t_s"].to_numpy())
+    temps = pl.read_parquet(folder / "temperatures.parquet")
+    model = mdf.get("t_turbine_model_K")
+    assert model.unit == "K"
+    np.testing.assert_array_equal(model.samples, temps["t_turbine_model_K"].to_numpy())
+    assert {f"imep_bar_cyl{c}" for c in range(1, 5)} <= set(mdf.channels_db)
+    mdf.close()
+    r = CliRunner().invoke(app, ["run", SAMPLE, "--out", str(tmp_path / "x"), "--no-cache", "--quiet", "--export", "csv3"])
+    assert r.exit_code == 2 and "--export" in r.output

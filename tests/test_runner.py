@@ -196,7 +196,7 @@ def test_the_real_pipeline_on_the_samples(tmp_path):
                              "--cache", str(tmp_path / "c"), "--quiet"])
     runs = json.loads((tmp_path / "r" / "batch.json").read_text())["recordings"]
     assert [r["executed"] for r in runs] == [[], []]
-    every_stage = sorted(load(ROOT / "pipeline.yaml").stages)
+    every_stage = sorted(load(ROOT / "pipeline.yaml").without_outputs({"results.mf4"}).stages)  # no --export: no mdf4 stage
     assert [sorted(r["from_cache"]) for r in runs] == [every_stage] * 2
 
 

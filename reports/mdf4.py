@@ -1,0 +1,52 @@
+"""``results.mf4``: the per-cycle and time-series results as ASAM MDF 4 (asammdf), for AVL Concerto, ETAS and
+Vector users. One channel group per cylinder (its cycles on the time of each block) and one for the
+time grid of ``temperatures.parquet``; channel names carry the cylinder, units come from the column
+names' unit suffixes."""
+
+from __future__ import annotations
+
+import io
+
+import numpy as np
+import polars as pl
+
+UNITS = (("_kg_s", "kg/s"), ("_kg_m3", "kg/m^3"), ("_kg", "kg"), ("_K", "K"), ("_bar", "bar"), ("_rpm", "rpm"),
+         ("_Hz", "Hz"), ("_Pa", "Pa"), ("_pct", "%"), ("_deg", "deg"), ("_s", "s"))
+CYCLE_CHANNELS = ("speed_rpm", "imep_bar", "pmax_bar", "mass_raw_kg", "quality", "outlier", "mass_kg", "t_cyl_evo_K", "k1", "k2",
+                  "t_exh_cyl_K", "mass_sensor_kg", "mass_u_kg", "t_exh_cyl_u_K", "line_Hz", "excitation_ratio")
+
+
+def unit_of(name: str) -> str:
+    return next((u for suffix, u in UNITS if name.endswith(suffix)), "")
+
+
+def _signals(table: pl.DataFrame, columns, t: np.ndarray, suffix: str = ""):
+    from asammdf import Signal
+
+    out = []
+    for col in columns:
+        if col not in table.columns or not table[col].dtype.is_numeric() and table[col].dtype != pl.Boolean:
+            continue
+        values = table[col].cast(pl.Float64).fill_null(np.nan).to_numpy()
+        out.append(Signal(values, t, name=f"{col}{suffix}", unit=unit_of(col), comment=f"resotherm {col}"))
+    return out
+
+
+def build_mdf4(cycles: pl.DataFrame, temperatures: pl.DataFrame, recording: str) -> bytes:
+    """The MDF 4.10 file as bytes."""
+    from asammdf import MDF
+
+    mdf = MDF(version="4.10")
+    for c in sorted(set(cycles["cylinder"].to_list())) if cycles.height else []:
+        mine = cycles.filter(pl.col("cylinder") == c).sort("t_s")
+        signals = _signals(mine, ("cycle", *CYCLE_CHANNELS), mine["t_s"].to_numpy(), f"_cyl{c}")
+        if signals:
+            mdf.append(signals, comment=f"{recording}: cylinder {c}, one sample per engine cycle", common_timebase=True)
+    if temperatures.height:
+        cols = [c for c in temperatures.columns if c != "t_s"]
+        signals = _signals(temperatures, cols, temperatures["t_s"].to_numpy())
+        if signals:
+            mdf.append(signals, comment=f"{recording}: time series (temperatures.parquet)", common_timebase=True)
+    buffer = io.BytesIO()
+    mdf.save(buffer)
+    return buffer.getvalue()
