@@ -243,12 +243,20 @@ def render_report(outputs: dict[str, Any], manifest: dict) -> str:
             "<h2>Resonance</h2>", '<div class="grid">' + figure_spectrogram(blocks, cycles) + "</div>",
             "<h2>Trapped mass and quality</h2>", '<div class="grid">' + "".join(figure_mass(cycles)) + "</div>",
             "<h2>Steady points: Table 3</h2>", table3(summary),
-            '<div class="grid">' + figure_parity(points) + figure_histograms(points) + "</div>", points_table(points),
+            ('<div class="grid">' + figure_parity(points) + figure_histograms(points) + "</div>" if points.height else ""),
+            points_table(points),
             "<h2>Turbine-inlet temperature over time</h2>", figure_turbine(temps), criteria_table(summary),
             "<h2>Data quality</h2>", quality_section(summary, recording),
             "<h2>Provenance</h2>", provenance_section(manifest)]
     return ("<!DOCTYPE html><html lang=\"en\"><head><meta charset=\"utf-8\">"
             f"<title>resotherm: {escape(str(name))}</title><style>{CSS}</style></head><body>" + "".join(body) + "</body></html>")
+
+
+def _calibration_state(s: dict) -> str:
+    if not s:
+        return "-"
+    return {(True, True): "calibrated", (True, False): "resonance only", (False, True): "thermal only",
+            (False, False): "uncalibrated"}[(bool(s.get("calibrated")), bool(s.get("thermal_calibrated")))]
 
 
 def render_index(batch: dict, summaries: dict[str, dict]) -> str:
@@ -265,9 +273,12 @@ def render_index(batch: dict, summaries: dict[str, dict]) -> str:
                  f"<td>{_num(s.get('cycles'), 'd') if s.get('cycles') is not None else '-'}</td>"
                  f"<td>{_num(s.get('valid_share'), '.3f')}</td><td>{_num(s.get('mean_abs_err_model_pct'))}</td>"
                  f"<td>{_num(s.get('mean_abs_err_lut_pct'))}</td><td>{_num(s.get('mae_model_K'))}</td>"
-                 f"<td class=\"l\">{escape(str((s.get('thermocouple') or {}).get('status', '-')))}</td></tr>")
+                 f"<td class=\"l\">{escape(str((s.get('thermocouple') or {}).get('status', '-')))}</td>"
+                 f"<td class=\"l\">{_calibration_state(s)}</td></tr>")
     head = ("<tr><th class=\"l\">recording</th><th class=\"l\">status</th><th class=\"l\">why</th><th>cycles</th><th>valid share</th>"
-            "<th>model |err| %</th><th>LUT |err| %</th><th>MAE K</th><th class=\"l\">thermocouple</th></tr>")
+            "<th>model |err| %</th><th>LUT |err| %</th><th>MAE K</th><th class=\"l\">thermocouple</th>"
+            "<th class=\"l\">calibration</th></tr>")
     return ("<!DOCTYPE html><html lang=\"en\"><head><meta charset=\"utf-8\"><title>resotherm results</title>"
             f"<style>{CSS}</style></head><body><h1>resotherm results</h1>"
-            f"<p>{len(batch.get('recordings', []))} recordings</p><table id=\"recordings\">{head}{rows}</table></body></html>")
+            f"<p>{len(batch.get('recordings', []))} recordings, batch started {escape(str(batch.get('started_at', '-')))}, "
+            f"{escape(str(batch.get('counts', {})))}</p><table id=\"recordings\">{head}{rows}</table></body></html>")

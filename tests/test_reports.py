@@ -77,7 +77,7 @@ def test_rrd_modes_none_and_full(tmp_path):
 
 
 @pytest.mark.skipif(CHROMIUM is None, reason="Debian's chromium is not installed here (.ci/run installs it where apt can)")
-def test_report_renders_in_headless_chromium(results):
+def test_report_renders_in_headless_chromium(results, tmp_path):
     from playwright.sync_api import sync_playwright
 
     page_file = results / "steady-2pt" / "report.html"
@@ -106,10 +106,14 @@ def test_report_renders_in_headless_chromium(results):
             cells = page.locator("#points tr").nth(1).locator("td").all_inner_texts()
             assert cells[0] == points["point_id"][0]
             assert float(cells[5]) == pytest.approx(points["measured_K"][0], abs=0.005)
+            page.screenshot(path=str(tmp_path / "report.png"), full_page=True)  # kept out of git: the test's temp folder
             index = results / "index.html"
             page.goto(index.as_uri())
             assert page.locator("#recordings a").count() == 2
+            page.screenshot(path=str(tmp_path / "index.png"), full_page=True)
             assert errors == []
+            for shot in ("report.png", "index.png"):
+                assert (tmp_path / shot).stat().st_size > 10_000  # a drawn page, not a blank one
         finally:
             browser.close()
 
