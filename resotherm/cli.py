@@ -7,6 +7,7 @@ Errors are one line on stderr, ``error: <file>: <channel or stage>: <what is wro
 
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
 from typing import Annotated, Optional
@@ -275,7 +276,60 @@ def run(
         typer.echo(f"{len(paths)} recordings: {c['ok']} ok, {c['cached']} cached, {c['failed']} failed "
                    f"({summary['seconds']:.1f} s) -> {out / 'batch.json'}"
                    + ("" if calib is not None else "; uncalibrated (no --calibration)"))
+    for w in summary.get("warnings", []):
+        typer.echo(f"warning: {w}", err=True)
     raise typer.Exit(1 if summary["counts"]["failed"] else 0)
+
+
+@app.command()
+def catalog(
+    results: Annotated[Path, typer.Argument(help="A results folder of resotherm run (with its catalog/).")],
+    since: Annotated[Optional[str], typer.Option(help="Only nights on or after this date (YYYY-MM-DD).")] = None,
+    cell: Annotated[Optional[str], typer.Option(help="Only this test cell.")] = None,
+    json_output: Annotated[bool, typer.Option("--json", help="The rows as JSON instead of a table.")] = False,
+    limit: Annotated[int, typer.Option(help="At most this many recordings, newest first.")] = 50,
+) -> None:
+    """Recent recordings and their key figures across nights, the health warnings, and RESULTS/trends.html."""
+    import datetime as dt
+
+    import polars as pl
+
+    from runner import catalog as cat
+    from runner.batch import write_trends
+
+    if not (results / "catalog" / "recordings").is_dir():
+        fail(str(results), "catalog", "no catalogue here (RESULTS/catalog/recordings/): run resotherm run --out RESULTS first")
+    rec = cat.read_catalog(results)
+    if since:
+        try:
+            day = dt.date.fromisoformat(since)
+        except ValueError:
+            fail(since, "--since", "not a date like 2026-03-02")
+        rec = rec.filter(pl.col("night") >= day)
+    if cell:
+        rec = rec.filter(pl.col("cell_id") == cell)
+    warnings = cat.health(rec)
+    trends = write_trends(results)
+    rec = rec.sort("started_at", descending=True, nulls_last=True).head(limit)
+    cols = ["night", "recording", "cell_id", "status", "cycles", "valid_share", "outlier_share", "mean_abs_err_model_pct",
+            "mae_model_K", "thermocouple_status", "calibration_id"]
+    if json_output:
+        typer.echo(json.dumps({"recordings": rec.select(cols).to_dicts(), "warnings": warnings}, default=str, indent=1))
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=f"{results}: {rec.height} recordings (newest first)")
+    labels = ["night", "recording", "cell", "status", "cycles", "valid", "outliers", "err %", "MAE K", "thermocouple", "calibration"]
+    for c, label in zip(cols, labels):
+        table.add_column(label, justify="right" if rec.schema[c].is_numeric() else "left", no_wrap=c in ("night", "status"))
+    for r in rec.select(cols).iter_rows():
+        table.add_row(*("-" if v is None else f"{v:.3g}" if isinstance(v, float) else str(v) for v in r))
+    console = Console(width=None if sys.stdout.isatty() else 160)
+    console.print(table)
+    for w in warnings:
+        console.print(f"[bold red]warning:[/] {w['message']}")
+    console.print(f"trend page: {trends}")
 
 
 @app.command()

@@ -18,6 +18,9 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Callable, Iterable
 
+import polars as pl
+
+from . import catalog
 from .execute import RecordingResult, RunOptions, run_recording
 from .outputs import safe_stem
 from .pipeline import Pipeline
@@ -61,8 +64,14 @@ def run_batch(pipeline: Pipeline, recordings: list[Path], out_root: Path, opt: R
     t0 = time.perf_counter()
     results: list[RecordingResult] = []
 
+    catalog_errors: list[str] = []
+
     def done(res: RecordingResult) -> None:
         results.append(res)
+        try:  # the catalogue is written here, in the batch's own process, one file per recording
+            catalog.update(out_root, res.stem, res.status, res.reason)
+        except (OSError, ValueError, pl.exceptions.PolarsError) as exc:
+            catalog_errors.append(f"{res.stem}: catalogue not updated: {exc}")
         if on_result:
             on_result(res)
 
@@ -86,10 +95,29 @@ def run_batch(pipeline: Pipeline, recordings: list[Path], out_root: Path, opt: R
         "executor": executor, "jobs": jobs,
         "counts": {s: sum(1 for r in results if r.status == s) for s in ("ok", "cached", "failed")},
         "recordings": [asdict(r) for r in results],
+        "warnings": catalog_errors + [w["message"] for w in _health(out_root)],
     }
     _replace(out_root / "batch.json", json.dumps(summary, indent=2) + "\n")
     _replace(out_root / "index.html", _index(summary, out_root))
+    write_trends(out_root)
     return summary
+
+
+def _health(out_root: Path) -> list[dict]:
+    try:
+        return catalog.health(catalog.read_catalog(out_root))
+    except (OSError, pl.exceptions.PolarsError) as exc:
+        return [{"message": f"catalogue unreadable: {exc}"}]
+
+
+def write_trends(out_root: Path) -> Path:
+    """``RESULTS/trends.html`` from the whole catalogue, its health warnings on top."""
+    from reports.trends import render_trends
+
+    rec = catalog.read_catalog(out_root)
+    path = out_root / "trends.html"
+    _replace(path, render_trends(rec, catalog.read_catalog(out_root, "points"), catalog.health(rec)))
+    return path
 
 
 def _replace(path: Path, text: str) -> None:
