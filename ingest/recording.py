@@ -35,6 +35,7 @@ from .scan import DEFAULT_RECORD_LIMIT, Problem, ScanResult, scan
 
 MAX_SAMPLES_PER_BLOCK = 1 << 20
 MAX_CYLINDERS = 64
+CYCLE_DEG = 720.0  # a four-stroke cycle: every pressure block spans it (the recording contract)
 DUPLICATE_WINDOW = 4096  # pressure blocks remembered for duplicate detection (bounded memory)
 _MAX_TIME_NS = (1 << 63) - 1  # log times are u64 in MCAP; beyond int64 no clock of ours can be
 _MAX_CYCLE = (1 << 63) - 1  # a block of more than 1 M samples (4 MiB) is refused, not allocated
@@ -298,6 +299,9 @@ class Recording:
             if not 1 <= m.cylinder <= MAX_CYLINDERS or m.cycle > _MAX_CYCLE:
                 self._tally("bad-block-header", topic)
                 return
+            if abs(nbytes // 4 * m.resolution_deg - CYCLE_DEG) > 0.5 * m.resolution_deg:
+                self._tally("bad-block-span", topic)  # the contract: a block spans the 720 deg cycle
+                return
             key = (m.cylinder, m.cycle, log_time)
             if key in self._pressure_seen:
                 self._tally("duplicate", topic)
@@ -418,6 +422,7 @@ class Recording:
             "bad-samples": "blocks whose sample bytes are empty or not a whole number of float32: skipped",
             "oversized-block": f"blocks of more than {MAX_SAMPLES_PER_BLOCK} samples: refused",
             "bad-block-timing": "blocks with a non-positive duration or resolution: skipped",
+            "bad-block-span": f"blocks whose samples x resolution do not span the {CYCLE_DEG:g} deg cycle: skipped",
             "duplicate": "duplicated messages (same cylinder, cycle and time): the repeats are skipped",
             "non-finite": "blocks with NaN or infinite samples (kept; the stages decide)",
             "bad-frame": "frames longer than 8 bytes, or with a bus or id out of range: skipped",
@@ -436,15 +441,22 @@ class Recording:
 
     # ------------------------------------------------------------------ derived tables
     def dbc(self) -> tuple[cantools.database.can.Database, str]:
-        """The DBC to decode with: the attached one, else the user's, else the project's copy."""
+        """The DBC to decode with: the attached one, else the user's, else the project's copy (also when the
+        attachment does not parse, recorded as a problem)."""
         attached = [a for a in self.attachments if a.name == contract.DBC_ATTACHMENT_NAME]
         if attached:
             try:
                 text = bytes(attached[0].data).decode("ascii")
                 return cantools.database.load_string(text, database_format="dbc"), "attachment"
             except (UnicodeDecodeError, cantools.database.UnsupportedDatabaseFormatError, ValueError, KeyError) as exc:
-                raise DbcError(self.name, contract.CAN_TOPIC, f"the attached {contract.DBC_ATTACHMENT_NAME} does not "
-                                                              f"parse: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}") from None
+                # the contract's DBC decodes what a contract-following cell sends: recover, and say so
+                why = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+                if not any(p.kind == "dbc-unparsable" for p in self.problems):
+                    self.problems.append(Problem(
+                        "dbc-unparsable", channel=contract.CAN_TOPIC,
+                        detail=f"the attached {contract.DBC_ATTACHMENT_NAME} does not parse ({why}): CAN decoded with the "
+                               "contract's DBC"))
+                return contract.dbc_database(), "project (attachment unparsable)"
         if self.user_dbc is not None:
             try:
                 return cantools.database.load_file(str(self.user_dbc), database_format="dbc"), str(self.user_dbc)

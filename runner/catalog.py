@@ -39,7 +39,7 @@ RECORDING_SCHEMA = {
     "points_mae_model_K": pl.Float64, "points_max_abs_err_model_K": pl.Float64, "points_mae_lut_K": pl.Float64,
     "mean_rel_err_model_series_pct": pl.Float64, "mae_lut_K": pl.Float64, "mae_lut_adapted_K": pl.Float64,
     "thermocouple_status": pl.String, "thermocouple_onset_s": pl.Float64, "thermocouple_rate_K_per_s": pl.Float64,
-    "thermocouple_residual_mean_K": pl.Float64, "thermocouple_residual_std_K": pl.Float64,
+    "thermocouple_residual_mean_K": pl.Float64, "thermocouple_residual_std_K": pl.Float64, "thermocouple_model_calibrated": pl.Boolean,
 }
 POINT_SCHEMA = {
     "schema_version": pl.Int64, "recording": pl.String, "content_sha256": pl.String, "cell_id": pl.String, "engine_id": pl.String,
@@ -98,7 +98,7 @@ def recording_row(stem: str, status: str, reason: str, folder: Path) -> dict:
         "mae_lut_K": (crit.get("lut") or {}).get("mae_K"), "mae_lut_adapted_K": (crit.get("lut_adapted") or {}).get("mae_K"),
         "thermocouple_status": tc.get("status"), "thermocouple_onset_s": tc.get("onset_s"),
         "thermocouple_rate_K_per_s": tc.get("rate_K_per_s"), "thermocouple_residual_mean_K": tc.get("residual_mean_K"),
-        "thermocouple_residual_std_K": tc.get("residual_std_K"),
+        "thermocouple_residual_std_K": tc.get("residual_std_K"), "thermocouple_model_calibrated": tc.get("model_calibrated"),
     })
     return row
 

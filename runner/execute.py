@@ -314,8 +314,18 @@ def _read_recording(pipeline, path, recording_key, keys, cache, opt, values, mis
     for name in cycle_stages:
         st = pipeline.stages[name]
         (output,) = st.spec.outputs
-        table = pl.DataFrame({c: np.concatenate(parts) for c, parts in columns[name].items()}) if columns[name] else pl.DataFrame()
+        table = pl.DataFrame({c: _concat(parts) for c, parts in columns[name].items()}) if columns[name] else pl.DataFrame()
         _store(name, {output: table}, st, keys, cache, values, result, t_stage[name])
+
+
+def _concat(parts: list[np.ndarray]) -> np.ndarray:
+    """Join a cycle stage's column over the batches; per-cycle arrays of different widths (a recording that
+    changes its sample layout, e.g. its resolution) are padded with NaN to the widest."""
+    if all(p.ndim == 2 for p in parts) and len({p.shape[1] for p in parts}) > 1:
+        width = max(p.shape[1] for p in parts)
+        parts = [np.pad(p.astype(np.result_type(p.dtype, np.float32)), ((0, 0), (0, width - p.shape[1])),
+                        constant_values=np.nan) for p in parts]
+    return np.concatenate(parts)
 
 
 def _engine(rec: Recording) -> EngineGeometry:

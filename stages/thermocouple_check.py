@@ -62,7 +62,10 @@ def thermocouple_check(temperatures: pl.DataFrame, params: ThermocoupleParams) -
     ts = t["t_s"].to_numpy()
     meas = t["t_turbine_measured_K"].to_numpy().astype(float)
     model = t["t_turbine_sensor_model_K"].to_numpy().astype(float)
-    out: dict = {"status": "ok"}
+    calibrated = bool(t["thermal_calibrated"].any()) if "thermal_calibrated" in t.columns else False
+    # against an uncalibrated model the residual holds the model's own error, which varies with the operating point:
+    # reliable on a constant point, not on a campaign; the diagnosis says which it had
+    out: dict = {"status": "ok", "model_calibrated": calibrated}
     bad = ~np.isfinite(meas) | (meas < params.plausible_K[0]) | (meas > params.plausible_K[1])
     dt = time_step_s(ts)
     w = max(1, int(round(params.flat_s / dt)))
