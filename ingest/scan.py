@@ -136,7 +136,8 @@ def scan(f: BinaryIO, on_message: MessageSink, result: ScanResult, record_limit:
             break
         try:
             _record(opcode, body, pos, on_message, result)
-        except (struct.error, ValueError, EOFError, UnicodeDecodeError, zstandard.ZstdError, RuntimeError, McapError) as exc:
+        except (struct.error, ValueError, OverflowError, EOFError, UnicodeDecodeError, zstandard.ZstdError, RuntimeError,
+                McapError) as exc:  # OverflowError: a length field beyond any index inside a record
             result.problems.append(Problem("corrupt", f"record 0x{opcode:02x} at offset {pos} does not parse: {exc}",
                                            offset=pos))
             if opcode == OP_CHUNK:

@@ -7,6 +7,7 @@ Never a traceback, never a lost good recording, exit status 1.
 """
 
 import json
+import sys
 import struct
 from pathlib import Path
 
@@ -162,3 +163,59 @@ def test_each_bad_file_fails_alone_or_says_what_was_lost(corpus):
         assert outcome[name] == "recovered", (name, outcome[name])
     assert all(outcome[n] != "clean" for n in cases if n.startswith("cut-record-"))
     print({k: v for k, v in sorted(outcome.items())})
+
+
+def _peak_rss_mb_of_run(*args: str) -> tuple[int, float, str]:
+    """Exit status, peak RSS (MB) and stderr of a ``resotherm`` subprocess."""
+    import subprocess
+
+    code = ("import resource, sys\nfrom resotherm.cli import run_cli\nsys.argv = ['resotherm', *sys.argv[1:]]\n"
+            "try:\n    run_cli()\nfinally:\n"
+            "    print('RSS', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, file=sys.stderr)\n")
+    p = subprocess.run([sys.executable, "-c", code, *args], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    rss = [line for line in p.stderr.splitlines() if line.startswith("RSS ")]
+    return p.returncode, int(rss[-1].split()[1]) / 1024 if rss else float("nan"), p.stderr
+
+
+def test_declared_sizes_beyond_the_limits_are_refused_not_allocated(tmp_path):
+    """A message that declares 10^8 samples (400 MB) and a chunk that declares 1 TiB uncompressed: refused with a
+    message, in the memory of a small run (no allocation of what was declared)."""
+    good = factory(tmp_path / "g.mcap").read_bytes()
+    at = record_boundaries(good)[-1]  # before the data end / footer: a bogus top-level message record
+    huge_message = good[:at] + struct.pack("<BQ", 0x05, 4 * 10**8 + 22) + b"\x00" * 64 + good[at:]
+    (tmp_path / "huge-message.mcap").write_bytes(huge_message)
+    chunks = [o for o in record_boundaries(good) if good[o] == 0x06]
+    c0 = chunks[0]
+    bomb = good[:c0 + 9 + 16] + struct.pack("<Q", 1 << 40) + good[c0 + 9 + 24:]
+    (tmp_path / "bomb.mcap").write_bytes(bomb)
+    for name in ("huge-message", "bomb"):
+        code, rss, err = _peak_rss_mb_of_run("run", str(tmp_path / f"{name}.mcap"), "--out", str(tmp_path / "R"), "--no-cache",
+                                             "--quiet", "--rrd", "none")
+        assert code in (0, 1), err
+        assert "Traceback" not in err
+        assert rss < 600, (name, rss)  # a run of a small file, not 400 MB or 1 TiB
+        problems = json.loads((tmp_path / "R" / name / "recording.json").read_text())["problems"] if code == 0 else []
+        assert code == 1 or any("declares" in p["detail"] or "size" in p["detail"] for p in problems), (name, problems, err)
+
+
+def test_two_runs_on_one_cache_at_once_agree(tmp_path):
+    import subprocess
+
+    cmd = [str(Path(sys.executable).parent / "resotherm")]
+    procs = [subprocess.Popen([*cmd, "run", str(SAMPLE), "--out", str(tmp_path / f"out{k}"), "--cache", str(tmp_path / "cache"),
+                               "--quiet", "--rrd", "none"], cwd=ROOT, stderr=subprocess.PIPE, text=True) for k in (0, 1)]
+    for p in procs:
+        _, err = p.communicate(timeout=300)
+        assert p.returncode == 0, err
+    import polars as pl
+
+    a = pl.read_parquet(tmp_path / "out0" / "steady-2pt" / "cycles.parquet")
+    b = pl.read_parquet(tmp_path / "out1" / "steady-2pt" / "cycles.parquet")
+    assert a.equals(b)
+    # the cache they shared is sound: a third run takes everything from it and gives the same table
+    p = subprocess.run([*cmd, "run", str(SAMPLE), "--out", str(tmp_path / "out2"), "--cache", str(tmp_path / "cache"), "--quiet",
+                        "--rrd", "none"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    manifest = json.loads((tmp_path / "out2" / "steady-2pt" / "manifest.json").read_text())
+    assert not any(s["executed"] for s in manifest["stages"].values())
+    assert pl.read_parquet(tmp_path / "out2" / "steady-2pt" / "cycles.parquet").equals(a)
