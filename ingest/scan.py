@@ -72,11 +72,16 @@ class ScanResult:
 MessageSink = Callable[[int, int, int, memoryview], None]  # channel id, sequence, log time, data
 
 
-def _decompress(compression: str, data: bytes, size: int) -> bytes:
+def _decompress(compression: str, data: bytes, size: int, limit: int = DEFAULT_RECORD_LIMIT) -> bytes:
+    """The chunk's records, never more than its declared ``size`` (+1, to see a lie) nor than ``limit`` bytes:
+    a compression bomb is refused before any large allocation."""
+    if size > limit:
+        raise ValueError(f"chunk declares {size} uncompressed bytes (limit {limit})")
     if compression == "zstd":
-        return zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
+        with zstandard.ZstdDecompressor().stream_reader(io.BytesIO(data)) as reader:
+            return reader.read(size + 1)
     if compression == "lz4":
-        return lz4.frame.decompress(data)
+        return lz4.frame.LZ4FrameDecompressor().decompress(data, max_length=size + 1)
     if compression == "":
         return data
     raise ValueError(f"unknown chunk compression {compression!r}")

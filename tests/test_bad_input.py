@@ -219,3 +219,27 @@ def test_two_runs_on_one_cache_at_once_agree(tmp_path):
     manifest = json.loads((tmp_path / "out2" / "steady-2pt" / "manifest.json").read_text())
     assert not any(s["executed"] for s in manifest["stages"].values())
     assert pl.read_parquet(tmp_path / "out2" / "steady-2pt" / "cycles.parquet").equals(a)
+
+
+@pytest.mark.parametrize("compression", ["zstd", "lz4"])
+def test_a_compression_bomb_is_refused_before_it_is_inflated(tmp_path, compression):
+    """300 MB of zeros compress to kilobytes: declared, it exceeds the limit; understated, the read stops at the
+    declared size. Either way the chunk is a recorded problem and the memory stays small."""
+    import tracemalloc
+
+    import lz4.frame
+    import zstandard
+
+    from ingest.scan import DEFAULT_RECORD_LIMIT, _decompress
+
+    zeros = bytes(300 << 20)
+    packed = zstandard.ZstdCompressor().compress(zeros) if compression == "zstd" else lz4.frame.compress(zeros)
+    del zeros
+    tracemalloc.start()
+    with pytest.raises(ValueError, match="limit"):
+        _decompress(compression, packed, 300 << 20)
+    out = _decompress(compression, packed, 1000)  # a chunk that understates its size
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert len(out) == 1001 and peak < 64 << 20  # the bounded read, not 300 MB
+    assert DEFAULT_RECORD_LIMIT == 256 << 20
