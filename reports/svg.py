@@ -136,7 +136,7 @@ def histogram(values: dict[str, np.ndarray], title: str, x_label: str, element_i
         return render(Chart(title, x_label, "count"), element_id)
     edges = np.histogram_bin_edges(allv, bins=bins)
     chart = Chart(title, x_label, "count")
-    for (label, v), f in zip(values.items(), finite):
+    for label, f in zip(values, finite):
         counts, _ = np.histogram(f, bins=edges)
         x = np.repeat(edges, 2)[1:-1]
         chart.series.append(Series(x, np.repeat(counts, 2).astype(float), f"{label} (n = {f.size})"))

@@ -185,7 +185,7 @@ def identify_thermal(pipeline: Pipeline, found: list) -> tuple[dict, dict]:
     }
     lparams = pipeline.stages[LUT_STAGE].params if LUT_STAGE in pipeline.stages else LutParams()
     rows = []
-    for stem, table, s, windows in found:
+    for _stem, table, s, windows in found:
         if not windows or table["t_int_K"].null_count() == table.height:
             continue
         lut_s = {"t_s": s["t_s"], "dT": table["t_turbine_measured_K"].to_numpy() - table["t_int_K"].to_numpy(),

@@ -9,7 +9,6 @@ kelvin. Totals by kind and cluster are laid out as the paper's Table 3.
 
 from __future__ import annotations
 
-import numpy as np
 import polars as pl
 
 from .physics.thermal import criteria

@@ -43,7 +43,9 @@ def summary(cycles: pl.DataFrame, metadata: dict, info: dict, points: pl.DataFra
     can = quality.get("can", {}) or {}
     has_can = bool((info.get("message_counts") or {}).get("/can/frames"))
     not_done = [] if has_can else ["pegging to intake pressure (polytropic instead)", "lambda (default used)",
-                                   "mass_sensor_kg", "mass_speed_density_kg", "volumetric-efficiency outlier test"]
+                                   "mass_sensor_kg", "mass_speed_density_kg", "volumetric-efficiency outlier test",
+                                   "coolant and ambient temperatures (defaults used by the thermal model)",
+                                   "the turbine-inlet thermocouple comparison", "the look-up table (needs the intake thermocouple)"]
     out = {
         "recording": info.get("recording"),
         "test_type": (metadata.get("test") or {}).get("test_type"),
