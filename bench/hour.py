@@ -1,0 +1,66 @@
+"""Benchmark: a full test hour on one machine (issue "Scale"): read floor, whole run, memory, real-time factor.
+
+Generates (once, into ``bench/out/hour/``) a one-hour WLTP-like recording with the simulator (two WLTCs
+back to back; 4 cylinders), or with ``--small`` a 5,000-cycle variant (75 s of WLTP), then in one go
+prints: (a) the raw MCAP read floor (python-mcap, every message), (b) the whole ``resotherm run`` with
+``--rrd summary`` in a fresh process (no cache), (c) the ratio b / a, (d) the run's peak RSS, (e) its
+speed against real time (test duration / processing time). Goals: ratio <= 1.5, peak RSS < 1 GiB,
+>= 60 x real time on a 2-core machine.
+
+    .venv/bin/python bench/hour.py [--small]
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != HERE]
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import resource  # noqa: E402
+import subprocess  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+
+OUT = HERE / "out" / "hour"
+RESOTHERM = [str(Path(sys.executable).parent / "resotherm")]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--small", action="store_true", help="a 5,000-cycle variant (75 s of WLTP) for regressions")
+    args = parser.parse_args()
+    OUT.mkdir(parents=True, exist_ok=True)
+    duration = 75.0 if args.small else 3600.0
+    path = OUT / ("wltp-5000.mcap" if args.small else "wltp-hour.mcap")
+    if not path.exists():
+        t0 = time.perf_counter()
+        subprocess.run([*RESOTHERM, "simulate", "--test", "wltp", "--duration-s", f"{duration:g}", "--seed", "60", "--jobs", "2",
+                        "--out", str(path), "--quiet"], check=True)
+        print(f"simulated {path.name} in {time.perf_counter() - t0:.0f} s")
+    from mcap.reader import make_reader
+
+    t0 = time.perf_counter()
+    with open(path, "rb") as f:
+        n = sum(1 for _ in make_reader(f).iter_messages())
+    floor = time.perf_counter() - t0
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        subprocess.run([*RESOTHERM, "run", str(path), "--out", tmp, "--no-cache", "--quiet", "--rrd", "summary"], check=True)
+        run = time.perf_counter() - t0
+        rss = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+        summary = json.loads(next(Path(tmp).glob("*/summary.json")).read_text())
+    print(f"recording {path.name}: {path.stat().st_size / 1e9:.2f} GB, {n} messages, {summary['cycles']} cycles (cylinder blocks), "
+          f"{duration:g} s of test")
+    print(f"(a) read floor (python-mcap, every message): {floor:.1f} s")
+    print(f"(b) resotherm run --rrd summary: {run:.1f} s")
+    print(f"(c) ratio b / a = {run / floor:.2f} (goal <= 1.5)")
+    print(f"(d) peak RSS of the run: {rss:.0f} MB (goal < 1024)")
+    print(f"(e) {duration / run:.1f} x real time (goal >= 60)")
+
+
+if __name__ == "__main__":
+    main()
