@@ -1,7 +1,7 @@
 """Benchmark: a full test hour on one machine (issue "Scale"): read floor, whole run, memory, real-time factor.
 
 Generates (once, into ``bench/out/hour/``) a one-hour WLTP-like recording with the simulator (two WLTCs
-back to back; 4 cylinders), or with ``--small`` a 5,000-cycle variant (75 s of WLTP), then in one go
+back to back; 4 cylinders), or with ``--small`` a short variant (75 s of WLTP, about 3,800 blocks), then in one go
 prints: (a) the raw MCAP read floor (python-mcap, every message), (b) the whole ``resotherm run`` with
 ``--rrd summary`` in a fresh process (no cache), (c) the ratio b / a, (d) the run's peak RSS, (e) its
 speed against real time (test duration / processing time). Goals: ratio <= 1.5, peak RSS < 1 GiB,
@@ -31,7 +31,7 @@ RESOTHERM = [str(Path(sys.executable).parent / "resotherm")]
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--small", action="store_true", help="a 5,000-cycle variant (75 s of WLTP) for regressions")
+    parser.add_argument("--small", action="store_true", help="a short variant (75 s of WLTP, about 3,800 blocks) for regressions")
     args = parser.parse_args()
     OUT.mkdir(parents=True, exist_ok=True)
     duration = 75.0 if args.small else 3600.0
