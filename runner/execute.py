@@ -248,10 +248,15 @@ def _execute(pipeline, path, keys, recording_key, cache, opt, values, result, sa
     needs_recording = [n for n in missing if any(r.startswith("recording.") for r in pipeline.stages[n].inputs.values())]
     if needs_recording:
         _read_recording(pipeline, path, recording_key, keys, cache, opt, values, missing, result, say)
-    for name in missing:
+    # a value no later stage reads and no output file needs is dropped as soon as its last reader has run:
+    # the intermediate tables of a long recording need not all be alive at once
+    keep = set(pipeline.outputs.values())
+    table_stages = [n for n in missing if pipeline.stages[n].spec.kind != "cycle"]
+    last_use = {ref: i for i, n in enumerate(table_stages) for ref in pipeline.stages[n].inputs.values()}
+    for ref in [r for r in values if r not in keep and r not in last_use]:
+        del values[ref]  # cycle-stage outputs and cached values nobody still to run reads
+    for i, name in enumerate(table_stages):
         st = pipeline.stages[name]
-        if st.spec.kind == "cycle":
-            continue  # done in the pass
         say(f"stage {name}")
         t0 = time.perf_counter()
         args = {arg: values[ref] for arg, ref in st.inputs.items()}
@@ -259,7 +264,10 @@ def _execute(pipeline, path, keys, recording_key, cache, opt, values, result, sa
             out = st.spec.function(**args, params=st.params)
         except (ValueError, KeyError, TypeError, ArithmeticError) as exc:
             raise StageFailure(name, str(exc)) from exc
+        del args
         _store(name, out, st, keys, cache, values, result, time.perf_counter() - t0)
+        for ref in [r for r in values if r not in keep and last_use.get(r, -1) <= i]:
+            del values[ref]
 
 
 def _store(name, out, st, keys, cache, values, result, seconds) -> None:
@@ -314,8 +322,17 @@ def _read_recording(pipeline, path, recording_key, keys, cache, opt, values, mis
     for name in cycle_stages:
         st = pipeline.stages[name]
         (output,) = st.spec.outputs
-        table = pl.DataFrame({c: _concat(parts) for c, parts in columns[name].items()}) if columns[name] else pl.DataFrame()
+        table = _frame(columns.pop(name))
         _store(name, {output: table}, st, keys, cache, values, result, t_stage[name])
+
+
+def _frame(columns: dict[str, list[np.ndarray]]) -> pl.DataFrame:
+    """The cycle stage's table; each column's batches are released as soon as the column is built (a test hour's
+    columns would otherwise be alive twice, as batches and as the table)."""
+    series = []
+    for c in list(columns):
+        series.append(pl.Series(c, _concat(columns.pop(c))))
+    return pl.DataFrame(series) if series else pl.DataFrame()
 
 
 def _concat(parts: list[np.ndarray]) -> np.ndarray:

@@ -42,14 +42,11 @@ def polytropic_fit(p_Pa: np.ndarray, T_K: np.ndarray):
     return k1, k2
 
 
-@stage("temperatures", kind="table", params=TemperatureParams, inputs=("bins", "cycles", "mass"), outputs=("temperatures",),
-       version="1")
-def temperatures(bins: pl.DataFrame, cycles: pl.DataFrame, mass: pl.DataFrame, params: TemperatureParams) -> dict:
-    """Per cycle: ``t_cyl_evo_K`` (eq. 2 at the end of the fit window), ``k1``, ``k2``, ``t_exh_cyl_K`` and
-    their standard uncertainties from the mass's (``*_u_K``)."""
-    table = cycles.select("cylinder", "cycle", "log_time_ns", "offset_bar").join(
-        bins, on=["cylinder", "log_time_ns"], how="left").join(mass.select("cylinder", "cycle", "mass_kg", "mass_u_kg"),
-                                                               on=["cylinder", "cycle"], how="left")
+ROW_BLOCK = 16384  # cycles per block of the eq. 2/3 arithmetic (about 60 MB of float64 work arrays)
+
+
+def _rows(table: pl.DataFrame, params: TemperatureParams) -> dict[str, np.ndarray]:
+    """Eq. 2 and eq. 3 for the cycles of ``table`` (one block of rows)."""
     offset = table["offset_bar"].to_numpy()[:, None]
     p_fit = (array_column(table["p_fit_raw_bar"]) - offset) * 1e5
     V = array_column(table["v_fit_m3"])
@@ -66,7 +63,20 @@ def temperatures(bins: pl.DataFrame, cycles: pl.DataFrame, mass: pl.DataFrame, p
     t_evo = np.where(last >= 0, T[np.arange(T.shape[0]), np.clip(last, 0, None)], np.nan) if T.size else np.zeros(0)
     # both temperatures go as 1 / m (eq. 2, and k1 of eq. 3): the mass's relative uncertainty carries over
     rel_u = (table["mass_u_kg"] / table["mass_kg"]).to_numpy()
+    return {"t_cyl_evo_K": t_evo, "k1": k1, "k2": k2, "t_exh_cyl_K": t_exh, "t_cyl_evo_u_K": t_evo * rel_u,
+            "t_exh_cyl_u_K": t_exh * rel_u}
+
+
+@stage("temperatures", kind="table", params=TemperatureParams, inputs=("bins", "cycles", "mass"), outputs=("temperatures",),
+       version="1")
+def temperatures(bins: pl.DataFrame, cycles: pl.DataFrame, mass: pl.DataFrame, params: TemperatureParams) -> dict:
+    """Per cycle: ``t_cyl_evo_K`` (eq. 2 at the end of the fit window), ``k1``, ``k2``, ``t_exh_cyl_K`` and
+    their standard uncertainties from the mass's (``*_u_K``)."""
+    table = cycles.select("cylinder", "cycle", "log_time_ns", "offset_bar").join(
+        bins, on=["cylinder", "log_time_ns"], how="left").join(mass.select("cylinder", "cycle", "mass_kg", "mass_u_kg"),
+                                                               on=["cylinder", "cycle"], how="left")
+    # row blocks: every quantity is per cycle, so blocks give the same numbers with a bounded working set
+    parts = [_rows(table.slice(start, ROW_BLOCK), params) for start in range(0, max(table.height, 1), ROW_BLOCK)]
     out = table.select("cylinder", "cycle").with_columns(
-        pl.Series("t_cyl_evo_K", t_evo), pl.Series("k1", k1), pl.Series("k2", k2), pl.Series("t_exh_cyl_K", t_exh),
-        pl.Series("t_cyl_evo_u_K", t_evo * rel_u), pl.Series("t_exh_cyl_u_K", t_exh * rel_u))
+        *(pl.Series(name, np.concatenate([p[name] for p in parts])) for name in parts[0]))
     return {"temperatures": out}
