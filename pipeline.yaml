@@ -171,6 +171,7 @@ stages:
       engine: recording.engine
     params:
       every_cycles: 250                  # one cycle in 250 per cylinder (resotherm run --rrd full: all)
+      window_deg: [90.0, 140.0]          # the spectrogram's window: keep it resonance.window_deg
 
   traces:                        # traces.rrd for the Rerun viewer
     function: traces

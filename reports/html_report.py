@@ -19,6 +19,7 @@ import numpy as np
 import polars as pl
 
 from . import svg
+from .curves import block_temperatures
 
 KINDS = ("nominal", "SOI", "EGR", "p_int", "p_rail", "all")
 CSS = """
@@ -67,15 +68,12 @@ def figure_pressure(blocks: pl.DataFrame, cycles: pl.DataFrame, volume_m3=None) 
     out = [svg.render(svg.Chart(f"Pegged pressure: {title}", "crank angle (deg aTDC)", "p (bar)",
                                 [svg.Series(theta, p, "pegged pressure")]), "fig-pressure")]
     T = svg.Chart(f"In-cylinder temperature: {title}", "crank angle (deg aTDC)", "T (K)")
-    if volume_m3 is not None:
-        closed = (theta >= -150.0) & (theta <= 150.0)
-        T.series.append(svg.Series(theta[closed], p[closed] * 1e5 * volume_m3(theta[closed]) / (row["mass_kg"] * 286.0),
-                                   "eq. 2: pV/(mR)"))
-    late = (theta >= 100.0) & (theta <= 300.0)
     k1, k2 = row["k1"], row["k2"]
-    if k1 and k2 and np.isfinite(k1) and np.isfinite(k2):
-        T.series.append(svg.Series(theta[late], k1 * np.clip(p[late] * 1e5, 1.0, None) ** ((k2 - 1.0) / k2),
-                                   f"eq. 3 fit: k1 {k1:.1f}, k2 {k2:.3f}"))
+    if volume_m3 is not None:
+        th_c, T_gas, th_f, T_fit = block_temperatures(theta, p, row["mass_kg"], k1 or np.nan, k2 or np.nan, volume_m3)
+        T.series.append(svg.Series(th_c, T_gas[0], "eq. 2: pV/(mR)"))
+        if k1 and k2 and np.isfinite(k1) and np.isfinite(k2):
+            T.series.append(svg.Series(th_f, T_fit[0], f"eq. 3 fit: k1 {k1:.1f}, k2 {k2:.3f}"))
     out.append(svg.render(T, "fig-tcyl"))
     return out
 

@@ -20,6 +20,8 @@ import polars as pl
 import rerun as rr
 import rerun.blueprint as rrb
 
+from .curves import block_temperatures
+
 APP_ID = "resotherm"
 TIME, CYCLE = "time", "engine_cycle"
 CAN_SERIES = ("speed_rpm", "imep_bar", "bmep_bar", "lambda", "t_cool_K", "t_amb_K", "t_int_K")
@@ -114,15 +116,10 @@ def _blocks(rec, k: pl.DataFrame, c: int, volume_m3) -> None:
     # y grows downwards in a 2D view: plot -p so that pressure rises upwards
     _strips(rec, f"{base}/pressure/raw", ts, cyc, [np.column_stack([theta, -p]) for p in raw])
     _strips(rec, f"{base}/pressure/pegged", ts, cyc, [np.column_stack([theta, -p]) for p in pegged])
-    # eq. 2 on the valves-closed part and the eq. 3 fit over 100-300 deg, from the cycle's own mass and (k1, k2)
-    closed = (theta >= -150.0) & (theta <= 150.0)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        T_gas = pegged[:, closed] * 1e5 * volume_m3(theta[closed])[None, :] / (_f(k["mass_kg"])[:, None] * 286.0)
-        late = (theta >= 100.0) & (theta <= 300.0)
-        k1, k2 = _f(k["k1"])[:, None], _f(k["k2"])[:, None]
-        T_fit = k1 * np.clip(pegged[:, late] * 1e5, 1.0, None) ** ((k2 - 1.0) / k2)
-    _strips(rec, f"{base}/t_cyl/gas_law", ts, cyc, [np.column_stack([theta[closed], -T]) for T in T_gas])
-    _strips(rec, f"{base}/t_cyl/eq3_fit", ts, cyc, [np.column_stack([theta[late], -T]) for T in T_fit])
+    # eq. 2 on the valves-closed part and the eq. 3 fit, from the cycle's own mass and (k1, k2)
+    th_c, T_gas, th_f, T_fit = block_temperatures(theta, pegged, _f(k["mass_kg"]), _f(k["k1"]), _f(k["k2"]), volume_m3)
+    _strips(rec, f"{base}/t_cyl/gas_law", ts, cyc, [np.column_stack([th_c, -T]) for T in T_gas])
+    _strips(rec, f"{base}/t_cyl/eq3_fit", ts, cyc, [np.column_stack([th_f, -T]) for T in T_fit])
     bins = int(k["spec_bins"][0])
     if bins:
         spec = np.asarray(k["spectrogram"].to_numpy(), dtype=np.float32).reshape(k.height, bins, -1)

@@ -22,7 +22,8 @@ def _night_values(g: pl.DataFrame, col: str) -> tuple[np.ndarray, np.ndarray]:
     return days, per[col].fill_null(np.nan).to_numpy()
 
 
-def render_trends(rec: pl.DataFrame, points: pl.DataFrame, warnings: list[dict]) -> str:
+def render_trends(rec: pl.DataFrame, points: int, warnings: list[dict]) -> str:
+    """The page: ``rec`` the catalogue's recordings, ``points`` how many steady points it holds, ``warnings`` from health."""
     warn = "".join(f'<li class="bad">{escape(w["message"])}</li>' for w in warnings) or '<li class="ok">no warning</li>'
     charts = []
     cells = sorted({c for c in rec["cell_id"].to_list() if c is not None}) if rec.height else []
@@ -43,6 +44,6 @@ def render_trends(rec: pl.DataFrame, points: pl.DataFrame, warnings: list[dict])
     return ("<!DOCTYPE html><html lang=\"en\"><head><meta charset=\"utf-8\"><title>resotherm trends</title>"
             f"<style>{CSS}</style></head><body><h1>resotherm: trends across nights</h1>"
             f"<h2>Health</h2><ul id=\"warnings\">{warn}</ul>"
-            f"<p>{rec.height} recordings, {points.height} steady points, {len(cells)} cell(s)</p>"
+            f"<p>{rec.height} recordings, {points} steady points, {len(cells)} cell(s)</p>"
             f'<div class="grid">{"".join(charts)}</div>'
             f'<h2>Recordings (newest first)</h2><table id="catalog">{head}{rows}</table></body></html>')

@@ -309,7 +309,7 @@ def catalog(
     if cell:
         rec = rec.filter(pl.col("cell_id") == cell)
     warnings = cat.health(rec)
-    trends = write_trends(results)
+    trends, _ = write_trends(results)
     rec = rec.sort("started_at", descending=True, nulls_last=True).head(limit)
     cols = ["night", "recording", "cell_id", "status", "cycles", "valid_share", "outlier_share", "mean_abs_err_model_pct",
             "mae_model_K", "thermocouple_status", "calibration_id"]

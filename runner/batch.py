@@ -95,29 +95,26 @@ def run_batch(pipeline: Pipeline, recordings: list[Path], out_root: Path, opt: R
         "executor": executor, "jobs": jobs,
         "counts": {s: sum(1 for r in results if r.status == s) for s in ("ok", "cached", "failed")},
         "recordings": [asdict(r) for r in results],
-        "warnings": catalog_errors + [w["message"] for w in _health(out_root)],
     }
+    try:
+        _, health = write_trends(out_root)
+    except (OSError, pl.exceptions.PolarsError) as exc:
+        health = [{"message": f"catalogue unreadable: {exc}"}]
+    summary["warnings"] = catalog_errors + [w["message"] for w in health]
     _replace(out_root / "batch.json", json.dumps(summary, indent=2) + "\n")
     _replace(out_root / "index.html", _index(summary, out_root))
-    write_trends(out_root)
     return summary
 
 
-def _health(out_root: Path) -> list[dict]:
-    try:
-        return catalog.health(catalog.read_catalog(out_root))
-    except (OSError, pl.exceptions.PolarsError) as exc:
-        return [{"message": f"catalogue unreadable: {exc}"}]
-
-
-def write_trends(out_root: Path) -> Path:
-    """``RESULTS/trends.html`` from the whole catalogue, its health warnings on top."""
+def write_trends(out_root: Path) -> tuple[Path, list[dict]]:
+    """``RESULTS/trends.html`` from the whole catalogue, its health warnings on top; returns the page and the warnings."""
     from reports.trends import render_trends
 
     rec = catalog.read_catalog(out_root)
+    health = catalog.health(rec)
     path = out_root / "trends.html"
-    _replace(path, render_trends(rec, catalog.read_catalog(out_root, "points"), catalog.health(rec)))
-    return path
+    _replace(path, render_trends(rec, catalog.count_points(out_root), health))
+    return path, health
 
 
 def _replace(path: Path, text: str) -> None:

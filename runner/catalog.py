@@ -129,6 +129,13 @@ def read_catalog(results: Path, table: str = "recordings") -> pl.DataFrame:
     return pl.concat([pl.read_parquet(f) for f in files], how="diagonal_relaxed")
 
 
+def count_points(results: Path) -> int:
+    """Rows in ``results/catalog/points`` (from the files' metadata, without reading the rows)."""
+    files = sorted((results / "catalog" / "points").glob("*.parquet"))
+    return int(pl.scan_parquet(files, missing_columns="insert", extra_columns="ignore").select(pl.len()).collect().item()) \
+        if files else 0
+
+
 @dataclass(frozen=True)
 class HealthLimits:
     residual_shift_K: float = 8.0  # a thermocouple residual this far from its cell's earlier nights
@@ -176,7 +183,7 @@ def _thermocouple_trend(cell, nights: pl.DataFrame, limits: HealthLimits) -> lis
 
 
 def _valid_share(cell, nights: pl.DataFrame, limits: HealthLimits) -> list[dict]:
-    v = [x for x in nights["valid_share"].to_list()]
+    v = nights["valid_share"].to_list()
     if len(v) < 2 or v[-1] is None:
         return []
     earlier = sorted(x for x in v[:-1] if x is not None)

@@ -8,6 +8,7 @@ changed parameter reruns that stage and what depends on it, nothing else.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -69,6 +70,7 @@ class StageFailure(Exception):
         self.stage, self.what = stage, what
 
 
+@functools.cache
 def _report_code_hash() -> str:
     """The report writers' source: an edited report renders again even where the results are unchanged."""
     import reports

@@ -96,7 +96,7 @@ def exhaust_flow(cycles: pl.DataFrame, can: dict | None, engine: EngineGeometry,
     if params.residual == "gas_law":
         R = gas.gas_constant_J_per_kg_K(gas.burned_fraction_from_lambda(lam))
         V_c = clearance_volume_m3(engine.bore_m, engine.stroke_m, engine.compression_ratio)
-        m = m - (p_exh * V_c / (R * np.where(np.isfinite(T), T, np.nan).mean(axis=1)))[:, None]
+        m = m - p_exh[:, None] * V_c / (R[:, None] * T)  # each cylinder's residual at its own outlet temperature
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # grid rows before any cylinder has exhausted
         held = ~np.isfinite(m).any(axis=1) | ~np.isfinite(T).any(axis=1)

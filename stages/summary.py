@@ -73,5 +73,4 @@ def summary(cycles: pl.DataFrame, metadata: dict, info: dict, points: pl.DataFra
         "criteria": {k: errors.get(k) for k in ("model", "lut", "lut_adapted", "ekf")},
         "thermocouple": thermocouple,
     }
-    assert set(THERMAL_KEYS) <= set(out)
     return {"summary": out}

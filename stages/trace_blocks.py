@@ -21,6 +21,7 @@ class TraceBlocksParams(Params):
     every_cycles: int = Field(250, ge=1, description="keep one cycle in this many per cylinder")
     max_Hz: float = Field(20000.0, gt=0.0, description="top of the kept spectrogram")
     spectrogram_bins: int = Field(64, ge=8, le=1024, description="frequency bins from 0 to max_Hz (a grid shared by all blocks)")
+    window_deg: tuple[float, float] = Field((90.0, 140.0), description="the window shown: keep it the resonance stage's")
 
 
 @stage("trace_blocks", kind="cycle", params=TraceBlocksParams, inputs=("batch", "engine"), outputs=("blocks",), version="1")
@@ -31,7 +32,7 @@ def trace_blocks(batch, engine: EngineGeometry, params: TraceBlocksParams) -> di
     to ``max_Hz``)."""
     keep = np.flatnonzero(batch.cycle % params.every_cycles == 0)
     n = keep.size
-    res = ResonanceParams()
+    res = ResonanceParams(window_deg=params.window_deg)
     theta = batch.theta_deg
     win = (theta >= res.window_deg[0]) & (theta < res.window_deg[1])
     out = {"cylinder": np.full(n, batch.cylinder, dtype=np.int64), "log_time_ns": batch.log_time_ns[keep],

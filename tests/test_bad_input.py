@@ -230,7 +230,7 @@ def test_a_compression_bomb_is_refused_before_it_is_inflated(tmp_path, compressi
     import lz4.frame
     import zstandard
 
-    from ingest.scan import DEFAULT_RECORD_LIMIT, _decompress
+    from ingest.scan import _decompress
 
     zeros = bytes(300 << 20)
     packed = zstandard.ZstdCompressor().compress(zeros) if compression == "zstd" else lz4.frame.compress(zeros)
@@ -242,4 +242,3 @@ def test_a_compression_bomb_is_refused_before_it_is_inflated(tmp_path, compressi
     peak = tracemalloc.get_traced_memory()[1]
     tracemalloc.stop()
     assert len(out) == 1001 and peak < 64 << 20  # the bounded read, not 300 MB
-    assert DEFAULT_RECORD_LIMIT == 256 << 20

@@ -166,10 +166,6 @@ def test_run_writes_the_thermal_outputs_with_the_interface_columns(tmp_path):
     assert temps.columns[:6] == ["t_s", "t_turbine_model_K", "t_turbine_sensor_model_K", "t_turbine_lut_K", "t_turbine_measured_K",
                                  "mdot_exh_kg_s"]
     assert np.allclose(np.diff(temps["t_s"].to_numpy()), 0.1)  # the default 10 Hz grid
-    truth = pl.read_parquet("recordings/samples/steady-2pt.truth-series.parquet").sort("t_s")
-    j = temps.join_asof(truth, on="t_s").filter(pl.col("t_s") > 1.0)
-    # m_dot from the uncalibrated resonance mass: the sum over cylinders of m n / 120 within the mass's own error
-    assert float((j["mdot_exh_kg_s"] / j["mdot_exh_true_kg_s"]).median()) == pytest.approx(1.0, abs=0.5)
     pts = pl.read_parquet(steady / "points.parquet")
     assert pts.columns[:10] == ["point_id", "kind", "cluster", "speed_rpm", "bmep_bar", "measured_K", "model_K", "lut_K",
                                 "err_model_pct", "err_lut_pct"]
@@ -185,6 +181,26 @@ def test_run_writes_the_thermal_outputs_with_the_interface_columns(tmp_path):
     w = json.loads((wltp / "summary.json").read_text())
     assert w["mean_abs_err_model_pct"] is None and w["mae_model_K"] is not None  # no steady window, a thermocouple
     assert pl.read_parquet(wltp / "points.parquet").height == 0
+
+
+def test_exhaust_mass_flow_is_the_sum_of_the_cylinders_masses_times_n_over_120(tmp_path):
+    """Method notes: m_dot = sum over cylinders of m n / 120 (4-stroke). Without the residual correction the
+    steady window's mean m_dot equals 4 x the mean filtered mass x n / 120 of the cycles inside it."""
+    r = CliRunner().invoke(app, ["run", "recordings/samples/steady-2pt.mcap", "--out", str(tmp_path), "--no-cache", "--quiet",
+                                 "--rrd", "none", "--set", "exhaust_flow.residual=none"])
+    assert r.exit_code == 0, r.output
+    folder = tmp_path / "steady-2pt"
+    w = pl.read_parquet(folder / "windows.parquet").row(0, named=True)
+    inside = lambda t: t.filter((pl.col("t_s") >= w["t_start_s"]) & (pl.col("t_s") <= w["t_end_s"]))  # noqa: E731
+    temps, cycles = inside(pl.read_parquet(folder / "temperatures.parquet")), inside(pl.read_parquet(folder / "cycles.parquet"))
+    expected = 4 * cycles["mass_kg"].mean() * cycles["speed_rpm"].mean() / 120.0
+    # 1 %: the grid holds each cylinder's last cycle, the window mean of cycles weighs them alike
+    assert temps["mdot_exh_kg_s"].mean() == pytest.approx(expected, rel=0.01)
+    # the residual correction takes p_exh V_c / (R T) off each cylinder: a few percent, never more than a tenth
+    r = CliRunner().invoke(app, ["run", "recordings/samples/steady-2pt.mcap", "--out", str(tmp_path / "res"), "--no-cache",
+                                 "--quiet", "--rrd", "none"])
+    with_residual = inside(pl.read_parquet(tmp_path / "res" / "steady-2pt" / "temperatures.parquet"))["mdot_exh_kg_s"].mean()
+    assert 0.9 * expected < with_residual < expected
 
 
 @pytest.fixture(scope="module")

@@ -43,7 +43,7 @@ def time_step_s(t_s: np.ndarray) -> float:
     return float(np.median(np.diff(t_s))) if len(t_s) > 1 else 0.1
 
 
-def _initial_states(s: dict, c: ThermalConstants, T_st0: float, k_w1_0: float) -> tuple[float | None, float | None]:
+def _initial_states(s: dict, c: ThermalConstants, T_st0: float) -> tuple[float | None, float | None]:
     """The wall and the sensor before the first step, from the first thermocouple reading when there is one."""
     meas = s.get("t_measured_K")
     if meas is None or not np.isfinite(meas[0]):
@@ -62,7 +62,7 @@ def predict(s: dict, c: ThermalConstants) -> dict[str, np.ndarray]:
         return {"t_st_K": empty, "t_wall2_K": empty, "t_ti_K": empty, "t_sensor_K": empty, "k_w1_eff": empty}
     T_st0 = float(ex.heat_exchanger_outlet_K(s["t_exp_K"][:1], s["t_cool_K"][:1], k_w1[:1], s["mdot_exh_kg_s"][:1],
                                              gas.cp_J_per_kg_K(s["t_exp_K"][:1], s["lambda"][:1]))[0])
-    T_w0, T_tc0 = _initial_states(s, c, T_st0, float(k_w1[0]))
+    T_w0, T_tc0 = _initial_states(s, c, T_st0)
     T_st, T_w2, T_ti = ex.turbine_inlet_K(s["t_exp_K"], s["mdot_exh_kg_s"], s["lambda"], s["t_cool_K"], s["t_amb_K"], k_w1,
                                           c.k_w2, c.k_wg, c.k_amb_per_s, dt, T_w0)
     tau = ex.thermocouple_tau_s(c.tau_s, s["mdot_exh_kg_s"], c.tau_flow_exponent)
@@ -139,6 +139,8 @@ def identify(series: list[dict], steady: list[list[tuple[float, float]]], x_node
                                  [fwd(k, getattr(initial, k)) for k in SCALARS]]), lo + 1e-9, hi - 1e-9)
     D = smoothness_operator(nx, ny)
     n_data = sum(int(np.isfinite(s["t_measured_K"][::stride]).sum()) for s in used)
+    # the curvature penalty scales with the data so that ``smoothing`` means the same for an hour or a day of data;
+    # 0.05 was chosen on the tuning engines (id-engine-1, tune-engine-3), not on the evaluation one
     reg_weight = np.sqrt(smoothing * n_data / max(D.shape[0], 1)) * 0.05
 
     def constants(p: np.ndarray) -> ThermalConstants:
