@@ -205,6 +205,8 @@ def run(
     rrd: Annotated[str, typer.Option(help="traces.rrd: none, summary (one kept block in 250 per cylinder) or full "
                                           "(every block).")] = "summary",
     export: Annotated[Optional[list[str]], typer.Option(help="Also write: mdf4 (results.mf4, repeatable for more formats).")] = None,
+    batch_cycles: Annotated[int, typer.Option(min=1, help="Cycles per chunk of the per-cycle chain: bounds its memory; "
+                                                          "the results do not depend on it.")] = 8192,
 ) -> None:
     """Run the pipeline on recordings; one line per recording (ok / cached / failed and why), RESULTS/batch.json.
 
@@ -248,7 +250,7 @@ def run(
     if not paths:
         fail(", ".join(str(r) for r in recordings or [SAMPLES_DIR]), "-", "no .mcap recording found")
     opt = RunOptions(cache_root=None if no_cache else str(cache or default_root()), force=force, wait=wait,
-                     calibration=calib, tool_version=tool_version)
+                     calibration=calib, tool_version=tool_version, batch_cycles=batch_cycles)
     from .progress import RunProgress
 
     bar = RunProgress(len(paths), quiet)

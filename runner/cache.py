@@ -1,7 +1,8 @@
 """A content-addressed cache of stage outputs, safe to share between runs.
 
 An entry lives in ``<root>/<key[:2]>/<key>/``: one file per output (polars tables as
-Parquet, dicts of tables as a folder of Parquet files, everything else as JSON) and an
+Parquet, a cycle stage's spilled table as its Arrow IPC file, memory-mapped when read back,
+dicts of tables as a folder of Parquet files, everything else as JSON) and an
 ``entry.json`` that lists them. It is written in a temporary folder beside it and renamed
 into place, so a reader sees a whole entry or none, whatever is killed when; two runs that
 compute the same entry keep the first. The key is a hash of the stage's name, version and
@@ -20,6 +21,8 @@ from pathlib import Path
 from typing import Any
 
 import polars as pl
+
+from .spill import ArrowFile, open_arrow
 
 ENTRY = "entry.json"
 
@@ -58,6 +61,8 @@ class Cache:
             for name, kind in entry["outputs"].items():
                 if kind == "table":
                     out[name] = pl.read_parquet(folder / f"{name}.parquet")
+                elif kind == "arrow":
+                    out[name] = open_arrow(folder / f"{name}.arrow")
                 elif kind == "bytes":
                     out[name] = (folder / f"{name}.bin").read_bytes()
                 elif kind == "tables":
@@ -84,7 +89,10 @@ class Cache:
         try:
             kinds = {}
             for name, value in outputs.items():
-                if isinstance(value, pl.DataFrame):
+                if isinstance(value, ArrowFile):  # a spilled cycle table: copied, never read into memory
+                    shutil.copyfile(value.path, tmp / f"{name}.arrow")
+                    kinds[name] = "arrow"
+                elif isinstance(value, pl.DataFrame):
                     value.write_parquet(tmp / f"{name}.parquet")
                     kinds[name] = "table"
                 elif isinstance(value, bytes):

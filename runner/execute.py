@@ -24,10 +24,12 @@ import polars as pl
 from ingest.errors import IngestError
 from ingest.recording import Recording
 from stages.physics.geometry import EngineGeometry
+from stages.tables import take_rows
 
 from .cache import Cache, make_key
 from .outputs import LockBusy, fsync_tree, lock, new_folder, publish, safe_stem, sweep_partials
 from .pipeline import Pipeline
+from .spill import Spill
 
 INGEST_VERSION = "1"
 RECORDING_TABLE_INPUTS = ("can", "automation", "metadata", "info", "engine")
@@ -40,6 +42,7 @@ class RunOptions:
     wait: bool = False
     calibration: dict | None = None
     tool_version: str = ""
+    batch_cycles: int = 8192  # cycles per chunk of the rows stages (results do not depend on it)
     progress: Callable[[str, str], None] | None = field(default=None, repr=False)  # (recording, message)
 
 
@@ -155,8 +158,9 @@ def _run_locked(pipeline, path, out_root, stem, opt, result) -> None:
     keys = stage_keys(pipeline, recording_key)
     cache = Cache(opt.cache_root) if opt.cache_root else None
     values: dict[str, Any] = {}  # "stage.output" or "recording.x" -> value
+    spill_dir = new_folder(out_root, stem)  # swept with the other partial folders if the run is killed
     try:
-        _execute(pipeline, path, keys, recording_key, cache, opt, values, result, say)
+        _execute(pipeline, path, keys, recording_key, cache, opt, values, result, say, spill_dir)
         tmp = new_folder(out_root, stem)
         files = []
         for file_name, ref in pipeline.outputs.items():
@@ -184,6 +188,11 @@ def _run_locked(pipeline, path, out_root, stem, opt, result) -> None:
     except Exception as exc:  # a bug in a stage or the runner: this recording fails, the batch goes on
         _fail(final, out_root, stem, result, f"-: internal error {type(exc).__name__}: {exc}",
               traceback.format_exc())
+    finally:
+        values.clear()  # the memory-mapped spills are released before their folder goes
+        import shutil
+
+        shutil.rmtree(spill_dir, ignore_errors=True)
 
 
 REPORT_FILE = "report.html"
@@ -233,7 +242,7 @@ def _write_output(path: Path, value: Any) -> None:
         table.write_csv(path)
 
 
-def _execute(pipeline, path, keys, recording_key, cache, opt, values, result, say) -> None:
+def _execute(pipeline, path, keys, recording_key, cache, opt, values, result, say, spill_dir) -> None:
     # what must run: stages whose entry is missing (or all with --force)
     cached: dict[str, dict] = {}
     missing: list[str] = []
@@ -249,42 +258,107 @@ def _execute(pipeline, path, keys, recording_key, cache, opt, values, result, sa
     result.from_cache = [n for n in pipeline.order if n in cached]
     needs_recording = [n for n in missing if any(r.startswith("recording.") for r in pipeline.stages[n].inputs.values())]
     if needs_recording:
-        _read_recording(pipeline, path, recording_key, keys, cache, opt, values, missing, result, say)
+        _read_recording(pipeline, path, recording_key, keys, cache, opt, values, missing, result, say, spill_dir)
     # a value no later stage reads and no output file needs is dropped as soon as its last reader has run:
     # the intermediate tables of a long recording need not all be alive at once
     keep = set(pipeline.outputs.values())
-    table_stages = [n for n in missing if pipeline.stages[n].spec.kind != "cycle"]
+    table_stages = [n for n in missing if pipeline.stages[n].spec.kind == "table"]
     last_use = {ref: i for i, n in enumerate(table_stages) for ref in pipeline.stages[n].inputs.values()}
+    rows_stages = [n for n in missing if pipeline.stages[n].spec.kind == "rows"]
+    if rows_stages:
+        say("per-cycle chain")
+        _run_rows(pipeline, rows_stages, keys, cache, opt, values, result, needed=keep | set(last_use))
     for ref in [r for r in values if r not in keep and r not in last_use]:
-        del values[ref]  # cycle-stage outputs and cached values nobody still to run reads
+        del values[ref]  # cycle and rows outputs and cached values nobody still to run reads
     for i, name in enumerate(table_stages):
         st = pipeline.stages[name]
         say(f"stage {name}")
         t0 = time.perf_counter()
         args = {arg: values[ref] for arg, ref in st.inputs.items()}
-        try:
-            out = st.spec.function(**args, params=st.params)
-        except (ValueError, KeyError, TypeError, ArithmeticError) as exc:
-            raise StageFailure(name, str(exc)) from exc
+        out = _call(name, st, args)
         del args
         _store(name, out, st, keys, cache, values, result, time.perf_counter() - t0)
         for ref in [r for r in values if r not in keep and last_use.get(r, -1) <= i]:
             del values[ref]
 
 
-def _store(name, out, st, keys, cache, values, result, seconds) -> None:
+def _call(name: str, st, args: dict, **extra):
+    try:
+        return st.spec.function(**args, params=st.params, **extra)
+    except (ValueError, KeyError, TypeError, ArithmeticError) as exc:
+        raise StageFailure(name, str(exc)) from exc
+
+
+def _store(name, out, st, keys, cache, values, result, seconds, to_cache: dict | None = None) -> None:
     if set(out) != set(st.spec.outputs):
         raise StageFailure(name, f"returned {sorted(out)}, its declaration says {sorted(st.spec.outputs)}")
     for o, v in out.items():
         values[f"{name}.{o}"] = v
     if cache is not None:
-        cache.put(keys[name], out)
+        cache.put(keys[name], to_cache or out)
     result.executed.append(name)
     result.timings_s[name] = result.timings_s.get(name, 0.0) + seconds
 
 
-def _read_recording(pipeline, path, recording_key, keys, cache, opt, values, missing, result, say) -> None:
-    """The single pass: every missing cycle stage sees every pressure batch; then the recording tables."""
+def _run_rows(pipeline, rows_stages, keys, cache, opt, values, result, needed: set[str]) -> None:
+    """The rows stages, chunk by chunk over the cycles in (cylinder, time) order, with each stateful stage's
+    memory carried from chunk to chunk. Only outputs a table stage, an output file or the cache needs are
+    gathered; the rest lives for one chunk."""
+    per_cycle = [ref for n in rows_stages for ref in pipeline.stages[n].inputs.values()
+                 if not ref.startswith("recording.") and pipeline.stages[ref.split(".")[0]].spec.kind == "cycle"]
+    cached_rows = [ref for n in rows_stages for ref in pipeline.stages[n].inputs.values()
+                   if not ref.startswith("recording.") and ref.split(".")[0] not in rows_stages
+                   and pipeline.stages[ref.split(".")[0]].spec.kind == "rows"]
+    heights = {ref: values[ref].height for ref in per_cycle + cached_rows}
+    if len(set(heights.values())) > 1:
+        raise StageFailure(rows_stages[0], "the per-cycle tables it reads have different row counts: "
+                           + ", ".join(f"{r} {h}" for r, h in heights.items()))
+    if per_cycle:
+        first = values[per_cycle[0]]
+        if first.height and not {"cylinder", "log_time_ns"} <= set(first.columns):
+            raise StageFailure(rows_stages[0], f"{per_cycle[0]} has no cylinder and log_time_ns columns to order by")
+        order = (np.lexsort((first["log_time_ns"].to_numpy(), first["cylinder"].to_numpy())) if first.height
+                 else np.zeros(0, dtype=np.int64))
+    else:
+        order = np.arange(next(iter(heights.values()), 0))
+    gathered = {f"{n}.{o}": [] for n in rows_stages for o in pipeline.stages[n].spec.outputs
+                if cache is not None or f"{n}.{o}" in needed}
+    states = {n: {} for n in rows_stages if pipeline.stages[n].spec.stateful}
+    seconds = dict.fromkeys(rows_stages, 0.0)
+    step = max(1, int(opt.batch_cycles))
+    for start in range(0, max(order.size, 1), step):
+        rows = order[start : start + step]
+        chunk = {ref: take_rows(values[ref], rows) for ref in set(per_cycle)}
+        chunk.update({ref: values[ref].slice(start, rows.size) for ref in set(cached_rows)})
+        for name in rows_stages:
+            st = pipeline.stages[name]
+            args = {arg: chunk.get(ref, values.get(ref)) for arg, ref in st.inputs.items()}
+            t0 = time.perf_counter()
+            out = _call(name, st, args, **({"state": states[name]} if name in states else {}))
+            seconds[name] += time.perf_counter() - t0
+            if set(out) != set(st.spec.outputs):
+                raise StageFailure(name, f"returned {sorted(out)}, its declaration says {sorted(st.spec.outputs)}")
+            for o, v in out.items():
+                if v.height != rows.size:
+                    raise StageFailure(name, f"returned {v.height} rows for a chunk of {rows.size} cycles")
+                chunk[f"{name}.{o}"] = v
+                if f"{name}.{o}" in gathered:
+                    gathered[f"{name}.{o}"].append(v)
+    for name in rows_stages:
+        st = pipeline.stages[name]
+        out = {o: pl.concat(gathered.pop(f"{name}.{o}"), rechunk=True) for o in st.spec.outputs
+               if f"{name}.{o}" in gathered}
+        if cache is not None:
+            _store(name, out, st, keys, cache, values, result, seconds[name])
+        else:
+            values.update({f"{name}.{o}": v for o, v in out.items()})
+            result.executed.append(name)
+            result.timings_s[name] = seconds[name]
+
+
+def _read_recording(pipeline, path, recording_key, keys, cache, opt, values, missing, result, say, spill_dir) -> None:
+    """The single pass: every missing cycle stage sees every pressure batch, and its columns go to a spill on disk
+    as they come; then the recording tables."""
     cycle_stages = [n for n in missing if pipeline.stages[n].spec.kind == "cycle"]
     rec_entry = None if (opt.force or cache is None or cycle_stages) else cache.get(make_key("inputs", recording_key))
     if rec_entry is not None:
@@ -293,7 +367,7 @@ def _read_recording(pipeline, path, recording_key, keys, cache, opt, values, mis
         return
     say("reading")
     rec = Recording(path)
-    columns: dict[str, dict[str, list[np.ndarray]]] = {n: {} for n in cycle_stages}
+    spills = {n: Spill(Path(spill_dir) / n) for n in cycle_stages}
     engine = None
     t_stage = {n: 0.0 for n in cycle_stages}
     for batch in rec.stream():
@@ -304,13 +378,9 @@ def _read_recording(pipeline, path, recording_key, keys, cache, opt, values, mis
             st = pipeline.stages[name]
             args = {arg: (batch if ref == "recording.pressure" else values[ref]) for arg, ref in st.inputs.items()}
             t0 = time.perf_counter()
-            try:
-                out = st.spec.function(**args, params=st.params)
-            except (ValueError, KeyError, TypeError, ArithmeticError) as exc:
-                raise StageFailure(name, str(exc)) from exc
+            out = _call(name, st, args)
             t_stage[name] += time.perf_counter() - t0
-            for col, arr in out.items():
-                columns[name].setdefault(col, []).append(np.asarray(arr))
+            spills[name].append(out)
     if engine is None:
         engine = _engine(rec)
     info = {"recording": safe_stem(path), "first_log_time_ns": rec.first_log_time_ns, "last_log_time_ns": rec.last_log_time_ns,
@@ -324,27 +394,9 @@ def _read_recording(pipeline, path, recording_key, keys, cache, opt, values, mis
     for name in cycle_stages:
         st = pipeline.stages[name]
         (output,) = st.spec.outputs
-        table = _frame(columns.pop(name))
-        _store(name, {output: table}, st, keys, cache, values, result, t_stage[name])
-
-
-def _frame(columns: dict[str, list[np.ndarray]]) -> pl.DataFrame:
-    """The cycle stage's table; each column's batches are released as soon as the column is built (a test hour's
-    columns would otherwise be alive twice, as batches and as the table)."""
-    series = []
-    for c in list(columns):
-        series.append(pl.Series(c, _concat(columns.pop(c))))
-    return pl.DataFrame(series) if series else pl.DataFrame()
-
-
-def _concat(parts: list[np.ndarray]) -> np.ndarray:
-    """Join a cycle stage's column over the batches; per-cycle arrays of different widths (a recording that
-    changes its sample layout, e.g. its resolution) are padded with NaN to the widest."""
-    if all(p.ndim == 2 for p in parts) and len({p.shape[1] for p in parts}) > 1:
-        width = max(p.shape[1] for p in parts)
-        parts = [np.pad(p.astype(np.result_type(p.dtype, np.float32)), ((0, 0), (0, width - p.shape[1])),
-                        constant_values=np.nan) for p in parts]
-    return np.concatenate(parts)
+        table, file = spills.pop(name).close()
+        _store(name, {output: table}, st, keys, cache, values, result, t_stage[name],
+               to_cache={output: file} if file is not None else None)
 
 
 def _engine(rec: Recording) -> EngineGeometry:

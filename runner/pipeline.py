@@ -222,6 +222,10 @@ def load(path: str | Path) -> Pipeline:
                 issues.append(Issue(file, line, col, f"stage {name}: input {arg}: {ref!r} is not produced ({hint})"))
             else:
                 used.add(ref)
+                upstream = stages[ref.split(".", 1)[0]]
+                if stages.get(name) and stages[name].spec.kind == "rows" and upstream.spec.kind == "table":
+                    issues.append(Issue(file, line, col, f"stage {name}: input {arg}: {ref!r} is a whole-recording table; "
+                                                         "a rows stage reads recording inputs, cycle and rows stages only"))
     outputs: dict[str, str] = {}
     if "outputs" in top:
         for key, value in _mapping(top["outputs"][1], "outputs", file, issues):

@@ -10,14 +10,15 @@ CONTRACT_COLUMNS = ["cylinder", "cycle", "t_s", "speed_rpm", "imep_bar", "pmax_b
                     "mass_kg", "t_cyl_evo_K", "k1", "k2", "t_exh_cyl_K", "mass_sensor_kg"]
 
 
-@stage("cycle_table", kind="table", params=NoParams,
+@stage("cycle_table", kind="rows", params=NoParams,
        inputs=("cycles", "mass", "filtered", "temperatures", "sensor", "speed_density"), outputs=("cycles",), version="1")
 def cycle_table(cycles: pl.DataFrame, mass: pl.DataFrame, filtered: pl.DataFrame, temperatures: pl.DataFrame,
                 sensor: pl.DataFrame, speed_density: pl.DataFrame, params: NoParams) -> dict:
     """Join the per-cycle results; interface columns in order, then every extra column."""
     key = ["cylinder", "cycle"]
-    table = (cycles.join(mass.drop("t_s"), on=key, how="left").join(filtered, on=key, how="left")
-             .join(temperatures, on=key, how="left").join(sensor, on=key, how="left")
-             .join(speed_density, on=key, how="left")).sort(key)
+    table = cycles.join(mass.drop("t_s"), on=key, how="left", maintain_order="left")
+    for other in (filtered, temperatures, sensor, speed_density):
+        table = table.join(other, on=key, how="left", maintain_order="left")
+    table = table.sort(key, maintain_order=True)
     extras = [c for c in table.columns if c not in CONTRACT_COLUMNS]
     return {"cycles": table.select(CONTRACT_COLUMNS + extras)}

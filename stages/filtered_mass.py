@@ -1,19 +1,26 @@
 """Outlier rejection (eq. 16-17) and the IIR filter (eq. 18-19) of the resonance mass, per cylinder.
 
 An outlier is a cycle whose resonance was not valid (not excited, too few slices), whose block
-holds a spike (``cycle_metrics``' second-difference test), whose raw mass jumps from its neighbours (relative to a running median of the valid raw masses), or whose
-volumetric efficiency is implausible (when CAN gives intake pressure and temperature). It takes
-the previous valid mass scaled by the intake-pressure ratio (eq. 16) and the previous quality
-index (eq. 17). The filter: m_f[k] = a m_f[k-1] + (1 - a) m[k] with a = I_q (eq. 18-19), a
-vectorised first-order recurrence.
+holds a spike (``cycle_metrics``' second-difference test), whose raw mass jumps from the recent
+ones, or whose volumetric efficiency is implausible (when CAN gives intake pressure and
+temperature). The jump test compares the cycle's raw mass per intake pressure with the running
+median of the previous ``median_cycles`` valid cycles' (eq. 16 scales the mass with the intake
+pressure too): a boost transient moves mass and pressure together and is not a jump, a spike or a
+misfire is. An outlier takes the previous valid mass scaled by the intake-pressure ratio (eq. 16)
+and the previous quality index (eq. 17). The filter: m_f[k] = a m_f[k-1] + (1 - a) m[k] with
+a = I_q (eq. 18-19), a vectorised first-order recurrence.
+
+Everything here looks back only, as an on-board estimator must: the stage runs on chunks of
+cycles with its memory (the recent masses, the last valid cycle, the filter) in ``state``, and
+chunks give the same numbers as one call on the whole recording, bit for bit.
 """
 
 from __future__ import annotations
 
 import numpy as np
 import polars as pl
+from numpy.lib.stride_tricks import sliding_window_view
 from pydantic import Field, field_validator
-from scipy.ndimage import median_filter
 
 from .physics import gas
 from .physics.geometry import EngineGeometry
@@ -24,7 +31,7 @@ from .tables import INTAKE_TEMP_TC_DEGC, signal_at
 
 class FilteredMassParams(Params):
     max_change: float = Field(0.12, gt=0.0, le=1.0, description="largest relative jump from the running median")
-    median_cycles: int = Field(9, ge=3, le=201, description="length of the running median, cycles (odd)")
+    median_cycles: int = Field(9, ge=1, le=201, description="previous valid cycles in the running median")
     ve_range: tuple[float, float] = Field((0.5, 1.4), description="plausible volumetric efficiency of the raw mass")
 
     @field_validator("ve_range")
@@ -41,30 +48,59 @@ def _forward_fill_index(ok: np.ndarray) -> np.ndarray:
     return np.maximum.accumulate(idx) if idx.size else idx
 
 
-def reject_and_filter(m_raw: np.ndarray, quality: np.ndarray, outlier: np.ndarray, p_int: np.ndarray):
-    """Eq. 16-19 for one cylinder in cycle order: (mass used, quality used, filtered mass)."""
+def running_reference(values: np.ndarray, valid: np.ndarray, history: np.ndarray | None, size: int):
+    """Median of the previous ``size`` valid values at each position (an invalid position repeats the last valid
+    value into the window), continuing ``history`` (the window so far; None at the start, where the first value
+    fills it). Returns (reference, the window to continue with)."""
+    last = _forward_fill_index(valid)
+    filled = np.where(last >= 0, values[np.clip(last, 0, None)], np.nan)
+    if history is not None:
+        filled = np.where(last >= 0, filled, history[-1])
+    filled = np.nan_to_num(filled)
+    if history is None:
+        history = np.full(size, filled[0] if filled.size else 0.0)
+    series = np.concatenate([history, filled])
+    reference = np.median(sliding_window_view(series, size)[:-1], axis=1) if filled.size else np.zeros(0)
+    return reference, series[-size:]
+
+
+def reject_and_filter(m_raw, quality, outlier, p_int, u_raw, memory: dict):
+    """Eq. 16-19 for one cylinder's cycles in order, continuing ``memory`` (updated): mass used, quality used,
+    filtered mass and its standard uncertainty."""
     last = _forward_fill_index(~outlier)
-    have = last >= 0
     src = np.clip(last, 0, None)
-    ratio = np.where(np.isfinite(p_int) & np.isfinite(p_int[src]) & (p_int[src] > 0), p_int / p_int[src], 1.0)
-    m = np.where(have, np.where(outlier, m_raw[src] * ratio, m_raw), np.nan)  # eq. 16
-    q = np.where(have, quality[src], 1.0)  # eq. 17 (and "no information" before the first valid cycle)
+    prev = memory.get("last")  # (m_raw, quality, p_int, u_raw) of the last valid cycle before this chunk
+    pick = lambda own, k: (np.where(last >= 0, own[src], np.nan if prev is None else prev[k])  # noqa: E731
+                           if own.size else own)
+    m_src, q_src, p_src, u_src = pick(m_raw, 0), pick(quality, 1), pick(p_int, 2), pick(u_raw, 3)
+    have = (last >= 0) | (prev is not None)
+    ratio = np.where(np.isfinite(p_int) & np.isfinite(p_src) & (p_src > 0), p_int / p_src, 1.0)
+    m = np.where(have, np.where(outlier, m_src * ratio, m_raw), np.nan)  # eq. 16
+    q = np.where(have, q_src, 1.0)  # eq. 17 (and "no information" before the first valid cycle)
     a = np.clip(np.where(np.isfinite(q), q, 1.0), 0.0, 1.0)  # eq. 19: a = I_q
-    first = int(np.argmax(have)) if have.any() else m.size
     filt = np.full(m.size, np.nan)
+    first = int(np.argmax(have)) if have.any() else m.size
     if first < m.size:
-        filt[first:] = linear_recurrence(a[first:], (1.0 - a[first:]) * m[first:], x0=m[first])  # eq. 18
-    return m, q, filt
+        carry = memory.get("filter")
+        filt[first:], memory["filter"] = linear_recurrence(a[first:], (1.0 - a[first:]) * m[first:], x0=m[first],
+                                                           carry=carry, return_carry=True)  # eq. 18
+    if (last >= 0).any():
+        k = int(src[-1])
+        memory["last"] = (m_raw[k], quality[k], p_int[k], u_raw[k])
+    # standard uncertainty after the filter: the slice scatter of the cycle whose mass is used,
+    # times the noise gain of a first-order filter with constant a, sqrt((1 - a) / (1 + a))
+    u = u_src * np.sqrt((1.0 - a) / (1.0 + a))
+    return m, q, filt, u
 
 
-@stage("filtered_mass", kind="table", params=FilteredMassParams, inputs=("mass", "cycles", "can", "engine"),
-       outputs=("mass",), version="1")
+@stage("filtered_mass", kind="rows", params=FilteredMassParams, inputs=("mass", "cycles", "can", "engine"),
+       outputs=("mass",), version="2")
 def filtered_mass(mass: pl.DataFrame, cycles: pl.DataFrame, can: dict, engine: EngineGeometry,
-                  params: FilteredMassParams) -> dict:
+                  params: FilteredMassParams, state: dict | None = None) -> dict:
     """Per cycle: ``outlier``, ``mass_kg`` (after replacement and the IIR filter), ``quality_used``, ``ve_raw``."""
+    state = {} if state is None else state  # None: the whole recording in one call
     table = mass.join(cycles.select("cylinder", "cycle", "p_int_bar", "speed_rpm", "spike_count"),
-                      on=["cylinder", "cycle"]).sort(
-        ["cylinder", "cycle"])
+                      on=["cylinder", "cycle"], maintain_order="left").sort(["cylinder", "cycle"], maintain_order=True)
     T_tc = signal_at(can, INTAKE_TEMP_TC_DEGC, table["t_s"].to_numpy())
     T_int = np.full(table.height, np.nan) if T_tc is None else T_tc + 273.15
     p_int = table["p_int_bar"].to_numpy() * 1e5
@@ -73,25 +109,22 @@ def filtered_mass(mass: pl.DataFrame, cycles: pl.DataFrame, can: dict, engine: E
     ve = m_raw / (rho * engine.swept_volume_m3)
     cols = {k: np.empty(table.height) for k in ("m", "q", "f", "u")}
     outlier_all = np.zeros(table.height, dtype=bool)
-    size = params.median_cycles | 1
-    for cyl in np.unique(table["cylinder"].to_numpy()):
-        rows = np.flatnonzero(table["cylinder"].to_numpy() == cyl)
+    cylinders = table["cylinder"].to_numpy()
+    for cyl in np.unique(cylinders):
+        rows = np.flatnonzero(cylinders == cyl)
+        memory = state.setdefault(int(cyl), {})
         mr = m_raw[rows]
         valid = table["resonance_valid"].to_numpy()[rows] & np.isfinite(mr)
-        filled = mr[np.clip(_forward_fill_index(valid), 0, None)] if valid.any() else mr
-        ref = median_filter(np.nan_to_num(filled), size=size, mode="nearest")
-        jump = np.abs(mr / np.where(ref > 0, ref, np.nan) - 1.0) > params.max_change
+        scale = np.where(np.isfinite(p_int[rows]) & (p_int[rows] > 0), p_int[rows], 1.0)
+        ref, memory["window"] = running_reference(mr / scale, valid, memory.get("window"), params.median_cycles)
+        ref_m = ref * scale
+        jump = np.abs(mr / np.where(ref_m > 0, ref_m, np.nan) - 1.0) > params.max_change
         implausible = np.isfinite(ve[rows]) & ((ve[rows] < params.ve_range[0]) | (ve[rows] > params.ve_range[1]))
         spiked = table["spike_count"].to_numpy()[rows] > 0
         outlier = ~valid | np.nan_to_num(jump, nan=True).astype(bool) | implausible | spiked
-        m, q, f = reject_and_filter(mr, table["quality"].to_numpy()[rows], outlier, p_int[rows])
-        cols["m"][rows], cols["q"][rows], cols["f"][rows] = m, q, f
-        # standard uncertainty after the filter: the slice scatter of the cycle whose mass is used,
-        # times the noise gain of a first-order filter with constant a, sqrt((1 - a) / (1 + a))
-        u_raw = table["mass_raw_u_kg"].to_numpy()[rows]
-        src = np.clip(_forward_fill_index(~outlier), 0, None)
-        a = np.clip(q, 0.0, 1.0)
-        cols["u"][rows] = u_raw[src] * np.sqrt((1.0 - a) / (1.0 + a))
+        m, q, f, u = reject_and_filter(mr, table["quality"].to_numpy()[rows], outlier, p_int[rows],
+                                       table["mass_raw_u_kg"].to_numpy()[rows], memory)
+        cols["m"][rows], cols["q"][rows], cols["f"][rows], cols["u"][rows] = m, q, f, u
         outlier_all[rows] = outlier
     out = table.select("cylinder", "cycle").with_columns(
         pl.Series("outlier", outlier_all), pl.Series("mass_used_kg", cols["m"]),

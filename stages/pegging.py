@@ -21,11 +21,16 @@ class PeggingParams(Params):
     reference: Literal["auto", "intake", "polytropic"] = "auto"
 
 
-@stage("pegging", kind="table", params=PeggingParams, inputs=("cycles", "can", "info"), outputs=("cycles",), version="1")
-def pegging(cycles: pl.DataFrame, can: dict, info: dict, params: PeggingParams) -> dict:
+@stage("pegging", kind="rows", params=PeggingParams, inputs=("cycles", "can", "info"), outputs=("cycles",), version="2")
+def pegging(cycles: pl.DataFrame, can: dict, info: dict, params: PeggingParams, state: dict | None = None) -> dict:
     """Adds ``offset_bar``, ``pegging`` (intake / polytropic), ``p_int_bar``, ``pmax_bar``; numbers the
-    cycles from 0 per cylinder in time order and gives ``t_s`` from the recording's first message."""
-    cycles = cycles.sort(["cylinder", "log_time_ns"])
+    cycles from 0 per cylinder in time order (``state`` counts them across chunks) and gives ``t_s`` from the
+    recording's first message."""
+    state = {} if state is None else state  # None: the whole recording in one call
+    cycles = cycles.sort(["cylinder", "log_time_ns"], maintain_order=True)
+    cylinders = cycles["cylinder"].to_numpy()
+    ids, where = np.unique(cylinders, return_inverse=True)
+    before = np.array([state.get(int(c), 0) for c in ids], dtype=np.int64)[where]  # numbered in earlier chunks
     t_bdc = (cycles["bdc_time_ns"].to_numpy() - info["first_log_time_ns"]) * 1e-9
     p_int_kPa = signal_at(can, INTAKE_PRESSURE_KPA, t_bdc)
     if params.reference == "intake" and p_int_kPa is None:
@@ -40,12 +45,14 @@ def pegging(cycles: pl.DataFrame, can: dict, info: dict, params: PeggingParams) 
         method = "polytropic"
     t_s = (cycles["log_time_ns"].to_numpy() - info["first_log_time_ns"]) * 1e-9
     table = cycles.with_columns(
-        pl.int_range(pl.len()).over("cylinder").alias("cycle"),
+        (pl.int_range(pl.len()).over("cylinder") + pl.Series(before)).alias("cycle"),
         pl.Series("t_s", t_s),
         pl.Series("offset_bar", offset),
         pl.lit(method).alias("pegging"),
         pl.Series("p_int_bar", p_int),
         (pl.col("pmax_raw_bar") - pl.Series(offset)).alias("pmax_bar"),
     )
+    for c, n in zip(*np.unique(cylinders, return_counts=True)):
+        state[int(c)] = state.get(int(c), 0) + int(n)
     first = ["cylinder", "cycle", "t_s", "speed_rpm", "imep_bar", "pmax_bar", "pmax_angle_deg", "offset_bar", "pegging"]
     return {"cycles": table.select(first + [c for c in table.columns if c not in first])}

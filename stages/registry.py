@@ -7,6 +7,12 @@ A stage is a pure function with a parameter model. Two kinds:
   parameters; returns a dict of per-cycle columns (equal-length arrays). The runner
   concatenates them into one table. Cycle stages reduce each block to a few numbers, so
   the samples are never kept or cached.
+- ``rows``: per-cycle arithmetic after the pass, called on chunks of cycles (the runner's
+  ``batch_cycles``, rows ordered by cylinder and time) with the recording's tables whole;
+  returns one row per input row, in the input's order. A stage with memory across cycles
+  (a filter, a counter) takes a ``state`` dict, the same object for every chunk of a
+  recording: chunks must give the numbers one call on all rows gives, bit for bit. Its
+  inputs are recording inputs, cycle stages and other rows stages.
 - ``table``: called once per recording with tables (polars) or plain values; returns a
   dict of named outputs (polars tables or JSON-able values).
 
@@ -31,7 +37,7 @@ STAGE_MODULES = ("stages.cycle_metrics", "stages.pegging", "stages.resonance", "
                  "stages.thermal_model", "stages.lut_baseline", "stages.turbine_table", "stages.points",
                  "stages.thermocouple_check", "stages.trace_blocks", "stages.traces",
                  "stages.mdf4_export")
-KINDS = ("cycle", "table")
+KINDS = ("cycle", "rows", "table")
 
 
 class Params(BaseModel):
@@ -54,6 +60,11 @@ class StageSpec:
     outputs: tuple[str, ...]
     version: str
     doc: str = field(default="", compare=False)
+
+    @property
+    def stateful(self) -> bool:
+        """A rows stage that carries memory across chunks (its function takes ``state``)."""
+        return "state" in inspect.signature(self.function).parameters
 
     @property
     def code_hash(self) -> str:

@@ -26,7 +26,7 @@ def air_per_cycle_kg(maf_kg_per_h, speed_rpm, cylinders: int):
     return np.asarray(maf_kg_per_h) / 3600.0 * 120.0 / (np.asarray(speed_rpm) * cylinders)
 
 
-@stage("sensor_mass", kind="table", params=SensorMassParams, inputs=("cycles", "can", "engine"), outputs=("mass",),
+@stage("sensor_mass", kind="rows", params=SensorMassParams, inputs=("cycles", "can", "engine"), outputs=("mass",),
        version="1")
 def sensor_mass(cycles: pl.DataFrame, can: dict, engine: EngineGeometry, params: SensorMassParams) -> dict:
     """Per cycle: ``mass_sensor_kg`` = m_air (1 + F_st / lambda), with MAF and lambda at the block's mid time

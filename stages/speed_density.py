@@ -35,7 +35,7 @@ def intake_density_kg_m3(p_int_Pa, T_int_K):
     return np.asarray(p_int_Pa) / (gas.R_AIR_J_PER_KG_K * np.asarray(T_int_K))
 
 
-@stage("speed_density", kind="table", params=SpeedDensityParams, inputs=("cycles", "can", "engine"), outputs=("mass",),
+@stage("speed_density", kind="rows", params=SpeedDensityParams, inputs=("cycles", "can", "engine"), outputs=("mass",),
        version="1")
 def speed_density(cycles: pl.DataFrame, can: dict, engine: EngineGeometry, params: SpeedDensityParams) -> dict:
     """Per cycle: ``rho_int_kg_m3`` and ``mass_speed_density_kg`` (null until the VE table is identified,

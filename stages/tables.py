@@ -43,3 +43,24 @@ def lambda_at(can: dict | None, t_s: np.ndarray) -> np.ndarray:
     if lam is None or status is None:
         return np.full(np.shape(t_s), np.nan)
     return np.where((status == 0) & (lam > 0.0), lam, np.nan)
+
+
+def take_rows(frame: pl.DataFrame, rows: np.ndarray) -> pl.DataFrame:
+    """``frame[rows]`` as a new in-memory table, reading only those rows of a memory-mapped one (a gather over the
+    whole frame would page in every column): consecutive rows are taken as slices."""
+    rows = np.asarray(rows, dtype=np.int64)
+    if rows.size == 0:
+        return frame.clear()
+    breaks = np.flatnonzero(np.diff(rows) != 1) + 1
+    starts = np.concatenate([[0], breaks])
+    ends = np.concatenate([breaks, [rows.size]])
+    parts = [frame.slice(int(rows[s]), int(e - s)) for s, e in zip(starts, ends)]
+    return pl.concat(parts, rechunk=True) if len(parts) > 1 else parts[0].rechunk()
+
+
+def rows_matching(table: pl.DataFrame, keys: pl.DataFrame) -> pl.DataFrame:
+    """The rows of ``table`` whose key columns (those of ``keys``) occur in ``keys``, read row by row: only the key
+    columns of a memory-mapped table are scanned."""
+    on = list(keys.columns)
+    index = table.select(on).with_row_index("_row").join(keys.unique(), on=on, how="inner")["_row"].to_numpy()
+    return take_rows(table, np.sort(index))

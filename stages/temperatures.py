@@ -67,14 +67,14 @@ def _rows(table: pl.DataFrame, params: TemperatureParams) -> dict[str, np.ndarra
             "t_exh_cyl_u_K": t_exh * rel_u}
 
 
-@stage("temperatures", kind="table", params=TemperatureParams, inputs=("bins", "cycles", "mass"), outputs=("temperatures",),
+@stage("temperatures", kind="rows", params=TemperatureParams, inputs=("bins", "cycles", "mass"), outputs=("temperatures",),
        version="1")
 def temperatures(bins: pl.DataFrame, cycles: pl.DataFrame, mass: pl.DataFrame, params: TemperatureParams) -> dict:
     """Per cycle: ``t_cyl_evo_K`` (eq. 2 at the end of the fit window), ``k1``, ``k2``, ``t_exh_cyl_K`` and
     their standard uncertainties from the mass's (``*_u_K``)."""
     table = cycles.select("cylinder", "cycle", "log_time_ns", "offset_bar").join(
-        bins, on=["cylinder", "log_time_ns"], how="left").join(mass.select("cylinder", "cycle", "mass_kg", "mass_u_kg"),
-                                                               on=["cylinder", "cycle"], how="left")
+        bins, on=["cylinder", "log_time_ns"], how="left", maintain_order="left").join(
+        mass.select("cylinder", "cycle", "mass_kg", "mass_u_kg"), on=["cylinder", "cycle"], how="left", maintain_order="left")
     # row blocks: every quantity is per cycle, so blocks give the same numbers with a bounded working set
     parts = [_rows(table.slice(start, ROW_BLOCK), params) for start in range(0, max(table.height, 1), ROW_BLOCK)]
     out = table.select("cylinder", "cycle").with_columns(

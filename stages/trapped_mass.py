@@ -45,14 +45,14 @@ def draper_temperature_K(f_Hz, bore_m: float, k_b: float, R_J_per_kg_K: float, l
     return T
 
 
-@stage("trapped_mass", kind="table", params=TrappedMassParams, inputs=("resonance", "cycles", "can", "info", "engine"),
+@stage("trapped_mass", kind="rows", params=TrappedMassParams, inputs=("resonance", "cycles", "can", "info", "engine"),
        outputs=("mass",), version="1")
 def trapped_mass(resonance: pl.DataFrame, cycles: pl.DataFrame, can: dict, info: dict, engine: EngineGeometry,
                  params: TrappedMassParams) -> dict:
     """Per cycle: ``mass_raw_kg`` (eq. 1, median of slices), its uncertainty, the Draper temperature,
     the paper's ``quality`` index, the excitation ratio and ``resonance_valid``."""
     table = cycles.select("cylinder", "cycle", "log_time_ns", "t_s", "offset_bar").join(
-        resonance, on=["cylinder", "log_time_ns"], how="left")
+        resonance, on=["cylinder", "log_time_ns"], how="left", maintain_order="left")
     f = array_column(table["f_slices_Hz"])
     p_raw = array_column(table["p_raw_slices_bar"])
     V = array_column(table["v_slices_m3"])

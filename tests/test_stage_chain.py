@@ -21,7 +21,7 @@ def test_outliers_take_the_previous_valid_mass_scaled_by_intake_pressure_and_its
     q = np.array([0.2, 0.3, 0.9, 0.8, 0.1])
     outlier = np.array([False, False, True, True, False])
     p_int = np.array([1.0, 1.0, 1.1, 1.2, 1.2])
-    m, q_used, filt = reject_and_filter(m_raw, q, outlier, p_int)
+    m, q_used, filt, _ = reject_and_filter(m_raw, q, outlier, p_int, np.zeros(5), {})
     np.testing.assert_allclose(m, [1.0, 1.1, 1.1 * 1.1, 1.1 * 1.2, 1.2])  # eq. 16 from the last valid cycle
     np.testing.assert_allclose(q_used, [0.2, 0.3, 0.3, 0.3, 0.1])  # eq. 17
     expected = [1.0]
@@ -31,7 +31,8 @@ def test_outliers_take_the_previous_valid_mass_scaled_by_intake_pressure_and_its
 
 
 def test_the_filter_follows_a_clean_cycle_and_holds_through_noise():
-    m, _, f = reject_and_filter(np.array([1.0, 2.0, 2.0]), np.array([0.0, 0.0, 1.0]), np.zeros(3, bool), np.ones(3))
+    m, _, f, _ = reject_and_filter(np.array([1.0, 2.0, 2.0]), np.array([0.0, 0.0, 1.0]), np.zeros(3, bool), np.ones(3),
+                                  np.zeros(3), {})
     np.testing.assert_allclose(f, [1.0, 2.0, 2.0])  # quality 0: the new value; 1: the filter ignores it
 
 
@@ -165,6 +166,7 @@ def test_the_filters_noise_gain_is_the_one_its_uncertainty_assumes():
     rng = np.random.default_rng(2)
     a = 0.6
     m_raw = 1.0 + 0.01 * rng.standard_normal(200_000)
-    _, _, filt = reject_and_filter(m_raw, np.full(m_raw.size, a), np.zeros(m_raw.size, bool), np.ones(m_raw.size))
+    _, _, filt, _ = reject_and_filter(m_raw, np.full(m_raw.size, a), np.zeros(m_raw.size, bool), np.ones(m_raw.size),
+                                     np.zeros(m_raw.size), {})
     # a first-order filter with constant a leaves sqrt((1 - a) / (1 + a)) of white noise
     assert filt[1000:].std() / 0.01 == pytest.approx(np.sqrt((1 - a) / (1 + a)), rel=0.02)  # 2 %: 200k samples

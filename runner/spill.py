@@ -1,0 +1,92 @@
+"""Per-cycle columns on disk: what the single pass produces, kept out of memory.
+
+Each cycle stage's batches are appended to an Arrow IPC file as the recording is read; after
+the pass the file is memory-mapped, so a test hour's per-cycle arrays (about 2 kB a block:
+slice frequencies, pressure bins) cost page cache, not the process's memory. The rows
+stages then read it chunk by chunk (``stages.tables.take_rows`` copies only the rows asked for).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+import pyarrow as pa
+import pyarrow.ipc as ipc
+
+
+class ArrowFile:
+    """A table stored as an Arrow IPC file (a spill or a cache entry): stored by copying the file."""
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+
+
+def open_arrow(path: Path) -> pl.DataFrame:
+    """The table of an Arrow IPC file, memory-mapped (nothing is read until used)."""
+    with pa.memory_map(str(path)) as source:
+        table = ipc.open_file(source).read_all()
+    return pl.from_arrow(table, rechunk=False)
+
+
+def _arrow_column(values: np.ndarray) -> pa.Array:
+    values = np.ascontiguousarray(values)
+    if values.ndim == 2:
+        return pa.FixedSizeListArray.from_arrays(pa.array(values.reshape(-1)), values.shape[1])
+    return pa.array(values)
+
+
+class Spill:
+    """The batches of one cycle stage, appended to ``<path>``; a batch of another shape (a recording that
+    changes its sample layout) starts another part, and :meth:`close` pads the parts to one width."""
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+        self.parts: list[Path] = []
+        self._file = None
+        self._writer = None
+        self._schema = None
+
+    def append(self, columns: dict[str, np.ndarray]) -> None:
+        batch = pa.record_batch({name: _arrow_column(np.asarray(v)) for name, v in columns.items()})
+        if self._writer is None or batch.schema != self._schema:
+            self._close_part()
+            part = self.path.with_suffix(f".{len(self.parts)}.arrow")
+            self.parts.append(part)
+            self._file = open(part, "wb")
+            self._writer = ipc.new_file(self._file, batch.schema)
+            self._schema = batch.schema
+        self._writer.write_batch(batch)
+
+    def _close_part(self) -> None:
+        if self._writer is not None:
+            self._writer.close()
+            self._file.close()
+            self._writer = self._file = None
+
+    def close(self) -> tuple[pl.DataFrame, ArrowFile | None]:
+        """The stage's table (memory-mapped when it is one part) and its file (for the cache; None if in memory)."""
+        self._close_part()
+        if not self.parts:
+            return pl.DataFrame(), None
+        if len(self.parts) == 1:
+            return open_arrow(self.parts[0]), ArrowFile(self.parts[0])
+        frames = [open_arrow(p) for p in self.parts]
+        names = list(frames[0].columns)
+        columns = {c: concat_padded([_numpy(f[c]) for f in frames]) for c in names}
+        return pl.DataFrame([pl.Series(c, v) for c, v in columns.items()]), None
+
+
+def _numpy(series: pl.Series) -> np.ndarray:
+    return series.to_numpy() if not isinstance(series.dtype, pl.Array) else np.asarray(series.to_numpy())
+
+
+def concat_padded(parts: list[np.ndarray]) -> np.ndarray:
+    """Join a cycle stage's column over the batches; per-cycle arrays of different widths (a recording that
+    changes its sample layout, e.g. its resolution) are padded with NaN to the widest."""
+    if all(p.ndim == 2 for p in parts) and len({p.shape[1] for p in parts}) > 1:
+        width = max(p.shape[1] for p in parts)
+        parts = [np.pad(p.astype(np.result_type(p.dtype, np.float32)), ((0, 0), (0, width - p.shape[1])),
+                        constant_values=np.nan) for p in parts]
+    return np.concatenate(parts)
