@@ -58,11 +58,12 @@ def blueprint(cylinders: list[int]) -> rrb.Blueprint:
     return rrb.Blueprint(rrb.Horizontal(left, right, column_shares=[2, 3]), collapse_panels=True)
 
 
-def build_rrd(cycles: pl.DataFrame, blocks: pl.DataFrame, resonance: pl.DataFrame, temperatures: pl.DataFrame,
-              windows: pl.DataFrame, first_log_time_ns: int, volume_m3, recording_id: str) -> bytes:
-    """The recording as RRD bytes (``volume_m3(theta_deg)`` gives the cylinder volume for T_cyl = p V / (m R))."""
+def write_rrd(path, cycles: pl.DataFrame, blocks: pl.DataFrame, resonance: pl.DataFrame, temperatures: pl.DataFrame,
+              windows: pl.DataFrame, first_log_time_ns: int, volume_m3, recording_id: str) -> None:
+    """The recording, streamed to the RRD file ``path`` as it is built (a test hour's is about 150 MB: it is never
+    whole in memory); ``volume_m3(theta_deg)`` gives the cylinder volume for T_cyl = p V / (m R)."""
     rec = rr.RecordingStream(APP_ID, recording_id=recording_id)
-    memory = rec.memory_recording()
+    rec.save(str(path))
     cylinders = sorted(set(cycles["cylinder"].to_list())) if cycles.height else []
     for c in cylinders:
         _per_cycle(rec, cycles.filter(pl.col("cylinder") == c).sort("cycle"), c)
@@ -77,7 +78,8 @@ def build_rrd(cycles: pl.DataFrame, blocks: pl.DataFrame, resonance: pl.DataFram
     _engine(rec, temperatures)
     _windows(rec, windows)
     rec.send_blueprint(blueprint(cylinders))
-    return memory.drain_as_bytes()
+    rec.flush()
+    rec.disconnect()
 
 
 def _per_cycle(rec, t: pl.DataFrame, c: int) -> None:

@@ -22,7 +22,9 @@ from typing import Any
 
 import polars as pl
 
-from .spill import ArrowFile, open_arrow
+from stages.registry import FileOutput
+
+from .spill import ArrowFile, StoredFile
 
 ENTRY = "entry.json"
 
@@ -62,9 +64,12 @@ class Cache:
                 if kind == "table":
                     out[name] = pl.read_parquet(folder / f"{name}.parquet")
                 elif kind == "arrow":
-                    out[name] = open_arrow(folder / f"{name}.arrow")
+                    out[name] = ArrowFile(folder / f"{name}.arrow")
+                    out[name].frame()  # reads the footer: a damaged file is a miss here, not a failure later
                 elif kind == "bytes":
                     out[name] = (folder / f"{name}.bin").read_bytes()
+                elif kind == "file":
+                    out[name] = StoredFile(folder / f"{name}.bin")
                 elif kind == "tables":
                     sub = folder / name
                     out[name] = {p.stem: pl.read_parquet(p) for p in sorted(sub.glob("*.parquet"))}
@@ -98,6 +103,9 @@ class Cache:
                 elif isinstance(value, bytes):
                     (tmp / f"{name}.bin").write_bytes(value)
                     kinds[name] = "bytes"
+                elif isinstance(value, FileOutput):  # built once, into the cache; the output copies it
+                    value.write(tmp / f"{name}.bin")
+                    kinds[name] = "file"
                 elif isinstance(value, dict) and value and all(isinstance(v, pl.DataFrame) for v in value.values()):
                     (tmp / name).mkdir()
                     for sub, table in value.items():
@@ -115,6 +123,9 @@ class Cache:
                 os.rename(tmp, folder)
             except OSError:  # another run stored the same entry first
                 shutil.rmtree(tmp, ignore_errors=True)
+            for name, value in outputs.items():
+                if isinstance(value, FileOutput):
+                    value.write_done(folder / f"{name}.bin")
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
             raise

@@ -24,12 +24,13 @@ import polars as pl
 from ingest.errors import IngestError
 from ingest.recording import Recording
 from stages.physics.geometry import EngineGeometry
+from stages.registry import FileOutput
 from stages.tables import take_rows
 
 from .cache import Cache, make_key
 from .outputs import LockBusy, fsync_tree, lock, new_folder, publish, safe_stem, sweep_partials
 from .pipeline import Pipeline
-from .spill import Spill
+from .spill import ArrowFile, Spill
 
 INGEST_VERSION = "1"
 RECORDING_TABLE_INPUTS = ("can", "automation", "metadata", "info", "engine")
@@ -176,7 +177,8 @@ def _run_locked(pipeline, path, out_root, stem, opt, result) -> None:
             "files": files,
             "calibrated": opt.calibration is not None,
         }
-        manifest["report_error"] = _write_report(tmp, {f: values[ref] for f, ref in pipeline.outputs.items()}, manifest)
+        manifest["report_error"] = _write_report(tmp, {f: _table(values[ref]) for f, ref in pipeline.outputs.items()},
+                                                 manifest)
         if manifest["report_error"] is None:
             files.append(REPORT_FILE)
         (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2, default=str) + "\n")
@@ -225,7 +227,16 @@ def _fail(final: Path, out_root: Path, stem: str, result: RecordingResult, reaso
     publish(tmp, final)
 
 
+def _table(value: Any) -> Any:
+    """A stage's value as its consumers take it: a spilled table memory-mapped, anything else as it is."""
+    return value.frame() if isinstance(value, ArrowFile) else value
+
+
 def _write_output(path: Path, value: Any) -> None:
+    value = _table(value)
+    if isinstance(value, FileOutput):
+        value.write(path)
+        return
     if isinstance(value, bytes):
         path.write_bytes(value)
         return
@@ -274,7 +285,7 @@ def _execute(pipeline, path, keys, recording_key, cache, opt, values, result, sa
         st = pipeline.stages[name]
         say(f"stage {name}")
         t0 = time.perf_counter()
-        args = {arg: values[ref] for arg, ref in st.inputs.items()}
+        args = {arg: _table(values[ref]) for arg, ref in st.inputs.items()}
         out = _call(name, st, args)
         del args
         _store(name, out, st, keys, cache, values, result, time.perf_counter() - t0)
@@ -289,13 +300,13 @@ def _call(name: str, st, args: dict, **extra):
         raise StageFailure(name, str(exc)) from exc
 
 
-def _store(name, out, st, keys, cache, values, result, seconds, to_cache: dict | None = None) -> None:
+def _store(name, out, st, keys, cache, values, result, seconds) -> None:
     if set(out) != set(st.spec.outputs):
         raise StageFailure(name, f"returned {sorted(out)}, its declaration says {sorted(st.spec.outputs)}")
     for o, v in out.items():
         values[f"{name}.{o}"] = v
     if cache is not None:
-        cache.put(keys[name], to_cache or out)
+        cache.put(keys[name], out)
     result.executed.append(name)
     result.timings_s[name] = result.timings_s.get(name, 0.0) + seconds
 
@@ -309,16 +320,17 @@ def _run_rows(pipeline, rows_stages, keys, cache, opt, values, result, needed: s
     cached_rows = [ref for n in rows_stages for ref in pipeline.stages[n].inputs.values()
                    if not ref.startswith("recording.") and ref.split(".")[0] not in rows_stages
                    and pipeline.stages[ref.split(".")[0]].spec.kind == "rows"]
-    heights = {ref: values[ref].height for ref in per_cycle + cached_rows}
+    heights = {ref: values[ref].height for ref in per_cycle + cached_rows}  # a spilled table's from its footer
     if len(set(heights.values())) > 1:
         raise StageFailure(rows_stages[0], "the per-cycle tables it reads have different row counts: "
                            + ", ".join(f"{r} {h}" for r, h in heights.items()))
     if per_cycle:
-        first = values[per_cycle[0]]
+        first = _table(values[per_cycle[0]])
         if first.height and not {"cylinder", "log_time_ns"} <= set(first.columns):
             raise StageFailure(rows_stages[0], f"{per_cycle[0]} has no cylinder and log_time_ns columns to order by")
         order = (np.lexsort((first["log_time_ns"].to_numpy(), first["cylinder"].to_numpy())) if first.height
                  else np.zeros(0, dtype=np.int64))
+        del first
     else:
         order = np.arange(next(iter(heights.values()), 0))
     gathered = {f"{n}.{o}": [] for n in rows_stages for o in pipeline.stages[n].spec.outputs
@@ -328,7 +340,8 @@ def _run_rows(pipeline, rows_stages, keys, cache, opt, values, result, needed: s
     step = max(1, int(opt.batch_cycles))
     for start in range(0, max(order.size, 1), step):
         rows = order[start : start + step]
-        chunk = {ref: take_rows(values[ref], rows) for ref in set(per_cycle)}
+        chunk = {ref: (values[ref].take(rows) if isinstance(values[ref], ArrowFile) else take_rows(values[ref], rows))
+                 for ref in set(per_cycle)}
         chunk.update({ref: values[ref].slice(start, rows.size) for ref in set(cached_rows)})
         for name in rows_stages:
             st = pipeline.stages[name]
@@ -394,9 +407,7 @@ def _read_recording(pipeline, path, recording_key, keys, cache, opt, values, mis
     for name in cycle_stages:
         st = pipeline.stages[name]
         (output,) = st.spec.outputs
-        table, file = spills.pop(name).close()
-        _store(name, {output: table}, st, keys, cache, values, result, t_stage[name],
-               to_cache={output: file} if file is not None else None)
+        _store(name, {output: spills.pop(name).close()}, st, keys, cache, values, result, t_stage[name])
 
 
 def _engine(rec: Recording) -> EngineGeometry:

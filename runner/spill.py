@@ -8,6 +8,7 @@ stages then read it chunk by chunk (``stages.tables.take_rows`` copies only the 
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -15,12 +16,66 @@ import polars as pl
 import pyarrow as pa
 import pyarrow.ipc as ipc
 
+from stages.registry import FileOutput
+
 
 class ArrowFile:
-    """A table stored as an Arrow IPC file (a spill or a cache entry): stored by copying the file."""
+    """A per-cycle table stored as an Arrow IPC file (a spill or a cache entry), one record batch per pressure
+    batch. :meth:`frame` maps it (for table stages: pages are read as they are used); :meth:`take` reads the
+    record batches that hold the rows asked for into memory and nothing else, so a chunked pass over it never
+    holds more than a chunk (a mapping would keep every page it touched resident)."""
 
     def __init__(self, path: Path):
         self.path = Path(path)
+        self._frame: pl.DataFrame | None = None
+        self._offsets: np.ndarray | None = None
+        self._reader = None
+
+    def frame(self) -> pl.DataFrame:
+        if self._frame is None:
+            self._frame = open_arrow(self.path)
+        return self._frame
+
+    @property
+    def height(self) -> int:
+        return self.frame().height
+
+    def column(self, name: str) -> np.ndarray:
+        """One column, read batch by batch (the order keys)."""
+        return self.frame()[name].to_numpy()
+
+    def take(self, rows: np.ndarray) -> pl.DataFrame:
+        """``frame[rows]`` in memory, from the record batches that hold them."""
+        frame = self.frame()
+        if self._offsets is None:
+            lengths = frame.get_columns()[0].chunk_lengths() if frame.width else [frame.height]
+            self._offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
+            self._reader = ipc.open_file(pa.OSFile(str(self.path)))
+        rows = np.asarray(rows, dtype=np.int64)
+        if rows.size == 0:
+            return frame.clear()
+        batch = np.searchsorted(self._offsets, rows, side="right") - 1
+        breaks = np.flatnonzero(np.diff(batch) != 0) + 1
+        parts = []
+        for s, e in zip(np.concatenate([[0], breaks]), np.concatenate([breaks, [rows.size]])):
+            b = int(batch[s])
+            table = pl.from_arrow(self._reader.get_batch(b))
+            parts.append(table[rows[s:e] - self._offsets[b]])
+        return pl.concat(parts, rechunk=True) if len(parts) > 1 else parts[0]
+
+    def release(self) -> None:
+        self._frame = self._reader = None
+
+
+class StoredFile(FileOutput):
+    """An output file kept in the cache: writing it is a copy."""
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+        self.write_done(self.path)
+
+    def build(self, path: Path) -> None:
+        shutil.copyfile(self.path, path)
 
 
 def open_arrow(path: Path) -> pl.DataFrame:
@@ -65,17 +120,17 @@ class Spill:
             self._file.close()
             self._writer = self._file = None
 
-    def close(self) -> tuple[pl.DataFrame, ArrowFile | None]:
-        """The stage's table (memory-mapped when it is one part) and its file (for the cache; None if in memory)."""
+    def close(self) -> ArrowFile | pl.DataFrame:
+        """The stage's table: its file when it is one part, else the parts padded to one width, in memory."""
         self._close_part()
         if not self.parts:
-            return pl.DataFrame(), None
+            return pl.DataFrame()
         if len(self.parts) == 1:
-            return open_arrow(self.parts[0]), ArrowFile(self.parts[0])
+            return ArrowFile(self.parts[0])
         frames = [open_arrow(p) for p in self.parts]
         names = list(frames[0].columns)
         columns = {c: concat_padded([_numpy(f[c]) for f in frames]) for c in names}
-        return pl.DataFrame([pl.Series(c, v) for c, v in columns.items()]), None
+        return pl.DataFrame([pl.Series(c, v) for c, v in columns.items()])
 
 
 def _numpy(series: pl.Series) -> np.ndarray:

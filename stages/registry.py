@@ -25,8 +25,11 @@ from __future__ import annotations
 
 import hashlib
 import importlib
+from abc import ABC, abstractmethod
 import inspect
+import shutil
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Callable
 
 from pydantic import BaseModel, ConfigDict
@@ -38,6 +41,29 @@ STAGE_MODULES = ("stages.cycle_metrics", "stages.pegging", "stages.resonance", "
                  "stages.thermocouple_check", "stages.trace_blocks", "stages.traces",
                  "stages.mdf4_export")
 KINDS = ("cycle", "rows", "table")
+
+
+class FileOutput(ABC):
+    """An output too large to hold whole in memory: the runner calls :meth:`write` with the file to write (the
+    output file, or the cache's copy first); a later call copies that file instead of building it again."""
+
+    _written: Path | None = None
+
+    @abstractmethod
+    def build(self, path: Path) -> None:
+        """Write the output to ``path``."""
+
+    def write_done(self, path: Path) -> None:
+        """The file was moved to ``path``: copy it from there next time."""
+        self._written = Path(path)
+
+    def write(self, path: Path) -> None:
+        path = Path(path)
+        if self._written is not None and self._written.is_file():
+            shutil.copyfile(self._written, path)
+        else:
+            self.build(path)
+        self._written = path
 
 
 class Params(BaseModel):

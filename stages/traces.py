@@ -1,18 +1,29 @@
-"""``traces.rrd``: the Rerun recording of a run (the writer is ``reports.rerun_traces``; this stage is pure)."""
+"""``traces.rrd``: the Rerun recording of a run (the writer is ``reports.rerun_traces``). The stage returns what
+to write; the file is streamed when the runner writes the outputs, so a test hour's 150 MB is never in memory."""
 
 from __future__ import annotations
 
 import polars as pl
 
-from reports.rerun_traces import build_rrd
+from reports.rerun_traces import write_rrd
 
 from .physics.geometry import EngineGeometry
-from .registry import NoParams, stage
+from .registry import FileOutput, NoParams, stage
 from .tables import rows_matching
 
 
+class RrdOutput(FileOutput):
+    """``traces.rrd``, streamed to its file when the runner writes it."""
+
+    def __init__(self, *args, recording_id: str):
+        self.args, self.recording_id = args, recording_id
+
+    def build(self, path) -> None:
+        write_rrd(path, *self.args, recording_id=self.recording_id)
+
+
 @stage("traces", kind="table", params=NoParams,
-       inputs=("cycles", "blocks", "resonance", "temperatures", "windows", "info", "engine"), outputs=("rrd",), version="1")
+       inputs=("cycles", "blocks", "resonance", "temperatures", "windows", "info", "engine"), outputs=("rrd",), version="2")
 def traces(cycles: pl.DataFrame, blocks: pl.DataFrame, resonance: pl.DataFrame, temperatures: pl.DataFrame,
            windows: pl.DataFrame, info: dict, engine: EngineGeometry, params: NoParams) -> dict:
     """``rrd``: per-cycle mass, quality, outliers and temperatures, the kept blocks with their spectrogram, the
@@ -20,5 +31,5 @@ def traces(cycles: pl.DataFrame, blocks: pl.DataFrame, resonance: pl.DataFrame, 
     if resonance.height and blocks.height:  # the kept blocks' slices only: not the whole per-cycle table
         resonance = rows_matching(resonance.select("cylinder", "log_time_ns", "f_slices_Hz", "theta_slices_deg"),
                                   blocks.select("cylinder", "log_time_ns"))
-    return {"rrd": build_rrd(cycles, blocks, resonance, temperatures, windows, info.get("first_log_time_ns") or 0,
+    return {"rrd": RrdOutput(cycles, blocks, resonance, temperatures, windows, info.get("first_log_time_ns") or 0,
                              engine.volume_m3, recording_id=str(info.get("sha256") or info.get("recording") or "recording"))}

@@ -107,6 +107,23 @@ def test_linear_recurrence_equals_the_step_loop():
     np.testing.assert_allclose(linear_recurrence(a, b, x0=x0), ref, rtol=1e-10, atol=1e-10)
 
 
+def test_a_recurrence_solved_in_pieces_equals_one_call_bit_for_bit():
+    rng = np.random.default_rng(4)
+    for trial in range(20):
+        n = int(rng.integers(2, 12000))
+        a = rng.uniform(0.0, 1.0, (2, n)) if trial % 2 else rng.uniform(0.95, 1.0, (2, n))
+        a[:, rng.integers(0, n, 4)] = 0.0  # resets: one-step blocks
+        b = rng.normal(size=a.shape)
+        whole, _ = linear_recurrence(a, b, x0=[1.0, -1.0], return_carry=True)
+        cuts = [0, *sorted(rng.integers(1, n, int(rng.integers(1, 9)))), n]
+        pieces, carry = [], None
+        for lo, hi in zip(cuts[:-1], cuts[1:]):
+            x, carry = linear_recurrence(a[:, lo:hi], b[:, lo:hi], x0=[1.0, -1.0], carry=carry, return_carry=True)
+            pieces.append(x)
+        assert np.array_equal(np.concatenate(pieces, axis=1), whole)
+        np.testing.assert_allclose(whole, linear_recurrence(a, b, x0=[1.0, -1.0]), rtol=1e-9, atol=1e-9)
+
+
 def test_heat_exchanger_limits_are_inlet_and_wall():
     # eq. 4: hA -> 0 gives T_o = T_i; hA -> infinity gives T_o = T_w
     assert exhaust.heat_exchanger_outlet_K(900.0, 360.0, 1e-12, 0.05, 1150.0) == pytest.approx(900.0, abs=1e-8)

@@ -1,0 +1,95 @@
+"""Scale: the chunked per-cycle chain equals one chunk bit for bit, and memory does not grow with the recording."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import polars as pl
+import pytest
+from polars.testing import assert_frame_equal
+
+from recordings import SAMPLES_DIR
+from recordings.simulator.writer import SimulationOptions, simulate
+from runner.execute import RunOptions, run_recording
+from runner.pipeline import load
+
+ROOT = Path(__file__).resolve().parents[1]
+STEADY = SAMPLES_DIR / "steady-2pt.mcap"
+TABLES = ("cycles.parquet", "temperatures.parquet", "points.parquet", "windows.parquet", "blocks.parquet")
+
+
+def _run(tmp_path, name, recording, **kw):
+    result = run_recording(load(ROOT / "pipeline.yaml"), recording, tmp_path / name, RunOptions(cache_root=None, **kw))
+    assert result.status == "ok", result.reason
+    return tmp_path / name / result.stem
+
+
+def test_a_chunked_run_equals_the_unchunked_run_bit_for_bit(tmp_path):
+    whole = _run(tmp_path, "whole", STEADY, batch_cycles=1_000_000)
+    cycles = pl.read_parquet(whole / "cycles.parquet")
+    step = 97
+    assert cycles.height % step != 0 and cycles.height > 4 * step  # several chunks, the last one short
+    chunked = _run(tmp_path, "chunked", STEADY, batch_cycles=step)
+    for name in TABLES:
+        assert_frame_equal(pl.read_parquet(chunked / name), pl.read_parquet(whole / name), check_exact=True)
+    assert json.loads((chunked / "summary.json").read_text()) == json.loads((whole / "summary.json").read_text())
+    # the filter, the outlier memory and the numbering really crossed chunk boundaries
+    assert cycles["outlier"].sum() > 0 and cycles["cycle"].max() + 1 > step
+
+
+def test_a_cache_hit_of_the_pass_feeds_a_chunked_chain_the_same_rows(tmp_path):
+    """Cycle stages from the cache (their spilled files), the rows stages rerun with another parameter, chunked."""
+    cache = str(tmp_path / "cache")
+    pipe = load(ROOT / "pipeline.yaml")
+    first = run_recording(pipe, STEADY, tmp_path / "a", RunOptions(cache_root=cache))
+    assert first.status == "ok"
+    changed = pipe.with_overrides({"filtered_mass": {"max_change": 0.2}})
+    again = run_recording(changed, STEADY, tmp_path / "b", RunOptions(cache_root=cache, batch_cycles=61))
+    fresh = run_recording(changed, STEADY, tmp_path / "c", RunOptions(cache_root=None))
+    assert "resonance" in again.from_cache and "filtered_mass" in again.executed
+    for name in TABLES:
+        assert_frame_equal(pl.read_parquet(tmp_path / "b" / again.stem / name),
+                           pl.read_parquet(tmp_path / "c" / fresh.stem / name), check_exact=True)
+
+
+PEAK = textwrap.dedent("""
+    import json, resource, sys, tempfile
+    from pathlib import Path
+    from runner.execute import RunOptions, run_recording
+    from runner.pipeline import load
+    with tempfile.TemporaryDirectory() as tmp:
+        r = run_recording(load(sys.argv[1]), sys.argv[2], Path(tmp), RunOptions(cache_root=None, batch_cycles=1024))
+    print(json.dumps({"status": r.status, "reason": r.reason,
+                      "peak_MB": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+""")
+
+
+def _peak_MB(recording: Path) -> float:
+    out = subprocess.run([sys.executable, "-c", PEAK, str(ROOT / "pipeline.yaml"), str(recording)], cwd=ROOT,
+                         capture_output=True, text=True, check=True)
+    report = json.loads(out.stdout.strip().splitlines()[-1])
+    assert report["status"] == "ok", report["reason"]
+    return report["peak_MB"]
+
+
+@pytest.fixture(scope="module")
+def short_and_long(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("lengths")
+    paths = []
+    for seconds in (40.0, 160.0):  # 2,668 and 10,668 blocks of 7,200 samples at 2000 rpm
+        path = folder / f"free-{seconds:g}.mcap"
+        simulate(SimulationOptions(test="free", out=path, duration_s=seconds, seed=3))
+        paths.append(path)
+    return paths
+
+
+def test_peak_memory_does_not_grow_with_the_recording(short_and_long):
+    short, long = short_and_long
+    assert long.stat().st_size > 3.5 * short.stat().st_size
+    peak_short, peak_long = _peak_MB(short), _peak_MB(long)
+    print(f"peak RSS: {peak_short:.0f} MB for {short.name}, {peak_long:.0f} MB for {long.name} (4x as long)")
+    assert peak_long <= 1.2 * peak_short
