@@ -20,6 +20,7 @@ sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != HERE]
 
 import argparse  # noqa: E402
 import json  # noqa: E402
+import os  # noqa: E402
 import resource  # noqa: E402
 import subprocess  # noqa: E402
 import tempfile  # noqa: E402
@@ -47,16 +48,23 @@ def main() -> None:
     with open(path, "rb") as f:
         n = sum(1 for _ in make_reader(f).iter_messages())
     floor = time.perf_counter() - t0
-    with tempfile.TemporaryDirectory() as tmp:
-        t0 = time.perf_counter()
-        subprocess.run([*RESOTHERM, "run", str(path), "--out", tmp, "--no-cache", "--quiet", "--rrd", "summary"], check=True)
-        run = time.perf_counter() - t0
-        rss = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
-        summary = json.loads(next(Path(tmp).glob("*/summary.json")).read_text())
+    runs = {}
+    for workers in ("auto", "0"):  # worker processes for the per-block stages (the default), and all in one process
+        with tempfile.TemporaryDirectory() as tmp:
+            extra = [] if workers == "auto" else ["--cycle-workers", workers]
+            t0 = time.perf_counter()
+            subprocess.run([*RESOTHERM, "run", str(path), "--out", tmp, "--no-cache", "--quiet", "--rrd", "summary", *extra],
+                           check=True)
+            runs[workers] = time.perf_counter() - t0
+            summary = json.loads(next(Path(tmp).glob("*/summary.json")).read_text())
+        if workers == "auto":
+            rss = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024  # the first child: the default run
+    run = runs["auto"]
     print(f"recording {path.name}: {path.stat().st_size / 1e9:.2f} GB, {n} messages, {summary['cycles']} cycles (cylinder blocks), "
           f"{duration:g} s of test")
     print(f"(a) read floor (python-mcap, every message): {floor:.1f} s")
-    print(f"(b) resotherm run --rrd summary: {run:.1f} s")
+    print(f"(b) resotherm run --rrd summary: {run:.1f} s (per-block stages in {os.cpu_count()} worker processes; "
+          f"in one process: {runs['0']:.1f} s, {runs['0'] / run:.2f} x slower)")
     print(f"(c) ratio b / a = {run / floor:.2f} (goal <= 1.5)")
     print(f"(d) peak RSS of the run: {rss:.0f} MB (goal < 1024)")
     print(f"(e) {duration / run:.1f} x real time (goal >= 60)")

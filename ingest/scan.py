@@ -78,8 +78,15 @@ def _decompress(compression: str, data: bytes, size: int, limit: int = DEFAULT_R
     if size > limit:
         raise ValueError(f"chunk declares {size} uncompressed bytes (limit {limit})")
     if compression == "zstd":
-        with zstandard.ZstdDecompressor().stream_reader(io.BytesIO(data)) as reader:
-            return reader.read(size + 1)
+        try:
+            declared = zstandard.frame_content_size(data)
+        except zstandard.ZstdError:
+            declared = -1  # not a frame header: the decompressor says what is wrong
+        if declared > size:  # the frame says more than the chunk: read the bounded start, the caller refuses it
+            with zstandard.ZstdDecompressor().stream_reader(io.BytesIO(data)) as reader:
+                return reader.read(size + 1)
+        # one call, one allocation of at most size + 1 bytes (no pieces to join: a test hour is 5 GB of records)
+        return zstandard.ZstdDecompressor().decompress(data, max_output_size=size + 1)
     if compression == "lz4":
         return lz4.frame.LZ4FrameDecompressor().decompress(data, max_length=size + 1)
     if compression == "":

@@ -8,6 +8,7 @@ Errors are one line on stderr, ``error: <file>: <channel or stage>: <what is wro
 from __future__ import annotations
 
 import json
+import os
 import sys
 from pathlib import Path
 from typing import Annotated, Optional
@@ -207,6 +208,10 @@ def run(
     export: Annotated[Optional[list[str]], typer.Option(help="Also write: mdf4 (results.mf4, repeatable for more formats).")] = None,
     batch_cycles: Annotated[int, typer.Option(min=1, help="Cycles per chunk of the per-cycle chain: bounds its memory; "
                                                           "the results do not depend on it.")] = 8192,
+    cycle_workers: Annotated[Optional[int], typer.Option(min=0, help="Worker processes for the per-block stages of a "
+                                                                     "long recording (default: one per core with the "
+                                                                     "local executor, 0 with process or dask, which "
+                                                                     "spread recordings instead).")] = None,
 ) -> None:
     """Run the pipeline on recordings; one line per recording (ok / cached / failed and why), RESULTS/batch.json.
 
@@ -250,7 +255,8 @@ def run(
     if not paths:
         fail(", ".join(str(r) for r in recordings or [SAMPLES_DIR]), "-", "no .mcap recording found")
     opt = RunOptions(cache_root=None if no_cache else str(cache or default_root()), force=force, wait=wait,
-                     calibration=calib, tool_version=tool_version, batch_cycles=batch_cycles)
+                     calibration=calib, tool_version=tool_version, batch_cycles=batch_cycles,
+                     cycle_workers=(os.cpu_count() or 1 if executor == "local" else 0) if cycle_workers is None else cycle_workers)
     from .progress import RunProgress
 
     bar = RunProgress(len(paths), quiet)

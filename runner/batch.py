@@ -9,8 +9,8 @@ distributed cluster: ``--scheduler-file`` connects to a running ``dask scheduler
 from __future__ import annotations
 
 import concurrent.futures as cf
-import multiprocessing
 import json
+import multiprocessing
 import os
 import time
 from dataclasses import asdict
@@ -81,7 +81,7 @@ def run_batch(pipeline: Pipeline, recordings: list[Path], out_root: Path, opt: R
     elif executor == "process":
         # spawn, not fork: a fork of a process whose polars / BLAS thread pools already run can deadlock
         with cf.ProcessPoolExecutor(max_workers=max(1, jobs), mp_context=multiprocessing.get_context("spawn")) as pool:
-            futures = [pool.submit(_task, pipeline, r, out_root, opt) for r in recordings]
+            futures = [pool.submit(_task, pipeline, r, out_root, opt) for r in largest_first(recordings)]
             for f in cf.as_completed(futures):
                 done(f.result())
     else:
@@ -136,6 +136,42 @@ def _index(summary: dict, out_root: Path) -> str:
     return render_index(summary, summaries)
 
 
+def largest_first(recordings: list[Path]) -> list[Path]:
+    """The longest jobs first, so that the last to finish is a short one (the workers end together)."""
+    def size(p: Path) -> int:
+        try:
+            return p.stat().st_size
+        except OSError:
+            return 0
+    return sorted(recordings, key=size, reverse=True)
+
+
+def _dask_task(pipeline: Pipeline, path: Path, out_root: Path, opt: RunOptions) -> RecordingResult:
+    _numpy_friendly_allocator()
+    return _task(pipeline, path, out_root, opt)
+
+
+def _numpy_friendly_allocator() -> None:
+    """Undo what dask's nanny does to the C allocator of its workers, for this workload.
+
+    The nanny starts workers with ``MALLOC_TRIM_THRESHOLD_=65536`` (``distributed.nanny.pre-spawn-environ``):
+    glibc then returns every freed block to the system at once and maps the next one afresh, and the stages,
+    which allocate and free arrays of megabytes per pressure batch, ran twice as slow (resonance 2.0 s -> 4.1 s on
+    20,000 blocks, ``bench/batch.py``). Arrays below 16 MiB now come from the heap again and up to 64 MiB of free
+    heap is kept for reuse. glibc only; elsewhere nothing changes."""
+    import ctypes
+    import ctypes.util
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return
+    M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
+    mallopt(M_MMAP_THRESHOLD, 16 << 20)
+    mallopt(M_TRIM_THRESHOLD, 64 << 20)
+
+
 def _run_dask(pipeline, recordings, out_root, opt, jobs, scheduler_file, done) -> None:
     from dask.distributed import Client, LocalCluster, as_completed
 
@@ -146,7 +182,7 @@ def _run_dask(pipeline, recordings, out_root, opt, jobs, scheduler_file, done) -
         cluster = LocalCluster(n_workers=max(1, jobs), threads_per_worker=1, processes=True, dashboard_address=None)
         client = Client(cluster)
     try:
-        futures = [client.submit(_task, pipeline, r, out_root, opt, pure=False) for r in recordings]
+        futures = [client.submit(_dask_task, pipeline, r, out_root, opt, pure=False) for r in largest_first(recordings)]
         for f in as_completed(futures):
             done(f.result())
     finally:

@@ -10,25 +10,35 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import itertools
 import json
 import os
 import time
 import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 import numpy as np
 import polars as pl
 
 from ingest.errors import IngestError
-from ingest.recording import Recording
+from ingest.recording import PressureBatch, Recording
 from stages.physics.geometry import EngineGeometry
 from stages.registry import FileOutput
 from stages.tables import take_rows
 
 from .cache import Cache, make_key
-from .outputs import LockBusy, fsync_tree, lock, new_folder, publish, safe_stem, sweep_partials
+from .outputs import (
+    LockBusy,
+    fsync_tree,
+    lock,
+    new_folder,
+    publish,
+    safe_stem,
+    sweep_partials,
+)
+from .parallel import CyclePool, CycleTask, StageError, run_tasks
 from .pipeline import Pipeline
 from .spill import ArrowFile, Spill
 
@@ -44,6 +54,8 @@ class RunOptions:
     calibration: dict | None = None
     tool_version: str = ""
     batch_cycles: int = 8192  # cycles per chunk of the rows stages (results do not depend on it)
+    cycle_workers: int = 0  # worker processes for the cycle stages (0: in this process)
+    parallel_min_bytes: int = 64 << 20  # smaller recordings are not worth starting workers for
     progress: Callable[[str, str], None] | None = field(default=None, repr=False)  # (recording, message)
 
 
@@ -381,19 +393,27 @@ def _read_recording(pipeline, path, recording_key, keys, cache, opt, values, mis
     say("reading")
     rec = Recording(path)
     spills = {n: Spill(Path(spill_dir) / n) for n in cycle_stages}
-    engine = None
     t_stage = {n: 0.0 for n in cycle_stages}
-    for batch in rec.stream():
-        if engine is None:
-            engine = _engine(rec)
-            values["recording.engine"] = engine
-        for name in cycle_stages:
-            st = pipeline.stages[name]
-            args = {arg: (batch if ref == "recording.pressure" else values[ref]) for arg, ref in st.inputs.items()}
-            t0 = time.perf_counter()
-            out = _call(name, st, args)
-            t_stage[name] += time.perf_counter() - t0
-            spills[name].append(out)
+    tasks = [CycleTask(n, pipeline.stages[n].spec.function, pipeline.stages[n].params, dict(pipeline.stages[n].inputs))
+             for n in cycle_stages]
+    batches = _batches(rec, values)
+    first = next(batches, None)
+    pool = None
+    if first is not None and _workers(opt, path, tasks):
+        pool = CyclePool(opt.cycle_workers, tasks, {"recording.engine": values["recording.engine"]})
+    try:
+        results = pool.map(itertools.chain([first], batches), values) if pool else (
+            (b, *run_tasks(tasks, b, values)) for b in itertools.chain([first] if first is not None else [], batches))
+        for _, outputs, seconds in results:
+            for name in cycle_stages:
+                spills[name].append(outputs[name])
+                t_stage[name] += seconds[name]
+    except StageError as exc:
+        raise StageFailure(exc.stage, exc.what) from None
+    finally:
+        if pool is not None:
+            pool.close()
+    engine = values.get("recording.engine")
     if engine is None:
         engine = _engine(rec)
     info = {"recording": safe_stem(path), "first_log_time_ns": rec.first_log_time_ns, "last_log_time_ns": rec.last_log_time_ns,
@@ -408,6 +428,21 @@ def _read_recording(pipeline, path, recording_key, keys, cache, opt, values, mis
         st = pipeline.stages[name]
         (output,) = st.spec.outputs
         _store(name, {output: spills.pop(name).close()}, st, keys, cache, values, result, t_stage[name])
+
+
+def _batches(rec: Recording, values: dict) -> Iterator[PressureBatch]:
+    """The recording's pressure batches; the engine geometry is known from the first."""
+    for batch in rec.stream():
+        if "recording.engine" not in values:
+            values["recording.engine"] = _engine(rec)
+        yield batch
+
+
+def _workers(opt: RunOptions, path: Path, tasks: list[CycleTask]) -> bool:
+    """Whether the cycle stages go to worker processes: asked for, a recording long enough, and stages that read
+    nothing but the batch and the engine (what a worker is given)."""
+    return (opt.cycle_workers > 0 and path.stat().st_size >= opt.parallel_min_bytes
+            and all(ref in ("recording.pressure", "recording.engine") for t in tasks for ref in t.inputs.values()))
 
 
 def _engine(rec: Recording) -> EngineGeometry:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 from pydantic import Field, field_validator
+from scipy.ndimage import uniform_filter1d
 
 from .physics.geometry import EngineGeometry
 from .registry import Params, stage
@@ -106,16 +107,13 @@ def cycle_metrics(batch, engine: EngineGeometry, params: CycleMetricsParams) -> 
 def spike_count(p: np.ndarray, threshold_bar: float) -> np.ndarray:
     """Samples per row whose second difference exceeds the threshold: a one-sample spike of height h
     gives |p[k+1] - 2 p[k] + p[k-1]| = 2 h, while combustion and the resonance stay far below
-    (at 0.1 deg a 10 kHz, 2 bar ring gives about 2 bar)."""
-    d2 = np.abs(p[:, 2:] - 2.0 * p[:, 1:-1] + p[:, :-2])
-    return (np.nan_to_num(d2, nan=0.0) > threshold_bar).sum(axis=1)
+    (at 0.1 deg a 10 kHz, 2 bar ring gives about 2 bar). NaN samples count as no spike."""
+    d2 = p[:, 2:] + p[:, :-2]
+    d2 -= 2.0 * p[:, 1:-1]
+    np.abs(d2, out=d2)
+    return np.count_nonzero(d2 > threshold_bar, axis=1)
 
 
 def _moving_average(p: np.ndarray, width: int) -> np.ndarray:
-    """Centred moving average along each row (edges use the available samples)."""
-    c = np.cumsum(np.pad(p, ((0, 0), (1, 0))), axis=1)
-    n = p.shape[1]
-    half = width // 2
-    lo = np.clip(np.arange(n) - half, 0, n)
-    hi = np.clip(np.arange(n) + width - half, 0, n)
-    return (c[:, hi] - c[:, lo]) / (hi - lo)
+    """Centred moving average along each row over ``width`` samples (edges repeat the end samples)."""
+    return uniform_filter1d(p, width, axis=1, mode="nearest")

@@ -25,9 +25,9 @@ from __future__ import annotations
 
 import hashlib
 import importlib
-from abc import ABC, abstractmethod
 import inspect
 import shutil
+from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable

@@ -150,12 +150,12 @@ def resonance(batch, engine: EngineGeometry, params: ResonanceParams) -> dict[st
         raise ValueError(f"the windows hold fewer than {params.slice_samples} samples at "
                          f"{batch.resolution_deg} deg resolution")
     cutoff = 0.7 * params.band_Hz[0]
-    p_win = np.nan_to_num(p[:, win].astype(np.float64))
-    xr = filtered_window(np.nan_to_num(p[:, ref].astype(np.float64)), fs, cutoff, params.highpass_order, [], params.notch_q)
+    p_win = np.nan_to_num(p[:, win].astype(np.float64), copy=False)
+    xr = filtered_window(np.nan_to_num(p[:, ref].astype(np.float64), copy=False), fs, cutoff, params.highpass_order, [], params.notch_q)
     lines = background_lines_Hz(xr, fs, params.band_Hz, params.notch_background_lines, params.notch_prominence)
     x = filtered_window(p_win, fs, cutoff, params.highpass_order, lines, params.notch_q)
     if lines:
-        xr = filtered_window(np.nan_to_num(p[:, ref].astype(np.float64)), fs, cutoff, params.highpass_order, lines, params.notch_q)
+        xr = filtered_window(np.nan_to_num(p[:, ref].astype(np.float64), copy=False), fs, cutoff, params.highpass_order, lines, params.notch_q)
     spec, f_norm, centres = stft_slices(x, params.slice_samples, params.hop_samples)  # (n, F, S)
     spec_ref, _, _ = stft_slices(xr, params.slice_samples, params.hop_samples)
     background = spec_ref.mean(axis=2, keepdims=True)  # the cycle's non-acoustic lines

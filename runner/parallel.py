@@ -1,0 +1,142 @@
+"""The cycle stages on both cores: this process reads and decodes the recording, worker processes compute.
+
+Reading (decompression, protobuf, CAN) and the cycle stages (filters, spectra) each take a core's
+worth of a test hour; in one process they add up. Here each pressure batch is copied once into a
+shared-memory slot and handed to a pool of worker processes, which run the cycle stages on it and
+send back the per-cycle columns (a few kB per block); the batches come back in the order they were
+read, so the spilled tables are the same as a serial pass, row for row. A bounded ring of slots
+bounds the memory: when every slot is in flight the reader waits for the oldest.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import multiprocessing
+import time
+from collections import deque
+from dataclasses import dataclass
+from multiprocessing import resource_tracker, shared_memory
+from typing import Any, Iterator
+
+import numpy as np
+
+from ingest.recording import PressureBatch
+
+STAGE_ERRORS = (ValueError, KeyError, TypeError, ArithmeticError)  # a stage's failure on bad data, not a bug
+
+
+class StageError(Exception):
+    """A cycle stage failed in a worker (carried back to the runner, which names the stage)."""
+
+    def __init__(self, stage: str, what: str):
+        super().__init__(stage, what)
+        self.stage, self.what = stage, what
+
+
+@dataclass(frozen=True)
+class CycleTask:
+    name: str
+    function: Any
+    params: Any
+    inputs: dict[str, str]
+
+
+_TASKS: list[CycleTask] = []
+_VALUES: dict[str, Any] = {}
+_ATTACHED: dict[str, shared_memory.SharedMemory] = {}
+
+
+def _init(tasks: list[CycleTask], values: dict[str, Any]) -> None:
+    _TASKS[:] = tasks
+    _VALUES.clear()
+    _VALUES.update(values)
+
+
+def _attach(name: str) -> shared_memory.SharedMemory:
+    shm = _ATTACHED.get(name)
+    if shm is None:
+        # spawned workers share the reader's resource tracker: the reader unlinks the slot, the worker only maps it
+        shm = _ATTACHED[name] = shared_memory.SharedMemory(name=name)
+    return shm
+
+
+def run_tasks(tasks: list[CycleTask], batch: PressureBatch, values: dict[str, Any]) -> tuple[dict, dict[str, float]]:
+    """Every cycle stage on one batch: ({stage: columns}, {stage: seconds})."""
+    outputs, seconds = {}, {}
+    for task in tasks:
+        args = {arg: (batch if ref == "recording.pressure" else values[ref]) for arg, ref in task.inputs.items()}
+        t0 = time.perf_counter()
+        try:
+            outputs[task.name] = task.function(**args, params=task.params)
+        except STAGE_ERRORS as exc:
+            raise StageError(task.name, str(exc)) from None
+        seconds[task.name] = time.perf_counter() - t0
+    return outputs, seconds
+
+
+def _compute(slot: str, shape: tuple[int, int], meta: dict) -> tuple[dict[str, dict], dict[str, float]]:
+    samples = np.ndarray(shape, dtype="<f4", buffer=_attach(slot).buf)
+    samples.flags.writeable = False
+    outputs, seconds = run_tasks(_TASKS, PressureBatch(samples=samples, **meta), _VALUES)
+    # nothing sent back may point into the slot: it is reused once this returns
+    return {name: {k: np.array(v, copy=True) for k, v in out.items()} for name, out in outputs.items()}, seconds
+
+
+class CyclePool:
+    """``workers`` processes running ``tasks`` on each batch of :meth:`map`, results in input order."""
+
+    def __init__(self, workers: int, tasks: list[CycleTask], values: dict[str, Any]):
+        self.workers, self.tasks = workers, tasks
+        resource_tracker.ensure_running()  # before the workers start, so that they share it
+        self.pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+                                           initializer=_init, initargs=(tasks, values))
+        self.slots: list[shared_memory.SharedMemory] = []
+
+    def map(self, batches: Iterator[PressureBatch], values: dict[str, Any]
+            ) -> Iterator[tuple[PressureBatch, dict[str, dict], dict[str, float]]]:
+        """(batch, {stage: columns}, {stage: seconds}) for every batch, in order. A batch goes to a worker when a
+        slot is free; when every worker is busy this process computes it itself (with ``values``), so the reader
+        and the workers share the cores whichever is the slower."""
+        free = deque(range(2 * self.workers))
+        queue: deque[tuple[int | None, PressureBatch, Any]] = deque()  # (slot, batch, future or result), in order
+        for batch in batches:
+            if free:
+                slot = free.popleft()
+                shm = self._slot(slot, batch.samples.nbytes)
+                np.ndarray(batch.samples.shape, dtype="<f4", buffer=shm.buf)[...] = batch.samples
+                meta = {f: getattr(batch, f) for f in ("cylinder", "start_angle_deg", "resolution_deg", "cycle",
+                                                      "log_time_ns", "duration_s", "pegged")}
+                queue.append((slot, batch, self.pool.submit(_compute, shm.name, batch.samples.shape, meta)))
+            else:
+                queue.append((None, batch, run_tasks(self.tasks, batch, values)))
+            while queue and (len(queue) > 8 * self.workers or queue[0][0] is None or queue[0][2].done()):
+                yield self._pop(queue, free)
+        while queue:
+            yield self._pop(queue, free)
+
+    @staticmethod
+    def _pop(queue: deque, free: deque):
+        slot, batch, work = queue.popleft()
+        if slot is None:
+            return (batch, *work)
+        free.append(slot)
+        return (batch, *work.result())
+
+    def _slot(self, index: int, nbytes: int) -> shared_memory.SharedMemory:
+        while len(self.slots) <= index:
+            self.slots.append(None)
+        shm = self.slots[index]
+        if shm is None or shm.size < nbytes:
+            if shm is not None:
+                shm.close()
+                shm.unlink()
+            shm = self.slots[index] = shared_memory.SharedMemory(create=True, size=max(nbytes, 1 << 20))
+        return shm
+
+    def close(self) -> None:
+        self.pool.shutdown(wait=True, cancel_futures=True)
+        for shm in self.slots:
+            if shm is not None:
+                shm.close()
+                shm.unlink()
+        self.slots = []
