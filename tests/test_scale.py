@@ -93,3 +93,13 @@ def test_peak_memory_does_not_grow_with_the_recording(short_and_long):
     peak_short, peak_long = _peak_MB(short), _peak_MB(long)
     print(f"peak RSS: {peak_short:.0f} MB for {short.name}, {peak_long:.0f} MB for {long.name} (4x as long)")
     assert peak_long <= 1.2 * peak_short
+
+
+def test_worker_processes_give_the_results_of_one_process(tmp_path):
+    """The per-block stages in 2 worker processes (through shared memory) against all in this process."""
+    here = _run(tmp_path, "here", STEADY, cycle_workers=0)
+    workers = _run(tmp_path, "workers", STEADY, cycle_workers=2, parallel_min_bytes=0)
+    for name in TABLES:
+        assert_frame_equal(pl.read_parquet(workers / name), pl.read_parquet(here / name), check_exact=True)
+    manifest = json.loads((workers / "manifest.json").read_text())
+    assert manifest["stages"]["resonance"]["wall_s"] > 0  # the workers' stage times come back
