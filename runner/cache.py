@@ -24,7 +24,7 @@ import polars as pl
 
 from stages.registry import FileOutput
 
-from .spill import ArrowFile, StoredFile
+from .spill import ArrowFile, StoredFile, TableParts, read_parts
 
 ENTRY = "entry.json"
 
@@ -65,11 +65,13 @@ class Cache:
                     out[name] = pl.read_parquet(folder / f"{name}.parquet")
                 elif kind == "arrow":
                     out[name] = ArrowFile(folder / f"{name}.arrow")
-                    out[name].frame()  # reads the footer: a damaged file is a miss here, not a failure later
+                    out[name].check()  # reads the footer: a damaged file is a miss here, not a failure later
                 elif kind == "bytes":
                     out[name] = (folder / f"{name}.bin").read_bytes()
                 elif kind == "file":
                     out[name] = StoredFile(folder / f"{name}.bin")
+                elif kind == "parts":
+                    out[name] = read_parts(sorted((folder / name).glob("*.parquet")))
                 elif kind == "tables":
                     sub = folder / name
                     out[name] = {p.stem: pl.read_parquet(p) for p in sorted(sub.glob("*.parquet"))}
@@ -103,6 +105,11 @@ class Cache:
                 elif isinstance(value, bytes):
                     (tmp / f"{name}.bin").write_bytes(value)
                     kinds[name] = "bytes"
+                elif isinstance(value, TableParts):  # a rows stage's table, chunk by chunk
+                    (tmp / name).mkdir()
+                    for part in value.files():
+                        shutil.copyfile(part, tmp / name / part.name)
+                    kinds[name] = "parts"
                 elif isinstance(value, FileOutput):  # built once, into the cache; the output copies it
                     value.write(tmp / f"{name}.bin")
                     kinds[name] = "file"

@@ -40,7 +40,7 @@ from .outputs import (
 )
 from .parallel import CyclePool, CycleTask, StageError, run_tasks
 from .pipeline import Pipeline
-from .spill import ArrowFile, Spill
+from .spill import ArrowFile, Spill, TableParts
 
 INGEST_VERSION = "1"
 RECORDING_TABLE_INPUTS = ("can", "automation", "metadata", "info", "engine")
@@ -290,7 +290,7 @@ def _execute(pipeline, path, keys, recording_key, cache, opt, values, result, sa
     rows_stages = [n for n in missing if pipeline.stages[n].spec.kind == "rows"]
     if rows_stages:
         say("per-cycle chain")
-        _run_rows(pipeline, rows_stages, keys, cache, opt, values, result, needed=keep | set(last_use))
+        _run_rows(pipeline, rows_stages, keys, cache, opt, values, result, needed=keep | set(last_use), spill_dir=spill_dir)
     for ref in [r for r in values if r not in keep and r not in last_use]:
         del values[ref]  # cycle and rows outputs and cached values nobody still to run reads
     for i, name in enumerate(table_stages):
@@ -323,10 +323,10 @@ def _store(name, out, st, keys, cache, values, result, seconds) -> None:
     result.timings_s[name] = result.timings_s.get(name, 0.0) + seconds
 
 
-def _run_rows(pipeline, rows_stages, keys, cache, opt, values, result, needed: set[str]) -> None:
+def _run_rows(pipeline, rows_stages, keys, cache, opt, values, result, needed: set[str], spill_dir: Path) -> None:
     """The rows stages, chunk by chunk over the cycles in (cylinder, time) order, with each stateful stage's
-    memory carried from chunk to chunk. Only outputs a table stage, an output file or the cache needs are
-    gathered; the rest lives for one chunk."""
+    memory carried from chunk to chunk. Outputs a table stage or an output file reads are gathered in memory;
+    for the cache each chunk goes to a Parquet part on disk; the rest lives for one chunk."""
     per_cycle = [ref for n in rows_stages for ref in pipeline.stages[n].inputs.values()
                  if not ref.startswith("recording.") and pipeline.stages[ref.split(".")[0]].spec.kind == "cycle"]
     cached_rows = [ref for n in rows_stages for ref in pipeline.stages[n].inputs.values()
@@ -345,8 +345,9 @@ def _run_rows(pipeline, rows_stages, keys, cache, opt, values, result, needed: s
         del first
     else:
         order = np.arange(next(iter(heights.values()), 0))
-    gathered = {f"{n}.{o}": [] for n in rows_stages for o in pipeline.stages[n].spec.outputs
-                if cache is not None or f"{n}.{o}" in needed}
+    outputs = [f"{n}.{o}" for n in rows_stages for o in pipeline.stages[n].spec.outputs]
+    gathered = {ref: [] for ref in outputs if ref in needed}  # in memory: what later stages and files read
+    parts = {ref: TableParts(Path(spill_dir) / ref) for ref in outputs if cache is not None}  # to disk: the cache
     states = {n: {} for n in rows_stages if pipeline.stages[n].spec.stateful}
     seconds = dict.fromkeys(rows_stages, 0.0)
     step = max(1, int(opt.batch_cycles))
@@ -366,19 +367,20 @@ def _run_rows(pipeline, rows_stages, keys, cache, opt, values, result, needed: s
             for o, v in out.items():
                 if v.height != rows.size:
                     raise StageFailure(name, f"returned {v.height} rows for a chunk of {rows.size} cycles")
-                chunk[f"{name}.{o}"] = v
-                if f"{name}.{o}" in gathered:
-                    gathered[f"{name}.{o}"].append(v)
+                ref = f"{name}.{o}"
+                chunk[ref] = v
+                if ref in gathered:
+                    gathered[ref].append(v)
+                if ref in parts:
+                    parts[ref].append(v)
     for name in rows_stages:
         st = pipeline.stages[name]
-        out = {o: pl.concat(gathered.pop(f"{name}.{o}"), rechunk=True) for o in st.spec.outputs
-               if f"{name}.{o}" in gathered}
+        values.update({f"{name}.{o}": pl.concat(gathered.pop(f"{name}.{o}"), rechunk=True) for o in st.spec.outputs
+                       if f"{name}.{o}" in gathered})
         if cache is not None:
-            _store(name, out, st, keys, cache, values, result, seconds[name])
-        else:
-            values.update({f"{name}.{o}": v for o, v in out.items()})
-            result.executed.append(name)
-            result.timings_s[name] = seconds[name]
+            cache.put(keys[name], {o: parts[f"{name}.{o}"] for o in st.spec.outputs})
+        result.executed.append(name)
+        result.timings_s[name] = seconds[name]
 
 
 def _read_recording(pipeline, path, recording_key, keys, cache, opt, values, missing, result, say, spill_dir) -> None:

@@ -31,6 +31,11 @@ class ArrowFile:
         self._offsets: np.ndarray | None = None
         self._reader = None
 
+    def check(self) -> None:
+        """Read the file's footer (an unreadable file raises here)."""
+        with pa.OSFile(str(self.path)) as source:
+            ipc.open_file(source)
+
     def frame(self) -> pl.DataFrame:
         if self._frame is None:
             self._frame = open_arrow(self.path)
@@ -65,6 +70,27 @@ class ArrowFile:
 
     def release(self) -> None:
         self._frame = self._reader = None
+
+
+class TableParts:
+    """A table written chunk by chunk as Parquet files ``<folder>/<n>.parquet`` (a rows stage's output on its way to
+    the cache): the parts in order are the table."""
+
+    def __init__(self, folder: Path):
+        self.folder = Path(folder)
+        self.count = 0
+
+    def append(self, table: pl.DataFrame) -> None:
+        self.folder.mkdir(parents=True, exist_ok=True)
+        table.write_parquet(self.folder / f"{self.count:08d}.parquet")
+        self.count += 1
+
+    def files(self) -> list[Path]:
+        return [self.folder / f"{i:08d}.parquet" for i in range(self.count)]
+
+
+def read_parts(files: list[Path]) -> pl.DataFrame:
+    return pl.concat([pl.read_parquet(f) for f in files], rechunk=True)
 
 
 class StoredFile(FileOutput):
