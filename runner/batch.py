@@ -23,6 +23,7 @@ import polars as pl
 from . import catalog
 from .execute import RecordingResult, RunOptions, run_recording
 from .outputs import safe_stem
+from .parallel import numpy_friendly_allocator
 from .pipeline import Pipeline
 
 EXECUTORS = ("local", "process", "dask")
@@ -147,29 +148,8 @@ def largest_first(recordings: list[Path]) -> list[Path]:
 
 
 def _dask_task(pipeline: Pipeline, path: Path, out_root: Path, opt: RunOptions) -> RecordingResult:
-    _numpy_friendly_allocator()
+    numpy_friendly_allocator()  # dask's nanny started this worker with MALLOC_TRIM_THRESHOLD_=65536
     return _task(pipeline, path, out_root, opt)
-
-
-def _numpy_friendly_allocator() -> None:
-    """Undo what dask's nanny does to the C allocator of its workers, for this workload.
-
-    The nanny starts workers with ``MALLOC_TRIM_THRESHOLD_=65536`` (``distributed.nanny.pre-spawn-environ``):
-    glibc then returns every freed block to the system at once and maps the next one afresh, and the stages,
-    which allocate and free arrays of megabytes per pressure batch, ran twice as slow (resonance 2.0 s -> 4.1 s on
-    20,000 blocks, ``bench/batch.py``). Arrays below 16 MiB now come from the heap again and up to 64 MiB of free
-    heap is kept for reuse. glibc only; elsewhere nothing changes."""
-    import ctypes
-    import ctypes.util
-
-    try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        mallopt = libc.mallopt
-    except (OSError, AttributeError):
-        return
-    M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
-    mallopt(M_MMAP_THRESHOLD, 16 << 20)
-    mallopt(M_TRIM_THRESHOLD, 64 << 20)
 
 
 def _run_dask(pipeline, recordings, out_root, opt, jobs, scheduler_file, done) -> None:

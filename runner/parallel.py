@@ -46,7 +46,29 @@ _VALUES: dict[str, Any] = {}
 _ATTACHED: dict[str, shared_memory.SharedMemory] = {}
 
 
+def numpy_friendly_allocator() -> None:
+    """Keep glibc from handing every freed array back to the system and faulting the next one in afresh.
+
+    The stages allocate and free arrays of megabytes per pressure batch. glibc maps blocks above its mmap
+    threshold one by one and trims the heap above its trim threshold; dask's nanny even starts workers with
+    ``MALLOC_TRIM_THRESHOLD_=65536`` (``distributed.nanny.pre-spawn-environ``), under which resonance took 4.1 s
+    instead of 2.0 s on 20,000 blocks. Here arrays below 16 MiB come from the heap and up to 64 MiB of free heap
+    is kept for reuse (measured: cycle_metrics 0.82 s -> 0.58 s on the same blocks, peak memory unchanged).
+    glibc only; elsewhere nothing changes."""
+    import ctypes
+    import ctypes.util
+
+    try:
+        mallopt = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").mallopt
+    except (OSError, AttributeError):
+        return
+    M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
+    mallopt(M_MMAP_THRESHOLD, 16 << 20)
+    mallopt(M_TRIM_THRESHOLD, 64 << 20)
+
+
 def _init(tasks: list[CycleTask], values: dict[str, Any]) -> None:
+    numpy_friendly_allocator()
     _TASKS[:] = tasks
     _VALUES.clear()
     _VALUES.update(values)
