@@ -26,7 +26,7 @@ from pathlib import Path
 
 from recordings.simulator.writer import SimulationOptions, simulate
 from runner.batch import run_batch
-from runner.execute import RunOptions
+from runner.execute import RunOptions, run_recording
 from runner.pipeline import load
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -68,6 +68,28 @@ def ceiling(n: int = 20_000_000) -> float:
     return serial / parallel
 
 
+def _one(path: Path) -> float:
+    """One recording through the pipeline in this process (no cache), seconds."""
+    with tempfile.TemporaryDirectory() as tmp:
+        start = time.perf_counter()
+        run_recording(load(ROOT / "pipeline.yaml"), path, Path(tmp), RunOptions(cache_root=None))
+        return time.perf_counter() - start
+
+
+def workload_ceiling(path: Path) -> float:
+    """The same recording twice: one after the other against two processes at once (both started and warm): the
+    ceiling of this machine for this work, memory bandwidth and caches included, which pure Python does not load."""
+    import concurrent.futures as cf
+    import multiprocessing
+
+    with cf.ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool:
+        list(pool.map(_one, [path, path]))  # warm: imports, page cache
+        serial = sum(pool.submit(_one, path).result() for _ in range(2))
+        start = time.perf_counter()
+        list(pool.map(_one, [path, path]))
+        return serial / (time.perf_counter() - start)
+
+
 def timed(pipeline, paths, out: Path, executor: str, jobs: int) -> tuple[float, dict]:
     start = time.perf_counter()
     summary = run_batch(pipeline, paths, out, RunOptions(cache_root=None), executor=executor, jobs=jobs)
@@ -85,6 +107,8 @@ def main() -> None:
     print(f"machine: {os.cpu_count()} cores; {len(paths)} recordings, {size:.0f} MB")
     print(f"baseline: two pure-Python loops in 2 processes run {ceiling():.2f} x faster than one after the other "
           "(the ceiling of this machine)")
+    print(f"baseline: the same recording twice in 2 processes runs {workload_ceiling(paths[-1]):.2f} x faster than one "
+          "after the other (this workload's ceiling: memory bandwidth and caches are shared)")
     with tempfile.TemporaryDirectory() as tmp:
         results = {}
         for label, executor, jobs in (("1 process", "local", 1), ("2 processes", "process", 2),

@@ -96,8 +96,10 @@ def main() -> None:
     print(f"recording {path.name}: {path.stat().st_size / 1e9:.2f} GB, {n} messages, {summary['cycles']} cycles (cylinder blocks), "
           f"{duration:g} s of test")
     print(f"(a) read floor (python-mcap, every message, best of {len(floors)}): {floor:.1f} s")
-    print(f"(b) resotherm run --rrd summary: {run:.1f} s (per-block stages in {os.cpu_count()} worker processes; "
-          f"in one process: {runs['0']:.1f} s, {runs['0'] / run:.2f} x slower)")
+    mode = (f"per-block stages in {os.cpu_count()} worker processes" if path.stat().st_size >= 64 << 20
+            else "under 64 MB: no worker processes")
+    print(f"(b) resotherm run --rrd summary: {run:.1f} s ({mode}; with --cycle-workers 0: {runs['0']:.1f} s, "
+          f"{runs['0'] / run:.2f} x)")
     print(f"(c) ratio b / a = {run / floor:.2f} (goal <= 1.5)")
     print(f"(d) peak RSS of the run: {rss:.0f} MB (goal < 1024); with its worker processes, the process tree's peak "
           f"{pss['auto']:.0f} MB (in one process: {pss['0']:.0f} MB)")
