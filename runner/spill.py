@@ -45,15 +45,13 @@ class ArrowFile:
     def height(self) -> int:
         return self.frame().height
 
-    def column(self, name: str) -> np.ndarray:
-        """One column, read batch by batch (the order keys)."""
-        return self.frame()[name].to_numpy()
-
     def take(self, rows: np.ndarray) -> pl.DataFrame:
         """``frame[rows]`` in memory, from the record batches that hold them."""
         frame = self.frame()
         if self._offsets is None:
-            lengths = frame.get_columns()[0].chunk_lengths() if frame.width else [frame.height]
+            with pa.memory_map(str(self.path)) as source:  # the batches' row counts: their headers only
+                mapped = ipc.open_file(source)
+                lengths = [mapped.get_batch(i).num_rows for i in range(mapped.num_record_batches)]
             self._offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
             self._reader = ipc.open_file(pa.OSFile(str(self.path)))
         rows = np.asarray(rows, dtype=np.int64)
@@ -67,9 +65,6 @@ class ArrowFile:
             table = pl.from_arrow(self._reader.get_batch(b))
             parts.append(table[rows[s:e] - self._offsets[b]])
         return pl.concat(parts, rechunk=True) if len(parts) > 1 else parts[0]
-
-    def release(self) -> None:
-        self._frame = self._reader = None
 
 
 class TableParts:
