@@ -136,8 +136,8 @@ class Recording:
         self._ready: deque[PressureBatch] = deque()
         self._pressure_index: dict[int, list[tuple[np.ndarray, np.ndarray]]] = defaultdict(list)
         # duplicates are repeats a logger writes close together: remember the latest keys only
-        self._pressure_seen: set[tuple[int, int, int]] = set()
-        self._pressure_seen_order: deque[tuple[int, int, int]] = deque()
+        self._pressure_seen: set[tuple[int, int]] = set()
+        self._pressure_seen_order: deque[tuple[int, int]] = deque()
         self._can_parts: list[tuple] = []
         self._can_rows: list[tuple] = []
         self._automation: list[tuple[int, dict]] = []
@@ -302,7 +302,7 @@ class Recording:
             if abs(nbytes // 4 * m.resolution_deg - CYCLE_DEG) > 0.5 * m.resolution_deg:
                 self._tally("bad-block-span", topic)  # the contract: a block spans the 720 deg cycle
                 return
-            key = (m.cylinder, m.cycle, log_time)
+            key = (m.cylinder, log_time)  # one cylinder starts one block at a time, whatever its cycle counter says
             if key in self._pressure_seen:
                 self._tally("duplicate", topic)
                 return
@@ -423,7 +423,7 @@ class Recording:
             "oversized-block": f"blocks of more than {MAX_SAMPLES_PER_BLOCK} samples: refused",
             "bad-block-timing": "blocks with a non-positive duration or resolution: skipped",
             "bad-block-span": f"blocks whose samples x resolution do not span the {CYCLE_DEG:g} deg cycle: skipped",
-            "duplicate": "duplicated messages (same cylinder, cycle and time): the repeats are skipped",
+            "duplicate": "duplicated blocks (same cylinder and start time): the repeats are skipped",
             "non-finite": "blocks with NaN or infinite samples (kept; the stages decide)",
             "bad-frame": "frames longer than 8 bytes, or with a bus or id out of range: skipped",
             "bad-block-header": f"blocks with a cylinder outside 1..{MAX_CYLINDERS} or a cycle counter beyond 2^63: skipped",

@@ -58,7 +58,14 @@ class Cache:
         """The outputs stored under ``key``, or None (a damaged entry counts as absent and is removed)."""
         folder = self._dir(key)
         try:
-            entry = json.loads((folder / ENTRY).read_text())
+            text = (folder / ENTRY).read_text()
+        except FileNotFoundError:  # no entry
+            self.misses += 1
+            return None
+        except OSError:
+            text = ""
+        try:  # from here anything missing or unreadable is a damaged entry: removed, so that it is stored again
+            entry = json.loads(text)
             out = {}
             for name, kind in entry["outputs"].items():
                 if kind == "table":
@@ -69,17 +76,19 @@ class Cache:
                 elif kind == "bytes":
                     out[name] = (folder / f"{name}.bin").read_bytes()
                 elif kind == "file":
+                    if not (folder / f"{name}.bin").is_file():
+                        raise ValueError(f"{name}.bin is missing")  # damaged: removed below
                     out[name] = StoredFile(folder / f"{name}.bin")
                 elif kind == "parts":
-                    out[name] = read_parts(sorted((folder / name).glob("*.parquet")))
+                    files = sorted((folder / name).glob("*.parquet"))
+                    if len(files) != entry["parts"][name]:
+                        raise ValueError(f"{name}: {len(files)} parts of {entry['parts'][name]}")
+                    out[name] = read_parts(files)
                 elif kind == "tables":
                     sub = folder / name
                     out[name] = {p.stem: pl.read_parquet(p) for p in sorted(sub.glob("*.parquet"))}
                 else:
                     out[name] = json.loads((folder / f"{name}.json").read_text())
-        except FileNotFoundError:
-            self.misses += 1
-            return None
         except (OSError, ValueError, KeyError, pl.exceptions.PolarsError):
             shutil.rmtree(folder, ignore_errors=True)
             self.misses += 1
@@ -94,7 +103,7 @@ class Cache:
         folder.parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=f".{key[:12]}.", suffix=".partial", dir=folder.parent))
         try:
-            kinds = {}
+            kinds, parts = {}, {}
             for name, value in outputs.items():
                 if isinstance(value, ArrowFile):  # a spilled cycle table: copied, never read into memory
                     shutil.copyfile(value.path, tmp / f"{name}.arrow")
@@ -110,6 +119,7 @@ class Cache:
                     for part in value.files():
                         shutil.copyfile(part, tmp / name / part.name)
                     kinds[name] = "parts"
+                    parts[name] = value.count
                 elif isinstance(value, FileOutput):  # built once, into the cache; the output copies it
                     value.write(tmp / f"{name}.bin")
                     kinds[name] = "file"
@@ -121,7 +131,7 @@ class Cache:
                 else:
                     (tmp / f"{name}.json").write_text(json.dumps(value, default=_json))
                     kinds[name] = "json"
-            (tmp / ENTRY).write_text(json.dumps({"outputs": kinds}))
+            (tmp / ENTRY).write_text(json.dumps({"outputs": kinds, "parts": parts}))
             for path in tmp.rglob("*"):
                 if path.is_file():
                     with open(path, "rb") as f:

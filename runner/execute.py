@@ -12,6 +12,7 @@ import functools
 import hashlib
 import itertools
 import json
+import multiprocessing
 import os
 import time
 import traceback
@@ -22,6 +23,7 @@ from typing import Any, Callable, Iterator
 import numpy as np
 import polars as pl
 
+from ingest import contract
 from ingest.errors import IngestError
 from ingest.recording import PressureBatch, Recording
 from stages.physics.geometry import EngineGeometry
@@ -38,7 +40,7 @@ from .outputs import (
     safe_stem,
     sweep_partials,
 )
-from .parallel import CyclePool, CycleTask, StageError, run_tasks
+from .parallel import STAGE_ERRORS, CyclePool, CycleTask, StageError, run_tasks
 from .pipeline import Pipeline
 from .spill import ArrowFile, Spill, TableParts
 
@@ -177,7 +179,10 @@ def _run_locked(pipeline, path, out_root, stem, opt, result) -> None:
         tmp = new_folder(out_root, stem)
         files = []
         for file_name, ref in pipeline.outputs.items():
-            _write_output(tmp / file_name, values[ref])
+            try:
+                _write_output(tmp / file_name, values[ref])
+            except STAGE_ERRORS as exc:  # a file built as it is written (traces.rrd) fails as its stage
+                raise StageFailure(ref.split(".")[0], f"{file_name}: {exc}") from exc
             files.append(file_name)
         manifest = {
             "status": "ok", "recording": str(path), "stem": stem, **fingerprint,
@@ -318,7 +323,10 @@ def _store(name, out, st, keys, cache, values, result, seconds) -> None:
     for o, v in out.items():
         values[f"{name}.{o}"] = v
     if cache is not None:
-        cache.put(keys[name], out)
+        try:
+            cache.put(keys[name], out)
+        except STAGE_ERRORS as exc:  # an output built as it is stored (traces.rrd) fails as its stage
+            raise StageFailure(name, str(exc)) from exc
     result.executed.append(name)
     result.timings_s[name] = result.timings_s.get(name, 0.0) + seconds
 
@@ -340,9 +348,15 @@ def _run_rows(pipeline, rows_stages, keys, cache, opt, values, result, needed: s
         first = _table(values[per_cycle[0]])
         if first.height and not {"cylinder", "log_time_ns"} <= set(first.columns):
             raise StageFailure(rows_stages[0], f"{per_cycle[0]} has no cylinder and log_time_ns columns to order by")
-        order = (np.lexsort((first["log_time_ns"].to_numpy(), first["cylinder"].to_numpy())) if first.height
-                 else np.zeros(0, dtype=np.int64))
+        cylinder, start = (first["cylinder"].to_numpy(), first["log_time_ns"].to_numpy()) if first.height else ((), ())
+        order = np.lexsort((start, cylinder)) if first.height else np.zeros(0, dtype=np.int64)
         del first
+        same = (np.diff(np.asarray(cylinder)[order]) == 0) & (np.diff(np.asarray(start)[order]) == 0)
+        if same.any():  # the per-cycle tables are joined on (cylinder, start time): it must name one block
+            k = order[int(np.argmax(same))]
+            raise StageFailure(rows_stages[0], f"{int(same.sum())} pressure blocks start at the same time as another "
+                                               f"block of their cylinder (first: cylinder {cylinder[k]}, log time "
+                                               f"{start[k]} ns), too far apart in the file to be dropped as repeats")
     else:
         order = np.arange(next(iter(heights.values()), 0))
     outputs = [f"{n}.{o}" for n in rows_stages for o in pipeline.stages[n].spec.outputs]
@@ -405,8 +419,8 @@ def _read_recording(pipeline, path, recording_key, keys, cache, opt, values, mis
         pool = CyclePool(opt.cycle_workers, tasks, {"recording.engine": values["recording.engine"]})
     try:
         results = pool.map(itertools.chain([first], batches), values) if pool else (
-            (b, *run_tasks(tasks, b, values)) for b in itertools.chain([first] if first is not None else [], batches))
-        for _, outputs, seconds in results:
+            run_tasks(tasks, b, values) for b in itertools.chain([first] if first is not None else [], batches))
+        for outputs, seconds in results:
             for name in cycle_stages:
                 spills[name].append(outputs[name])
                 t_stage[name] += seconds[name]
@@ -415,6 +429,11 @@ def _read_recording(pipeline, path, recording_key, keys, cache, opt, values, mis
     finally:
         if pool is not None:
             pool.close()
+    if first is None and cycle_stages:
+        count = rec.message_counts.get(contract.PRESSURE_TOPIC, 0)
+        why = "; ".join(p.detail for p in rec.problems if p.channel == contract.PRESSURE_TOPIC)
+        raise IngestError(rec.name, contract.PRESSURE_TOPIC, f"no usable pressure block in {count} messages"
+                                                             + (f" ({why})" if why else ""))
     engine = values.get("recording.engine")
     if engine is None:
         engine = _engine(rec)
@@ -444,6 +463,7 @@ def _workers(opt: RunOptions, path: Path, tasks: list[CycleTask]) -> bool:
     """Whether the cycle stages go to worker processes: asked for, a recording long enough, and stages that read
     nothing but the batch and the engine (what a worker is given)."""
     return (opt.cycle_workers > 0 and path.stat().st_size >= opt.parallel_min_bytes
+            and not multiprocessing.current_process().daemon  # a dask or pool worker may not start processes
             and all(ref in ("recording.pressure", "recording.engine") for t in tasks for ref in t.inputs.values()))
 
 

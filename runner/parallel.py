@@ -5,7 +5,7 @@ worth of a test hour; in one process they add up. Here each pressure batch is co
 shared-memory slot and handed to a pool of worker processes, which run the cycle stages on it and
 send back the per-cycle columns (a few kB per block); the batches come back in the order they were
 read, so the spilled tables are the same as a serial pass, row for row. A bounded ring of slots
-bounds the memory: when every slot is in flight the reader waits for the oldest.
+bounds the memory: when every slot is in flight the reader computes the batch itself.
 """
 
 from __future__ import annotations
@@ -114,13 +114,12 @@ class CyclePool:
                                            initializer=_init, initargs=(tasks, values))
         self.slots: list[shared_memory.SharedMemory] = []
 
-    def map(self, batches: Iterator[PressureBatch], values: dict[str, Any]
-            ) -> Iterator[tuple[PressureBatch, dict[str, dict], dict[str, float]]]:
-        """(batch, {stage: columns}, {stage: seconds}) for every batch, in order. A batch goes to a worker when a
-        slot is free; when every worker is busy this process computes it itself (with ``values``), so the reader
-        and the workers share the cores whichever is the slower."""
+    def map(self, batches: Iterator[PressureBatch], values: dict[str, Any]) -> Iterator[tuple[dict, dict[str, float]]]:
+        """({stage: columns}, {stage: seconds}) for every batch, in order. A batch goes to a worker when a slot is
+        free; when every slot is in flight this process computes it itself (with ``values``), so the reader and the
+        workers share the cores whichever is the slower. At most 8 results per worker wait for an older one."""
         free = deque(range(2 * self.workers))
-        queue: deque[tuple[int | None, PressureBatch, Any]] = deque()  # (slot, batch, future or result), in order
+        queue: deque[tuple[int | None, Any]] = deque()  # (slot, future) or (None, result), in read order
         for batch in batches:
             if free:
                 slot = free.popleft()
@@ -128,21 +127,22 @@ class CyclePool:
                 np.ndarray(batch.samples.shape, dtype="<f4", buffer=shm.buf)[...] = batch.samples
                 meta = {f: getattr(batch, f) for f in ("cylinder", "start_angle_deg", "resolution_deg", "cycle",
                                                       "log_time_ns", "duration_s", "pegged")}
-                queue.append((slot, batch, self.pool.submit(_compute, shm.name, batch.samples.shape, meta)))
+                queue.append((slot, self.pool.submit(_compute, shm.name, batch.samples.shape, meta)))
             else:
-                queue.append((None, batch, run_tasks(self.tasks, batch, values)))
-            while queue and (len(queue) > 8 * self.workers or queue[0][0] is None or queue[0][2].done()):
+                queue.append((None, run_tasks(self.tasks, batch, values)))
+            del batch  # the samples are in the slot: nothing queued holds a batch
+            while queue and (len(queue) > 8 * self.workers or queue[0][0] is None or queue[0][1].done()):
                 yield self._pop(queue, free)
         while queue:
             yield self._pop(queue, free)
 
     @staticmethod
     def _pop(queue: deque, free: deque):
-        slot, batch, work = queue.popleft()
+        slot, work = queue.popleft()
         if slot is None:
-            return (batch, *work)
+            return work
         free.append(slot)
-        return (batch, *work.result())
+        return work.result()
 
     def _slot(self, index: int, nbytes: int) -> shared_memory.SharedMemory:
         while len(self.slots) <= index:

@@ -108,8 +108,8 @@ def open_arrow(path: Path) -> pl.DataFrame:
 
 def _arrow_column(values: np.ndarray) -> pa.Array:
     values = np.ascontiguousarray(values)
-    if values.ndim == 2:
-        return pa.FixedSizeListArray.from_arrays(pa.array(values.reshape(-1)), values.shape[1])
+    if values.ndim == 2:  # polars' export also takes a width of 0 (a stage with nothing per cycle), pyarrow's does not
+        return pl.Series(values).to_arrow()
     return pa.array(values)
 
 

@@ -103,3 +103,58 @@ def test_worker_processes_give_the_results_of_one_process(tmp_path):
         assert_frame_equal(pl.read_parquet(workers / name), pl.read_parquet(here / name), check_exact=True)
     manifest = json.loads((workers / "manifest.json").read_text())
     assert manifest["stages"]["resonance"]["wall_s"] > 0  # the workers' stage times come back
+
+
+def test_a_cycle_stage_with_nothing_per_cycle_is_spilled(tmp_path):
+    """A trace window too narrow for one spectrogram slice gives width-0 columns: the run still completes."""
+    pipe = load(ROOT / "pipeline.yaml").with_overrides({"trace_blocks": {"window_deg": [90.0, 95.0]}})
+    result = run_recording(pipe, STEADY, tmp_path / "out", RunOptions(cache_root=None))
+    assert result.status == "ok", result.reason
+    blocks = pl.read_parquet(tmp_path / "out" / result.stem / "blocks.parquet")
+    assert blocks.height > 0 and (blocks["spec_bins"] == 0).all()
+
+
+@pytest.mark.parametrize("damage", ["file", "parts"])
+def test_a_damaged_cache_entry_is_recomputed_not_trusted(tmp_path, damage):
+    cache = tmp_path / "cache"
+    pipe = load(ROOT / "pipeline.yaml")
+    first = run_recording(pipe, STEADY, tmp_path / "a", RunOptions(cache_root=str(cache)))
+    assert first.status == "ok"
+    victim = (next(cache.rglob("rrd.bin")) if damage == "file"  # traces.rrd, or a chunk of cycle_table's table
+              else next(p for p in sorted(cache.rglob("*.parquet"))
+                        if p.parent.name == "cycles" and "mass_sensor_kg" in pl.read_parquet_schema(p)))
+    victim.unlink()
+    again = run_recording(pipe, STEADY, tmp_path / "b", RunOptions(cache_root=str(cache), force=False))
+    assert again.status == "ok", again.reason
+    assert ("traces" if damage == "file" else "cycle_table") in again.executed  # not read back short or missing
+    for name in ("cycles.parquet", "temperatures.parquet"):
+        assert_frame_equal(pl.read_parquet(tmp_path / "b" / again.stem / name),
+                           pl.read_parquet(tmp_path / "a" / first.stem / name), check_exact=True)
+    assert (tmp_path / "b" / again.stem / "traces.rrd").stat().st_size > 1000
+
+
+def test_a_block_repeated_under_another_cycle_counter_is_a_duplicate(tmp_path):
+    """One cylinder starts one block at a time: the same start time under a new counter is a repeat (the per-cycle
+    tables are joined on cylinder and start time)."""
+    import numpy as np
+    from mcap_factory import T0_NS, pressure_payload, write
+
+    from ingest.recording import Recording
+
+    samples = np.linspace(1.0, 2.0, 7200)
+    path = write(tmp_path / "dup.mcap", pressure=[(T0_NS, pressure_payload(1, 5, samples)),
+                                                  (T0_NS, pressure_payload(1, 6, samples)),
+                                                  (T0_NS + 60_000_000, pressure_payload(1, 7, samples))])
+    rec = Recording(path)
+    assert sum(len(b) for b in rec.stream()) == 2
+    assert [p.count for p in rec.problems if p.kind == "duplicate"] == [1]
+
+
+def test_a_recording_without_one_usable_block_fails_saying_so(tmp_path):
+    from mcap_factory import T0_NS, pressure_payload, write
+
+    cls_bytes = pressure_payload(1, 1, [1.0, 2.0])[:-3]  # samples cut inside a float: every block unusable
+    path = write(tmp_path / "none.mcap", pressure=[(T0_NS + i * 60_000_000, cls_bytes) for i in range(3)])
+    result = run_recording(load(ROOT / "pipeline.yaml"), path, tmp_path / "out", RunOptions(cache_root=None))
+    assert result.status == "failed" and "internal" not in result.reason
+    assert "/indicating/pressure" in result.reason and "no usable pressure block" in result.reason, result.reason
