@@ -34,12 +34,9 @@ def main() -> None:
 
     path = args.recording
     if path is None:
-        from recordings.simulator.writer import SimulationOptions, simulate
+        from recordings import bench_recording
 
-        OUT.mkdir(exist_ok=True)
-        path = OUT / "ingest-5000.mcap"
-        if not path.exists():
-            simulate(SimulationOptions(test="free", out=path, duration_s=300.0, seed=5, jobs=2))
+        path = bench_recording(OUT)
     start = time.perf_counter()
     with open(path, "rb") as f:
         n = sum(1 for _ in make_reader(f).iter_messages())

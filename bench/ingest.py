@@ -73,13 +73,9 @@ def main() -> None:
         return
     path = args.recording
     if path is None:
-        from recordings.simulator.writer import SimulationOptions, simulate
+        from recordings import bench_recording
 
-        OUT.mkdir(exist_ok=True)
-        path = OUT / "ingest-5000.mcap"
-        if not path.exists():
-            print("simulating 5,000 cycles x 4 cylinders (300 s at 2000 rpm) ...", flush=True)
-            simulate(SimulationOptions(test="free", out=path, duration_s=300.0, seed=5, jobs=2))
+        path = bench_recording(OUT)
     print(f"recording: {path} ({path.stat().st_size / 1e6:.0f} MB)")
     runs = {k: [measure(k, str(path)) for _ in range(args.repeat)] for k in ("floor", "ingest")}
     best = {k: min(v, key=lambda r: r["seconds"]) for k, v in runs.items()}

@@ -32,11 +32,9 @@ def main() -> None:
     args = parser.parse_args()
     path = args.recording
     if path is None:
-        path = OUT / "ingest-5000.mcap"
-        if not path.exists():
-            OUT.mkdir(exist_ok=True)
-            subprocess.run([*RESOTHERM, "simulate", "--test", "free", "--duration-s", "300", "--seed", "5", "--jobs", "2",
-                            "--out", str(path), "--quiet"], check=True)
+        from recordings import bench_recording
+
+        path = bench_recording(OUT)
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
         subprocess.run([*RESOTHERM, "run", str(path), "--out", tmp, "--no-cache", "--quiet", "--export", "mdf4"], check=True)

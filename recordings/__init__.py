@@ -8,3 +8,16 @@ the simulator's hidden constants.
 from pathlib import Path
 
 SAMPLES_DIR = Path(__file__).resolve().parent / "samples"
+
+
+def bench_recording(folder: Path) -> Path:
+    """The benchmarks' 5,000-cycle recording (4 cylinders, 300 s free test at 2000 rpm, seed 5) in ``folder``,
+    simulated on first use: bench/ingest.py, bench/cycles.py and bench/reports.py measure the same file."""
+    from .simulator.writer import SimulationOptions, simulate
+
+    path = Path(folder) / "ingest-5000.mcap"
+    if not path.exists():
+        path.parent.mkdir(parents=True, exist_ok=True)
+        print("simulating 5,000 cycles x 4 cylinders (300 s at 2000 rpm) ...", flush=True)
+        simulate(SimulationOptions(test="free", out=path, duration_s=300.0, seed=5, jobs=2))
+    return path

@@ -21,15 +21,16 @@ from pydantic import Field
 from .physics import gas
 from .physics.geometry import EngineGeometry, clearance_volume_m3
 from .registry import Params, stage
-from .tables import lambda_at, signal_at
-
-KELVIN = 273.15
-COOLANT_DEGC = ("ECU_Temperatures", "CoolantTemp_degC")
-AMBIENT_DEGC = ("TC_ExhaustTemps", "AmbientTemp_degC")
-TURBINE_INLET_DEGC = ("TC_ExhaustTemps", "TurbineInletTemp_degC")
-EXHAUST_PRESSURE_KPA = ("TC_ExhaustTemps", "ExhaustPressure_kPa")
-INTAKE_AIR_TC_DEGC = ("TC_Dyno", "IntakeAirTempTC_degC")
-BRAKE_TORQUE_NM = ("TC_Dyno", "BrakeTorque_Nm")
+from .tables import (
+    AMBIENT_DEGC,
+    BRAKE_TORQUE_NM,
+    COOLANT_DEGC,
+    EXHAUST_PRESSURE_KPA,
+    INTAKE_TEMP_TC_DEGC,
+    TURBINE_INLET_DEGC,
+    lambda_at,
+    signal_at,
+)
 
 
 class ExhaustFlowParams(Params):
@@ -68,7 +69,7 @@ def fill_gaps(x: np.ndarray, default: float) -> np.ndarray:
 
 def _signal_K(can, signal, t, default):
     v = signal_at(can, signal, t)
-    return (np.full(t.shape, default) if v is None else fill_gaps(v + KELVIN, default)), v is not None
+    return (np.full(t.shape, default) if v is None else fill_gaps(v + gas.ZERO_CELSIUS_K, default)), v is not None
 
 
 @stage("exhaust_flow", kind="table", params=ExhaustFlowParams, inputs=("cycles", "can", "engine"), outputs=("series",),
@@ -109,7 +110,7 @@ def exhaust_flow(cycles: pl.DataFrame, can: dict | None, engine: EngineGeometry,
         imep_grid = fill_gaps(np.nanmean(imep, axis=1), 0.0)
     t_cool, _ = _signal_K(can, COOLANT_DEGC, t, params.coolant_default_K)
     t_amb, _ = _signal_K(can, AMBIENT_DEGC, t, params.ambient_default_K)
-    t_int, has_int = _signal_K(can, INTAKE_AIR_TC_DEGC, t, np.nan)
+    t_int, has_int = _signal_K(can, INTAKE_TEMP_TC_DEGC, t, np.nan)
     measured = signal_at(can, TURBINE_INLET_DEGC, t)
     torque = signal_at(can, BRAKE_TORQUE_NM, t)
     bmep = None if torque is None else fill_gaps(4.0 * np.pi * torque / (C * engine.swept_volume_m3) * 1e-5, 0.0)
@@ -117,6 +118,6 @@ def exhaust_flow(cycles: pl.DataFrame, can: dict | None, engine: EngineGeometry,
         "t_s": t, "mdot_exh_kg_s": mdot, "t_exp_K": T_exp, "t_exp_u_K": T_exp_u, "speed_rpm": fill_gaps(n_grid, 0.0),
         "imep_bar": imep_grid, "bmep_bar": bmep, "lambda": lam, "t_cool_K": t_cool, "t_amb_K": t_amb,
         "t_int_K": t_int if has_int else None, "p_exh_Pa": p_exh,
-        "t_turbine_measured_K": None if measured is None else measured + KELVIN, "inputs_held": held,
+        "t_turbine_measured_K": None if measured is None else measured + gas.ZERO_CELSIUS_K, "inputs_held": held,
     }, schema_overrides={"bmep_bar": pl.Float64, "t_int_K": pl.Float64, "t_turbine_measured_K": pl.Float64})
     return {"series": series}

@@ -102,7 +102,7 @@ def filtered_mass(mass: pl.DataFrame, cycles: pl.DataFrame, can: dict, engine: E
     table = mass.join(cycles.select("cylinder", "cycle", "p_int_bar", "speed_rpm", "spike_count"),
                       on=["cylinder", "cycle"], maintain_order="left").sort(["cylinder", "cycle"], maintain_order=True)
     T_tc = signal_at(can, INTAKE_TEMP_TC_DEGC, table["t_s"].to_numpy())
-    T_int = np.full(table.height, np.nan) if T_tc is None else T_tc + 273.15
+    T_int = np.full(table.height, np.nan) if T_tc is None else T_tc + gas.ZERO_CELSIUS_K
     p_int = table["p_int_bar"].to_numpy() * 1e5
     rho = p_int / (gas.R_AIR_J_PER_KG_K * T_int)
     m_raw = table["mass_raw_kg"].to_numpy()

@@ -47,7 +47,7 @@ def speed_density(cycles: pl.DataFrame, can: dict, engine: EngineGeometry, param
     p_kPa, T_degC = signal_at(can, INTAKE_PRESSURE_KPA, t), signal_at(can, INTAKE_TEMP_DEGC, t)
     if p_kPa is not None and T_degC is not None:
         p = p_kPa * 1e3
-        rho = intake_density_kg_m3(p, T_degC + 273.15)
+        rho = intake_density_kg_m3(p, T_degC + gas.ZERO_CELSIUS_K)
         if params.ve_coefficients:
             ve = (ve_terms(cycles["speed_rpm"].to_numpy(), p * 1e-5) * np.asarray(params.ve_coefficients)).sum(axis=1)
             lam = np.clip(lambda_at(can, t), 1.0, 20.0)  # NaN where lambda is not valid: so is the mass

@@ -24,6 +24,11 @@ INTAKE_TEMP_TC_DEGC = ("TC_Dyno", "IntakeAirTempTC_degC")
 MASS_AIR_FLOW_KG_H = ("ECU_AirPath", "MassAirFlow_kg_per_h")
 LAMBDA = ("TC_Lambda", "Lambda")
 LAMBDA_STATUS = ("TC_Lambda", "SensorStatus")
+COOLANT_DEGC = ("ECU_Temperatures", "CoolantTemp_degC")
+AMBIENT_DEGC = ("TC_ExhaustTemps", "AmbientTemp_degC")
+TURBINE_INLET_DEGC = ("TC_ExhaustTemps", "TurbineInletTemp_degC")
+EXHAUST_PRESSURE_KPA = ("TC_ExhaustTemps", "ExhaustPressure_kPa")
+BRAKE_TORQUE_NM = ("TC_Dyno", "BrakeTorque_Nm")
 
 
 def signal_at(can: dict | None, signal: tuple[str, str], t_s: np.ndarray) -> np.ndarray | None:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+ZERO_CELSIUS_K = 273.15
 R_AIR_J_PER_KG_K = 287.0
 R_PRODUCTS_J_PER_KG_K = 285.4
 R_MIXTURE_PAPER_J_PER_KG_K = 286.0  # the first paper's "R ~ 286 J/kgK" (eq. 2)
