@@ -147,6 +147,7 @@ class Recording:
         self._undefined_channels: dict[int, int] = defaultdict(int)
         self._streamed = False
         self.can: CanFrames | None = None
+        self._dbc: tuple[cantools.database.can.Database, str] | None = None
 
     # ------------------------------------------------------------------ reading
     @property
@@ -293,7 +294,8 @@ class Recording:
             if nbytes // 4 > MAX_SAMPLES_PER_BLOCK:
                 self._tally("oversized-block", topic)
                 return
-            if not (m.duration_s > 0.0) or not np.isfinite(m.duration_s) or not (m.resolution_deg > 0.0):
+            if (not (m.duration_s > 0.0) or not np.isfinite(m.duration_s) or not (m.resolution_deg > 0.0)
+                    or not np.isfinite(m.resolution_deg) or not np.isfinite(m.start_angle_deg)):
                 self._tally("bad-block-timing", topic)
                 return
             if not 1 <= m.cylinder <= MAX_CYLINDERS or m.cycle > _MAX_CYCLE:
@@ -421,7 +423,8 @@ class Recording:
             "unparsable": "messages that do not parse: skipped",
             "bad-samples": "blocks whose sample bytes are empty or not a whole number of float32: skipped",
             "oversized-block": f"blocks of more than {MAX_SAMPLES_PER_BLOCK} samples: refused",
-            "bad-block-timing": "blocks with a non-positive duration or resolution: skipped",
+            "bad-block-timing": "blocks with a non-positive or non-finite duration or resolution, or a non-finite start "
+                                "angle: skipped",
             "bad-block-span": f"blocks whose samples x resolution do not span the {CYCLE_DEG:g} deg cycle: skipped",
             "duplicate": "duplicated blocks (same cylinder and start time): the repeats are skipped",
             "non-finite": "blocks with NaN or infinite samples (kept; the stages decide)",
@@ -442,27 +445,34 @@ class Recording:
     # ------------------------------------------------------------------ derived tables
     def dbc(self) -> tuple[cantools.database.can.Database, str]:
         """The DBC to decode with: the attached one, else the user's, else the project's copy (also when the
-        attachment does not parse, recorded as a problem)."""
+        attachment does not parse, recorded as a problem). Parsed once."""
+        if self._dbc is None:
+            self._dbc = self._load_dbc()
+        return self._dbc
+
+    def _load_dbc(self) -> tuple[cantools.database.can.Database, str]:
         attached = [a for a in self.attachments if a.name == contract.DBC_ATTACHMENT_NAME]
+        unparsable = None
         if attached:
             try:
                 text = bytes(attached[0].data).decode("ascii")
                 return cantools.database.load_string(text, database_format="dbc"), "attachment"
             except (UnicodeDecodeError, cantools.database.UnsupportedDatabaseFormatError, ValueError, KeyError) as exc:
-                # the contract's DBC decodes what a contract-following cell sends: recover, and say so
-                why = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-                if not any(p.kind == "dbc-unparsable" for p in self.problems):
-                    self.problems.append(Problem(
-                        "dbc-unparsable", channel=contract.CAN_TOPIC,
-                        detail=f"the attached {contract.DBC_ATTACHMENT_NAME} does not parse ({why}): CAN decoded with the "
-                               "contract's DBC"))
-                return contract.dbc_database(), "project (attachment unparsable)"
+                unparsable = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         if self.user_dbc is not None:
             try:
-                return cantools.database.load_file(str(self.user_dbc), database_format="dbc"), str(self.user_dbc)
+                db, source = cantools.database.load_file(str(self.user_dbc), database_format="dbc"), str(self.user_dbc)
             except (OSError, cantools.database.UnsupportedDatabaseFormatError, ValueError, KeyError) as exc:
                 raise DbcError(self.name, contract.CAN_TOPIC, f"the DBC {self.user_dbc} does not parse: {exc}") from None
-        return contract.dbc_database(), "project"
+        else:
+            db, source = contract.dbc_database(), "project"
+        if unparsable is not None:  # what a contract-following cell sends still decodes: recover, and say so
+            self.problems.append(Problem(
+                "dbc-unparsable", channel=contract.CAN_TOPIC,
+                detail=f"the attached {contract.DBC_ATTACHMENT_NAME} does not parse ({unparsable}): CAN decoded with "
+                       + ("the contract's DBC" if source == "project" else source)))
+            source += " (attachment unparsable)"
+        return db, source
 
     def t_s(self, log_time_ns) -> np.ndarray:
         """Seconds since the recording's first message."""

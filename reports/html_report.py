@@ -53,12 +53,13 @@ class _Raw(str):
     """Markup already escaped."""
 
 
-def figure_pressure(blocks: pl.DataFrame, cycles: pl.DataFrame, volume_m3=None) -> list[str]:
+def figure_pressure(blocks: pl.DataFrame, cycles: pl.DataFrame, engine=None) -> list[str]:
     """Fig. 1 of the paper: a kept block's pegged pressure, its T_cyl = p V / (m R) and the eq. 3 fit."""
     if blocks.height == 0 or cycles.height == 0:
         return [svg.render(svg.Chart("Pressure trace (no kept block)", "crank angle (deg)", "p (bar)"), "fig-pressure")]
-    kept = blocks.join(cycles.select("cylinder", "log_time_ns", "cycle", "offset_bar", "mass_kg", "k1", "k2", "t_s"),
-                       on=["cylinder", "log_time_ns"], how="inner").filter(pl.col("mass_kg").is_finite())
+    kept = blocks.join(cycles.select("cylinder", "log_time_ns", "cycle", "offset_bar", "mass_kg", "k1", "k2", "t_s",
+                                     "R_J_per_kg_K"), on=["cylinder", "log_time_ns"], how="inner").filter(
+        pl.col("mass_kg").is_finite())
     if kept.height == 0:
         return [svg.render(svg.Chart("Pressure trace (no kept block with a mass)", "crank angle (deg)", "p (bar)"), "fig-pressure")]
     row = kept.sort("t_s").row(0, named=True)
@@ -69,8 +70,9 @@ def figure_pressure(blocks: pl.DataFrame, cycles: pl.DataFrame, volume_m3=None) 
                                 [svg.Series(theta, p, "pegged pressure")]), "fig-pressure")]
     T = svg.Chart(f"In-cylinder temperature: {title}", "crank angle (deg aTDC)", "T (K)")
     k1, k2 = row["k1"], row["k2"]
-    if volume_m3 is not None:
-        th_c, T_gas, th_f, T_fit = block_temperatures(theta, p, row["mass_kg"], k1 or np.nan, k2 or np.nan, volume_m3)
+    if engine is not None:
+        th_c, T_gas, th_f, T_fit = block_temperatures(theta, p, row["mass_kg"], k1 or np.nan, k2 or np.nan,
+                                                      row["R_J_per_kg_K"], engine)
         T.series.append(svg.Series(th_c, T_gas[0], "eq. 2: pV/(mR)"))
         if k1 and k2 and np.isfinite(k1) and np.isfinite(k2):
             T.series.append(svg.Series(th_f, T_fit[0], f"eq. 3 fit: k1 {k1:.1f}, k2 {k2:.3f}"))
@@ -204,12 +206,12 @@ def provenance_section(manifest: dict) -> str:
     return _kv_table(rows) + f"<details><summary>Stage parameters</summary><pre>{params}</pre></details>"
 
 
-def _volume(recording: dict):
-    """V(theta) of the recording's engine (None if its metadata does not describe one)."""
+def _engine(recording: dict):
+    """The recording's engine geometry (None if its metadata does not describe one)."""
     from stages.physics.geometry import EngineGeometry
 
     try:
-        return EngineGeometry.from_metadata((recording.get("metadata") or {}).get("engine") or {}).volume_m3
+        return EngineGeometry.from_metadata((recording.get("metadata") or {}).get("engine") or {})
     except ValueError:
         return None
 
@@ -224,7 +226,7 @@ def render_report(outputs: dict[str, Any], manifest: dict) -> str:
     summary = outputs.get("summary.json", {}) or {}
     recording = outputs.get("recording.json", {}) or {}
     meta = recording.get("metadata") or {}
-    volume_m3 = _volume(recording)
+    engine = _engine(recording)
     test = meta.get("test") or {}
     name = summary.get("recording") or manifest.get("stem") or "recording"
     calibrated = "calibrated" if summary.get("calibrated") else "uncalibrated resonance"
@@ -237,7 +239,7 @@ def render_report(outputs: dict[str, Any], manifest: dict) -> str:
                       ("MAE model against the thermocouple (K)", _num(summary.get("mae_model_K")))])
     body = [f"<h1>resotherm report: {escape(str(name))}</h1>", head,
             "<h2>Pressure, in-cylinder temperature and the eq. 3 fit</h2>",
-            '<div class="grid">' + "".join(figure_pressure(blocks, cycles, volume_m3)) + "</div>",
+            '<div class="grid">' + "".join(figure_pressure(blocks, cycles, engine)) + "</div>",
             "<h2>Resonance</h2>", '<div class="grid">' + figure_spectrogram(blocks, cycles) + "</div>",
             "<h2>Trapped mass and quality</h2>", '<div class="grid">' + "".join(figure_mass(cycles)) + "</div>",
             "<h2>Steady points: Table 3</h2>", table3(summary),

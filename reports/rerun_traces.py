@@ -59,22 +59,22 @@ def blueprint(cylinders: list[int]) -> rrb.Blueprint:
 
 
 def write_rrd(path, cycles: pl.DataFrame, blocks: pl.DataFrame, resonance: pl.DataFrame, temperatures: pl.DataFrame,
-              windows: pl.DataFrame, first_log_time_ns: int, volume_m3, recording_id: str) -> None:
+              windows: pl.DataFrame, engine, recording_id: str) -> None:
     """The recording, streamed to the RRD file ``path`` as it is built (a test hour's is about 150 MB: it is never
-    whole in memory); ``volume_m3(theta_deg)`` gives the cylinder volume for T_cyl = p V / (m R)."""
+    whole in memory); ``engine`` (``EngineGeometry``) gives the volume and valve timing for T_cyl = p V / (m R)."""
     rec = rr.RecordingStream(APP_ID, recording_id=recording_id)
     rec.save(str(path))
     cylinders = sorted(set(cycles["cylinder"].to_list())) if cycles.height else []
     for c in cylinders:
         _per_cycle(rec, cycles.filter(pl.col("cylinder") == c).sort("cycle"), c)
     if blocks.height and cycles.height:
-        kept = blocks.join(cycles.select("cylinder", "log_time_ns", "cycle", "t_s", "offset_bar", "mass_kg", "k1", "k2"),
-                           on=["cylinder", "log_time_ns"], how="inner")
+        kept = blocks.join(cycles.select("cylinder", "log_time_ns", "cycle", "t_s", "offset_bar", "mass_kg", "k1", "k2",
+                                         "R_J_per_kg_K"), on=["cylinder", "log_time_ns"], how="inner")
         if resonance.height:
             kept = kept.join(resonance.select("cylinder", "log_time_ns", "f_slices_Hz", "theta_slices_deg"),
                              on=["cylinder", "log_time_ns"], how="left")
         for c in cylinders:
-            _blocks(rec, kept.filter(pl.col("cylinder") == c).sort("cycle"), c, volume_m3)
+            _blocks(rec, kept.filter(pl.col("cylinder") == c).sort("cycle"), c, engine)
     _engine(rec, temperatures)
     _windows(rec, windows)
     rec.send_blueprint(blueprint(cylinders))
@@ -107,7 +107,7 @@ def _strips(rec, path: str, t_s, cyc, strips: list[np.ndarray]) -> None:
                          columns=rr.LineStrips2D.columns(strips=strips).partition([1] * len(strips)))
 
 
-def _blocks(rec, k: pl.DataFrame, c: int, volume_m3) -> None:
+def _blocks(rec, k: pl.DataFrame, c: int, engine) -> None:
     if k.height == 0:
         return
     base = f"cylinders/{c}"
@@ -119,7 +119,8 @@ def _blocks(rec, k: pl.DataFrame, c: int, volume_m3) -> None:
     _strips(rec, f"{base}/pressure/raw", ts, cyc, [np.column_stack([theta, -p]) for p in raw])
     _strips(rec, f"{base}/pressure/pegged", ts, cyc, [np.column_stack([theta, -p]) for p in pegged])
     # eq. 2 on the valves-closed part and the eq. 3 fit, from the cycle's own mass and (k1, k2)
-    th_c, T_gas, th_f, T_fit = block_temperatures(theta, pegged, _f(k["mass_kg"]), _f(k["k1"]), _f(k["k2"]), volume_m3)
+    th_c, T_gas, th_f, T_fit = block_temperatures(theta, pegged, _f(k["mass_kg"]), _f(k["k1"]), _f(k["k2"]),
+                                                  _f(k["R_J_per_kg_K"]), engine)
     _strips(rec, f"{base}/t_cyl/gas_law", ts, cyc, [np.column_stack([th_c, -T]) for T in T_gas])
     _strips(rec, f"{base}/t_cyl/eq3_fit", ts, cyc, [np.column_stack([th_f, -T]) for T in T_fit])
     bins = int(k["spec_bins"][0])

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from html import escape
+from typing import Callable
 
 import numpy as np
 
@@ -35,20 +36,25 @@ class Chart:
     width: int = 720
     height: int = 300
     diagonal: bool = False  # a y = x line (parity plots)
+    x_format: Callable[[float], str] | None = None  # the x ticks' text (default: numbers to the ticks' step)
 
 
 def reduce(x: np.ndarray, y: np.ndarray, limit: int = MAX_POINTS) -> tuple[np.ndarray, np.ndarray]:
     """At most ``limit`` points: per bucket the samples at its minimum and maximum, in order."""
     ok = np.isfinite(x) & np.isfinite(y)
-    x, y = x[ok], y[ok]
-    if x.size <= limit:
-        return x, y
-    buckets = limit // 2
-    edges = np.linspace(0, x.size, buckets + 1).astype(int)
-    idx_lo = np.array([a + int(np.argmin(y[a:b])) for a, b in zip(edges[:-1], edges[1:])])
-    idx_hi = np.array([a + int(np.argmax(y[a:b])) for a, b in zip(edges[:-1], edges[1:])])
-    idx = np.unique(np.concatenate([idx_lo, idx_hi]))
-    return x[idx], y[idx]
+    idx = _reduce_index(y[ok], y[ok], limit)
+    return x[ok][idx], y[ok][idx]
+
+
+def _reduce_index(low: np.ndarray, high: np.ndarray, limit: int = MAX_POINTS) -> np.ndarray:
+    """Indices of at most ``limit`` samples: per bucket where ``low`` is least and where ``high`` is greatest (one
+    set of indices for both edges of a band, so that they stay drawn at the same x)."""
+    if low.size <= limit:
+        return np.arange(low.size)
+    edges = np.linspace(0, low.size, limit // 2 + 1).astype(int)
+    idx_lo = [a + int(np.argmin(low[a:b])) for a, b in zip(edges[:-1], edges[1:])]
+    idx_hi = [a + int(np.argmax(high[a:b])) for a, b in zip(edges[:-1], edges[1:])]
+    return np.unique(np.concatenate([idx_lo, idx_hi]))
 
 
 def _ticks(lo: float, hi: float, n: int = 5) -> np.ndarray:
@@ -62,7 +68,10 @@ def _ticks(lo: float, hi: float, n: int = 5) -> np.ndarray:
     return np.arange(np.ceil(lo / step) * step, hi + 1e-9 * step, step)
 
 
-def _fmt(v: float) -> str:
+def _fmt(v: float, step: float | None = None) -> str:
+    """A tick's number with the decimals its step needs (20460 stays 20460, not 2.046e+04)."""
+    if step is not None and step > 0 and abs(v) < 1e7 and step >= 1e-6:
+        return f"{v:.{max(0, int(-np.floor(np.log10(step))))}f}"
     return f"{v:.4g}"
 
 
@@ -93,12 +102,15 @@ def render(chart: Chart, element_id: str) -> str:
     sx = lambda v: left + (np.asarray(v) - x0) / (x1 - x0) * pw  # noqa: E731
     sy = lambda v: top + ph - (np.asarray(v) - y0) / (y1 - y0) * ph  # noqa: E731
     parts.append(f'<rect x="{left}" y="{top}" width="{pw}" height="{ph}" fill="#fafafa" stroke="#bbb"/>')
-    for t in _ticks(x0, x1):
+    xt, yt = _ticks(x0, x1), _ticks(y0, y1)
+    x_text = chart.x_format or (lambda t: _fmt(t, float(np.diff(xt)[0]) if xt.size > 1 else None))
+    for t in xt:
         parts.append(f'<line x1="{sx(t):.1f}" y1="{top + ph}" x2="{sx(t):.1f}" y2="{top + ph + 4}" stroke="#555"/>'
-                     f'<text x="{sx(t):.1f}" y="{top + ph + 16}" font-size="10" text-anchor="middle">{_fmt(t)}</text>')
-    for t in _ticks(y0, y1):
+                     f'<text x="{sx(t):.1f}" y="{top + ph + 16}" font-size="10" text-anchor="middle">{escape(x_text(t))}</text>')
+    for t in yt:
         parts.append(f'<line x1="{left - 4}" y1="{sy(t):.1f}" x2="{left + pw}" y2="{sy(t):.1f}" stroke="#e4e4e4"/>'
-                     f'<text x="{left - 6}" y="{sy(t) + 3:.1f}" font-size="10" text-anchor="end">{_fmt(t)}</text>')
+                     f'<text x="{left - 6}" y="{sy(t) + 3:.1f}" font-size="10" text-anchor="end">'
+                     f'{_fmt(t, float(np.diff(yt)[0]) if yt.size > 1 else None)}</text>')
     parts.append(f'<text x="{left + pw / 2}" y="{H - 6}" font-size="11" text-anchor="middle">{escape(chart.x_label)}</text>'
                  f'<text x="14" y="{top + ph / 2}" font-size="11" text-anchor="middle" '
                  f'transform="rotate(-90 14 {top + ph / 2})">{escape(chart.y_label)}</text>')
@@ -108,11 +120,10 @@ def render(chart: Chart, element_id: str) -> str:
         color = s.color or PALETTE[i % len(PALETTE)]
         if s.kind == "band" and s.y2 is not None:
             ok = np.isfinite(s.x) & np.isfinite(s.y) & np.isfinite(s.y2)
-            bx, lo = reduce(s.x[ok], s.y[ok])
-            _, hi = reduce(s.x[ok], s.y2[ok])
-            n = min(bx.size, hi.size)
-            pts = " ".join(f"{a:.1f},{b:.1f}" for a, b in zip(np.concatenate([sx(bx[:n]), sx(bx[:n])[::-1]]),
-                                                               np.concatenate([sy(lo[:n]), sy(hi[:n])[::-1]])))
+            idx = _reduce_index(s.y[ok], s.y2[ok])
+            bx, lo, hi = s.x[ok][idx], s.y[ok][idx], s.y2[ok][idx]
+            pts = " ".join(f"{a:.1f},{b:.1f}" for a, b in zip(np.concatenate([sx(bx), sx(bx)[::-1]]),
+                                                               np.concatenate([sy(lo), sy(hi)[::-1]])))
             parts.append(f'<polygon points="{pts}" fill="{color}" fill-opacity="0.18" stroke="none"/>')
         elif s.kind == "points":
             px, py = reduce(s.x, s.y, 4 * MAX_POINTS)
@@ -121,9 +132,10 @@ def render(chart: Chart, element_id: str) -> str:
             px, py = reduce(s.x, s.y)
             pts = " ".join(f"{a:.1f},{b:.1f}" for a, b in zip(sx(px), sy(py)))
             parts.append(f'<polyline points="{pts}" fill="none" stroke="{color}" stroke-width="1.3"/>')
-        ly = top + 12 + 16 * i
-        parts.append(f'<rect x="{left + pw + 10}" y="{ly - 8}" width="12" height="8" fill="{color}"/>'
-                     f'<text x="{left + pw + 26}" y="{ly}" font-size="11">{escape(s.label)}</text>')
+        if s.label:  # a series without a label shares the legend entry of the one before it
+            ly = top + 12 + 16 * sum(1 for q in chart.series[:i] if q.label)
+            parts.append(f'<rect x="{left + pw + 10}" y="{ly - 8}" width="12" height="8" fill="{color}"/>'
+                         f'<text x="{left + pw + 26}" y="{ly}" font-size="11">{escape(s.label)}</text>')
     parts.append("</svg>")
     return "".join(parts)
 

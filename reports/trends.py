@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from datetime import date, timedelta
 from html import escape
 
 import numpy as np
@@ -22,6 +23,10 @@ def _night_values(g: pl.DataFrame, col: str) -> tuple[np.ndarray, np.ndarray]:
     return days, per[col].fill_null(np.nan).to_numpy()
 
 
+def _date(days: float) -> str:
+    return (date(1970, 1, 1) + timedelta(days=round(days))).isoformat()
+
+
 def render_trends(rec: pl.DataFrame, points: int, warnings: list[dict]) -> str:
     """The page: ``rec`` the catalogue's recordings, ``points`` how many steady points it holds, ``warnings`` from health."""
     warn = "".join(f'<li class="bad">{escape(w["message"])}</li>' for w in warnings) or '<li class="ok">no warning</li>'
@@ -29,11 +34,12 @@ def render_trends(rec: pl.DataFrame, points: int, warnings: list[dict]) -> str:
     cells = sorted({c for c in rec["cell_id"].to_list() if c is not None}) if rec.height else []
     ok = rec.filter(pl.col("status") != "failed") if rec.height else rec
     for i, (col, title) in enumerate(TRENDS):
-        chart = svg.Chart(title, "night (days since 1970-01-01)", col)
-        for cell in cells:
+        chart = svg.Chart(title, "night", col, x_format=_date)
+        for j, cell in enumerate(cells):
             x, y = _night_values(ok.filter(pl.col("cell_id") == cell), col)
-            chart.series.append(svg.Series(x, y, f"cell {cell}", "line"))
-            chart.series.append(svg.Series(x, y, f"cell {cell} nights", "points"))
+            color = svg.PALETTE[j % len(svg.PALETTE)]
+            chart.series.append(svg.Series(x, y, f"cell {cell}", "line", color=color))
+            chart.series.append(svg.Series(x, y, "", "points", color=color))
         charts.append(svg.render(chart, f"trend-{i}"))
     cols = ["night", "recording", "cell_id", "status", "valid_share", "outlier_share", "mean_abs_err_model_pct", "mae_model_K",
             "thermocouple_status", "calibration_id"]

@@ -68,7 +68,8 @@ def simulate(
     quiet: Annotated[bool, typer.Option(help="No progress output.")] = False,
 ) -> None:
     """Write a simulated test-cell recording that follows the recording contract, and its truth."""
-    from recordings.simulator.writer import SimulationOptions, simulate as run_simulation, truth_paths
+    from recordings.simulator.writer import SimulationOptions, truth_paths
+    from recordings.simulator.writer import simulate as run_simulation
 
     try:
         with progress(f"simulate {out.name}", quiet) as update:
@@ -126,11 +127,12 @@ def _pipeline_path(pipeline: Optional[Path]) -> Path:
     return Path(__file__).resolve().parents[1] / "pipeline.yaml"
 
 
-def _load_pipeline(path: Path, sets: list[str]):
+def _load_pipeline(path: Path, sets: list[str], base=None):
+    """The pipeline file (or ``base``, already loaded and calibrated) with ``--set`` applied; errors end the command."""
     from runner.pipeline import PipelineError, load, parse_set
 
     try:
-        pipe = load(path)
+        pipe = load(path) if base is None else base
         if sets:
             pipe = pipe.with_overrides(parse_set(sets))
     except PipelineError as exc:
@@ -140,12 +142,6 @@ def _load_pipeline(path: Path, sets: list[str]):
     except ValueError as exc:
         fail(str(path), "--set", str(exc))
     return pipe
-
-
-def _load_pipeline_sets(pipe, sets: list[str]):
-    from runner.pipeline import parse_set
-
-    return pipe.with_overrides(parse_set(sets))
 
 
 RRD_FILE, RRD_BLOCKS = "traces.rrd", "trace_blocks"
@@ -227,7 +223,7 @@ def run(
 
     from . import __version__ as tool_version
 
-    pipe = _load_pipeline(_pipeline_path(pipeline), set_ or [])
+    pipe = _load_pipeline(_pipeline_path(pipeline), [] if calibration is not None else set_ or [])
     executor = executor or ("process" if jobs > 1 else "local")
     if executor not in EXECUTORS:
         fail("-", "--executor", f"unknown executor {executor!r}: local, process or dask")
@@ -248,7 +244,7 @@ def run(
         except PipelineError as exc:
             fail(str(calibration), "--calibration", "; ".join(i.message for i in exc.issues))
         if set_:  # --set wins over the calibration
-            pipe = _load_pipeline_sets(pipe, set_)
+            pipe = _load_pipeline(_pipeline_path(pipeline), set_, base=pipe)
     pipe = _rrd_mode(pipe, rrd)
     pipe = _exports(pipe, export or [])
     paths = find_recordings(recordings) if recordings else find_recordings([SAMPLES_DIR])
@@ -307,7 +303,9 @@ def catalog(
 
     if not (results / "catalog" / "recordings").is_dir():
         fail(str(results), "catalog", "no catalogue here (RESULTS/catalog/recordings/): run resotherm run --out RESULTS first")
-    rec = cat.read_catalog(results)
+    unreadable: list[str] = []
+    rec = cat.read_catalog(results, problems=unreadable)
+    trends, warnings = write_trends(results, rec, unreadable)  # the health of the whole catalogue, as on the page
     if since:
         try:
             day = dt.date.fromisoformat(since)
@@ -316,8 +314,6 @@ def catalog(
         rec = rec.filter(pl.col("night") >= day)
     if cell:
         rec = rec.filter(pl.col("cell_id") == cell)
-    warnings = cat.health(rec)
-    trends, _ = write_trends(results)
     rec = rec.sort("started_at", descending=True, nulls_last=True).head(limit)
     cols = ["night", "recording", "cell_id", "status", "cycles", "valid_share", "outlier_share", "mean_abs_err_model_pct",
             "mae_model_K", "thermocouple_status", "calibration_id"]
@@ -356,7 +352,8 @@ def calibrate(
     """
     from runner.batch import find_recordings
     from runner.cache import default_root
-    from runner.calibrate import CalibrationError, calibrate as run_calibration
+    from runner.calibrate import CalibrationError
+    from runner.calibrate import calibrate as run_calibration
 
     from . import __version__ as tool_version
 

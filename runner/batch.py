@@ -99,20 +99,28 @@ def run_batch(pipeline: Pipeline, recordings: list[Path], out_root: Path, opt: R
     }
     try:
         _, health = write_trends(out_root)
-    except (OSError, pl.exceptions.PolarsError) as exc:
-        health = [{"message": f"catalogue unreadable: {exc}"}]
+    except Exception as exc:  # noqa: BLE001  the pages must not cost the night its batch.json
+        health = [{"message": f"trends.html not written: {type(exc).__name__}: {exc}"}]
     summary["warnings"] = catalog_errors + [w["message"] for w in health]
     _replace(out_root / "batch.json", json.dumps(summary, indent=2) + "\n")
-    _replace(out_root / "index.html", _index(summary, out_root))
+    try:
+        _replace(out_root / "index.html", _index(summary, out_root))
+    except Exception as exc:  # noqa: BLE001  batch.json is written: say what is missing
+        summary["warnings"].append(f"index.html not written: {type(exc).__name__}: {exc}")
+        _replace(out_root / "batch.json", json.dumps(summary, indent=2) + "\n")
     return summary
 
 
-def write_trends(out_root: Path) -> tuple[Path, list[dict]]:
-    """``RESULTS/trends.html`` from the whole catalogue, its health warnings on top; returns the page and the warnings."""
+def write_trends(out_root: Path, rec: pl.DataFrame | None = None, unreadable: list[str] | None = None
+                 ) -> tuple[Path, list[dict]]:
+    """``RESULTS/trends.html`` from the whole catalogue (``rec`` if already read, with the files it could not read),
+    its health warnings on top; returns the page and the warnings."""
     from reports.trends import render_trends
 
-    rec = catalog.read_catalog(out_root)
-    health = catalog.health(rec)
+    if rec is None:
+        unreadable = []
+        rec = catalog.read_catalog(out_root, problems=unreadable)
+    health = [{"message": m} for m in unreadable or []] + catalog.health(rec)
     path = out_root / "trends.html"
     _replace(path, render_trends(rec, catalog.count_points(out_root), health))
     return path, health

@@ -121,12 +121,20 @@ def update(results: Path, stem: str, status: str, reason: str = "") -> None:
     _write_atomic(table, points_file)
 
 
-def read_catalog(results: Path, table: str = "recordings") -> pl.DataFrame:
-    """All of ``results/catalog/<table>/*.parquet``, any mix of schema versions (missing columns null)."""
-    files = sorted((results / "catalog" / table).glob("*.parquet"))
-    if not files:
-        return pl.DataFrame(schema=RECORDING_SCHEMA if table == "recordings" else POINT_SCHEMA)
-    return pl.concat([pl.read_parquet(f) for f in files], how="diagonal_relaxed")
+def read_catalog(results: Path, table: str = "recordings", problems: list[str] | None = None) -> pl.DataFrame:
+    """All of ``results/catalog/<table>/*.parquet`` in this version's schema (a column an older file lacks is null).
+    A file that does not read is left out and named in ``problems``: one bad file does not hide the others."""
+    schema = RECORDING_SCHEMA if table == "recordings" else POINT_SCHEMA
+    frames = []
+    for f in sorted((results / "catalog" / table).glob("*.parquet")):
+        try:
+            frames.append(pl.read_parquet(f))
+        except (OSError, pl.exceptions.PolarsError) as exc:
+            if problems is not None:
+                problems.append(f"{f}: unreadable, left out of the catalogue ({type(exc).__name__})")
+    frames = [t.select(*(pl.col(c).cast(d, strict=False) if c in t.columns else pl.lit(None, dtype=d).alias(c)
+                         for c, d in schema.items()), *(c for c in t.columns if c not in schema)) for t in frames]
+    return pl.concat(frames, how="diagonal_relaxed") if frames else pl.DataFrame(schema=schema)
 
 
 def count_points(results: Path) -> int:

@@ -89,6 +89,10 @@ class Pipeline:
                 issues.append(Issue("--set", 0, 0, f"no stage {name!r} in the pipeline (stages: {', '.join(stages)})"))
                 continue
             st = stages[name]
+            if not isinstance(values, dict):
+                issues.append(Issue("--set", 0, 0, f"stage {name}: its parameters must be a mapping of name: value, "
+                                                   f"not {type(values).__name__}"))
+                continue
             try:
                 params = st.spec.params(**{**st.params.model_dump(), **values})
             except ValidationError as exc:

@@ -94,8 +94,14 @@ class StageSpec:
 
     @property
     def code_hash(self) -> str:
-        source = inspect.getsource(inspect.getmodule(self.function))
-        return hashlib.sha256(source.encode()).hexdigest()[:16]
+        """The stage module's source, and that of the ``reports`` modules when it writes through them (traces.rrd,
+        results.mf4): an edited writer invalidates the cached output it wrote."""
+        module = inspect.getmodule(self.function)
+        sources = [inspect.getsource(module)]
+        if any(getattr(v, "__module__", "").startswith("reports.") for v in vars(module).values()):
+            folder = Path(inspect.getfile(module)).parents[1] / "reports"
+            sources += [p.read_text() for p in sorted(folder.glob("*.py"))]
+        return hashlib.sha256("".join(sources).encode()).hexdigest()[:16]
 
 
 _REGISTRY: dict[str, StageSpec] = {}

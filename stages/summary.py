@@ -12,9 +12,6 @@ import polars as pl
 
 from .registry import NoParams, stage
 
-THERMAL_KEYS = ("mean_abs_err_model_pct", "max_abs_err_model_pct", "mean_abs_err_lut_pct", "max_abs_err_lut_pct",
-                "mae_model_K", "iae_K_s", "ise_K2_s", "correlation")
-
 
 def _share(values: pl.Series) -> float | None:
     return float(values.mean()) if values.len() else None

@@ -42,11 +42,8 @@ def polytropic_fit(p_Pa: np.ndarray, T_K: np.ndarray):
     return k1, k2
 
 
-ROW_BLOCK = 16384  # cycles per block of the eq. 2/3 arithmetic (about 60 MB of float64 work arrays)
-
-
 def _rows(table: pl.DataFrame, params: TemperatureParams) -> dict[str, np.ndarray]:
-    """Eq. 2 and eq. 3 for the cycles of ``table`` (one block of rows)."""
+    """Eq. 2 and eq. 3 for the cycles of ``table`` (the runner's chunk bounds the work arrays: about 7 kB a cycle)."""
     offset = table["offset_bar"].to_numpy()[:, None]
     p_fit = (array_column(table["p_fit_raw_bar"]) - offset) * 1e5
     V = array_column(table["v_fit_m3"])
@@ -64,7 +61,7 @@ def _rows(table: pl.DataFrame, params: TemperatureParams) -> dict[str, np.ndarra
     # both temperatures go as 1 / m (eq. 2, and k1 of eq. 3): the mass's relative uncertainty carries over
     rel_u = (table["mass_u_kg"] / table["mass_kg"]).to_numpy()
     return {"t_cyl_evo_K": t_evo, "k1": k1, "k2": k2, "t_exh_cyl_K": t_exh, "t_cyl_evo_u_K": t_evo * rel_u,
-            "t_exh_cyl_u_K": t_exh * rel_u}
+            "t_exh_cyl_u_K": t_exh * rel_u, "R_J_per_kg_K": np.full(table.height, params.R_J_per_kg_K)}
 
 
 @stage("temperatures", kind="rows", params=TemperatureParams, inputs=("bins", "cycles", "mass"), outputs=("temperatures",),
@@ -76,7 +73,5 @@ def temperatures(bins: pl.DataFrame, cycles: pl.DataFrame, mass: pl.DataFrame, p
         bins, on=["cylinder", "log_time_ns"], how="left", maintain_order="left").join(
         mass.select("cylinder", "cycle", "mass_kg", "mass_u_kg"), on=["cylinder", "cycle"], how="left", maintain_order="left")
     # row blocks: every quantity is per cycle, so blocks give the same numbers with a bounded working set
-    parts = [_rows(table.slice(start, ROW_BLOCK), params) for start in range(0, max(table.height, 1), ROW_BLOCK)]
-    out = table.select("cylinder", "cycle").with_columns(
-        *(pl.Series(name, np.concatenate([p[name] for p in parts])) for name in parts[0]))
+    out = table.select("cylinder", "cycle").with_columns(*(pl.Series(k, v) for k, v in _rows(table, params).items()))
     return {"temperatures": out}

@@ -52,10 +52,10 @@ def constants(params: ThermalModelParams) -> thermal.ThermalConstants:
     """The parameter set as the physics' constants (a flat map when none was calibrated)."""
     nodes = (tuple(params.speed_nodes_rpm), tuple(params.load_nodes_bar))
     if params.k_w1_map_W_per_K:
-        shape = np.shape(params.k_w1_map_W_per_K)
-        if shape != (len(nodes[0]), len(nodes[1])):
-            raise ValueError(f"k_w1_map_W_per_K is {shape}, the nodes ask for {(len(nodes[0]), len(nodes[1]))}")
-        k_map = Map2D(*nodes, tuple(tuple(r) for r in params.k_w1_map_W_per_K))
+        try:
+            k_map = Map2D(*nodes, tuple(tuple(r) for r in params.k_w1_map_W_per_K))
+        except ValueError as exc:
+            raise ValueError(f"k_w1_map_W_per_K on speed_nodes_rpm x load_nodes_bar: {exc}") from None
     else:
         k_map = Map2D.constant(*nodes, params.k_w1_W_per_K)
     return thermal.ThermalConstants(k_map, params.k_w2_W_per_K, params.k_wg, params.k_amb_per_s, params.sensor_tau_s,

@@ -31,5 +31,5 @@ def traces(cycles: pl.DataFrame, blocks: pl.DataFrame, resonance: pl.DataFrame, 
     if resonance.height and blocks.height:  # the kept blocks' slices only: not the whole per-cycle table
         resonance = rows_matching(resonance.select("cylinder", "log_time_ns", "f_slices_Hz", "theta_slices_deg"),
                                   blocks.select("cylinder", "log_time_ns"))
-    return {"rrd": RrdOutput(cycles, blocks, resonance, temperatures, windows, info.get("first_log_time_ns") or 0,
-                             engine.volume_m3, recording_id=str(info.get("sha256") or info.get("recording") or "recording"))}
+    return {"rrd": RrdOutput(cycles, blocks, resonance, temperatures, windows, engine,
+                             recording_id=str(info.get("sha256") or info.get("recording") or "recording"))}

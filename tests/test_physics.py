@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from stages.physics import exhaust, gas, geometry
+from stages.physics import gas, geometry
 from stages.physics.recurrence import linear_recurrence
 from stages.physics.resonance import (
     BESSEL_01,
@@ -122,30 +122,3 @@ def test_a_recurrence_solved_in_pieces_equals_one_call_bit_for_bit():
             pieces.append(x)
         assert np.array_equal(np.concatenate(pieces, axis=1), whole)
         np.testing.assert_allclose(whole, linear_recurrence(a, b, x0=[1.0, -1.0]), rtol=1e-9, atol=1e-9)
-
-
-def test_heat_exchanger_limits_are_inlet_and_wall():
-    # eq. 4: hA -> 0 gives T_o = T_i; hA -> infinity gives T_o = T_w
-    assert exhaust.heat_exchanger_outlet_K(900.0, 360.0, 1e-12, 0.05, 1150.0) == pytest.approx(900.0, abs=1e-8)
-    assert exhaust.heat_exchanger_outlet_K(900.0, 360.0, 1e9, 0.05, 1150.0) == pytest.approx(360.0, abs=1e-8)
-    mid = exhaust.heat_exchanger_outlet_K(900.0, 360.0, 60.0, 0.05, 1150.0)
-    assert 360.0 < mid < 900.0  # the corrected sign: between wall and inlet
-
-
-def test_wall_node_converges_to_its_analytic_steady_state():
-    k_wg, k_amb, mdot, T_gas, T_amb = 0.12, 1.5e-3, 0.04, 820.0, 298.0
-    a = mdot**0.8 * k_wg
-    steady = (a * T_gas + k_amb * T_amb) / (a + k_amb)
-    t = np.arange(0, 3000.0, 0.1)
-    Tw = exhaust.wall_node_K(np.full(t.size, T_gas), np.full(t.size, T_amb), np.full(t.size, mdot), k_wg, k_amb, 0.1, 400.0)
-    assert Tw[-1] == pytest.approx(steady, abs=1e-6)
-    # and the approach is the exact exponential with rate a + k_amb
-    expected = steady + (400.0 - steady) * np.exp(-(a + k_amb) * (t[100] + 0.1))
-    assert Tw[100] == pytest.approx(expected, rel=1e-12)
-
-
-def test_thermocouple_model_step_response_reaches_63_percent_at_tau():
-    tau, dt = 3.1, 0.001
-    t = np.arange(1, 20001) * dt
-    y = exhaust.first_order_sensor_K(np.full(t.size, 1.0), tau, dt, 0.0)
-    assert np.interp(tau, t, y) == pytest.approx(1.0 - np.exp(-1.0), abs=1e-9)

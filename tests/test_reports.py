@@ -2,6 +2,7 @@
 the batch index, and hostile strings escaped."""
 
 import json
+import os
 import shutil
 from collections import Counter
 from pathlib import Path
@@ -76,8 +77,13 @@ def test_rrd_modes_none_and_full(tmp_path):
     assert r.exit_code == 2 and "--rrd" in r.output
 
 
-@pytest.mark.skipif(CHROMIUM is None, reason="Debian's chromium is not installed here (.ci/run installs it where apt can)")
+REQUIRE_BROWSER = os.environ.get("RESOTHERM_REQUIRE_BROWSER") == "1"  # set by .ci/run where apt can install chromium
+
+
+@pytest.mark.skipif(CHROMIUM is None and not REQUIRE_BROWSER,
+                    reason="Debian's chromium is not installed here (.ci/run installs it where apt can)")
 def test_report_renders_in_headless_chromium(results, tmp_path):
+    assert CHROMIUM is not None, "RESOTHERM_REQUIRE_BROWSER=1 but Debian's chromium is not installed"
     from playwright.sync_api import sync_playwright
 
     page_file = results / "steady-2pt" / "report.html"

@@ -5,16 +5,29 @@ import json
 import numpy as np
 import polars as pl
 import pytest
+from exhaust_truth import estimator_series, exhaust_truth
 from scipy.interpolate import RegularGridInterpolator
 from typer.testing import CliRunner
 
-from exhaust_truth import estimator_series, exhaust_truth
 from recordings.simulator.exhaust import k_corr
 from resotherm.cli import app
 from stages.physics import exhaust as ex
 from stages.physics import gas
-from stages.physics.maps import Map2D, adapt_lut, bilinear_weights, correction_at, fit_map, nearest_node
-from stages.physics.thermal import ThermalConstants, criteria, ekf_k_w1_scale, identify, predict
+from stages.physics.maps import (
+    Map2D,
+    adapt_lut,
+    bilinear_weights,
+    correction_at,
+    fit_map,
+    nearest_node,
+)
+from stages.physics.thermal import (
+    ThermalConstants,
+    criteria,
+    ekf_k_w1_scale,
+    identify,
+    predict,
+)
 
 SPEEDS = (1000.0, 1500.0, 2000.0, 2500.0, 3000.0)
 LOADS = (0.0, 5.0, 10.0, 15.0, 20.0, 25.0)
@@ -86,7 +99,7 @@ def test_fit_map_recovers_a_bilinear_surface():
     x, y = rng.uniform(1000.0, 3000.0, 400), rng.uniform(0.0, 25.0, 400)
     plane = lambda x, y: 70.0 - 0.004 * (x - 2000.0) - 1.2 * y  # noqa: E731
     m = fit_map(SPEEDS, LOADS, x, y, plane(x, y), smoothing=1.0)
-    np.testing.assert_allclose(m(x, y), plane(x, y), rtol=2e-3)  # the weak anchor to the mean costs < 0.2 %
+    np.testing.assert_allclose(m(x, y), plane(x, y), rtol=1e-6)  # a plane is in the grid's space: exact to rounding
 
 
 def test_lut_adaptation_is_the_papers_recursion_per_element():
@@ -118,28 +131,29 @@ def identified():
 
 
 def test_identification_recovers_the_hidden_exhaust_constants(identified):
-    """Fed the simulator's true T_exp and m_dot, least squares finds its hidden constants within 10 %.
+    """Fed the simulator's true T_exp and m_dot, least squares finds its hidden constants within 5 % (measured:
+    0.2-2.5 %; the issue asks for the constants, 5 % leaves room for the thermocouple's noise and wall error).
 
     k_w1 and k_corr(n, N) are identifiable only as their product (k_w1 is a normalisation of the map);
     the thermocouple's wall (radiation) error, which eq. 13 does not model, is absorbed mostly by k_w2."""
     engine, s, windows, ident = identified
     h, c = engine.hidden, ident.constants
-    assert c.k_wg == pytest.approx(h.k_wg, rel=0.10)
-    assert c.k_amb_per_s == pytest.approx(h.k_amb, rel=0.10)
-    assert c.tau_s == pytest.approx(h.tc_tau_s, rel=0.10)
-    assert c.k_w2 == pytest.approx(h.k_w2, rel=0.10)
+    assert c.k_wg == pytest.approx(h.k_wg, rel=0.05)
+    assert c.k_amb_per_s == pytest.approx(h.k_amb, rel=0.05)
+    assert c.tau_s == pytest.approx(h.tc_tau_s, rel=0.05)
+    assert c.k_w2 == pytest.approx(h.k_w2, rel=0.05)
     assert c.tau_flow_exponent == pytest.approx(h.tc_flow_exponent, abs=0.1)
     ops = np.array([(n, b) for n, b in zip(s["speed_rpm"], s["load_bar"])])[::50]
     ratio = c.k_w1_map(ops[:, 0], ops[:, 1]) / (h.k_w1 * k_corr(engine, ops[:, 0], ops[:, 1]))
-    assert np.all(np.abs(ratio - 1.0) < 0.10)
-    assert ident.residual_rms_K < 1.5  # the thermocouple's noise (0.3-0.8 K) and its 0.1 K quantisation, and the wall error
+    assert np.all(np.abs(ratio - 1.0) < 0.05)
+    assert ident.residual_rms_K < 1.0  # the thermocouple's noise (0.3-0.8 K) and its 0.1 K quantisation, and the wall error
 
 
 def test_identified_model_follows_the_thermocouple_through_the_steps(identified):
     engine, s, windows, ident = identified
     out = predict(s, ident.constants)
     c = criteria(s["t_s"], s["t_measured_K"], out["t_sensor_K"])
-    assert c["mae_K"] < 1.5 and c["correlation"] > 0.999
+    assert c["mae_K"] < 1.0 and c["correlation"] > 0.9999
 
 
 def test_ekf_follows_a_slow_change_of_the_runner_heat_transfer(identified):
@@ -220,11 +234,12 @@ def drift_runs(tmp_path_factory):
 def test_drifting_thermocouple_is_flagged_with_its_onset(drift_runs):
     """--fault thermocouple-drift: detected, onset within 60 s of the simulator's (the issue's criterion)."""
     d = drift_runs
-    onset = json.loads((d / "drift.sim.json").read_text())["thermocouple_drift"]["onset_s"]
+    truth = json.loads((d / "drift.sim.json").read_text())["thermocouple_drift"]
+    onset = truth["onset_s"]
     tc = json.loads((d / "res" / "drift" / "summary.json").read_text())["thermocouple"]
     assert tc["status"] == "drift"
     assert abs(tc["onset_s"] - onset) < 60.0
-    assert tc["rate_K_per_s"] == pytest.approx(0.1, rel=0.3)
+    assert tc["rate_K_per_s"] == pytest.approx(truth["rate_K_per_s"], rel=0.05)
 
 
 def test_healthy_thermocouple_is_not_flagged(drift_runs):

@@ -48,6 +48,18 @@ class Map2D:
     y_nodes: tuple[float, ...]
     values: tuple[tuple[float, ...], ...]
 
+    def __post_init__(self):
+        """A map that cannot be interpolated is refused here, with what is wrong (a ValueError: a stage's failure)."""
+        for name, nodes in (("x_nodes", self.x_nodes), ("y_nodes", self.y_nodes)):
+            n = np.asarray(nodes, dtype=float)
+            if n.ndim != 1 or n.size < 2 or not np.isfinite(n).all() or not (np.diff(n) > 0).all():
+                raise ValueError(f"map {name} {list(nodes)}: need at least 2 finite, strictly increasing nodes")
+        shape = (len(self.x_nodes), len(self.y_nodes))
+        if len(self.values) != shape[0] or any(len(row) != shape[1] for row in self.values):
+            raise ValueError(f"map values are {[len(r) for r in self.values]} per row, the nodes ask for {shape}")
+        if not np.isfinite(np.asarray(self.values, dtype=float)).all():
+            raise ValueError("map values must be finite")
+
     def __call__(self, x, y) -> np.ndarray:
         idx, w = bilinear_weights(self.x_nodes, self.y_nodes, x, y)
         return (np.asarray(self.values, dtype=float).ravel()[idx] * w).sum(axis=-1)
