@@ -29,13 +29,14 @@ from google.protobuf import descriptor
 from google.protobuf.message import DecodeError
 
 from . import can as can_decode
-from . import contract
+from . import contract, wire
 from .errors import DbcError, IngestError, MissingChannel, NotAnMcapFile, SchemaMismatch
-from .scan import DEFAULT_RECORD_LIMIT, Problem, ScanResult, scan
+from .scan import DEFAULT_RECORD_LIMIT, BulkSink, Problem, ScanResult, scan
 
 MAX_SAMPLES_PER_BLOCK = 1 << 20
 MAX_CYLINDERS = 64
 CYCLE_DEG = 720.0  # a four-stroke cycle: every pressure block spans it (the recording contract)
+CAN_DECODE_FRAMES = 8192  # CAN frames decoded together (bulk path): a fraction of a MB, whatever the recording
 DUPLICATE_WINDOW = 4096  # pressure blocks remembered for duplicate detection (bounded memory)
 _MAX_TIME_NS = (1 << 63) - 1  # log times are u64 in MCAP; beyond int64 no clock of ours can be
 _MAX_CYCLE = (1 << 63) - 1  # a block of more than 1 M samples (4 MiB) is refused, not allocated
@@ -107,6 +108,11 @@ def _check_fields(message_class, wanted: dict, path: str, topic: str, schema_nam
             raise SchemaMismatch(path, topic, f"schema {schema_name!r}: field {name!r} has the wrong type")
 
 
+def _frame_in_range(m) -> bool:
+    """A CAN frame the contract can hold: payload of at most 8 bytes, bus 0..255, an (extended) 29-bit id."""
+    return len(m.data) <= 8 and 0 <= m.bus <= 255 and 0 <= m.id <= 0x1FFFFFFF
+
+
 class _Buffer:
     """Growing columns of one cylinder and sample layout."""
 
@@ -132,6 +138,8 @@ class Recording:
         self.first_log_time_ns: int | None = None
         self.last_log_time_ns: int | None = None
         self._handlers: dict[int, object] = {}
+        self._bulk = BulkSink(self._on_chunk)  # channels decoded a chunk at a time (CAN: 90 % of the messages)
+        self._bulk_readers: dict[int, object] = {}
         self._buffers: dict[tuple, _Buffer] = {}
         self._ready: deque[PressureBatch] = deque()
         self._pressure_index: dict[int, list[tuple[np.ndarray, np.ndarray]]] = defaultdict(list)
@@ -140,6 +148,9 @@ class Recording:
         self._pressure_seen_order: deque[tuple[int, int]] = deque()
         self._can_parts: list[tuple] = []
         self._can_rows: list[tuple] = []
+        self._can_pending: list[tuple] = []  # (log times, compact message bytes, lengths) of chunks not decoded yet
+        self._can_pending_frames = 0
+        self._can_decoder = None
         self._automation: list[tuple[int, dict]] = []
         self._channel_times: dict[str, list[np.ndarray]] = defaultdict(list)
         self._channel_pending: dict[str, list[int]] = defaultdict(list)
@@ -180,7 +191,7 @@ class Recording:
             raise IngestError(self.name, "-", f"cannot open: {exc.strerror or exc}") from None
         with f:
             try:
-                for _ in scan(f, self._on_message, self.scan, self.record_limit, size):
+                for _ in scan(f, self._on_message, self.scan, self.record_limit, size, self._bulk):
                     self._flush_can_rows()
                     self._flush_times()
                     while self._ready:
@@ -189,7 +200,7 @@ class Recording:
                 raise NotAnMcapFile(self.name, "-", str(exc)) from None
         for key in list(self._buffers):
             self._flush(key)
-        self._flush_can_rows()
+        self._flush_can_rows(final=True)
         self._flush_times()
         while self._ready:
             yield self._ready.popleft()
@@ -231,6 +242,10 @@ class Recording:
         elif topic == contract.CAN_TOPIC:
             cls = self._protobuf_class(topic, channel, schema, contract.CAN_SCHEMA, CAN_FIELDS, fatal=False)
             handler = self._can_handler(cls) if cls is not None else self._ignore(topic)
+            fields = wire.flat_fields(cls, CAN_FIELDS) if cls is not None else None
+            if fields is not None:
+                self._bulk_readers[channel_id] = self._can_chunk_reader(cls, fields)
+                self._bulk.channels.add(channel_id)
         elif topic == contract.AUTOMATION_TOPIC:
             handler = self._automation_handler(topic, channel, schema)
         else:
@@ -351,15 +366,98 @@ class Recording:
             m = self._parse(cls, topic, data)
             if m is None:
                 return
-            payload = m.data
-            if len(payload) > 8 or m.bus > 255 or m.id > 0x1FFFFFFF:
+            if not _frame_in_range(m):
                 self._tally("bad-frame", topic)
                 return
-            rows.append((log_time, m.bus, m.id, m.extended, payload))
+            rows.append((log_time, m.bus, m.id, m.extended, m.data))
 
         return handle
 
-    def _flush_can_rows(self) -> None:
+    def _on_chunk(self, channel_id: int, log_times: list, starts: list, ends: list, data: bytes) -> None:
+        """One chunk's messages of a bulk channel (see :meth:`_on_message` for one message)."""
+        t = np.array(log_times, dtype=np.uint64)
+        keep = t <= np.uint64(_MAX_TIME_NS)
+        if not keep.all():
+            self._tally("bad-time", "-", int((~keep).sum()))
+        if not keep.any():
+            return
+        t = t[keep].astype(np.int64)
+        first, last = int(t.min()), int(t.max())
+        if self.first_log_time_ns is None or first < self.first_log_time_ns:
+            self.first_log_time_ns = first
+        if self.last_log_time_ns is None or last > self.last_log_time_ns:
+            self.last_log_time_ns = last
+        self._bulk_readers[channel_id](t, np.array(starts, dtype=np.int64)[keep], np.array(ends, dtype=np.int64)[keep],
+                                       data)
+
+    def _can_chunk_reader(self, cls, fields):
+        """Gathers a chunk's CAN messages into a compact buffer; :meth:`_decode_can` decodes them every
+        ``CAN_DECODE_FRAMES`` frames (one numpy pass costs about the same for 300 frames as for 8,000)."""
+
+        def read(t, starts, ends, data):
+            if self._can_rows:
+                self._flush_can_rows()  # frames handled one by one earlier in the file come first
+            lengths = ends - starts
+            first = np.cumsum(lengths) - lengths  # each message's start in the compact buffer
+            where = np.repeat(starts - first, lengths) + np.arange(int(lengths.sum()))
+            pending = self._can_pending
+            pending.append((t, np.frombuffer(data, dtype=np.uint8)[where], lengths))
+            self._can_pending_frames += t.size
+            if self._can_pending_frames >= CAN_DECODE_FRAMES:
+                self._decode_can(cls, fields)
+
+        self._can_decoder = lambda: self._decode_can(cls, fields)
+        return read
+
+    def _decode_can(self, cls, fields) -> None:
+        """The pending CAN frames as columns (:func:`ingest.wire.decode_flat`); messages it calls irregular are
+        parsed by protobuf one by one, so what is accepted or counted unparsable is protobuf's."""
+        if not self._can_pending:
+            return
+        topic = contract.CAN_TOPIC
+        t, buf, lengths = (np.concatenate(col) for col in zip(*self._can_pending))
+        self._can_pending.clear()
+        self._can_pending_frames = 0
+        self.message_counts[topic] += t.size
+        ends = np.cumsum(lengths)
+        starts = ends - lengths
+        columns, regular = wire.decode_flat(buf, starts, ends, fields)
+        bus, fid, ext = columns["bus"], columns["id"], columns["extended"]
+        offset, length = columns["data"]
+        parsed = np.ones(t.size, dtype=bool)
+        payloads = {}  # the library's payloads of the irregular messages
+        for i in np.flatnonzero(~regular):
+            try:
+                m = cls.FromString(buf[starts[i]:ends[i]].tobytes())
+            except DecodeError:
+                self._tally("unparsable", topic)
+                parsed[i] = False
+                continue
+            if not _frame_in_range(m):
+                self._tally("bad-frame", topic)
+                parsed[i] = False
+                continue
+            bus[i], fid[i], ext[i], length[i] = m.bus, m.id, m.extended, len(m.data)
+            payloads[i] = m.data
+        good = parsed & (length <= 8) & (bus <= 255) & (fid <= 0x1FFFFFFF)
+        bad = parsed & regular & ~good
+        if bad.any():
+            self._tally("bad-frame", topic, int(bad.sum()))
+        rows = np.flatnonzero(good)
+        k = np.arange(8)
+        at = np.minimum(offset[rows, None] + k, max(buf.size - 1, 0))
+        payload = np.where(k < length[rows, None], buf[at] if buf.size else 0, 0).astype(np.uint8)
+        for i, p in payloads.items():
+            payload[np.searchsorted(rows, i)] = np.frombuffer(p.ljust(8, b"\0"), dtype=np.uint8)
+        self._can_parts.append((t[rows], bus[rows].astype(np.uint8), fid[rows].astype(np.uint32), ext[rows],
+                                length[rows].astype(np.uint8), payload))
+        self._channel_times[topic].append(t[rows])
+
+    def _flush_can_rows(self, final: bool = False) -> None:
+        """CAN frames handled one by one, after the pending ones of the bulk path (file order); ``final``: the
+        pending ones in any case."""
+        if self._can_pending and (self._can_rows or final):
+            self._can_decoder()
         rows = self._can_rows
         if not rows:
             return

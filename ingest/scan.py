@@ -72,6 +72,19 @@ class ScanResult:
 MessageSink = Callable[[int, int, int, memoryview], None]  # channel id, sequence, log time, data
 
 
+class BulkSink:
+    """Channels whose messages a chunk hands on all at once (``on_chunk``), not one call per message.
+
+    ``channels`` may grow during the scan (a reader adds a channel once it knows how to read it);
+    ``on_chunk(channel_id, log_times, starts, ends, data)`` gets, for one chunk, the channel's messages
+    in file order: their log times, and where their data starts and ends in ``data`` (the chunk's records).
+    """
+
+    def __init__(self, on_chunk: Callable[[int, list, list, list, bytes], None]):
+        self.channels: set[int] = set()
+        self.on_chunk = on_chunk
+
+
 def _decompress(compression: str, data: bytes, size: int, limit: int = DEFAULT_RECORD_LIMIT) -> bytes:
     """The chunk's records, never more than its declared ``size`` (+1, to see a lie) nor than ``limit`` bytes:
     a compression bomb is refused before any large allocation."""
@@ -110,8 +123,9 @@ def _records(buf: bytes | memoryview, start: int, end: int) -> Iterator[tuple[in
 
 
 def scan(f: BinaryIO, on_message: MessageSink, result: ScanResult, record_limit: int = DEFAULT_RECORD_LIMIT,
-         file_size: int | None = None) -> Iterator[None]:
-    """Read every record of ``f`` from its start; messages go to ``on_message`` as they come.
+         file_size: int | None = None, bulk: BulkSink | None = None) -> Iterator[None]:
+    """Read every record of ``f`` from its start; messages go to ``on_message`` as they come, or, inside
+    chunks, those of ``bulk``'s channels to ``bulk`` chunk by chunk.
 
     A generator: it yields after each top-level record (a chunk is about 1 MiB), so that a
     caller can hand on what the sink collected while the scan goes on; ``result`` fills in.
@@ -147,7 +161,7 @@ def scan(f: BinaryIO, on_message: MessageSink, result: ScanResult, record_limit:
                                            offset=pos))
             break
         try:
-            _record(opcode, body, pos, on_message, result)
+            _record(opcode, body, pos, on_message, result, bulk)
         except (struct.error, ValueError, OverflowError, EOFError, UnicodeDecodeError, zstandard.ZstdError, RuntimeError,
                 McapError) as exc:  # OverflowError: a length field beyond any index inside a record
             result.problems.append(Problem("corrupt", f"record 0x{opcode:02x} at offset {pos} does not parse: {exc}",
@@ -162,9 +176,10 @@ def scan(f: BinaryIO, on_message: MessageSink, result: ScanResult, record_limit:
         yield
 
 
-def _record(opcode: int, body: bytes, pos: int, on_message: MessageSink, result: ScanResult) -> None:
+def _record(opcode: int, body: bytes, pos: int, on_message: MessageSink, result: ScanResult,
+            bulk: BulkSink | None = None) -> None:
     if opcode == OP_CHUNK:
-        _chunk(body, pos, on_message, result)
+        _chunk(body, pos, on_message, result, bulk)
     elif opcode == OP_MESSAGE:
         channel_id, sequence, log_time, _ = _MESSAGE_HEAD.unpack_from(body, 0)
         on_message(channel_id, sequence, log_time, memoryview(body)[_MESSAGE_HEAD.size:])
@@ -203,7 +218,7 @@ def _attachment(body: bytes, pos: int, result: ScanResult) -> None:
     result.attachments.append(att)
 
 
-def _chunk(body: bytes, pos: int, on_message: MessageSink, result: ScanResult) -> None:
+def _chunk(body: bytes, pos: int, on_message: MessageSink, result: ScanResult, bulk: BulkSink | None = None) -> None:
     _start, _end, size, crc = _CHUNK_HEAD.unpack_from(body, 0)
     off = _CHUNK_HEAD.size
     (clen,) = struct.unpack_from("<I", body, off)
@@ -230,11 +245,24 @@ def _chunk(body: bytes, pos: int, on_message: MessageSink, result: ScanResult) -
         return
     view = memoryview(data)
     msg_head = _MESSAGE_HEAD
-    for opcode, a, b in _records(data, 0, len(data)):
-        if opcode == OP_MESSAGE:
-            channel_id, sequence, log_time, _ = msg_head.unpack_from(data, a)
-            on_message(channel_id, sequence, log_time, view[a + msg_head.size : b])
-        elif opcode == OP_SCHEMA:
-            _schema(Schema.read(ReadDataStream(io.BytesIO(data[a:b]))), result)
-        elif opcode == OP_CHANNEL:
-            _channel(Channel.read(ReadDataStream(io.BytesIO(data[a:b]))), result)
+    skip = msg_head.size
+    in_bulk = bulk.channels if bulk is not None else ()
+    held: dict[int, tuple[list, list, list]] = {}  # bulk channel -> its messages' log times, starts, ends
+    try:
+        for opcode, a, b in _records(data, 0, len(data)):
+            if opcode == OP_MESSAGE:
+                channel_id, sequence, log_time, _ = msg_head.unpack_from(data, a)
+                if channel_id in in_bulk:
+                    times, starts, ends = held.get(channel_id) or held.setdefault(channel_id, ([], [], []))
+                    times.append(log_time)
+                    starts.append(a + skip)
+                    ends.append(b)
+                else:
+                    on_message(channel_id, sequence, log_time, view[a + skip : b])
+            elif opcode == OP_SCHEMA:
+                _schema(Schema.read(ReadDataStream(io.BytesIO(data[a:b]))), result)
+            elif opcode == OP_CHANNEL:
+                _channel(Channel.read(ReadDataStream(io.BytesIO(data[a:b]))), result)
+    finally:  # what was read before a broken record is kept, as for the other channels
+        for channel_id, (times, starts, ends) in held.items():
+            bulk.on_chunk(channel_id, times, starts, ends, data)

@@ -1,0 +1,171 @@
+"""Protobuf wire format, decoded for many small messages at once.
+
+A test hour holds about 1.9 million ``CanFrame`` messages; a protobuf object per frame costs
+more than reading the file. :func:`decode_flat` walks the fields of every message of one
+chunk together (one numpy step per field, not per message) and returns columns. It handles
+what a well-behaved encoder writes: the wanted singular scalar and bytes fields in any
+order, repeated (the last wins, as in protobuf), absent (the type's zero), and unknown
+fields skipped by wire type. Anything else (a varint beyond the field's range, a field with
+an unexpected wire type, a group, a message cut short) is marked irregular: the caller
+parses those with the protobuf library, so what it accepts, rejects or reads stays the
+library's. ``tests/test_ingest_wire.py`` checks the columns against the library on fuzzed
+encodings.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from google.protobuf import descriptor
+
+_FD = descriptor.FieldDescriptor
+MAX_FIELDS = 32  # fields walked per message before the rest go to the library
+_VARINT_BYTES = 9  # up to 63 bits: every in-range value of the types below (longer ones go to the library)
+
+# type -> (wire type, kind, largest value as read off the wire)
+_TYPES = {
+    _FD.TYPE_UINT32: (0, "uint", (1 << 32) - 1),
+    _FD.TYPE_UINT64: (0, "uint", None),  # 64-bit types: a 10-byte varint (beyond 2^63) goes to the library anyway
+    _FD.TYPE_INT32: (0, "uint", (1 << 31) - 1),  # non-negative only: a negative int32 is a 10-byte varint
+    _FD.TYPE_INT64: (0, "uint", None),
+    _FD.TYPE_SINT32: (0, "zigzag", (1 << 32) - 1),
+    _FD.TYPE_SINT64: (0, "zigzag", None),
+    _FD.TYPE_BOOL: (0, "bool", 1),
+    _FD.TYPE_FIXED32: (5, "uint", (1 << 32) - 1),
+    _FD.TYPE_FIXED64: (1, "uint", None),
+    _FD.TYPE_FLOAT: (5, "float", None),
+    _FD.TYPE_DOUBLE: (1, "double", None),
+    _FD.TYPE_BYTES: (2, "bytes", None),
+}
+
+
+@dataclass(frozen=True)
+class Field:
+    name: str
+    number: int
+    wire_type: int
+    kind: str
+    max_raw: int | None
+
+
+def flat_fields(message_class, names) -> dict[int, Field] | None:
+    """The wanted fields of a message class, by number, or None when one is of a shape this module does not
+    decode (repeated, a message, a string): then every message goes to the library."""
+    fields = {}
+    for name in names:
+        fd = message_class.DESCRIPTOR.fields_by_name[name]
+        if fd.type not in _TYPES or fd.is_repeated:
+            return None
+        wire_type, kind, max_raw = _TYPES[fd.type]
+        fields[fd.number] = Field(name, fd.number, wire_type, kind, max_raw)
+    return fields
+
+
+def _varints(buf: np.ndarray, pos: np.ndarray, end: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(value uint64, position after it, ok) of the varint at each ``pos``; not ok when it runs to ``end`` or
+    beyond 63 bits. One-byte varints (tags, small values) take one gather; the rest a window of bytes."""
+    first = buf[np.minimum(pos, buf.size - 1)]
+    ok = (first < 0x80) & (pos < end)
+    value, after = first.astype(np.uint64), pos + 1
+    longer = np.flatnonzero(~ok)
+    if longer.size:
+        p, e = pos[longer], end[longer]
+        k = np.arange(_VARINT_BYTES)
+        at = p[:, None] + k
+        window = buf[np.minimum(at, buf.size - 1)]
+        last = (at < e[:, None]) & (window < 0x80)
+        ok[longer] = last.any(axis=1)
+        length = np.argmax(last, axis=1) + 1
+        bits = (window & 0x7F).astype(np.uint64) << (7 * k).astype(np.uint64)
+        value[longer] = np.where(k < length[:, None], bits, np.uint64(0)).sum(axis=1, dtype=np.uint64)
+        after[longer] = p + length
+    return value, after, ok
+
+
+def _fixed(buf: np.ndarray, pos: np.ndarray, width: int) -> np.ndarray:
+    """Little-endian unsigned integers of ``width`` bytes at each ``pos`` (the caller checked the bounds)."""
+    b = buf[np.minimum(pos[:, None] + np.arange(width), buf.size - 1)].astype(np.uint64)
+    return (b << (8 * np.arange(width, dtype=np.uint64))).sum(axis=1, dtype=np.uint64)
+
+
+def decode_flat(buf: np.ndarray, starts: np.ndarray, ends: np.ndarray, fields: dict[int, Field]):
+    """Columns of the messages ``buf[starts[i]:ends[i]]`` (uint8 buffer, int64 offsets).
+
+    Returns ``(columns, regular)``: ``columns[name]`` is uint64 (integers; zigzag already undone as the
+    two's-complement bit pattern), bool, float32/float64, or for bytes an ``(offset, length)`` pair of int64
+    arrays into ``buf``; ``regular[i]`` is False for a message to hand to the library (its columns are then
+    meaningless).
+    """
+    n = starts.size
+    pos = starts.astype(np.int64, copy=True)
+    end = ends.astype(np.int64, copy=False)
+    regular = np.ones(n, dtype=bool)
+    raw = {num: np.zeros(n, dtype=np.uint64) for num in fields}
+    offset = {num: np.zeros(n, dtype=np.int64) for num, f in fields.items() if f.kind == "bytes"}
+    active = np.flatnonzero(pos < end)
+    for _ in range(MAX_FIELDS):
+        if active.size == 0:
+            break
+        p, e = pos[active], end[active]
+        tag, p, ok = _varints(buf, p, e)
+        number, wire = (tag >> np.uint64(3)).astype(np.int64), (tag & np.uint64(7)).astype(np.int64)
+        ok &= (number > 0) & (number < 1 << 29)  # what protobuf accepts as a field number
+        value = np.zeros(active.size, dtype=np.uint64)
+        after = p.copy()
+        # the wire types: the value's bounds first, then its bytes
+        is_varint, is_len = ok & (wire == 0), ok & (wire == 2)
+        for mask, width in ((ok & (wire == 1), 8), (ok & (wire == 5), 4)):
+            after[mask] = p[mask] + width
+            fits = mask & (after <= e)
+            value[fits] = _fixed(buf, p[fits], width)
+            ok &= ~mask | fits
+        if is_varint.any():
+            v, a, good = _varints(buf, p[is_varint], e[is_varint])
+            value[is_varint], after[is_varint] = v, a
+            ok[is_varint] &= good
+        length = np.zeros(active.size, dtype=np.int64)
+        if is_len.any():
+            v, a, good = _varints(buf, p[is_len], e[is_len])
+            length[is_len] = np.minimum(v, np.uint64(1 << 62)).astype(np.int64)
+            after[is_len] = a + length[is_len]
+            ok[is_len] &= good & (after[is_len] <= e[is_len])
+        ok &= (wire == 0) | (wire == 1) | (wire == 2) | (wire == 5)  # 3, 4: groups; 6, 7: no such wire type
+        for num, f in fields.items():
+            mine = ok & (number == num)
+            if not mine.any():
+                continue
+            wrong = mine & (wire != f.wire_type)
+            if f.max_raw is not None:
+                wrong |= mine & (value > np.uint64(f.max_raw))
+            ok &= ~wrong
+            mine &= ~wrong
+            rows = active[mine]
+            if f.kind == "bytes":
+                offset[num][rows], raw[num][rows] = after[mine] - length[mine], length[mine].astype(np.uint64)
+            else:
+                raw[num][rows] = value[mine]
+        regular[active[~ok]] = False
+        pos[active] = after
+        active = active[ok & (after < e)]
+    regular[active] = False  # more fields than walked
+    return _columns(raw, offset, fields), regular
+
+
+def _columns(raw: dict[int, np.ndarray], offset: dict[int, np.ndarray], fields: dict[int, Field]) -> dict:
+    columns = {}
+    for num, f in fields.items():
+        r = raw[num]
+        if f.kind == "bytes":
+            columns[f.name] = (offset[num], r.astype(np.int64))
+        elif f.kind == "zigzag":
+            columns[f.name] = (r >> np.uint64(1)) ^ (np.uint64(0) - (r & np.uint64(1)))
+        elif f.kind == "bool":
+            columns[f.name] = r != 0
+        elif f.kind == "float":
+            columns[f.name] = r.astype(np.uint32).view(np.float32)
+        elif f.kind == "double":
+            columns[f.name] = r.view(np.float64)
+        else:
+            columns[f.name] = r
+    return columns
