@@ -8,9 +8,9 @@ changed parameter reruns that stage and what depends on it, nothing else.
 
 from __future__ import annotations
 
+import concurrent.futures as cf
 import functools
 import hashlib
-import itertools
 import json
 import multiprocessing
 import os
@@ -168,14 +168,60 @@ def _run_locked(pipeline, path, out_root, stem, opt, result) -> None:
             and not (final / "error.txt").exists()):
         result.status = "cached"
         return
-    digest = file_hash(path)
-    recording_key = make_key("recording", digest, INGEST_VERSION, stem)  # the stem is part of info
-    keys = stage_keys(pipeline, recording_key)
+    pool = _cycle_pool(pipeline, path, opt)  # its workers start (import the stages) while the file is hashed
+    try:
+        _run_fresh(pipeline, path, out_root, stem, opt, result, final, fingerprint, stat, say, pool)
+    finally:
+        if pool is not None:
+            pool.close()
+
+
+def _cycle_pool(pipeline, path: Path, opt: RunOptions) -> CyclePool | None:
+    """Worker processes for the cycle stages (see :func:`_workers`), or None."""
+    tasks = [CycleTask(n, st.spec.function, st.params, dict(st.inputs)) for n, st in pipeline.stages.items()
+             if st.spec.kind == "cycle"]
+    return CyclePool(opt.cycle_workers, tasks) if tasks and _workers(opt, path, tasks) else None
+
+
+class _Keys:
+    """The recording's sha256, its key and the stages' cache keys. Without a cache nothing needs them before the
+    recording has been read: then the hash runs in a thread beside the reading pass instead of before it (the file
+    is read twice either way)."""
+
+    def __init__(self, pipeline: Pipeline, path: Path, stem: str, background: bool):
+        self._pipeline, self._stem = pipeline, stem
+        self._hashing = None
+        self._digest = self._stages = None
+        if background:
+            self._hashing = cf.ThreadPoolExecutor(1, thread_name_prefix="hash")
+            self._future = self._hashing.submit(file_hash, path)
+        else:
+            self._digest = file_hash(path)
+
+    @property
+    def digest(self) -> str:
+        if self._digest is None:
+            self._digest = self._future.result()
+            self._hashing.shutdown()
+        return self._digest
+
+    @property
+    def recording(self) -> str:
+        return make_key("recording", self.digest, INGEST_VERSION, self._stem)  # the stem is part of info
+
+    def __getitem__(self, stage: str) -> str:
+        if self._stages is None:
+            self._stages = stage_keys(self._pipeline, self.recording)
+        return self._stages[stage]
+
+
+def _run_fresh(pipeline, path, out_root, stem, opt, result, final, fingerprint, stat, say, pool) -> None:
     cache = Cache(opt.cache_root) if opt.cache_root else None
+    keys = _Keys(pipeline, path, stem, background=cache is None)
     values: dict[str, Any] = {}  # "stage.output" or "recording.x" -> value
     spill_dir = new_folder(out_root, stem)  # swept with the other partial folders if the run is killed
     try:
-        _execute(pipeline, path, keys, recording_key, cache, opt, values, result, say, spill_dir)
+        _execute(pipeline, path, keys, cache, opt, values, result, say, spill_dir, pool)
         tmp = new_folder(out_root, stem)
         files = []
         for file_name, ref in pipeline.outputs.items():
@@ -186,7 +232,7 @@ def _run_locked(pipeline, path, out_root, stem, opt, result) -> None:
             files.append(file_name)
         manifest = {
             "status": "ok", "recording": str(path), "stem": stem, **fingerprint,
-            "input": {"sha256": digest, "size": stat.st_size, "mtime_ns": stat.st_mtime_ns},
+            "input": {"sha256": keys.digest, "size": stat.st_size, "mtime_ns": stat.st_mtime_ns},
             "stages": {n: {"function": s.spec.name, "version": s.spec.version, "code": s.spec.code_hash,
                            "params": s.params.model_dump(mode="json"), "cache_key": keys[n],
                            "executed": n in result.executed, "wall_s": result.timings_s.get(n, 0.0)}
@@ -270,7 +316,7 @@ def _write_output(path: Path, value: Any) -> None:
         table.write_csv(path)
 
 
-def _execute(pipeline, path, keys, recording_key, cache, opt, values, result, say, spill_dir) -> None:
+def _execute(pipeline, path, keys: _Keys, cache, opt, values, result, say, spill_dir, pool=None) -> None:
     # what must run: stages whose entry is missing (or all with --force)
     cached: dict[str, dict] = {}
     missing: list[str] = []
@@ -286,7 +332,7 @@ def _execute(pipeline, path, keys, recording_key, cache, opt, values, result, sa
     result.from_cache = [n for n in pipeline.order if n in cached]
     needs_recording = [n for n in missing if any(r.startswith("recording.") for r in pipeline.stages[n].inputs.values())]
     if needs_recording:
-        _read_recording(pipeline, path, recording_key, keys, cache, opt, values, missing, result, say, spill_dir)
+        _read_recording(pipeline, path, keys, cache, opt, values, missing, result, say, spill_dir, pool)
     # a value no later stage reads and no output file needs is dropped as soon as its last reader has run:
     # the intermediate tables of a long recording need not all be alive at once
     keep = set(pipeline.outputs.values())
@@ -397,11 +443,12 @@ def _run_rows(pipeline, rows_stages, keys, cache, opt, values, result, needed: s
         result.timings_s[name] = seconds[name]
 
 
-def _read_recording(pipeline, path, recording_key, keys, cache, opt, values, missing, result, say, spill_dir) -> None:
+def _read_recording(pipeline, path, keys: _Keys, cache, opt, values, missing, result, say, spill_dir,
+                    pool: CyclePool | None = None) -> None:
     """The single pass: every missing cycle stage sees every pressure batch, and its columns go to a spill on disk
     as they come; then the recording tables."""
     cycle_stages = [n for n in missing if pipeline.stages[n].spec.kind == "cycle"]
-    rec_entry = None if (opt.force or cache is None or cycle_stages) else cache.get(make_key("inputs", recording_key))
+    rec_entry = None if (opt.force or cache is None or cycle_stages) else cache.get(make_key("inputs", keys.recording))
     if rec_entry is not None:
         values.update({f"recording.{k}": v for k, v in rec_entry.items()})
         values["recording.engine"] = EngineGeometry.from_metadata(values["recording.metadata"].get("engine", {}))
@@ -413,14 +460,12 @@ def _read_recording(pipeline, path, recording_key, keys, cache, opt, values, mis
     tasks = [CycleTask(n, pipeline.stages[n].spec.function, pipeline.stages[n].params, dict(pipeline.stages[n].inputs))
              for n in cycle_stages]
     batches = _batches(rec, values)
-    first = next(batches, None)
-    pool = None
-    if first is not None and _workers(opt, path, tasks):
-        pool = CyclePool(opt.cycle_workers, tasks, {"recording.engine": values["recording.engine"]})
+    batches_read = 0
     try:
-        results = pool.map(itertools.chain([first], batches), values) if pool else (
-            run_tasks(tasks, b, values) for b in itertools.chain([first] if first is not None else [], batches))
+        results = pool.map(tasks, batches, values) if pool is not None and tasks else (
+            run_tasks(tasks, b, values) for b in batches)
         for outputs, seconds in results:
+            batches_read += 1
             for name in cycle_stages:
                 spills[name].append(outputs[name])
                 t_stage[name] += seconds[name]
@@ -428,8 +473,8 @@ def _read_recording(pipeline, path, recording_key, keys, cache, opt, values, mis
         raise StageFailure(exc.stage, exc.what) from None
     finally:
         if pool is not None:
-            pool.close()
-    if first is None and cycle_stages:
+            pool.close()  # the workers' memory is not needed beyond the pass
+    if not batches_read and cycle_stages:
         count = rec.message_counts.get(contract.PRESSURE_TOPIC, 0)
         why = "; ".join(p.detail for p in rec.problems if p.channel == contract.PRESSURE_TOPIC)
         raise IngestError(rec.name, contract.PRESSURE_TOPIC, f"no usable pressure block in {count} messages"
@@ -438,13 +483,13 @@ def _read_recording(pipeline, path, recording_key, keys, cache, opt, values, mis
     if engine is None:
         engine = _engine(rec)
     info = {"recording": safe_stem(path), "first_log_time_ns": rec.first_log_time_ns, "last_log_time_ns": rec.last_log_time_ns,
-            "sha256": recording_key, "problems": [p.as_dict() for p in rec.problems], "quality": rec.quality,
+            "sha256": keys.recording, "problems": [p.as_dict() for p in rec.problems], "quality": rec.quality,
             "message_counts": dict(rec.message_counts)}
     tables = {"can": rec.can_tables(), "automation": rec.automation_windows(), "metadata": rec.metadata, "info": info}
     values.update({f"recording.{k}": v for k, v in tables.items()})
     values["recording.engine"] = engine
     if cache is not None:
-        cache.put(make_key("inputs", recording_key), tables)
+        cache.put(make_key("inputs", keys.recording), tables)
     for name in cycle_stages:
         st = pipeline.stages[name]
         (output,) = st.spec.outputs

@@ -41,8 +41,7 @@ class CycleTask:
     inputs: dict[str, str]
 
 
-_TASKS: list[CycleTask] = []
-_VALUES: dict[str, Any] = {}
+_TASKS: dict[str, CycleTask] = {}
 _ATTACHED: dict[str, shared_memory.SharedMemory] = {}
 
 
@@ -67,11 +66,15 @@ def numpy_friendly_allocator() -> None:
     mallopt(M_TRIM_THRESHOLD, 64 << 20)
 
 
-def _init(tasks: list[CycleTask], values: dict[str, Any]) -> None:
+def _init(tasks: list[CycleTask]) -> None:
     numpy_friendly_allocator()
-    _TASKS[:] = tasks
-    _VALUES.clear()
-    _VALUES.update(values)
+    _TASKS.clear()
+    _TASKS.update((t.name, t) for t in tasks)
+
+
+def _started() -> None:
+    """Nothing: submitted once per worker when the pool starts, so that the workers spawn and import the stages
+    while the reader still hashes the recording."""
 
 
 def _attach(name: str) -> shared_memory.SharedMemory:
@@ -96,40 +99,50 @@ def run_tasks(tasks: list[CycleTask], batch: PressureBatch, values: dict[str, An
     return outputs, seconds
 
 
-def _compute(slot: str, shape: tuple[int, int], meta: dict) -> tuple[dict[str, dict], dict[str, float]]:
+def _compute(slot: str, shape: tuple[int, int], meta: dict, names: list[str],
+             values: dict[str, Any]) -> tuple[dict[str, dict], dict[str, float]]:
     samples = np.ndarray(shape, dtype="<f4", buffer=_attach(slot).buf)
     samples.flags.writeable = False
-    outputs, seconds = run_tasks(_TASKS, PressureBatch(samples=samples, **meta), _VALUES)
+    outputs, seconds = run_tasks([_TASKS[n] for n in names], PressureBatch(samples=samples, **meta), values)
     # nothing sent back may point into the slot: it is reused once this returns
     return {name: {k: np.array(v, copy=True) for k, v in out.items()} for name, out in outputs.items()}, seconds
 
 
 class CyclePool:
-    """``workers`` processes running ``tasks`` on each batch of :meth:`map`, results in input order."""
+    """``workers`` processes that can run any of ``tasks`` on each batch of :meth:`map`, results in input order.
+    The workers start at once (they take a second or two to import the stages)."""
 
-    def __init__(self, workers: int, tasks: list[CycleTask], values: dict[str, Any]):
-        self.workers, self.tasks = workers, tasks
+    def __init__(self, workers: int, tasks: list[CycleTask]):
+        self.workers = workers
         resource_tracker.ensure_running()  # before the workers start, so that they share it
         self.pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
-                                           initializer=_init, initargs=(tasks, values))
+                                           initializer=_init, initargs=(tasks,))
+        for _ in range(workers):  # the executor spawns a worker per submission until it has them all
+            self.pool.submit(_started)
         self.slots: list[shared_memory.SharedMemory] = []
 
-    def map(self, batches: Iterator[PressureBatch], values: dict[str, Any]) -> Iterator[tuple[dict, dict[str, float]]]:
-        """({stage: columns}, {stage: seconds}) for every batch, in order. A batch goes to a worker when a slot is
-        free; when every slot is in flight this process computes it itself (with ``values``), so the reader and the
-        workers share the cores whichever is the slower. At most 8 results per worker wait for an older one."""
+    def map(self, tasks: list[CycleTask], batches: Iterator[PressureBatch],
+            values: dict[str, Any]) -> Iterator[tuple[dict, dict[str, float]]]:
+        """({stage: columns}, {stage: seconds}) of ``tasks`` for every batch, in order. A batch goes to a worker when
+        a slot is free; when every slot is in flight this process computes it itself (with ``values``), so the
+        reader and the workers share the cores whichever is the slower. At most 8 results per worker wait for an
+        older one. What the tasks read besides the batch is taken from ``values`` when the first batch comes."""
         free = deque(range(2 * self.workers))
         queue: deque[tuple[int | None, Any]] = deque()  # (slot, future) or (None, result), in read order
+        names = [t.name for t in tasks]
+        shared = None
         for batch in batches:
+            if shared is None:
+                shared = {ref: values[ref] for t in tasks for ref in t.inputs.values() if ref != "recording.pressure"}
             if free:
                 slot = free.popleft()
                 shm = self._slot(slot, batch.samples.nbytes)
                 np.ndarray(batch.samples.shape, dtype="<f4", buffer=shm.buf)[...] = batch.samples
                 meta = {f: getattr(batch, f) for f in ("cylinder", "start_angle_deg", "resolution_deg", "cycle",
                                                       "log_time_ns", "duration_s", "pegged")}
-                queue.append((slot, self.pool.submit(_compute, shm.name, batch.samples.shape, meta)))
+                queue.append((slot, self.pool.submit(_compute, shm.name, batch.samples.shape, meta, names, shared)))
             else:
-                queue.append((None, run_tasks(self.tasks, batch, values)))
+                queue.append((None, run_tasks(tasks, batch, values)))
             del batch  # the samples are in the slot: nothing queued holds a batch
             while queue and (len(queue) > 8 * self.workers or queue[0][0] is None or queue[0][1].done()):
                 yield self._pop(queue, free)
@@ -156,6 +169,7 @@ class CyclePool:
         return shm
 
     def close(self) -> None:
+        """Stop the workers and free the slots (again: nothing)."""
         self.pool.shutdown(wait=True, cancel_futures=True)
         for shm in self.slots:
             if shm is not None:
