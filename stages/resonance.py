@@ -76,17 +76,39 @@ def _cascade(order: int, wn: float, notches: tuple[float, ...], q: float) -> np.
     return np.concatenate(sections)
 
 
+@functools.lru_cache(maxsize=512)
+def _initial_state(order: int, wn: float, notches: tuple[float, ...], q: float) -> np.ndarray:
+    """scipy's ``sosfilt_zi`` of the cascade, (sections, 1, 2): a linear solve per section, half of what a
+    ``sosfiltfilt`` call on a few hundred samples costs when it is redone on every call."""
+    zi = signal.sosfilt_zi(_cascade(order, wn, notches, q))
+    return zi.reshape(zi.shape[0], 1, 2)
+
+
+def zero_phase(sos: np.ndarray, zi: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """``scipy.signal.sosfiltfilt(sos, x, axis=-1)`` (odd padding of scipy's default length) of each row of ``x``,
+    with the initial state ``zi`` (:func:`_initial_state`) given: the same operations in the same order, so the
+    same numbers (``tests/test_stage_resonance.py`` checks them bit for bit)."""
+    taps = 2 * sos.shape[0] + 1 - min(int((sos[:, 2] == 0).sum()), int((sos[:, 5] == 0).sum()))
+    edge = 3 * taps
+    if x.shape[-1] <= edge:
+        raise ValueError(f"The length of the input vector x must be greater than padlen, which is {edge}.")
+    ext = np.concatenate((2 * x[:, :1] - x[:, edge:0:-1], x, 2 * x[:, -1:] - x[:, -2:-(edge + 2):-1]), axis=-1)
+    y, _ = signal.sosfilt(sos, ext, axis=-1, zi=zi * ext[:, :1])
+    y, _ = signal.sosfilt(sos, y[:, ::-1], axis=-1, zi=zi * y[:, -1:])
+    return y[:, ::-1][:, edge:-edge]
+
+
 def filtered_window(x: np.ndarray, fs_Hz: np.ndarray, cutoff_Hz: float, order: int, lines_Hz: list[float], q: float) -> np.ndarray:
     """Zero-phase Butterworth high-pass and notches at ``lines_Hz`` of each row (one sos cascade,
-    scipy sosfiltfilt), designed per group of similar sampling rates."""
+    as scipy sosfiltfilt), designed per group of similar sampling rates."""
     out = np.empty_like(x)
     group = np.round(np.log(fs_Hz) / _FS_GROUP)
     for g in np.unique(group):
         rows = group == g
         fs = float(np.exp(g * _FS_GROUP))
         notches = tuple(round(f0 / (0.5 * fs), 4) for f0 in lines_Hz if f0 < 0.45 * fs)
-        sos = _cascade(order, round(min(cutoff_Hz / (0.5 * fs), 0.95), 4), notches, q)
-        out[rows] = signal.sosfiltfilt(sos, x[rows], axis=-1)
+        design = (order, round(min(cutoff_Hz / (0.5 * fs), 0.95), 4), notches, q)
+        out[rows] = zero_phase(_cascade(*design), _initial_state(*design), x[rows])
     return out
 
 

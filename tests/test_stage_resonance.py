@@ -111,3 +111,26 @@ def test_a_motored_recording_is_rated_invalid(tmp_path):
     j = masses(out)
     assert j["misfire"].all()
     assert (~j["resonance_valid"]).mean() >= 0.99
+
+
+def test_zero_phase_filter_equals_scipy_sosfiltfilt_bit_for_bit():
+    """The cached initial state changes the cost, not one bit of the result: random designs and lengths."""
+    from scipy import signal
+
+    from stages import resonance as R
+
+    rng = np.random.default_rng(0)
+    compared = 0
+    for _ in range(200):
+        design = (int(rng.integers(1, 7)), round(float(rng.uniform(0.01, 0.9)), 4),
+                  tuple(sorted(round(float(v), 4) for v in rng.uniform(0.05, 0.9, size=int(rng.integers(0, 3))))),
+                  float(rng.uniform(2.0, 50.0)))
+        sos = R._cascade(*design)
+        x = rng.normal(size=(int(rng.integers(1, 40)), int(rng.integers(100, 800)))) * rng.uniform(0.1, 1e3)
+        if x.shape[1] <= 3 * (2 * sos.shape[0] + 1):
+            with pytest.raises(ValueError, match="padlen"):
+                R.zero_phase(sos, R._initial_state(*design), x)
+            continue
+        assert np.array_equal(R.zero_phase(sos, R._initial_state(*design), x), signal.sosfiltfilt(sos, x, axis=-1))
+        compared += 1
+    assert compared > 150
