@@ -15,6 +15,7 @@ and are complete once :meth:`Recording.stream` is exhausted.
 from __future__ import annotations
 
 import json
+import math
 import os
 from collections import defaultdict, deque
 from dataclasses import dataclass
@@ -309,8 +310,8 @@ class Recording:
             if nbytes // 4 > MAX_SAMPLES_PER_BLOCK:
                 self._tally("oversized-block", topic)
                 return
-            if (not (m.duration_s > 0.0) or not np.isfinite(m.duration_s) or not (m.resolution_deg > 0.0)
-                    or not np.isfinite(m.resolution_deg) or not np.isfinite(m.start_angle_deg)):
+            if (not (m.duration_s > 0.0) or not math.isfinite(m.duration_s) or not (m.resolution_deg > 0.0)
+                    or not math.isfinite(m.resolution_deg) or not math.isfinite(m.start_angle_deg)):
                 self._tally("bad-block-timing", topic)
                 return
             if not 1 <= m.cylinder <= MAX_CYLINDERS or m.cycle > _MAX_CYCLE:

@@ -183,6 +183,13 @@ def validate(
     typer.echo(describe(pipe))
 
 
+def _size(path: Path) -> int:
+    try:
+        return path.stat().st_size
+    except OSError:
+        return 0
+
+
 @app.command()
 def run(
     recordings: Annotated[Optional[list[Path]], typer.Argument(help="Recordings or folders (searched recursively); "
@@ -223,8 +230,14 @@ def run(
 
     from . import __version__ as tool_version
 
-    pipe = _load_pipeline(_pipeline_path(pipeline), [] if calibration is not None else set_ or [])
     executor = executor or ("process" if jobs > 1 else "local")
+    paths = find_recordings(recordings) if recordings else find_recordings([SAMPLES_DIR])
+    cycle_workers = (os.cpu_count() or 1 if executor == "local" else 0) if cycle_workers is None else cycle_workers
+    if executor == "local" and any(_size(p) >= RunOptions.parallel_min_bytes for p in paths):
+        from runner.parallel import prestart
+
+        prestart(cycle_workers)  # the workers import while the pipeline loads
+    pipe = _load_pipeline(_pipeline_path(pipeline), [] if calibration is not None else set_ or [])
     if executor not in EXECUTORS:
         fail("-", "--executor", f"unknown executor {executor!r}: local, process or dask")
     if scheduler_file is not None and executor != "dask":
@@ -247,12 +260,11 @@ def run(
             pipe = _load_pipeline(_pipeline_path(pipeline), set_, base=pipe)
     pipe = _rrd_mode(pipe, rrd)
     pipe = _exports(pipe, export or [])
-    paths = find_recordings(recordings) if recordings else find_recordings([SAMPLES_DIR])
     if not paths:
         fail(", ".join(str(r) for r in recordings or [SAMPLES_DIR]), "-", "no .mcap recording found")
     opt = RunOptions(cache_root=None if no_cache else str(cache or default_root()), force=force, wait=wait,
                      calibration=calib, tool_version=tool_version, batch_cycles=batch_cycles,
-                     cycle_workers=(os.cpu_count() or 1 if executor == "local" else 0) if cycle_workers is None else cycle_workers)
+                     cycle_workers=cycle_workers)
     from .progress import RunProgress
 
     bar = RunProgress(len(paths), quiet)
@@ -275,6 +287,10 @@ def run(
         fail(str(out), "run", str(exc))
     finally:
         bar.close()
+        if executor == "local":
+            from runner.parallel import discard_prestarted
+
+            discard_prestarted()  # workers no recording took (all cached, or too small after all)
     if not quiet:
         c = summary["counts"]
         typer.echo(f"{len(paths)} recordings: {c['ok']} ok, {c['cached']} cached, {c['failed']} failed "

@@ -180,7 +180,7 @@ def _cycle_pool(pipeline, path: Path, opt: RunOptions) -> CyclePool | None:
     """Worker processes for the cycle stages (see :func:`_workers`), or None."""
     tasks = [CycleTask(n, st.spec.function, st.params, dict(st.inputs)) for n, st in pipeline.stages.items()
              if st.spec.kind == "cycle"]
-    return CyclePool(opt.cycle_workers, tasks) if tasks and _workers(opt, path, tasks) else None
+    return CyclePool(opt.cycle_workers) if tasks and _workers(opt, path, tasks) else None
 
 
 class _Keys:

@@ -10,6 +10,7 @@ bounds the memory: when every slot is in flight the reader computes the batch it
 
 from __future__ import annotations
 
+import atexit
 import concurrent.futures as cf
 import multiprocessing
 import time
@@ -41,7 +42,6 @@ class CycleTask:
     inputs: dict[str, str]
 
 
-_TASKS: dict[str, CycleTask] = {}
 _ATTACHED: dict[str, shared_memory.SharedMemory] = {}
 
 
@@ -66,15 +66,44 @@ def numpy_friendly_allocator() -> None:
     mallopt(M_TRIM_THRESHOLD, 64 << 20)
 
 
-def _init(tasks: list[CycleTask]) -> None:
+def _init() -> None:
     numpy_friendly_allocator()
-    _TASKS.clear()
-    _TASKS.update((t.name, t) for t in tasks)
+    import scipy.signal  # noqa: F401  what the cycle stages spend their import time on, done before work comes
+
+    import stages.registry  # noqa: F401
 
 
 def _started() -> None:
-    """Nothing: submitted once per worker when the pool starts, so that the workers spawn and import the stages
-    while the reader still hashes the recording."""
+    """Nothing: submitted once per worker when the pool starts, so that the workers spawn and import while the
+    reader still loads the pipeline and hashes the recording."""
+
+
+def _executor(workers: int) -> cf.ProcessPoolExecutor:
+    pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+                                  initializer=_init)
+    for _ in range(workers):  # the executor spawns a worker per submission until it has them all
+        pool.submit(_started)
+    return pool
+
+
+_PRESTARTED: dict[int, cf.ProcessPoolExecutor] = {}
+
+
+def prestart(workers: int) -> None:
+    """Start ``workers`` worker processes now, for the next :class:`CyclePool` of that size to take: spawning and
+    importing takes a worker a second or two, which then overlaps the caller's own start (loading the pipeline).
+    Workers nobody takes are stopped by :func:`discard_prestarted` (or at exit)."""
+    if workers > 0 and workers not in _PRESTARTED:
+        resource_tracker.ensure_running()  # before the workers start, so that they share it
+        _PRESTARTED[workers] = _executor(workers)
+
+
+def discard_prestarted() -> None:
+    while _PRESTARTED:
+        _PRESTARTED.popitem()[1].shutdown(wait=True, cancel_futures=True)
+
+
+atexit.register(discard_prestarted)
 
 
 def _attach(name: str) -> shared_memory.SharedMemory:
@@ -99,26 +128,23 @@ def run_tasks(tasks: list[CycleTask], batch: PressureBatch, values: dict[str, An
     return outputs, seconds
 
 
-def _compute(slot: str, shape: tuple[int, int], meta: dict, names: list[str],
+def _compute(slot: str, shape: tuple[int, int], meta: dict, tasks: list[CycleTask],
              values: dict[str, Any]) -> tuple[dict[str, dict], dict[str, float]]:
     samples = np.ndarray(shape, dtype="<f4", buffer=_attach(slot).buf)
     samples.flags.writeable = False
-    outputs, seconds = run_tasks([_TASKS[n] for n in names], PressureBatch(samples=samples, **meta), values)
+    outputs, seconds = run_tasks(tasks, PressureBatch(samples=samples, **meta), values)
     # nothing sent back may point into the slot: it is reused once this returns
     return {name: {k: np.array(v, copy=True) for k, v in out.items()} for name, out in outputs.items()}, seconds
 
 
 class CyclePool:
-    """``workers`` processes that can run any of ``tasks`` on each batch of :meth:`map`, results in input order.
-    The workers start at once (they take a second or two to import the stages)."""
+    """``workers`` processes running the cycle stages on each batch of :meth:`map`, results in input order. The
+    workers start at once (they take a second or two to import), or were started by :func:`prestart`."""
 
-    def __init__(self, workers: int, tasks: list[CycleTask]):
+    def __init__(self, workers: int):
         self.workers = workers
         resource_tracker.ensure_running()  # before the workers start, so that they share it
-        self.pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
-                                           initializer=_init, initargs=(tasks,))
-        for _ in range(workers):  # the executor spawns a worker per submission until it has them all
-            self.pool.submit(_started)
+        self.pool = _PRESTARTED.pop(workers, None) or _executor(workers)
         self.slots: list[shared_memory.SharedMemory] = []
 
     def map(self, tasks: list[CycleTask], batches: Iterator[PressureBatch],
@@ -129,7 +155,6 @@ class CyclePool:
         older one. What the tasks read besides the batch is taken from ``values`` when the first batch comes."""
         free = deque(range(2 * self.workers))
         queue: deque[tuple[int | None, Any]] = deque()  # (slot, future) or (None, result), in read order
-        names = [t.name for t in tasks]
         shared = None
         for batch in batches:
             if shared is None:
@@ -140,7 +165,7 @@ class CyclePool:
                 np.ndarray(batch.samples.shape, dtype="<f4", buffer=shm.buf)[...] = batch.samples
                 meta = {f: getattr(batch, f) for f in ("cylinder", "start_angle_deg", "resolution_deg", "cycle",
                                                       "log_time_ns", "duration_s", "pegged")}
-                queue.append((slot, self.pool.submit(_compute, shm.name, batch.samples.shape, meta, names, shared)))
+                queue.append((slot, self.pool.submit(_compute, shm.name, batch.samples.shape, meta, tasks, shared)))
             else:
                 queue.append((None, run_tasks(tasks, batch, values)))
             del batch  # the samples are in the slot: nothing queued holds a batch
