@@ -226,14 +226,15 @@ def run(
     from recordings import SAMPLES_DIR
     from runner.batch import EXECUTORS, find_recordings, run_batch
     from runner.cache import default_root
-    from runner.execute import RunOptions
+    from runner.execute import RunOptions, has_result_of
 
     from . import __version__ as tool_version
 
     executor = executor or ("process" if jobs > 1 else "local")
     paths = find_recordings(recordings) if recordings else find_recordings([SAMPLES_DIR])
     cycle_workers = (os.cpu_count() or 1 if executor == "local" else 0) if cycle_workers is None else cycle_workers
-    if executor == "local" and any(_size(p) >= RunOptions.parallel_min_bytes for p in paths):
+    if executor == "local" and any(_size(p) >= RunOptions.parallel_min_bytes and (force or not has_result_of(p, out))
+                                   for p in paths):
         from runner.parallel import prestart
 
         prestart(cycle_workers)  # the workers import while the pipeline loads

@@ -139,6 +139,19 @@ def run_recording(pipeline: Pipeline, path: str | os.PathLike, out_root: str | o
     return result
 
 
+def has_result_of(path: Path, out_root: Path) -> bool:
+    """Whether ``out_root`` holds a good result of this very file (same size and modification time): a rerun
+    most likely served from there (the pipeline and the code are checked by the run itself)."""
+    previous = _previous_manifest(Path(out_root) / safe_stem(path))
+    try:
+        stat = Path(path).stat()
+    except OSError:
+        return False
+    return bool(previous and previous.get("status") == "ok"
+                and previous.get("input", {}).get("size") == stat.st_size
+                and previous.get("input", {}).get("mtime_ns") == stat.st_mtime_ns)
+
+
 def _previous_manifest(folder: Path) -> dict | None:
     try:
         return json.loads((folder / "manifest.json").read_text())
@@ -160,9 +173,7 @@ def _run_locked(pipeline, path, out_root, stem, opt, result) -> None:
                    # a stage's code is part of its results: an edited stage invalidates the outputs too
                    "code": {n: f"{s.spec.version}:{s.spec.code_hash}" for n, s in pipeline.stages.items()},
                    "report_code": _report_code_hash()}
-    if (not opt.force and previous and previous.get("status") == "ok"
-            and previous.get("input", {}).get("size") == stat.st_size
-            and previous.get("input", {}).get("mtime_ns") == stat.st_mtime_ns
+    if (not opt.force and has_result_of(path, out_root)
             and all(previous.get(k) == v for k, v in fingerprint.items())
             and all((final / f).is_file() for f in previous.get("files", []))
             and not (final / "error.txt").exists()):

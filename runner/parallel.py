@@ -86,7 +86,7 @@ def _executor(workers: int) -> cf.ProcessPoolExecutor:
     return pool
 
 
-_PRESTARTED: dict[int, cf.ProcessPoolExecutor] = {}
+_PRESTARTED: dict[int, tuple[cf.ProcessPoolExecutor, list]] = {}  # workers -> (executor, its processes)
 
 
 def prestart(workers: int) -> None:
@@ -95,12 +95,21 @@ def prestart(workers: int) -> None:
     Workers nobody takes are stopped by :func:`discard_prestarted` (or at exit)."""
     if workers > 0 and workers not in _PRESTARTED:
         resource_tracker.ensure_running()  # before the workers start, so that they share it
-        _PRESTARTED[workers] = _executor(workers)
+        before = set(multiprocessing.active_children())
+        pool = _executor(workers)  # its processes start in the submissions
+        _PRESTARTED[workers] = pool, [p for p in multiprocessing.active_children() if p not in before]
 
 
 def discard_prestarted() -> None:
+    """Stop the workers nobody took at once: they may still be importing, and a cached night should not wait
+    for that."""
     while _PRESTARTED:
-        _PRESTARTED.popitem()[1].shutdown(wait=True, cancel_futures=True)
+        pool, processes = _PRESTARTED.popitem()[1]
+        pool.shutdown(wait=False, cancel_futures=True)
+        for p in processes:
+            p.terminate()
+        for p in processes:
+            p.join()
 
 
 atexit.register(discard_prestarted)
@@ -144,7 +153,7 @@ class CyclePool:
     def __init__(self, workers: int):
         self.workers = workers
         resource_tracker.ensure_running()  # before the workers start, so that they share it
-        self.pool = _PRESTARTED.pop(workers, None) or _executor(workers)
+        self.pool = _PRESTARTED.pop(workers, (None,))[0] or _executor(workers)
         self.slots: list[shared_memory.SharedMemory] = []
 
     def map(self, tasks: list[CycleTask], batches: Iterator[PressureBatch],

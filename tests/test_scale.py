@@ -158,3 +158,18 @@ def test_a_recording_without_one_usable_block_fails_saying_so(tmp_path):
     result = run_recording(load(ROOT / "pipeline.yaml"), path, tmp_path / "out", RunOptions(cache_root=None))
     assert result.status == "failed" and "internal" not in result.reason
     assert "/indicating/pressure" in result.reason and "no usable pressure block" in result.reason, result.reason
+
+
+def test_prestarted_workers_are_taken_by_the_next_pool_or_stopped_at_once():
+    from runner import parallel
+
+    parallel.prestart(1)
+    executor, processes = parallel._PRESTARTED[1]
+    assert len(processes) == 1 and processes[0].is_alive()  # spawned at once, before any pool asks
+    pool = parallel.CyclePool(1)
+    assert pool.pool is executor and 1 not in parallel._PRESTARTED  # taken, not started again
+    pool.close()
+    parallel.prestart(1)
+    _, processes = parallel._PRESTARTED[1]
+    parallel.discard_prestarted()  # nobody took them: stopped, even while they may still be importing
+    assert not parallel._PRESTARTED and not any(p.is_alive() for p in processes)
