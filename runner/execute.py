@@ -139,17 +139,22 @@ def run_recording(pipeline: Pipeline, path: str | os.PathLike, out_root: str | o
     return result
 
 
-def has_result_of(path: Path, out_root: Path) -> bool:
-    """Whether ``out_root`` holds a good result of this very file (same size and modification time): a rerun
-    most likely served from there (the pipeline and the code are checked by the run itself)."""
+def _result_of(path: Path, out_root: Path) -> dict | None:
+    """The manifest of a good result of this very file (same size and modification time) in ``out_root``."""
     previous = _previous_manifest(Path(out_root) / safe_stem(path))
     try:
         stat = Path(path).stat()
     except OSError:
-        return False
-    return bool(previous and previous.get("status") == "ok"
-                and previous.get("input", {}).get("size") == stat.st_size
-                and previous.get("input", {}).get("mtime_ns") == stat.st_mtime_ns)
+        return None
+    same = (previous and previous.get("status") == "ok" and previous.get("input", {}).get("size") == stat.st_size
+            and previous.get("input", {}).get("mtime_ns") == stat.st_mtime_ns)
+    return previous if same else None
+
+
+def has_result_of(path: Path, out_root: Path) -> bool:
+    """Whether ``out_root`` holds a good result of this very file: a rerun most likely served from there (the
+    pipeline and the code are checked by the run itself)."""
+    return _result_of(path, out_root) is not None
 
 
 def _previous_manifest(folder: Path) -> dict | None:
@@ -167,13 +172,13 @@ def _run_locked(pipeline, path, out_root, stem, opt, result) -> None:
     except OSError as exc:
         _fail(final, out_root, stem, result, f"-: cannot read the recording: {exc.strerror or exc}")
         return
-    previous = _previous_manifest(final)
+    previous = _result_of(path, out_root)
     fingerprint = {"pipeline_hash": pipeline.text_hash, "params": pipeline.params_json(),
                    "calibration": opt.calibration, "tool_version": opt.tool_version,
                    # a stage's code is part of its results: an edited stage invalidates the outputs too
                    "code": {n: f"{s.spec.version}:{s.spec.code_hash}" for n, s in pipeline.stages.items()},
                    "report_code": _report_code_hash()}
-    if (not opt.force and has_result_of(path, out_root)
+    if (not opt.force and previous is not None
             and all(previous.get(k) == v for k, v in fingerprint.items())
             and all((final / f).is_file() for f in previous.get("files", []))
             and not (final / "error.txt").exists()):
@@ -189,9 +194,13 @@ def _run_locked(pipeline, path, out_root, stem, opt, result) -> None:
 
 def _cycle_pool(pipeline, path: Path, opt: RunOptions) -> CyclePool | None:
     """Worker processes for the cycle stages (see :func:`_workers`), or None."""
-    tasks = [CycleTask(n, st.spec.function, st.params, dict(st.inputs)) for n, st in pipeline.stages.items()
-             if st.spec.kind == "cycle"]
+    tasks = _cycle_tasks(pipeline, [n for n, st in pipeline.stages.items() if st.spec.kind == "cycle"])
     return CyclePool(opt.cycle_workers) if tasks and _workers(opt, path, tasks) else None
+
+
+def _cycle_tasks(pipeline, names: list[str]) -> list[CycleTask]:
+    return [CycleTask(n, pipeline.stages[n].spec.function, pipeline.stages[n].params, dict(pipeline.stages[n].inputs))
+            for n in names]
 
 
 class _Keys:
@@ -468,8 +477,7 @@ def _read_recording(pipeline, path, keys: _Keys, cache, opt, values, missing, re
     rec = Recording(path)
     spills = {n: Spill(Path(spill_dir) / n) for n in cycle_stages}
     t_stage = {n: 0.0 for n in cycle_stages}
-    tasks = [CycleTask(n, pipeline.stages[n].spec.function, pipeline.stages[n].params, dict(pipeline.stages[n].inputs))
-             for n in cycle_stages]
+    tasks = _cycle_tasks(pipeline, cycle_stages)
     batches = _batches(rec, values)
     batches_read = 0
     try:
