@@ -24,6 +24,11 @@ import numpy as np
 from ingest.recording import PressureBatch
 
 STAGE_ERRORS = (ValueError, KeyError, TypeError, ArithmeticError)  # a stage's failure on bad data, not a bug
+# Shared-memory slots per worker. The batches of all cylinders fill up together, so they come in bursts of one per
+# cylinder; with too few slots the reader computes part of each burst itself and the workers then run dry while it
+# reads on. Measured on a test hour (batches of 7.4 MB, 2 workers): 2 slots per worker 39.3-40.1 s, 4: 34.0-35.1 s,
+# 8: 32.9-33.3 s, for at most 118 MB of slots.
+SLOTS_PER_WORKER = 8
 
 
 class StageError(Exception):
@@ -162,7 +167,7 @@ class CyclePool:
         a slot is free; when every slot is in flight this process computes it itself (with ``values``), so the
         reader and the workers share the cores whichever is the slower. At most 8 results per worker wait for an
         older one. What the tasks read besides the batch is taken from ``values`` when the first batch comes."""
-        free = deque(range(2 * self.workers))
+        free = deque(range(SLOTS_PER_WORKER * self.workers))
         queue: deque[tuple[int | None, Any]] = deque()  # (slot, future) or (None, result), in read order
         shared = None
         for batch in batches:
