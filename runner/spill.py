@@ -59,12 +59,12 @@ class ArrowFile:
             return frame.clear()
         batch = np.searchsorted(self._offsets, rows, side="right") - 1
         breaks = np.flatnonzero(np.diff(batch) != 0) + 1
-        parts = []
-        for s, e in zip(np.concatenate([[0], breaks]), np.concatenate([breaks, [rows.size]])):
-            b = int(batch[s])
-            table = pl.from_arrow(self._reader.get_batch(b))
-            parts.append(table[rows[s:e] - self._offsets[b]])
-        return pl.concat(parts, rechunk=True) if len(parts) > 1 else parts[0]
+        runs = np.concatenate([[0], breaks])  # where each stretch of rows from one record batch starts
+        held = [self._reader.get_batch(int(b)) for b in batch[runs]]
+        # one Arrow table of the stretches' record batches, the rows gathered there, one conversion to polars
+        first_row = np.repeat(np.cumsum([0] + [h.num_rows for h in held[:-1]]) - self._offsets[batch[runs]],
+                              np.diff(np.concatenate([runs, [rows.size]])))
+        return pl.from_arrow(pa.Table.from_batches(held, schema=held[0].schema).take(rows + first_row))
 
 
 class TableParts:

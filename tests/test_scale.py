@@ -114,6 +114,24 @@ def test_a_cycle_stage_with_nothing_per_cycle_is_spilled(tmp_path):
     assert blocks.height > 0 and (blocks["spec_bins"] == 0).all()
 
 
+def test_a_spilled_table_gives_the_rows_asked_for_in_their_order(tmp_path):
+    """``ArrowFile.take`` reads only the record batches that hold the rows; whatever the selection (across batches,
+    out of order, a batch visited twice, one row, none) it equals the mapped table's rows."""
+    import numpy as np
+
+    from runner.spill import Spill
+
+    rng = np.random.default_rng(7)
+    spill = Spill(tmp_path / "stage")
+    for n in (5, 1, 9, 4):  # record batches of uneven sizes, a per-cycle array column and scalars
+        spill.append({"cycle": rng.integers(0, 1000, n), "f_slices_Hz": rng.normal(size=(n, 3)),
+                      "ok": rng.random(n) > 0.5})
+    table = spill.close()
+    whole = table.frame()
+    for rows in ([3, 4, 5, 6, 7, 8, 18], [18, 0, 6, 5], [2, 10, 3], [11], [], list(range(19))):
+        assert_frame_equal(table.take(np.array(rows, dtype=np.int64)), whole[rows], check_exact=True)
+
+
 @pytest.mark.parametrize("damage", ["file", "parts"])
 def test_a_damaged_cache_entry_is_recomputed_not_trusted(tmp_path, damage):
     cache = tmp_path / "cache"
