@@ -5,8 +5,6 @@ from __future__ import annotations
 
 import polars as pl
 
-from reports.rerun_traces import write_rrd
-
 from .physics.geometry import EngineGeometry
 from .registry import FileOutput, NoParams, stage
 from .tables import rows_matching
@@ -19,6 +17,9 @@ class RrdOutput(FileOutput):
         self.args, self.recording_id = args, recording_id
 
     def build(self, path) -> None:
+        # rerun (0.26 s of imports) is imported when the file is written, not while a run starts
+        from reports.rerun_traces import write_rrd
+
         write_rrd(path, *self.args, recording_id=self.recording_id)
 
 
