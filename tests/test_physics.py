@@ -107,6 +107,19 @@ def test_linear_recurrence_equals_the_step_loop():
     np.testing.assert_allclose(linear_recurrence(a, b, x0=x0), ref, rtol=1e-10, atol=1e-10)
 
 
+def test_a_recurrence_with_short_memory_keeps_its_precision_over_long_blocks():
+    """Quality-index filter constants (0.05-0.5) decay fast: a block spans up to exp(-100) of decay, and the error
+    stays near 1e-14 of the signal's scale."""
+    rng = np.random.default_rng(3)
+    a = rng.uniform(0.05, 0.5, 20000)
+    b = rng.normal(size=a.size) * 1e-3
+    ref, s = np.empty_like(b), 0.0
+    for k in range(a.size):
+        s = a[k] * s + b[k]
+        ref[k] = s
+    assert np.max(np.abs(linear_recurrence(a, b) - ref)) < 2e-14 * np.abs(ref).mean()  # 1.2e-14 (exp(-300): 4.7e-14)
+
+
 def test_a_recurrence_solved_in_pieces_equals_one_call_bit_for_bit():
     rng = np.random.default_rng(4)
     for trial in range(20):

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-_MAX_LOG_DECAY = 30.0  # keep P >= exp(-30) inside a block: beta / P stays finite
+_MAX_LOG_DECAY = 100.0  # P >= exp(-100) inside a block: beta / P finite, error ~1e-14 of |x| (30: 4e-15, 3.3x the blocks)
 _LOOKAHEAD = 4096  # steps per block at most
 _TINY = 1e-300  # alpha == 0 (a reset) becomes a one-step block
 
