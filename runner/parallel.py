@@ -110,9 +110,11 @@ def discard_prestarted() -> None:
     for that."""
     while _PRESTARTED:
         pool, processes = _PRESTARTED.popitem()[1]
-        pool.shutdown(wait=False, cancel_futures=True)
         for p in processes:
             p.terminate()
+        # the executor's own thread reaps its processes: waiting for it, not reaping beside it, leaves no process
+        # that a race of the two calls to waitpid reports alive when it is gone
+        pool.shutdown(wait=True, cancel_futures=True)
         for p in processes:
             p.join()
 
