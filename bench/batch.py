@@ -1,7 +1,8 @@
 """Benchmark: a batch of 8 recordings through the real pipeline, 1 process vs 2 vs Dask with 1 and 2 workers.
 
 Prints each executor's wall time and speed-up over one process, Dask with 2 workers against Dask with
-one (goal >= 1.8 x), and
+one (goal >= 1.8 x; the cluster's start in both), the same against a cluster already running (connected
+through its scheduler file, as a ``dask scheduler`` + ``dask worker`` deployment is), and
 the time of a cached rerun of the same batch (goal < 2 s). The recordings (8 x 120 s,
 1200-2800 rpm) are simulated once into ``bench/out/batch/``. Run by hand:
 
@@ -90,10 +91,32 @@ def workload_ceiling(path: Path) -> float:
         return serial / (time.perf_counter() - start)
 
 
-def timed(pipeline, paths, out: Path, executor: str, jobs: int) -> tuple[float, dict]:
+def timed(pipeline, paths, out: Path, executor: str, jobs: int, scheduler_file: str | None = None) -> tuple[float, dict]:
     start = time.perf_counter()
-    summary = run_batch(pipeline, paths, out, RunOptions(cache_root=None), executor=executor, jobs=jobs)
+    summary = run_batch(pipeline, paths, out, RunOptions(cache_root=None), executor=executor, jobs=jobs,
+                        scheduler_file=scheduler_file)
     return time.perf_counter() - start, summary
+
+
+def _warm() -> None:
+    import scipy.signal  # noqa: F401  what a worker's first task spends its imports on
+
+    import stages.registry  # noqa: F401
+
+
+def running_cluster(pipeline, paths, out: Path, workers: int, tmp: Path) -> float:
+    """The batch against a cluster that is already up, as a ``dask scheduler`` + ``dask worker`` deployment is:
+    connected through its scheduler file, its workers warm; the cluster's start is not in the time."""
+    from dask.distributed import Client, LocalCluster
+
+    with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
+            Client(cluster) as client:
+        scheduler_file = str(tmp / f"scheduler-{workers}.json")
+        client.write_scheduler_file(scheduler_file)
+        client.run(_warm)
+        seconds, summary = timed(pipeline, paths, out, "dask", workers, scheduler_file)
+    assert summary["counts"]["ok"] == len(paths), summary["counts"]
+    return seconds
 
 
 def main() -> None:
@@ -125,6 +148,9 @@ def main() -> None:
         dask = results["dask, 1 worker"] / results["dask, 2 workers"]
         print(f"dask, 2 workers against 1 worker (the cluster's start in both): {dask:.2f} x (goal >= 1.8 x)")
         print(f"process pool, 2 against 1 process: {results['1 process'] / results['2 processes']:.2f} x")
+        running = {n: running_cluster(pipeline, paths, Path(tmp) / f"running_{n}", n, Path(tmp)) for n in (1, 2)}
+        print(f"dask against a running cluster (scheduler file, warm workers): 1 worker {running[1]:.2f} s, "
+              f"2 workers {running[2]:.2f} s: {running[1] / running[2]:.2f} x")
         shutil.rmtree(tmp, ignore_errors=True)
 
 
