@@ -9,10 +9,13 @@ big-endian alike. ``tests/test_ingest_can.py`` checks it against cantools'
 from __future__ import annotations
 
 import re
+from typing import TYPE_CHECKING
 
-import cantools
 import numpy as np
 import polars as pl
+
+if TYPE_CHECKING:
+    import cantools
 
 _UNIT_WORDS = {"%": "pct", "/": "_per_", " ": "_", "°": "deg"}
 

@@ -18,9 +18,12 @@ import functools
 import json
 from importlib import resources
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import cantools
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+
+if TYPE_CHECKING:
+    import cantools
 
 CONTRACT_VERSION = 1
 
@@ -78,6 +81,8 @@ def dbc_text() -> str:
 @functools.cache
 def dbc_database() -> cantools.database.can.Database:
     """The project's copy of the DBC parsed by cantools."""
+    import cantools  # 0.37 s of imports (python-can, asammdf, pandas): only where CAN is decoded, not in every worker
+
     return cantools.database.load_string(dbc_text(), database_format="dbc")
 
 

@@ -20,9 +20,8 @@ import os
 from collections import defaultdict, deque
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
+from typing import TYPE_CHECKING, Iterator
 
-import cantools
 import jsonschema
 import numpy as np
 import polars as pl
@@ -33,6 +32,9 @@ from . import can as can_decode
 from . import contract, wire
 from .errors import DbcError, IngestError, MissingChannel, NotAnMcapFile, SchemaMismatch
 from .scan import DEFAULT_RECORD_LIMIT, BulkSink, Problem, ScanResult, scan
+
+if TYPE_CHECKING:
+    import cantools
 
 MAX_SAMPLES_PER_BLOCK = 1 << 20
 MAX_CYLINDERS = 64
@@ -550,6 +552,8 @@ class Recording:
         return self._dbc
 
     def _load_dbc(self) -> tuple[cantools.database.can.Database, str]:
+        import cantools  # see contract.dbc_database
+
         attached = [a for a in self.attachments if a.name == contract.DBC_ATTACHMENT_NAME]
         unparsable = None
         if attached:
