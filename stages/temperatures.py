@@ -8,8 +8,6 @@ window (default 250-300 deg), where expansion is finished and the exhaust valve 
 
 from __future__ import annotations
 
-import warnings
-
 import numpy as np
 import polars as pl
 from pydantic import Field
@@ -17,7 +15,7 @@ from pydantic import Field
 from .physics import gas
 from .physics.resonance import gas_law_temperature_K, polytropic_temperature_K
 from .registry import Params, stage
-from .tables import array_column
+from .tables import array_column, by_row
 
 
 class TemperatureParams(Params):
@@ -52,9 +50,8 @@ def _rows(table: pl.DataFrame, params: TemperatureParams) -> dict[str, np.ndarra
     p_fit = np.where(p_fit > params.min_pressure_bar * 1e5, p_fit, np.nan)
     T = gas_law_temperature_K(p_fit, V, m, params.R_J_per_kg_K)  # eq. 2
     k1, k2 = polytropic_fit(p_fit, T)
-    with np.errstate(invalid="ignore"), warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # cycles without a mass yet: NaN
-        t_exh = np.nanmean(polytropic_temperature_K(np.where(p_exh > 0, p_exh, np.nan), k1[:, None], k2[:, None]), axis=1) \
+    with np.errstate(invalid="ignore"):  # cycles without a mass yet: NaN
+        t_exh = by_row(np.nanmean, polytropic_temperature_K(np.where(p_exh > 0, p_exh, np.nan), k1[:, None], k2[:, None])) \
             if p_exh.size else np.full(table.height, np.nan)
     last = np.where(np.isfinite(T), np.arange(T.shape[1])[None, :], -1).max(axis=1) if T.size else np.zeros(0, int)
     t_evo = np.where(last >= 0, T[np.arange(T.shape[0]), np.clip(last, 0, None)], np.nan) if T.size else np.zeros(0)

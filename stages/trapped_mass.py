@@ -13,8 +13,6 @@ Its standard uncertainty is 1.4826 MAD / sqrt(slices).
 
 from __future__ import annotations
 
-import warnings
-
 import numpy as np
 import polars as pl
 from pydantic import Field
@@ -23,7 +21,7 @@ from .physics import gas
 from .physics.geometry import EngineGeometry
 from .physics.resonance import BESSEL_10
 from .registry import Params, stage
-from .tables import array_column, lambda_at
+from .tables import array_column, by_row, lambda_at
 
 
 class TrappedMassParams(Params):
@@ -64,11 +62,9 @@ def trapped_mass(resonance: pl.DataFrame, cycles: pl.DataFrame, can: dict, info:
     m = p_Pa * V / (params.R_J_per_kg_K * T)
     m = np.where(np.isfinite(m) & (m > 0), m, np.nan)
     found = np.isfinite(m).sum(axis=1)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # cycles without any slice: NaN, flagged invalid
-        mass = np.nanmedian(m, axis=1)
-        mad = np.nanmedian(np.abs(m - mass[:, None]), axis=1)
-        t_res = np.nanmedian(T, axis=1)
+    mass = by_row(np.nanmedian, m)  # cycles without any slice: NaN, flagged invalid
+    mad = by_row(np.nanmedian, np.abs(m - mass[:, None]))
+    t_res = by_row(np.nanmedian, T)
     share = found / max(f.shape[1], 1)
     valid = (table["excitation_ratio"].to_numpy() >= params.min_excitation_ratio) & (share >= params.min_slice_share)
     out = table.select("cylinder", "cycle", "t_s", "quality", "excitation_ratio", "line_Hz", "line_slope_Hz_per_deg").with_columns(

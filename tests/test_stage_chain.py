@@ -170,3 +170,20 @@ def test_the_filters_noise_gain_is_the_one_its_uncertainty_assumes():
                                      np.zeros(m_raw.size), {})
     # a first-order filter with constant a leaves sqrt((1 - a) / (1 + a)) of white noise
     assert filt[1000:].std() / 0.01 == pytest.approx(np.sqrt((1 - a) / (1 + a)), rel=0.02)  # 2 %: 200k samples
+
+
+def test_a_row_reduction_gives_nan_for_empty_rows_without_touching_the_warning_filters():
+    """The rows stages run two cylinders at a time in threads: their NaN reductions must not need
+    ``warnings.catch_warnings`` (not thread-safe), and must equal NumPy's where a row holds a number."""
+    import warnings
+
+    from stages.tables import by_row
+
+    x = np.array([[1.0, np.nan, 3.0, 10.0], [np.nan] * 4, [2.0, 2.0, np.nan, np.inf]])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # any warning fails the test
+        median, mean = by_row(np.nanmedian, x), by_row(np.nanmean, x)
+        assert np.isnan(by_row(np.nanmean, np.zeros((3, 0)))).all()
+    np.testing.assert_array_equal(median[[0, 2]], np.nanmedian(x[[0, 2]], axis=1))
+    np.testing.assert_array_equal(mean[[0, 2]], np.nanmean(x[[0, 2]], axis=1))
+    assert np.isnan(median[1]) and np.isnan(mean[1])
