@@ -398,9 +398,10 @@ def _store(name, out, st, keys, cache, values, result, seconds) -> None:
 
 
 def _run_rows(pipeline, rows_stages, keys, cache, opt, values, result, needed: set[str], spill_dir: Path) -> None:
-    """The rows stages, chunk by chunk over the cycles in (cylinder, time) order, with each stateful stage's
-    memory carried from chunk to chunk. Outputs a table stage or an output file reads are gathered in memory;
-    for the cache each chunk goes to a Parquet part on disk; the rest lives for one chunk."""
+    """The rows stages, chunk by chunk over each cylinder's cycles in time order, with each stateful stage's
+    memory carried from chunk to chunk of the cylinder (a stage's ``state`` holds one cylinder's memory). Outputs
+    a table stage or an output file reads are gathered in memory, in (cylinder, time) order; for the cache each
+    chunk goes to a Parquet part on disk; the rest lives for one chunk."""
     per_cycle = [ref for n in rows_stages for ref in pipeline.stages[n].inputs.values()
                  if not ref.startswith("recording.") and pipeline.stages[ref.split(".")[0]].spec.kind == "cycle"]
     cached_rows = [ref for n in rows_stages for ref in pipeline.stages[n].inputs.values()
@@ -428,31 +429,56 @@ def _run_rows(pipeline, rows_stages, keys, cache, opt, values, result, needed: s
     outputs = [f"{n}.{o}" for n in rows_stages for o in pipeline.stages[n].spec.outputs]
     gathered = {ref: [] for ref in outputs if ref in needed}  # in memory: what later stages and files read
     parts = {ref: TableParts(Path(spill_dir) / ref) for ref in outputs if cache is not None}  # to disk: the cache
-    states = {n: {} for n in rows_stages if pipeline.stages[n].spec.stateful}
-    seconds = dict.fromkeys(rows_stages, 0.0)
     step = max(1, int(opt.batch_cycles))
-    for start in range(0, max(order.size, 1), step):
-        rows = order[start : start + step]
-        chunk = {ref: (values[ref].take(rows) if isinstance(values[ref], ArrowFile) else take_rows(values[ref], rows))
-                 for ref in set(per_cycle)}
-        chunk.update({ref: values[ref].slice(start, rows.size) for ref in set(cached_rows)})
-        for name in rows_stages:
-            st = pipeline.stages[name]
-            args = {arg: chunk.get(ref, values.get(ref)) for arg, ref in st.inputs.items()}
-            t0 = time.perf_counter()
-            out = _call(name, st, args, **({"state": states[name]} if name in states else {}))
-            seconds[name] += time.perf_counter() - t0
-            if set(out) != set(st.spec.outputs):
-                raise StageFailure(name, f"returned {sorted(out)}, its declaration says {sorted(st.spec.outputs)}")
-            for o, v in out.items():
-                if v.height != rows.size:
-                    raise StageFailure(name, f"returned {v.height} rows for a chunk of {rows.size} cycles")
-                ref = f"{name}.{o}"
-                chunk[ref] = v
-                if ref in gathered:
+    # each cylinder's cycles, chunk by chunk: (position in order, rows, part number); cylinders are independent
+    # (a stateful stage's memory is its cylinder's), so they run two at a time: the stages spend most of a chunk
+    # in NumPy and polars with the GIL released
+    cut = np.flatnonzero(np.diff(np.asarray(cylinder)[order]) != 0) + 1 if per_cycle and order.size else []
+    bounds = np.concatenate([[0], cut, [order.size]]).astype(int)
+    spans = [[(lo, order[lo : min(lo + step, hi)]) for lo in range(a, max(hi, a + 1), step)]
+             for a, hi in zip(bounds[:-1], bounds[1:])]
+    for ref in set(per_cycle):
+        if isinstance(values[ref], ArrowFile):
+            values[ref].open()  # before the threads share it
+    numbered, n = [], 0
+    for span in spans:
+        numbered.append([(lo, rows, n + i) for i, (lo, rows) in enumerate(span)])
+        n += len(span)
+
+    def run_cylinder(chunks) -> tuple[list[dict], dict[str, float]]:
+        states = {name: {} for name in rows_stages if pipeline.stages[name].spec.stateful}
+        seconds = dict.fromkeys(rows_stages, 0.0)
+        kept = []
+        for lo, rows, number in chunks:
+            chunk = {ref: (values[ref].take(rows) if isinstance(values[ref], ArrowFile) else take_rows(values[ref], rows))
+                     for ref in set(per_cycle)}
+            chunk.update({ref: values[ref].slice(lo, rows.size) for ref in set(cached_rows)})
+            for name in rows_stages:
+                st = pipeline.stages[name]
+                args = {arg: chunk.get(ref, values.get(ref)) for arg, ref in st.inputs.items()}
+                t0 = time.perf_counter()
+                out = _call(name, st, args, **({"state": states[name]} if name in states else {}))
+                seconds[name] += time.perf_counter() - t0
+                if set(out) != set(st.spec.outputs):
+                    raise StageFailure(name, f"returned {sorted(out)}, its declaration says {sorted(st.spec.outputs)}")
+                for o, v in out.items():
+                    if v.height != rows.size:
+                        raise StageFailure(name, f"returned {v.height} rows for a chunk of {rows.size} cycles")
+                    ref = f"{name}.{o}"
+                    chunk[ref] = v
+                    if ref in parts:
+                        parts[ref].put(number, v)
+            kept.append({ref: chunk[ref] for ref in gathered})
+        return kept, seconds
+
+    seconds = dict.fromkeys(rows_stages, 0.0)
+    with cf.ThreadPoolExecutor(min(2, len(numbered)) or 1, thread_name_prefix="rows") as pool:
+        for kept, took in pool.map(run_cylinder, numbered):  # in cylinder order; the first failure raises
+            for chunk in kept:
+                for ref, v in chunk.items():
                     gathered[ref].append(v)
-                if ref in parts:
-                    parts[ref].append(v)
+            for name, t in took.items():
+                seconds[name] += t
     for name in rows_stages:
         st = pipeline.stages[name]
         values.update({f"{name}.{o}": pl.concat(gathered.pop(f"{name}.{o}"), rechunk=True) for o in st.spec.outputs

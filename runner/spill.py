@@ -9,6 +9,7 @@ stages then read it chunk by chunk (``stages.tables.take_rows`` copies only the 
 from __future__ import annotations
 
 import shutil
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -29,7 +30,7 @@ class ArrowFile:
         self.path = Path(path)
         self._frame: pl.DataFrame | None = None
         self._offsets: np.ndarray | None = None
-        self._reader = None
+        self._readers = threading.local()  # a file reader per thread: the rows chain takes from two at once
 
     def check(self) -> None:
         """Read the file's footer (an unreadable file raises here)."""
@@ -45,22 +46,28 @@ class ArrowFile:
     def height(self) -> int:
         return self.frame().height
 
-    def take(self, rows: np.ndarray) -> pl.DataFrame:
-        """``frame[rows]`` in memory, from the record batches that hold them."""
-        frame = self.frame()
+    def open(self) -> None:
+        """Map the file and read where its record batches start (once; :meth:`take` then only reads)."""
+        self.frame()
         if self._offsets is None:
             with pa.memory_map(str(self.path)) as source:  # the batches' row counts: their headers only
                 mapped = ipc.open_file(source)
                 lengths = [mapped.get_batch(i).num_rows for i in range(mapped.num_record_batches)]
             self._offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
-            self._reader = ipc.open_file(pa.OSFile(str(self.path)))
+
+    def take(self, rows: np.ndarray) -> pl.DataFrame:
+        """``frame[rows]`` in memory, from the record batches that hold them (threads may share it once open)."""
+        self.open()
+        reader = getattr(self._readers, "reader", None)
+        if reader is None:
+            reader = self._readers.reader = ipc.open_file(pa.OSFile(str(self.path)))
         rows = np.asarray(rows, dtype=np.int64)
         if rows.size == 0:
-            return frame.clear()
+            return self.frame().clear()
         batch = np.searchsorted(self._offsets, rows, side="right") - 1
         breaks = np.flatnonzero(np.diff(batch) != 0) + 1
         runs = np.concatenate([[0], breaks])  # where each stretch of rows from one record batch starts
-        held = [self._reader.get_batch(int(b)) for b in batch[runs]]
+        held = [reader.get_batch(int(b)) for b in batch[runs]]
         # one Arrow table of the stretches' record batches, the rows gathered there, one conversion to polars
         first_row = np.repeat(np.cumsum([0] + [h.num_rows for h in held[:-1]]) - self._offsets[batch[runs]],
                               np.diff(np.concatenate([runs, [rows.size]])))
@@ -75,10 +82,11 @@ class TableParts:
         self.folder = Path(folder)
         self.count = 0
 
-    def append(self, table: pl.DataFrame) -> None:
+    def put(self, number: int, table: pl.DataFrame) -> None:
+        """Part ``number`` (from 0; parts may come in any order, from several threads)."""
         self.folder.mkdir(parents=True, exist_ok=True)
-        table.write_parquet(self.folder / f"{self.count:08d}.parquet")
-        self.count += 1
+        table.write_parquet(self.folder / f"{number:08d}.parquet")
+        self.count = max(self.count, number + 1)
 
     def files(self) -> list[Path]:
         return [self.folder / f"{i:08d}.parquet" for i in range(self.count)]
