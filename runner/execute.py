@@ -435,15 +435,15 @@ def _run_rows(pipeline, rows_stages, keys, cache, opt, values, result, needed: s
     # in NumPy and polars with the GIL released
     cut = np.flatnonzero(np.diff(np.asarray(cylinder)[order]) != 0) + 1 if per_cycle and order.size else []
     bounds = np.concatenate([[0], cut, [order.size]]).astype(int)
-    spans = [[(lo, order[lo : min(lo + step, hi)]) for lo in range(a, max(hi, a + 1), step)]
-             for a, hi in zip(bounds[:-1], bounds[1:])]
+    numbered, number = [], 0
+    for a, hi in zip(bounds[:-1], bounds[1:]):
+        numbered.append([])
+        for lo in range(a, max(hi, a + 1), step):  # an empty recording: one empty chunk
+            numbered[-1].append((lo, order[lo : min(lo + step, hi)], number))
+            number += 1
     for ref in set(per_cycle):
         if isinstance(values[ref], ArrowFile):
             values[ref].open()  # before the threads share it
-    numbered, n = [], 0
-    for span in spans:
-        numbered.append([(lo, rows, n + i) for i, (lo, rows) in enumerate(span)])
-        n += len(span)
 
     def run_cylinder(chunks) -> tuple[list[dict], dict[str, float]]:
         states = {name: {} for name in rows_stages if pipeline.stages[name].spec.stateful}
