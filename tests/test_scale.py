@@ -41,6 +41,35 @@ def test_a_chunked_run_equals_the_unchunked_run_bit_for_bit(tmp_path):
     assert cycles["outlier"].sum() > 0 and cycles["cycle"].max() + 1 > step
 
 
+def test_a_stateful_stage_sees_one_cylinder_per_chunk_and_a_state_per_cylinder(tmp_path):
+    """The rows chain runs two cylinders at a time: every call of a stateful stage holds one cylinder's cycles in
+    time order, and its ``state`` is that cylinder's alone, carried from chunk to chunk."""
+    import dataclasses
+    import threading
+
+    pipe = load(ROOT / "pipeline.yaml")
+    pegging = pipe.stages["pegging"]
+    calls, lock = [], threading.Lock()
+
+    def watched(cycles, can, info, params, state):
+        with lock:
+            calls.append((cycles["cylinder"].unique().to_list(), id(state), cycles["log_time_ns"].is_sorted(),
+                          dict(state)))
+        return pegging.spec.function(cycles=cycles, can=can, info=info, params=params, state=state)
+
+    pipe.stages["pegging"] = dataclasses.replace(pegging, spec=dataclasses.replace(pegging.spec, function=watched))
+    result = run_recording(pipe, STEADY, tmp_path / "out", RunOptions(cache_root=None, batch_cycles=97))
+    assert result.status == "ok", result.reason
+    assert calls and all(len(cyl) == 1 and in_order for cyl, _, in_order, _ in calls)
+    state_of = {}
+    for (cyl,), state, _, _ in calls:
+        assert state_of.setdefault(cyl, state) == state  # one state per cylinder, the same across its chunks
+    assert len(set(state_of.values())) == len(state_of) > 1
+    # what a chunk's state holds is that cylinder's cycles so far, nothing of the others
+    assert all(set(before) <= {cyl} for (cyl,), _, _, before in calls)
+    assert max(len([c for c in calls if c[0] == [cyl]]) for cyl in state_of) > 1  # several chunks a cylinder
+
+
 def test_a_cache_hit_of_the_pass_feeds_a_chunked_chain_the_same_rows(tmp_path):
     """Cycle stages from the cache (their spilled files), the rows stages rerun with another parameter, chunked."""
     cache = str(tmp_path / "cache")
