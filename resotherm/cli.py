@@ -210,7 +210,7 @@ def run(
                                           "(every block).")] = "summary",
     export: Annotated[Optional[list[str]], typer.Option(help="Also write: mdf4 (results.mf4, repeatable for more formats).")] = None,
     batch_cycles: Annotated[int, typer.Option(min=1, help="Cycles per chunk of the per-cycle chain: bounds its memory; "
-                                                          "the results do not depend on it.")] = 8192,
+                                                          "the results do not depend on it.")] = 4096,
     cycle_workers: Annotated[Optional[int], typer.Option(min=0, help="Worker processes for the per-block stages of a "
                                                                      "long recording (default: one per core with the "
                                                                      "local executor, 0 with process or dask, which "

@@ -55,7 +55,9 @@ class RunOptions:
     wait: bool = False
     calibration: dict | None = None
     tool_version: str = ""
-    batch_cycles: int = 8192  # cycles per chunk of the rows stages (results do not depend on it)
+    # cycles per chunk of the rows stages (results do not depend on it); two chunks are in memory at once (two
+    # cylinders): a test hour peaked at 968 MiB with 8,192, 865 MiB with 4,096, in 31.0 s and 31.4 s
+    batch_cycles: int = 4096
     cycle_workers: int = 0  # worker processes for the cycle stages (0: in this process)
     parallel_min_bytes: int = 64 << 20  # smaller recordings are not worth starting workers for
     progress: Callable[[str, str], None] | None = field(default=None, repr=False)  # (recording, message)
