@@ -111,9 +111,10 @@ def _check_fields(message_class, wanted: dict, path: str, topic: str, schema_nam
             raise SchemaMismatch(path, topic, f"schema {schema_name!r}: field {name!r} has the wrong type")
 
 
-def _frame_in_range(m) -> bool:
-    """A CAN frame the contract can hold: payload of at most 8 bytes, bus 0..255, an (extended) 29-bit id."""
-    return len(m.data) <= 8 and 0 <= m.bus <= 255 and 0 <= m.id <= 0x1FFFFFFF
+def _in_range(length, bus, frame_id):
+    """CAN frames the contract can hold: payload of at most 8 bytes, bus 0..255, an (extended) 29-bit id. Scalars
+    (one frame parsed by protobuf) or arrays (the decoded columns, where a negative value reads as a huge uint64)."""
+    return (length <= 8) & (bus >= 0) & (bus <= 255) & (frame_id >= 0) & (frame_id <= 0x1FFFFFFF)
 
 
 class _Buffer:
@@ -369,7 +370,7 @@ class Recording:
             m = self._parse(cls, topic, data)
             if m is None:
                 return
-            if not _frame_in_range(m):
+            if not _in_range(len(m.data), m.bus, m.id):
                 self._tally("bad-frame", topic)
                 return
             rows.append((log_time, m.bus, m.id, m.extended, m.data))
@@ -436,13 +437,13 @@ class Recording:
                 self._tally("unparsable", topic)
                 parsed[i] = False
                 continue
-            if not _frame_in_range(m):
+            if not _in_range(len(m.data), m.bus, m.id):
                 self._tally("bad-frame", topic)
                 parsed[i] = False
                 continue
             bus[i], fid[i], ext[i], length[i] = m.bus, m.id, m.extended, len(m.data)
             payloads[i] = m.data
-        good = parsed & (length <= 8) & (bus <= 255) & (fid <= 0x1FFFFFFF)
+        good = parsed & _in_range(length, bus, fid)
         bad = parsed & regular & ~good
         if bad.any():
             self._tally("bad-frame", topic, int(bad.sum()))
