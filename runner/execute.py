@@ -186,7 +186,7 @@ def _run_locked(pipeline, path, out_root, stem, opt, result) -> None:
             and not (final / "error.txt").exists()):
         result.status = "cached"
         return
-    pool = _cycle_pool(pipeline, path, opt)  # its workers start (import the stages) while the file is hashed
+    pool = _cycle_pool(pipeline, path, opt, previous)  # its workers start (import the stages) while the file is hashed
     try:
         _run_fresh(pipeline, path, out_root, stem, opt, result, final, fingerprint, stat, say, pool)
     finally:
@@ -194,10 +194,30 @@ def _run_locked(pipeline, path, out_root, stem, opt, result) -> None:
             pool.close()
 
 
-def _cycle_pool(pipeline, path: Path, opt: RunOptions) -> CyclePool | None:
-    """Worker processes for the cycle stages (see :func:`_workers`), or None."""
+def _cycle_pool(pipeline, path: Path, opt: RunOptions, previous: dict | None) -> CyclePool | None:
+    """Worker processes for the cycle stages (see :func:`_workers`), or None; none either when the pass will come
+    from the cache (a rerun after a change downstream of it)."""
     tasks = _cycle_tasks(pipeline, [n for n, st in pipeline.stages.items() if st.spec.kind == "cycle"])
-    return CyclePool(opt.cycle_workers) if tasks and _workers(opt, path, tasks) else None
+    if not tasks or not _workers(opt, path, tasks) or _pass_cached(pipeline, previous, opt):
+        return None
+    return CyclePool(opt.cycle_workers)
+
+
+def _pass_cached(pipeline, previous: dict | None, opt: RunOptions) -> bool:
+    """Whether every cycle stage will be served by the cache, known before the file is hashed: the previous good
+    result of this very file (``previous``) ran each with the same function, code and parameters, and the cache
+    still holds the entry its manifest names. A wrong guess costs speed only (the pass then runs in this process)."""
+    if opt.force or opt.cache_root is None or previous is None:
+        return False
+    cache, ran = Cache(opt.cache_root), previous.get("stages") or {}
+    for name, st in pipeline.stages.items():
+        old = ran.get(name) or {}
+        if st.spec.kind == "cycle" and not (
+                (old.get("function"), old.get("version"), old.get("code"), old.get("params"))
+                == (st.spec.name, st.spec.version, st.spec.code_hash, st.params.model_dump(mode="json"))
+                and isinstance(old.get("cache_key"), str) and cache.has(old["cache_key"])):
+            return False
+    return True
 
 
 def _cycle_tasks(pipeline, names: list[str]) -> list[CycleTask]:

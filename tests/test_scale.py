@@ -220,3 +220,28 @@ def test_prestarted_workers_are_taken_by_the_next_pool_or_stopped_at_once():
     _, processes = parallel._PRESTARTED[1]
     parallel.discard_prestarted()  # nobody took them: stopped, even while they may still be importing
     assert not parallel._PRESTARTED and not any(p.is_alive() for p in processes)
+
+
+def test_no_worker_processes_start_when_the_pass_comes_from_the_cache(tmp_path, monkeypatch):
+    """A rerun after a change downstream of the pass (a rows parameter) takes the cycle stages from the cache: no
+    worker processes are started for it. A change of a cycle stage's parameter starts them again."""
+    from runner import execute
+
+    started = []
+
+    class Watched(execute.CyclePool):
+        def __init__(self, workers):
+            started.append(workers)
+            super().__init__(workers)
+
+    monkeypatch.setattr(execute, "CyclePool", Watched)
+    opt = RunOptions(cache_root=str(tmp_path / "cache"), cycle_workers=2, parallel_min_bytes=0)
+    pipe = load(ROOT / "pipeline.yaml")
+    assert run_recording(pipe, STEADY, tmp_path / "out", opt).status == "ok" and started == [2]
+    downstream = pipe.with_overrides({"filtered_mass": {"max_change": 0.2}})
+    again = run_recording(downstream, STEADY, tmp_path / "out", opt)
+    assert again.status == "ok" and "resonance" in again.from_cache and "filtered_mass" in again.executed
+    assert started == [2]  # nothing started for a pass served by the cache
+    upstream = downstream.with_overrides({"resonance": {"hop_samples": 16}})
+    third = run_recording(upstream, STEADY, tmp_path / "out", opt)
+    assert third.status == "ok" and "resonance" in third.executed and started == [2, 2]
