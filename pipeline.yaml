@@ -24,21 +24,23 @@ stages:
     params:
       reference: auto            # intake when CAN has intake pressure, else polytropic
 
-  resonance:                     # per block: the tracked chamber mode per slice, quality, excitation
+  resonance:                     # per block: candidate lines of the chamber, per slice, quality, excitation
     function: resonance
     inputs:
       batch: recording.pressure
       engine: recording.engine
-    params:
-      window_deg: [90.0, 140.0]          # after combustion, before EVO, away from the bowl near TDC
-      reference_window_deg: [-110.0, -40.0]  # compression: the non-acoustic background of the same cycle
-      band_Hz: [3000.0, 14000.0]         # below the instrument noise band
-      slice_samples: 128
-      hop_samples: 32
+    params:                              # every default follows from the engine metadata (no Hz here)
+      k_b_range: [1.8412, 2.6]           # effective (1,0) k_b: a flat chamber's root up to a deep bowl's
+      gas_temperature_range_K: [400.0, 2300.0]  # admissible mean gas temperature in the window
+      piston_travel: 0.5                 # the window starts at half the stroke from TDC (the bowl's effect fades)
+      evo_margin_deg: 10.0               # ... and ends this far before the metadata's EVO
+      slice_periods: 6.0                 # slice: periods of the band's lowest frequency (a duration)
+      hop_fraction: 0.25
+      candidates: 4                      # strongest lines kept per cycle; trapped_mass says which is the mode
       highpass_order: 4
-      peak_exclusion_Hz: 600.0
+      # window_deg, reference_window_deg, band_Hz: set them to override what the engine gives
 
-  trapped_mass:                  # eq. 1 per slice after pegging, median per cycle
+  trapped_mass:                  # which line is the mode, eq. 1 per slice after pegging, the compression bracket
     function: trapped_mass
     inputs:
       resonance: resonance.resonance
@@ -47,10 +49,12 @@ stages:
       info: recording.info
       engine: recording.engine
     params:
-      k_b_factor: 1.0                    # uncalibrated until resotherm calibrate exists
+      k_b_factor: 1.0                    # uncalibrated until resotherm calibrate
       lambda_default: 1.6
-      min_excitation_ratio: 4.0
+      min_excitation_ratio: 10.0               # energy at the line, expansion over compression
       min_slice_share: 0.5
+      intake_heating_K: [-10.0, 100.0]   # gas at IVC against the CAN intake temperature
+      intake_temperature_range_K: [275.0, 450.0]  # ... without CAN
 
   expansion:                     # per block: raw pressure in 1 deg bins where eq. 2 and 3 are used
     function: expansion
@@ -171,7 +175,6 @@ stages:
       engine: recording.engine
     params:
       every_cycles: 250                  # one cycle in 250 per cylinder (resotherm run --rrd full: all)
-      window_deg: [90.0, 140.0]          # the spectrogram's window: keep it resonance.window_deg
 
   traces:                        # traces.rrd for the Rerun viewer
     function: traces

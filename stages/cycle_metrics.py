@@ -58,10 +58,11 @@ def _intercept(y: np.ndarray, x: np.ndarray) -> np.ndarray:
 
 
 @stage("cycle_metrics", kind="cycle", params=CycleMetricsParams, inputs=("batch", "engine"),
-       outputs=("cycles",), version="1")
+       outputs=("cycles",), version="2")
 def cycle_metrics(batch, engine: EngineGeometry, params: CycleMetricsParams) -> dict[str, np.ndarray]:
     """Per block: time stamps, speed, IMEP, raw pmax and its angle, raw pressure at intake BDC,
-    and the polytropic-compression offset estimate (all pressures in bar)."""
+    the polytropic-compression offset estimate and the raw pressure in the middle of that window (all
+    pressures in bar)."""
     theta = batch.theta_deg
     p = batch.samples  # float32 bar; windows are taken before any float64 copy
     V = engine.volume_m3(theta)
@@ -83,6 +84,7 @@ def cycle_metrics(batch, engine: EngineGeometry, params: CycleMetricsParams) -> 
     bdc = np.abs(theta - params.bdc_deg) <= 0.5 * params.bdc_window_deg
     lo, hi = params.polytropic_window_deg
     comp = (theta >= lo) & (theta <= hi)
+    mid = np.abs(theta - 0.5 * (lo + hi)) <= max(2.0, batch.resolution_deg)
     t_bdc = batch.log_time_ns + np.round(batch.duration_s * 1e9 * (params.bdc_deg - batch.start_angle_deg) / span)
     out = {
         "cylinder": np.full(len(batch), batch.cylinder, dtype=np.int64),
@@ -98,6 +100,9 @@ def cycle_metrics(batch, engine: EngineGeometry, params: CycleMetricsParams) -> 
         "p_bdc_raw_bar": p[:, bdc].mean(axis=1, dtype=np.float64) if bdc.any() else np.full(len(batch), np.nan),
         "offset_polytropic_bar": (polytropic_offset_bar(p[:, comp].astype(np.float64), V[comp], params.polytropic_exponent)
                                   if comp.sum() >= 3 else np.full(len(batch), np.nan)),
+        # the compression-stroke bracket of the trapped mass (stages.trapped_mass) reads p at the window's middle
+        "p_comp_raw_bar": (p[:, mid].mean(axis=1, dtype=np.float64) if mid.any() else np.full(len(batch), np.nan)),
+        "comp_angle_deg": np.full(len(batch), 0.5 * (lo + hi)),
         "finite": finite,
         "spike_count": spike_count(p, params.spike_threshold_bar),
     }

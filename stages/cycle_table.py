@@ -7,7 +7,9 @@ import polars as pl
 from .registry import NoParams, stage
 
 CONTRACT_COLUMNS = ["cylinder", "cycle", "t_s", "speed_rpm", "imep_bar", "pmax_bar", "mass_raw_kg", "quality", "outlier",
-                    "mass_kg", "t_cyl_evo_K", "k1", "k2", "t_exh_cyl_K", "mass_sensor_kg"]
+                    "mass_kg", "t_cyl_evo_K", "k1", "k2", "t_exh_cyl_K", "mass_sensor_kg",
+                    # added with recording contract 1.1 (those that this version computes)
+                    "mode", "invalid_reason", "mass_bracket_lo_kg", "mass_bracket_hi_kg", "mass_u_kg"]
 
 
 @stage("cycle_table", kind="rows", params=NoParams,

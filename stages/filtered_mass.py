@@ -1,6 +1,7 @@
 """Outlier rejection (eq. 16-17) and the IIR filter (eq. 18-19) of the resonance mass, per cylinder.
 
-An outlier is a cycle whose resonance was not valid (not excited, too few slices), whose block
+An outlier is a cycle whose resonance was not valid (not excited, too few slices, an impossible
+temperature or a mass outside the compression bracket: ``stages.trapped_mass``), whose block
 holds a spike (``cycle_metrics``' second-difference test), whose raw mass jumps from the recent
 ones, or whose volumetric efficiency is implausible (when CAN gives intake pressure and
 temperature). The jump test compares the cycle's raw mass per intake pressure with the running
@@ -94,10 +95,12 @@ def reject_and_filter(m_raw, quality, outlier, p_int, u_raw, memory: dict):
 
 
 @stage("filtered_mass", kind="rows", params=FilteredMassParams, inputs=("mass", "cycles", "can", "engine"),
-       outputs=("mass",), version="2")
+       outputs=("mass",), version="3")
 def filtered_mass(mass: pl.DataFrame, cycles: pl.DataFrame, can: dict, engine: EngineGeometry,
                   params: FilteredMassParams, state: dict | None = None) -> dict:
-    """Per cycle: ``outlier``, ``mass_kg`` (after replacement and the IIR filter), ``quality_used``, ``ve_raw``."""
+    """Per cycle: ``outlier``, ``invalid_reason`` (the resonance's reason, else ``spike``, ``jump`` or
+    ``volumetric_efficiency``; null for a valid cycle), ``mass_kg`` (after replacement and the IIR filter),
+    ``quality_used``, ``ve_raw``."""
     state = {} if state is None else state  # None: the whole recording in one call
     table = mass.join(cycles.select("cylinder", "cycle", "p_int_bar", "speed_rpm", "spike_count"),
                       on=["cylinder", "cycle"], maintain_order="left").sort(["cylinder", "cycle"], maintain_order=True)
@@ -109,6 +112,9 @@ def filtered_mass(mass: pl.DataFrame, cycles: pl.DataFrame, can: dict, engine: E
     ve = m_raw / (rho * engine.swept_volume_m3)
     cols = {k: np.empty(table.height) for k in ("m", "q", "f", "u")}
     outlier_all = np.zeros(table.height, dtype=bool)
+    reasons = np.full(table.height, "", dtype=object)
+    own_reason = (table["resonance_reason"].fill_null("not_valid").to_numpy() if "resonance_reason" in table.columns
+                  else np.full(table.height, "not_valid", dtype=object))
     cylinders = table["cylinder"].to_numpy()
     for cyl in np.unique(cylinders):
         rows = np.flatnonzero(cylinders == cyl)
@@ -121,7 +127,10 @@ def filtered_mass(mass: pl.DataFrame, cycles: pl.DataFrame, can: dict, engine: E
         jump = np.abs(mr / np.where(ref_m > 0, ref_m, np.nan) - 1.0) > params.max_change
         implausible = np.isfinite(ve[rows]) & ((ve[rows] < params.ve_range[0]) | (ve[rows] > params.ve_range[1]))
         spiked = table["spike_count"].to_numpy()[rows] > 0
-        outlier = ~valid | np.nan_to_num(jump, nan=True).astype(bool) | implausible | spiked
+        jumped = np.nan_to_num(jump, nan=True).astype(bool)
+        outlier = ~valid | jumped | implausible | spiked
+        reasons[rows] = np.select([~valid, spiked, jumped, implausible],
+                                  [own_reason[rows], "spike", "jump", "volumetric_efficiency"], default="")
         m, q, f, u = reject_and_filter(mr, table["quality"].to_numpy()[rows], outlier, p_int[rows],
                                        table["mass_raw_u_kg"].to_numpy()[rows], memory)
         cols["m"][rows], cols["q"][rows], cols["f"][rows], cols["u"][rows] = m, q, f, u
@@ -129,5 +138,6 @@ def filtered_mass(mass: pl.DataFrame, cycles: pl.DataFrame, can: dict, engine: E
     out = table.select("cylinder", "cycle").with_columns(
         pl.Series("outlier", outlier_all), pl.Series("mass_used_kg", cols["m"]),
         pl.Series("quality_used", cols["q"]), pl.Series("mass_kg", cols["f"]), pl.Series("mass_u_kg", cols["u"]),
-        pl.Series("ve_raw", ve))
+        pl.Series("ve_raw", ve),
+        pl.Series("invalid_reason", reasons.astype(str), dtype=pl.String).replace("", None))
     return {"mass": out}

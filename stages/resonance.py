@@ -1,57 +1,83 @@
-"""The pressure resonance of each cycle: tracked frequency per slice, quality, excitation.
+"""The pressure resonance of each cycle: candidate lines, their per-slice frequencies, quality, excitation.
 
-First paper, section 2 step 1 (eq. 1 needs f_res); ``../shared/method-notes.md`` (last
-section) for what measured traces add. Per block, vectorised over the cycles of a batch:
+First paper, section 2 step 1 (eq. 1 needs f_res); ``../shared/method-notes.md`` (its last sections)
+for what measured traces of three engines add. Nothing here is a number in Hz: every default follows
+from the recording's engine metadata and physics, so that any bore, resolution and speed works.
 
-1. the analysis window (crank degrees, default 90-140 deg aTDC: after combustion, before EVO,
-   away from the bowl's TDC distortion) is high-passed (scipy sos Butterworth, zero phase) and
-   cut into short slices (scipy ShortTimeFFT, Hann window; length and hop in samples);
-2. the same is done on a compression window of the same cycle (before combustion), whose
-   mean spectrum is the cycle's non-acoustic background: the fixed mount line near 7-8 kHz and
-   the instrument noise band are there as much as in the expansion, the chamber mode is not;
-3. per slice the background is subtracted (what combustion excited remains) and the highest
-   peak inside the band (kept below the 15-17 kHz noise band) is the resonance, refined by
-   parabolic interpolation of the log spectrum;
-4. the paper's quality index: second-highest over highest peak of the window's (background-
-   subtracted) mean spectrum, in [0, 1] (0 clean, 1 noise); the evidence that the mode was
-   excited at all: the expansion-to-compression energy ratio at the tracked line, since a
-   motored trace can look clean.
+Per block, vectorised over the cycles of a batch:
 
-The per-slice frequencies, raw (unpegged) mean pressures and volumes are returned; the
-mass (eq. 1) is formed after pegging by ``stages.trapped_mass``.
+1. The analysis window starts where the piston has travelled ``piston_travel`` of its stroke from TDC
+   (the bowl's distortion of the mode fades with the piston's distance) and ends ``evo_margin_deg``
+   before the metadata's EVO; the compression window mirrors it before TDC (after IVC). The search band
+   of the (1,0) mode is Draper's equation over the admissible effective k_b (a flat chamber's
+   1.8412 up to a deep bowl's) and the admissible gas temperatures of the window, with gamma(T, lambda)
+   at their extremes; candidates are looked for up to the (2,0) mode's band, so that a line can be
+   told from its neighbours. Slices are a duration (``slice_periods`` periods of the band's lowest
+   frequency) turned into samples at the batch's sampling rate.
+2. Both windows are high-passed (scipy sos Butterworth, zero phase) and cut into slices (scipy
+   ShortTimeFFT, Hann window); the compression window's mean spectrum is the cycle's non-acoustic
+   background (mount and passage lines, instrument noise are there as much as in the expansion, the
+   chamber mode is not), and its strongest lines are notched out.
+3. Per cycle the ``candidates`` strongest lines of the window's mean background-subtracted spectrum are
+   kept (not one peak), each with its frequency, amplitude, excitation ratio (expansion over
+   compression energy at the line), slope and per-slice frequencies (the peak within
+   ``track_tolerance`` of the line in each slice, refined by parabolic interpolation of the log spectrum).
+   Which line is the chamber's (1,0) mode is decided after pegging, in ``stages.trapped_mass``, with
+   the compression-stroke mass bracket.
+4. The paper's quality index: second-highest over highest peak of the window's mean excited spectrum
+   inside the (1,0) band, in [0, 1] (0 clean, 1 noise).
+
+The per-slice raw (unpegged) mean pressures and volumes are returned too; the mass (eq. 1) is formed
+after pegging by ``stages.trapped_mass``.
 """
 
 from __future__ import annotations
 
 import functools
-import warnings
+import math
 
 import numpy as np
 from pydantic import Field, field_validator
 from scipy import signal
 
-from .physics.geometry import EngineGeometry
+from .physics import gas
+from .physics.geometry import EngineGeometry, piston_distance_m
+from .physics.resonance import BESSEL_10, BESSEL_20, admissible_band_Hz
 from .registry import Params, stage
 
 _FS_GROUP = 0.04  # cycles whose sampling rates differ by < 4 % share one filter design
 
 
 class ResonanceParams(Params):
-    window_deg: tuple[float, float] = Field((90.0, 140.0), description="analysis window, deg aTDC")
-    reference_window_deg: tuple[float, float] = Field((-110.0, -40.0), description="compression window, deg")
-    band_Hz: tuple[float, float] = Field((3000.0, 14000.0), description="where the (1,0) line may be, Hz")
-    slice_samples: int = Field(128, ge=16, le=4096)
-    hop_samples: int = Field(32, ge=1, le=4096)
+    window_deg: tuple[float, float] | None = Field(None, description="analysis window, deg aTDC (default: from the "
+                                                   "piston travel and the metadata's EVO)")
+    reference_window_deg: tuple[float, float] | None = Field(None, description="compression window, deg (default: "
+                                                             "the analysis window mirrored before TDC, after IVC)")
+    band_Hz: tuple[float, float] | None = Field(None, description="where the (1,0) line may be, Hz (default: from the "
+                                                "bore, k_b_range and gas_temperature_range_K)")
+    k_b_range: tuple[float, float] = Field((BESSEL_10, 2.6), description="admissible effective k_b of the (1,0) mode: "
+                                           "a flat chamber's root up to a deep bowl's (25-40 % above near TDC)")
+    gas_temperature_range_K: tuple[float, float] = Field((400.0, 2300.0), description="admissible mean gas "
+                                                         "temperature in the analysis window, K")
+    piston_travel: float = Field(0.5, gt=0.05, lt=0.95, description="the window starts at this share of the stroke from TDC")
+    evo_margin_deg: float = Field(10.0, ge=0.0, le=60.0, description="the window ends this far before EVO")
+    slice_periods: float = Field(6.0, ge=2.0, le=50.0, description="slice length in periods of the band's lowest frequency")
+    hop_fraction: float = Field(0.25, gt=0.0, le=1.0, description="hop between slices, share of the slice")
+    max_slices: int = Field(16, ge=1, le=64, description="slices per cycle at most (the hop grows instead)")
+    candidates: int = Field(4, ge=1, le=8, description="strongest lines kept per cycle")
+    line_separation: float = Field(0.08, gt=0.0, lt=0.5, description="relative distance between two lines")
+    track_tolerance: float = Field(0.12, gt=0.0, lt=0.5, description="a slice's peak is searched this close to its line (relative)")
     highpass_order: int = Field(4, ge=1, le=10)
-    peak_exclusion_Hz: float = Field(600.0, gt=0.0, description="half-width around the first peak ignored for the second")
-    notch_background_lines: int = Field(1, ge=0, le=3, description="strongest compression-stroke lines notched out")
+    notch_background_lines: int = Field(2, ge=0, le=4, description="strongest compression-stroke lines notched out")
+    background_factor: float = Field(2.0, ge=1.0, le=10.0, description="what combustion excited: the expansion "
+                                     "spectrum less this many times the compression stroke's mean spectrum")
     notch_q: float = Field(12.0, gt=1.0, le=100.0, description="quality factor of those notches")
     notch_prominence: float = Field(4.0, ge=1.0, description="a line must stand this far above the band's mean level")
 
-    @field_validator("window_deg", "reference_window_deg", "band_Hz")
+    @field_validator("window_deg", "reference_window_deg", "band_Hz", "k_b_range", "gas_temperature_range_K")
     @classmethod
     def _ordered(cls, v):
-        if not v[0] < v[1]:
+        if v is not None and not v[0] < v[1]:
             raise ValueError("must be (low, high) with low < high")
         return v
 
@@ -158,80 +184,185 @@ def _refine(spec: np.ndarray, k: np.ndarray) -> np.ndarray:
     return k + np.clip(shift, -0.5, 0.5)
 
 
-@stage("resonance", kind="cycle", params=ResonanceParams, inputs=("batch", "engine"), outputs=("resonance",), version="1")
+@functools.lru_cache(maxsize=64)
+def _travel_angle_deg(stroke_m: float, conrod_m: float, travel: float) -> float:
+    """Crank angle after TDC (deg) where the piston is ``travel`` of its stroke below TDC."""
+    theta = np.linspace(0.0, 180.0, 18001)
+    x = piston_distance_m(theta, stroke_m, conrod_m) / stroke_m
+    return float(theta[np.searchsorted(x, travel)])
+
+
+def band_from_engine_Hz(engine: EngineGeometry, params: ResonanceParams) -> tuple[float, float]:
+    """The (1,0) mode's admissible band, Hz: the user's ``band_Hz``, else Draper over ``k_b_range`` and
+    ``gas_temperature_range_K`` with gamma at the extremes (lean air at the coolest, stoichiometric
+    products at the hottest), R of the paper's mixture."""
+    if params.band_Hz is not None:
+        return params.band_Hz
+    T = params.gas_temperature_range_K
+    gamma_hot = float(gas.gamma_from_lambda(T[1], 1.0))
+    gamma_cold = float(gas.gamma_from_lambda(T[0], 1e3))
+    return admissible_band_Hz(engine.bore_m, params.k_b_range, T, (gamma_hot, gamma_cold), gas.R_MIXTURE_PAPER_J_PER_KG_K)
+
+
+def windows_deg(engine: EngineGeometry, params: ResonanceParams, slice_deg: float):
+    """(analysis, compression) windows in deg aTDC for slices of ``slice_deg``: from the metadata unless given.
+
+    The analysis window runs from the piston travel angle to EVO less the margin, reaching back towards TDC
+    (not before 20 deg) when that is shorter than two slices; the compression window mirrors it, after IVC."""
+    if params.window_deg is not None:
+        win = params.window_deg
+    else:
+        end = engine.evo_deg - params.evo_margin_deg
+        start = _travel_angle_deg(engine.stroke_m, engine.conrod_m, params.piston_travel)
+        start = min(start, end - 2.0 * slice_deg)
+        win = (max(start, 20.0), end)
+    if params.reference_window_deg is not None:
+        ref = params.reference_window_deg
+    else:
+        lo, hi = max(-win[1], engine.ivc_deg + 5.0), -win[0]
+        hi = max(hi, min(lo + 2.0 * slice_deg, -20.0))
+        ref = (lo, hi)
+    return win, ref
+
+
+def _even(x: float) -> int:
+    return max(16, 2 * int(round(0.5 * x)))
+
+
+def layout(batch, engine: EngineGeometry, params: ResonanceParams):
+    """What the resonance analyses in a batch: the (1,0) band and the candidates' top (Hz), the analysis window
+    (deg) and both windows' sample masks, the slice length and hop (samples, from durations at the batch's
+    median sampling rate; at most ``max_slices`` slices)."""
+    theta = batch.theta_deg
+    fs = 1.0 / (batch.duration_s / batch.n_samples)
+    band = band_from_engine_Hz(engine, params)
+    cand_hi = band[1] * BESSEL_20 / BESSEL_10  # candidates up to the (2,0) mode's band
+    fs_ref = float(np.median(fs)) if len(batch) else 1.0
+    slice_n = _even(params.slice_periods / band[0] * fs_ref)
+    win_deg, ref_deg = windows_deg(engine, params, slice_n * batch.resolution_deg)
+    win = (theta >= win_deg[0]) & (theta < win_deg[1])
+    ref = (theta >= ref_deg[0]) & (theta < ref_deg[1])
+    slice_n = min(slice_n, 2 * (int(win.sum()) // 2), 2 * (int(ref.sum()) // 2))
+    if slice_n < 16:
+        raise ValueError(f"the windows {win_deg} and {ref_deg} deg hold fewer than 16 samples at "
+                         f"{batch.resolution_deg} deg resolution")
+    hop = max(1, int(round(slice_n * params.hop_fraction)))
+    if 1 + (int(win.sum()) - slice_n) // hop > params.max_slices and params.max_slices > 1:
+        hop = math.ceil((int(win.sum()) - slice_n) / (params.max_slices - 1))
+    return band, cand_hi, win_deg, win, ref, slice_n, hop
+
+
+@stage("resonance", kind="cycle", params=ResonanceParams, inputs=("batch", "engine"), outputs=("resonance",), version="2")
 def resonance(batch, engine: EngineGeometry, params: ResonanceParams) -> dict[str, np.ndarray]:
-    """Per cycle: per-slice resonant frequency (Hz), raw pressure (bar) and volume (m^3) at the
-    slice centres, the quality index, the excitation ratio and the tracked line's frequency and slope."""
+    """Per cycle: the candidate lines (Hz), their amplitudes, excitation ratios, slopes and per-slice
+    frequencies (Hz), the raw pressure (bar) and volume (m^3) at the slice centres, the quality index and
+    the admissible ranges the choice among the lines uses."""
     theta = batch.theta_deg
     fs = 1.0 / (batch.duration_s / batch.n_samples)  # samples per second of each block
     p = batch.samples  # float32; the windows are converted, not the block
     n = len(batch)
-    win = (theta >= params.window_deg[0]) & (theta < params.window_deg[1])
-    ref = (theta >= params.reference_window_deg[0]) & (theta < params.reference_window_deg[1])
-    if win.sum() < params.slice_samples or ref.sum() < params.slice_samples:
-        raise ValueError(f"the windows hold fewer than {params.slice_samples} samples at "
-                         f"{batch.resolution_deg} deg resolution")
-    cutoff = 0.7 * params.band_Hz[0]
+    K = params.candidates
+    band, cand_hi, win_deg, win, ref, slice_n, hop = layout(batch, engine, params)
+    cutoff = 0.7 * band[0]
     p_win = np.nan_to_num(p[:, win].astype(np.float64), copy=False)
-    xr = filtered_window(np.nan_to_num(p[:, ref].astype(np.float64), copy=False), fs, cutoff, params.highpass_order, [], params.notch_q)
-    lines = background_lines_Hz(xr, fs, params.band_Hz, params.notch_background_lines, params.notch_prominence)
+    p_ref = np.nan_to_num(p[:, ref].astype(np.float64), copy=False)
+    xr = filtered_window(p_ref, fs, cutoff, params.highpass_order, [], params.notch_q)
+    lines = background_lines_Hz(xr, fs, (band[0], cand_hi), params.notch_background_lines, params.notch_prominence)
     x = filtered_window(p_win, fs, cutoff, params.highpass_order, lines, params.notch_q)
     if lines:
-        xr = filtered_window(np.nan_to_num(p[:, ref].astype(np.float64), copy=False), fs, cutoff, params.highpass_order, lines, params.notch_q)
-    spec, f_norm, centres = stft_slices(x, params.slice_samples, params.hop_samples)  # (n, F, S)
-    spec_ref, _, _ = stft_slices(xr, params.slice_samples, params.hop_samples)
+        xr = filtered_window(p_ref, fs, cutoff, params.highpass_order, lines, params.notch_q)
+    spec, f_norm, centres = stft_slices(x, slice_n, hop)  # (n, F, S)
+    spec_ref, _, _ = stft_slices(xr, slice_n, hop)
+    centres = centres[: params.max_slices]
+    spec = spec[:, :, : params.max_slices]
+    S = centres.size
     background = spec_ref.mean(axis=2, keepdims=True)  # the cycle's non-acoustic lines
-    excited = np.clip(spec - background, 0.0, None)
+    excited = np.clip(spec - params.background_factor * background, 0.0, None)
 
     f_Hz = f_norm[None, :] * fs[:, None]  # (n, F)
-    in_band = (f_Hz >= params.band_Hz[0]) & (f_Hz <= params.band_Hz[1])
-    masked = np.where(in_band[:, :, None], excited, 0.0)
-    k = np.argmax(masked, axis=1)  # (n, S)
-    peak = np.take_along_axis(masked, k[:, None, :], axis=1)[:, 0, :]
-    k_ref = _refine(np.where(in_band[:, :, None], spec, 1e-30), k)
     step = f_Hz[:, 1] - f_Hz[:, 0]
-    f_slice = f_Hz[:, :1] + k_ref * step[:, None]
-    f_slice = np.where(peak > 0.0, f_slice, np.nan)
-
-    # quality index on the window's mean excited spectrum: second-highest over highest peak
-    mean = masked.mean(axis=2)
-    k1 = np.argmax(mean, axis=1)
-    first = mean[np.arange(n), k1]
-    far = np.abs(f_Hz - f_Hz[np.arange(n), k1][:, None]) > params.peak_exclusion_Hz
+    rows = np.arange(n)
+    searchable = (f_Hz >= band[0]) & (f_Hz <= np.minimum(cand_hi, 0.45 * fs)[:, None])
+    mean = excited.mean(axis=2)  # (n, F)
     local_max = np.zeros_like(mean, dtype=bool)
-    local_max[:, 1:-1] = (mean[:, 1:-1] >= mean[:, :-2]) & (mean[:, 1:-1] >= mean[:, 2:])
-    second = np.where(far & local_max & in_band, mean, 0.0).max(axis=1)
-    quality = np.where(first > 0.0, np.clip(second / np.where(first > 0, first, 1.0), 0.0, 1.0), 1.0)
-    # excitation: expansion over compression energy around the tracked line
-    near = np.abs(f_Hz - f_Hz[np.arange(n), k1][:, None]) <= params.peak_exclusion_Hz
-    e_exp = np.where(near, spec.mean(axis=2) ** 2, 0.0).sum(axis=1)
-    e_ref = np.where(near, background[:, :, 0] ** 2, 0.0).sum(axis=1)
-    excitation = e_exp / np.maximum(e_ref, 1e-30)
+    local_max[:, 1:-1] = (mean[:, 1:-1] >= mean[:, :-2]) & (mean[:, 1:-1] > mean[:, 2:])
+    free = searchable & local_max & (mean > 0.0)
+    cand = np.full((n, K), np.nan)
+    amp = np.zeros((n, K))
+    mean_full = spec.mean(axis=2)
+    for c in range(K):  # K strongest lines, each at least line_separation from the others
+        k = np.argmax(np.where(free, mean, 0.0), axis=1)
+        a = mean[rows, k]
+        got = free[rows, k]
+        f_c = f_Hz[:, 0] + _refine(mean[:, :, None], k[:, None])[:, 0] * step
+        cand[:, c] = np.where(got, f_c, np.nan)
+        amp[:, c] = np.where(got, a, 0.0)
+        free &= ~(np.abs(f_Hz - np.where(got, f_c, -1.0)[:, None]) <= params.line_separation * np.where(got, f_c, 0.0)[:, None])
 
-    first_index = np.flatnonzero(win)[0]
-    idx = first_index + centres
-    theta_c = theta[idx]
-    V_c = engine.volume_m3(theta_c)
-    # slice-mean raw pressure (the mass needs p at the slice: averaged over its own length)
-    p_mean = _window_means(p_win, centres, params.slice_samples)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # a cycle without any line: NaN
-        tracked = np.nanmedian(f_slice, axis=1) if n else np.zeros(0)
-    ok = np.isfinite(f_slice)
-    slope = _slope(theta_c, f_slice)
+    # prominence: each line's mean amplitude over the compression stroke's median level in the band (its noise floor)
+    masked_bg = np.where(searchable, background[:, :, 0], np.nan)
+    floor = np.nanmedian(masked_bg, axis=1) if n and searchable.any() else np.full(n, np.nan)
+    prominence = np.zeros((n, K))
+    for c in range(K):
+        k = np.clip(np.round(np.nan_to_num(cand[:, c]) / np.where(step > 0, step, 1.0)).astype(int), 0, mean_full.shape[1] - 1)
+        prominence[:, c] = np.where(np.isfinite(cand[:, c]), mean_full[rows, k] / np.maximum(floor, 1e-30), 0.0)
+
+    # per slice and candidate: the peak near the line
+    theta_c = theta[np.flatnonzero(win)[0] + centres]
+    f_slices = np.full((n, K, params.max_slices), np.nan)
+    excitation = np.zeros((n, K))
+    slope = np.full((n, K), np.nan)
+    for c in range(K):
+        fc = cand[:, c]
+        near = np.abs(f_Hz - np.nan_to_num(fc)[:, None]) <= params.track_tolerance * np.nan_to_num(fc)[:, None]
+        masked = np.where(near[:, :, None], excited, 0.0)
+        k = np.argmax(masked, axis=1)  # (n, S)
+        peak = np.take_along_axis(masked, k[:, None, :], axis=1)[:, 0, :]
+        f_sl = f_Hz[:, :1] + _refine(np.where(near[:, :, None], spec, 1e-30), k) * step[:, None]
+        f_slices[:, c, :S] = np.where((peak > 0.0) & np.isfinite(fc)[:, None], f_sl, np.nan)
+        close = np.abs(f_Hz - np.nan_to_num(fc)[:, None]) <= np.maximum(0.5 * params.line_separation * np.nan_to_num(fc),
+                                                                       step)[:, None]
+        e_exp = np.where(close, mean_full**2, 0.0).sum(axis=1)
+        e_ref = np.where(close, background[:, :, 0] ** 2, 0.0).sum(axis=1)
+        excitation[:, c] = np.where(np.isfinite(fc), e_exp / np.maximum(e_ref, 1e-30), 0.0)
+        slope[:, c] = _slope(theta_c, f_slices[:, c, :S])
+
+    # the paper's quality index inside the (1,0) band: second-highest over highest peak
+    in10 = (f_Hz >= band[0]) & (f_Hz <= band[1]) & local_max
+    k1 = np.argmax(np.where(in10, mean, 0.0), axis=1)
+    first = np.where(in10, mean, 0.0)[rows, k1]
+    f1 = f_Hz[rows, k1]
+    far = np.abs(f_Hz - f1[:, None]) > params.line_separation * f1[:, None]
+    second = np.where(far & in10, mean, 0.0).max(axis=1)
+    quality = np.where(first > 0.0, np.clip(second / np.where(first > 0, first, 1.0), 0.0, 1.0), 1.0)
+
+    V_c = np.full(params.max_slices, np.nan)
+    V_c[:S] = engine.volume_m3(theta_c)
+    th = np.full(params.max_slices, np.nan)
+    th[:S] = theta_c
+    p_mean = np.full((n, params.max_slices), np.nan)
+    p_mean[:, :S] = _window_means(p_win, centres, slice_n)
     return {
         "cylinder": np.full(n, batch.cylinder, dtype=np.int64),
         "log_time_ns": batch.log_time_ns,
-        "f_slices_Hz": f_slice,
+        "lines_Hz": cand,
+        "lines_amplitude_bar": amp,
+        "lines_excitation": excitation,
+        "lines_prominence": prominence,
+        "lines_slope_Hz_per_deg": slope,
+        "lines_f_slices_Hz": f_slices.reshape(n, K * params.max_slices),
+        "f_slices_Hz": f_slices[:, 0, :],  # the strongest line's, for inspection; trapped_mass decides
         "p_raw_slices_bar": p_mean,
         "v_slices_m3": np.broadcast_to(V_c, (n, V_c.size)).copy(),
-        "theta_slices_deg": np.broadcast_to(theta_c, (n, theta_c.size)).copy(),
+        "theta_slices_deg": np.broadcast_to(th, (n, th.size)).copy(),
         "quality": quality,
-        "excitation_ratio": excitation,
-        "line_Hz": tracked,
-        "line_slope_Hz_per_deg": slope,
-        "slices_found": ok.sum(axis=1),
-        "notched_Hz": np.full(n, lines[0] if lines else np.nan),
+        "independent_share": np.full(n, min(1.0, hop / slice_n)),  # slices overlap: independent ones per slice
+        "band_Hz": np.broadcast_to(np.array(band, dtype=float), (n, 2)).copy(),
+        "window_deg": np.broadcast_to(np.array(win_deg, dtype=float), (n, 2)).copy(),
+        "k_b_range": np.broadcast_to(np.array(params.k_b_range, dtype=float), (n, 2)).copy(),
+        "t_range_K": np.broadcast_to(np.array(params.gas_temperature_range_K, dtype=float), (n, 2)).copy(),
+        "notched_Hz": np.broadcast_to(np.array(lines + [np.nan] * (params.notch_background_lines - len(lines))),
+                                      (n, params.notch_background_lines)).copy(),  # the compression stroke's lines
     }
 
 

@@ -4,7 +4,7 @@ The chain reduces every block to a few numbers; an engineer checking a result wa
 blocks whole. This stage keeps every ``every_cycles``-th cycle of each cylinder (by the file's
 cycle counter; 1 keeps all, for ``--rrd full``): its samples, and the short-time spectrum of the
 resonance window (high-passed as the resonance stage does, Hann slices), as magnitudes up to
-``max_Hz``. About 30 kB per kept block at 0.1 deg.
+``max_Hz`` (the resonance's candidate band). About 30 kB per kept block at 0.1 deg.
 """
 
 from __future__ import annotations
@@ -14,17 +14,18 @@ from pydantic import Field
 
 from .physics.geometry import EngineGeometry
 from .registry import Params, stage
-from .resonance import ResonanceParams, filtered_window, stft_slices
+from .resonance import ResonanceParams, filtered_window, layout, stft_slices
 
 
 class TraceBlocksParams(Params):
     every_cycles: int = Field(250, ge=1, description="keep one cycle in this many per cylinder")
-    max_Hz: float = Field(20000.0, gt=0.0, description="top of the kept spectrogram")
+    max_Hz: float | None = Field(None, gt=0.0, description="top of the kept spectrogram, Hz (default: the top of "
+                                 "the resonance's candidate band)")
     spectrogram_bins: int = Field(64, ge=8, le=1024, description="frequency bins from 0 to max_Hz (a grid shared by all blocks)")
-    window_deg: tuple[float, float] = Field((90.0, 140.0), description="the window shown: keep it the resonance stage's")
 
 
-@stage("trace_blocks", kind="cycle", params=TraceBlocksParams, inputs=("batch", "engine"), outputs=("blocks",), version="1")
+@stage("trace_blocks", kind="cycle", params=TraceBlocksParams, inputs=("batch", "engine"), outputs=("blocks",),
+       version="2")
 def trace_blocks(batch, engine: EngineGeometry, params: TraceBlocksParams) -> dict[str, np.ndarray]:
     """Per kept cycle: ``cylinder``, ``log_time_ns``, ``samples_bar`` (raw), ``theta0_deg``, ``resolution_deg``, and
     the resonance window's spectrogram ``spectrogram`` (frequency x slice, flattened), its ``spec_f_Hz`` axis and
@@ -32,24 +33,26 @@ def trace_blocks(batch, engine: EngineGeometry, params: TraceBlocksParams) -> di
     to ``max_Hz``)."""
     keep = np.flatnonzero(batch.cycle % params.every_cycles == 0)
     n = keep.size
-    res = ResonanceParams(window_deg=params.window_deg)
-    theta = batch.theta_deg
-    win = (theta >= res.window_deg[0]) & (theta < res.window_deg[1])
+    res = ResonanceParams()  # the resonance stage's defaults: its window and slices for this engine and speed
     out = {"cylinder": np.full(n, batch.cylinder, dtype=np.int64), "log_time_ns": batch.log_time_ns[keep],
            "samples_bar": batch.samples[keep].astype(np.float32), "theta0_deg": np.full(n, batch.start_angle_deg),
            "resolution_deg": np.full(n, batch.resolution_deg)}
-    if win.sum() < res.slice_samples:
+    theta = batch.theta_deg
+    try:
+        band, cand_hi, _, win, _, slice_n, hop = layout(batch, engine, res)
+    except ValueError:
         return {**out, "spectrogram": np.zeros((n, 0), np.float32), "spec_bins": np.zeros(n, np.int64),
                 "spec_f_Hz": np.zeros((n, 0)), "spec_theta_deg": np.zeros((n, 0))}
     # a batch without a kept cycle still gives its columns their widths (one dummy row, then none)
     rows = keep if n else np.zeros(1, dtype=int)
     fs = 1.0 / (batch.duration_s[rows] / batch.n_samples)
-    x = filtered_window(np.nan_to_num(batch.samples[rows][:, win].astype(np.float64)), fs, 0.7 * res.band_Hz[0],
+    x = filtered_window(np.nan_to_num(batch.samples[rows][:, win].astype(np.float64)), fs, 0.7 * band[0],
                         res.highpass_order, [], res.notch_q)
-    spec, f_norm, centres = stft_slices(x, res.slice_samples, res.hop_samples)  # (n, F, S)
+    spec, f_norm, centres = stft_slices(x, slice_n, hop)  # (n, F, S)
+    max_Hz = params.max_Hz if params.max_Hz is not None else cand_hi
     # onto one frequency grid for every block (each block's bin spacing follows its own speed): linear interpolation
     bins = params.spectrogram_bins
-    f_grid = np.linspace(0.0, params.max_Hz, bins)
+    f_grid = np.linspace(0.0, max_Hz, bins)
     pos = np.clip(f_grid[None, :] / (fs[:, None] * (f_norm[1] - f_norm[0])), 0.0, f_norm.size - 1.0)  # (n, bins)
     lo = np.floor(pos).astype(int)
     hi = np.minimum(lo + 1, f_norm.size - 1)

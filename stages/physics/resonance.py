@@ -42,3 +42,23 @@ def polytropic_temperature_K(p_Pa, k1, k2):
     """Polytropic expansion temperature, K (eq. 3): T = k1 p^((k2 - 1) / k2), p in Pa."""
     k2 = np.asarray(k2, dtype=float)
     return np.asarray(k1) * np.asarray(p_Pa, dtype=float) ** ((k2 - 1.0) / k2)
+
+
+BESSEL_30 = float(jnp_zeros(3, 1)[0])  # 4.2012
+# The chamber modes a line may be read as, by name ("m,n"), with their roots.
+MODE_ROOTS = {"1,0": BESSEL_10, "2,0": BESSEL_20, "0,1": BESSEL_01, "3,0": BESSEL_30}
+
+
+def sound_speed_m_s(T_K, gamma, R_J_per_kg_K):
+    """Speed of sound of a perfect gas, m/s: c = sqrt(gamma R T)."""
+    return np.sqrt(np.asarray(gamma) * np.asarray(R_J_per_kg_K) * np.asarray(T_K))
+
+
+def admissible_band_Hz(bore_m: float, k_b_range, T_range_K, gamma_range, R_J_per_kg_K: float, root: float = BESSEL_10):
+    """Where a chamber mode of root ``root`` can lie, Hz: Draper (f = k_b c / (pi D)) at the lowest effective
+    k_b (``k_b_range`` is given for the (1,0) mode and scales with the root: a bowl shifts every mode alike) and the
+    coolest admissible gas (with the largest gamma), up to the highest k_b and the hottest gas (smallest gamma)."""
+    scale = root / BESSEL_10
+    lo = k_b_range[0] * scale * sound_speed_m_s(T_range_K[0], gamma_range[1], R_J_per_kg_K) / (np.pi * bore_m)
+    hi = k_b_range[1] * scale * sound_speed_m_s(T_range_K[1], gamma_range[0], R_J_per_kg_K) / (np.pi * bore_m)
+    return float(lo), float(hi)
