@@ -1,4 +1,4 @@
-"""The test-cell recording contract (version 1), as files shipped with the project.
+"""The test-cell recording contract (version 1.1), as files shipped with the project.
 
 The contract belongs to the test cell (`../shared/recording-format/` in the
 steering repository); copies live in ``ingest/contract/`` so that nothing is
@@ -65,7 +65,11 @@ CAN_PERIOD_S = {
     0x301: 0.100,
     0x302: 0.010,
     0x303: 0.010,
+    0x304: 0.100,
 }
+# Ids sent only by cells that have the equipment (contract 1.1: 0x304 TC_AirFuel, the laboratory air-flow and
+# fuel-mass meters); every other id is sent by every cell that records CAN.
+OPTIONAL_CAN_IDS = (0x304,)
 
 
 def contract_file(name: str) -> Path:

@@ -114,7 +114,8 @@ def _can_quality(rec, db, frames, q: dict, problems: list[Problem]) -> None:
         sel = np.flatnonzero(frames.frame_id == fid)
         name = f"0x{fid:X}"
         if sel.size == 0:
-            q["missing_frames"][name] = None
+            if fid not in contract.OPTIONAL_CAN_IDS:  # an optional id (0x304): this cell lacks the equipment
+                q["missing_frames"][name] = None
             continue
         order = sel  # file order: the logger's; after a clock step sorting by time would interleave
         t = frames.log_time_ns[order]
