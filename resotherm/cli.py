@@ -64,6 +64,8 @@ def simulate(
     bmep_bar: Annotated[float, typer.Option(help="free: load, BMEP in bar.")] = 8.0,
     started_at: Annotated[str, typer.Option(help="Start time written to the metadata (ISO 8601).")] = "2026-03-02T20:00:00Z",
     no_can: Annotated[bool, typer.Option("--no-can", help="Write a pressure-only recording (no CAN channel).")] = False,
+    lab_meters: Annotated[Optional[bool], typer.Option("--lab-meters/--no-lab-meters", help="The cell's laboratory air and "
+                                                        "fuel meters (CAN 0x304); default: on for steady and steps.")] = None,
     jobs: Annotated[int, typer.Option(help="Worker processes for the cycle physics (the file is identical for any value).")] = 1,
     quiet: Annotated[bool, typer.Option(help="No progress output.")] = False,
 ) -> None:
@@ -76,7 +78,7 @@ def simulate(
             record = run_simulation(SimulationOptions(
                 test=test, out=out, seed=seed, engine=engine, egr_mode=egr_mode, duration_s=duration_s, start_s=start_s, points=points,
                 window_s=window_s, settle_s=settle_s, compression=compression, faults=tuple(fault or ()),
-                speed_rpm=speed_rpm, bmep_bar=bmep_bar, started_at=started_at, can=not no_can, jobs=max(1, jobs),
+                speed_rpm=speed_rpm, bmep_bar=bmep_bar, started_at=started_at, can=not no_can, lab_meters=lab_meters, jobs=max(1, jobs),
                 progress=update))
     except (ValueError, OSError) as exc:
         if _state["debug"]:

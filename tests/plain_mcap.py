@@ -21,6 +21,8 @@ MCAP_MAGIC = b"\x89MCAP0\r\n"
 PRESSURE_TOPIC, CAN_TOPIC, AUTOMATION_TOPIC = "/indicating/pressure", "/can/frames", "/automation/point"
 CAN_PERIOD_S = {0x100: 0.010, 0x101: 0.010, 0x102: 0.010, 0x200: 0.100,
                 0x300: 0.100, 0x301: 0.100, 0x302: 0.010, 0x303: 0.010}
+# contract 1.1: sent only by cells with laboratory flow meters (0x304 TC_AirFuel); the others by every cell
+OPTIONAL_CAN_PERIOD_S = {0x304: 0.100}
 ALIVE_COUNTER_IDS = (0x100, 0x101, 0x102, 0x200)
 
 

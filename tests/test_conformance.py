@@ -25,6 +25,7 @@ from plain_mcap import (
     AUTOMATION_TOPIC,
     CAN_PERIOD_S,
     CAN_TOPIC,
+    OPTIONAL_CAN_PERIOD_S,
     MCAP_MAGIC,
     PRESSURE_TOPIC,
     attached_dbc,
@@ -43,6 +44,7 @@ ENGINE_KEYS = {"cylinders", "bore_mm", "stroke_mm", "conrod_mm", "compression_ra
 SETTINGS_KEYS = {"soi_deg", "egr_pct", "p_int_bar", "p_rail_bar"}
 POINT_KINDS = {"nominal", "SOI", "EGR", "p_int", "p_rail"}
 SAMPLES_PER_BLOCK = 7200
+STEADY_CELL_PERIOD_S = {**CAN_PERIOD_S, **OPTIONAL_CAN_PERIOD_S}  # a steady cell has the laboratory meters (0x304)
 
 
 # ---------------------------------------------------------------- reading (mcap, protobuf, cantools only)
@@ -177,7 +179,7 @@ def test_attached_dbc_is_plain_ascii_and_defines_contract_ids(rec):
     (att,) = [a for a in rec.attachments if a.name == "testcell.dbc"]
     att.data.decode("ascii")  # raises if not plain ASCII
     db = attached_dbc(rec)
-    assert {m.frame_id for m in db.messages} == set(CAN_PERIOD_S)
+    assert {m.frame_id for m in db.messages} == set(CAN_PERIOD_S) | set(OPTIONAL_CAN_PERIOD_S)
 
 
 def test_attached_dbc_equals_shared_contract_dbc_byte_for_byte(rec):
@@ -273,26 +275,26 @@ def test_alive_counter_increases_by_one_mod_16_without_gap(can_frames, frame_id)
     assert np.all((counters[1:] - counters[:-1]) % 16 == 1)
 
 
-@pytest.mark.parametrize("frame_id", sorted(CAN_PERIOD_S), ids=hex)
+@pytest.mark.parametrize("frame_id", sorted(STEADY_CELL_PERIOD_S), ids=hex)
 def test_can_id_median_period_within_5_percent_of_contract(can_frames, frame_id):
     t = can_frames.times[can_frames.ids == frame_id]
     assert t.size > 2, "every DBC id is present"
     period = np.median(np.diff(t)) * 1e-9
     # +-5 %: a transmitter's period tolerance; the simulator's jitter is far below it
-    assert period == pytest.approx(CAN_PERIOD_S[frame_id], rel=0.05)
+    assert period == pytest.approx(STEADY_CELL_PERIOD_S[frame_id], rel=0.05)
 
 
-@pytest.mark.parametrize("frame_id", sorted(CAN_PERIOD_S), ids=hex)
+@pytest.mark.parametrize("frame_id", sorted(STEADY_CELL_PERIOD_S), ids=hex)
 def test_can_id_frame_count_within_5_percent_of_duration_over_period(rec, can_frames, frame_id):
     count = int(np.count_nonzero(can_frames.ids == frame_id))
-    expected = file_span_s(rec) / CAN_PERIOD_S[frame_id]
+    expected = file_span_s(rec) / STEADY_CELL_PERIOD_S[frame_id]
     # +-5 %: the frame phase and the recording's edges change the count by one frame at most
     # (0.5 % of the slowest id over 18 s), a lost or doubled stream would be far off
     assert count == pytest.approx(expected, rel=0.05)
 
 
 def test_can_frames_carry_only_dbc_ids_in_a_healthy_file(can_frames):
-    assert set(can_frames.ids.tolist()) == set(CAN_PERIOD_S)
+    assert set(can_frames.ids.tolist()) == set(STEADY_CELL_PERIOD_S)
 
 
 # ---------------------------------------------------------------- automation

@@ -71,6 +71,7 @@ class SimulationOptions:
     bmep_bar: float = 8.0
     started_at: str = DEFAULT_STARTED_AT
     can: bool = True
+    lab_meters: bool | None = None  # 0x304 TC_AirFuel (contract 1.1); None: on for steady and steps, off for wltp and free
     jobs: int = 1
     chunk_size: int = 1 << 20
     progress: Callable[[float], None] | None = field(default=None, repr=False)
@@ -144,9 +145,11 @@ class CanSchedule:
     gaps: list[tuple[float, float, list[int]]]
 
 
-def _can_schedule(duration_s: float, rng: np.random.Generator, faults: FaultSet) -> CanSchedule:
+def _can_schedule(duration_s: float, rng: np.random.Generator, faults: FaultSet, optional_ids=()) -> CanSchedule:
     times, keep, counters = {}, {}, {}
     for fid, period in contract.CAN_PERIOD_S.items():
+        if fid in contract.OPTIONAL_CAN_IDS and fid not in optional_ids:
+            continue  # this cell lacks the equipment (0x304: laboratory flow meters)
         phase = rng.uniform(0.0005, period)
         n = max(0, int(np.floor((duration_s - phase) / period)) + 1)
         k = np.arange(n)
@@ -276,7 +279,14 @@ class _Recording:
             stuck = self.grid["Lambda"][np.argmax(bad)] if bad.any() else 0.0
             self.grid["Lambda"] = np.where(bad, stuck, self.grid["Lambda"])
             self.record["lambda_fault"] = {"start_s": t0 - rec0, "end_s": t1 - rec0, "stuck_value": float(stuck)}
-        self.schedule = _can_schedule(duration, rng_can, faults) if opt.can else None
+        from .sensors import lab_meter_signals, lab_meters_default
+
+        self.lab_meters = opt.can and (lab_meters_default(opt.test) if opt.lab_meters is None else bool(opt.lab_meters))
+        if self.lab_meters:  # 0x304 TC_AirFuel, its own random stream: every other signal stays as without the meters
+            self.grid.update(lab_meter_signals(engine, plant, np.random.default_rng(_seed(opt.seed, 0x304))))
+        self.record["lab_meters"] = self.lab_meters
+        self.schedule = (_can_schedule(duration, rng_can, faults, (0x304,) if self.lab_meters else ())
+                         if opt.can else None)
         self.unknown: dict[int, np.ndarray] = {}
         if opt.can and "unknown-can-id" in faults:
             rate = faults.value("unknown-can-id")
@@ -305,8 +315,9 @@ class _Recording:
         self.truth: dict[str, list] = {}
         self.series: dict[str, list] = {}
         self.counts = {"pressure": 0, "can": 0, "automation": 0}
-        self.can_sent = {fid: 0 for fid in contract.CAN_PERIOD_S}
-        self.can_dropped = {fid: 0 for fid in contract.CAN_PERIOD_S}
+        sent_ids = self.schedule.times_s if self.schedule is not None else contract.CAN_PERIOD_S  # the ids this cell sends
+        self.can_sent = {fid: 0 for fid in sent_ids}
+        self.can_dropped = {fid: 0 for fid in sent_ids}
         classes = contract.contract_message_classes()
         self.Pressure, self.Frame = classes[contract.PRESSURE_SCHEMA], classes[contract.CAN_SCHEMA]
 
