@@ -41,6 +41,10 @@ AMBIENT_DEGC = ("TC_ExhaustTemps", "AmbientTemp_degC")
 TURBINE_INLET_DEGC = ("TC_ExhaustTemps", "TurbineInletTemp_degC")
 EXHAUST_PRESSURE_KPA = ("TC_ExhaustTemps", "ExhaustPressure_kPa")
 BRAKE_TORQUE_NM = ("TC_Dyno", "BrakeTorque_Nm")
+# contract 1.1, optional: the cell's laboratory air-flow and fuel-mass meters (0x304)
+AIR_MASS_FLOW_REF_KG_H = ("TC_AirFuel", "AirMassFlowRef_kg_per_h")
+FUEL_MASS_FLOW_KG_H = ("TC_AirFuel", "FuelMassFlow_kg_per_h")
+REF_STATUS = ("TC_AirFuel", "RefStatus")
 
 
 def signal_at(can: dict | None, signal: tuple[str, str], t_s: np.ndarray) -> np.ndarray | None:
