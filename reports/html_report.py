@@ -230,6 +230,9 @@ def render_report(outputs: dict[str, Any], manifest: dict) -> str:
     test = meta.get("test") or {}
     name = summary.get("recording") or manifest.get("stem") or "recording"
     calibrated = "calibrated" if summary.get("calibrated") else "uncalibrated resonance"
+    calibrated += {"lab": " (k_b against the laboratory air and fuel meters)",  # which reference the calibration used
+                   "hot_film": " (k_b against the hot film + lambda only: a 5 % reference)"}.get(
+        summary.get("calibration_reference"), "")
     thermal = "calibrated" if summary.get("thermal_calibrated") else "uncalibrated thermal model"
     head = _kv_table([("test", f"{test.get('test_id', '-')} ({test.get('test_type', '-')}, EGR {test.get('egr_mode', '-')})"),
                       ("cell / engine", f"{test.get('cell_id', '-')} / {test.get('engine_id', '-')}"),

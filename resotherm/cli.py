@@ -363,8 +363,9 @@ def calibrate(
     pipeline: Annotated[Optional[Path], typer.Option(help="The pipeline file (default: ./pipeline.yaml).")] = None,
     cache: Annotated[Optional[Path], typer.Option(help="Stage cache folder.")] = None,
 ) -> None:
-    """Identify the engine's constants: the resonance calibration (effective k_b) on steady EGR-closed windows
-    against MAF + lambda, then the exhaust thermal model (k_w1 k_corr map, k_w2, k_wg, k_amb, thermocouple tau)
+    """Identify the engine's constants: the resonance calibration (effective k_b and its uncertainty) on steady
+    EGR-closed windows against the best mass reference present (the laboratory air and fuel meters of 0x304, else
+    MAF + lambda), then the exhaust thermal model (k_w1 k_corr map, k_w2, k_wg, k_amb, thermocouple tau)
     and the look-up table against the turbine-inlet thermocouple.
 
     Writes the stage parameters it sets, with units, the recordings used and the fit statistics.
@@ -385,9 +386,12 @@ def calibrate(
     except CalibrationError as exc:
         fail(", ".join(map(str, recordings)), "calibrate", str(exc), code=1)
     fit = doc["resonance"]["fit"]
-    typer.echo(f"{out}: k_b = {doc['resonance']['k_b_effective']['value']:.4f} "
-               f"(factor {doc['resonance']['k_b_factor']['value']:.4f} on 1.8412) from {fit['cycles']} cycles in "
-               f"{fit['windows']} windows; residual MAD {100 * fit['residual_mad']:.1f} %")
+    res = doc["resonance"]
+    typer.echo(f"{out}: k_b = {res['k_b_effective']['value']:.4f} "
+               f"(factor {res['k_b_factor']['value']:.4f} on 1.8412, u {100 * res['k_b_factor_u']['value']:.2f} %) "
+               f"from {fit['cycles']} cycles in {fit['windows']} windows against the "
+               f"{'laboratory meters' if res['reference_source'] == 'lab' else 'hot film + lambda'}; "
+               f"residual MAD {100 * fit['residual_mad']:.1f} %")
     thermal = doc.get("thermal", {})
     if thermal.get("identified"):
         tf = thermal["fit"]

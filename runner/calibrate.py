@@ -1,12 +1,20 @@
 """``resotherm calibrate``: identify the engine's constants from reference recordings.
 
 The resonance calibration (the first paper's reference [28]; ``../shared/method-notes.md``):
-on steady windows of recordings with the EGR valve closed, the sensors' mass m_air (1 + F_st /
-lambda) is a valid reference, and the effective Bessel constant k_b = factor * 1.8412 is chosen
-so that the median resonance mass over those windows equals it. The mass scales with
-gamma(T) k_b^2, T itself with 1 / (gamma k_b^2), so the factor is solved (brentq) rather than
-taken as a square root. The calibration file carries the stage parameters it sets, its units,
-the recordings used and the fit statistics; ``resotherm run --calibration`` applies it.
+on steady windows of recordings with the EGR valve closed, the mass entering the engine is a
+valid reference (``stages.sensor_mass``: ``mass_ref_kg``), and the effective Bessel constant
+k_b = factor * 1.8412 is chosen so that the median resonance mass over those windows equals it.
+The reference is the best one present: the laboratory air-flow and fuel-mass meters (contract
+1.1, 0x304; classes 1 % and 0.5 %) wherever any window has them, else the hot film + lambda
+(5 %); never the two mixed. The mass scales with gamma(T) k_b^2, T itself with 1 / (gamma k_b^2),
+so the factor is solved (brentq) rather than taken as a square root. Its relative standard
+uncertainty ``k_b_factor_u`` combines the scatter of the factor over the windows (its standard
+error: the windows are the independent repeats, the cycles of one window are not) with the
+reference's class (common to every window: it does not average out), divided by the mass's
+sensitivity to the factor (about 2: m ~ k_b^2). The calibration file carries the stage parameters
+it sets (``trapped_mass: {k_b_factor, k_b_factor_u}``, the reference for ``summary``), its units,
+the reference used and its stated accuracy, the recordings used and the fit statistics;
+``resotherm run --calibration`` applies it.
 
 The exhaust's thermal constants (first paper, section 4, "Model calibration") follow once the
 resonance is calibrated: the pipeline runs again with the new k_b, and on every recording with a
@@ -41,6 +49,14 @@ MASS_STAGE = "trapped_mass"
 VE_STAGE = "speed_density"
 THERMAL_STAGE = "thermal_model"
 LUT_STAGE = "lut_baseline"
+SENSOR_STAGE = "sensor_mass"
+SUMMARY_STAGE = "summary"
+REFERENCES = {
+    "lab": "metered air + fuel per cylinder and cycle from the laboratory air-flow and fuel-mass meters (0x304 TC_AirFuel, "
+           "RefStatus valid), steady windows, EGR closed; blind to residual gas",
+    "hot_film": "m_air (1 + F_st / lambda) from the hot-film meter and lambda, steady windows, EGR closed; blind to "
+                "residual gas",
+}
 
 
 class CalibrationError(Exception):
@@ -57,7 +73,8 @@ def _rescaled_mass(m1, T1, lam, factor: float, iterations: int = 6):
 
 
 def reference_cycles(out_root: Path, stems: list[str]) -> tuple[pl.DataFrame, list[dict]]:
-    """Valid cycles inside the steady windows of EGR-closed recordings, with their sensor mass."""
+    """Valid cycles inside the steady windows of EGR-closed recordings, with their references: ``mass_ref_kg``
+    (and its source and class) and the hot film's ``mass_sensor_kg`` (for the VE table)."""
     rows, used = [], []
     for stem in stems:
         folder = out_root / stem
@@ -71,10 +88,16 @@ def reference_cycles(out_root: Path, stems: list[str]) -> tuple[pl.DataFrame, li
         cycles = pl.read_parquet(folder / "cycles.parquet")
         cycles = cycles.join_where(windows.select("point_id", "t_start_s", "t_end_s"),
                                    pl.col("t_s") >= pl.col("t_start_s"), pl.col("t_s") <= pl.col("t_end_s"))
-        cycles = cycles.filter(pl.col("resonance_valid") & pl.col("mass_sensor_kg").is_not_null()
-                               & pl.col("mass_raw_kg").is_finite())
+        if "mass_ref_kg" not in cycles.columns:  # a pipeline whose sensor stage gives the hot film only
+            cycles = cycles.with_columns(pl.col("mass_sensor_kg").alias("mass_ref_kg"),
+                                         pl.when(pl.col("mass_sensor_kg").is_not_null()).then(pl.lit("hot_film"))
+                                         .alias("mass_ref_source"),
+                                         pl.lit(None, dtype=pl.Float64).alias("mass_ref_u_rel"))
+        cycles = cycles.filter(pl.col("resonance_valid") & pl.col("mass_raw_kg").is_finite()
+                               & (pl.col("mass_ref_kg").is_not_null() | pl.col("mass_sensor_kg").is_not_null()))
         rows.append(cycles.select("cylinder", "cycle", "point_id", "mass_raw_kg", "t_res_K", "lambda", "mass_sensor_kg",
-                                  "k_b", "speed_rpm", "p_int_bar", "rho_int_kg_m3").with_columns(pl.lit(stem).alias("recording")))
+                                  "mass_ref_kg", "mass_ref_source", "mass_ref_u_rel", "k_b", "speed_rpm", "p_int_bar",
+                                  "rho_int_kg_m3").with_columns(pl.lit(stem).alias("recording")))
         used.append({"recording": stem, "used": True, "engine_id": test.get("engine_id"), "windows": windows.height,
                      "cycles": cycles.height})
     if not rows or sum(r.height for r in rows) == 0:
@@ -82,9 +105,23 @@ def reference_cycles(out_root: Path, stems: list[str]) -> tuple[pl.DataFrame, li
     return pl.concat(rows), used
 
 
-def solve_factor(ref: pl.DataFrame) -> dict:
+def choose_reference(ref: pl.DataFrame) -> tuple[str, pl.DataFrame]:
+    """The best reference present and its cycles: the lab meters' wherever any window has them, else the hot
+    film's (the two are never mixed: one reference, one stated accuracy)."""
+    for source in REFERENCES:
+        chosen = ref.filter(pl.col("mass_ref_source") == source)
+        if chosen.height:
+            return source, chosen
+    raise CalibrationError("no cycle with a mass reference (laboratory meters or hot film + lambda) in a steady "
+                           "window of an EGR-closed recording: nothing to calibrate on")
+
+
+def solve_factor(ref: pl.DataFrame, u_reference: float | None = None) -> dict:
+    """The k_b factor whose median resonance mass over ``ref`` equals its ``mass_ref_kg``, the same per window,
+    and the factor's relative standard uncertainty from both (``u_reference``: the reference's relative
+    standard uncertainty, common to all windows; None: its median ``mass_ref_u_rel``)."""
     m1, T1, lam = (ref[c].to_numpy() for c in ("mass_raw_kg", "t_res_K", "lambda"))
-    m_ref = ref["mass_sensor_kg"].to_numpy()
+    m_ref = ref["mass_ref_kg"].to_numpy()
     base = float(ref["k_b"][0]) / BESSEL_10
 
     def solve(sel) -> float:
@@ -99,12 +136,28 @@ def solve_factor(ref: pl.DataFrame) -> dict:
     windows = [point == p for p in np.unique(point)]
     point_ratios = [float(np.median(ratio[s])) for s in windows]
     point_factors = [solve(s) for s in windows]
+    residual_mad = float(1.4826 * np.median(np.abs(ratio - 1.0)))
+    # d ln m / d ln factor at the solution: 2 from k_b^2, a little more as gamma(T) rises when T falls
+    step = 1e-3
+    exponent = float(np.log(np.median(_rescaled_mass(m1, T1, lam, factor * (1.0 + step))
+                                      / _rescaled_mass(m1, T1, lam, factor))) / np.log1p(step))
+    W = len(point_factors)
+    # the windows are the repeats: their factors' standard error (one window: its cycles' spread, undivided)
+    u_scatter = (float(np.std(point_factors, ddof=1) / np.sqrt(W) / factor) if W > 1 else residual_mad / exponent)
+    u_ref_mass = float(np.nanmedian(ref["mass_ref_u_rel"].cast(pl.Float64).to_numpy())) if u_reference is None else u_reference
+    u_ref_mass = u_ref_mass if np.isfinite(u_ref_mass) else 0.0
+    u_ref = u_ref_mass / exponent  # m ~ factor^exponent: a reference error u_m is a factor error u_m / exponent
     return {
         "k_b_factor": float(factor * base),
         "k_b_effective": float(factor * base * BESSEL_10),
+        "k_b_factor_u": float(np.hypot(u_scatter, u_ref)),
+        "u_scatter": u_scatter,
+        "u_reference": u_ref,
+        "u_reference_mass": u_ref_mass,
+        "mass_exponent": exponent,
         "cycles": int(ref.height),
-        "windows": len(point_factors),
-        "residual_mad": float(1.4826 * np.median(np.abs(ratio - 1.0))),
+        "windows": W,
+        "residual_mad": residual_mad,
         "window_ratio_std": float(np.std(point_ratios, ddof=1)) if len(point_ratios) > 1 else None,
         "factor_window_std": float(np.std(point_factors, ddof=1)) if len(point_factors) > 1 else None,
     }
@@ -115,7 +168,7 @@ def fit_volumetric_efficiency(ref: pl.DataFrame, swept_m3: float) -> dict:
     steady windows (one median per window: the windows weigh alike), EGR closed so m_air is the charge."""
     from stages.speed_density import TERMS, ve_terms
 
-    per = (ref.filter(pl.col("rho_int_kg_m3").is_not_null())
+    per = (ref.filter(pl.col("rho_int_kg_m3").is_not_null() & pl.col("mass_sensor_kg").is_not_null())
            .with_columns((pl.col("mass_sensor_kg") / (1.0 + gas.F_STOICH / pl.col("lambda"))
                           / (pl.col("rho_int_kg_m3") * swept_m3)).alias("ve"))
            .group_by("recording", "point_id").agg(pl.col("ve").median(), pl.col("speed_rpm").median(),
@@ -205,12 +258,27 @@ def identify_thermal(pipeline: Pipeline, found: list) -> tuple[dict, dict]:
     return stage_params, section
 
 
+def reference_accuracy(pipeline: Pipeline, source: str, u_rel: float) -> dict:
+    """The stated accuracy of the reference ``source``: its classes (``sensor_mass``'s parameters) and the
+    relative standard uncertainty of the mass they give (median over the cycles used)."""
+    from stages.sensor_mass import SensorMassParams
+
+    p = pipeline.stages[SENSOR_STAGE].params if SENSOR_STAGE in pipeline.stages else SensorMassParams()
+    classes = ({"air": p.lab_air_class, "fuel": p.lab_fuel_class} if source == "lab" else {"hot_film": p.hot_film_class})
+    return {"classes": classes, "unit": "relative to reading",
+            "distribution": "uniform within the class bound: u = bound / sqrt(3)",
+            "u_rel": u_rel, "u_rel_meaning": "relative standard uncertainty of the reference mass (lab: air and fuel "
+                                             "weighted by their shares of the mass)"}
+
+
 def calibrate(pipeline: Pipeline, recordings: list[Path], out: Path, cache_root: str | None, tool_version: str) -> dict:
     """Run the uncalibrated pipeline on ``recordings``, solve the calibration, write ``out`` (YAML)."""
     from stages.physics.geometry import EngineGeometry
 
     reset = {st: {"k_b_factor": 1.0} if st == MASS_STAGE else {"ve_coefficients": ()}
              for st in (MASS_STAGE, VE_STAGE) if st in pipeline.stages}
+    if MASS_STAGE in reset and "k_b_factor_u" in type(pipeline.stages[MASS_STAGE].params).model_fields:
+        reset[MASS_STAGE]["k_b_factor_u"] = 0.0
     uncal = pipeline.with_overrides(reset)
     with tempfile.TemporaryDirectory() as tmp:
         summary = run_batch(uncal, recordings, Path(tmp), RunOptions(cache_root=cache_root, tool_version=tool_version))
@@ -225,9 +293,12 @@ def calibrate(pipeline: Pipeline, recordings: list[Path], out: Path, cache_root:
             swept = EngineGeometry.from_metadata(meta.get("engine", {})).swept_volume_m3
         except ValueError as exc:
             raise CalibrationError(f"{first}: {exc}") from None
-        fit = solve_factor(ref)
+        source, chosen = choose_reference(ref)
+        fit = solve_factor(chosen)
         ve = fit_volumetric_efficiency(ref, swept)
-        stage_params = {MASS_STAGE: {"k_b_factor": round(fit["k_b_factor"], 6)}}
+        stage_params = {MASS_STAGE: {"k_b_factor": round(fit["k_b_factor"], 6), "k_b_factor_u": round(fit["k_b_factor_u"], 6)}}
+        if SUMMARY_STAGE in pipeline.stages and "calibration_reference" in type(pipeline.stages[SUMMARY_STAGE].params).model_fields:
+            stage_params[SUMMARY_STAGE] = {"calibration_reference": source}
         if ve["identified"] and VE_STAGE in pipeline.stages:
             stage_params[VE_STAGE] = {"ve_coefficients": [round(c, 8) for c in ve["coefficients"]]}
         thermal_section = {"identified": False, "why": "the pipeline has no thermal_model stage"}
@@ -256,8 +327,17 @@ def calibrate(pipeline: Pipeline, recordings: list[Path], out: Path, cache_root:
         "resonance": {
             "k_b_factor": {"value": fit["k_b_factor"], "unit": "-", "meaning": "k_b = factor * 1.8412 (the (1,0) root)"},
             "k_b_effective": {"value": fit["k_b_effective"], "unit": "-"},
-            "reference": "m_air (1 + F_st / lambda) from the hot-film meter and lambda, steady windows, EGR closed",
+            "k_b_factor_u": {"value": fit["k_b_factor_u"], "unit": "-",
+                             "meaning": "relative standard uncertainty of k_b_factor: the windows' standard error and "
+                                        "the reference's class, combined in quadrature",
+                             "scatter": fit["u_scatter"], "reference": fit["u_reference"],
+                             "mass_exponent": fit["mass_exponent"]},
+            "reference": REFERENCES[source],
+            "reference_source": source,
+            "reference_accuracy": reference_accuracy(pipeline, source, fit["u_reference_mass"]),
             "fit": {k: fit[k] for k in ("cycles", "windows", "residual_mad", "window_ratio_std", "factor_window_std")},
+            "not_used": {s: int((ref["mass_ref_source"] == s).sum()) for s in REFERENCES if s != source
+                         and (ref["mass_ref_source"] == s).any()},
         },
         "volumetric_efficiency": {**ve, "unit": "-", "speed_unit": "krpm", "pressure_unit": "bar",
                                   "reference": "m_air / (rho_int V_d), hot-film air mass, EGR closed"},

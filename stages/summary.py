@@ -10,7 +10,16 @@ from __future__ import annotations
 import numpy as np
 import polars as pl
 
-from .registry import NoParams, stage
+from typing import Literal, Optional
+
+from pydantic import Field
+
+from .registry import Params, stage
+
+
+class SummaryParams(Params):
+    calibration_reference: Optional[Literal["lab", "hot_film"]] = Field(
+        None, description="the mass reference the k_b calibration used (set by resotherm calibrate; null: none recorded)")
 
 
 def _share(values: pl.Series) -> float | None:
@@ -30,10 +39,10 @@ def thermal_keys(errors: dict, points: pl.DataFrame) -> dict:
             "correlation": model.get("correlation")}
 
 
-@stage("summary", kind="table", params=NoParams, inputs=("cycles", "metadata", "info", "points", "errors", "thermocouple",
+@stage("summary", kind="table", params=SummaryParams, inputs=("cycles", "metadata", "info", "points", "errors", "thermocouple",
                                                          "temperatures"), outputs=("summary",), version="2")
 def summary(cycles: pl.DataFrame, metadata: dict, info: dict, points: pl.DataFrame, errors: dict, thermocouple: dict,
-            temperatures: pl.DataFrame, params: NoParams) -> dict:
+            temperatures: pl.DataFrame, params: SummaryParams) -> dict:
     """Cycles seen, the valid and outlier shares, CAN gaps, calibration state, the error table's totals,
     the transient criteria and the thermocouple's diagnosis."""
     quality = info.get("quality", {}) or {}
@@ -53,6 +62,7 @@ def summary(cycles: pl.DataFrame, metadata: dict, info: dict, points: pl.DataFra
         **thermal_keys(errors, points),
         "calibrated": bool(cycles["calibrated"].any()) if "calibrated" in cycles.columns and cycles.height else False,
         "k_b": float(cycles["k_b"][0]) if "k_b" in cycles.columns and cycles.height else None,
+        "calibration_reference": params.calibration_reference,  # "hot_film": the 5 % reference, not the lab meters
         "pegging": sorted(set(cycles["pegging"].to_list())) if "pegging" in cycles.columns else [],
         "problems": len(info.get("problems", [])),
         "can": has_can,
