@@ -24,8 +24,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from stages.physics import gas, geometry
+from stages.physics import gas
 
+from . import slider_crank
 from .engine import Engine
 
 COARSE_STEP_DEG = 0.5
@@ -157,8 +158,8 @@ def solve_cycles(engine: Engine, x: CycleInputs, heat_loss: bool = True) -> Cycl
     wall_scale = h.woschni_scale if heat_loss else 0.0
     B = x.speed_rpm.shape[0]
     theta = np.arange(-360.0, 360.0 + 1e-9, COARSE_STEP_DEG)
-    V = geometry.cylinder_volume_m3(theta, g.bore_m, g.stroke_m, g.conrod_m, g.compression_ratio)
-    area = geometry.chamber_wall_area_m2(theta, g.bore_m, g.stroke_m, g.conrod_m, g.compression_ratio, 1.15)
+    V = slider_crank.cylinder_volume_m3(theta, g.bore_m, g.stroke_m, g.conrod_m, g.compression_ratio)
+    area = slider_crank.chamber_wall_area_m2(theta, g.bore_m, g.stroke_m, g.conrod_m, g.compression_ratio, 1.15)
     Vd = g.swept_volume_m3
     n = x.speed_rpm
     deg_per_s = 6.0 * n
@@ -291,7 +292,7 @@ def solve_cycles(engine: Engine, x: CycleInputs, heat_loss: bool = True) -> Cycl
     # gas exchange: intake stroke after the overlap, then up to IVC
     pre = theta < g.ivc_deg
     th_pre = theta[pre]
-    dV = geometry.cylinder_volume_derivative_m3_per_deg(th_pre, g.bore_m, g.stroke_m, g.conrod_m)
+    dV = slider_crank.cylinder_volume_derivative_m3_per_deg(th_pre, g.bore_m, g.stroke_m, g.conrod_m)
     intake_drop = 0.03 * (n / 2000.0) ** 2
     p_intake = x.p_int_Pa[:, None] * (1.0 - intake_drop[:, None] * np.clip(dV / np.abs(dV).max(), 0.0, None))
     w_overlap = _smoothstep((th_pre + 360.0) / 25.0)[None, :]

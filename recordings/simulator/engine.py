@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from stages.physics import geometry
+from . import slider_crank
 
 
 @dataclass(frozen=True)
@@ -35,7 +35,7 @@ class Geometry:
 
     @property
     def swept_volume_m3(self) -> float:
-        return geometry.swept_volume_m3(self.bore_m, self.stroke_m)
+        return slider_crank.swept_volume_m3(self.bore_m, self.stroke_m)
 
     @property
     def displacement_m3(self) -> float:

@@ -22,12 +22,16 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy import sparse
+from scipy.special import jnp_zeros
 
-from stages.physics import geometry
-from stages.physics.resonance import BESSEL_01, BESSEL_10, BESSEL_20
-
+from . import slider_crank
 from .cycle import CycleSolution
 from .engine import Engine
+
+# Roots of J_m'(x) = 0 for the rigid-wall cylinder's modes (m, n) = (1,0), (2,0), (0,1)
+BESSEL_10 = float(jnp_zeros(1, 1)[0])  # 1.8412
+BESSEL_20 = float(jnp_zeros(2, 1)[0])  # 3.0542
+BESSEL_01 = float(jnp_zeros(0, 1)[0])  # 3.8317
 
 ADC_STEP_BAR = 2.0**-8  # quantisation of the indicating channel, bar
 NOISE_BAND_WIDTH_HZ = 1200.0
@@ -125,7 +129,7 @@ def gaussian_rows(rng: np.random.Generator, table_seed: int, rows: int, n: int) 
 def bessel_factor(engine: Engine, theta_deg: np.ndarray) -> np.ndarray:
     """Effective k_b(theta) of the (1,0) mode: the engine's k_eff with the bowl departure near TDC."""
     g, h = engine.geometry, engine.hidden
-    x = geometry.piston_distance_m(theta_deg, g.stroke_m, g.conrod_m)
+    x = slider_crank.piston_distance_m(theta_deg, g.stroke_m, g.conrod_m)
     return h.k_eff * (1.0 + h.bowl_shift * np.exp(-x / h.bowl_x_m) + h.k_slope * (x / g.stroke_m - 0.5))
 
 
