@@ -1,8 +1,8 @@
 """Raw pressure of each block over the expansion and exhaust windows, in 1 deg bins.
 
 What the temperature stage needs after pegging and after the mass is filtered: eq. 2 and
-the polytropic fit of eq. 3 over 100-150 deg aTDC, and eq. 3 over 250-300 deg (first paper,
-section 2 step 2). Bin means, not samples: the resonance averages out and the table stays
+the polytropic fit of eq. 3 over the 50 deg before EVO (100-150 deg aTDC on the cell's engine), and eq. 3
+over 250-300 deg (first paper, section 2 step 2); and the pressure at the previous EVC for the residual gas. Bin means, not samples: the resonance averages out and the table stays
 small (100 floats per cycle).
 """
 
@@ -16,14 +16,17 @@ from .registry import Params, stage
 
 
 class ExpansionParams(Params):
-    fit_window_deg: tuple[float, float] = Field((100.0, 150.0), description="polytropic fit window (eq. 3), deg aTDC")
+    fit_window_deg: tuple[float, float] | None = Field(None, description="polytropic fit window (eq. 3), deg aTDC "
+                                                       "(default: the fit_span_deg before the metadata's EVO)")
+    fit_span_deg: float = Field(50.0, gt=5.0, le=180.0, description="width of the default fit window, deg")
+    evc_default_deg: float = Field(365.0, ge=340.0, le=420.0, description="EVC when the metadata gives none, deg")
     exhaust_window_deg: tuple[float, float] = Field((250.0, 300.0), description="cylinder-outlet window, deg aTDC")
     bin_deg: float = Field(1.0, gt=0.0, le=10.0)
 
     @field_validator("fit_window_deg", "exhaust_window_deg")
     @classmethod
     def _ordered(cls, v):
-        if not v[0] < v[1]:
+        if v is not None and not v[0] < v[1]:
             raise ValueError("must be (start, end) with start < end")
         return v
 
@@ -42,12 +45,23 @@ def bin_means(p: np.ndarray, theta: np.ndarray, window: tuple[float, float], bin
     return means, 0.5 * (edges[1:] + edges[:-1])
 
 
-@stage("expansion", kind="cycle", params=ExpansionParams, inputs=("batch", "engine"), outputs=("bins",), version="1")
+def fit_window_deg(engine: EngineGeometry, params: ExpansionParams) -> tuple[float, float]:
+    """The polytropic fit window: the user's, else the ``fit_span_deg`` before EVO (valves closed, combustion over)."""
+    if params.fit_window_deg is not None:
+        return params.fit_window_deg
+    return (engine.evo_deg - params.fit_span_deg, engine.evo_deg)
+
+
+@stage("expansion", kind="cycle", params=ExpansionParams, inputs=("batch", "engine"), outputs=("bins",), version="2")
 def expansion(batch, engine: EngineGeometry, params: ExpansionParams) -> dict[str, np.ndarray]:
-    """Per block: raw pressure bin means (bar) and volumes (m^3) over the fit and exhaust windows."""
+    """Per block: raw pressure bin means (bar) and volumes (m^3) over the fit and exhaust windows, and the raw
+    pressure (bar) and volume (m^3) at the previous exhaust stroke's EVC (the block starts at the gas-exchange TDC
+    before its firing TDC): what the residual gas is read from."""
     theta = batch.theta_deg
     p = batch.samples
-    fit, th_fit = bin_means(p, theta, params.fit_window_deg, params.bin_deg)
+    fit, th_fit = bin_means(p, theta, fit_window_deg(engine, params), params.bin_deg)
+    evc = (engine.evc_deg if engine.evc_deg is not None else params.evc_default_deg) - 720.0
+    at_evc = np.abs(theta - evc) <= max(2.0, batch.resolution_deg)
     exh, th_exh = bin_means(p, theta, params.exhaust_window_deg, params.bin_deg)
     n = len(batch)
     return {
@@ -56,4 +70,6 @@ def expansion(batch, engine: EngineGeometry, params: ExpansionParams) -> dict[st
         "p_fit_raw_bar": fit,
         "v_fit_m3": np.broadcast_to(engine.volume_m3(th_fit), fit.shape).copy(),
         "p_exh_raw_bar": exh,
+        "p_evc_raw_bar": p[:, at_evc].mean(axis=1, dtype=np.float64) if at_evc.any() else np.full(n, np.nan),
+        "v_evc_m3": np.full(n, float(engine.volume_m3(evc))),
     }

@@ -39,7 +39,7 @@ STAGE_MODULES = ("stages.cycle_metrics", "stages.pegging", "stages.resonance", "
                  "stages.steady_windows", "stages.summary", "stages.speed_density", "stages.exhaust_flow",
                  "stages.thermal_model", "stages.lut_baseline", "stages.turbine_table", "stages.points",
                  "stages.thermocouple_check", "stages.trace_blocks", "stages.traces",
-                 "stages.mdf4_export")
+                 "stages.mdf4_export", "stages.residual_gas", "stages.egr")
 KINDS = ("cycle", "rows", "table")
 
 

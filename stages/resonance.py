@@ -294,7 +294,7 @@ def resonance(batch, engine: EngineGeometry, params: ResonanceParams) -> dict[st
         k = np.argmax(np.where(free, mean, 0.0), axis=1)
         a = mean[rows, k]
         got = free[rows, k]
-        f_c = f_Hz[:, 0] + _refine(mean[:, :, None], k[:, None])[:, 0] * step
+        f_c = f_Hz[:, 0] + _refine(mean_full[:, :, None], k[:, None])[:, 0] * step  # on the spectrum itself
         cand[:, c] = np.where(got, f_c, np.nan)
         amp[:, c] = np.where(got, a, 0.0)
         free &= ~(np.abs(f_Hz - np.where(got, f_c, -1.0)[:, None]) <= params.line_separation * np.where(got, f_c, 0.0)[:, None])
@@ -318,7 +318,7 @@ def resonance(batch, engine: EngineGeometry, params: ResonanceParams) -> dict[st
         masked = np.where(near[:, :, None], excited, 0.0)
         k = np.argmax(masked, axis=1)  # (n, S)
         peak = np.take_along_axis(masked, k[:, None, :], axis=1)[:, 0, :]
-        f_sl = f_Hz[:, :1] + _refine(np.where(near[:, :, None], spec, 1e-30), k) * step[:, None]
+        f_sl = f_Hz[:, :1] + _refine(spec, k) * step[:, None]  # on the spectrum itself, not the searched part
         f_slices[:, c, :S] = np.where((peak > 0.0) & np.isfinite(fc)[:, None], f_sl, np.nan)
         close = np.abs(f_Hz - np.nan_to_num(fc)[:, None]) <= np.maximum(0.5 * params.line_separation * np.nan_to_num(fc),
                                                                        step)[:, None]

@@ -66,6 +66,8 @@ class EngineGeometry:
     firing_order: tuple[int, ...]
     evo_deg: float
     ivc_deg: float
+    evc_deg: float | None = None  # optional since contract 1.1: after the gas-exchange TDC (360), e.g. 370
+    ivo_deg: float | None = None  # e.g. 350
 
     @classmethod
     def from_metadata(cls, meta: dict[str, str]) -> "EngineGeometry":
@@ -85,8 +87,10 @@ class EngineGeometry:
             order = tuple(int(c) for c in meta.get("firing_order", "").split("-"))
         except ValueError:
             raise ValueError(f"the 'engine' metadata 'firing_order' = {meta.get('firing_order')!r} is not like 1-3-4-2") from None
+        optional = {key: number(key) if meta.get(key, "").strip() else None for key in ("evc_deg", "ivo_deg")}
         geo = cls(int(number("cylinders")), number("bore_mm") * 1e-3, number("stroke_mm") * 1e-3,
-                  number("conrod_mm") * 1e-3, number("compression_ratio"), order, number("evo_deg"), number("ivc_deg"))
+                  number("conrod_mm") * 1e-3, number("compression_ratio"), order, number("evo_deg"), number("ivc_deg"),
+                  **optional)
         if not (geo.bore_m > 0 and geo.stroke_m > 0 and geo.conrod_m > geo.stroke_m / 2 and geo.compression_ratio > 1):
             raise ValueError("the 'engine' metadata describes no possible slider-crank (bore, stroke, conrod, CR)")
         return geo

@@ -1,0 +1,152 @@
+"""Benchmark: the per-cycle chain on engines it has never seen (issue 17), with the result kept.
+
+For each engine of the table below (names and seeds used nowhere else; bores 70-140 mm, 1-6 cylinders,
+0.1-0.5 deg), the simulator writes a short EGR-closed steady campaign (the calibration reference) and a
+held-out steady campaign with EGR nominal and another seed. The chain runs on the held-out one with its
+defaults (uncalibrated), then ``resotherm calibrate`` runs on the reference and the chain again with the
+calibration. Per engine it reports:
+
+- tracked-mode share: fired cycles whose chosen line, read as its mode, is the chamber's (1,0) mode of the
+  truth (within 8 % of the simulator's (1,0) frequency at 115 deg aTDC);
+- the uncalibrated median mass ratio (``mass_raw_kg`` over the truth, valid cycles) beside the one the
+  engine's hidden bowl gives, (1.8412 / k_eff)^2 (the simulator's hidden k_eff, read here only to report);
+- the valid share, the reasons of the invalid cycles;
+- impossible results rated valid: valid cycles whose Draper temperature is outside the admissible
+  temperatures (given the k_b in use and its uncertainty) or whose mass is outside the compression bracket,
+  and, against the truth, valid cycles whose calibrated mass is off by more than a factor 1.5;
+- the calibrated median mass error against the truth, per cylinder.
+
+It writes ``bench/results/engines.json`` (with the command, commit and machine) and fails (exit 1) when an
+impossible result was rated valid or the calibrated median error exceeds the threshold.
+
+    .venv/bin/python bench/engines.py [--only NAME ...] [--threshold 0.05]
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+# bench/ingest.py is named like the package it measures: keep this folder off the import path
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import subprocess  # noqa: E402
+
+import numpy as np  # noqa: E402
+import polars as pl  # noqa: E402
+
+from bench_results import write_result  # noqa: E402
+
+OUT = Path(__file__).resolve().parent / "out" / "engines"
+RESOTHERM = [str(Path(sys.executable).parent / "resotherm")]
+# name, cylinders, bore, stroke, conrod (mm), compression ratio, resolution (deg), EVO, IVC (deg)
+ENGINES = [
+    ("bench-e1-kestrel", 1, 86.0, 90.0, 150.0, 17.5, 0.2, 135.0, -145.0),
+    ("bench-e2-heron", 1, 104.0, 118.0, 205.0, 17.0, 0.2, 125.0, -150.0),
+    ("bench-e3-plover", 2, 70.0, 78.0, 130.0, 18.0, 0.1, 145.0, -150.0),
+    ("bench-e4-stork", 3, 95.8, 104.0, 170.0, 16.5, 0.1, 140.0, -140.0),
+    ("bench-e5-egret", 4, 110.0, 125.0, 210.0, 17.0, 0.25, 130.0, -145.0),
+    ("bench-e6-crane", 6, 131.0, 150.0, 250.0, 17.0, 0.5, 128.0, -140.0),
+    ("bench-e7-ibis", 5, 81.0, 93.0, 145.0, 16.0, 0.4, 150.0, -155.0),
+    ("bench-e8-rail", 6, 140.0, 160.0, 265.0, 16.5, 0.3, 125.0, -145.0),
+]
+SEEDS = {"ref": 7101, "held": 7102}
+F10_TOLERANCE = 0.08
+
+
+def geometry_options(cyl, bore, stroke, conrod, cr, res, evo, ivc) -> list[str]:
+    return ["--cylinders", str(cyl), "--bore-mm", str(bore), "--stroke-mm", str(stroke), "--conrod-mm", str(conrod),
+            "--compression-ratio", str(cr), "--resolution-deg", str(res), "--evo-deg", str(evo), "--ivc-deg", str(ivc)]
+
+
+def run(*args: str) -> None:
+    subprocess.run([*RESOTHERM, *args], check=True)
+
+
+def engine_figures(d: Path, name: str, result: str) -> dict:
+    """The figures of one run of the held-out recording against its truth."""
+    c = pl.read_parquet(d / result / "held" / "cycles.parquet")
+    truth = pl.read_parquet(d / "held.truth.parquet").select("cylinder", "cycle", "mass_true_kg", "misfire", "f10_mid_Hz")
+    j = c.join(truth, on=["cylinder", "cycle"], how="inner")
+    fired = j.filter(~pl.col("misfire") & (pl.col("mass_true_kg") > 0))
+    ratio = {"1,0": 1.0, "2,0": 3.0542 / 1.8412}
+    as10 = fired["line_Hz"].to_numpy() / fired["mode"].replace_strict(ratio, default=np.nan).to_numpy()
+    tracked = np.abs(as10 / fired["f10_mid_Hz"].to_numpy() - 1.0) <= F10_TOLERANCE
+    valid = fired.filter(pl.col("resonance_valid"))
+    mass_ratio = (valid["mass_raw_kg"] / valid["mass_true_kg"]).to_numpy()
+    outside_bracket = ((valid["mass_raw_kg"] < valid["mass_bracket_lo_kg"] * 0.999)
+                       | (valid["mass_raw_kg"] > valid["mass_bracket_hi_kg"] * 1.001)).sum()
+    reasons = j["invalid_reason"].drop_nulls().value_counts(sort=True)
+    per_cyl = (valid.group_by("cylinder").agg(((pl.col("mass_raw_kg") / pl.col("mass_true_kg")) - 1.0).median().alias("err"))
+               .sort("cylinder"))
+    return {
+        "cycles": j.height,
+        "fired": fired.height,
+        "tracked_mode_share": float(tracked.mean()) if tracked.size else None,
+        "modes": dict(zip(*[fired["mode"].fill_null("none").value_counts(sort=True)[k].to_list() for k in ("mode", "count")])),
+        "valid_share": float(j["resonance_valid"].mean()) if j.height else None,
+        "median_mass_ratio": float(np.median(mass_ratio)) if mass_ratio.size else None,
+        "median_abs_mass_error": float(np.median(np.abs(mass_ratio - 1.0))) if mass_ratio.size else None,
+        "per_cylinder_median_error": dict(zip(map(str, per_cyl["cylinder"].to_list()), per_cyl["err"].to_list())),
+        "valid_outside_bracket": int(outside_bracket),
+        "valid_off_truth_1_5x": int(((mass_ratio > 1.5) | (mass_ratio < 1 / 1.5)).sum()),
+        "invalid_reasons": dict(zip(reasons["invalid_reason"].to_list(), reasons["count"].to_list())),
+    }
+
+
+def hidden_k_eff(name: str, cylinders: int) -> float | None:
+    """The simulator's hidden effective k_b (reported beside the uncalibrated ratio; the estimator never sees it)."""
+    from recordings.simulator.engine import hidden_constants
+
+    try:
+        return float(hidden_constants(name, cylinders).k_eff)
+    except TypeError:
+        return float(hidden_constants(name).k_eff)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--only", nargs="*", default=None, help="engine names to run (default: all)")
+    parser.add_argument("--threshold", type=float, default=0.05, help="calibrated median |mass error| allowed")
+    args = parser.parse_args()
+    rows = []
+    for name, *geo in ENGINES:
+        if args.only and name not in args.only:
+            continue
+        d = OUT / name
+        d.mkdir(parents=True, exist_ok=True)
+        options = geometry_options(*geo)
+        for stem, egr, seed in (("ref", "closed", SEEDS["ref"]), ("held", "nominal", SEEDS["held"])):
+            if not (d / f"{stem}.mcap").exists():
+                run("simulate", "--test", "steady", "--engine", name, "--egr-mode", egr, "--points", "6", "--window-s", "4",
+                    "--settle-s", "3", "--seed", str(seed), "--out", str(d / f"{stem}.mcap"), "--quiet", *options)
+        run("run", str(d / "held.mcap"), "--out", str(d / "uncal"), "--cache", str(d / "cache"), "--rrd", "none", "--quiet")
+        run("calibrate", str(d / "ref.mcap"), "--out", str(d / "cal.yaml"), "--cache", str(d / "cache"))
+        run("run", str(d / "held.mcap"), "--out", str(d / "cal"), "--calibration", str(d / "cal.yaml"),
+            "--cache", str(d / "cache"), "--rrd", "none", "--quiet")
+        k_eff = hidden_k_eff(name, geo[0])
+        row = {"engine": name, "cylinders": geo[0], "bore_mm": geo[1], "resolution_deg": geo[5],
+               "hidden_bowl_ratio": (1.8412 / k_eff) ** 2 if k_eff else None,
+               "uncalibrated": engine_figures(d, name, "uncal"), "calibrated": engine_figures(d, name, "cal")}
+        rows.append(row)
+        u, c = row["uncalibrated"], row["calibrated"]
+        print(f"{name}: {geo[0]} cyl {geo[1]:.0f} mm {geo[5]} deg | tracked {u['tracked_mode_share']:.3f} | "
+              f"uncal ratio {u['median_mass_ratio'] or float('nan'):.3f} (bowl {row['hidden_bowl_ratio']:.3f}) | "
+              f"valid {u['valid_share']:.3f} | impossible valid {u['valid_outside_bracket']} + {c['valid_outside_bracket']} | "
+              f"calibrated |err| {c['median_abs_mass_error'] or float('nan'):.4f}", flush=True)
+    failures = [r["engine"] for r in rows
+                if r["uncalibrated"]["valid_outside_bracket"] or r["calibrated"]["valid_outside_bracket"]
+                or r["calibrated"]["valid_off_truth_1_5x"]
+                or (r["calibrated"]["median_abs_mass_error"] or 1.0) > args.threshold]
+    write_result("engines", {"threshold_calibrated_median_abs_error": args.threshold, "engines": rows,
+                             "failed": failures})
+    if failures:
+        print(f"FAILED: {', '.join(failures)}")
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
