@@ -62,7 +62,7 @@ stages:
       batch: recording.pressure
       engine: recording.engine
     params:
-      fit_window_deg: [100.0, 150.0]     # polytropic fit, valves closed (eq. 3)
+      fit_span_deg: 50.0                 # polytropic fit over the 50 deg before EVO, valves closed (eq. 3)
       exhaust_window_deg: [250.0, 300.0] # cylinder outlet (eq. 3)
       bin_deg: 1.0
 
@@ -103,6 +103,20 @@ stages:
     params:
       R_J_per_kg_K: 286.0
 
+  residual_gas:                  # the gas the previous exhaust stroke left: p V / (R T) at EVC
+    function: residual_gas
+    inputs:
+      bins: expansion.bins
+      cycles: pegging.cycles
+      temperatures: temperatures.temperatures
+
+  egr:                           # in-cylinder EGR: resonance mass less metered air, fuel and residual (lab meters only)
+    function: egr
+    inputs:
+      filtered: filtered_mass.mass
+      sensor: sensor_mass.mass
+      residual: residual_gas.residual
+
   cycle_table:
     function: cycle_table
     inputs:
@@ -112,6 +126,8 @@ stages:
       temperatures: temperatures.temperatures
       sensor: sensor_mass.mass
       speed_density: speed_density.mass
+      residual: residual_gas.residual
+      egr: egr.egr
 
   steady_windows:
     function: steady_windows
