@@ -60,12 +60,24 @@ def simulate(
     fault: Annotated[Optional[list[str]], typer.Option(help="Inject a fault, NAME or NAME=VALUE (repeatable): truncate, "
                                                              "clock-step, can-gap, unknown-can-id, spikes, misfire, "
                                                              "thermocouple-drift, lambda-fault.")] = None,
-    speed_rpm: Annotated[float, typer.Option(help="free: engine speed, rpm.")] = 2000.0,
+    speed_rpm: Annotated[Optional[float], typer.Option(help="free: engine speed, rpm (default 2000 at the cell engine's "
+                                                              "mean piston speed: 2000 x 88.3 mm / stroke).")] = None,
     bmep_bar: Annotated[float, typer.Option(help="free: load, BMEP in bar.")] = 8.0,
     started_at: Annotated[str, typer.Option(help="Start time written to the metadata (ISO 8601).")] = "2026-03-02T20:00:00Z",
     no_can: Annotated[bool, typer.Option("--no-can", help="Write a pressure-only recording (no CAN channel).")] = False,
     lab_meters: Annotated[Optional[bool], typer.Option("--lab-meters/--no-lab-meters", help="The cell's laboratory air and "
                                                         "fuel meters (CAN 0x304); default: on for steady and steps.")] = None,
+    bore_mm: Annotated[float, typer.Option(help="Engine: bore, mm (the 'engine' metadata).")] = 73.5,
+    stroke_mm: Annotated[float, typer.Option(help="Engine: stroke, mm; programme speeds scale with 88.3 / stroke.")] = 88.3,
+    conrod_mm: Annotated[Optional[float], typer.Option(help="Engine: connecting-rod length, mm (default: the cell's "
+                                                             "140.5 / 88.3 of the stroke).")] = None,
+    cylinders: Annotated[int, typer.Option(help="Engine: number of cylinders, 1-6 (standard firing order).")] = 4,
+    compression_ratio: Annotated[float, typer.Option(help="Engine: compression ratio.")] = 17.0,
+    resolution_deg: Annotated[float, typer.Option(help="Pressure sampling, crank deg, 0.1-0.5 (720 / res samples per block).")] = 0.1,
+    evo_deg: Annotated[float, typer.Option(help="Engine: exhaust valve opening, deg after firing TDC.")] = 150.0,
+    ivc_deg: Annotated[float, typer.Option(help="Engine: intake valve closing, deg after firing TDC (negative: before).")] = -150.0,
+    evc_deg: Annotated[float, typer.Option(help="Engine: exhaust valve closing, deg after firing TDC (near the gas-exchange TDC at 360).")] = 365.0,
+    ivo_deg: Annotated[float, typer.Option(help="Engine: intake valve opening, deg after firing TDC (near the gas-exchange TDC at 360).")] = 355.0,
     jobs: Annotated[int, typer.Option(help="Worker processes for the cycle physics (the file is identical for any value).")] = 1,
     quiet: Annotated[bool, typer.Option(help="No progress output.")] = False,
 ) -> None:
@@ -79,7 +91,9 @@ def simulate(
                 test=test, out=out, seed=seed, engine=engine, egr_mode=egr_mode, duration_s=duration_s, start_s=start_s, points=points,
                 window_s=window_s, settle_s=settle_s, compression=compression, faults=tuple(fault or ()),
                 speed_rpm=speed_rpm, bmep_bar=bmep_bar, started_at=started_at, can=not no_can, lab_meters=lab_meters, jobs=max(1, jobs),
-                progress=update))
+                cylinders=cylinders, bore_mm=bore_mm, stroke_mm=stroke_mm, conrod_mm=conrod_mm,
+                compression_ratio=compression_ratio, resolution_deg=resolution_deg, evo_deg=evo_deg, ivc_deg=ivc_deg,
+                evc_deg=evc_deg, ivo_deg=ivo_deg, progress=update))
     except (ValueError, OSError) as exc:
         if _state["debug"]:
             raise

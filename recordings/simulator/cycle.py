@@ -99,14 +99,17 @@ def _cumtrapz(y, x, axis=-1):
 
 
 def volumetric_efficiency(engine: Engine, speed_rpm, p_exh_over_p_int):
-    """Volumetric efficiency of the charge: a smooth map over speed with a back-pressure loss."""
+    """Volumetric efficiency of the charge: a smooth map over the cell-equivalent speed (same mean
+    piston speed) with a back-pressure loss."""
     h = engine.hidden
-    z = (speed_rpm - h.ve_speed_peak_rpm) / 2500.0
+    z = (speed_rpm / engine.geometry.speed_scale - h.ve_speed_peak_rpm) / 2500.0
     return h.ve_scale * (1.0 - 0.35 * z**2) * (1.0 - 0.04 * (np.clip(p_exh_over_p_int, 0.5, 3.0) - 1.0))
 
 
 def residual_fraction(speed_rpm, p_exh_over_p_int, compression_ratio):
-    """Residual gas mass fraction of the trapped charge (a few %): rises with back-pressure."""
+    """Residual gas mass fraction of the trapped charge (a few %): rises with back-pressure.
+
+    ``speed_rpm`` is the cell-equivalent speed (same mean piston speed)."""
     return np.clip(1.45 / compression_ratio * np.clip(p_exh_over_p_int, 0.3, 3.0) ** 0.7
                    * (1500.0 / np.maximum(speed_rpm, 400.0)) ** 0.15 * 0.35, 0.005, 0.2)
 
@@ -131,7 +134,7 @@ def trapped_charge(engine: Engine, speed_rpm, p_int_Pa, T_int_K, p_exh_Pa, egr_f
     ratio = p_exh_Pa / p_int_Pa
     rho_int = p_int_Pa / (gas.R_AIR_J_PER_KG_K * T_int_K)
     charge = volumetric_efficiency(engine, speed_rpm, ratio) * rho_int * g.swept_volume_m3
-    x_r = residual_fraction(speed_rpm, ratio, g.compression_ratio)
+    x_r = residual_fraction(speed_rpm / g.speed_scale, ratio, g.compression_ratio)
     egr = charge * egr_fraction
     return Charge(charge, charge - egr, egr, charge * x_r / (1.0 - x_r))
 
@@ -164,6 +167,9 @@ def solve_cycles(engine: Engine, x: CycleInputs, heat_loss: bool = True) -> Cycl
     n = x.speed_rpm
     deg_per_s = 6.0 * n
     piston_speed = 2.0 * g.stroke_m * n / 60.0
+    n_cell = n / g.speed_scale  # the cell engine's speed at this mean piston speed
+    size = g.unit_size
+    time_scale = 1.0 / g.speed_scale  # mixing and blow-down times: in proportion to the stroke at equal piston speed
 
     # --- trapped mass and composition
     ch = trapped_charge(engine, n, x.p_int_Pa, x.T_int_K, x.p_exh_Pa, x.egr_fraction)
@@ -180,6 +186,7 @@ def solve_cycles(engine: Engine, x: CycleInputs, heat_loss: bool = True) -> Cycl
     i_ivc = int(round((g.ivc_deg + 360.0) / COARSE_STEP_DEG))
     i_evo = int(round((g.evo_deg + 360.0) / COARSE_STEP_DEG))
     i_bdc = int(round((180.0 + 360.0) / COARSE_STEP_DEG))
+    ivc_deg, evo_deg = theta[i_ivc], theta[i_evo]  # the valve events on the grid
     R0 = gas.gas_constant_J_per_kg_K(y_0)
     p_ivc = m_ivc * R0 * T_ivc / V[i_ivc]
 
@@ -198,8 +205,8 @@ def solve_cycles(engine: Engine, x: CycleInputs, heat_loss: bool = True) -> Cycl
     phi = np.clip(1.0 / np.where(np.isfinite(lam), lam, 1e6), 0.05, 1.2)
     beta = np.clip(1.0 - 0.926 * phi**0.37 / np.maximum(id_ms, 0.05) ** 0.26, 0.04, 0.6)
     dur_p = np.clip(0.55e-3 * deg_per_s, 3.0, 25.0)
-    load = np.clip(fuel / 45e-6, 0.0, 1.5)
-    dur_d = np.clip((2.2e-3 + 2.6e-3 * load) * (1.0 + 0.8 * x.egr_fraction)
+    load = np.clip(fuel / (45e-6 * size), 0.0, 1.5)
+    dur_d = np.clip((2.2e-3 + 2.6e-3 * load) * time_scale * (1.0 + 0.8 * x.egr_fraction)
                     * (100e6 / np.maximum(x.p_rail_Pa, 20e6)) ** 0.3 * deg_per_s, 15.0, 110.0)
     xb_p = _wiebe(th, soc, dur_p, 2.0)
     xb_d = _wiebe(th, soc + 1.0, dur_d, 0.9)
@@ -248,19 +255,19 @@ def solve_cycles(engine: Engine, x: CycleInputs, heat_loss: bool = True) -> Cycl
     # blow-down after EVO towards the exhaust-port pressure
     p_evo = p[:, i_evo - i_ivc]
     T_evo = T[:, i_evo - i_ivc]
-    p_port = x.p_exh_Pa * (1.0 + 0.06 * (n / 2000.0) ** 2)
+    p_port = x.p_exh_Pa * (1.0 + 0.06 * (n_cell / 2000.0) ** 2)
     rad = np.deg2rad(theta)
     pulsation = 1.0 + 0.04 * np.sin(2.0 * rad + 0.7)
-    t_bd = 1.3e-3 * np.clip(p_evo / p_port, 1.0, None) ** 0.3
+    t_bd = 1.3e-3 * time_scale * np.clip(p_evo / p_port, 1.0, None) ** 0.3
     dtheta_bd = t_bd * deg_per_s
-    post = theta >= g.evo_deg
+    post = theta >= evo_deg
     V_post = V[post]
     p_closed = np.empty((B, post.sum()))
     k_closed = (i_bdc - i_evo) + 1
     p_closed[:, :k_closed] = p[:, i_evo - i_ivc :]
     # past BDC the rising piston would compress what is left
     p_closed[:, k_closed:] = p[:, -1:] * (V[i_bdc] / V_post[k_closed:]) ** 1.3
-    decay = np.exp(-(((theta[post] - g.evo_deg)[None, :]) / dtheta_bd[:, None]) ** 2)
+    decay = np.exp(-(((theta[post] - evo_deg)[None, :]) / dtheta_bd[:, None]) ** 2)
     p_exh_line = p_port[:, None] * pulsation[post][None, :]
     P[:, post] = p_exh_line + (p_closed - p_exh_line) * decay
 
@@ -290,15 +297,17 @@ def solve_cycles(engine: Engine, x: CycleInputs, heat_loss: bool = True) -> Cycl
     T_massavg = (dm_out * T_mid).sum(axis=-1) / np.maximum(m_out, 1e-12)
 
     # gas exchange: intake stroke after the overlap, then up to IVC
-    pre = theta < g.ivc_deg
+    pre = theta < ivc_deg
     th_pre = theta[pre]
     dV = slider_crank.cylinder_volume_derivative_m3_per_deg(th_pre, g.bore_m, g.stroke_m, g.conrod_m)
-    intake_drop = 0.03 * (n / 2000.0) ** 2
+    intake_drop = 0.03 * (n_cell / 2000.0) ** 2
     p_intake = x.p_int_Pa[:, None] * (1.0 - intake_drop[:, None] * np.clip(dV / np.abs(dV).max(), 0.0, None))
-    w_overlap = _smoothstep((th_pre + 360.0) / 25.0)[None, :]
+    # the valve overlap: from the mean of the manifolds at the gas-exchange TDC to the intake, 20 deg past EVC
+    overlap_deg = max(g.evc_deg - 360.0, 0.0) + 20.0
+    w_overlap = _smoothstep((th_pre + 360.0) / overlap_deg)[None, :]
     p_start = 0.5 * (x.p_int_Pa + x.p_exh_Pa)[:, None]
     p_gx = p_start + (p_intake - p_start) * w_overlap
-    w_ivc = _smoothstep((th_pre + 180.0) / (g.ivc_deg + 180.0))[None, :]
+    w_ivc = _smoothstep((th_pre + 180.0) / (ivc_deg + 180.0))[None, :]
     p_gx = p_gx + (p_ivc[:, None] - p_gx) * w_ivc
     P[:, pre] = p_gx
     G[:, pre] = gas.gamma_mixture(x.T_int_K[:, None], y_0[:, None]) * np.ones((1, pre.sum()))

@@ -17,10 +17,27 @@ import numpy as np
 
 from . import slider_crank
 
+# Standard firing orders by cylinder count (in-line engines; the contract writes them like 1-3-4-2).
+FIRING_ORDERS = {1: (1,), 2: (1, 2), 3: (1, 3, 2), 4: (1, 3, 4, 2), 5: (1, 2, 4, 5, 3), 6: (1, 5, 3, 6, 2, 4)}
+MAX_CYLINDERS = 6
+# What the contract says the logger records: 70-140 mm bores (a little margin either side).
+BORE_RANGE_MM = (60.0, 150.0)
+STROKE_RANGE_MM = (60.0, 200.0)
+COMPRESSION_RATIO_RANGE = (12.0, 24.0)
+EVO_RANGE_DEG = (100.0, 175.0)  # before BDC of the expansion stroke
+IVC_RANGE_DEG = (-175.0, -100.0)  # after BDC of the intake stroke
+EVC_RANGE_DEG = (340.0, 420.0)  # near the gas-exchange TDC at +360
+IVO_RANGE_DEG = (300.0, 400.0)
+CONROD_PER_STROKE = 140.5 / 88.3  # the cell's
+
 
 @dataclass(frozen=True)
 class Geometry:
-    """The public geometry of the cell's engine (the ``engine`` metadata record)."""
+    """The public geometry of the simulated engine (the ``engine`` metadata record), by default the cell's.
+
+    Valve events in the contract's convention: crank degrees from the firing TDC, negative before
+    it; EVC and IVO lie near the gas-exchange TDC at +360 (EVC 365: 5 deg after it).
+    """
 
     cylinders: int = 4
     bore_m: float = 0.0735
@@ -31,7 +48,38 @@ class Geometry:
     evo_deg: float = 150.0
     ivc_deg: float = -150.0
     ivo_deg: float = 355.0  # intake opens just before the gas-exchange TDC (+360)
-    evc_deg: float = -355.0  # exhaust closes just after it (-360 of this cycle)
+    evc_deg: float = 365.0  # exhaust closes just after it
+
+    @classmethod
+    def build(cls, *, cylinders: int = 4, bore_mm: float = 73.5, stroke_mm: float = 88.3, conrod_mm: float | None = None,
+              compression_ratio: float = 17.0, evo_deg: float = 150.0, ivc_deg: float = -150.0,
+              evc_deg: float = 365.0, ivo_deg: float = 355.0) -> "Geometry":
+        """A validated geometry from the CLI's units (mm, deg); the firing order is the standard one for the count,
+        the conrod (None) the cell's 140.5 / 88.3 of the stroke.
+
+        ``ValueError`` with a one-line message names the option that is out of range.
+        """
+        def within(name: str, value: float, bounds: tuple[float, float], unit: str = "") -> float:
+            value = float(value)
+            if not (np.isfinite(value) and bounds[0] <= value <= bounds[1]):
+                raise ValueError(f"--{name} {value:g} is outside {bounds[0]:g}-{bounds[1]:g}{unit}")
+            return value
+
+        if int(cylinders) != cylinders or not 1 <= int(cylinders) <= MAX_CYLINDERS:
+            raise ValueError(f"--cylinders {cylinders} is outside 1-{MAX_CYLINDERS}")
+        bore = within("bore-mm", bore_mm, BORE_RANGE_MM, " mm")
+        stroke = within("stroke-mm", stroke_mm, STROKE_RANGE_MM, " mm")
+        conrod = stroke * CONROD_PER_STROKE if conrod_mm is None else float(conrod_mm)
+        if not (np.isfinite(conrod) and 2.5 * stroke / 2.0 <= conrod <= 6.0 * stroke / 2.0):
+            raise ValueError(f"--conrod-mm {conrod:g} is outside 2.5-6 crank radii ({1.25 * stroke:g}-{3.0 * stroke:g} mm "
+                             f"for a {stroke:g} mm stroke)")
+        cr = within("compression-ratio", compression_ratio, COMPRESSION_RATIO_RANGE)
+        evo = within("evo-deg", evo_deg, EVO_RANGE_DEG, " deg")
+        ivc = within("ivc-deg", ivc_deg, IVC_RANGE_DEG, " deg")
+        evc = within("evc-deg", evc_deg, EVC_RANGE_DEG, " deg (after the gas-exchange TDC at 360)")
+        ivo = within("ivo-deg", ivo_deg, IVO_RANGE_DEG, " deg (near the gas-exchange TDC at 360)")
+        return cls(int(cylinders), bore * 1e-3, stroke * 1e-3, conrod * 1e-3, cr, FIRING_ORDERS[int(cylinders)],
+                   evo, ivc, ivo, evc)
 
     @property
     def swept_volume_m3(self) -> float:
@@ -40,6 +88,34 @@ class Geometry:
     @property
     def displacement_m3(self) -> float:
         return self.cylinders * self.swept_volume_m3
+
+    @property
+    def speed_scale(self) -> float:
+        """Engine speed of this engine per rpm of the cell's at the same mean piston speed (2 S n): S_cell / S.
+
+        The programmes' speeds are the cell engine's times this (a 160 mm truck stroke runs at 0.55 of them),
+        and the speed-dependent maps are read at the cell-equivalent speed n / speed_scale.
+        """
+        return REFERENCE.stroke_m / self.stroke_m
+
+    @property
+    def unit_size(self) -> float:
+        """Unit displacement relative to the cell engine's (fuel, charge, combustion and blow-down times scale with it)."""
+        return self.swept_volume_m3 / REFERENCE.swept_volume_m3
+
+    @property
+    def size(self) -> float:
+        """Total displacement relative to the cell engine's (exhaust flows scale with it)."""
+        return self.displacement_m3 / REFERENCE.displacement_m3
+
+    def summary(self) -> dict:
+        """The geometry in the CLI's units, for FILE.sim.json."""
+        mm = lambda m: round(m * 1e3, 9)  # noqa: E731
+        return {"cylinders": self.cylinders, "bore_mm": mm(self.bore_m), "stroke_mm": mm(self.stroke_m),
+                "conrod_mm": mm(self.conrod_m), "compression_ratio": self.compression_ratio,
+                "firing_order": "-".join(str(c) for c in self.firing_order), "evo_deg": self.evo_deg,
+                "ivc_deg": self.ivc_deg, "evc_deg": self.evc_deg, "ivo_deg": self.ivo_deg,
+                "displacement_l": self.displacement_m3 * 1e3, "speed_scale": self.speed_scale}
 
     def tdc_offsets_deg(self) -> dict[int, float]:
         """Crank angle of each cylinder's firing TDC within the 720 deg engine cycle."""
@@ -56,7 +132,12 @@ class Geometry:
             "firing_order": "-".join(str(c) for c in self.firing_order),
             "evo_deg": f"{self.evo_deg:g}",
             "ivc_deg": f"{self.ivc_deg:g}",
+            "evc_deg": f"{self.evc_deg:g}",
+            "ivo_deg": f"{self.ivo_deg:g}",
         }
+
+
+REFERENCE = Geometry()  # the cell's engine: what the programmes and maps were written for
 
 
 def _uniform(rng: np.random.Generator, low: float, high: float) -> float:

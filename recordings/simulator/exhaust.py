@@ -22,9 +22,11 @@ from .programme import DT_S
 
 
 def k_corr(engine: Engine, speed_rpm, bmep_bar):
-    """The hidden speed/load correction of k_w1 (eq. 12): lower cooling efficiency at high load."""
+    """The hidden speed/load correction of k_w1 (eq. 12): lower cooling efficiency at high load.
+
+    Speed enters as the cell-equivalent speed (same mean piston speed)."""
     h = engine.hidden
-    a = np.asarray(speed_rpm) / 2000.0 - 1.0
+    a = np.asarray(speed_rpm) / engine.geometry.speed_scale / 2000.0 - 1.0
     b = np.clip(np.asarray(bmep_bar), -2.0, None) / 10.0 - 1.0
     return np.clip(1.0 + h.k_corr_speed * a + h.k_corr_load * b + h.k_corr_cross * a * b, 0.3, 2.0)
 
@@ -75,6 +77,11 @@ def exhaust_segment(engine: Engine, state: ExhaustState, grid_t, speed_rpm, T_co
     """
     h = engine.hidden
     C = state.cylinders
+    # the exhaust of a larger engine is larger: at the same flow per unit of displacement it cools the gas as
+    # much (h A ~ m_dot^0.8 D^0.2 at a pipe area in proportion), its wall heats as fast and its thermocouple
+    # sees the same velocity
+    size = engine.geometry.size
+    k_w1, k_w2, k_wg = h.k_w1 * size**0.2, h.k_w2 * size**0.2, h.k_wg * size**-0.8
     order = np.argsort(events["t_s"], kind="stable")
     ev = {k: v[order] for k, v in events.items()}
     if state.warm_start and np.all(np.isnan(state.hold_T_K)) and ev["t_s"].size:
@@ -107,22 +114,22 @@ def exhaust_segment(engine: Engine, state: ExhaustState, grid_t, speed_rpm, T_co
     bmep = np.nan_to_num(imep * 1e-5, nan=0.0) - fmep_bar
 
     cp_exp = gas.cp_J_per_kg_K(T_exp, lam)
-    T_st = ex.heat_exchanger_outlet_K(T_exp, T_cool_K, h.k_w1 * k_corr(engine, speed_rpm, bmep), mdot, cp_exp)
+    T_st = ex.heat_exchanger_outlet_K(T_exp, T_cool_K, k_w1 * k_corr(engine, speed_rpm, bmep), mdot, cp_exp)
     if state.T_wall2_K is None and mdot.size:
         # warm: the wall's steady state at the first instant; cold: ambient
-        a0 = max(mdot[0], 1e-6) ** 0.8 * h.k_wg
+        a0 = max(mdot[0], 1e-6) ** 0.8 * k_wg
         warm = float((a0 * T_st[0] + h.k_amb * T_amb_K[0]) / (a0 + h.k_amb))
         state.T_wall2_K = warm if state.warm_start else float(T_amb_K[0])
-    T_w2 = ex.wall_node_K(T_st, T_amb_K, mdot, h.k_wg, h.k_amb, DT_S, state.T_wall2_K)
-    T_ti = ex.heat_exchanger_outlet_K(T_st, T_w2, h.k_w2, mdot, gas.cp_J_per_kg_K(T_st, lam))
+    T_w2 = ex.wall_node_K(T_st, T_amb_K, mdot, k_wg, h.k_amb, DT_S, state.T_wall2_K)
+    T_ti = ex.heat_exchanger_outlet_K(T_st, T_w2, k_w2, mdot, gas.cp_J_per_kg_K(T_st, lam))
     if state.T_tc_K is None:
         state.T_tc_K = float(T_ti[0]) if (T_ti.size and state.warm_start) else float(T_amb_K[0]) if T_amb_K.size else 300.0
     # the thermocouple: faster in a faster flow, and low by what it loses to the wall (real sensors; eq. 13 has neither)
     seen = T_ti - h.tc_wall_error * (T_ti - T_w2)
-    T_tc = ex.first_order_sensor_K(seen, ex.thermocouple_tau_s(h.tc_tau_s, mdot, h.tc_flow_exponent), DT_S, state.T_tc_K)
+    T_tc = ex.first_order_sensor_K(seen, ex.thermocouple_tau_s(h.tc_tau_s, mdot / size, h.tc_flow_exponent), DT_S, state.T_tc_K)
     # runner thermocouples: each cylinder's gas after part of the cooled runner
     mdot_c = m_c * speed_rpm[:, None] / 120.0 * C
-    T_run = ex.heat_exchanger_outlet_K(T_c, T_cool_K[:, None], 0.5 * h.k_w1, mdot_c, gas.cp_J_per_kg_K(T_c, lam[:, None]))
+    T_run = ex.heat_exchanger_outlet_K(T_c, T_cool_K[:, None], 0.5 * k_w1, mdot_c, gas.cp_J_per_kg_K(T_c, lam[:, None]))
     if state.T_runner_tc_K is None and T_run.size:
         state.T_runner_tc_K = T_run[0].copy() if state.warm_start else np.full(C, float(T_amb_K[0]))
     T_run_tc = np.stack([ex.first_order_sensor_K(T_run[:, c], h.tc_runner_tau_s, DT_S, state.T_runner_tc_K[c]) for c in range(C)], axis=1)

@@ -42,9 +42,13 @@ def first_order(u: np.ndarray, tau_s, dt_s: float = DT_S, y0: float | None = Non
     return linear_recurrence(a, (1.0 - a) * u, x0=y0)
 
 
-def friction_mep_bar(speed_rpm):
-    """Friction mean effective pressure, bar (a Chen-Flynn-like fit for a small diesel)."""
-    n = np.asarray(speed_rpm, dtype=float) / 1000.0
+def friction_mep_bar(speed_rpm, speed_scale: float = 1.0):
+    """Friction mean effective pressure, bar (a Chen-Flynn-like fit for a small diesel).
+
+    Friction follows the mean piston speed: ``speed_scale`` (the engine's speed per cell-engine rpm at
+    equal piston speed) reads the fit at the cell-equivalent speed.
+    """
+    n = np.asarray(speed_rpm, dtype=float) / speed_scale / 1000.0
     return 0.75 + 0.12 * n + 0.05 * n**2
 
 
@@ -73,20 +77,22 @@ class PlantState:
 
 def simulate_plant(engine: Engine, prog: Programme, egr_mode: str, rng: np.random.Generator) -> PlantState:
     g, h = engine.geometry, engine.hidden
+    s = g.speed_scale
     t = prog.t_s
-    n = np.clip(first_order(prog.speed_rpm, 0.15) + rng.normal(0.0, 1.0, t.size), 600.0, 5000.0)
+    n = np.clip(first_order(prog.speed_rpm, 0.15) + rng.normal(0.0, 1.0, t.size), 600.0 * s, 5000.0 * s)
+    n_cell = n / s  # the cell engine's speed at this mean piston speed: where the maps are read
     bmep = prog.bmep_bar
-    nominal = nominal_settings(n, bmep, egr_mode)
+    nominal = nominal_settings(n_cell, bmep, egr_mode)
     setting = {k: np.where(np.isnan(prog.settings[k]), nominal[k], prog.settings[k]) for k in nominal}
 
     # fuel from the ECU's torque model: IMEP demand over an indicated efficiency; fuel cut in overrun
-    imep_demand = bmep + friction_mep_bar(n)
+    imep_demand = bmep + friction_mep_bar(n, s)
     fuel = np.where(bmep > -0.3, np.clip(imep_demand, 0.8, None) * 1e5 * g.swept_volume_m3 / (h.indicated_efficiency * LHV_J_PER_KG), 0.0)
     fuel = first_order(fuel, 0.03)
     fuel = np.where(fuel < FUEL_CUT_KG, 0.0, fuel)  # the lag's tail below the smallest shot is a cut
 
     p_int_set = setting["p_int_bar"] * 1e5
-    turbo_tau = 0.5 + 0.9 * (1500.0 / np.maximum(n, 800.0)) ** 1.5
+    turbo_tau = 0.5 + 0.9 * (1500.0 / np.maximum(n_cell, 800.0)) ** 1.5
     p_int = np.maximum(first_order(p_int_set, turbo_tau), AMBIENT_PA * 0.97)
     egr = np.clip(first_order(setting["egr_fraction"], 0.25), 0.0, 0.6)
     valve = np.clip(100.0 * np.sqrt(egr / 0.5), 0.0, 100.0)
@@ -99,12 +105,12 @@ def simulate_plant(engine: Engine, prog: Programme, egr_mode: str, rng: np.rando
     T_int = first_order((1.0 - egr) * T_charge + egr * 390.0, 2.0)
 
     # exhaust (turbine-inlet) pressure: above boost, rising with flow
-    p_exh = np.maximum(AMBIENT_PA + 3e3, p_int * (0.95 + 0.012 * np.clip(bmep, 0.0, None)) + 2e3 * (n / 2000.0) ** 2)
+    p_exh = np.maximum(AMBIENT_PA + 3e3, p_int * (0.95 + 0.012 * np.clip(bmep, 0.0, None)) + 2e3 * (n_cell / 2000.0) ** 2)
     p_exh = first_order(p_exh, 0.2)
 
     # coolant and oil: warm-up after a cold start (thermostat holds COOLANT_WARM_K)
     if prog.cold_start:
-        heat = np.clip(fuel / 30e-6, 0.1, 1.5) * (n / 2000.0)
+        heat = np.clip(fuel / (30e-6 * g.unit_size), 0.1, 1.5) * (n_cell / 2000.0)
         rate = 1.0 / 420.0 * heat
         T0 = AMBIENT_K - 3.0
         T_cool = COOLANT_WARM_K - (COOLANT_WARM_K - T0) * np.exp(-np.cumsum(rate) * DT_S)

@@ -11,10 +11,16 @@ messages that mark the steady measurement windows.
 - ``steps``: load and speed steps held for a while each (the thermal time constants);
 - ``wltp``: engine speed and torque of the WLTC class 3b through a vehicle model;
 - ``free``: one constant point.
+
+The speeds are the cell engine's (1.5 l, 88.3 mm stroke) times ``speed_scale``, the ratio of strokes: every
+engine runs the campaign at the cell's mean piston speeds (a truck's 160 mm stroke at 0.55 of the cell's rpm,
+1000-3000 rpm becoming 550-1660), rounded to 10 rpm; loads are BMEP, the same for every size (fuel and air
+follow the displacement). The ECU's maps are read at the cell-equivalent speed n / speed_scale.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -60,8 +66,15 @@ def nominal_settings(speed_rpm, bmep_bar, egr_mode: str = "nominal") -> dict[str
 
 
 def full_load_bmep_bar(speed_rpm):
-    """BMEP at full load of the 1.5 l engine (from the vehicle model's torque curve)."""
+    """BMEP at full load of the 1.5 l engine (from the vehicle model's torque curve), at the cell's speed."""
     return vehicle.bmep_from_torque_bar(vehicle.full_load_torque_Nm(speed_rpm))
+
+
+def scaled_speed_rpm(speed_rpm, speed_scale: float):
+    """A cell-engine speed at another engine's same mean piston speed, rounded to 10 rpm (exact for scale 1)."""
+    if speed_scale == 1.0:
+        return speed_rpm
+    return np.round(np.asarray(speed_rpm, dtype=float) * speed_scale / 10.0) * 10.0
 
 
 @dataclass(frozen=True)
@@ -150,15 +163,17 @@ def _ramped(levels: np.ndarray, starts: np.ndarray, t: np.ndarray, ramp_s: float
     return out
 
 
-def steady(egr_mode: str, points: int | None, window_s: float, settle_s: float) -> Programme:
+def steady(egr_mode: str, points: int | None, window_s: float, settle_s: float, speed_scale: float = 1.0) -> Programme:
     plan = campaign(egr_mode, points)
+    if speed_scale != 1.0:
+        plan = [dataclasses.replace(p, speed_rpm=float(scaled_speed_rpm(p.speed_rpm, speed_scale))) for p in plan]
     per_point = RAMP_S + settle_s + window_s
     t = _grid(per_point * len(plan))
     starts = np.arange(len(plan)) * per_point
     speed = _ramped(np.array([p.speed_rpm for p in plan]), starts, t, RAMP_S)
     bmep = _ramped(np.array([p.bmep_bar for p in plan]), starts, t, RAMP_S)
     settings = _empty_settings(t.size)
-    nominal = nominal_settings(speed, bmep, egr_mode)
+    nominal = nominal_settings(speed / speed_scale, bmep, egr_mode)
     events = []
     for p, t0 in zip(plan, starts):
         sel = (t >= t0) & (t < t0 + per_point)
@@ -197,13 +212,13 @@ STEP_LEVELS = [
 ]
 
 
-def steps(hold_s: float, duration_s: float | None) -> Programme:
+def steps(hold_s: float, duration_s: float | None, speed_scale: float = 1.0) -> Programme:
     """The step levels in turn (repeated if ``duration_s`` asks for more), each held ``hold_s``."""
     t = _grid(hold_s * len(STEP_LEVELS) if duration_s is None else duration_s)
     count = max(1, int(np.ceil(t.size * DT_S / hold_s)))
     levels = np.array([STEP_LEVELS[i % len(STEP_LEVELS)] for i in range(count)], dtype=float)
     starts = np.arange(count) * hold_s
-    speed = _ramped(levels[:, 0], starts, t, 1.0)  # the dyno takes about a second
+    speed = _ramped(scaled_speed_rpm(levels[:, 0], speed_scale), starts, t, 1.0)  # the dyno takes about a second
     bmep = _ramped(levels[:, 1], starts, t, 0.3)  # the load steps sharply
     return Programme(t, speed, bmep, _empty_settings(t.size))
 
@@ -219,21 +234,29 @@ def free(duration_s: float | None, speed_rpm: float, bmep_bar: float) -> Program
     return Programme(t, np.full(t.size, speed_rpm), np.full(t.size, bmep_bar), _empty_settings(t.size))
 
 
+FREE_SPEED_RPM = 2000.0  # the cell engine's; other engines' at the same mean piston speed
+
+
 def build(test: str, *, egr_mode: str = "nominal", duration_s: float | None = None, points: int | None = None,
-          window_s: float | None = None, settle_s: float | None = None, speed_rpm: float = 2000.0,
-          bmep_bar: float = 8.0) -> Programme:
-    """The programme of ``test`` (steady, steps, wltp, free)."""
+          window_s: float | None = None, settle_s: float | None = None, speed_rpm: float | None = None,
+          bmep_bar: float = 8.0, speed_scale: float = 1.0) -> Programme:
+    """The programme of ``test`` (steady, steps, wltp, free), its speeds scaled by ``speed_scale``.
+
+    ``speed_rpm`` (free) is taken as given; None is the cell's 2000 rpm at this engine's mean piston speed.
+    """
     if test == "steady":
-        prog = steady(egr_mode, points, 20.0 if window_s is None else window_s, 45.0 if settle_s is None else settle_s)
+        prog = steady(egr_mode, points, 20.0 if window_s is None else window_s, 45.0 if settle_s is None else settle_s,
+                      speed_scale)
         if duration_s is not None:
             prog = truncate(prog, duration_s)
         return prog
     if test == "steps":
-        return steps(120.0 if window_s is None else window_s, duration_s)
+        return steps(120.0 if window_s is None else window_s, duration_s, speed_scale)
     if test == "wltp":
         return wltp(duration_s)
     if test == "free":
-        return free(duration_s, speed_rpm, bmep_bar)
+        speed = float(scaled_speed_rpm(FREE_SPEED_RPM, speed_scale)) if speed_rpm is None else speed_rpm
+        return free(duration_s, speed, bmep_bar)
     raise ValueError(f"unknown test {test!r}: expected steady, steps, wltp or free")
 
 

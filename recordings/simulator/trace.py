@@ -11,8 +11,13 @@ indicating system writes, vectorised over cycles and samples:
   phase per cycle and a share of poorly excited cycles;
 - a fixed non-acoustic line (sensor passage or mount) present in every stroke, and an
   instrument noise band near 15-17 kHz; white sensor noise; occasional spikes;
+- the indicating system's anti-aliasing: tones within 20 % of the Nyquist frequency of the
+  crank-angle sampling (3 n / resolution) fade out, and none above it is written;
 - the piezo chain: transducer gain error, a drifting charge-amplifier offset (the block
   is not pegged) and a 16-bit-like quantisation.
+
+The Bessel roots are scipy's (``jnp_zeros``), the piston distance the simulator's own
+(``slider_crank``): nothing here is the estimator's.
 """
 
 from __future__ import annotations
@@ -39,6 +44,8 @@ TAPER_DEG = (280.0, 300.0)  # the acoustic synthesis fades out here (the gas has
 HIGHER_MODES_DEG = 90.0  # (2,0) and (0,1) decay twice as fast: synthesised this far past onset
 NOISE_TABLE_SIZE = 1 << 22
 MAX_EXCITATION_BAR = 2.0  # saturation of the (1,0) amplitude at combustion onset
+ANTI_ALIAS_PASS = 0.8  # the indicating system's anti-aliasing filter passes up to this share of Nyquist
+TRUTH_MID_DEG = 115.0  # where the truth gives the (1,0) frequency (mid of the 90-140 deg window)
 
 
 @dataclass
@@ -46,6 +53,12 @@ class TraceLayout:
     start_angle_deg: float = -360.0
     resolution_deg: float = 0.1
     n_samples: int = 7200
+
+    @classmethod
+    def for_resolution(cls, resolution_deg: float) -> "TraceLayout":
+        """720 deg from -360 at ``resolution_deg`` (which must divide 720)."""
+        n = int(round(720.0 / resolution_deg))
+        return cls(-360.0, float(resolution_deg), n)
 
     @property
     def theta_deg(self) -> np.ndarray:
@@ -61,6 +74,7 @@ class TraceExtras:
     poorly_excited: np.ndarray  # bool
     spikes: np.ndarray  # number of spike samples in the block
     offset_bar: np.ndarray  # charge-amplifier offset at the block start
+    f10_mid_Hz: np.ndarray  # the true (1,0) frequency at TRUTH_MID_DEG, k_b sqrt(gamma R T) / (pi D)
 
 
 def catmull_rom_matrix(grid_deg: np.ndarray, at_deg: np.ndarray) -> sparse.csr_matrix:
@@ -133,6 +147,24 @@ def bessel_factor(engine: Engine, theta_deg: np.ndarray) -> np.ndarray:
     return h.k_eff * (1.0 + h.bowl_shift * np.exp(-x / h.bowl_x_m) + h.k_slope * (x / g.stroke_m - 0.5))
 
 
+def nyquist_Hz(speed_rpm, resolution_deg: float) -> np.ndarray:
+    """Half the crank-angle sampling rate 6 n / resolution, Hz."""
+    return 3.0 * np.asarray(speed_rpm, dtype=float) / resolution_deg
+
+
+def anti_alias_gain(f_Hz, f_nyquist_Hz) -> np.ndarray:
+    """The anti-aliasing filter's gain: 1 below ANTI_ALIAS_PASS of Nyquist, a cosine taper to 0 at Nyquist."""
+    z = np.clip((np.asarray(f_Hz) / f_nyquist_Hz - ANTI_ALIAS_PASS) / (1.0 - ANTI_ALIAS_PASS), 0.0, 1.0)
+    return 0.5 * (1.0 + np.cos(np.pi * z))
+
+
+def mode10_frequency_Hz(engine: Engine, sol: CycleSolution) -> np.ndarray:
+    """Draper's (1,0) frequency with the engine's k_b(theta) on the coarse grid (B, n_theta); 0 where T is unknown."""
+    with np.errstate(invalid="ignore"):
+        c = np.sqrt(sol.gamma * sol.R_J_per_kg_K * sol.T_K)
+    return np.nan_to_num(bessel_factor(engine, sol.theta_deg) * c / (np.pi * engine.geometry.bore_m))
+
+
 def synthesize(
     engine: Engine,
     sol: CycleSolution,
@@ -150,7 +182,10 @@ def synthesize(
     theta = layout.theta_deg
     N = theta.size
     dt = layout.resolution_deg / (6.0 * speed_rpm)  # s per sample (constant speed in a block)
+    f_nyq = nyquist_Hz(speed_rpm, layout.resolution_deg)
     p_bar = cubic_resample((sol.p_Pa * 1e-5).astype(np.float32), sol.theta_deg, theta)
+    f10_coarse = mode10_frequency_Hz(engine, sol)
+    f10_mid = f10_coarse[:, int(np.argmin(np.abs(sol.theta_deg - TRUTH_MID_DEG)))]
 
     # --- chamber acoustics after combustion onset
     burning = np.isfinite(sol.soc_deg)
@@ -168,9 +203,7 @@ def synthesize(
     hi = int(np.searchsorted(theta, TAPER_DEG[1]))
     if lo < hi:
         th = theta[lo:hi]
-        with np.errstate(invalid="ignore"):
-            c = np.sqrt(sol.gamma * sol.R_J_per_kg_K * sol.T_K)
-        f_coarse = np.nan_to_num(bessel_factor(engine, sol.theta_deg) * c / (np.pi * engine.geometry.bore_m))
+        f_coarse = f10_coarse
         cycles = np.cumsum(cubic_resample(f_coarse, sol.theta_deg, th) * dt[:, None], axis=1)  # phase in cycles
         t_after = ((th[None, :] - soc[:, None]) * (dt / layout.resolution_deg)[:, None]).astype(np.float32)
         np.clip(t_after, 0.0, None, out=t_after)
@@ -186,11 +219,22 @@ def synthesize(
         env *= (excitation[:, None] / 1.5e-4).astype(np.float32)
         env *= taper.astype(np.float32)[None, :]
         two_pi = np.float32(2.0 * np.pi)
+        ratio20, ratio01 = BESSEL_20 / BESSEL_10, BESSEL_01 / BESSEL_10
+        # the anti-aliasing filter, per mode along the block (all ones in the usual case: skipped)
+        f_top = float(np.max(f_coarse, initial=0.0)) * ratio01
+        aliased = f_top > ANTI_ALIAS_PASS * float(np.min(f_nyq))
+        gains = ({k: cubic_resample(anti_alias_gain(f_coarse * r, f_nyq[:, None]), sol.theta_deg, th).astype(np.float32)
+                  for k, r in (("10", 1.0), ("20", ratio20), ("01", ratio01))} if aliased else None)
         acoustic = np.sin(two_pi * ((cycles + psi[0]) % 1.0).astype(np.float32))
+        if gains is not None:
+            acoustic *= gains["10"]
+        # the weaker modes decay twice as fast (their amplitude also carries the (1,0) decay) and are
+        # synthesised HIGHER_MODES_DEG past onset
         m = int(np.searchsorted(th, min(float(soc[burning].max()) + HIGHER_MODES_DEG, th[-1])))
         head, dhead = cycles[:, :m], decay[:, :m]
-        acoustic[:, :m] += (dhead * (a20 * np.sin(two_pi * ((head * (BESSEL_20 / BESSEL_10) + psi[1]) % 1.0))
-                                     + a01 * np.sin(two_pi * ((head * (BESSEL_01 / BESSEL_10) + psi[2]) % 1.0)))).astype(np.float32)
+        higher = (dhead * a20 * np.sin(two_pi * ((head * ratio20 + psi[1]) % 1.0)) * (1.0 if gains is None else gains["20"][:, :m])
+                  + dhead * a01 * np.sin(two_pi * ((head * ratio01 + psi[2]) % 1.0)) * (1.0 if gains is None else gains["01"][:, :m]))
+        acoustic[:, :m] += higher.astype(np.float32)
         acoustic *= env
         p_bar[:, lo:hi] += acoustic
         w = (th >= 90.0) & (th <= 140.0)
@@ -201,14 +245,15 @@ def synthesize(
     # 1e-3 rad after 7200 samples is far below what either line needs
     k = np.arange(N, dtype=np.float32)
     two_pi = np.float32(2.0 * np.pi)
-    line_amp = (h.mount_line_bar * rng.uniform(0.7, 1.3, (B, 1))).astype(np.float32)
+    line_amp = (h.mount_line_bar * anti_alias_gain(h.mount_line_Hz, f_nyq)[:, None] * rng.uniform(0.7, 1.3, (B, 1))).astype(np.float32)
     line_step = (2.0 * np.pi * h.mount_line_Hz * dt).astype(np.float32)[:, None]
     p_bar += line_amp * np.sin(line_step * k + (two_pi * rng.random((B, 1), dtype=np.float32)))
     band_step = (2.0 * np.pi * h.noise_band_Hz * dt).astype(np.float32)[:, None]
     walk = np.cumsum(gaussian_rows(rng, noise_seed, B, N), axis=1)
     walk *= np.sqrt(2.0 * np.pi * NOISE_BAND_WIDTH_HZ * dt).astype(np.float32)[:, None]
     walk += band_step * k
-    p_bar += np.float32(h.noise_band_bar * np.sqrt(2.0)) * np.cos(walk)
+    band_amp = (h.noise_band_bar * np.sqrt(2.0) * anti_alias_gain(h.noise_band_Hz, f_nyq)).astype(np.float32)[:, None]
+    p_bar += band_amp * np.cos(walk)
     p_bar += np.float32(h.sensor_noise_bar) * gaussian_rows(rng, noise_seed, B, N)
 
     # --- piezo chain: gain, offset with a slow drift inside the block, spikes, quantisation
@@ -226,5 +271,5 @@ def synthesize(
     np.round(p_bar, out=p_bar)
     p_bar *= np.float32(ADC_STEP_BAR)
     extras = TraceExtras(excitation_bar=excitation, amplitude_window_bar=amp_window, poorly_excited=poor,
-                         spikes=n_spikes, offset_bar=offset_bar)
+                         spikes=n_spikes, offset_bar=offset_bar, f10_mid_Hz=f10_mid)
     return p_bar, extras

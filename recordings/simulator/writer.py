@@ -31,7 +31,7 @@ from stages.physics.recurrence import linear_recurrence
 
 from . import can, programme
 from .cycle import CycleInputs, solve_cycles
-from .engine import Engine
+from .engine import REFERENCE, Engine, Geometry
 from .exhaust import ExhaustState, exhaust_segment
 from .faults import BASELINE_SPIKE_RATE, FaultSet, parse_faults
 from .plant import friction_mep_bar, simulate_plant
@@ -39,12 +39,15 @@ from .sensors import KELVIN, LAMBDA_WARMUP_S, displacement_torque_Nm, grid_index
 from .timeline import Blocks, block_timeline
 from .trace import TraceLayout, synthesize
 
+RESOLUTION_RANGE_DEG = (0.1, 0.5)  # what the cell's indicating system records
+
 LIBRARY = "resotherm-simulator/1"  # not the package version: samples stay byte-identical across releases
 SEGMENT_S = 4.0
 PHYSICS_BATCH = 128
 TRUTH_SERIES_EVERY = 10  # 100 Hz grid -> 10 Hz truth series
 COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
 UNKNOWN_IDS = (0x7DF, 0x18F, 0x6A0)
+RUNNER_THERMOCOUPLES = 4  # RunnerTemp1..4 in the DBC
 CYCLIC_FUEL = 0.012  # relative shot-to-shot fuel scatter
 CYCLIC_CHARGE = 0.004  # relative cycle-to-cycle trapped-charge scatter
 CYCLIC_SOI_DEG = 0.3
@@ -67,11 +70,22 @@ class SimulationOptions:
     settle_s: float | None = None
     compression: str = "zstd"
     faults: tuple[str, ...] = ()
-    speed_rpm: float = 2000.0
+    speed_rpm: float | None = None  # free: None is 2000 rpm at the cell engine's mean piston speed
     bmep_bar: float = 8.0
     started_at: str = DEFAULT_STARTED_AT
     can: bool = True
     lab_meters: bool | None = None  # 0x304 TC_AirFuel (contract 1.1); None: on for steady and steps, off for wltp and free
+    # the engine (the 'engine' metadata) and the indicating resolution; defaults: the cell's engine
+    cylinders: int = 4
+    bore_mm: float = 73.5
+    stroke_mm: float = 88.3
+    conrod_mm: float | None = None  # None: the cell's conrod-to-stroke ratio, 140.5 / 88.3
+    compression_ratio: float = 17.0
+    evo_deg: float = 150.0
+    ivc_deg: float = -150.0
+    evc_deg: float = 365.0
+    ivo_deg: float = 355.0
+    resolution_deg: float = 0.1
     jobs: int = 1
     chunk_size: int = 1 << 20
     progress: Callable[[float], None] | None = field(default=None, repr=False)
@@ -100,11 +114,11 @@ def _parse_time_ns(iso: str) -> int:
 # ---------------------------------------------------------------- physics of one segment
 def _segment_physics(task: dict) -> dict:
     """Solve and synthesise the blocks of one segment (runs in a worker process)."""
-    engine = Engine(task["engine"])
+    engine = Engine(task["engine"], task["geometry"])
     rng = np.random.default_rng(_seed(task["seed"], 0xC7C1E, task["segment"]))
     x = task["inputs"]
     B = x["speed_rpm"].size
-    layout = TraceLayout()
+    layout = task["layout"]
     results: dict[str, list] = {}
     for lo in range(0, B, PHYSICS_BATCH):
         sl = slice(lo, min(B, lo + PHYSICS_BATCH))
@@ -119,7 +133,7 @@ def _segment_physics(task: dict) -> dict:
             "mass_air_kg": sol.mass_air_kg, "mass_egr_kg": sol.mass_egr_kg, "mass_residual_kg": sol.mass_residual_kg,
             "mass_fuel_kg": sol.mass_fuel_kg, "lambda": sol.lambda_, "imep_Pa": sol.imep_Pa, "soc_deg": sol.soc_deg,
             "excitation_bar": extras.excitation_bar, "amplitude_window_bar": extras.amplitude_window_bar,
-            "poorly_excited": extras.poorly_excited, "spikes": extras.spikes,
+            "poorly_excited": extras.poorly_excited, "spikes": extras.spikes, "f10_mid_Hz": extras.f10_mid_Hz,
         }
         for k, v in part.items():
             results.setdefault(k, []).append(v)
@@ -178,7 +192,8 @@ def _can_schedule(duration_s: float, rng: np.random.Generator, faults: FaultSet,
 # ---------------------------------------------------------------- the recording
 TRUTH_FROM_PHYSICS = ("mass_true_kg", "t_evo_true_K", "r_evo_J_per_kg_K", "t_exh_cyl_true_K", "t_exh_massavg_true_K",
                       "mass_exhausted_kg", "mass_air_kg", "mass_egr_kg", "mass_residual_kg", "mass_fuel_kg",
-                      "lambda", "soc_deg", "excitation_bar", "amplitude_window_bar", "poorly_excited", "spikes")
+                      "lambda", "soc_deg", "excitation_bar", "amplitude_window_bar", "poorly_excited", "spikes",
+                      "f10_mid_Hz")
 SERIES_FROM_EXHAUST = ("t_turbine_true_K", "t_turbine_thermocouple_K", "mdot_exh_true_kg_s", "t_exp_true_K",
                        "t_wall2_true_K", "t_st_true_K")
 PRESSURE, CAN, AUTOMATION = 0, 1, 2  # message kinds, in this order at equal times
@@ -193,6 +208,25 @@ def _validate(opt: SimulationOptions) -> None:
         raise ValueError(f"unknown compression {opt.compression!r}: expected zstd, lz4 or none")
     if opt.start_s < 0:
         raise ValueError("--start-s must not be negative")
+    res = float(opt.resolution_deg)
+    lo, hi = RESOLUTION_RANGE_DEG
+    if not (np.isfinite(res) and lo - 1e-12 <= res <= hi + 1e-12):
+        raise ValueError(f"--resolution-deg {res:g} is outside {lo:g}-{hi:g}")
+    if abs(720.0 / res - round(720.0 / res)) > 1e-6:
+        raise ValueError(f"--resolution-deg {res:g} does not divide the 720 deg block into whole samples")
+
+
+def engine_geometry(opt: SimulationOptions) -> Geometry:
+    """The engine of the options (``ValueError`` names an option out of range)."""
+    geometry = Geometry.build(cylinders=opt.cylinders, bore_mm=opt.bore_mm, stroke_mm=opt.stroke_mm,
+                              conrod_mm=opt.conrod_mm, compression_ratio=opt.compression_ratio, evo_deg=opt.evo_deg,
+                              ivc_deg=opt.ivc_deg, evc_deg=opt.evc_deg, ivo_deg=opt.ivo_deg)
+    if opt.test == "wltp" and (geometry.cylinders, geometry.bore_m, geometry.stroke_m) != (
+            REFERENCE.cylinders, REFERENCE.bore_m, REFERENCE.stroke_m):
+        raise ValueError("--test wltp drives the cell's 1.5 l engine through a passenger-car model: it needs "
+                         f"--cylinders {REFERENCE.cylinders} --bore-mm {REFERENCE.bore_m * 1e3:g} "
+                         f"--stroke-mm {REFERENCE.stroke_m * 1e3:g}")
+    return geometry
 
 
 @dataclass
@@ -218,8 +252,9 @@ class _Recording:
         _validate(opt)
         self.opt = opt
         self.faults = faults = parse_faults(opt.faults)
-        self.engine = engine = Engine(opt.engine)
+        self.engine = engine = Engine(opt.engine, engine_geometry(opt))
         g, h = engine.geometry, engine.hidden
+        self.layout = TraceLayout.for_resolution(opt.resolution_deg)
         streams = [np.random.default_rng(s) for s in _seed(opt.seed, 0x5EED).spawn(6)]
         rng_plant, rng_blocks, rng_signals, self.rng_exhaust, rng_can, self.rng_faults = streams
 
@@ -227,7 +262,7 @@ class _Recording:
         total = None if opt.duration_s is None else rec0 + opt.duration_s
         self.prog = prog = programme.build(opt.test, egr_mode=opt.egr_mode, duration_s=total, points=opt.points,
                                            window_s=opt.window_s, settle_s=opt.settle_s, speed_rpm=opt.speed_rpm,
-                                           bmep_bar=opt.bmep_bar)
+                                           bmep_bar=opt.bmep_bar, speed_scale=g.speed_scale)
         self.duration = duration = prog.duration_s
         if prog.t_s.size < 2 or duration - rec0 < 0.1:
             raise ValueError("the recording would be empty: give a longer --duration-s or a smaller --start-s")
@@ -236,7 +271,7 @@ class _Recording:
         self.blocks = blocks = block_timeline(engine, plant)
         nb = len(blocks)
         self.grid = grid_signals(engine, plant, rng_signals, prog.cold_start)
-        self.fmep = friction_mep_bar(plant.speed_rpm)
+        self.fmep = friction_mep_bar(plant.speed_rpm, g.speed_scale)
 
         # ---- per-block draws made up front (state that crosses segments)
         self.misfire_share = faults.value("misfire") if "misfire" in faults else 0.0
@@ -342,7 +377,8 @@ class _Recording:
             "T_residual_K": 620.0 + 18.0 * load,
             "misfire": self.misfire[sl],
         }
-        return {"engine": self.opt.engine, "seed": self.opt.seed, "segment": i, "inputs": inputs, "cylinder": b.cylinder,
+        return {"engine": self.opt.engine, "geometry": self.engine.geometry, "layout": self.layout,
+                "seed": self.opt.seed, "segment": i, "inputs": inputs, "cylinder": b.cylinder,
                 "offset_bar": self.offsets[sl], "spike_rate": self.spike_rate, "noise_seed": self.noise_seed}
 
     def segment_messages(self, i: int, phys: dict, channels: dict[int, int]) -> list[tuple[float, int, int, bytes, int]]:
@@ -368,8 +404,9 @@ class _Recording:
         counters = self.counter0 + br.cycle
         messages = []
         for j, src in enumerate(rec):
-            msg = self.Pressure(cylinder=int(br.cylinder[j]), cycle=int(counters[j]), start_angle_deg=-360.0,
-                                resolution_deg=0.1, duration_s=float(br.duration_s[j]),
+            msg = self.Pressure(cylinder=int(br.cylinder[j]), cycle=int(counters[j]),
+                                start_angle_deg=self.layout.start_angle_deg, resolution_deg=self.layout.resolution_deg,
+                                duration_s=float(br.duration_s[j]),
                                 samples=phys["pressure"][src].astype("<f4").tobytes(), pegged=False)
             messages.append((float(br.t_start_s[j]), PRESSURE, channel, msg.SerializeToString(), int(starts_ns[j])))
         rows = {k: phys[k][rec] for k in TRUTH_FROM_PHYSICS}
@@ -414,7 +451,10 @@ class _Recording:
         local = {  # the signals that depend on the cycle-resolved exhaust
             "TurbineInletTemp": exh["t_turbine_measured_K"] - KELVIN,
             "BrakeTorque": displacement_torque_Nm(exh["bmep_actual_bar"], g.displacement_m3),
-            **{f"RunnerTemp{c + 1}": exh["t_runner_measured_K"][:, c] - KELVIN for c in range(g.cylinders)},
+            # the DBC has RunnerTemp1..4: cylinders 5 and 6 have no runner thermocouple on the bus, and the
+            # channels of missing cylinders read the cell air (an unused thermocouple lying in the cell)
+            **{f"RunnerTemp{c + 1}": (exh["t_runner_measured_K"][:, c] if c < g.cylinders else self.plant.T_ambient_K[i0:i1])
+               - KELVIN for c in range(RUNNER_THERMOCOUPLES)},
         }
         messages = []
         for fid, times in self.schedule.times_s.items():
@@ -509,6 +549,8 @@ class _Recording:
         if "misfire" in faults:
             record["misfire"] = {"share": self.misfire_share, "cycles": int(self.misfire.sum())}
         record.update({"options": {k: v for k, v in asdict(self.opt).items() if k not in ("progress", "out")},
+                       "engine": {**self.engine.geometry.summary(), "resolution_deg": self.layout.resolution_deg,
+                                  "samples_per_block": self.layout.n_samples},
                        "counts": self.counts, "duration_s": self.duration, "file_bytes": file_bytes,
                        "file_bytes_before_faults": size_before_faults, "first_log_time_ns": self.first_ns})
         return record, truth, {k: np.concatenate(v) for k, v in self.series.items()}
