@@ -178,6 +178,11 @@ def criteria_table(summary: dict) -> str:
             f"<th>ISE (K² s)</th><th>correlation</th></tr>{rows}</table>")
 
 
+def _counts_text(counts: dict | None) -> str:
+    """``{"jump": 3, "spike": 1}`` as "jump 3, spike 1" (or "-")."""
+    return ", ".join(f"{k.replace('_', ' ')} {v}" for k, v in (counts or {}).items()) or "-"
+
+
 def quality_section(summary: dict, recording: dict) -> str:
     tc = summary.get("thermocouple") or {}
     status = tc.get("status", "absent")
@@ -187,7 +192,9 @@ def quality_section(summary: dict, recording: dict) -> str:
         tc_text += escape(f" from {tc.get('onset_s', 0):.0f} s at {tc.get('rate_K_per_s', 0):.3f} K/s")
     problems = recording.get("problems") or []
     rows = [("cycles", summary.get("cycles")), ("valid share", _num(summary.get("valid_share"), ".3f")),
-            ("outlier share", _num(summary.get("outlier_share"), ".3f")), ("CAN gaps", summary.get("can_gaps")),
+            ("outlier share", _num(summary.get("outlier_share"), ".3f")),
+            ("why cycles were outliers", _counts_text(summary.get("invalid_reasons"))),
+            ("chamber mode read", _counts_text(summary.get("modes"))), ("CAN gaps", summary.get("can_gaps")),
             ("problems found by ingest", len(problems)), ("turbine-inlet thermocouple", _Raw(tc_text)),
             ("pegging", ", ".join(summary.get("pegging") or [])),
             ("not computed without CAN", ", ".join(summary.get("not_computed_without_can") or []) or "-")]

@@ -327,13 +327,18 @@ def resonance(batch, engine: EngineGeometry, params: ResonanceParams) -> dict[st
         excitation[:, c] = np.where(np.isfinite(fc), e_exp / np.maximum(e_ref, 1e-30), 0.0)
         slope[:, c] = _slope(theta_c, f_slices[:, c, :S])
 
-    # the paper's quality index inside the (1,0) band: second-highest over highest peak
-    in10 = (f_Hz >= band[0]) & (f_Hz <= band[1]) & local_max
-    k1 = np.argmax(np.where(in10, mean, 0.0), axis=1)
-    first = np.where(in10, mean, 0.0)[rows, k1]
+    # the paper's quality index inside the (1,0) band: second-highest over highest peak of the window's mean spectrum
+    # less the compression stroke's (once: the index measures how pure the line is, so the lines that combustion did not
+    # excite are taken out, and nothing more)
+    purer = np.clip(spec - background, 0.0, None).mean(axis=2)
+    peaks = np.zeros_like(purer, dtype=bool)
+    peaks[:, 1:-1] = (purer[:, 1:-1] >= purer[:, :-2]) & (purer[:, 1:-1] >= purer[:, 2:])
+    in10 = (f_Hz >= band[0]) & (f_Hz <= band[1]) & peaks
+    k1 = np.argmax(np.where(in10, purer, 0.0), axis=1)
+    first = np.where(in10, purer, 0.0)[rows, k1]
     f1 = f_Hz[rows, k1]
     far = np.abs(f_Hz - f1[:, None]) > params.line_separation * f1[:, None]
-    second = np.where(far & in10, mean, 0.0).max(axis=1)
+    second = np.where(far & in10, purer, 0.0).max(axis=1)
     quality = np.where(first > 0.0, np.clip(second / np.where(first > 0, first, 1.0), 0.0, 1.0), 1.0)
 
     V_c = np.full(params.max_slices, np.nan)

@@ -39,6 +39,14 @@ def thermal_keys(errors: dict, points: pl.DataFrame) -> dict:
             "correlation": model.get("correlation")}
 
 
+def _counts(cycles: pl.DataFrame, column: str) -> dict[str, int]:
+    """Cycles per value of a string column, nulls left out (empty without the column)."""
+    if column not in cycles.columns or cycles.height == 0:
+        return {}
+    counts = cycles[column].drop_nulls().value_counts(sort=True)
+    return {str(k): int(v) for k, v in zip(counts[column].to_list(), counts["count"].to_list())}
+
+
 @stage("summary", kind="table", params=SummaryParams, inputs=("cycles", "metadata", "info", "points", "errors", "thermocouple",
                                                          "temperatures"), outputs=("summary",), version="2")
 def summary(cycles: pl.DataFrame, metadata: dict, info: dict, points: pl.DataFrame, errors: dict, thermocouple: dict,
@@ -58,6 +66,8 @@ def summary(cycles: pl.DataFrame, metadata: dict, info: dict, points: pl.DataFra
         "cycles": int(cycles.height),
         "valid_share": _share(cycles["resonance_valid"]) if "resonance_valid" in cycles.columns else None,
         "outlier_share": _share(cycles["outlier"]) if "outlier" in cycles.columns else None,
+        "invalid_reasons": _counts(cycles, "invalid_reason"),  # why the outliers were (null: valid)
+        "modes": _counts(cycles, "mode"),  # which chamber mode the tracked lines were read as
         "can_gaps": can.get("can_gaps"),
         **thermal_keys(errors, points),
         "calibrated": bool(cycles["calibrated"].any()) if "calibrated" in cycles.columns and cycles.height else False,

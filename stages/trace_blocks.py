@@ -18,6 +18,8 @@ from .resonance import ResonanceParams, filtered_window, layout, stft_slices
 
 
 class TraceBlocksParams(Params):
+    window_deg: tuple[float, float] | None = Field(None, description="the window shown, deg aTDC (default: the "
+                                                   "resonance stage's, from the engine)")
     every_cycles: int = Field(250, ge=1, description="keep one cycle in this many per cylinder")
     max_Hz: float | None = Field(None, gt=0.0, description="top of the kept spectrogram, Hz (default: the top of "
                                  "the resonance's candidate band)")
@@ -33,7 +35,7 @@ def trace_blocks(batch, engine: EngineGeometry, params: TraceBlocksParams) -> di
     to ``max_Hz``)."""
     keep = np.flatnonzero(batch.cycle % params.every_cycles == 0)
     n = keep.size
-    res = ResonanceParams()  # the resonance stage's defaults: its window and slices for this engine and speed
+    res = ResonanceParams(window_deg=params.window_deg)  # the resonance's defaults: its window and slices
     out = {"cylinder": np.full(n, batch.cylinder, dtype=np.int64), "log_time_ns": batch.log_time_ns[keep],
            "samples_bar": batch.samples[keep].astype(np.float32), "theta0_deg": np.full(n, batch.start_angle_deg),
            "resolution_deg": np.full(n, batch.resolution_deg)}

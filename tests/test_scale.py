@@ -53,7 +53,7 @@ def test_a_stateful_stage_sees_one_cylinder_per_chunk_and_a_state_per_cylinder(t
 
     def watched(cycles, can, info, params, state):
         with lock:
-            calls.append((cycles["cylinder"].unique().to_list(), id(state), cycles["log_time_ns"].is_sorted(),
+            calls.append((cycles["cylinder"].unique().to_list(), state, cycles["log_time_ns"].is_sorted(),
                           dict(state)))
         return pegging.spec.function(cycles=cycles, can=can, info=info, params=params, state=state)
 
@@ -61,10 +61,10 @@ def test_a_stateful_stage_sees_one_cylinder_per_chunk_and_a_state_per_cylinder(t
     result = run_recording(pipe, STEADY, tmp_path / "out", RunOptions(cache_root=None, batch_cycles=97))
     assert result.status == "ok", result.reason
     assert calls and all(len(cyl) == 1 and in_order for cyl, _, in_order, _ in calls)
-    state_of = {}
+    state_of = {}  # the state objects themselves are kept (an id() of a freed one may be reused)
     for (cyl,), state, _, _ in calls:
-        assert state_of.setdefault(cyl, state) == state  # one state per cylinder, the same across its chunks
-    assert len(set(state_of.values())) == len(state_of) > 1
+        assert state_of.setdefault(cyl, state) is state  # one state per cylinder, the same across its chunks
+    assert len({id(s) for s in state_of.values()}) == len(state_of) > 1
     # what a chunk's state holds is that cylinder's cycles so far, nothing of the others
     assert all(set(before) <= {cyl} for (cyl,), _, _, before in calls)
     assert max(len([c for c in calls if c[0] == [cyl]]) for cyl in state_of) > 1  # several chunks a cylinder
@@ -136,7 +136,7 @@ def test_worker_processes_give_the_results_of_one_process(tmp_path):
 
 def test_a_cycle_stage_with_nothing_per_cycle_is_spilled(tmp_path):
     """A trace window too narrow for one spectrogram slice gives width-0 columns: the run still completes."""
-    pipe = load(ROOT / "pipeline.yaml").with_overrides({"trace_blocks": {"window_deg": [90.0, 95.0]}})
+    pipe = load(ROOT / "pipeline.yaml").with_overrides({"trace_blocks": {"window_deg": [90.0, 91.0]}})
     result = run_recording(pipe, STEADY, tmp_path / "out", RunOptions(cache_root=None))
     assert result.status == "ok", result.reason
     blocks = pl.read_parquet(tmp_path / "out" / result.stem / "blocks.parquet")
@@ -242,6 +242,6 @@ def test_no_worker_processes_start_when_the_pass_comes_from_the_cache(tmp_path, 
     again = run_recording(downstream, STEADY, tmp_path / "out", opt)
     assert again.status == "ok" and "resonance" in again.from_cache and "filtered_mass" in again.executed
     assert started == [2]  # nothing started for a pass served by the cache
-    upstream = downstream.with_overrides({"resonance": {"hop_samples": 16}})
+    upstream = downstream.with_overrides({"resonance": {"hop_fraction": 0.125}})
     third = run_recording(upstream, STEADY, tmp_path / "out", opt)
     assert third.status == "ok" and "resonance" in third.executed and started == [2, 2]

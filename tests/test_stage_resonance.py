@@ -39,11 +39,13 @@ def test_a_known_chirp_comes_back_to_half_a_percent():
     phase = 2 * np.pi * (f0 * (t - t0) + 0.5 * a * (t - t0) ** 2)
     p = 5.0 + np.where(THETA >= 20, 0.2 * np.sin(phase), 0.0)
     out = resonance(synthetic_batch(p[None, :]), ENGINE, ResonanceParams())
-    t_c = (out["theta_slices_deg"][0] + 360.0) * DURATION / 720.0  # each slice's centre
+    used = np.isfinite(out["theta_slices_deg"][0])  # the slices of the window (the rest is padding)
+    assert used.sum() >= 5
+    t_c = (out["theta_slices_deg"][0][used] + 360.0) * DURATION / 720.0  # each slice's centre
     expected = f0 + a * (t_c - t0)
-    np.testing.assert_allclose(out["f_slices_Hz"][0], expected, rtol=5e-3)
+    np.testing.assert_allclose(out["f_slices_Hz"][0][used], expected, rtol=5e-3)
     assert out["quality"][0] < 0.1
-    assert out["line_slope_Hz_per_deg"][0] < 0  # falls as the gas cools
+    assert out["lines_slope_Hz_per_deg"][0, 0] < 0  # falls as the gas cools
 
 
 def test_the_fixed_line_of_every_stroke_does_not_win_over_a_weaker_chamber_mode():
@@ -53,9 +55,10 @@ def test_the_fixed_line_of_every_stroke_does_not_win_over_a_weaker_chamber_mode(
     p = 5.0 + line + mode
     out = resonance(synthetic_batch(p[None, :]), ENGINE, ResonanceParams())
     assert np.nanmedian(out["f_slices_Hz"][0]) == pytest.approx(6000.0, rel=5e-3)
-    assert out["excitation_ratio"][0] > 4.0
+    assert out["lines_excitation"][0, 0] > TrappedMassParams().min_excitation_ratio
     motored = resonance(synthetic_batch((5.0 + line)[None, :]), ENGINE, ResonanceParams())
-    assert motored["excitation_ratio"][0] < 2.0  # a clean line, but nothing combustion excited
+    # a clean line, but nothing combustion excited: no line passes the excitation test
+    assert (motored["lines_excitation"][0] < TrappedMassParams().min_excitation_ratio).all()
 
 
 def test_draper_temperature_inverts_draper_with_gamma_of_t():
