@@ -66,12 +66,16 @@ stages:
       exhaust_window_deg: [250.0, 300.0] # cylinder outlet (eq. 3)
       bin_deg: 1.0
 
-  sensor_mass:                   # the paper's cross-check: MAF + lambda, blind to EGR
+  sensor_mass:                   # the paper's cross-check: MAF + lambda, blind to EGR; and mass_ref_kg, the best reference
     function: sensor_mass
     inputs:
       cycles: pegging.cycles
       can: recording.can
       engine: recording.engine
+    params:                              # accuracy classes: bounds of uniform distributions (u = bound / sqrt 3)
+      lab_air_class: 0.01                # laboratory air-flow meter (0x304), of reading
+      lab_fuel_class: 0.005              # fuel-mass meter (0x304), of reading
+      hot_film_class: 0.05               # hot film + lambda, per engine (ageing not included)
 
   speed_density:                 # the other comparator: VE(n, p_int) rho_int V_d, VE identified by calibrate
     function: speed_density
