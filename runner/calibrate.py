@@ -53,9 +53,9 @@ SENSOR_STAGE = "sensor_mass"
 SUMMARY_STAGE = "summary"
 REFERENCES = {
     "lab": "metered air + fuel per cylinder and cycle from the laboratory air-flow and fuel-mass meters (0x304 TC_AirFuel, "
-           "RefStatus valid), steady windows, EGR closed; blind to residual gas",
-    "hot_film": "m_air (1 + F_st / lambda) from the hot-film meter and lambda, steady windows, EGR closed; blind to "
-                "residual gas",
+           "RefStatus valid), steady windows, EGR closed, with the residual gas the trace gives (the meters are blind to it)",
+    "hot_film": "m_air (1 + F_st / lambda) from the hot-film meter and lambda, steady windows, EGR closed, with the "
+                "residual gas the trace gives (the meters are blind to it)",
 }
 
 
@@ -97,7 +97,8 @@ def reference_cycles(out_root: Path, stems: list[str]) -> tuple[pl.DataFrame, li
                                & (pl.col("mass_ref_kg").is_not_null() | pl.col("mass_sensor_kg").is_not_null()))
         rows.append(cycles.select("cylinder", "cycle", "point_id", "mass_raw_kg", "t_res_K", "lambda", "mass_sensor_kg",
                                   "mass_ref_kg", "mass_ref_source", "mass_ref_u_rel", "k_b", "speed_rpm", "p_int_bar",
-                                  "rho_int_kg_m3").with_columns(pl.lit(stem).alias("recording")))
+                                  "rho_int_kg_m3", *(c for c in ("mass_residual_kg", "mass_kg") if c in cycles.columns))
+                    .with_columns(pl.lit(stem).alias("recording")))
         used.append({"recording": stem, "used": True, "engine_id": test.get("engine_id"), "windows": windows.height,
                      "cycles": cycles.height})
     if not rows or sum(r.height for r in rows) == 0:
@@ -116,12 +117,24 @@ def choose_reference(ref: pl.DataFrame) -> tuple[str, pl.DataFrame]:
                            "window of an EGR-closed recording: nothing to calibrate on")
 
 
+def residual_share(ref: pl.DataFrame) -> np.ndarray:
+    """Per cycle, the residual gas's share of the trapped mass (0 where the pipeline gives none)."""
+    if "mass_residual_kg" not in ref.columns or "mass_kg" not in ref.columns:
+        return np.zeros(ref.height)
+    share = (ref["mass_residual_kg"] / ref["mass_kg"]).cast(pl.Float64).to_numpy()
+    return np.where(np.isfinite(share) & (share >= 0.0) & (share < 0.5), share, 0.0)
+
+
 def solve_factor(ref: pl.DataFrame, u_reference: float | None = None) -> dict:
     """The k_b factor whose median resonance mass over ``ref`` equals its ``mass_ref_kg``, the same per window,
     and the factor's relative standard uncertainty from both (``u_reference``: the reference's relative
     standard uncertainty, common to all windows; None: its median ``mass_ref_u_rel``)."""
     m1, T1, lam = (ref[c].to_numpy() for c in ("mass_raw_kg", "t_res_K", "lambda"))
-    m_ref = ref["mass_ref_kg"].to_numpy()
+    # what the meters do not see and the resonance weighs: the residual gas from the trace (stages.residual_gas).
+    # Its share of the trapped mass does not depend on k_b (both go as 1 / T), so the reference of the whole
+    # charge is the metered air and fuel over (1 - share).
+    share = residual_share(ref)
+    m_ref = ref["mass_ref_kg"].to_numpy() / (1.0 - share)
     base = float(ref["k_b"][0]) / BESSEL_10
 
     def solve(sel) -> float:
@@ -156,6 +169,7 @@ def solve_factor(ref: pl.DataFrame, u_reference: float | None = None) -> dict:
         "u_reference_mass": u_ref_mass,
         "mass_exponent": exponent,
         "cycles": int(ref.height),
+        "residual_share_median": float(np.median(share)) if share.size else None,
         "windows": W,
         "residual_mad": residual_mad,
         "window_ratio_std": float(np.std(point_ratios, ddof=1)) if len(point_ratios) > 1 else None,
