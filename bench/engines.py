@@ -37,7 +37,18 @@ import subprocess  # noqa: E402
 import numpy as np  # noqa: E402
 import polars as pl  # noqa: E402
 
-from bench_results import write_result  # noqa: E402
+
+def _kept_results():
+    """bench/bench_results.py, loaded by path (this folder is kept off the import path)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("bench_results", Path(__file__).resolve().parent / "bench_results.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+write_result = _kept_results().write_result
 
 OUT = Path(__file__).resolve().parent / "out" / "engines"
 RESOTHERM = [str(Path(sys.executable).parent / "resotherm")]
@@ -54,6 +65,7 @@ ENGINES = [
 ]
 SEEDS = {"ref": 7101, "held": 7102}
 F10_TOLERANCE = 0.08
+K_B_RANGE = (1.8412, 2.6)  # pipeline.yaml's resonance.k_b_range
 
 
 def geometry_options(cyl, bore, stroke, conrod, cr, res, evo, ivc) -> list[str]:
@@ -76,8 +88,13 @@ def engine_figures(d: Path, name: str, result: str) -> dict:
     tracked = np.abs(as10 / fired["f10_mid_Hz"].to_numpy() - 1.0) <= F10_TOLERANCE
     valid = fired.filter(pl.col("resonance_valid"))
     mass_ratio = (valid["mass_raw_kg"] / valid["mass_true_kg"]).to_numpy()
-    outside_bracket = ((valid["mass_raw_kg"] < valid["mass_bracket_lo_kg"] * 0.999)
-                       | (valid["mass_raw_kg"] > valid["mass_bracket_hi_kg"] * 1.001)).sum()
+    # a mass is impossible when no admissible k_b puts it inside the compression bracket: uncalibrated, k_b may
+    # lie anywhere from the flat chamber's root to a deep bowl's (the pipeline's k_b_range); calibrated, within 6 %
+    k_used = valid["k_b"].to_numpy()
+    up = np.where(valid["calibrated"].to_numpy(), 1.06**2, (K_B_RANGE[1] / k_used) ** 2)
+    down = np.where(valid["calibrated"].to_numpy(), 1.06**-2, np.minimum(1.0, (K_B_RANGE[0] / k_used) ** 2))
+    m = valid["mass_raw_kg"].to_numpy()
+    outside_bracket = ((m * up < valid["mass_bracket_lo_kg"].to_numpy()) | (m * down > valid["mass_bracket_hi_kg"].to_numpy())).sum()
     reasons = j["invalid_reason"].drop_nulls().value_counts(sort=True)
     per_cyl = (valid.group_by("cylinder").agg(((pl.col("mass_raw_kg") / pl.col("mass_true_kg")) - 1.0).median().alias("err"))
                .sort("cylinder"))
@@ -110,15 +127,20 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--only", nargs="*", default=None, help="engine names to run (default: all)")
     parser.add_argument("--threshold", type=float, default=0.05, help="calibrated median |mass error| allowed")
+    parser.add_argument("--dev", action="store_true", help="development: other engine names and seeds (the table's "
+                        "stay unseen), results not kept")
     args = parser.parse_args()
     rows = []
     for name, *geo in ENGINES:
         if args.only and name not in args.only:
             continue
+        if args.dev:
+            name = name.replace("bench-", "dev-")
         d = OUT / name
         d.mkdir(parents=True, exist_ok=True)
         options = geometry_options(*geo)
-        for stem, egr, seed in (("ref", "closed", SEEDS["ref"]), ("held", "nominal", SEEDS["held"])):
+        seeds = {k: v + (1000 if args.dev else 0) for k, v in SEEDS.items()}
+        for stem, egr, seed in (("ref", "closed", seeds["ref"]), ("held", "nominal", seeds["held"])):
             if not (d / f"{stem}.mcap").exists():
                 run("simulate", "--test", "steady", "--engine", name, "--egr-mode", egr, "--points", "6", "--window-s", "4",
                     "--settle-s", "3", "--seed", str(seed), "--out", str(d / f"{stem}.mcap"), "--quiet", *options)
@@ -140,6 +162,9 @@ def main() -> int:
                 if r["uncalibrated"]["valid_outside_bracket"] or r["calibrated"]["valid_outside_bracket"]
                 or r["calibrated"]["valid_off_truth_1_5x"]
                 or (r["calibrated"]["median_abs_mass_error"] or 1.0) > args.threshold]
+    if args.dev:
+        print(json.dumps(rows, indent=1))
+        return 0
     write_result("engines", {"threshold_calibrated_median_abs_error": args.threshold, "engines": rows,
                              "failed": failures})
     if failures:
