@@ -90,10 +90,12 @@ def test_fired_cycle_is_plausible_for_a_small_diesel():
 
 
 def quiet_engine(name="test-engine"):
-    """The engine with its instrument lines, noise, spikes and offsets off: only the acoustics."""
+    """The engine with its instrument lines, noise, spikes and offsets off: only the acoustics, its (1,0)
+    mode the strongest (some engines' (2,0) is stronger: tests/test_simulator_engines.py)."""
     h = hidden_constants(name)
     return Engine(name, hidden_override=dataclasses.replace(
-        h, mount_line_bar=0.0, noise_band_bar=0.0, sensor_noise_bar=0.0, gain=(1.0,) * 4, poor_excitation_share=0.0))
+        h, mount_line_bar=0.0, mount_line2_bar=0.0, noise_band_bar=0.0, sensor_noise_bar=0.0, gain=(1.0,) * 6,
+        poor_excitation_share=0.0, mode20_dominant=False, mode20_ratio=0.3))
 
 
 def acoustic_part(engine, x, seed=0):
@@ -154,19 +156,21 @@ def test_uncalibrated_draper_reads_the_mass_as_wrong_as_on_a_real_engine():
 def test_engine_constants_are_real_engine_like_and_depend_on_the_name_only(name):
     h = hidden_constants(name)
     assert h == hidden_constants(name)
-    assert 2.0 <= h.k_eff <= 2.4  # real traces: about 2.2, never the textbook 1.8412
-    # the bowl raises k_b by 25-40 % at TDC, fading with piston distance: < 1 % at 90 deg
+    assert 1.95 <= h.k_eff <= 2.45  # real traces: about 2.2, never the textbook 1.8412
+    # the bowl raises k_b by 15-45 % at TDC, fading with piston distance: < 1 % at 90 deg
     tdc, far = bessel_factor(Engine(name), np.array([0.0, 90.0])) / h.k_eff
-    assert 1.25 - 0.05 <= tdc <= 1.40 + 0.05  # plus the small linear slope term
+    assert 1.15 - 0.05 <= tdc <= 1.45 + 0.05  # plus the small linear slope term
     assert abs(far - 1.0 - h.k_slope * (geometry.piston_distance_m(90.0, 0.0883, 0.1405) / 0.0883 - 0.5)) < 0.01
-    assert 7000.0 <= h.mount_line_Hz <= 8000.0
-    assert 15000.0 <= h.noise_band_Hz <= 17000.0
+    assert 5000.0 <= h.mount_line_Hz <= 14000.0 and 5000.0 <= h.mount_line2_Hz <= 14000.0
+    assert 12000.0 <= h.noise_band_Hz <= 25000.0
     assert hidden_constants(name) != hidden_constants(name + "x")
 
 
 def test_mount_line_is_in_every_stroke_and_the_mode_only_after_combustion():
-    engine = Engine("test-engine")
-    h = engine.hidden
+    # one mount line and a noise band, as on the 86 mm engine of the method notes (the draws: test_simulator_engines.py)
+    h = dataclasses.replace(hidden_constants("test-engine"), mount_line_Hz=7500.0, mount_line_bar=0.02, mount_line2_bar=0.0,
+                            noise_band_Hz=16000.0, noise_band_bar=0.025, mode20_dominant=False, mode20_ratio=0.3)
+    engine = Engine("test-engine", hidden_override=h)
     x = inputs(B=16)
     sol = solve_cycles(engine, x)
     rng = np.random.default_rng(5)

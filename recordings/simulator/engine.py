@@ -149,21 +149,21 @@ class Hidden:
     """Hidden constants of one simulated engine and its instrumentation (SI units)."""
 
     # Acoustics: effective Bessel constant of the (1,0) mode far from TDC (real: about 2.2),
-    # its bowl departure near TDC, k_b(x) = k_eff (1 + bowl * exp(-x / bowl_x_m) + slope (x / S - 0.5)),
-    # with x the piston distance from TDC.
-    k_eff: float
-    bowl_shift: float  # relative rise at TDC, 0.25-0.40 in the first 40 deg on real traces
-    bowl_x_m: float
+    # its bowl departure near TDC, k_b(x) = k_eff (1 + bowl * exp(-x / (bowl_x_per_bore D)) + slope (x / S - 0.5)),
+    # with x the piston distance from TDC and D the bore.
+    k_eff: float  # 1.95-2.45: from a shallow bowl to a deep one
+    bowl_shift: float  # relative rise at TDC, 0.15-0.45 (0.25-0.40 in the first 40 deg on the real traces)
+    bowl_x_per_bore: float  # decay length of the bowl departure, in bores
     k_slope: float
     acoustic_decay_s: float  # damping time of the chamber modes
-    mode20_ratio: float  # amplitude of (2,0) relative to (1,0)
+    mode20_ratio: float  # amplitude of (2,0) relative to (1,0): 0.2-0.4, or 1.2-2.0 when mode20_dominant
     mode01_ratio: float
     poor_excitation_share: float  # share of cycles where combustion barely excites the mode
     excitation_bar_per_bar_deg: float  # (1,0) amplitude per unit of peak premixed pressure-rise rate
-    mount_line_Hz: float  # fixed non-acoustic line (sensor passage / mount), every stroke
-    mount_line_bar: float
-    noise_band_Hz: float  # centre of the instrument noise band (15-17 kHz)
-    noise_band_bar: float
+    mount_line_Hz: float  # fixed non-acoustic line (sensor passage / mount) in every stroke, 5-14 kHz
+    mount_line_bar: float  # 0: the engine has none
+    noise_band_Hz: float  # centre of the instrument noise band, 12-25 kHz
+    noise_band_bar: float  # 0: the instrument has none
     sensor_noise_bar: float
     offset_bar: tuple[float, ...]  # charge-amplifier offset per cylinder
     offset_walk_bar: float  # per-cycle random walk of the offset
@@ -200,6 +200,12 @@ class Hidden:
     # low by radiation and conduction to the cooler manifold wall, by tc_wall_error (T_gas - T_w2).
     tc_flow_exponent: float = 0.0
     tc_wall_error: float = 0.0
+    # Acoustics that differ from engine to engine (drawn after everything above, which keeps its values):
+    # a second mount or sensor-passage line (0 bar: none), and a (2,0) mode stronger than the (1,0) all
+    # through the expansion (as on the large-bore genset of the method notes).
+    mount_line2_Hz: float = 0.0
+    mount_line2_bar: float = 0.0
+    mode20_dominant: bool = False
 
 
 def engine_seed(name: str) -> int:
@@ -222,33 +228,41 @@ class Engine:
     def hidden(self) -> Hidden:
         if self.hidden_override is not None:
             return self.hidden_override
-        return hidden_constants(self.name, self.geometry.cylinders)
+        return hidden_constants(self.name)
+
+
+FIRST_PER_CYLINDER_DRAWS = 4  # the cell's count: its engines kept their constants when 1-6 cylinders came
+MOUNT_LINE_COUNT_P = (0.2, 0.55, 0.25)  # engines with no, one, two mount / sensor-passage lines
+NO_NOISE_BAND_P = 0.25  # instruments without a noise band
+MODE20_DOMINANT_P = 0.25  # chambers whose (2,0) mode rings harder than their (1,0)
 
 
 @functools.cache
-def hidden_constants(name: str, cylinders: int = 4) -> Hidden:
-    """Draw the hidden constants of engine ``name`` (deterministic in the name)."""
+def hidden_constants(name: str) -> Hidden:
+    """Draw the hidden constants of engine ``name`` (deterministic in the name alone; per-cylinder
+    constants for the most cylinders the simulator makes, :data:`MAX_CYLINDERS`)."""
     rng = np.random.default_rng(engine_seed(name))
     u = lambda lo, hi: _uniform(rng, lo, hi)  # noqa: E731
-    return Hidden(
-        k_eff=u(2.05, 2.35),
-        bowl_shift=u(0.25, 0.40),
-        bowl_x_m=u(0.004, 0.007),
+    first = FIRST_PER_CYLINDER_DRAWS  # per-cylinder constants of cylinders 1-4 here, of 5-6 at the end
+    drawn = dict(
+        k_eff=u(1.95, 2.45),
+        bowl_shift=u(0.15, 0.45),
+        bowl_x_per_bore=u(0.054, 0.095),  # 4-7 mm on the cell's 73.5 mm bore
         k_slope=u(-0.04, 0.04),
         acoustic_decay_s=u(3.5e-3, 5.5e-3),
         mode20_ratio=u(0.2, 0.4),
         mode01_ratio=u(0.08, 0.2),
         poor_excitation_share=u(0.12, 0.22),
         excitation_bar_per_bar_deg=u(0.25, 0.45),
-        mount_line_Hz=u(7000.0, 8000.0),
+        mount_line_Hz=u(5000.0, 14000.0),
         mount_line_bar=u(0.012, 0.03),
-        noise_band_Hz=u(15500.0, 16500.0),
+        noise_band_Hz=u(12000.0, 25000.0),
         noise_band_bar=u(0.015, 0.035),
         sensor_noise_bar=u(0.004, 0.008),
-        offset_bar=tuple(rng.uniform(-0.6, 0.6, cylinders)),
+        offset_bar=list(rng.uniform(-0.6, 0.6, first)),
         offset_walk_bar=u(0.005, 0.015),
-        gain=tuple(1.0 + rng.uniform(-0.01, 0.01, cylinders)),
-        injector_bias=tuple(rng.normal(0.0, 0.02, cylinders)),
+        gain=list(1.0 + rng.uniform(-0.01, 0.01, first)),
+        injector_bias=list(rng.normal(0.0, 0.02, first)),
         ve_scale=u(0.86, 0.93),
         ve_speed_peak_rpm=u(2000.0, 2600.0),
         indicated_efficiency=u(0.42, 0.46),
@@ -274,3 +288,22 @@ def hidden_constants(name: str, cylinders: int = 4) -> Hidden:
         tc_flow_exponent=u(0.35, 0.6),
         tc_wall_error=u(0.01, 0.03),
     )
+    # drawn last, so that every constant above keeps its value for a name whatever the engine
+    extra = MAX_CYLINDERS - first
+    drawn["offset_bar"] += list(rng.uniform(-0.6, 0.6, extra))
+    drawn["gain"] += list(1.0 + rng.uniform(-0.01, 0.01, extra))
+    drawn["injector_bias"] += list(rng.normal(0.0, 0.02, extra))
+    lines = int(np.searchsorted(np.cumsum(MOUNT_LINE_COUNT_P), rng.random(), side="right"))  # 0, 1 or 2 lines
+    line2_Hz, line2_bar = u(5000.0, 14000.0), u(0.008, 0.025)
+    has_band = rng.random() >= NO_NOISE_BAND_P
+    dominant = rng.random() < MODE20_DOMINANT_P
+    ratio20_strong = u(1.2, 2.0)
+    drawn.update(
+        offset_bar=tuple(float(v) for v in drawn["offset_bar"]), gain=tuple(float(v) for v in drawn["gain"]),
+        injector_bias=tuple(float(v) for v in drawn["injector_bias"]),
+        mount_line_bar=drawn["mount_line_bar"] if lines >= 1 else 0.0,
+        mount_line2_Hz=line2_Hz, mount_line2_bar=line2_bar if lines == 2 else 0.0,
+        noise_band_bar=drawn["noise_band_bar"] if has_band else 0.0,
+        mode20_dominant=bool(dominant), mode20_ratio=ratio20_strong if dominant else drawn["mode20_ratio"],
+    )
+    return Hidden(**drawn)

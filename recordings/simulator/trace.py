@@ -7,10 +7,11 @@ indicating system writes, vectorised over cycles and samples:
 - the chamber resonance after combustion onset: a decaying oscillation whose
   instantaneous frequency follows Draper, f = k_b(theta) sqrt(gamma R T) / (pi D), with an
   engine-specific effective k_b (not 1.8412) and a bowl departure near TDC that fades with
-  piston distance; the (1,0) mode dominant, (2,0) and (0,1) weaker; random amplitude and
-  phase per cycle and a share of poorly excited cycles;
-- a fixed non-acoustic line (sensor passage or mount) present in every stroke, and an
-  instrument noise band near 15-17 kHz; white sensor noise; occasional spikes;
+  piston distance (its decay length in proportion to the bore); the (1,0) mode dominant, (2,0)
+  and (0,1) weaker, except on engines whose (2,0) rings harder all through the expansion; random
+  amplitude and phase per cycle and a share of poorly excited cycles;
+- none, one or two fixed non-acoustic lines (sensor passage or mount, 5-14 kHz) in every stroke,
+  and an instrument noise band (12-25 kHz) or none; white sensor noise; occasional spikes;
 - the indicating system's anti-aliasing: tones within 20 % of the Nyquist frequency of the
   crank-angle sampling (3 n / resolution) fade out, and none above it is written;
 - the piezo chain: transducer gain error, a drifting charge-amplifier offset (the block
@@ -141,10 +142,11 @@ def gaussian_rows(rng: np.random.Generator, table_seed: int, rows: int, n: int) 
 
 
 def bessel_factor(engine: Engine, theta_deg: np.ndarray) -> np.ndarray:
-    """Effective k_b(theta) of the (1,0) mode: the engine's k_eff with the bowl departure near TDC."""
+    """Effective k_b(theta) of the (1,0) mode: the engine's k_eff with the bowl departure near TDC,
+    fading over ``bowl_x_per_bore`` bores of piston travel."""
     g, h = engine.geometry, engine.hidden
     x = slider_crank.piston_distance_m(theta_deg, g.stroke_m, g.conrod_m)
-    return h.k_eff * (1.0 + h.bowl_shift * np.exp(-x / h.bowl_x_m) + h.k_slope * (x / g.stroke_m - 0.5))
+    return h.k_eff * (1.0 + h.bowl_shift * np.exp(-x / (h.bowl_x_per_bore * g.bore_m)) + h.k_slope * (x / g.stroke_m - 0.5))
 
 
 def nyquist_Hz(speed_rpm, resolution_deg: float) -> np.ndarray:
@@ -229,12 +231,17 @@ def synthesize(
         if gains is not None:
             acoustic *= gains["10"]
         # the weaker modes decay twice as fast (their amplitude also carries the (1,0) decay) and are
-        # synthesised HIGHER_MODES_DEG past onset
+        # synthesised HIGHER_MODES_DEG past onset; a dominant (2,0) rings as long as the (1,0) does
         m = int(np.searchsorted(th, min(float(soc[burning].max()) + HIGHER_MODES_DEG, th[-1])))
         head, dhead = cycles[:, :m], decay[:, :m]
-        higher = (dhead * a20 * np.sin(two_pi * ((head * ratio20 + psi[1]) % 1.0)) * (1.0 if gains is None else gains["20"][:, :m])
+        w20 = np.ones_like(dhead) if h.mode20_dominant else dhead
+        higher = (w20 * a20 * np.sin(two_pi * ((head * ratio20 + psi[1]) % 1.0)) * (1.0 if gains is None else gains["20"][:, :m])
                   + dhead * a01 * np.sin(two_pi * ((head * ratio01 + psi[2]) % 1.0)) * (1.0 if gains is None else gains["01"][:, :m]))
         acoustic[:, :m] += higher.astype(np.float32)
+        if h.mode20_dominant and m < th.size:
+            tail = cycles[:, m:]
+            acoustic[:, m:] += (a20 * np.sin(two_pi * ((tail * ratio20 + psi[1]) % 1.0))
+                                * (1.0 if gains is None else gains["20"][:, m:])).astype(np.float32)
         acoustic *= env
         p_bar[:, lo:hi] += acoustic
         w = (th >= 90.0) & (th <= 140.0)
@@ -245,15 +252,22 @@ def synthesize(
     # 1e-3 rad after 7200 samples is far below what either line needs
     k = np.arange(N, dtype=np.float32)
     two_pi = np.float32(2.0 * np.pi)
-    line_amp = (h.mount_line_bar * anti_alias_gain(h.mount_line_Hz, f_nyq)[:, None] * rng.uniform(0.7, 1.3, (B, 1))).astype(np.float32)
-    line_step = (2.0 * np.pi * h.mount_line_Hz * dt).astype(np.float32)[:, None]
-    p_bar += line_amp * np.sin(line_step * k + (two_pi * rng.random((B, 1), dtype=np.float32)))
-    band_step = (2.0 * np.pi * h.noise_band_Hz * dt).astype(np.float32)[:, None]
-    walk = np.cumsum(gaussian_rows(rng, noise_seed, B, N), axis=1)
-    walk *= np.sqrt(2.0 * np.pi * NOISE_BAND_WIDTH_HZ * dt).astype(np.float32)[:, None]
-    walk += band_step * k
-    band_amp = (h.noise_band_bar * np.sqrt(2.0) * anti_alias_gain(h.noise_band_Hz, f_nyq)).astype(np.float32)[:, None]
-    p_bar += band_amp * np.cos(walk)
+    # the mount lines: the draws are made for both (amplitude 0: the engine lacks that line), so a
+    # recording's randomness does not depend on how many lines its engine has
+    for line_Hz, line_bar in ((h.mount_line_Hz, h.mount_line_bar), (h.mount_line2_Hz, h.mount_line2_bar)):
+        line_amp = (line_bar * anti_alias_gain(line_Hz, f_nyq)[:, None] * rng.uniform(0.7, 1.3, (B, 1))).astype(np.float32)
+        line_step = (2.0 * np.pi * line_Hz * dt).astype(np.float32)[:, None]
+        line_phase = two_pi * rng.random((B, 1), dtype=np.float32)
+        if line_bar > 0.0:
+            p_bar += line_amp * np.sin(line_step * k + line_phase)
+    band_noise = gaussian_rows(rng, noise_seed, B, N)  # drawn with or without a band (same randomness after it)
+    if h.noise_band_bar > 0.0:
+        walk = np.cumsum(band_noise, axis=1)
+        band_step = (2.0 * np.pi * h.noise_band_Hz * dt).astype(np.float32)[:, None]
+        walk *= np.sqrt(2.0 * np.pi * NOISE_BAND_WIDTH_HZ * dt).astype(np.float32)[:, None]
+        walk += band_step * k
+        band_amp = (h.noise_band_bar * np.sqrt(2.0) * anti_alias_gain(h.noise_band_Hz, f_nyq)).astype(np.float32)[:, None]
+        p_bar += band_amp * np.cos(walk)
     p_bar += np.float32(h.sensor_noise_bar) * gaussian_rows(rng, noise_seed, B, N)
 
     # --- piezo chain: gain, offset with a slow drift inside the block, spikes, quantisation
