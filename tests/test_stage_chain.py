@@ -63,7 +63,8 @@ def campaign(tmp_path_factory):
     """One engine (never used elsewhere), a reference campaign with EGR closed and a held-out one
     with EGR nominal and another seed."""
     d = tmp_path_factory.mktemp("chain")
-    opts = dict(test="steady", points=6, window_s=2.5, settle_s=1.5, engine="held-out-engine-5")
+    # a cell without the laboratory meters (0x304): the calibration's reference is the hot film + lambda
+    opts = dict(test="steady", points=6, window_s=2.5, settle_s=1.5, engine="held-out-engine-5", lab_meters=False)
     simulate(SimulationOptions(out=d / "ref.mcap", egr_mode="closed", seed=11, **opts))
     simulate(SimulationOptions(out=d / "eval.mcap", egr_mode="nominal", seed=12, **opts))
     runner = CliRunner()
