@@ -90,9 +90,9 @@ def engine_figures(d: Path, name: str, result: str) -> dict:
     mass_ratio = (valid["mass_raw_kg"] / valid["mass_true_kg"]).to_numpy()
     # a mass is impossible when no admissible k_b puts it inside the compression bracket: uncalibrated, k_b may
     # lie anywhere from the flat chamber's root to a deep bowl's (the pipeline's k_b_range); calibrated, within 6 %
-    k_used = valid["k_b"].to_numpy()
-    up = np.where(valid["calibrated"].to_numpy(), 1.06**2, (K_B_RANGE[1] / k_used) ** 2)
-    down = np.where(valid["calibrated"].to_numpy(), 1.06**-2, np.minimum(1.0, (K_B_RANGE[0] / k_used) ** 2))
+    # (uncalibrated, the k_b in use is the low end of the range, for whichever mode the line was read as)
+    up = np.where(valid["calibrated"].to_numpy(), 1.06**2, (K_B_RANGE[1] / K_B_RANGE[0]) ** 2)
+    down = np.where(valid["calibrated"].to_numpy(), 1.06**-2, 1.0)
     m = valid["mass_raw_kg"].to_numpy()
     outside_bracket = ((m * up < valid["mass_bracket_lo_kg"].to_numpy()) | (m * down > valid["mass_bracket_hi_kg"].to_numpy())).sum()
     reasons = j["invalid_reason"].drop_nulls().value_counts(sort=True)
@@ -108,6 +108,8 @@ def engine_figures(d: Path, name: str, result: str) -> dict:
         "median_abs_mass_error": float(np.median(np.abs(mass_ratio - 1.0))) if mass_ratio.size else None,
         "per_cylinder_median_error": dict(zip(map(str, per_cyl["cylinder"].to_list()), per_cyl["err"].to_list())),
         "valid_outside_bracket": int(outside_bracket),
+        "band_coverage_95": float(((valid["mass_kg"] - valid["mass_true_kg"]).abs() <= 1.96 * valid["mass_u_kg"]).mean())
+        if valid.height else None,
         "valid_off_truth_1_5x": int(((mass_ratio > 1.5) | (mass_ratio < 1 / 1.5)).sum()),
         "invalid_reasons": dict(zip(reasons["invalid_reason"].to_list(), reasons["count"].to_list())),
     }

@@ -164,6 +164,9 @@ def solve_factor(ref: pl.DataFrame, u_reference: float | None = None) -> dict:
         "k_b_factor": float(factor * base),
         "k_b_effective": float(factor * base * BESSEL_10),
         "k_b_factor_u": float(np.hypot(u_scatter, u_ref)),
+        # how far one operating point's factor strays from the common one (the windows' spread, relative): what a
+        # single cycle's mass carries beyond the factor's own uncertainty
+        "k_b_point_u": float(np.std(point_factors, ddof=1) / factor) if W > 1 else 0.0,
         "u_scatter": u_scatter,
         "u_reference": u_ref,
         "u_reference_mass": u_ref_mass,
@@ -293,6 +296,7 @@ def calibrate(pipeline: Pipeline, recordings: list[Path], out: Path, cache_root:
              for st in (MASS_STAGE, VE_STAGE) if st in pipeline.stages}
     if MASS_STAGE in reset and "k_b_factor_u" in type(pipeline.stages[MASS_STAGE].params).model_fields:
         reset[MASS_STAGE]["k_b_factor_u"] = 0.0
+        reset[MASS_STAGE]["k_b_point_u"] = 0.0
     uncal = pipeline.with_overrides(reset)
     with tempfile.TemporaryDirectory() as tmp:
         summary = run_batch(uncal, recordings, Path(tmp), RunOptions(cache_root=cache_root, tool_version=tool_version))
@@ -310,7 +314,8 @@ def calibrate(pipeline: Pipeline, recordings: list[Path], out: Path, cache_root:
         source, chosen = choose_reference(ref)
         fit = solve_factor(chosen)
         ve = fit_volumetric_efficiency(ref, swept)
-        stage_params = {MASS_STAGE: {"k_b_factor": round(fit["k_b_factor"], 6), "k_b_factor_u": round(fit["k_b_factor_u"], 6)}}
+        stage_params = {MASS_STAGE: {"k_b_factor": round(fit["k_b_factor"], 6), "k_b_factor_u": round(fit["k_b_factor_u"], 6),
+                                     "k_b_point_u": round(fit["k_b_point_u"], 6)}}
         if SUMMARY_STAGE in pipeline.stages and "calibration_reference" in type(pipeline.stages[SUMMARY_STAGE].params).model_fields:
             stage_params[SUMMARY_STAGE] = {"calibration_reference": source}
         if ve["identified"] and VE_STAGE in pipeline.stages:
@@ -346,6 +351,9 @@ def calibrate(pipeline: Pipeline, recordings: list[Path], out: Path, cache_root:
                                         "the reference's class, combined in quadrature",
                              "scatter": fit["u_scatter"], "reference": fit["u_reference"],
                              "mass_exponent": fit["mass_exponent"]},
+            "k_b_point_u": {"value": fit["k_b_point_u"], "unit": "-",
+                            "meaning": "relative standard deviation of the factor between operating points (the "
+                                       "steady windows): part of every cycle's mass uncertainty"},
             "reference": REFERENCES[source],
             "reference_source": source,
             "reference_accuracy": reference_accuracy(pipeline, source, fit["u_reference_mass"]),

@@ -65,7 +65,7 @@ def running_reference(values: np.ndarray, valid: np.ndarray, history: np.ndarray
     return reference, series[-size:]
 
 
-def reject_and_filter(m_raw, quality, outlier, p_int, u_raw, memory: dict):
+def reject_and_filter(m_raw, quality, outlier, p_int, u_raw, memory: dict, u_common=None):
     """Eq. 16-19 for one cylinder's cycles in order, continuing ``memory`` (updated): mass used, quality used,
     filtered mass and its standard uncertainty."""
     last = _forward_fill_index(~outlier)
@@ -88,10 +88,19 @@ def reject_and_filter(m_raw, quality, outlier, p_int, u_raw, memory: dict):
     if (last >= 0).any():
         k = int(src[-1])
         memory["last"] = (m_raw[k], quality[k], p_int[k], u_raw[k])
-    # standard uncertainty after the filter: the slice scatter of the cycle whose mass is used,
-    # times the noise gain of a first-order filter with constant a, sqrt((1 - a) / (1 + a))
-    u = u_src * np.sqrt((1.0 - a) / (1.0 + a))
+    # standard uncertainty after the filter: the slice scatter of the cycle whose mass is used, times the noise
+    # gain of a first-order filter with constant a, sqrt((1 - a) / (1 + a)); the part common to every cycle (the
+    # k_b calibration's, ``u_common``) passes the filter whole
+    common = np.zeros_like(u_src) if u_common is None else np.minimum(np.nan_to_num(u_common) * _ratio(m, m_raw), u_src)
+    u = np.sqrt((u_src**2 - common**2) * (1.0 - a) / (1.0 + a) + common**2)
     return m, q, filt, u
+
+
+def _ratio(m, m_raw):
+    """m / m_raw where both are finite and positive, else 1 (scales a cycle's uncertainty to the mass used)."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        r = m / m_raw
+    return np.where(np.isfinite(r) & (r > 0), r, 1.0)
 
 
 @stage("filtered_mass", kind="rows", params=FilteredMassParams, inputs=("mass", "cycles", "can", "engine"),
@@ -132,7 +141,8 @@ def filtered_mass(mass: pl.DataFrame, cycles: pl.DataFrame, can: dict, engine: E
         reasons[rows] = np.select([~valid, spiked, jumped, implausible],
                                   [own_reason[rows], "spike", "jump", "volumetric_efficiency"], default="")
         m, q, f, u = reject_and_filter(mr, table["quality"].to_numpy()[rows], outlier, p_int[rows],
-                                       table["mass_raw_u_kg"].to_numpy()[rows], memory)
+                                       table["mass_raw_u_kg"].to_numpy()[rows], memory,
+                                       table["mass_k_b_u_kg"].to_numpy()[rows] if "mass_k_b_u_kg" in table.columns else None)
         cols["m"][rows], cols["q"][rows], cols["f"][rows], cols["u"][rows] = m, q, f, u
         outlier_all[rows] = outlier
     out = table.select("cylinder", "cycle").with_columns(

@@ -45,6 +45,8 @@ class TrappedMassParams(Params):
     k_b: float = Field(BESSEL_10, gt=0.5, lt=5.0, description="Bessel constant of the (1,0) mode")
     k_b_factor: float = Field(1.0, gt=0.3, lt=3.0, description="per-engine calibration of k_b (1 = uncalibrated)")
     k_b_factor_u: float = Field(0.0, ge=0.0, le=0.5, description="relative standard uncertainty of k_b_factor")
+    k_b_point_u: float = Field(0.0, ge=0.0, le=0.5, description="relative scatter of the factor between operating "
+                               "points (set by resotherm calibrate)")
     R_J_per_kg_K: float = Field(gas.R_MIXTURE_PAPER_J_PER_KG_K, gt=250.0, lt=320.0)
     lambda_default: float = Field(1.6, ge=1.0, le=20.0, description="lambda when CAN gives none")
     gamma_iterations: int = Field(4, ge=1, le=20)
@@ -147,7 +149,7 @@ def trapped_mass(resonance: pl.DataFrame, cycles: pl.DataFrame, can: dict, info:
                                              params.compression_exponent_range, params.bracket_pressure_margin)
 
     # every candidate under every hypothesis: slice masses and temperatures
-    calibrated = params.k_b_factor != 1.0 or params.k_b_factor_u > 0.0
+    calibrated = params.k_b_factor != 1.0 or params.k_b_factor_u > 0.0 or params.k_b_point_u > 0.0
     factor = params.k_b_factor * params.k_b / BESSEL_10
     p_Pa = (p_raw - offset[:, None]) * 1e5
     H = len(HYPOTHESES)
@@ -169,7 +171,8 @@ def trapped_mass(resonance: pl.DataFrame, cycles: pl.DataFrame, can: dict, info:
 
     # the k_b the check allows for, relative to the one in use: uncalibrated, the admissible range
     if calibrated:
-        u = params.calibrated_k_sigmas * max(params.k_b_factor_u, 0.02 / params.calibrated_k_sigmas)
+        u = params.calibrated_k_sigmas * max(float(np.hypot(params.k_b_factor_u, params.k_b_point_u)),
+                                             0.02 / params.calibrated_k_sigmas)
         k_lo_rel, k_hi_rel = np.full(n, 1.0 - u), np.full(n, 1.0 + u)
     else:
         k_lo_rel, k_hi_rel = k_range[:, 0] / (BESSEL_10 * factor), k_range[:, 1] / (BESSEL_10 * factor)
@@ -222,7 +225,7 @@ def trapped_mass(resonance: pl.DataFrame, cycles: pl.DataFrame, can: dict, info:
     m_pick = mass[rows, c_pick, h_pick]
     scatter = 1.4826 * mad[rows, c_pick, h_pick]
     independent = np.maximum(found[rows, c_pick] * np.nan_to_num(table["independent_share"].to_numpy(), nan=1.0), 1.0)
-    u_k = params.k_b_factor_u if calibrated else 0.0
+    u_k = float(np.hypot(params.k_b_factor_u, params.k_b_point_u)) if calibrated else 0.0
     u_mass = np.sqrt((scatter / np.sqrt(independent)) ** 2 + (2.0 * u_k * m_pick) ** 2)
     f_pick = f_all[rows, c_pick, :]
     mode = np.where(any_line, np.array(HYPOTHESES)[h_pick], "")
@@ -230,6 +233,7 @@ def trapped_mass(resonance: pl.DataFrame, cycles: pl.DataFrame, can: dict, info:
     out = table.select("cylinder", "cycle", "t_s", "quality").with_columns(
         pl.Series("mass_raw_kg", m_pick),
         pl.Series("mass_raw_u_kg", u_mass),
+        pl.Series("mass_k_b_u_kg", 2.0 * u_k * m_pick),  # the part of it common to all cycles (k_b's uncertainty)
         pl.Series("t_res_K", temp[rows, c_pick, h_pick]),
         pl.Series("lambda", lam),
         pl.Series("resonance_valid", valid),

@@ -158,7 +158,7 @@ def test_test_metadata_has_exactly_contract_keys_all_strings(rec):
 
 def test_engine_metadata_has_exactly_contract_keys_and_cell_values(rec):
     meta = rec.metadata["engine"]
-    assert set(meta) == ENGINE_KEYS
+    assert ENGINE_KEYS <= set(meta) <= ENGINE_KEYS | {"evc_deg", "ivo_deg"}  # the two optional since contract 1.1
     assert all(isinstance(v, str) for v in meta.values())
     assert int(meta["cylinders"]) == 4
     assert float(meta["bore_mm"]) == pytest.approx(73.5)

@@ -7,7 +7,8 @@ from scipy.stats import mannwhitneyu
 
 from ingest.recording import PressureBatch, Recording
 from recordings import SAMPLES_DIR
-from recordings.simulator.engine import hidden_constants
+from recordings.simulator.engine import Engine, hidden_constants
+from recordings.simulator.trace import bessel_factor
 from recordings.simulator.writer import SimulationOptions, simulate
 from stages.cycle_metrics import CycleMetricsParams, cycle_metrics
 from stages.pegging import PeggingParams, pegging
@@ -100,12 +101,22 @@ def test_uncalibrated_mass_is_off_like_on_a_real_engine_and_the_detector_is_soun
     ratio = (j["mass_raw_kg"] / j["mass_true_kg"]).median()
     assert 0.55 < ratio < 0.85  # measured traces: 0.69
     assert ratio == pytest.approx((BESSEL_10 / k_eff) ** 2, rel=0.05)
-    # A check of the detector, not of the method: with the simulator's own k_eff the slices' median
-    # mass is within 3 % of the truth (the rest: k_b's slope along the stroke, R 286 vs the mixture's,
-    # the slice-mean pressure). Calibrating k_b from sensors is resotherm calibrate's job (issue 5).
-    oracle = masses(SAMPLES_DIR / "steady-2pt.mcap", k_eff / BESSEL_10).filter(pl.col("resonance_valid"))
+    # A check of the detector, not of the method: with the simulator's own effective k_b over the slices' angles
+    # (its k_eff with the bowl's departure and slope) the slices' median mass is within 3 % of the truth (the rest:
+    # R 286 vs the mixture's, the slice-mean pressure). Calibrating k_b is resotherm calibrate's job.
+    theta = masses_theta(SAMPLES_DIR / "steady-2pt.mcap")
+    k_window = float(np.mean(bessel_factor(Engine("cell-A"), theta)))
+    oracle = masses(SAMPLES_DIR / "steady-2pt.mcap", k_window / BESSEL_10).filter(pl.col("resonance_valid"))
     err = (oracle["mass_raw_kg"] / oracle["mass_true_kg"] - 1.0).abs()
     assert err.median() < 0.03
+
+
+def masses_theta(path) -> np.ndarray:
+    """The slice centres the resonance stage analyses in the first batch of ``path`` (deg aTDC)."""
+    rec = Recording(path)
+    batch = next(iter(rec.stream()))
+    theta = resonance(batch, ENGINE, ResonanceParams())["theta_slices_deg"][0]
+    return theta[np.isfinite(theta)]
 
 
 def test_a_motored_recording_is_rated_invalid(tmp_path):
