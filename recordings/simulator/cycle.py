@@ -6,7 +6,7 @@ p(theta), T(theta) and the exhaust outlet temperature:
 - trapped mass from intake pressure and temperature, a volumetric-efficiency map, the
   EGR rate and residual gas;
 - polytropic compression from IVC, a double Wiebe heat release (premixed + diffusion)
-  timed by SOI and an ignition delay, Woschni wall heat loss, Lapuerta c_v(T, Y_b);
+  timed by SOI and an ignition delay, Woschni wall heat loss, c_v(T, Y_b) from NASA-7 species polynomials (``thermo.py``);
   the first law dp = ((gamma - 1) dQ - gamma p dV) / V is linear in p for known gamma and
   dQ, so it is solved in closed form with an integrating factor (cumulative sums along
   the crank angle) and iterated on gamma(T) and the heat loss;
@@ -24,9 +24,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from stages.physics import gas
-
 from . import slider_crank
+from . import thermo as gas
 from .engine import Engine
 
 COARSE_STEP_DEG = 0.5

@@ -13,8 +13,6 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.signal import lfilter
 
-from stages.physics.recurrence import linear_recurrence
-
 from .cycle import LHV_J_PER_KG
 from .engine import Engine
 from .programme import DT_S, Programme, nominal_settings
@@ -38,8 +36,19 @@ def first_order(u: np.ndarray, tau_s, dt_s: float = DT_S, y0: float | None = Non
         a = np.exp(-dt_s / float(tau_s))
         y, _ = lfilter([1.0 - a], [1.0, -a], u, zi=[a * y0])
         return y
-    a = np.exp(-dt_s / np.asarray(tau_s, dtype=float))
-    return linear_recurrence(a, (1.0 - a) * u, x0=y0)
+    a = np.broadcast_to(np.exp(-dt_s / np.asarray(tau_s, dtype=float)), u.shape)
+    return varying_recurrence(a, (1.0 - a) * u, y0)
+
+
+def varying_recurrence(alpha: np.ndarray, beta: np.ndarray, x0: float) -> np.ndarray:
+    """x[k] = alpha[k] x[k-1] + beta[k] with x[-1] = x0, one step after the other (a plain loop over floats:
+    the simulator's own, about 0.1 s per million steps; ``scipy.signal.lfilter`` needs constant coefficients)."""
+    out = np.empty(len(alpha))
+    x = float(x0)
+    for k, (a, b) in enumerate(zip(np.asarray(alpha, dtype=float).tolist(), np.asarray(beta, dtype=float).tolist())):
+        x = a * x + b
+        out[k] = x
+    return out
 
 
 def friction_mep_bar(speed_rpm, speed_scale: float = 1.0):

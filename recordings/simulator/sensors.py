@@ -13,8 +13,7 @@ import hashlib
 
 import numpy as np
 
-from stages.physics import gas
-
+from . import thermo as gas
 from .cycle import trapped_charge
 from .engine import Engine
 from .plant import PlantState, first_order
