@@ -1,8 +1,11 @@
 """The simulator's exhaust truth without the pressure traces: its own exhaust code driven by cycle events.
 
-For identification tests that need the hidden constants' exhaust response over an hour of map points
-and steps in seconds rather than the minutes a full recording takes. The events are plausible, not
-the engine's (the exhaust does not care where its inputs come from).
+For identification tests that need the hidden exhaust's response over an hour of map points and steps
+in seconds rather than the minutes a full recording takes. The events are plausible, not the engine's
+(the exhaust does not care where its inputs come from): each carries the mean in-cylinder temperature
+over 250-300 deg (what the estimator reads from the trace, ``T_cyl_K``) and the blow-down gas's
+mass-averaged temperature (what drives the simulator's exhaust, ``T_exh_K``), a few % hotter at load
+as in ``recordings.simulator.cycle`` (measured there: 1.005 x at 2 bar IMEP, 1.06 x at 16 bar, 2000 rpm).
 """
 
 from __future__ import annotations
@@ -17,10 +20,28 @@ from recordings.simulator.programme import DT_S, STEP_LEVELS, map_points
 SEGMENT = 6000  # grid steps per call, as the writer streams it
 
 
-def exhaust_truth(engine_name: str, seed: int = 0, hold_map_s: float = 60.0, hold_steps_s: float = 120.0):
-    """(engine, series at 100 Hz, steady windows): the 39 map points then the steps test."""
+def _held_mass_weighted(ev_t, ev_c, value, mass, t, cylinders):
+    """Each cylinder's latest event value held on the grid, weighted by its latest mass (the estimator's T_exp)."""
+    num, den = np.zeros(t.size), np.zeros(t.size)
+    for c in range(1, cylinders + 1):
+        sel = ev_c == c
+        i = np.clip(np.searchsorted(ev_t[sel], t, side="right") - 1, 0, None)
+        num += value[sel][i] * mass[sel][i]
+        den += mass[sel][i]
+    return num / den
+
+
+def exhaust_truth(engine_name: str, seed: int = 0, hold_map_s: float = 60.0, hold_steps_s: float = 120.0,
+                  shuffle: bool = False):
+    """(engine, series at 100 Hz, steady windows): the 39 map points then the steps test.
+
+    ``shuffle``: the map points in another order (drawn from ``seed``), so that each meets other walls than in
+    the plain order: a recording the identification on the plain one has not seen."""
     engine = Engine(engine_name)
-    levels = [(p.speed_rpm, p.bmep_bar, hold_map_s) for p in map_points()] + [(n, b, hold_steps_s) for n, b in STEP_LEVELS]
+    points = map_points()
+    if shuffle:
+        points = [points[i] for i in np.random.default_rng(1000 + seed).permutation(len(points))]
+    levels = [(p.speed_rpm, p.bmep_bar, hold_map_s) for p in points] + [(n, b, hold_steps_s) for n, b in STEP_LEVELS]
     rng = np.random.default_rng(seed)
     holds = np.array([h for *_, h in levels])
     starts = np.concatenate([[0.0], np.cumsum(holds)[:-1]])
@@ -35,8 +56,10 @@ def exhaust_truth(engine_name: str, seed: int = 0, hold_map_s: float = 60.0, hol
     ev_t = np.concatenate([np.interp(np.arange(int(phase[-1] - 1)) + c / 4.0, phase, t) for c in range(4)])
     ev_c = np.concatenate([np.full(int(phase[-1] - 1), c + 1) for c in range(4)])
     nb, bb = np.interp(ev_t, t, n), np.interp(ev_t, t, b)
+    T_cyl = 560.0 + 26.0 * bb + 0.04 * (nb - 1000.0) + rng.normal(0.0, 8.0, ev_t.size)
+    imep_b = bb + np.interp(ev_t, t, fmep)
     events = {"t_s": ev_t, "cylinder": ev_c,
-              "T_exh_K": 560.0 + 26.0 * bb + 0.04 * (nb - 1000.0) + rng.normal(0.0, 8.0, ev_t.size),
+              "T_exh_K": T_cyl * (1.0 + 0.0037 * np.clip(imep_b, 0.0, None) * (nb / 2000.0) ** 0.25),
               "mass_kg": 1.05e-3 * (1.0 + 0.0035 * bb**2) * (0.9 + 0.05 * nb / 3000.0) * (1.0 + rng.normal(0.0, 0.01, ev_t.size)),
               "imep_Pa": (bb + np.interp(ev_t, t, fmep)) * 1e5, "lambda": np.clip(4.0 - 0.13 * bb, 1.2, 6.0)}
     state = ExhaustState(4)
@@ -47,15 +70,19 @@ def exhaust_truth(engine_name: str, seed: int = 0, hold_map_s: float = 60.0, hol
         parts.append(exhaust_segment(engine, state, t[sl], n[sl], T_cool[sl], T_amb[sl], fmep[sl],
                                      {key: v[sel] for key, v in events.items()}, rng))
     out = {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
-    out.update(t_s=t, speed_rpm=n, t_cool_K=T_cool, t_amb_K=T_amb)
+    out.update(t_s=t, speed_rpm=n, t_cool_K=T_cool, t_amb_K=T_amb,
+               t_cyl_K=_held_mass_weighted(ev_t, ev_c, T_cyl, events["mass_kg"], t, 4))
     windows = [(s + h - 10.0, s + h) for s, (*_, h) in zip(starts[: len(map_points())], levels)]
     return engine, out, windows
 
 
 def estimator_series(truth: dict, every: int = 10) -> dict:
-    """The truth as the estimator's series on a 10 Hz grid, thermocouple quantised like its CAN signal (0.1 K)."""
+    """The truth as the estimator's series on a 10 Hz grid, thermocouple quantised like its CAN signal (0.1 K).
+
+    Its cylinder-outlet temperature is the true 250-300 deg in-cylinder mean (what the estimator estimates),
+    not the blow-down temperature that drives the simulator's exhaust."""
     q = slice(None, None, every)
-    return {"t_s": truth["t_s"][q], "t_exp_K": truth["t_exp_true_K"][q], "mdot_exh_kg_s": truth["mdot_exh_true_kg_s"][q],
+    return {"t_s": truth["t_s"][q], "t_exp_K": truth["t_cyl_K"][q], "mdot_exh_kg_s": truth["mdot_exh_true_kg_s"][q],
             "lambda": truth["lambda_true"][q], "speed_rpm": truth["speed_rpm"][q], "load_bar": truth["bmep_actual_bar"][q],
             "t_cool_K": truth["t_cool_K"][q], "t_amb_K": truth["t_amb_K"][q],
             "t_measured_K": np.round(truth["t_turbine_measured_K"][q], 1)}

@@ -1,14 +1,18 @@
-"""The simulator's physics against closed forms and against itself (gas law, Draper, isentrope)."""
+"""The simulator's physics against closed forms and against itself (gas law, Draper, isentrope, the exhaust)."""
 
 import dataclasses
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from recordings.simulator import programme
+from recordings.simulator import programme, thermo
 from recordings.simulator.cycle import CycleInputs, solve_cycles
 from recordings.simulator.engine import Engine, hidden_constants
+from recordings.simulator.exhaust import ExhaustState, exhaust_segment, layout, thermocouple_tau_s
 from recordings.simulator.trace import TraceLayout, bessel_factor, cubic_resample, synthesize
 from stages.physics import gas, geometry
 from stages.physics.resonance import BESSEL_10, draper_frequency_Hz, trapped_mass_draper_kg
@@ -42,15 +46,15 @@ def test_motored_cycle_without_heat_loss_is_isentropic():
     R = sol.R_J_per_kg_K[0, sel][0]
     T0 = sol.T_K[0, sel][0]
     y0 = float((sol.mass_egr_kg[0] + sol.mass_residual_kg[0]) / (sol.mass_trapped_kg[0]))
-    # the burned fraction of the charge before combustion: what the simulator uses for c_v
-    y_b = (R - gas.R_AIR_J_PER_KG_K) / (gas.R_PRODUCTS_J_PER_KG_K - gas.R_AIR_J_PER_KG_K)
-    assert 0.0 <= y_b <= y0 + 1e-12
+    # the burned fraction of the charge before combustion: what the simulator uses for c_v (its own gas, thermo.py)
+    y_b = (R - thermo.R_AIR_J_PER_KG_K) / (thermo.R_PRODUCTS_J_PER_KG_K - thermo.R_AIR_J_PER_KG_K)
+    assert 0.0 <= y_b <= y0 + 1e-9
     lnV = np.log(V)
 
     def dlnT_dtheta(th, lnT):
         dlnV = geometry.cylinder_volume_derivative_m3_per_deg(th, g.bore_m, g.stroke_m, g.conrod_m) / geometry.cylinder_volume_m3(
             th, g.bore_m, g.stroke_m, g.conrod_m, g.compression_ratio)
-        return -R / gas.cv_mixture_J_per_kg_K(np.exp(lnT), y_b) * dlnV
+        return -R / thermo.cv_mixture_J_per_kg_K(np.exp(lnT), y_b) * dlnV
 
     th = theta[sel]
     ref = solve_ivp(dlnT_dtheta, (th[0], th[-1]), [np.log(T0)], t_eval=th, rtol=1e-10, atol=1e-12, method="DOP853")
@@ -60,7 +64,7 @@ def test_motored_cycle_without_heat_loss_is_isentropic():
     # and the local polytropic exponent -dlnp/dlnV is gamma(T) (p V^gamma constant, locally)
     with np.errstate(invalid="ignore", divide="ignore"):  # 0/0 exactly at TDC, masked below
         n_local = -np.gradient(np.log(sol.p_Pa[0, sel]), th) / np.gradient(lnV, th)
-    gamma = 1.0 + R / gas.cv_mixture_J_per_kg_K(sol.T_K[0, sel], y_b)
+    gamma = 1.0 + R / thermo.cv_mixture_J_per_kg_K(sol.T_K[0, sel], y_b)
     inner = np.abs(np.gradient(lnV, th)) > 2e-3  # away from TDC, where dlnV -> 0 makes the ratio ill-posed
     inner[:5] = inner[-5:] = False  # one-sided differences at the ends
     np.testing.assert_allclose(n_local[inner], gamma[inner], rtol=5e-3)
@@ -225,3 +229,138 @@ def test_the_steady_campaign_is_the_papers():
     closed = programme.campaign("closed")
     assert "EGR" not in [p.kind for p in closed] and len(closed) == 342 - kinds.count("EGR")
     assert len(programme.campaign("nominal", points=5)) == 5
+
+
+# ---------------------------------------------------------------- the simulator's own gas and exhaust
+def test_simulator_imports_no_stage_and_no_runner():
+    """The judge does not share the estimator's code: importing the whole simulator with every ``stages``,
+    ``runner`` or ``resotherm`` import refused must work (the import-linter contract checks the same statically)."""
+    probe = (
+        "import sys\n"
+        "class Refuse:\n"
+        "    def find_spec(self, name, path=None, target=None):\n"
+        "        if name.split('.')[0] in ('stages', 'runner', 'resotherm'):\n"
+        "            raise ImportError('the simulator imported ' + name)\n"
+        "sys.meta_path.insert(0, Refuse())\n"
+        "import recordings.simulator.writer, recordings.simulator.exhaust, recordings.simulator.sensors\n"
+        "print(sorted(m for m in sys.modules if m.split('.')[0] in ('stages', 'runner', 'resotherm')))\n"
+    )
+    root = Path(__file__).resolve().parents[1]
+    r = subprocess.run([sys.executable, "-c", probe], cwd=root, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "[]"
+
+
+def test_gas_properties_are_nasa_polynomials_close_to_but_not_the_estimators():
+    """NASA-7 (GRI-Mech 3.0) species c_p against the JANAF tables (Chase 1998) to 0.5 %, and the mixtures within
+    2.5 % of the estimator's Lapuerta fits: two independent writings of the same physics that agree, not one shared."""
+    R = thermo.R_UNIVERSAL_J_PER_MOL_K
+    janaf = {"N2": (29.125, 32.698), "O2": (29.387, 34.878), "H2O": (33.596, 41.268), "CO2": (37.220, 54.308)}  # J/(mol K) at 300, 1000 K
+    for species, (c300, c1000) in janaf.items():
+        lo = np.array(thermo._NASA7[species][0])
+        assert R * thermo._poly(lo, 300.0) == pytest.approx(c300, rel=5e-3)
+        assert R * thermo._poly(lo, 1000.0) == pytest.approx(c1000, rel=5e-3)
+    assert thermo.R_AIR_J_PER_KG_K == pytest.approx(287.05, rel=1e-3)
+    assert thermo.AF_STOICH == pytest.approx(14.5, rel=0.01)
+    T = np.linspace(300.0, 2500.0, 50)
+    for y in (0.0, 0.3, 1.0):
+        mine, theirs = thermo.cp_mixture_J_per_kg_K(T, y), gas.cp_mixture_J_per_kg_K(T, y)
+        assert np.max(np.abs(mine / theirs - 1.0)) < 0.025
+        assert np.max(np.abs(mine / theirs - 1.0)) > 1e-4  # not the same formula
+    # continuous where the two temperature ranges meet
+    assert thermo.cp_mixture_J_per_kg_K(999.999, 0.5) == pytest.approx(thermo.cp_mixture_J_per_kg_K(1000.001, 0.5), rel=1e-4)
+
+
+SEG = 400  # the writer's 4 s segments
+
+
+def run_exhaust(engine, seconds, n_rpm=2000.0, mass_kg=1.0e-3, T_K=900.0, lam=2.0, warm=True, T_cool=361.0, T_amb=298.0,
+                state=None, seed=0):
+    """The exhaust at a constant point (every cylinder's events alike, evenly fired), in the writer's segments."""
+    C = engine.geometry.cylinders
+    t = np.arange(int(round(seconds / programme.DT_S))) * programme.DT_S
+    period = 120.0 / n_rpm
+    ev_t = np.concatenate([np.arange(c * period / C, t[-1] + programme.DT_S, period) for c in range(C)])
+    ev_c = np.concatenate([np.full(np.arange(c * period / C, t[-1] + programme.DT_S, period).size, c + 1) for c in range(C)])
+    full = lambda v: np.full(ev_t.size, float(v))  # noqa: E731
+    events = {"t_s": ev_t, "cylinder": ev_c, "T_exh_K": full(T_K), "mass_kg": full(mass_kg), "imep_Pa": full(10e5), "lambda": full(lam)}
+    state = state or ExhaustState(C, warm_start=warm)
+    rng = np.random.default_rng(seed)
+    parts = []
+    for a in range(0, t.size, SEG):
+        sl = slice(a, a + SEG)
+        sel = (ev_t >= t[sl][0]) & (ev_t < t[sl][-1] + programme.DT_S)
+        g = np.full(t[sl].size, 1.0)
+        parts.append(exhaust_segment(engine, state, t[sl], n_rpm * g, T_cool * g, T_amb * g, 1.0 * g,
+                                     {k: v[sel] for k, v in events.items()}, rng))
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}, state
+
+
+def test_warm_exhaust_starts_at_its_equilibrium_and_cools_the_gas_on_the_way():
+    """Warm start: the walls at the first point's equilibrium, so nothing drifts at a constant point; the gas cools
+    from the blow-down temperature to the turbine, the walls lie between gas and cell, the housing warm."""
+    out, state = run_exhaust(ENGINE, 120.0)
+    T = out["t_turbine_true_K"]
+    assert abs(T[-1] - T[0]) < 0.5 and abs(out["t_wall2_true_K"][-1] - out["t_wall2_true_K"][0]) < 0.5
+    assert 900.0 > out["t_st_true_K"][-1] > T[-1] > out["t_wall2_true_K"][-1] > 298.0
+    assert 800.0 < T[-1] < 880.0  # 20-100 K lost on the way (the first paper's engine: T_exp - T_ti of that order)
+    tc = out["t_turbine_thermocouple_K"]
+    assert abs(tc[-1] - tc[0]) < 0.5
+    assert -40.0 < tc[-1] - T[-1] < 0.0  # reads low: radiation to the cooler wall and conduction along the sheath
+    assert out["mdot_exh_true_kg_s"][-1] == pytest.approx(4 * 1.0e-3 * 2000.0 / 120.0, rel=1e-9)
+
+
+def test_cold_exhaust_heats_from_the_cell_over_minutes():
+    """Cold start (the WLTP's): walls, housing and thermocouple start at the cell's ambient; the manifold wall takes
+    minutes, the housing longer, and the turbine-inlet gas rises towards the warm equilibrium."""
+    out, state = run_exhaust(ENGINE, 900.0, warm=False, T_cool=300.0)
+    warm, _ = run_exhaust(ENGINE, 4.0, T_cool=300.0)
+    wall, housing, T = out["t_wall2_true_K"], out["t_housing_true_K"], out["t_turbine_true_K"]
+    assert wall[0] == pytest.approx(298.0, abs=0.5) and housing[0] == pytest.approx(298.0, abs=0.5)
+    assert out["t_turbine_thermocouple_K"][0] < 310.0
+    i60, i300 = int(60 / programme.DT_S), int(300 / programme.DT_S)
+    frac = lambda x, i: (x[i] - x[0]) / (warm[k][0] - x[0])  # noqa: E731
+    for k, x in (("t_wall2_true_K", wall), ("t_housing_true_K", housing)):
+        assert 0.05 < frac(x, i60) < 0.8  # not a step, not a year: a time constant of minutes
+        assert frac(x, -1) > 0.75
+    assert frac(housing, i300) < frac(wall, i300)  # the heavy housing lags the manifold
+    assert T[0] < T[i300] < T[-1] < warm["t_turbine_true_K"][0] + 1.0
+
+
+def test_thermocouple_time_constant_comes_from_a_cross_flow_nusselt():
+    """2-5 s at mid flow (the paper's 3.1 s), faster at high flow (tau ~ Re^-0.5), and temperature-dependent."""
+    lay = layout(ENGINE)
+    d = ENGINE.hidden.tc_diameter_mm * 1e-3
+    mid = float(thermocouple_tau_s(0.06 * ENGINE.geometry.size, lay.D_m, 850.0, d))
+    assert 2.0 < mid < 5.5
+    fast = float(thermocouple_tau_s(0.24 * ENGINE.geometry.size, lay.D_m, 850.0, d))
+    assert 0.4 < fast / mid < 0.65  # 4x the flow: tau / 4^0.5 within the Reynolds exponent's range 0.3-0.6
+    assert thermocouple_tau_s(0.06, lay.D_m, 650.0, d) != pytest.approx(mid, rel=0.01)
+    # the thermocouple's step response after a load step: 63 % within 1.5 x that constant (radiation speeds it up)
+    base, state = run_exhaust(ENGINE, 60.0, mass_kg=0.8e-3, T_K=800.0)
+    step, _ = run_exhaust(ENGINE, 30.0, mass_kg=0.8e-3, T_K=900.0, state=state)
+    tc, gas_T = step["t_turbine_thermocouple_K"], step["t_turbine_true_K"]
+    i63 = int(np.argmax(tc - tc[0] > 0.63 * (tc[-1] - tc[0])))
+    tau_here = float(thermocouple_tau_s(4 * 0.8e-3 * 2000 / 120, lay.D_m, gas_T[-1], d))
+    assert 0.5 * tau_here < i63 * programme.DT_S < 1.5 * tau_here
+
+
+def test_heat_loss_depends_on_speed_and_load_in_no_bilinear_way():
+    """The gas's cooling from the blow-down to the turbine, written as the estimator's k = -ln(ratio) c_p m_dot^0.2 with
+    the coolant as its wall: a bilinear surface in (speed, load) fitted over a 4 x 4 grid leaves a residual
+    (pulsation, gas conductivity and radiation are not bilinear), and the effective k varies over the map."""
+    ks, X = [], []
+    for n in (1000.0, 1800.0, 2600.0, 3400.0):
+        for load in (0.25, 0.5, 0.75, 1.0):
+            m, T = (0.5 + 0.7 * load) * 1e-3, 650.0 + 500.0 * load
+            out, _ = run_exhaust(ENGINE, 4.0, n_rpm=n, mass_kg=m, T_K=T, lam=1.3 + 2.0 * (1 - load))
+            mdot = out["mdot_exh_true_kg_s"][-1]
+            cp = float(thermo.cp_mixture_J_per_kg_K(T, thermo.burned_fraction_from_lambda(1.3 + 2.0 * (1 - load))))
+            ratio = (out["t_turbine_true_K"][-1] - 361.0) / (T - 361.0)
+            ks.append(-np.log(ratio) * cp * mdot**0.2)
+            X.append((1.0, n, load, n * load))
+    ks, X = np.array(ks), np.array(X)
+    coef, *_ = np.linalg.lstsq(X, ks, rcond=None)
+    resid = ks - X @ coef
+    assert ks.max() / ks.min() > 1.15
+    assert np.sqrt(np.mean(resid**2)) / ks.mean() > 0.002

@@ -9,7 +9,6 @@ from exhaust_truth import estimator_series, exhaust_truth
 from scipy.interpolate import RegularGridInterpolator
 from typer.testing import CliRunner
 
-from recordings.simulator.exhaust import k_corr
 from resotherm.cli import app
 from stages.physics import exhaust as ex
 from stages.physics import gas
@@ -27,6 +26,7 @@ from stages.physics.thermal import (
     ekf_k_w1_scale,
     identify,
     predict,
+    window_means,
 )
 
 SPEEDS = (1000.0, 1500.0, 2000.0, 2500.0, 3000.0)
@@ -122,6 +122,12 @@ def test_lut_adaptation_is_the_papers_recursion_per_element():
 
 
 # ---------------------------------------------------------------- identification against the simulator's exhaust
+# The simulator's exhaust is its own physics (recordings/simulator/exhaust.py: distributed walls, a cold-started
+# housing, pulsating-flow Nusselt, a radiating thermocouple), not eq. 9-13: there are no hidden eq. 9-13 constants
+# to recover. What counts is how well the identified model predicts a recording it was not fitted on.
+PAPER_STEADY_MEAN_PCT, PAPER_STEADY_MAX_PCT, PAPER_WLTP_MAE_K = 2.08, 7.4, 9.62  # first paper, Table 3 and section 5
+
+
 @pytest.fixture(scope="module")
 def identified():
     engine, truth, windows = exhaust_truth("thermal-test-engine", seed=3)
@@ -130,30 +136,54 @@ def identified():
     return engine, s, windows, identify([s], [windows], SPEEDS, LOADS, initial)
 
 
-def test_identification_recovers_the_hidden_exhaust_constants(identified):
-    """Fed the simulator's true T_exp and m_dot, least squares finds its hidden constants within 5 % (measured:
-    0.2-2.5 %; the issue asks for the constants, 5 % leaves room for the thermocouple's noise and wall error).
-
-    k_w1 and k_corr(n, N) are identifiable only as their product (k_w1 is a normalisation of the map);
-    the thermocouple's wall (radiation) error, which eq. 13 does not model, is absorbed mostly by k_w2."""
-    engine, s, windows, ident = identified
-    h, c = engine.hidden, ident.constants
-    assert c.k_wg == pytest.approx(h.k_wg, rel=0.05)
-    assert c.k_amb_per_s == pytest.approx(h.k_amb, rel=0.05)
-    assert c.tau_s == pytest.approx(h.tc_tau_s, rel=0.05)
-    assert c.k_w2 == pytest.approx(h.k_w2, rel=0.05)
-    assert c.tau_flow_exponent == pytest.approx(h.tc_flow_exponent, abs=0.1)
-    ops = np.array([(n, b) for n, b in zip(s["speed_rpm"], s["load_bar"])])[::50]
-    ratio = c.k_w1_map(ops[:, 0], ops[:, 1]) / (h.k_w1 * k_corr(engine, ops[:, 0], ops[:, 1]))
-    assert np.all(np.abs(ratio - 1.0) < 0.05)
-    assert ident.residual_rms_K < 1.0  # the thermocouple's noise (0.3-0.8 K) and its 0.1 K quantisation, and the wall error
+@pytest.fixture(scope="module")
+def held_out():
+    """Another recording of the same engine: the map points in another order, other hold times, another seed."""
+    engine, truth, windows = exhaust_truth("thermal-test-engine", seed=5, hold_map_s=75.0, hold_steps_s=90.0, shuffle=True)
+    return truth, estimator_series(truth), windows
 
 
-def test_identified_model_follows_the_thermocouple_through_the_steps(identified):
+def held_out_errors(ident, held_out) -> dict:
+    """The identified model on the held-out recording: steady and transient errors against the thermocouple's
+    noise-free truth and, for the model's gas temperature, against the true turbine-inlet gas."""
+    truth, s, windows = held_out
+    out = predict(s, ident.constants)
+    every = truth["t_s"].size // s["t_s"].size
+    tc, gas_T = truth["t_turbine_thermocouple_K"][::every], truth["t_turbine_true_K"][::every]
+    w = window_means({"t_s": s["t_s"], "model": out["t_sensor_K"], "tc": tc, "model_gas": out["t_ti_K"], "gas": gas_T},
+                     [(a, b - 1.0) for a, b in windows], ("model", "tc", "model_gas", "gas"))  # the last second: the dyno moves
+    steady = 100.0 * np.abs(w["model"] - w["tc"]) / w["tc"]
+    steady_gas = 100.0 * np.abs(w["model_gas"] - w["gas"]) / w["gas"]
+    return {"steady_mean_pct": float(steady.mean()), "steady_max_pct": float(steady.max()),
+            "transient_mae_K": criteria(s["t_s"], tc, out["t_sensor_K"])["mae_K"],
+            "gas_steady_mean_pct": float(steady_gas.mean()), "gas_mae_K": float(np.mean(np.abs(out["t_ti_K"] - gas_T)))}
+
+
+def test_identified_model_meets_the_papers_steady_anchors_on_a_recording_it_was_not_fitted_on(identified, held_out):
+    """Calibrated on one recording (true T_exp and m_dot: the estimator's inputs without their errors), scored on
+    another: the steady mean and maximum relative error against the thermocouple within the paper's 2.08 % and 7.4 %
+    (measured 2026-12: 0.3 % and 1.6 %: the walls and the thermocouple's radiation are not eq. 9-13, yet close)."""
+    e = held_out_errors(identified[3], held_out)
+    assert e["steady_mean_pct"] < PAPER_STEADY_MEAN_PCT
+    assert e["steady_max_pct"] < PAPER_STEADY_MAX_PCT
+
+
+def test_identified_model_follows_the_thermocouple_of_a_held_out_recording(identified, held_out):
+    """Transient MAE against the thermocouple below the paper's WLTP 9.62 K (measured 2026-12: about 2 K on these
+    steps); its gas temperature within 5 % of the true gas at the steady points (calibrated on a thermocouple that
+    reads 10-40 K low by radiation, it inherits that error: measured about 2 %)."""
+    e = held_out_errors(identified[3], held_out)
+    assert e["transient_mae_K"] < PAPER_WLTP_MAE_K
+    assert e["gas_steady_mean_pct"] < 5.0
+    assert identified[3].residual_rms_K < 6.0  # eq. 9-13 cannot follow every wall and radiation effect: K, not 0.1 K
+
+
+def test_identified_model_fits_its_own_recording_better_than_a_held_out_one(identified, held_out):
     engine, s, windows, ident = identified
     out = predict(s, ident.constants)
-    c = criteria(s["t_s"], s["t_measured_K"], out["t_sensor_K"])
-    assert c["mae_K"] < 1.0 and c["correlation"] > 0.9999
+    own = criteria(s["t_s"], s["t_measured_K"], out["t_sensor_K"])
+    assert own["correlation"] > 0.995
+    assert own["mae_K"] <= held_out_errors(ident, held_out)["transient_mae_K"] + 0.5
 
 
 def test_ekf_follows_a_slow_change_of_the_runner_heat_transfer(identified):

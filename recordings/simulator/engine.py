@@ -175,18 +175,20 @@ class Hidden:
     indicated_efficiency: float
     woschni_scale: float
     ignition_delay_ms: float  # at 60 bar, 900 K
-    # Exhaust thermal model (eq. 9-12 with the corrected sign), SI units:
-    # k_w1 and k_w2 in W/K/(kg/s)^0.8, k_wg in 1/s/(kg/s)^0.8, k_amb in 1/s.
-    k_w1: float
-    k_w2: float
-    k_wg: float
-    k_amb: float
-    k_corr_speed: float  # k_corr = 1 + a (n/2000 - 1) + b (bmep/10 - 1) + c (n/2000 - 1)(bmep/10 - 1)
-    k_corr_load: float
-    k_corr_cross: float
-    # Sensors
-    tc_tau_s: float  # turbine-inlet thermocouple (first order, eq. 13)
-    tc_runner_tau_s: float
+    # Exhaust (``exhaust.py``: ports, runners and collector as pipes with distributed steel walls, a cold-started
+    # turbine housing, a Nusselt heat transfer of the pulsating flow; not the estimator's eq. 9-13), SI units
+    # unless named: lengths and wall thicknesses scale with the engine (``exhaust.py``).
+    port_wall_above_coolant_K: float  # the water-cooled port's wall over the coolant
+    runner_wall_mm: float
+    collector_wall_mm: float
+    outer_h_W_per_m2_K: float  # natural convection from the manifold's outside to the cell
+    pulsation_gain: float  # Nusselt enhancement of the pulsating flow at unit pulse strength and Womersley 10
+    port_length_m: float
+    structure_kg: float  # turbine housing and flange, cast steel
+    tc_diameter_mm: float  # turbine-inlet thermocouple sheath: its time constant from a cross-flow Nusselt
+    runner_tc_diameter_mm: float
+    tc_emissivity: float  # the sheath's, for its radiation to the housing wall
+    tc_immersion_mm: float  # sheath length in the flow (conduction to its boss on the housing)
     tc_noise_K: float
     maf_gain: float  # hot-film relative error
     maf_lag_s: float
@@ -195,11 +197,10 @@ class Hidden:
     lambda_bias: float
     p_int_bias_kPa: float
     intake_temp_tau_s: float
-    # Turbine-inlet thermocouple beyond the first-order model (drawn last, so the constants above keep their values):
-    # its time constant falls with the flow, tau = tc_tau_s (m_dot / 0.05 kg/s)^-tc_flow_exponent, and it reads
-    # low by radiation and conduction to the cooler manifold wall, by tc_wall_error (T_gas - T_w2).
-    tc_flow_exponent: float = 0.0
-    tc_wall_error: float = 0.0
+    # Exhaust constants drawn after everything else (so the constants above keep their values for a name)
+    wall_emissivity: float = 0.75  # oxidised cast steel, to the cell
+    nusselt_scale: float = 1.0  # the pipes' roughness and bends on Dittus-Boelter
+    tc_sheath_W_per_m_K: float = 15.0  # the mineral-insulated sheath's effective conductivity
     # Acoustics that differ from engine to engine (drawn after everything above, which keeps its values):
     # a second mount or sensor-passage line (0 bar: none), and a (2,0) mode stronger than the (1,0) all
     # through the expansion (as on the large-bore genset of the method notes).
@@ -268,15 +269,15 @@ def hidden_constants(name: str) -> Hidden:
         indicated_efficiency=u(0.42, 0.46),
         woschni_scale=u(0.85, 1.25),
         ignition_delay_ms=u(0.35, 0.55),
-        k_w1=u(45.0, 75.0),
-        k_w2=u(150.0, 300.0),
-        k_wg=u(0.08, 0.16),
-        k_amb=u(1.0e-3, 2.0e-3),
-        k_corr_speed=u(-0.15, 0.15),
-        k_corr_load=u(-0.30, -0.12),
-        k_corr_cross=u(-0.08, 0.08),
-        tc_tau_s=u(2.7, 3.5),
-        tc_runner_tau_s=u(1.5, 2.5),
+        port_wall_above_coolant_K=u(25.0, 60.0),
+        runner_wall_mm=u(3.0, 5.0),
+        collector_wall_mm=u(4.0, 6.5),
+        outer_h_W_per_m2_K=u(7.0, 14.0),
+        pulsation_gain=u(0.5, 1.2),
+        port_length_m=u(0.06, 0.10),
+        structure_kg=u(4.0, 8.0),
+        tc_diameter_mm=u(1.8, 2.6),
+        runner_tc_diameter_mm=u(1.2, 1.6),
         tc_noise_K=u(0.3, 0.8),
         maf_gain=u(-0.05, 0.05),
         maf_lag_s=u(0.02, 0.06),
@@ -285,8 +286,8 @@ def hidden_constants(name: str) -> Hidden:
         lambda_bias=u(-0.01, 0.01),
         p_int_bias_kPa=u(-1.0, 1.0),
         intake_temp_tau_s=u(4.0, 8.0),
-        tc_flow_exponent=u(0.35, 0.6),
-        tc_wall_error=u(0.01, 0.03),
+        tc_emissivity=u(0.55, 0.85),
+        tc_immersion_mm=u(12.0, 25.0),
     )
     # drawn last, so that every constant above keeps its value for a name whatever the engine
     extra = MAX_CYLINDERS - first
@@ -298,6 +299,7 @@ def hidden_constants(name: str) -> Hidden:
     has_band = rng.random() >= NO_NOISE_BAND_P
     dominant = rng.random() < MODE20_DOMINANT_P
     ratio20_strong = u(1.2, 2.0)
+    drawn.update(wall_emissivity=u(0.6, 0.85), nusselt_scale=u(0.85, 1.2), tc_sheath_W_per_m_K=u(10.0, 20.0))
     drawn.update(
         offset_bar=tuple(float(v) for v in drawn["offset_bar"]), gain=tuple(float(v) for v in drawn["gain"]),
         injector_bias=tuple(float(v) for v in drawn["injector_bias"]),

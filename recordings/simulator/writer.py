@@ -25,9 +25,9 @@ from typing import Callable
 import numpy as np
 import polars as pl
 from mcap.writer import CompressionType, Writer
+from scipy.signal import lfilter
 
 from ingest import contract
-from stages.physics.recurrence import linear_recurrence
 
 from . import can, programme
 from .cycle import CycleInputs, solve_cycles
@@ -54,6 +54,13 @@ CYCLIC_SOI_DEG = 0.3
 CELL_ID = "TC01"
 DEFAULT_ENGINE = "cell-A"
 DEFAULT_STARTED_AT = "2026-03-02T20:00:00Z"
+
+
+def _random_walk(steps: np.ndarray, decay: float, x0: float) -> np.ndarray:
+    """x[k] = decay x[k-1] + steps[k] with x[-1] = x0 (``scipy.signal.lfilter``: a constant coefficient)."""
+    if steps.size == 0:
+        return np.zeros(0)
+    return lfilter([1.0], [1.0, -decay], steps, zi=[decay * x0])[0]
 
 
 @dataclass
@@ -195,7 +202,7 @@ TRUTH_FROM_PHYSICS = ("mass_true_kg", "t_evo_true_K", "r_evo_J_per_kg_K", "t_exh
                       "lambda", "soc_deg", "excitation_bar", "amplitude_window_bar", "poorly_excited", "spikes",
                       "f10_mid_Hz")
 SERIES_FROM_EXHAUST = ("t_turbine_true_K", "t_turbine_thermocouple_K", "mdot_exh_true_kg_s", "t_exp_true_K",
-                       "t_wall2_true_K", "t_st_true_K")
+                       "t_wall2_true_K", "t_st_true_K", "t_housing_true_K")
 PRESSURE, CAN, AUTOMATION = 0, 1, 2  # message kinds, in this order at equal times
 
 
@@ -280,8 +287,7 @@ class _Recording:
         for c in range(1, g.cylinders + 1):
             sel = blocks.cylinder == c
             walk = rng_blocks.normal(0.0, h.offset_walk_bar, sel.sum())
-            self.offsets[sel] = h.offset_bar[c - 1] + linear_recurrence(np.full(sel.sum(), 0.995), walk,
-                                                                        x0=rng_blocks.normal(0.0, 0.1))
+            self.offsets[sel] = h.offset_bar[c - 1] + _random_walk(walk, 0.995, rng_blocks.normal(0.0, 0.1))
         self.counter0 = int(rng_blocks.integers(1_000, 2_000_000))
         recorded = blocks.t_start_s >= rec0
         # the truth numbers each cylinder's recorded cycles from 0 (cycles.parquet does the same)
@@ -425,7 +431,7 @@ class _Recording:
     def _exhaust(self, b: Blocks, phys: dict, T0: float, T1: float):
         """Advance the exhaust truth over [T0, T1) with the cycles whose gas has reached the runner."""
         if len(b):
-            new = {"t_s": b.t_exhaust_s, "cylinder": b.cylinder.astype(float), "T_exh_K": phys["t_exh_cyl_true_K"],
+            new = {"t_s": b.t_exhaust_s, "cylinder": b.cylinder.astype(float), "T_exh_K": phys["t_exh_massavg_true_K"],
                    "mass_kg": phys["mass_exhausted_kg"], "imep_Pa": phys["imep_Pa"], "lambda": phys["lambda"]}
             self.pending = {k: np.concatenate([self.pending[k], new[k]]) for k in self.pending}
         due = self.pending["t_s"] < T1
