@@ -357,7 +357,8 @@ def calibrate(pipeline: Pipeline, recordings: list[Path], out: Path, cache_root:
             "reference": REFERENCES[source],
             "reference_source": source,
             "reference_accuracy": reference_accuracy(pipeline, source, fit["u_reference_mass"]),
-            "fit": {k: fit[k] for k in ("cycles", "windows", "residual_mad", "window_ratio_std", "factor_window_std")},
+            "fit": {k: fit[k] for k in ("cycles", "windows", "residual_mad", "window_ratio_std", "factor_window_std",
+                                        "residual_share_median")},
             "not_used": {s: int((ref["mass_ref_source"] == s).sum()) for s in REFERENCES if s != source
                          and (ref["mass_ref_source"] == s).any()},
         },

@@ -1,0 +1,109 @@
+"""Trapped mass against the truth itself (issue 18): the laboratory reference, the residual gas, the stated uncertainty.
+
+One engine used in no other test (two cylinders, 86 mm, 0.2 deg), in a cell with the laboratory meters of contract
+1.1: ``resotherm calibrate`` on an EGR-closed steady campaign, then ``resotherm run --calibration`` on a held-out
+campaign with EGR nominal and another seed; and the same engine in a cell without the meters (hot film + lambda).
+No factor taken from the truth enters the estimator or the comparison.
+"""
+
+import numpy as np
+import polars as pl
+import pytest
+import yaml
+from typer.testing import CliRunner
+
+from recordings.simulator.writer import SimulationOptions, simulate
+from resotherm.cli import app
+
+ENGINE = "mass-reference-engine-7"
+GEOMETRY = dict(cylinders=2, bore_mm=86.0, stroke_mm=96.0, resolution_deg=0.2)
+
+
+def _campaign(d, lab_meters: bool):
+    opts = dict(test="steady", points=6, window_s=3.0, settle_s=3.5, engine=ENGINE, lab_meters=lab_meters)
+    geometry = _geometry_options()
+    simulate(SimulationOptions(out=d / "ref.mcap", egr_mode="closed", seed=31, **opts, **geometry))
+    simulate(SimulationOptions(out=d / "eval.mcap", egr_mode="nominal", seed=32, **opts, **geometry))
+    runner = CliRunner()
+    res = runner.invoke(app, ["calibrate", str(d / "ref.mcap"), "--out", str(d / "cal.yaml"), "--cache", str(d / "cache")])
+    assert res.exit_code == 0, res.output
+    res = runner.invoke(app, ["run", str(d / "eval.mcap"), "--out", str(d / "res"), "--calibration", str(d / "cal.yaml"),
+                              "--cache", str(d / "cache"), "--quiet", "--rrd", "none"])
+    assert res.exit_code == 0, res.output
+    return d
+
+
+def _geometry_options() -> dict:
+    """The simulator's geometry options for this engine (their names in SimulationOptions)."""
+    import dataclasses
+
+    fields = {f.name for f in dataclasses.fields(SimulationOptions)}
+    wanted = {"cylinders": GEOMETRY["cylinders"], "bore_mm": GEOMETRY["bore_mm"], "stroke_mm": GEOMETRY["stroke_mm"],
+              "resolution_deg": GEOMETRY["resolution_deg"]}
+    missing = set(wanted) - fields
+    assert not missing, f"SimulationOptions has no {sorted(missing)}"
+    return wanted
+
+
+@pytest.fixture(scope="module")
+def lab(tmp_path_factory):
+    return _campaign(tmp_path_factory.mktemp("lab"), lab_meters=True)
+
+
+@pytest.fixture(scope="module")
+def hot_film(tmp_path_factory):
+    return _campaign(tmp_path_factory.mktemp("hotfilm"), lab_meters=False)
+
+
+def _in_windows(d) -> pl.DataFrame:
+    cycles = pl.read_parquet(d / "res" / "eval" / "cycles.parquet")
+    truth = pl.read_parquet(d / "eval.truth.parquet").rename({"mass_residual_kg": "residual_true_kg",
+                                                               "egr_fraction": "egr_true"})
+    windows = pl.read_parquet(d / "res" / "eval" / "windows.parquet")
+    j = cycles.join(truth.select("cylinder", "cycle", "mass_true_kg", "residual_true_kg", "egr_true", "misfire"),
+                    on=["cylinder", "cycle"])
+    j = j.join_where(windows.select("point_id", "t_start_s", "t_end_s"), pl.col("t_s") >= pl.col("t_start_s"),
+                     pl.col("t_s") <= pl.col("t_end_s"))
+    return j.filter(~pl.col("outlier") & ~pl.col("misfire"))
+
+
+def test_with_laboratory_meters_the_calibrated_mass_is_within_2_percent_of_the_truth_per_cylinder(lab):
+    doc = yaml.safe_load((lab / "cal.yaml").read_text())
+    assert doc["resonance"]["reference_source"] == "lab"
+    j = _in_windows(lab)
+    assert j.height > 200
+    err = (j["mass_kg"] / j["mass_true_kg"] - 1.0).abs()
+    assert err.median() <= 0.02
+    per_cylinder = j.group_by("cylinder").agg((pl.col("mass_kg") / pl.col("mass_true_kg") - 1.0).abs().median().alias("e"))
+    assert per_cylinder.height == GEOMETRY["cylinders"] and (per_cylinder["e"] <= 0.02).all(), per_cylinder
+
+
+def test_the_calibration_reference_holds_the_residual_gas_the_meters_cannot_see(lab):
+    doc = yaml.safe_load((lab / "cal.yaml").read_text())
+    share = doc["resonance"]["fit"].get("residual_share_median")
+    assert share is not None and 0.005 < share < 0.1  # a few percent of the charge, from the trace
+    j = _in_windows(lab)
+    assert (j["mass_residual_kg"] > 0).all()
+    # the trace's residual and the truth's agree in size (the simulator's residual is a correlation of its own, not
+    # the gas law at EVC: the per-cycle agreement is reported by bench/engines.py, not asserted here)
+    ratio = (j["mass_residual_kg"] / j["residual_true_kg"]).median()
+    assert 0.5 < ratio < 2.0
+
+
+def test_with_the_hot_film_the_stated_95_percent_interval_holds_the_mass_error(hot_film):
+    doc = yaml.safe_load((hot_film / "cal.yaml").read_text())
+    assert doc["resonance"]["reference_source"] == "hot_film"
+    u_factor = doc["resonance"]["k_b_factor_u"]["value"]
+    exponent = doc["resonance"]["k_b_factor_u"]["mass_exponent"]
+    j = _in_windows(hot_film)
+    bias = (j["mass_kg"] / j["mass_true_kg"]).median() - 1.0
+    assert abs(bias) <= 1.96 * exponent * u_factor, (bias, u_factor)
+    summary = (hot_film / "res" / "eval" / "summary.json").read_text()
+    assert '"calibration_reference": "hot_film"' in summary
+
+
+def test_the_egr_fraction_is_measured_only_against_metered_air(lab, hot_film):
+    lab_cycles = _in_windows(lab)
+    assert lab_cycles["egr_fraction"].is_not_null().mean() > 0.5
+    hf = _in_windows(hot_film)
+    assert hf["egr_fraction"].is_null().all() or np.isnan(hf["egr_fraction"].to_numpy()).all()
