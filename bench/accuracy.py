@@ -7,7 +7,12 @@ first, ``resotherm run --calibration`` on all, and prints per recording: valid a
 the raw-mass spread, the filtered-mass error against the truth, the comparators' errors, the
 cylinder-outlet temperature error, the quality index's ROC AUC against the simulator's
 poorly-excited flag (among the cycles that burned fuel), and the share of injected spikes and
-misfires flagged with the false positives among clean fired cycles.
+misfires flagged with the false positives among clean fired cycles; and the turbine-inlet model's
+errors against the thermocouple (steady mean and max relative error, transient MAE).
+
+Writes ``bench/results/accuracy.json`` (command, commit, machine, figures) and exits 1 when the
+turbine-inlet model misses one of the first paper's anchors: 2.08 % mean and 7.4 % max steady
+relative error (on ``steady``), 9.62 K MAE (on the WLTP excerpt).
 
     .venv/bin/python bench/accuracy.py [--engine NAME]
 """
@@ -21,6 +26,7 @@ from pathlib import Path
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
 
 import argparse  # noqa: E402
+import json  # noqa: E402
 import subprocess  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -28,7 +34,22 @@ import polars as pl  # noqa: E402
 import yaml  # noqa: E402
 from scipy.stats import mannwhitneyu  # noqa: E402
 
+
+
+def _kept_results():
+    """bench/bench_results.py, loaded by path (this folder is kept off the import path)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("bench_results", Path(__file__).resolve().parent / "bench_results.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+write_result = _kept_results().write_result
+
 OUT = Path(__file__).resolve().parent / "out" / "accuracy"
+PAPER = {"steady_mean_pct": 2.08, "steady_max_pct": 7.4, "wltp_mae_K": 9.62}
 RESOTHERM = [str(Path(sys.executable).parent / "resotherm")]
 RECORDINGS = {
     "ref": ["--test", "steady", "--egr-mode", "closed", "--points", "12", "--window-s", "3", "--settle-s", "2", "--seed", "21"],
@@ -56,6 +77,7 @@ def main() -> None:
     cal = yaml.safe_load((d / "cal.yaml").read_text())
     print(f"engine {args.engine}: calibrated k_b {cal['resonance']['k_b_effective']['value']:.4f} from "
           f"{cal['resonance']['fit']['cycles']} cycles in {cal['resonance']['fit']['windows']} EGR-closed windows")
+    figures = {"engine": args.engine, "k_b_effective": cal["resonance"]["k_b_effective"]["value"], "recordings": {}, "paper": PAPER}
     for stem in RECORDINGS:
         c = pl.read_parquet(d / "res" / stem / "cycles.parquet")
         t = pl.read_parquet(d / f"{stem}.truth.parquet")
@@ -83,11 +105,33 @@ def main() -> None:
               f"(median |e| {filt.abs().median():.4f}); MAF+lambda {maf.median() if maf.len() else float('nan'):+.4f}; "
               f"speed-density {sd.median() if sd.len() else float('nan'):+.4f}; T_exh error median {dT.median():+.1f} K, "
               f"mean |e| {dT.abs().mean():.1f} K; quality AUC {auc:.3f}")
+        summary = json.loads((d / "res" / stem / "summary.json").read_text())
+        model = (summary.get("criteria") or {}).get("model") or {}
+        rec = {"cycles": j.height, "valid_share": float(j["resonance_valid"].mean()), "outlier_share": float(j["outlier"].mean()),
+               "filtered_mass_median_err": filt.median(), "filtered_mass_median_abs_err": filt.abs().median(),
+               "t_exh_err_median_K": dT.median(), "t_exh_mean_abs_err_K": dT.abs().mean(), "quality_auc": auc,
+               "turbine_steady_mean_pct": summary.get("mean_abs_err_model_pct"),
+               "turbine_steady_max_pct": summary.get("max_abs_err_model_pct"), "turbine_mae_K": model.get("mae_K")}
+        print(f"        turbine inlet vs thermocouple: steady mean {rec['turbine_steady_mean_pct']} %, max "
+              f"{rec['turbine_steady_max_pct']} %, MAE {rec['turbine_mae_K']} K")
         injected = (j["spikes"] > 0) | j["misfire"]
         if injected.sum():
             clean = j.filter(~injected & ~pl.col("poorly_excited") & (pl.col("mass_fuel_kg") > 0))
+            rec["injected_flagged_share"] = float(j.filter(injected)["outlier"].mean())
+            rec["clean_false_positive_share"] = float(clean["outlier"].mean())
             print(f"        injected spikes and misfires flagged: {j.filter(injected)['outlier'].mean():.3f} of "
                   f"{int(injected.sum())}; false positives on clean cycles {clean['outlier'].mean():.3f}")
+        figures["recordings"][stem] = rec
+    steady, wltp = figures["recordings"]["steady"], figures["recordings"]["wltp"]
+    missed = [name for name, value, anchor in (("steady mean", steady["turbine_steady_mean_pct"], PAPER["steady_mean_pct"]),
+                                                ("steady max", steady["turbine_steady_max_pct"], PAPER["steady_max_pct"]),
+                                                ("WLTP MAE", wltp["turbine_mae_K"], PAPER["wltp_mae_K"]))
+              if value is None or value > anchor]
+    figures["anchors_missed"] = missed
+    print(f"wrote {write_result('accuracy', figures)}")
+    if missed:
+        print(f"missed the paper's anchors: {', '.join(missed)}")
+        sys.exit(1)
 
 
 if __name__ == "__main__":

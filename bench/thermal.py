@@ -5,11 +5,17 @@ nominal map points with EGR closed (held 45 s + 20 s) and the steps test with EG
 evaluation set: the 342-point steady campaign with EGR nominal (another seed) and a WLTP. Then
 ``resotherm calibrate`` on the calibration set, ``resotherm run --calibration`` on the evaluation
 set (and the WLTP again with the extended Kalman filter), and prints: the time of the
-identification, the identified constants beside the simulator's hidden ones, Table 3 (model, LUT,
-adapted LUT by kind), the maxima, and on the WLTP the MAE, IAE, ISE and correlation of each
-model against the thermocouple, and of the model's gas temperature against the simulator's truth.
+identification, the identified constants (the simulator's exhaust is not eq. 9-13: there are no
+hidden constants to compare them with), Table 3 (model, LUT, adapted LUT by kind), the maxima, and on
+the WLTP the MAE, IAE, ISE and correlation of each model against the thermocouple, and of the model's
+gas temperature against the simulator's true gas.
 
-    .venv/bin/python bench/thermal.py [--engine NAME] [--points 342] [--settle-s 30] [--window-s 5]
+Writes ``bench/results/thermal.json`` (command, commit, machine, figures) and exits 1 when the model
+misses one of the first paper's anchors: 2.08 % mean and 7.4 % max steady relative error, 9.62 K MAE
+over the WLTP (against the thermocouple, as the paper measured).
+
+    .venv/bin/python bench/thermal.py [--engine NAME] [--points 342] [--settle-s 30] [--window-s 5] [--wltp-s 1800]
+        [--cal-settle-s 45] [--cal-window-s 20] [--steps-hold-s 120] [--out-name NAME]
 """
 
 from __future__ import annotations
@@ -29,17 +35,34 @@ import numpy as np  # noqa: E402
 import polars as pl  # noqa: E402
 import yaml  # noqa: E402
 
+
+
+def _kept_results():
+    """bench/bench_results.py, loaded by path (this folder is kept off the import path)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("bench_results", Path(__file__).resolve().parent / "bench_results.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+write_result = _kept_results().write_result
+
 OUT = Path(__file__).resolve().parent / "out" / "thermal"
 RESOTHERM = [str(Path(sys.executable).parent / "resotherm")]
 MAP_POINTS, RAMP_S = 39, 3.0
-PAPER = {"model": 2.08, "lut": 4.76, "lut_kinds": {"SOI": 4.84, "EGR": 4.91, "p_int": 7.28, "p_rail": 3.17}, "wltp_mae_K": 9.62}
+PAPER = {"model": 2.08, "model_max": 7.4, "lut": 4.76, "lut_kinds": {"SOI": 4.84, "EGR": 4.91, "p_int": 7.28, "p_rail": 3.17},
+         "wltp_mae_K": 9.62}
+SIMULATOR = "own exhaust (recordings/simulator/exhaust.py: distributed walls, housing, pulsating Nusselt, radiating thermocouple)"
 
 
 def recordings(args) -> dict[str, list[str]]:
-    cal_s = MAP_POINTS * (RAMP_S + 45.0 + 20.0)  # the campaign starts with the map points: keep just them
+    cal_s = MAP_POINTS * (RAMP_S + args.cal_settle_s + args.cal_window_s)  # the campaign starts with the map points: keep just them
     return {
-        "cal-steady": ["--test", "steady", "--egr-mode", "closed", "--duration-s", f"{cal_s:g}", "--seed", "41"],
-        "cal-steps": ["--test", "steps", "--egr-mode", "closed", "--seed", "42"],
+        "cal-steady": ["--test", "steady", "--egr-mode", "closed", "--duration-s", f"{cal_s:g}", "--settle-s",
+                       f"{args.cal_settle_s:g}", "--window-s", f"{args.cal_window_s:g}", "--seed", "41"],
+        "cal-steps": ["--test", "steps", "--egr-mode", "closed", "--window-s", f"{args.steps_hold_s:g}", "--seed", "42"],
         "eval-steady": ["--test", "steady", "--egr-mode", "nominal", "--points", str(args.points), "--settle-s",
                         f"{args.settle_s:g}", "--window-s", f"{args.window_s:g}", "--seed", "43"],
         "eval-wltp": ["--test", "wltp", "--egr-mode", "nominal", "--duration-s", f"{args.wltp_s:g}", "--seed", "44"],
@@ -57,8 +80,12 @@ def main() -> None:
     parser.add_argument("--settle-s", type=float, default=30.0)
     parser.add_argument("--window-s", type=float, default=5.0)
     parser.add_argument("--wltp-s", type=float, default=1800.0)
+    parser.add_argument("--cal-settle-s", type=float, default=45.0)
+    parser.add_argument("--cal-window-s", type=float, default=20.0)
+    parser.add_argument("--steps-hold-s", type=float, default=120.0)
+    parser.add_argument("--out-name", default=None, help="folder under bench/out/thermal (default: the engine's name)")
     args = parser.parse_args()
-    d = OUT / args.engine
+    d = OUT / (args.out_name or args.engine)
     d.mkdir(parents=True, exist_ok=True)
     recs = recordings(args)
     for name, options in recs.items():
@@ -82,39 +109,35 @@ def main() -> None:
     print(f"\nengine {args.engine}; calibrate {t_cal:.0f} s in all, of which the thermal identification "
           f"{th['fit']['seconds']:.1f} s ({th['fit']['evaluations']} model evaluations, {th['fit']['samples']} samples, "
           f"residual {th['fit']['residual_rms_K']:.2f} K rms)")
-    report_constants(args.engine, th, d)
-    time_identification_on_campaign(d / "res" / "eval-steady")
-    report_steady(d / "res" / "eval-steady")
-    report_wltp(d, args)
+    report_constants(th)
+    t_ident = time_identification_on_campaign(d / "res" / "eval-steady")
+    steady = report_steady(d / "res" / "eval-steady")
+    wltp = report_wltp(d, args)
+    figures = {"engine": args.engine, "simulator": SIMULATOR, "options": vars(args), "calibrate_s": t_cal,
+               "identification": {k: th["fit"][k] for k in ("seconds", "evaluations", "samples", "residual_rms_K")},
+               "identification_on_campaign_s": t_ident, "constants": {k: th[k]["value"] for k in
+                                                                     ("k_w2", "k_wg", "k_amb_per_s", "tau_s", "tau_flow_exponent")},
+               "steady": steady, "wltp": wltp, "paper": PAPER}
+    missed = [name for name, value, anchor in (("steady mean", steady["model_mean_pct"], PAPER["model"]),
+                                                ("steady max", steady["model_max_pct"], PAPER["model_max"]),
+                                                ("WLTP MAE", wltp["model_mae_K"], PAPER["wltp_mae_K"]))
+              if value is None or value > anchor]
+    figures["anchors_missed"] = missed
+    print(f"\nwrote {write_result('thermal', figures)}")
+    if missed:
+        print(f"missed the paper's anchors: {', '.join(missed)}")
+        sys.exit(1)
 
 
-def report_constants(engine: str, th: dict, d: Path) -> None:
-    from recordings.simulator.engine import Engine
-    from recordings.simulator.exhaust import k_corr
-    from stages.physics.maps import Map2D
-
-    h = Engine(engine).hidden
-    print("\nidentified vs hidden (the simulator's):")
-    for key, hidden in (("k_w2", h.k_w2), ("k_wg", h.k_wg), ("k_amb_per_s", h.k_amb), ("tau_s", h.tc_tau_s),
-                        ("tau_flow_exponent", h.tc_flow_exponent)):
+def report_constants(th: dict) -> None:
+    """The identified eq. 9-13 constants (the simulator's exhaust has other physics: nothing hidden to compare them with)."""
+    print("\nidentified (eq. 9-13 fitted to the simulator's own exhaust):")
+    for key in ("k_w2", "k_wg", "k_amb_per_s", "tau_s", "tau_flow_exponent"):
         v = th[key]["value"]
-        print(f"  {key:18s} {v:10.5g}  hidden {hidden:10.5g}  {100 * (v / hidden - 1):+6.1f} %  "
-              f"(std {th[key]['relative_std']:.3g}, max |corr| {th[key]['max_abs_correlation']:.2f})")
-    kw = th["k_w1_k_corr"]
-    m = Map2D(tuple(kw["speed_nodes_rpm"]), tuple(kw["load_nodes_bar"]), tuple(map(tuple, kw["values"])))
-    pts = pl.read_parquet(d / "res" / "eval-steady" / "points.parquet").filter(pl.col("kind") == "nominal")
-    series = pl.read_parquet(d / "res" / "eval-steady" / "temperatures.parquet")
-    joined = series.join_where(pts.select("point_id", "t_start_s", "t_end_s", "bmep_bar"), pl.col("t_s") >= pl.col("t_start_s"),
-                               pl.col("t_s") <= pl.col("t_end_s")).group_by("point_id").agg(
-        pl.col("speed_rpm").mean(), pl.col("imep_bar").mean(), pl.col("bmep_bar").first())
-    est = m(joined["speed_rpm"].to_numpy(), joined["imep_bar"].to_numpy())
-    true = h.k_w1 * k_corr(Engine(engine), joined["speed_rpm"].to_numpy(), joined["bmep_bar"].to_numpy())
-    rel = 100 * (est / true - 1)
-    print(f"  k_w1 k_corr(n, N) at the {rel.size} nominal points: median {np.median(rel):+.1f} %, "
-          f"range {rel.min():+.1f} .. {rel.max():+.1f} % (absorbs the mass calibration's bias)")
+        print(f"  {key:18s} {v:10.5g}  (std {th[key]['relative_std']:.3g}, max |corr| {th[key]['max_abs_correlation']:.2f})")
 
 
-def time_identification_on_campaign(folder: Path) -> None:
+def time_identification_on_campaign(folder: Path) -> float:
     """The same identification on the whole 342-point campaign (its nominal windows start the map): its time."""
     from stages.physics.thermal import identify
     from stages.thermal_model import ThermalModelParams, constants, series_arrays
@@ -129,9 +152,10 @@ def time_identification_on_campaign(folder: Path) -> None:
     print(f"\nidentification on the {table['t_s'][-1] / 3600:.2f} h campaign itself ({ident.samples} samples): "
           f"{time.perf_counter() - t0:.1f} s, {ident.cost_evaluations} evaluations, residual {ident.residual_rms_K:.2f} K rms; "
           f"k_w2 {c.k_w2:.1f}, k_wg {c.k_wg:.4f}, k_amb {c.k_amb_per_s:.3g}, tau {c.tau_s:.2f} s")
+    return time.perf_counter() - t0
 
 
-def report_steady(folder: Path) -> None:
+def report_steady(folder: Path) -> dict:
     s = json.loads((folder / "summary.json").read_text())
     t3 = s["error_table"]
     print(f"\nsteady campaign, {s['points']} points (held out): mean |relative error| in % of kelvin (paper's in brackets)")
@@ -143,9 +167,12 @@ def report_steady(folder: Path) -> None:
     print(f"  model: max {fmt(s['max_abs_err_model_pct'])} % (paper 7.4), MAE {fmt(s['points_mae_model_K'])} K, max "
           f"{fmt(s['points_max_abs_err_model_K'])} K; LUT: max {fmt(s['max_abs_err_lut_pct'])} % (paper 22.42), "
           f"MAE {fmt(s['points_mae_lut_K'])} K")
+    return {"points": s["points"], "model_mean_pct": s["mean_abs_err_model_pct"], "model_max_pct": s["max_abs_err_model_pct"],
+            "model_mae_K": s["points_mae_model_K"], "model_max_K": s["points_max_abs_err_model_K"], "lut_mean_pct": s["mean_abs_err_lut_pct"],
+            "lut_max_pct": s["max_abs_err_lut_pct"], "error_table": t3}
 
 
-def report_wltp(d: Path, args) -> None:
+def report_wltp(d: Path, args) -> dict:
     s = json.loads((d / "res" / "eval-wltp" / "summary.json").read_text())
     ekf = json.loads((d / "res-ekf" / "eval-wltp" / "summary.json").read_text())["criteria"]["ekf"]
     print(f"\nWLTP, {args.wltp_s:g} s (held out), against the thermocouple:")
@@ -163,6 +190,11 @@ def report_wltp(d: Path, args) -> None:
     print(f"  model gas temperature vs the simulator's true gas: MAE {gas.abs().mean():.2f} K, bias {gas.mean():+.2f} K; "
           f"T_exp bias {(j['t_exp_K'] - j['t_exp_true_K']).mean():+.1f} K, m_dot bias "
           f"{100 * ((j['mdot_exh_kg_s'] / j['mdot_exh_true_kg_s']).median() - 1):+.1f} %")
+    model = s["criteria"]["model"] or {}
+    return {"seconds": args.wltp_s, "model_mae_K": model.get("mae_K"), "model_max_K": model.get("max_abs_err_K"),
+            "model_correlation": model.get("correlation"), "model_mean_rel_pct": s["mean_rel_err_model_series_pct"],
+            "criteria": s["criteria"], "ekf": ekf, "model_gas_vs_true_gas_mae_K": float(gas.abs().mean()),
+            "model_gas_vs_true_gas_bias_K": float(gas.mean())}
 
 
 if __name__ == "__main__":
