@@ -155,3 +155,27 @@ def test_nothing_in_stages_names_a_frequency_in_Hz_as_a_default():
                 assert info.default is None, f"{name}.{field} defaults to {info.default!r} Hz"
     source = "\n".join(p.read_text() for p in (Path(registry.__file__).parent).rglob("*.py"))
     assert not re.search(r"_Hz\s*=\s*[0-9]", source)
+
+
+def test_a_single_cylinder_pressure_only_recording_at_0_2_deg_runs_end_to_end_with_the_defaults(tmp_path):
+    from recordings.simulator.writer import SimulationOptions, simulate
+    from runner.execute import RunOptions, run_recording
+    from runner.pipeline import load
+
+    out = tmp_path / "genset.mcap"
+    simulate(SimulationOptions(test="free", out=out, duration_s=4.0, engine="genset-any-engine-2", can=False, cylinders=1,
+                               bore_mm=104.0, stroke_mm=120.0, resolution_deg=0.2, seed=5))
+    pipe = load(Path(__file__).resolve().parent.parent / "pipeline.yaml")
+    result = run_recording(pipe, out, tmp_path / "res", RunOptions(cache_root=None))
+    assert result.status == "ok", result.reason
+    cycles = pl.read_parquet(tmp_path / "res" / result.stem / "cycles.parquet")
+    truth = pl.read_parquet(tmp_path / "genset.truth.parquet")
+    j = cycles.join(truth.select("cylinder", "cycle", "f10_mid_Hz", "misfire"), on=["cylinder", "cycle"])
+    fired = j.filter(~pl.col("misfire"))
+    assert fired.height > 20 and fired["resonance_valid"].mean() > 0.6
+    assert set(fired.filter(pl.col("resonance_valid"))["mode"].unique().to_list()) <= {"1,0", "2,0"}
+    read_as_10 = fired["line_Hz"] / fired["mode"].replace_strict({"1,0": 1.0, "2,0": 3.0542 / 1.8412}, default=None)
+    assert ((read_as_10 / fired["f10_mid_Hz"] - 1.0).abs() < 0.08).mean() > 0.9  # the chamber's own (1,0) line
+    assert cycles["mass_sensor_kg"].is_null().all()  # no CAN: no comparator, and the summary says so
+    summary = (tmp_path / "res" / result.stem / "summary.json").read_text()
+    assert '"can": false' in summary
