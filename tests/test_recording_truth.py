@@ -82,3 +82,31 @@ def test_truth_cycles_count_from_zero_when_recording_starts_late(tmp_path):
         cycles = truth.filter(pl.col("cylinder") == cyl)["cycle"].to_numpy()
         np.testing.assert_array_equal(np.sort(cycles), np.arange(cycles.size))
     assert truth["t_s"].min() >= 0.0 and truth["t_true_s"].min() >= 0.0
+
+
+def test_truth_exhaust_columns_mean_what_the_simulator_says(recording):
+    """The exhaust truth of a warm free test: the blow-down gas (t_exp) cools through the runners (t_st) to the turbine
+    (t_turbine_true); the manifold's mean wall (t_wall2) and the housing lie between the gas and the cell."""
+    out, _ = recording
+    series = pl.read_parquet(truth_paths(out)["series"])
+    mid = series.filter((pl.col("t_s") > 2.0) & (pl.col("t_s") < 5.0))
+    for col in ("t_exp_true_K", "t_st_true_K", "t_wall2_true_K", "t_housing_true_K"):
+        assert col in series.columns
+    exp, st, ti = (mid[c].mean() for c in ("t_exp_true_K", "t_st_true_K", "t_turbine_true_K"))
+    assert exp > st > ti
+    assert 320.0 < mid["t_wall2_true_K"].mean() < ti and 320.0 < mid["t_housing_true_K"].mean() < ti
+    # blow-down gas: the cycles' mass-averaged temperature, hotter than the 250-300 deg mean the estimator reads
+    truth = pl.read_parquet(truth_paths(out)["truth"])
+    assert truth["t_exh_massavg_true_K"].mean() > truth["t_exh_cyl_true_K"].mean()
+    assert exp == pytest.approx(truth["t_exh_massavg_true_K"].mean(), rel=0.03)
+
+
+def test_wltp_starts_with_a_cold_exhaust(tmp_path):
+    """The WLTP is a cold start: the manifold wall, the housing and the thermocouple begin at the cell's ambient."""
+    out = tmp_path / "cold.mcap"
+    simulate(SimulationOptions(test="wltp", out=out, duration_s=4.0, engine="truth-engine", seed=3))
+    series = pl.read_parquet(truth_paths(out)["series"]).sort("t_s")
+    first = series.row(0, named=True)
+    for col in ("t_wall2_true_K", "t_housing_true_K", "t_turbine_thermocouple_K"):
+        assert 285.0 < first[col] < 310.0, col
+    assert series["t_turbine_true_K"].max() > 350.0  # the gas is hot from the first cycles, the walls are not
