@@ -247,6 +247,9 @@ def run(
     from . import __version__ as tool_version
 
     executor = executor or ("process" if jobs > 1 else "local")
+    for given in recordings or []:  # a mistyped path is the user's error, not a failed recording
+        if not given.exists():
+            fail(str(given), "-", "no such file or folder")
     paths = find_recordings(recordings) if recordings else find_recordings([SAMPLES_DIR])
     cycle_workers = (os.cpu_count() or 1 if executor == "local" else 0) if cycle_workers is None else cycle_workers
     if executor == "local" and any(_size(p) >= RunOptions.parallel_min_bytes and (force or not has_result_of(p, out))

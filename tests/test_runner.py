@@ -280,3 +280,14 @@ def test_a_changed_stage_version_invalidates_up_to_date_outputs(toy, tmp_path):
     changed = dataclasses.replace(toy, stages={**toy.stages, "double": bumped})
     res = run_recording(changed, STEADY, tmp_path / "out", opts(tmp_path))
     assert res.status == "ok" and res.executed == ["double"]  # not "cached": the code changed
+
+
+def test_a_path_that_does_not_exist_is_a_usage_error_and_writes_nothing(tmp_path):
+    from typer.testing import CliRunner
+
+    from resotherm.cli import app
+
+    res = CliRunner().invoke(app, ["run", str(tmp_path / "nonexistent.mcap"), "--out", str(tmp_path / "R"), "--quiet"])
+    assert res.exit_code == 2
+    assert "nonexistent.mcap: -: no such file or folder" in res.output
+    assert not (tmp_path / "R").exists()  # no folder, no error.txt, no catalogue row
