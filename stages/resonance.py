@@ -24,8 +24,9 @@ Per block, vectorised over the cycles of a batch:
    ``track_tolerance`` of the line in each slice, refined by parabolic interpolation of the log spectrum).
    Which line is the chamber's (1,0) mode is decided after pegging, in ``stages.trapped_mass``, with
    the compression-stroke mass bracket.
-4. The paper's quality index: second-highest over highest peak of the window's mean excited spectrum
-   inside the (1,0) band, in [0, 1] (0 clean, 1 noise).
+4. The paper's quality index: second-highest over highest peak of the window's mean spectrum (high-passed,
+   the fixed lines notched), inside the (1,0) band, in [0, 1] (0 clean, 1 noise); a peak at the (2,0)/(1,0) ratio
+   of the highest (the other strong mode of the same chamber) is not counted as the second.
 
 The per-slice raw (unpegged) mean pressures and volumes are returned too; the mass (eq. 1) is formed
 after pegging by ``stages.trapped_mass``.
@@ -328,9 +329,8 @@ def resonance(batch, engine: EngineGeometry, params: ResonanceParams) -> dict[st
         slope[:, c] = _slope(theta_c, f_slices[:, c, :S])
 
     # the paper's quality index inside the (1,0) band: second-highest over highest peak of the window's mean spectrum
-    # less the compression stroke's (once: the index measures how pure the line is, so the lines that combustion did not
-    # excite are taken out, and nothing more)
-    purer = np.clip(spec - background, 0.0, None).mean(axis=2)
+    # (high-passed, the compression stroke's strongest lines notched): how pure the line is against everything else
+    purer = mean_full
     peaks = np.zeros_like(purer, dtype=bool)
     peaks[:, 1:-1] = (purer[:, 1:-1] >= purer[:, :-2]) & (purer[:, 1:-1] >= purer[:, 2:])
     in10 = (f_Hz >= band[0]) & (f_Hz <= band[1]) & peaks
@@ -338,6 +338,11 @@ def resonance(batch, engine: EngineGeometry, params: ResonanceParams) -> dict[st
     first = np.where(in10, purer, 0.0)[rows, k1]
     f1 = f_Hz[rows, k1]
     far = np.abs(f_Hz - f1[:, None]) > params.line_separation * f1[:, None]
+    # the chamber's other strong mode is the same resonance, not noise: a peak at the (2,0)/(1,0) ratio of the first
+    # (above it, or below it where the (2,0) is the stronger) is left out
+    for r in (BESSEL_20 / BESSEL_10,):
+        for target in (f1 * r, f1 / r):
+            far &= np.abs(f_Hz / np.where(target > 0, target, 1.0)[:, None] - 1.0) > 0.5 * params.line_separation
     second = np.where(far & in10, purer, 0.0).max(axis=1)
     quality = np.where(first > 0.0, np.clip(second / np.where(first > 0, first, 1.0), 0.0, 1.0), 1.0)
 
