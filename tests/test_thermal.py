@@ -133,7 +133,7 @@ def identified():
     engine, truth, windows = exhaust_truth("thermal-test-engine", seed=3)
     s = estimator_series(truth)
     initial = ThermalConstants(Map2D.constant(SPEEDS, LOADS, 74.0), 55.0, 0.037, 6.7e-4, 3.1)
-    return engine, s, windows, identify([s], [windows], SPEEDS, LOADS, initial)
+    return engine, s, windows, identify([s], [windows], SPEEDS, LOADS, initial, stride=10)  # 1 s: half the cost of 0.5 s
 
 
 @pytest.fixture(scope="module")
