@@ -26,6 +26,7 @@ from pathlib import Path
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
 
 import argparse  # noqa: E402
+import runpy  # noqa: E402
 import json  # noqa: E402
 import subprocess  # noqa: E402
 
@@ -35,18 +36,8 @@ import yaml  # noqa: E402
 from scipy.stats import mannwhitneyu  # noqa: E402
 
 
-
-def _kept_results():
-    """bench/bench_results.py, loaded by path (this folder is kept off the import path)."""
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("bench_results", Path(__file__).resolve().parent / "bench_results.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-write_result = _kept_results().write_result
+# bench/bench_results.py by path (this folder is kept off the import path)
+judge = runpy.run_path(str(Path(__file__).resolve().with_name("bench_results.py")))["judge"]
 
 OUT = Path(__file__).resolve().parent / "out" / "accuracy"
 PAPER = {"steady_mean_pct": 2.08, "steady_max_pct": 7.4, "wltp_mae_K": 9.62}
@@ -123,15 +114,9 @@ def main() -> None:
                   f"{int(injected.sum())}; false positives on clean cycles {clean['outlier'].mean():.3f}")
         figures["recordings"][stem] = rec
     steady, wltp = figures["recordings"]["steady"], figures["recordings"]["wltp"]
-    missed = [name for name, value, anchor in (("steady mean", steady["turbine_steady_mean_pct"], PAPER["steady_mean_pct"]),
-                                                ("steady max", steady["turbine_steady_max_pct"], PAPER["steady_max_pct"]),
-                                                ("WLTP MAE", wltp["turbine_mae_K"], PAPER["wltp_mae_K"]))
-              if value is None or value > anchor]
-    figures["anchors_missed"] = missed
-    print(f"wrote {write_result('accuracy', figures)}")
-    if missed:
-        print(f"missed the paper's anchors: {', '.join(missed)}")
-        sys.exit(1)
+    judge("accuracy", figures, [("steady mean", steady["turbine_steady_mean_pct"], PAPER["steady_mean_pct"]),
+                                ("steady max", steady["turbine_steady_max_pct"], PAPER["steady_max_pct"]),
+                                ("WLTP MAE", wltp["turbine_mae_K"], PAPER["wltp_mae_K"])])
 
 
 if __name__ == "__main__":

@@ -54,3 +54,14 @@ def write_result(name: str, figures: dict) -> Path:
     tmp.write_text(json.dumps(_strict({**provenance(), "figures": figures}), indent=2, allow_nan=False) + "\n")
     os.replace(tmp, path)
     return path
+
+
+def judge(name: str, figures: dict, checks: list[tuple[str, float | None, float]]) -> None:
+    """Write the result with the checks that missed (a figure above its anchor, or none), print them, and exit 1
+    when one did: ``checks`` are (label, value, anchor) with "lower is better"."""
+    missed = [label for label, value, anchor in checks if value is None or value > anchor]
+    figures["anchors_missed"] = missed
+    print(f"wrote {write_result(name, figures)}")
+    if missed:
+        print(f"missed the paper's anchors: {', '.join(missed)}")
+        sys.exit(1)

@@ -31,24 +31,15 @@ from pathlib import Path
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
 
 import argparse  # noqa: E402
+import runpy  # noqa: E402
 import json  # noqa: E402
 import subprocess  # noqa: E402
 
 import numpy as np  # noqa: E402
 import polars as pl  # noqa: E402
 
-
-def _kept_results():
-    """bench/bench_results.py, loaded by path (this folder is kept off the import path)."""
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("bench_results", Path(__file__).resolve().parent / "bench_results.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-write_result = _kept_results().write_result
+# bench/bench_results.py by path (this folder is kept off the import path)
+write_result = runpy.run_path(str(Path(__file__).resolve().with_name("bench_results.py")))["write_result"]
 
 OUT = Path(__file__).resolve().parent / "out" / "engines"
 RESOTHERM = [str(Path(sys.executable).parent / "resotherm")]

@@ -27,6 +27,7 @@ from pathlib import Path
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
 
 import argparse  # noqa: E402
+import runpy  # noqa: E402
 import json  # noqa: E402
 import subprocess  # noqa: E402
 import time  # noqa: E402
@@ -36,18 +37,8 @@ import polars as pl  # noqa: E402
 import yaml  # noqa: E402
 
 
-
-def _kept_results():
-    """bench/bench_results.py, loaded by path (this folder is kept off the import path)."""
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("bench_results", Path(__file__).resolve().parent / "bench_results.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-write_result = _kept_results().write_result
+# bench/bench_results.py by path (this folder is kept off the import path)
+judge = runpy.run_path(str(Path(__file__).resolve().with_name("bench_results.py")))["judge"]
 
 OUT = Path(__file__).resolve().parent / "out" / "thermal"
 RESOTHERM = [str(Path(sys.executable).parent / "resotherm")]
@@ -118,15 +109,9 @@ def main() -> None:
                "identification_on_campaign_s": t_ident, "constants": {k: th[k]["value"] for k in
                                                                      ("k_w2", "k_wg", "k_amb_per_s", "tau_s", "tau_flow_exponent")},
                "steady": steady, "wltp": wltp, "paper": PAPER}
-    missed = [name for name, value, anchor in (("steady mean", steady["model_mean_pct"], PAPER["model"]),
-                                                ("steady max", steady["model_max_pct"], PAPER["model_max"]),
-                                                ("WLTP MAE", wltp["model_mae_K"], PAPER["wltp_mae_K"]))
-              if value is None or value > anchor]
-    figures["anchors_missed"] = missed
-    print(f"\nwrote {write_result('thermal', figures)}")
-    if missed:
-        print(f"missed the paper's anchors: {', '.join(missed)}")
-        sys.exit(1)
+    judge("thermal", figures, [("steady mean", steady["model_mean_pct"], PAPER["model"]),
+                               ("steady max", steady["model_max_pct"], PAPER["model_max"]),
+                               ("WLTP MAE", wltp["model_mae_K"], PAPER["wltp_mae_K"])])
 
 
 def report_constants(th: dict) -> None:
