@@ -117,6 +117,7 @@ stages:
   egr:                           # in-cylinder EGR: resonance mass less metered air, fuel and residual (lab meters only)
     function: egr
     inputs:
+      mass: trapped_mass.mass
       filtered: filtered_mass.mass
       sensor: sensor_mass.mass
       residual: residual_gas.residual

@@ -105,7 +105,16 @@ def figure_mass(cycles: pl.DataFrame) -> list[str]:
         m.series.append(svg.Series(x, _col(t, "mass_raw_kg") * 1e6, f"cyl {c} raw", "points", color))
         m.series.append(svg.Series(x, _col(t, "mass_kg") * 1e6, f"cyl {c} filtered", "line", color))
         q.series.append(svg.Series(x, _col(t, "quality"), f"cyl {c}", "points", color))
-    return [svg.render(m, "fig-mass"), svg.render(q, "fig-quality")]
+    figures = [svg.render(m, "fig-mass"), svg.render(q, "fig-quality")]
+    if "egr_fraction" in cycles.columns and np.isfinite(_col(cycles, "egr_fraction")).any():
+        e = svg.Chart("In-cylinder EGR per cycle (resonance mass less metered air, fuel and residual gas)", "cycle",
+                      "EGR (%)")
+        for i, c in enumerate(sorted(set(cycles["cylinder"].to_list()))):
+            t = cycles.filter(pl.col("cylinder") == c).sort("cycle")
+            e.series.append(svg.Series(_col(t, "cycle"), _col(t, "egr_fraction") * 100.0, f"cyl {c}", "points",
+                                       svg.PALETTE[i % len(svg.PALETTE)]))
+        figures.append(svg.render(e, "fig-egr"))
+    return figures
 
 
 def figure_parity(points: pl.DataFrame) -> str:

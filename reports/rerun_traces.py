@@ -99,6 +99,9 @@ def _per_cycle(rec, t: pl.DataFrame, c: int) -> None:
     _scalars(rec, f"{base}/temperature/t_exh_cyl", ts, _f(t["t_exh_cyl_K"]), cyc)
     if "line_Hz" in t.columns:
         _scalars(rec, f"{base}/resonance/line_Hz", ts, _f(t["line_Hz"]), cyc)
+    for column, path in (("mass_residual_kg", "mass/residual"), ("egr_fraction", "egr_fraction")):
+        if column in t.columns and np.isfinite(_f(t[column])).any():
+            _scalars(rec, f"{base}/{path}", ts, _f(t[column]), cyc)
 
 
 def _strips(rec, path: str, t_s, cyc, strips: list[np.ndarray]) -> None:

@@ -3,7 +3,8 @@
 egr = (m_resonance - m_air+fuel - m_residual) / m_resonance, with the laboratory meters' air and fuel per
 cylinder and cycle (contract 1.1, 0x304; ``stages.sensor_mass``), the residual gas from the trace
 (``stages.residual_gas``) and the filtered resonance mass (calibrated k_b). Null where the air is not
-metered by the laboratory meter: the hot film's 5 % would swamp an EGR fraction of a few percent.
+metered by the laboratory meter (the hot film's 5 % would swamp an EGR fraction of a few percent) and where k_b
+is not calibrated (the uncalibrated resonance mass reads 0.5-0.9 of the truth).
 Its standard uncertainty combines the three masses' (independent).
 """
 
@@ -22,14 +23,16 @@ def egr_fraction(m_total, m_metered, m_residual):
         return np.where(m_total > 0, (m_total - np.asarray(m_metered) - np.asarray(m_residual)) / m_total, np.nan)
 
 
-@stage("egr", kind="rows", params=NoParams, inputs=("filtered", "sensor", "residual"), outputs=("egr",), version="1")
-def egr(filtered: pl.DataFrame, sensor: pl.DataFrame, residual: pl.DataFrame, params: NoParams) -> dict:
-    """Per cycle: ``egr_fraction`` and ``egr_fraction_u`` (null without laboratory-metered air)."""
+@stage("egr", kind="rows", params=NoParams, inputs=("mass", "filtered", "sensor", "residual"), outputs=("egr",),
+       version="2")
+def egr(mass: pl.DataFrame, filtered: pl.DataFrame, sensor: pl.DataFrame, residual: pl.DataFrame, params: NoParams) -> dict:
+    """Per cycle: ``egr_fraction`` and ``egr_fraction_u`` (NaN without laboratory-metered air or a calibrated k_b)."""
     key = ["cylinder", "cycle"]
     t = (filtered.select(*key, "mass_kg", "mass_u_kg")
+         .join(mass.select(*key, "calibrated"), on=key, how="left", maintain_order="left")
          .join(sensor.select(*key, "mass_ref_kg", "mass_ref_source", "mass_ref_u_rel"), on=key, how="left", maintain_order="left")
          .join(residual.select(*key, "mass_residual_kg", "mass_residual_u_kg"), on=key, how="left", maintain_order="left"))
-    lab = (t["mass_ref_source"] == "lab").fill_null(False).to_numpy()
+    lab = ((t["mass_ref_source"] == "lab") & t["calibrated"]).fill_null(False).to_numpy()
     m, u_m = t["mass_kg"].to_numpy(), t["mass_u_kg"].to_numpy()
     ref = t["mass_ref_kg"].to_numpy().astype(float)
     u_ref = ref * t["mass_ref_u_rel"].to_numpy().astype(float)

@@ -103,7 +103,10 @@ def test_with_the_hot_film_the_stated_95_percent_interval_holds_the_mass_error(h
 
 
 def test_the_egr_fraction_is_measured_only_against_metered_air(lab, hot_film):
-    lab_cycles = _in_windows(lab)
-    assert lab_cycles["egr_fraction"].is_not_null().mean() > 0.5
+    lab_cycles = _in_windows(lab).filter(pl.col("egr_fraction").is_not_nan())
+    assert lab_cycles.height > 100
+    # per cycle and cylinder, against the truth: the 2 percentage points of mean absolute error
+    assert (lab_cycles["egr_fraction"] - lab_cycles["egr_true"]).abs().mean() <= 0.02
+    assert lab_cycles["egr_true"].max() > 0.05  # the campaign does hold EGR
     hf = _in_windows(hot_film)
     assert hf["egr_fraction"].is_null().all() or np.isnan(hf["egr_fraction"].to_numpy()).all()
