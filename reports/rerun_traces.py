@@ -5,7 +5,8 @@ cylinder's cycle number). Everything is sent by columns (``send_columns``), one 
 never one log call per sample. Entities:
 
 - ``cylinders/<c>/mass/{raw,filtered,upper,lower,outliers}``, ``cylinders/<c>/quality``,
-  ``cylinders/<c>/temperature/{t_cyl_evo,t_exh_cyl}``, ``cylinders/<c>/resonance/line_Hz``: per cycle;
+  ``cylinders/<c>/temperature/{t_cyl_evo,t_exh_cyl}``, ``cylinders/<c>/resonance/line_Hz``,
+  ``cylinders/<c>/mass/residual`` and ``cylinders/<c>/egr_fraction`` (where computed): per cycle;
 - ``cylinders/<c>/pressure/{raw,pegged}`` (bar over crank angle), ``cylinders/<c>/t_cyl/{gas_law,eq3_fit}``
   (K over crank angle), ``cylinders/<c>/spectrogram`` (resonance window, frequency x slice) and
   ``cylinders/<c>/resonance/slices`` (the tracked frequency per slice): for the kept blocks;
