@@ -58,7 +58,7 @@ def _intercept(y: np.ndarray, x: np.ndarray) -> np.ndarray:
 
 
 @stage("cycle_metrics", kind="cycle", params=CycleMetricsParams, inputs=("batch", "engine"),
-       outputs=("cycles",), version="2")
+       outputs=("cycles",), version="3")
 def cycle_metrics(batch, engine: EngineGeometry, params: CycleMetricsParams) -> dict[str, np.ndarray]:
     """Per block: time stamps, speed, IMEP, raw pmax and its angle, raw pressure at intake BDC,
     the polytropic-compression offset estimate and the raw pressure in the middle of that window (all
@@ -110,13 +110,22 @@ def cycle_metrics(batch, engine: EngineGeometry, params: CycleMetricsParams) -> 
 
 
 def spike_count(p: np.ndarray, threshold_bar: float) -> np.ndarray:
-    """Samples per row whose second difference exceeds the threshold: a one-sample spike of height h
-    gives |p[k+1] - 2 p[k] + p[k-1]| = 2 h, while combustion and the resonance stay far below
-    (at 0.1 deg a 10 kHz, 2 bar ring gives about 2 bar). NaN samples count as no spike."""
+    """Samples per row that stand alone: a one-sample spike of height h gives the second differences
+    (h, -2 h, h) around it, so |d2[k]| = 2 h while the three add up to nothing; a ring or a steep combustion
+    is smooth from sample to sample, its three second differences alike (a ring well below a third of the
+    sampling rate: at 1000 rpm and 0.1 deg a 10 kHz, 4 bar ring has |d2| of 4.4 bar and a sum of 8.8 bar).
+    A spike is |d2[k]| above the threshold with |d2[k-1] + d2[k] + d2[k+1]| below half of it. NaN samples
+    count as no spike."""
     d2 = p[:, 2:] + p[:, :-2]
     d2 -= 2.0 * p[:, 1:-1]
-    np.abs(d2, out=d2)
-    return np.count_nonzero(d2 > threshold_bar, axis=1)
+    big = np.abs(d2) > threshold_bar
+    if not big.any():
+        return np.zeros(p.shape[0], dtype=np.int64)
+    total = np.zeros_like(d2)
+    total[:, 1:-1] = d2[:, :-2] + d2[:, 1:-1] + d2[:, 2:]
+    alone = big & (np.abs(total) < 0.5 * np.abs(d2))
+    alone[:, [0, -1]] = big[:, [0, -1]]  # at the block's ends a neighbour is missing: the threshold alone
+    return np.count_nonzero(alone, axis=1)
 
 
 def _moving_average(p: np.ndarray, width: int) -> np.ndarray:
