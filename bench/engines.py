@@ -68,7 +68,7 @@ def run(*args: str) -> None:
     subprocess.run([*RESOTHERM, *args], check=True)
 
 
-def engine_figures(d: Path, name: str, result: str) -> dict:
+def engine_figures(d: Path, result: str) -> dict:
     """The figures of one run of the held-out recording against its truth."""
     c = pl.read_parquet(d / result / "held" / "cycles.parquet")
     truth = pl.read_parquet(d / "held.truth.parquet").select("cylinder", "cycle", "mass_true_kg", "misfire", "f10_mid_Hz")
@@ -106,14 +106,11 @@ def engine_figures(d: Path, name: str, result: str) -> dict:
     }
 
 
-def hidden_k_eff(name: str, cylinders: int) -> float | None:
+def hidden_k_eff(name: str, cylinders: int) -> float:
     """The simulator's hidden effective k_b (reported beside the uncalibrated ratio; the estimator never sees it)."""
     from recordings.simulator.engine import hidden_constants
 
-    try:
-        return float(hidden_constants(name, cylinders).k_eff)
-    except TypeError:
-        return float(hidden_constants(name).k_eff)
+    return float(hidden_constants(name, cylinders).k_eff)
 
 
 def main() -> int:
@@ -144,7 +141,7 @@ def main() -> int:
         k_eff = hidden_k_eff(name, geo[0])
         row = {"engine": name, "cylinders": geo[0], "bore_mm": geo[1], "resolution_deg": geo[5],
                "hidden_bowl_ratio": (1.8412 / k_eff) ** 2 if k_eff else None,
-               "uncalibrated": engine_figures(d, name, "uncal"), "calibrated": engine_figures(d, name, "cal")}
+               "uncalibrated": engine_figures(d, "uncal"), "calibrated": engine_figures(d, "cal")}
         rows.append(row)
         u, c = row["uncalibrated"], row["calibrated"]
         print(f"{name}: {geo[0]} cyl {geo[1]:.0f} mm {geo[5]} deg | tracked {u['tracked_mode_share']:.3f} | "

@@ -24,7 +24,8 @@ class ResidualGasParams(Params):
 
 
 def residual_mass_kg(p_Pa, V_m3, T_K, R_J_per_kg_K: float):
-    """Gas left at exhaust closing, kg: the gas law m = p V / (R T) (NaN where p or T is not positive)."""
+    """Gas left at exhaust closing, kg: the gas law (eq. 2 solved for m) m = p V / (R T), p in Pa, V in m^3, T in K
+    (NaN where p or T is not positive)."""
     p, T = np.asarray(p_Pa, dtype=float), np.asarray(T_K, dtype=float)
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where((p > 0) & (T > 0), p * np.asarray(V_m3) / (R_J_per_kg_K * T), np.nan)

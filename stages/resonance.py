@@ -285,9 +285,7 @@ def resonance(batch, engine: EngineGeometry, params: ResonanceParams) -> dict[st
     rows = np.arange(n)
     searchable = (f_Hz >= band[0]) & (f_Hz <= np.minimum(cand_hi, 0.45 * fs)[:, None])
     mean = excited.mean(axis=2)  # (n, F)
-    local_max = np.zeros_like(mean, dtype=bool)
-    local_max[:, 1:-1] = (mean[:, 1:-1] >= mean[:, :-2]) & (mean[:, 1:-1] > mean[:, 2:])
-    free = searchable & local_max & (mean > 0.0)
+    free = searchable & _local_maxima(mean) & (mean > 0.0)
     cand = np.full((n, K), np.nan)
     amp = np.zeros((n, K))
     mean_full = spec.mean(axis=2)
@@ -330,20 +328,16 @@ def resonance(batch, engine: EngineGeometry, params: ResonanceParams) -> dict[st
 
     # the paper's quality index inside the (1,0) band: second-highest over highest peak of the window's mean spectrum
     # (high-passed, the compression stroke's strongest lines notched): how pure the line is against everything else
-    purer = mean_full
-    peaks = np.zeros_like(purer, dtype=bool)
-    peaks[:, 1:-1] = (purer[:, 1:-1] >= purer[:, :-2]) & (purer[:, 1:-1] >= purer[:, 2:])
-    in10 = (f_Hz >= band[0]) & (f_Hz <= band[1]) & peaks
-    k1 = np.argmax(np.where(in10, purer, 0.0), axis=1)
-    first = np.where(in10, purer, 0.0)[rows, k1]
+    in10 = (f_Hz >= band[0]) & (f_Hz <= band[1]) & _local_maxima(mean_full)
+    k1 = np.argmax(np.where(in10, mean_full, 0.0), axis=1)
+    first = np.where(in10, mean_full, 0.0)[rows, k1]
     f1 = f_Hz[rows, k1]
     far = np.abs(f_Hz - f1[:, None]) > params.line_separation * f1[:, None]
     # the chamber's other strong mode is the same resonance, not noise: a peak at the (2,0)/(1,0) ratio of the first
     # (above it, or below it where the (2,0) is the stronger) is left out
-    for r in (BESSEL_20 / BESSEL_10,):
-        for target in (f1 * r, f1 / r):
-            far &= np.abs(f_Hz / np.where(target > 0, target, 1.0)[:, None] - 1.0) > 0.5 * params.line_separation
-    second = np.where(far & in10, purer, 0.0).max(axis=1)
+    for target in (f1 * (BESSEL_20 / BESSEL_10), f1 / (BESSEL_20 / BESSEL_10)):
+        far &= np.abs(f_Hz / np.where(target > 0, target, 1.0)[:, None] - 1.0) > 0.5 * params.line_separation
+    second = np.where(far & in10, mean_full, 0.0).max(axis=1)
     quality = np.where(first > 0.0, np.clip(second / np.where(first > 0, first, 1.0), 0.0, 1.0), 1.0)
 
     V_c = np.full(params.max_slices, np.nan)
@@ -374,6 +368,13 @@ def resonance(batch, engine: EngineGeometry, params: ResonanceParams) -> dict[st
         "notched_Hz": np.broadcast_to(np.array(lines + [np.nan] * (params.notch_background_lines - len(lines))),
                                       (n, params.notch_background_lines)).copy(),  # the compression stroke's lines
     }
+
+
+def _local_maxima(x: np.ndarray) -> np.ndarray:
+    """Bins of each row at least as high as the bin below and higher than the bin above (the ends never)."""
+    peaks = np.zeros_like(x, dtype=bool)
+    peaks[:, 1:-1] = (x[:, 1:-1] >= x[:, :-2]) & (x[:, 1:-1] > x[:, 2:])
+    return peaks
 
 
 def _window_means(p: np.ndarray, centres: np.ndarray, width: int) -> np.ndarray:

@@ -86,8 +86,9 @@ def draper_temperature_K(f_Hz, bore_m: float, k_b, R_J_per_kg_K: float, lambda_,
 
 
 def mass_bracket_kg(p_Pa, V_m3, V_ivc_m3, T_ivc_range_K, exponent_range, pressure_margin: float, lambda_min: float = 1.0):
-    """Lower and upper trapped mass, kg, from one compression-stroke pressure: m = p V / (R_air T) with
-    T = T_ivc (V_ivc / V)^(n - 1) over the bounded T_ivc and n; the upper bound adds the fuel injected later
+    """Lower and upper trapped mass, kg, from one compression-stroke pressure (Pa) and volume (m^3): the gas law
+    (eq. 2 solved for m) m = p V / (R_air T) with the polytrope T = T_ivc (V_ivc / V)^(n - 1) (K) over the
+    bounded T_ivc and n; the upper bound adds the fuel injected later
     (at lambda >= ``lambda_min``), since the resonance sees the gas after combustion."""
     ratio = np.maximum(np.asarray(V_ivc_m3) / np.asarray(V_m3), 1.0)
     T_lo = np.asarray(T_ivc_range_K[0]) * ratio ** (exponent_range[0] - 1.0)
@@ -123,8 +124,8 @@ def trapped_mass(resonance: pl.DataFrame, cycles: pl.DataFrame, can: dict, info:
     table = cycles.select("cylinder", "cycle", "log_time_ns", "t_s", "offset_bar", "p_comp_raw_bar", "comp_angle_deg").join(
         resonance, on=["cylinder", "log_time_ns"], how="left", maintain_order="left")
     n = table.height
-    lines = array_column(table["lines_Hz"])  # (n, K)
-    K = lines.shape[1] if lines.ndim == 2 else 0
+    lines = array_column(table["lines_Hz"])  # (n, K), K >= 1
+    K = lines.shape[1]
     f_all = array_column(table["lines_f_slices_Hz"]).reshape(n, K, -1)  # (n, K, S)
     p_raw = array_column(table["p_raw_slices_bar"])
     V = array_column(table["v_slices_m3"])
@@ -167,7 +168,7 @@ def trapped_mass(resonance: pl.DataFrame, cycles: pl.DataFrame, can: dict, info:
             mass[:, c, h] = by_row(np.nanmedian, m)
             temp[:, c, h] = by_row(np.nanmedian, T)
             mad[:, c, h] = by_row(np.nanmedian, np.abs(m - mass[:, c, h][:, None]))
-            found[:, c] = np.isfinite(m).sum(axis=1)
+        found[:, c] = np.isfinite(m).sum(axis=1)  # the same under every hypothesis (T differs by a constant factor)
 
     # the k_b the check allows for, relative to the one in use: uncalibrated, the admissible range
     if calibrated:
@@ -209,18 +210,15 @@ def trapped_mass(resonance: pl.DataFrame, cycles: pl.DataFrame, can: dict, info:
     usable = np.broadcast_to((excited & enough & standing)[:, :, None], (n, K, H))
     possible = usable & T_ok & m_ok
     score = np.where(possible, distance, np.where(usable, 100.0 + distance, 1000.0 - amp[:, :, None] / (1.0 + amp.max())))
-    flat = np.argmin(score.reshape(n, K * H), axis=1) if K else np.zeros(n, dtype=np.int64)
+    flat = np.argmin(score.reshape(n, K * H), axis=1)
     c_pick, h_pick = flat // H, flat % H
     rows = np.arange(n)
-    any_line = np.isfinite(lines).any(axis=1) if K else np.zeros(n, dtype=bool)
-    chosen_possible = possible[rows, c_pick, h_pick] if K else np.zeros(n, dtype=bool)
-    chosen_usable = usable[rows, c_pick, h_pick] if K else np.zeros(n, dtype=bool)
+    any_line = np.isfinite(lines).any(axis=1)
+    valid = possible[rows, c_pick, h_pick]
     reason = np.select(
-        [~excited.any(axis=1) if K else np.ones(n, dtype=bool), ~(excited & enough).any(axis=1),
-         ~T_ok[rows, c_pick, h_pick], ~m_ok[rows, c_pick, h_pick]],
-        ["not_excited", "few_slices", "impossible_temperature", "outside_mass_bracket"], default="")
-    valid = chosen_possible & chosen_usable
-    reason = np.where(valid, "", reason)
+        [valid, ~excited.any(axis=1), ~(excited & enough).any(axis=1), ~T_ok[rows, c_pick, h_pick],
+         ~m_ok[rows, c_pick, h_pick]],
+        ["", "not_excited", "few_slices", "impossible_temperature", "outside_mass_bracket"], default="")
 
     m_pick = mass[rows, c_pick, h_pick]
     scatter = 1.4826 * mad[rows, c_pick, h_pick]
@@ -239,9 +237,9 @@ def trapped_mass(resonance: pl.DataFrame, cycles: pl.DataFrame, can: dict, info:
         pl.Series("resonance_valid", valid),
         pl.Series("resonance_reason", reason.astype(str), dtype=pl.String).replace("", None),
         pl.Series("mode", mode.astype(str), dtype=pl.String).replace("", None),
-        pl.Series("excitation_ratio", excitation[rows, c_pick] if K else np.zeros(n)),
+        pl.Series("excitation_ratio", excitation[rows, c_pick]),
         pl.Series("line_Hz", by_row(np.nanmedian, f_pick)),
-        pl.Series("line_slope_Hz_per_deg", slope[rows, c_pick] if K else np.full(n, np.nan)),
+        pl.Series("line_slope_Hz_per_deg", slope[rows, c_pick]),
         pl.Series("lines_Hz", lines),
         pl.Series("lines_mode", classes.astype(str), dtype=pl.String),
         pl.Series("line_ratio", best_ratio),
@@ -269,7 +267,7 @@ def _line_classes(lines, excited, possible, c_pick, h_pick, tolerance: float) ->
         label = np.where(at & excited, mode, label)
     label[rows, c_pick] = np.array(HYPOTHESES, dtype=object)[h_pick]
     label = np.where(np.isfinite(lines), label, "")
-    if n == 0 or K == 0:
+    if n == 0:
         return np.full(n, "", dtype=object)
     columns = pl.DataFrame({f"l{c}": label[:, c].astype(str) for c in range(K)})
     return columns.select(pl.concat_str(pl.all(), separator=";")).to_series().to_numpy()

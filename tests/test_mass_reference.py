@@ -21,9 +21,8 @@ GEOMETRY = dict(cylinders=2, bore_mm=86.0, stroke_mm=96.0, resolution_deg=0.2)
 
 def _campaign(d, lab_meters: bool):
     opts = dict(test="steady", points=6, window_s=3.0, settle_s=3.5, engine=ENGINE, lab_meters=lab_meters)
-    geometry = _geometry_options()
-    simulate(SimulationOptions(out=d / "ref.mcap", egr_mode="closed", seed=31, **opts, **geometry))
-    simulate(SimulationOptions(out=d / "eval.mcap", egr_mode="nominal", seed=32, **opts, **geometry))
+    simulate(SimulationOptions(out=d / "ref.mcap", egr_mode="closed", seed=31, **opts, **GEOMETRY))
+    simulate(SimulationOptions(out=d / "eval.mcap", egr_mode="nominal", seed=32, **opts, **GEOMETRY))
     runner = CliRunner()
     res = runner.invoke(app, ["calibrate", str(d / "ref.mcap"), "--out", str(d / "cal.yaml"), "--cache", str(d / "cache")])
     assert res.exit_code == 0, res.output
@@ -31,18 +30,6 @@ def _campaign(d, lab_meters: bool):
                               "--cache", str(d / "cache"), "--quiet", "--rrd", "none"])
     assert res.exit_code == 0, res.output
     return d
-
-
-def _geometry_options() -> dict:
-    """The simulator's geometry options for this engine (their names in SimulationOptions)."""
-    import dataclasses
-
-    fields = {f.name for f in dataclasses.fields(SimulationOptions)}
-    wanted = {"cylinders": GEOMETRY["cylinders"], "bore_mm": GEOMETRY["bore_mm"], "stroke_mm": GEOMETRY["stroke_mm"],
-              "resolution_deg": GEOMETRY["resolution_deg"]}
-    missing = set(wanted) - fields
-    assert not missing, f"SimulationOptions has no {sorted(missing)}"
-    return wanted
 
 
 @pytest.fixture(scope="module")
