@@ -2,7 +2,30 @@
 
 from __future__ import annotations
 
+from datetime import datetime, timezone
+
 from .recording import Recording
+
+
+def iso_time(ns: int | None) -> str | None:
+    """A log time in nanoseconds since 1970 as ISO 8601 UTC to the microsecond (None stays None)."""
+    if ns is None:
+        return None
+    t = datetime.fromtimestamp(ns // 1_000_000_000, tz=timezone.utc).replace(microsecond=(ns % 1_000_000_000) // 1000)
+    return t.isoformat(timespec="microseconds").replace("+00:00", "Z")
+
+
+def _plain(v) -> str:
+    """A metadata or quality value as text: lists joined, mappings as "key value", nothing as "-"."""
+    if v is None:
+        return "-"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, dict):
+        return ", ".join(f"{k} {_plain(x)}" for k, x in v.items()) or "-"
+    if isinstance(v, (list, tuple, set)):
+        return ", ".join(_plain(x) for x in v) or "-"
+    return str(v)
 
 
 def inspect_recording(path, dbc=None) -> dict:
@@ -30,6 +53,7 @@ def inspect_recording(path, dbc=None) -> dict:
     span = None
     if rec.first_log_time_ns is not None:
         span = {"first_log_time_ns": rec.first_log_time_ns, "last_log_time_ns": rec.last_log_time_ns,
+                "first_log_time": iso_time(rec.first_log_time_ns), "last_log_time": iso_time(rec.last_log_time_ns),
                 "duration_s": (rec.last_log_time_ns - rec.first_log_time_ns) * 1e-9}
     return {
         "file": str(path),
@@ -57,16 +81,21 @@ def format_report(info: dict) -> str:
              f"{info['chunks']} chunks ({', '.join(info['compression']) or 'none'})"]
     span = info["time_span"]
     if span:
-        lines.append(f"time span: {span['duration_s']:.3f} s from log time {span['first_log_time_ns']}")
+        lines.append(f"time span: {span['duration_s']:.3f} s, log time {iso_time(span['first_log_time_ns'])} "
+                     f"to {iso_time(span['last_log_time_ns'])}")
     lines.append("channels:")
     for ch in info["channels"]:
         lines.append(f"  {ch['topic']:<22} {ch['messages']:>9} messages  {ch['schema']} ({ch['message_encoding']})")
     for name, values in info["metadata"].items():
-        lines.append(f"metadata {name}: " + ", ".join(f"{k}={v}" for k, v in values.items()))
+        lines.append(f"metadata {name}: " + (", ".join(f"{k}={_plain(v)}" for k, v in values.items())
+                                              if isinstance(values, dict) else _plain(values)))
     for att in info["attachments"]:
         lines.append(f"attachment {att['name']} ({att['media_type']}, {att['bytes']} bytes)")
     p = info["pressure"]
-    lines.append(f"pressure: blocks per cylinder {p['blocks_per_cylinder']}, layouts {p['layouts']}"
+    blocks = ", ".join(f"{c}: {n}" for c, n in p["blocks_per_cylinder"].items()) or "none"
+    layouts = "; ".join(f"{lay['n_samples']} samples from {lay['start_angle_deg']:g} deg every {lay['resolution_deg']:g} deg"
+                        for lay in p["layouts"]) or "none"
+    lines.append(f"pressure: blocks per cylinder {blocks}; layout {layouts}"
                  + (f", speed {p['speed_rpm']['min']:.0f}-{p['speed_rpm']['max']:.0f} rpm" if p["speed_rpm"] else ""))
     c = info["can"]
     lines.append(f"CAN: {c['frames']} frames" + (f", DBC from the {c['dbc']}" if c.get("dbc") else "")
@@ -75,7 +104,8 @@ def format_report(info: dict) -> str:
     if info["problems"]:
         lines.append(f"problems ({len(info['problems'])}):")
         for pr in info["problems"]:
-            lines.append(f"  [{pr['kind']}] {pr['channel']}: {pr['detail']}")
+            where = f"{pr['channel']}: " if pr.get("channel") else ""
+            lines.append(f"  [{pr['kind']}] {where}{pr['detail']}")
     else:
         lines.append("problems: none")
     return "\n".join(lines)

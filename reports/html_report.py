@@ -11,14 +11,14 @@ batch's ``index.html``.
 
 from __future__ import annotations
 
-import json
+import datetime
 from html import escape
 from typing import Any
 
 import numpy as np
 import polars as pl
 
-from . import svg
+from . import strict_json, svg
 from .curves import block_temperatures
 
 KINDS = ("nominal", "SOI", "EGR", "p_int", "p_rail", "all")
@@ -27,8 +27,40 @@ body{font-family:system-ui,-apple-system,'Segoe UI',sans-serif;margin:24px;color
 h1{font-size:22px}h2{font-size:17px;border-bottom:1px solid #ddd;padding-bottom:3px;margin-top:28px}
 table{border-collapse:collapse;font-size:13px;margin:8px 0}td,th{border:1px solid #ccc;padding:3px 8px;text-align:right}
 th{background:#f1f1f1}td.l,th.l{text-align:left}.grid{display:flex;flex-wrap:wrap;gap:12px}.note{color:#555;font-size:12px}
-.bad{color:#b00020;font-weight:bold}.ok{color:#1b7f3b;font-weight:bold}code{font-size:12px}
+.bad{color:#b00020;font-weight:bold}.warn{color:#8a5a00}.ok{color:#1b7f3b;font-weight:bold}code{font-size:12px}
 """
+
+
+def _text(v: Any) -> str:
+    """A value as a reader wants it: "-" for nothing, "yes" / "no", numbers plainly, lists joined, mappings as
+    "key value" pairs; never a Python repr (escaped)."""
+    if v is None or (isinstance(v, float) and not np.isfinite(v)):
+        return "-"
+    if isinstance(v, (bool, np.bool_)):
+        return "yes" if v else "no"
+    if isinstance(v, float):
+        return format(v, ".6g")
+    if isinstance(v, (datetime.datetime, datetime.date)):
+        return escape(v.isoformat())
+    if isinstance(v, dict):
+        return ", ".join(f"{escape(str(k))} {_text(x)}" for k, x in v.items()) or "-"
+    if isinstance(v, (list, tuple, set)):
+        return ", ".join(_text(x) for x in v) or "-"
+    return escape(str(v))
+
+
+def plural(n: int, word: str, many: str | None = None) -> str:
+    """ "1 recording", "2 recordings"."""
+    return f"{n} {word if n == 1 else (many or word + 's')}"
+
+
+def problem_text(p: Any) -> str:
+    """One ingest problem as a line: "[kind] channel: detail" (other keys as "key value")."""
+    if not isinstance(p, dict):
+        return _text(p)
+    rest = {k: v for k, v in p.items() if k not in ("kind", "channel", "detail")}
+    head = (f"[{escape(str(p['kind']))}] " if p.get("kind") else "") + (f"{escape(str(p['channel']))}: " if p.get("channel") else "")
+    return head + (escape(str(p["detail"])) if p.get("detail") is not None else "") + (f" ({_text(rest)})" if rest else "")
 
 
 def _num(v: Any, spec: str = ".2f") -> str:
@@ -44,7 +76,7 @@ def _col(t: pl.DataFrame, name: str) -> np.ndarray:
 
 
 def _kv_table(rows: list[tuple[str, Any]]) -> str:
-    body = "".join(f'<tr><th class="l">{escape(k)}</th><td class="l">{v if isinstance(v, _Raw) else escape(str(v))}</td></tr>'
+    body = "".join(f'<tr><th class="l">{escape(k)}</th><td class="l">{v if isinstance(v, _Raw) else _text(v)}</td></tr>'
                    for k, v in rows)
     return f"<table>{body}</table>"
 
@@ -174,6 +206,7 @@ def points_table(points: pl.DataFrame) -> str:
 
 
 def criteria_table(summary: dict) -> str:
+    """The transient criteria against the turbine-inlet thermocouple; without any, why (no thermocouple, or no estimate)."""
     crit = summary.get("criteria") or {}
     rows = ""
     for name, label in (("model", "model"), ("lut", "look-up table"), ("lut_adapted", "look-up table, adapted"), ("ekf", "model + EKF")):
@@ -182,7 +215,10 @@ def criteria_table(summary: dict) -> str:
             rows += (f'<tr><th class="l">{label}</th><td>{_num(c["mae_K"])}</td><td>{_num(c["max_abs_err_K"])}</td>'
                      f'<td>{_num(c["iae_K_s"], ".0f")}</td><td>{_num(c["ise_K2_s"], ".0f")}</td><td>{_num(c["correlation"], ".4f")}</td></tr>')
     if not rows:
-        return '<p class="note">No turbine-inlet thermocouple: no transient criteria.</p>'
+        if (summary.get("thermocouple") or {}).get("status", "absent") != "absent":
+            return ('<p class="note">The turbine-inlet thermocouple is recorded, but the model gave no estimate to compare '
+                    'with it (no cycle with a resonance mass): no transient criteria.</p>')
+        return '<p class="note">No turbine-inlet thermocouple in this recording: no transient criteria.</p>'
     return ('<table id="criteria"><tr><th class="l">against the thermocouple</th><th>MAE (K)</th><th>max (K)</th><th>IAE (K s)</th>'
             f"<th>ISE (K² s)</th><th>correlation</th></tr>{rows}</table>")
 
@@ -207,7 +243,7 @@ def quality_section(summary: dict, recording: dict) -> str:
             ("problems found by ingest", len(problems)), ("turbine-inlet thermocouple", _Raw(tc_text)),
             ("pegging", ", ".join(summary.get("pegging") or [])),
             ("not computed without CAN", ", ".join(summary.get("not_computed_without_can") or []) or "-")]
-    plist = "".join(f"<li><code>{escape(json.dumps(p, default=str))}</code></li>" for p in problems[:200])
+    plist = "".join(f"<li>{problem_text(p)}</li>" for p in problems[:200])
     more = f"<li>... and {len(problems) - 200} more</li>" if len(problems) > 200 else ""
     return _kv_table(rows) + (f"<details><summary>Problems</summary><ul>{plist}{more}</ul></details>" if problems else "")
 
@@ -216,9 +252,9 @@ def provenance_section(manifest: dict) -> str:
     cal = manifest.get("calibration") or {}
     rows = [("tool version", manifest.get("tool_version")), ("pipeline hash", manifest.get("pipeline_hash")),
             ("recording", manifest.get("recording")), ("recording sha256", (manifest.get("input") or {}).get("sha256")),
-            ("calibration", f"{cal.get('id', '?')} ({cal.get('created_at', '?')}, engines {cal.get('engine_ids', [])})"
+            ("calibration", _Raw(f"{_text(cal.get('id'))} ({_text(cal.get('created_at'))}, engines {_text(cal.get('engine_ids'))})")
              if cal else "none: uncalibrated defaults")]
-    params = escape(json.dumps(manifest.get("params", {}), indent=1, default=str))
+    params = escape(strict_json.dumps(manifest.get("params", {}), indent=1))
     return _kv_table(rows) + f"<details><summary>Stage parameters</summary><pre>{params}</pre></details>"
 
 
@@ -250,9 +286,10 @@ def render_report(outputs: dict[str, Any], manifest: dict) -> str:
                    "hot_film": " (k_b against the hot film + lambda only: a 5 % reference)"}.get(
         summary.get("calibration_reference"), "")
     thermal = "calibrated" if summary.get("thermal_calibrated") else "uncalibrated thermal model"
-    head = _kv_table([("test", f"{test.get('test_id', '-')} ({test.get('test_type', '-')}, EGR {test.get('egr_mode', '-')})"),
-                      ("cell / engine", f"{test.get('cell_id', '-')} / {test.get('engine_id', '-')}"),
-                      ("started at", test.get("started_at", "-")), ("state", f"{calibrated}; {thermal}"),
+    head = _kv_table([("test", _Raw(f"{_text(test.get('test_id'))} ({_text(test.get('test_type'))}, "
+                                    f"EGR {_text(test.get('egr_mode'))})")),
+                      ("cell / engine", _Raw(f"{_text(test.get('cell_id'))} / {_text(test.get('engine_id'))}")),
+                      ("started at", test.get("started_at")), ("state", f"{calibrated}; {thermal}"),
                       ("mean |error| model / LUT (steady, %)", f"{_num(summary.get('mean_abs_err_model_pct'))} / "
                                                                f"{_num(summary.get('mean_abs_err_lut_pct'))}"),
                       ("MAE model against the thermocouple (K)", _num(summary.get("mae_model_K")))])
@@ -278,26 +315,70 @@ def _calibration_state(s: dict) -> str:
             (False, False): "uncalibrated"}[(bool(s.get("calibrated")), bool(s.get("thermal_calibrated")))]
 
 
-def render_index(batch: dict, summaries: dict[str, dict]) -> str:
-    """``RESULTS/index.html``: every recording of the batch with its status, key figures and a link to its report."""
+PROBLEM_WORDS = {"truncated": "truncated", "corrupt": "corrupt records", "crc": "CRC errors", "can-gap": "CAN gaps",
+                 "cycle-gap": "missing cycles", "clock-step": "clock steps", "time-backwards": "time backwards",
+                 "schema": "unreadable channel", "unknown-id": "unknown CAN ids", "alive-counter": "alive-counter breaks"}
+
+
+def recording_problems(batch_row: dict, summary: dict | None, recording: dict | None) -> list[tuple[str, str]]:
+    """What is wrong with one recording of a batch, as (css class, text) pairs: the failure and its reason, the ingest
+    problems by kind (truncated, CAN gaps, ...), and the calibration state; empty when nothing is."""
+    out: list[tuple[str, str]] = []
+    if batch_row.get("status") == "failed":
+        out.append(("bad", f"failed: {batch_row.get('reason') or 'see error.txt'}"))
+    kinds: dict[str, int] = {}
+    for p in (recording or {}).get("problems") or []:
+        kind = str(p.get("kind", "problem")) if isinstance(p, dict) else "problem"
+        kinds[kind] = kinds.get(kind, 0) + 1
+    s = summary or {}
+    gaps = s.get("can_gaps")
+    if isinstance(gaps, (int, float)) and gaps > 0 and "can-gap" not in kinds:
+        out.append(("bad", f"CAN gaps: {gaps:g} frames"))
+    for kind, n in sorted(kinds.items(), key=lambda kv: (kv[0] != "truncated", kv[0])):
+        word = PROBLEM_WORDS.get(kind, kind.replace("-", " "))
+        if kind == "can-gap" and isinstance(gaps, (int, float)):
+            word += f" ({gaps:g} frames)"
+        out.append(("bad", word if n == 1 else f"{word} ({n})"))
+    tc = (s.get("thermocouple") or {}).get("status")
+    if tc in ("drift", "failed"):
+        out.append(("bad", f"thermocouple {tc}"))
+    if s:
+        state = _calibration_state(s)
+        if state != "calibrated":
+            out.append(("warn", state))
+    return out
+
+
+def render_index(batch: dict, summaries: dict[str, dict], recordings: dict[str, dict] | None = None,
+                 reports: set[str] | None = None, trends: bool = True) -> str:
+    """``RESULTS/index.html``: every recording of the batch with its status, its problems (failed, truncated, CAN gaps,
+    uncalibrated, ...), key figures and a link to its report (``reports``: the stems that have one; None: every stem
+    with a summary), and a link to ``trends.html``."""
+    recordings = recordings or {}
     rows = ""
     for r in batch.get("recordings", []):
         stem = str(r.get("stem", ""))
         s = summaries.get(stem) or {}
         status = str(r.get("status", ""))
-        link = f'<a href="{escape(stem, quote=True)}/report.html">{escape(stem)}</a>' if s else escape(stem)
-        why = escape(str(r.get("reason", ""))) if status == "failed" else ""
+        has_report = stem in reports if reports is not None else bool(s)
+        link = f'<a href="{escape(stem, quote=True)}/report.html">{escape(stem)}</a>' if has_report else escape(stem)
+        problems = recording_problems(r, s, recordings.get(stem))
+        ptext = "; ".join(f'<span class="{c}">{escape(t)}</span>' for c, t in problems) or '<span class="ok">none</span>'
         cls = "bad" if status == "failed" else "ok"
-        rows += (f'<tr><td class="l">{link}</td><td class="l {cls}">{escape(status)}</td><td class="l">{why}</td>'
+        rows += (f'<tr><td class="l">{link}</td><td class="l {cls}">{escape(status)}</td><td class="l problems">{ptext}</td>'
                  f"<td>{_num(s.get('cycles'), 'd') if s.get('cycles') is not None else '-'}</td>"
                  f"<td>{_num(s.get('valid_share'), '.3f')}</td><td>{_num(s.get('mean_abs_err_model_pct'))}</td>"
                  f"<td>{_num(s.get('mean_abs_err_lut_pct'))}</td><td>{_num(s.get('mae_model_K'))}</td>"
-                 f"<td class=\"l\">{escape(str((s.get('thermocouple') or {}).get('status', '-')))}</td>"
+                 f"<td class=\"l\">{_text((s.get('thermocouple') or {}).get('status'))}</td>"
                  f"<td class=\"l\">{_calibration_state(s)}</td></tr>")
-    head = ("<tr><th class=\"l\">recording</th><th class=\"l\">status</th><th class=\"l\">why</th><th>cycles</th><th>valid share</th>"
-            "<th>model |err| %</th><th>LUT |err| %</th><th>MAE K</th><th class=\"l\">thermocouple</th>"
+    head = ("<tr><th class=\"l\">recording</th><th class=\"l\">status</th><th class=\"l\">problems</th><th>cycles</th>"
+            "<th>valid share</th><th>model |err| %</th><th>LUT |err| %</th><th>MAE K</th><th class=\"l\">thermocouple</th>"
             "<th class=\"l\">calibration</th></tr>")
+    counts = batch.get("counts") or {}
+    count_text = ", ".join(f"{_text(n)} {escape(str(k))}" for k, n in counts.items()) or "-"
+    n = len(batch.get("recordings", []))
+    nav = '<p><a id="trends-link" href="trends.html">Trends across nights</a></p>' if trends else ""
     return ("<!DOCTYPE html><html lang=\"en\"><head><meta charset=\"utf-8\"><title>resotherm results</title>"
-            f"<style>{CSS}</style></head><body><h1>resotherm results</h1>"
-            f"<p>{len(batch.get('recordings', []))} recordings, batch started {escape(str(batch.get('started_at', '-')))}, "
-            f"{escape(str(batch.get('counts', {})))}</p><table id=\"recordings\">{head}{rows}</table></body></html>")
+            f"<style>{CSS}</style></head><body><h1>resotherm results</h1>{nav}"
+            f"<p>{plural(n, 'recording')}, batch started {_text(batch.get('started_at'))}: {count_text}</p>"
+            f"<table id=\"recordings\">{head}{rows}</table></body></html>")

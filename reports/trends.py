@@ -9,7 +9,7 @@ import numpy as np
 import polars as pl
 
 from . import svg
-from .html_report import CSS, _num
+from .html_report import CSS, _num, _text, plural
 
 TRENDS = (("mae_model_K", "MAE of the estimate against the thermocouple (K)"),
           ("mean_abs_err_model_pct", "mean |error| at the steady points (%)"),
@@ -43,13 +43,14 @@ def render_trends(rec: pl.DataFrame, points: int, warnings: list[dict]) -> str:
         charts.append(svg.render(chart, f"trend-{i}"))
     cols = ["night", "recording", "cell_id", "status", "valid_share", "outlier_share", "mean_abs_err_model_pct", "mae_model_K",
             "thermocouple_status", "calibration_id"]
-    rows = "".join("<tr>" + "".join(f'<td class="l">{escape(str(r.get(c)))}</td>' if not isinstance(r.get(c), float)
+    rows = "".join("<tr>" + "".join(f'<td class="l">{_text(r.get(c))}</td>' if not isinstance(r.get(c), float)
                                     else f"<td>{_num(r.get(c), '.3f')}</td>" for c in cols) + "</tr>"
                    for r in rec.sort("started_at", descending=True, nulls_last=True).head(500).iter_rows(named=True)) if rec.height else ""
     head = "".join(f"<th>{escape(c)}</th>" for c in cols)
     return ("<!DOCTYPE html><html lang=\"en\"><head><meta charset=\"utf-8\"><title>resotherm trends</title>"
             f"<style>{CSS}</style></head><body><h1>resotherm: trends across nights</h1>"
             f"<h2>Health</h2><ul id=\"warnings\">{warn}</ul>"
-            f"<p>{rec.height} recordings, {points} steady points, {len(cells)} cell(s)</p>"
+            f"<p>{plural(rec.height, 'recording')}, {plural(points, 'steady point')}, {plural(len(cells), 'cell')}</p>"
+            '<p><a id="index-link" href="index.html">The latest batch</a></p>'
             f'<div class="grid">{"".join(charts)}</div>'
             f'<h2>Recordings (newest first)</h2><table id="catalog">{head}{rows}</table></body></html>')

@@ -20,6 +20,8 @@ from typing import Callable, Iterable
 
 import polars as pl
 
+from reports import strict_json
+
 from . import catalog
 from .execute import RecordingResult, RunOptions, run_recording
 from .outputs import safe_stem
@@ -102,12 +104,12 @@ def run_batch(pipeline: Pipeline, recordings: list[Path], out_root: Path, opt: R
     except Exception as exc:  # noqa: BLE001  the pages must not cost the night its batch.json
         health = [{"message": f"trends.html not written: {type(exc).__name__}: {exc}"}]
     summary["warnings"] = catalog_errors + [w["message"] for w in health]
-    _replace(out_root / "batch.json", json.dumps(summary, indent=2) + "\n")
+    _replace(out_root / "batch.json", strict_json.dumps(summary, indent=2) + "\n")
     try:
         _replace(out_root / "index.html", _index(summary, out_root))
     except Exception as exc:  # noqa: BLE001  batch.json is written: say what is missing
         summary["warnings"].append(f"index.html not written: {type(exc).__name__}: {exc}")
-        _replace(out_root / "batch.json", json.dumps(summary, indent=2) + "\n")
+        _replace(out_root / "batch.json", strict_json.dumps(summary, indent=2) + "\n")
     return summary
 
 
@@ -133,16 +135,21 @@ def _replace(path: Path, text: str) -> None:
 
 
 def _index(summary: dict, out_root: Path) -> str:
-    """``index.html``: the batch's recordings with their key figures (from each summary.json that exists)."""
+    """``index.html``: the batch's recordings with their problems and key figures (from each summary.json and
+    recording.json that exists), a link to each report that exists and to trends.html."""
     from reports.html_report import render_index
 
-    summaries = {}
+    summaries, recordings, reports = {}, {}, set()
     for r in summary["recordings"]:
-        try:
-            summaries[r["stem"]] = json.loads((out_root / r["stem"] / "summary.json").read_text())
-        except (OSError, ValueError):
-            pass  # failed before any result: the index says so
-    return render_index(summary, summaries)
+        folder = out_root / r["stem"]
+        for name, into in (("summary.json", summaries), ("recording.json", recordings)):
+            try:
+                into[r["stem"]] = json.loads((folder / name).read_text())
+            except (OSError, ValueError):
+                pass  # failed before any result: the index says so
+        if (folder / "report.html").is_file():
+            reports.add(r["stem"])
+    return render_index(summary, summaries, recordings, reports, trends=(out_root / "trends.html").is_file())
 
 
 def largest_first(recordings: list[Path]) -> list[Path]:

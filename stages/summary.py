@@ -14,6 +14,8 @@ from typing import Literal, Optional
 
 from pydantic import Field
 
+from reports.strict_json import clean
+
 from .registry import Params, stage
 
 
@@ -24,6 +26,13 @@ class SummaryParams(Params):
 
 def _share(values: pl.Series) -> float | None:
     return float(values.mean()) if values.len() else None
+
+
+def _median(values: pl.Series) -> float | None:
+    """The median of the finite values (None without any: an all-motored recording)."""
+    x = values.cast(pl.Float64).to_numpy()
+    x = x[np.isfinite(x)]
+    return float(np.median(x)) if x.size else None
 
 
 def thermal_keys(errors: dict, points: pl.DataFrame) -> dict:
@@ -77,7 +86,7 @@ def summary(cycles: pl.DataFrame, metadata: dict, info: dict, points: pl.DataFra
         "problems": len(info.get("problems", [])),
         "can": has_can,
         "not_computed_without_can": not_done,
-        "mass_kg_median": float(np.nanmedian(cycles["mass_kg"].to_numpy())) if cycles.height else None,
+        "mass_kg_median": _median(cycles["mass_kg"]) if "mass_kg" in cycles.columns else None,
         "thermal_calibrated": bool(temperatures["thermal_calibrated"].any())
         if "thermal_calibrated" in temperatures.columns and temperatures.height else False,
         "points": points.height,
@@ -90,4 +99,4 @@ def summary(cycles: pl.DataFrame, metadata: dict, info: dict, points: pl.DataFra
         "criteria": {k: errors.get(k) for k in ("model", "lut", "lut_adapted", "ekf")},
         "thermocouple": thermocouple,
     }
-    return {"summary": out}
+    return {"summary": clean(out)}  # strict JSON: NaN and infinities as null (an all-motored recording has no mass)
