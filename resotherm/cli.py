@@ -222,6 +222,10 @@ def run(
     force: Annotated[bool, typer.Option(help="Ignore the cache and every previous result: recompute all.")] = False,
     wait: Annotated[bool, typer.Option(help="Wait for another run writing the same output folder instead of failing.")] = False,
     quiet: Annotated[bool, typer.Option(help="No progress and no per-recording lines.")] = False,
+    explain: Annotated[bool, typer.Option("--explain", help="Print, per recording and stage, why it ran (no cache "
+                                                            "entry, or which part of its key changed: a module, a "
+                                                            "library version, the parameters, an input, the "
+                                                            "contract) or came from the cache.")] = False,
     rrd: Annotated[str, typer.Option(help="traces.rrd: none, summary (one kept block in 250 per cylinder) or full "
                                           "(every block).")] = "summary",
     export: Annotated[Optional[list[str]], typer.Option(help="Also write: mdf4 (results.mf4, repeatable for more formats).")] = None,
@@ -246,13 +250,20 @@ def run(
 
     from . import __version__ as tool_version
 
+    from runner.parallel import sweep_segments
+
+    sweep_segments()  # shared memory a killed run left in /dev/shm (its owner pid is dead)
     executor = executor or ("process" if jobs > 1 else "local")
     for given in recordings or []:  # a mistyped path is the user's error, not a failed recording
         if not given.exists():
             fail(str(given), "-", "no such file or folder")
     paths = find_recordings(recordings) if recordings else find_recordings([SAMPLES_DIR])
     cycle_workers = (os.cpu_count() or 1 if executor == "local" else 0) if cycle_workers is None else cycle_workers
-    if executor == "local" and any(_size(p) >= RunOptions.parallel_min_bytes and (force or not has_result_of(p, out))
+    try:  # recordings smaller than this are read without cycle workers (tests set it to force them)
+        parallel_min_bytes = int(os.environ.get("RESOTHERM_PARALLEL_MIN_BYTES", RunOptions.parallel_min_bytes))
+    except ValueError:
+        fail("-", "RESOTHERM_PARALLEL_MIN_BYTES", f"not a number of bytes: {os.environ['RESOTHERM_PARALLEL_MIN_BYTES']!r}")
+    if executor == "local" and any(_size(p) >= parallel_min_bytes and (force or not has_result_of(p, out))
                                    for p in paths):
         from runner.parallel import prestart
 
@@ -284,7 +295,7 @@ def run(
         fail(", ".join(str(r) for r in recordings or [SAMPLES_DIR]), "-", "no .mcap recording found")
     opt = RunOptions(cache_root=None if no_cache else str(cache or default_root()), force=force, wait=wait,
                      calibration=calib, tool_version=tool_version, batch_cycles=batch_cycles,
-                     cycle_workers=cycle_workers)
+                     cycle_workers=cycle_workers, parallel_min_bytes=parallel_min_bytes)
     from .progress import RunProgress
 
     bar = RunProgress(len(paths), quiet)
@@ -295,6 +306,9 @@ def run(
         bar.done(res.recording)
         if not quiet:
             typer.echo(res.line())
+        if explain:
+            for line in res.explain:
+                typer.echo(f"explain {res.recording}: {line}")
         if res.status == "failed":
             typer.echo(f"error: {res.recording}: {res.reason}", err=True)
 

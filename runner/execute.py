@@ -1,9 +1,13 @@
 """Run the pipeline on one recording: cache keys, the single pass, table stages, outputs.
 
-The cache key of a stage is a hash of its function's name, version and source hash, its
-validated parameters and its inputs' keys; a recording input's key is the file's
-content hash and the ingest version. A second run on unchanged inputs does no work; a
-changed parameter reruns that stage and what depends on it, nothing else.
+The cache key of a stage is a hash of its function's name and version, the source of every
+project module the function's module reaches by import, the versions of the libraries those
+import, the recording contract's files (``runner.cache.function_components``), its validated
+parameters and its inputs' keys; a recording input's key is the file's content hash, the ingest
+version and the same components of the reader (``ingest.recording`` and what it imports). A
+second run on unchanged inputs does no work; a changed parameter or physics helper reruns the
+stages that see it and what depends on them, nothing else. ``explain`` lines (``run --explain``)
+say for each stage why it ran or came from the cache.
 """
 
 from __future__ import annotations
@@ -30,7 +34,7 @@ from stages.physics.geometry import EngineGeometry
 from stages.registry import FileOutput
 from stages.tables import take_rows
 
-from .cache import Cache, make_key
+from .cache import Cache, code_key, explain_change, function_components, make_key, reader_components
 from .outputs import (
     LockBusy,
     fsync_tree,
@@ -74,6 +78,7 @@ class RecordingResult:
     from_cache: list[str] = field(default_factory=list)
     seconds: float = 0.0
     timings_s: dict[str, float] = field(default_factory=dict)
+    explain: list[str] = field(default_factory=list)  # per stage: why it ran or came from the cache
 
     def line(self) -> str:
         if self.status == "failed":
@@ -107,16 +112,30 @@ def file_hash(path: Path) -> str:
     return h.hexdigest()
 
 
-def stage_keys(pipeline: Pipeline, recording_key: str) -> dict[str, str]:
-    """Cache key of every stage (topological order)."""
+def stage_components(pipeline: Pipeline, recording_key: str) -> dict[str, dict[str, Any]]:
+    """What every stage's cache key is made of (topological order): ``stage`` (function and version), ``modules``,
+    ``libraries``, ``contract`` (:func:`runner.cache.function_components`), ``params`` and ``inputs`` (argument ->
+    ``<key of what produces it>:<ref>``)."""
     keys: dict[str, str] = {}
+    out: dict[str, dict[str, Any]] = {}
     for name in pipeline.order:
         st = pipeline.stages[name]
-        inputs = {arg: (f"{recording_key}:{ref}" if ref.startswith("recording.") else f"{keys[ref.split('.')[0]]}:{ref.split('.')[1]}")
+        inputs = {arg: (f"{recording_key}:{ref}" if ref.startswith("recording.") else f"{keys[ref.split('.')[0]]}:{ref}")
                   for arg, ref in sorted(st.inputs.items())}
-        keys[name] = make_key("stage", st.spec.name, st.spec.version, st.spec.code_hash,
-                              st.params.model_dump(mode="json"), inputs)
-    return keys
+        out[name] = {"stage": f"{st.spec.name}:{st.spec.version}", **function_components(st.spec.function),
+                     "params": st.params.model_dump(mode="json"), "inputs": inputs}
+        keys[name] = make_key("stage", out[name])
+    return out
+
+
+def stage_keys(pipeline: Pipeline, recording_key: str) -> dict[str, str]:
+    """Cache key of every stage (topological order)."""
+    return {name: make_key("stage", parts) for name, parts in stage_components(pipeline, recording_key).items()}
+
+
+def stage_code(st) -> str:
+    """A stage's code as its key sees it: its version and everything its module reaches (a short hash)."""
+    return code_key({"stage": f"{st.spec.name}:{st.spec.version}", **function_components(st.spec.function)})
 
 
 def _output_frame(value: Any) -> pl.DataFrame:
@@ -178,20 +197,76 @@ def _run_locked(pipeline, path, out_root, stem, opt, result) -> None:
     fingerprint = {"pipeline_hash": pipeline.text_hash, "params": pipeline.params_json(),
                    "calibration": opt.calibration, "tool_version": opt.tool_version,
                    # a stage's code is part of its results: an edited stage invalidates the outputs too
-                   "code": {n: f"{s.spec.version}:{s.spec.code_hash}" for n, s in pipeline.stages.items()},
+                   "code": {n: stage_code(s) for n, s in pipeline.stages.items()},
+                   "reader_code": code_key(reader_components()),
                    "report_code": _report_code_hash()}
     if (not opt.force and previous is not None
             and all(previous.get(k) == v for k, v in fingerprint.items())
             and all((final / f).is_file() for f in previous.get("files", []))
             and not (final / "error.txt").exists()):
         result.status = "cached"
+        result.explain = ["all stages: the previous result of this very file stands (same code, libraries, "
+                          "parameters, calibration and contract)"]
         return
+    result.explain = _explain_previous(previous, fingerprint, opt)
     pool = _cycle_pool(pipeline, path, opt, previous)  # its workers start (import the stages) while the file is hashed
     try:
         _run_fresh(pipeline, path, out_root, stem, opt, result, final, fingerprint, stat, say, pool)
     finally:
         if pool is not None:
             pool.close()
+
+
+def _explain_previous(previous: dict | None, fingerprint: dict, opt: RunOptions) -> list[str]:
+    """Why the previous result of the recording (if any) is not reused as a whole."""
+    if opt.force:
+        return ["all stages: --force: recomputed, neither the cache nor the previous result read"]
+    if previous is None:
+        return ["recording: no previous good result of this very file (same size and modification time) here"]
+    why = []
+    for k, v in fingerprint.items():
+        old = previous.get(k)
+        if old == v:
+            continue
+        if k == "code" and isinstance(old, dict):
+            why += [f"code of stage {n}" for n in v if old.get(n) != v[n]]
+        else:
+            why.append(k.replace("_", " "))
+    return [f"recording: previous result not reused: {', '.join(why) or 'an output file is missing'} changed"
+            if why else "recording: previous result not reused: an output file is missing or it failed"]
+
+
+def _explain_stage(name: str, keys: "_Keys", hit: bool, opt: RunOptions, cache: Cache | None) -> str:
+    """One stage's line of ``run --explain``."""
+    if opt.force:
+        return "ran: --force"
+    if cache is None:
+        return "ran: no cache (--no-cache)"
+    if hit:
+        return "from the cache"
+    prev = ((keys.previous or {}).get("stages") or {}).get(name)
+    if not isinstance(prev, dict):
+        return "ran: no cache entry (no previous key of this stage here to compare with)"
+    if make_key("stage", prev) == keys[name]:
+        return "ran: no cache entry (its key is unchanged: the entry was removed, or never stored)"
+    now = keys.components[name]
+    why = [explain_change({k: v for k, v in prev.items() if k != "inputs"},
+                          {k: v for k, v in now.items() if k != "inputs"})]
+    why = [w for w in why if w != "unchanged components"]
+    old_in, new_in = prev.get("inputs") or {}, now["inputs"]
+    recording_said = False
+    for arg in sorted(set(old_in) | set(new_in)):
+        if old_in.get(arg) == new_in.get(arg):
+            continue
+        ref = str(new_in.get(arg, old_in.get(arg))).split(":", 1)[-1]
+        if ref.startswith("recording."):
+            if not recording_said:
+                recording_said = True
+                rec = explain_change((keys.previous or {}).get("recording"), keys.recording_components)
+                why.append(f"recording input changed ({rec.replace('sha256 changed', 'file content changed')})")
+        else:
+            why.append(f"input {ref} changed (its stage's key changed)")
+    return "ran: key changed: " + ("; ".join(why) or "unknown component")
 
 
 def _cycle_pool(pipeline, path: Path, opt: RunOptions, previous: dict | None) -> CyclePool | None:
@@ -214,7 +289,7 @@ def _pass_cached(pipeline, previous: dict | None, opt: RunOptions) -> bool:
         old = ran.get(name) or {}
         if st.spec.kind == "cycle" and not (
                 (old.get("function"), old.get("version"), old.get("code"), old.get("params"))
-                == (st.spec.name, st.spec.version, st.spec.code_hash, st.params.model_dump(mode="json"))
+                == (st.spec.name, st.spec.version, stage_code(st), st.params.model_dump(mode="json"))
                 and isinstance(old.get("cache_key"), str) and cache.has(old["cache_key"])):
             return False
     return True
@@ -233,7 +308,8 @@ class _Keys:
     def __init__(self, pipeline: Pipeline, path: Path, stem: str, background: bool):
         self._pipeline, self._stem = pipeline, stem
         self._hashing = None
-        self._digest = self._stages = None
+        self._digest = self._stages = self._components = None
+        self.previous: dict | None = None  # the key components of the previous result in the folder, if any
         if background:
             self._hashing = cf.ThreadPoolExecutor(1, thread_name_prefix="hash")
             self._future = self._hashing.submit(file_hash, path)
@@ -248,18 +324,30 @@ class _Keys:
         return self._digest
 
     @property
+    def recording_components(self) -> dict[str, Any]:
+        # the stem is part of info; the reader's code and the contract are part of every value read
+        return {"sha256": self.digest, "ingest_version": INGEST_VERSION, "stem": self._stem, **reader_components()}
+
+    @property
     def recording(self) -> str:
-        return make_key("recording", self.digest, INGEST_VERSION, self._stem)  # the stem is part of info
+        return make_key("recording", self.recording_components)
+
+    @property
+    def components(self) -> dict[str, dict[str, Any]]:
+        if self._components is None:
+            self._components = stage_components(self._pipeline, self.recording)
+        return self._components
 
     def __getitem__(self, stage: str) -> str:
         if self._stages is None:
-            self._stages = stage_keys(self._pipeline, self.recording)
+            self._stages = {n: make_key("stage", c) for n, c in self.components.items()}
         return self._stages[stage]
 
 
 def _run_fresh(pipeline, path, out_root, stem, opt, result, final, fingerprint, stat, say, pool) -> None:
     cache = Cache(opt.cache_root) if opt.cache_root else None
     keys = _Keys(pipeline, path, stem, background=cache is None)
+    keys.previous = (_previous_manifest(final) or {}).get("key_components")
     values: dict[str, Any] = {}  # "stage.output" or "recording.x" -> value
     spill_dir = new_folder(out_root, stem)  # swept with the other partial folders if the run is killed
     try:
@@ -275,12 +363,14 @@ def _run_fresh(pipeline, path, out_root, stem, opt, result, final, fingerprint, 
         manifest = {
             "status": "ok", "recording": str(path), "stem": stem, **fingerprint,
             "input": {"sha256": keys.digest, "size": stat.st_size, "mtime_ns": stat.st_mtime_ns},
-            "stages": {n: {"function": s.spec.name, "version": s.spec.version, "code": s.spec.code_hash,
+            "stages": {n: {"function": s.spec.name, "version": s.spec.version, "code": stage_code(s),
                            "params": s.params.model_dump(mode="json"), "cache_key": keys[n],
                            "executed": n in result.executed, "wall_s": result.timings_s.get(n, 0.0)}
                        for n, s in pipeline.stages.items()},
             "files": files,
             "calibrated": opt.calibration is not None,
+            # what the cache keys were made of: the next run's --explain names what changed
+            "key_components": {"recording": keys.recording_components, "stages": keys.components},
         }
         manifest["report_error"] = _write_report(tmp, {f: _table(values[ref]) for f, ref in pipeline.outputs.items()},
                                                  manifest)
@@ -372,6 +462,7 @@ def _execute(pipeline, path, keys: _Keys, cache, opt, values, result, say, spill
         for out, value in entry.items():
             values[f"{name}.{out}"] = value
     result.from_cache = [n for n in pipeline.order if n in cached]
+    result.explain += [f"{name}: {_explain_stage(name, keys, name in cached, opt, cache)}" for name in pipeline.order]
     needs_recording = [n for n in missing if any(r.startswith("recording.") for r in pipeline.stages[n].inputs.values())]
     if needs_recording:
         _read_recording(pipeline, path, keys, cache, opt, values, missing, result, say, spill_dir, pool)

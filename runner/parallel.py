@@ -6,6 +6,12 @@ shared-memory slot and handed to a pool of worker processes, which run the cycle
 send back the per-cycle columns (a few kB per block); the batches come back in the order they were
 read, so the spilled tables are the same as a serial pass, row for row. A bounded ring of slots
 bounds the memory: when every slot is in flight the reader computes the batch itself.
+
+A run killed outright (SIGKILL, the OOM killer, a scheduler's timeout) leaves nothing behind: each
+worker asks the kernel for a signal when its parent dies (Linux ``PR_SET_PDEATHSIG``) and watches
+its parent's pid besides, and then removes the dead run's slots and exits; the slots are named
+``resotherm_<owner pid>_<random>`` in ``/dev/shm``, so :func:`sweep_segments` (``resotherm run``
+calls it at start) removes whatever a dead run still left there.
 """
 
 from __future__ import annotations
@@ -13,6 +19,11 @@ from __future__ import annotations
 import atexit
 import concurrent.futures as cf
 import multiprocessing
+import os
+import secrets
+import signal
+import sys
+import threading
 import time
 from collections import deque
 from dataclasses import dataclass
@@ -71,7 +82,87 @@ def numpy_friendly_allocator() -> None:
     mallopt(M_TRIM_THRESHOLD, 64 << 20)
 
 
-def _init() -> None:
+SEGMENT_PREFIX = "resotherm_"  # shared-memory slots: resotherm_<owner pid>_<random>
+SHM_DIR = "/dev/shm"
+
+
+def _segment_name() -> str:
+    return f"{SEGMENT_PREFIX}{os.getpid()}_{secrets.token_hex(6)}"
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process: alive
+        return True
+    return True
+
+
+def sweep_segments(owner: int | None = None) -> list[str]:
+    """Remove the slots in /dev/shm of runs that are dead (or of ``owner``, given: a run known dead); the names
+    removed. Nothing happens where there is no /dev/shm (not Linux)."""
+    try:
+        names = os.listdir(SHM_DIR)
+    except OSError:
+        return []
+    removed = []
+    for name in names:
+        if not name.startswith(SEGMENT_PREFIX):
+            continue
+        pid = name[len(SEGMENT_PREFIX):].split("_", 1)[0]
+        if not pid.isdigit() or (int(pid) != owner and (int(pid) == os.getpid() or _alive(int(pid)))):
+            continue
+        try:
+            os.unlink(os.path.join(SHM_DIR, name))
+            removed.append(name)
+        except OSError:  # gone already, or not ours to remove
+            pass
+    return removed
+
+
+_PARENT_GONE = signal.SIGUSR1  # what the kernel sends a worker whose parent died (the default ends it, too)
+
+
+def _parent_died(parent: int) -> None:
+    """The run that started this worker is gone: free its slots and end (no one will send work or read results)."""
+    sweep_segments(parent)
+    os._exit(1)
+
+
+def _watch_parent(parent: int) -> None:
+    """End this worker when its parent dies: a parent-death signal (Linux), and a thread that notices the parent
+    pid change (any system, and a parent-death signal is sent when the parent's *thread* ends, not only the
+    process: the handler checks the pid)."""
+    def on_signal(signum, frame):
+        if os.getppid() != parent:
+            _parent_died(parent)
+
+    signal.signal(_PARENT_GONE, on_signal)
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        try:
+            PR_SET_PDEATHSIG = 1
+            ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, int(_PARENT_GONE), 0, 0, 0)
+        except (OSError, AttributeError):
+            pass
+    if os.getppid() != parent:  # died before the signal was asked for
+        _parent_died(parent)
+
+    def watch() -> None:
+        while True:
+            time.sleep(0.5)
+            if os.getppid() != parent:
+                _parent_died(parent)
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+
+
+def _init(parent: int | None = None) -> None:
+    if parent is not None:
+        _watch_parent(parent)
     numpy_friendly_allocator()
     import scipy.signal  # noqa: F401  what the cycle stages spend their import time on, done before work comes
 
@@ -85,7 +176,7 @@ def _started() -> None:
 
 def _executor(workers: int) -> cf.ProcessPoolExecutor:
     pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
-                                  initializer=_init)
+                                  initializer=_init, initargs=(os.getpid(),))
     for _ in range(workers):  # the executor spawns a worker per submission until it has them all
         pool.submit(_started)
     return pool
@@ -206,7 +297,8 @@ class CyclePool:
             if shm is not None:
                 shm.close()
                 shm.unlink()
-            shm = self.slots[index] = shared_memory.SharedMemory(create=True, size=max(nbytes, 1 << 20))
+            shm = self.slots[index] = shared_memory.SharedMemory(name=_segment_name(), create=True,
+                                                                 size=max(nbytes, 1 << 20))
         return shm
 
     def close(self) -> None:
