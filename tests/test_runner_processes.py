@@ -114,3 +114,76 @@ def test_a_real_dask_cluster_gives_the_in_process_results_bit_for_bit(tmp_path):
                 except subprocess.TimeoutExpired:
                     proc.kill()
                     proc.wait()
+
+
+def _children(pid: int) -> set[int]:
+    """The processes whose parent is ``pid`` (Linux /proc)."""
+    found = set()
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                stat = (entry / "stat").read_text()
+            except OSError:
+                continue
+            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
+                found.add(int(entry.name))
+    return found
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"  # a zombie has ended (only its exit status waits for its new parent)
+
+
+def _segments(pid: int) -> list[str]:
+    return sorted(p.name for p in Path("/dev/shm").glob(f"resotherm_{pid}_*"))
+
+
+@pytest.mark.skipif(not Path("/dev/shm").is_dir() or not sys.platform.startswith("linux"), reason="Linux /dev/shm")
+def test_sigkill_of_the_main_process_leaves_no_worker_and_no_shared_memory(medium, tmp_path):
+    env = {**os.environ, "RESOTHERM_PARALLEL_MIN_BYTES": "0"}  # this recording starts cycle workers
+    proc = subprocess.Popen([*RESOTHERM, "run", str(medium), "--out", str(tmp_path / "out"), "--no-cache", "--force",
+                             "--quiet", "--cycle-workers", "2"], cwd=ROOT, env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        end = time.monotonic() + 120
+        while not _segments(proc.pid):  # mid-pass: the slots exist once batches go to the workers
+            assert proc.poll() is None, "the run ended before its pass was seen"
+            assert time.monotonic() < end, "no shared-memory slot appeared"
+            time.sleep(0.05)
+        children = _children(proc.pid)
+        assert len(children) >= 2, children  # the workers (and the resource tracker)
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    end = time.monotonic() + 10
+    while time.monotonic() < end and ([c for c in children if _alive(c)] or _segments(proc.pid)):
+        time.sleep(0.1)
+    assert not [c for c in children if _alive(c)], "a worker outlived the killed run"
+    assert not _segments(proc.pid), "shared memory of the killed run is left in /dev/shm"
+
+
+def test_run_removes_the_shared_memory_a_dead_run_left(tmp_path):
+    from multiprocessing import shared_memory
+
+    from runner.parallel import sweep_segments
+
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()  # a pid that is no process's any more
+    left = shared_memory.SharedMemory(name=f"resotherm_{dead.pid}_feedbeef", create=True, size=4096)
+    mine = shared_memory.SharedMemory(name=f"resotherm_{os.getpid()}_cafe", create=True, size=4096)
+    try:
+        assert f"resotherm_{dead.pid}_feedbeef" in sweep_segments()
+        assert not Path(f"/dev/shm/resotherm_{dead.pid}_feedbeef").exists()
+        assert Path(f"/dev/shm/resotherm_{os.getpid()}_cafe").exists()  # a live run's slots stay
+    finally:
+        left.close()
+        mine.close()
+        mine.unlink()
+        try:
+            left.unlink()
+        except FileNotFoundError:
+            pass
