@@ -199,6 +199,48 @@ def validate(
     typer.echo(describe(pipe))
 
 
+def engine_id_of(path: Path) -> str | None:
+    """The recording's ``engine_id`` (its ``test`` metadata record), from the file's summary section, else from its
+    first records; None when it has none or cannot be read (the run then reports what is wrong with the file)."""
+    from mcap.records import Metadata
+    from mcap.stream_reader import StreamReader
+
+    try:
+        with open(path, "rb") as f:
+            try:
+                from mcap.reader import SeekingReader
+
+                reader = SeekingReader(f)
+                if reader.get_summary() is not None:
+                    for record in reader.iter_metadata():
+                        if record.name == "test":
+                            return record.metadata.get("engine_id") or None
+                    return None
+            except Exception:  # no or damaged summary: the records from the start
+                pass
+            f.seek(0)
+            for i, record in enumerate(StreamReader(f, emit_chunks=True).records):
+                if isinstance(record, Metadata) and record.name == "test":
+                    return record.metadata.get("engine_id") or None
+                if i > 10_000:  # the metadata comes first; a file without it is not read through here
+                    return None
+    except Exception:
+        return None
+    return None
+
+
+def check_calibration_engine(calibration: Path, calib: dict, paths: list[Path]) -> None:
+    """Refuse (exit 2) a calibration made for another engine than a recording's."""
+    engines = [str(e) for e in calib.get("engine_ids") or []]
+    if not engines:
+        return  # a calibration that names no engine cannot be checked
+    for path in paths:
+        engine = engine_id_of(path)
+        if engine is not None and engine not in engines:
+            fail(str(calibration), "--calibration", f"made for engine_ids {', '.join(engines)}, but {path} has engine_id "
+                                                    f"{engine} (--calibration-any-engine applies it anyway)")
+
+
 def _size(path: Path) -> int:
     try:
         return path.stat().st_size
@@ -216,7 +258,11 @@ def run(
     jobs: Annotated[int, typer.Option(help="Workers for the process and dask executors.")] = 1,
     executor: Annotated[Optional[str], typer.Option(help="local, process or dask (default: local, process when --jobs > 1).")] = None,
     scheduler_file: Annotated[Optional[Path], typer.Option(help="Dask scheduler file of a running cluster.")] = None,
-    calibration: Annotated[Optional[Path], typer.Option(help="Calibration file (YAML) from resotherm calibrate.")] = None,
+    calibration: Annotated[Optional[Path], typer.Option(help="Calibration file (YAML) from resotherm calibrate; refused "
+                                                             "for a recording of another engine_id than its engine_ids.")] = None,
+    calibration_any_engine: Annotated[bool, typer.Option("--calibration-any-engine", help="Apply --calibration to "
+                                                         "recordings of any engine_id (another engine's k_b and "
+                                                         "thermal constants: only when that is meant).")] = False,
     cache: Annotated[Optional[Path], typer.Option(help="Stage cache folder (default: $RESOTHERM_CACHE or ~/.cache/resotherm).")] = None,
     no_cache: Annotated[bool, typer.Option("--no-cache", help="Do not read or write the stage cache.")] = False,
     force: Annotated[bool, typer.Option(help="Ignore the cache and every previous result: recompute all.")] = False,
@@ -289,6 +335,8 @@ def run(
             fail(str(calibration), "--calibration", "; ".join(i.message for i in exc.issues))
         if set_:  # --set wins over the calibration
             pipe = _load_pipeline(_pipeline_path(pipeline), set_, base=pipe)
+        if not calibration_any_engine:
+            check_calibration_engine(calibration, calib, paths)
     pipe = _rrd_mode(pipe, rrd)
     pipe = _exports(pipe, export or [])
     if not paths:

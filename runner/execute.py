@@ -356,7 +356,7 @@ def _run_fresh(pipeline, path, out_root, stem, opt, result, final, fingerprint, 
         files = []
         for file_name, ref in pipeline.outputs.items():
             try:
-                _write_output(tmp / file_name, values[ref])
+                _write_output(tmp / file_name, _with_calibration_engines(file_name, values[ref], opt))
             except STAGE_ERRORS as exc:  # a file built as it is written (traces.rrd) fails as its stage
                 raise StageFailure(ref.split(".")[0], f"{file_name}: {exc}") from exc
             files.append(file_name)
@@ -369,6 +369,7 @@ def _run_fresh(pipeline, path, out_root, stem, opt, result, final, fingerprint, 
                        for n, s in pipeline.stages.items()},
             "files": files,
             "calibrated": opt.calibration is not None,
+            "calibration_engine_ids": calibration_engine_ids(opt),
             # what the cache keys were made of: the next run's --explain names what changed
             "key_components": {"recording": keys.recording_components, "stages": keys.components},
         }
@@ -393,6 +394,21 @@ def _run_fresh(pipeline, path, out_root, stem, opt, result, final, fingerprint, 
 
 
 REPORT_FILE = "report.html"
+SUMMARY_FILE = "summary.json"
+
+
+def calibration_engine_ids(opt: RunOptions) -> list[str] | None:
+    """The engines the calibration applied was made for (its ``engine_ids``); None without a calibration."""
+    if opt.calibration is None:
+        return None
+    return [str(e) for e in opt.calibration.get("engine_ids") or []]
+
+
+def _with_calibration_engines(file_name: str, value: Any, opt: RunOptions) -> Any:
+    """summary.json with ``calibration_engine_ids`` added (the summary stage does not see the calibration file)."""
+    if file_name == SUMMARY_FILE and isinstance(value, dict):
+        return {**value, "calibration_engine_ids": calibration_engine_ids(opt)}
+    return value
 
 
 def _write_report(folder: Path, outputs: dict[str, Any], manifest: dict) -> str | None:

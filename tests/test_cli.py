@@ -1,6 +1,7 @@
 """The command line: version, help on every command, one-line errors with exit status 2."""
 
 import json
+from pathlib import Path
 
 import pytest
 from typer.testing import CliRunner
@@ -51,3 +52,59 @@ def test_simulate_usage_errors_are_one_line_and_exit_2(tmp_path, args, message):
     assert message in lines[0]
     assert "Traceback" not in result.output
     assert not out.exists()
+
+
+SAMPLE = "recordings/samples/steady-2pt.mcap"  # engine_id cell-A
+
+
+def _calibration(tmp_path, engines) -> str:
+    import yaml
+
+    path = tmp_path / f"cal-{'-'.join(engines) or 'none'}.yaml"
+    path.write_text(yaml.safe_dump({"calibration_version": 1, "engine_ids": list(engines), "stage_params": {}}))
+    return str(path)
+
+
+def test_a_calibration_of_another_engine_is_refused_unless_asked_for(tmp_path):
+    from resotherm.cli import engine_id_of
+
+    assert engine_id_of(SAMPLE) == "cell-A"
+    other = _calibration(tmp_path, ["cell-B", "cell-C"])
+    out, cache = tmp_path / "res", tmp_path / "cache"
+    refused = runner.invoke(app, ["run", SAMPLE, "--out", str(out), "--cache", str(cache), "--calibration", other,
+                                  "--quiet", "--rrd", "none"])
+    assert refused.exit_code == 2, refused.output
+    lines = [line for line in refused.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1, lines
+    assert lines[0].startswith(f"error: {other}: --calibration: ")
+    assert "cell-B, cell-C" in lines[0] and "engine_id cell-A" in lines[0] and SAMPLE in lines[0]
+    assert "--calibration-any-engine" in lines[0]
+    assert not out.exists()  # nothing written, no catalogue row
+
+    meant = runner.invoke(app, ["run", SAMPLE, "--out", str(out), "--cache", str(cache), "--calibration", other,
+                                "--calibration-any-engine", "--quiet", "--rrd", "none"])
+    assert meant.exit_code == 0, meant.output
+    folder = out / "steady-2pt"
+    assert json.loads((folder / "summary.json").read_text())["calibration_engine_ids"] == ["cell-B", "cell-C"]
+    assert json.loads((folder / "manifest.json").read_text())["calibration_engine_ids"] == ["cell-B", "cell-C"]
+
+    same = runner.invoke(app, ["run", SAMPLE, "--out", str(tmp_path / "same"), "--cache", str(cache), "--calibration",
+                               _calibration(tmp_path, ["cell-A"]), "--quiet", "--rrd", "none"])
+    assert same.exit_code == 0, same.output
+    assert json.loads((tmp_path / "same" / "steady-2pt" / "summary.json").read_text())["calibration_engine_ids"] == ["cell-A"]
+
+    none = runner.invoke(app, ["run", SAMPLE, "--out", str(tmp_path / "none"), "--cache", str(cache), "--quiet", "--rrd", "none"])
+    assert none.exit_code == 0, none.output
+    assert json.loads((tmp_path / "none" / "steady-2pt" / "summary.json").read_text())["calibration_engine_ids"] is None
+
+
+def test_the_engine_of_a_recording_without_a_summary_section_is_read_from_its_first_records(tmp_path):
+    from resotherm.cli import engine_id_of
+
+    data = Path(SAMPLE).read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) // 2])  # a truncated file: no summary, no footer
+    assert engine_id_of(cut) == "cell-A"
+    assert engine_id_of(tmp_path / "missing.mcap") is None
+    (tmp_path / "junk.mcap").write_bytes(b"not an mcap file")
+    assert engine_id_of(tmp_path / "junk.mcap") is None
