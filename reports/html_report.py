@@ -1,4 +1,5 @@
-"""``report.html``: one self-contained page per recording (inline SVG and CSS, no script, no network).
+"""``report.html``: one page per recording; its figures are interactive Plotly figures (``reports/figures.py``) drawn
+by the results folder's ``plotly.min.js``, referenced relatively (no network).
 
 What an engineer expects from the first paper: a pressure trace with T_cyl and the eq. 3 fit
 (its Fig. 1), the resonance window's spectrogram with the detected line, the mass per cycle raw
@@ -18,7 +19,8 @@ from typing import Any
 import numpy as np
 import polars as pl
 
-from . import strict_json, svg
+from . import figures as fg
+from . import strict_json
 from .curves import block_temperatures
 
 KINDS = ("nominal", "SOI", "EGR", "p_int", "p_rail", "all")
@@ -26,7 +28,7 @@ CSS = """
 body{font-family:system-ui,-apple-system,'Segoe UI',sans-serif;margin:24px;color:#222;max-width:1400px}
 h1{font-size:22px}h2{font-size:17px;border-bottom:1px solid #ddd;padding-bottom:3px;margin-top:28px}
 table{border-collapse:collapse;font-size:13px;margin:8px 0}td,th{border:1px solid #ccc;padding:3px 8px;text-align:right}
-th{background:#f1f1f1}td.l,th.l{text-align:left}.grid{display:flex;flex-wrap:wrap;gap:12px}.note{color:#555;font-size:12px}
+th{background:#f1f1f1}td.l,th.l{text-align:left}.grid{display:flex;flex-wrap:wrap;gap:12px}.figs{display:grid;grid-template-columns:minmax(0,1fr);gap:14px;width:100%}.note{color:#555;font-size:12px}
 .bad{color:#b00020;font-weight:bold}.warn{color:#8a5a00}.ok{color:#1b7f3b;font-weight:bold}code{font-size:12px}
 """
 
@@ -88,96 +90,125 @@ class _Raw(str):
 def figure_pressure(blocks: pl.DataFrame, cycles: pl.DataFrame, engine=None) -> list[str]:
     """Fig. 1 of the paper: a kept block's pegged pressure, its T_cyl = p V / (m R) and the eq. 3 fit."""
     if blocks.height == 0 or cycles.height == 0:
-        return [svg.render(svg.Chart("Pressure trace (no kept block)", "crank angle (deg)", "p (bar)"), "fig-pressure")]
+        return [fg.to_div(fg.empty("Pressure trace", why="no kept block"), "fig-pressure")]
     kept = blocks.join(cycles.select("cylinder", "log_time_ns", "cycle", "offset_bar", "mass_kg", "k1", "k2", "t_s",
                                      "R_J_per_kg_K"), on=["cylinder", "log_time_ns"], how="inner").filter(
         pl.col("mass_kg").is_finite())
     if kept.height == 0:
-        return [svg.render(svg.Chart("Pressure trace (no kept block with a mass)", "crank angle (deg)", "p (bar)"), "fig-pressure")]
+        return [fg.to_div(fg.empty("Pressure trace", why="no kept block with a mass"), "fig-pressure")]
     row = kept.sort("t_s").row(0, named=True)
     p = np.asarray(row["samples_bar"], dtype=float) - row["offset_bar"]
     theta = row["theta0_deg"] + row["resolution_deg"] * np.arange(p.size)
     title = f"cylinder {row['cylinder']}, cycle {row['cycle']} at {row['t_s']:.2f} s"
-    out = [svg.render(svg.Chart(f"Pegged pressure: {title}", "crank angle (deg aTDC)", "p (bar)",
-                                [svg.Series(theta, p, "pegged pressure")]), "fig-pressure")]
-    T = svg.Chart(f"In-cylinder temperature: {title}", "crank angle (deg aTDC)", "T (K)")
+    out = [fg.to_div(fg.figure(f"Pegged pressure: {title}", "crank angle (deg aTDC)", "p (bar)",
+                               [fg.scatter(theta, p, "pegged pressure", color=fg.PALETTE[0])]), "fig-pressure")]
+    T = fg.figure(f"In-cylinder temperature: {title}", "crank angle (deg aTDC)", "T (K)")
     k1, k2 = row["k1"], row["k2"]
     if engine is not None:
         th_c, T_gas, th_f, T_fit = block_temperatures(theta, p, row["mass_kg"], k1 or np.nan, k2 or np.nan,
                                                       row["R_J_per_kg_K"], engine)
-        T.series.append(svg.Series(th_c, T_gas[0], "eq. 2: pV/(mR)"))
+        T.add_trace(fg.scatter(th_c, T_gas[0], "eq. 2: pV/(mR)", color=fg.PALETTE[1]))
         if k1 and k2 and np.isfinite(k1) and np.isfinite(k2):
-            T.series.append(svg.Series(th_f, T_fit[0], f"eq. 3 fit: k1 {k1:.1f}, k2 {k2:.3f}"))
-    out.append(svg.render(T, "fig-tcyl"))
+            T.add_trace(fg.scatter(th_f, T_fit[0], f"eq. 3 fit: k1 {k1:.1f}, k2 {k2:.3f}", color=fg.PALETTE[2], dash="dash"))
+    out.append(fg.to_div(T, "fig-tcyl"))
     return out
 
 
 def figure_spectrogram(blocks: pl.DataFrame, cycles: pl.DataFrame) -> str:
+    """The resonance window's |STFT| (dB, with its colour scale) and the tracked line."""
     if blocks.height == 0 or "spectrogram" not in blocks.columns or int(blocks["spec_bins"][0]) == 0:
-        return svg.heatmap(np.zeros((0, 0)), np.zeros(0), np.zeros(0), "Spectrogram (no kept block)", "", "", "fig-spectrogram")
+        return fg.to_div(fg.empty("Spectrogram", why="no kept block"), "fig-spectrogram")
     j = blocks.join(cycles.select("cylinder", "log_time_ns", "line_Hz", "cycle"), on=["cylinder", "log_time_ns"], how="left")
     row = j.row(0, named=True)
     bins = int(row["spec_bins"])
     z = np.asarray(row["spectrogram"], dtype=float).reshape(bins, -1)
     f = np.asarray(row["spec_f_Hz"], dtype=float) / 1e3
     th = np.asarray(row["spec_theta_deg"], dtype=float)
+    db = 20 * np.log10(np.maximum(z, 1e-12) / max(float(np.nanmax(z)), 1e-12))
+    lo = float(np.percentile(db, 5)) if db.size else -60.0
+    fig = fg.figure(f"Resonance window, cylinder {row['cylinder']} cycle {row['cycle']}: |STFT|",
+                    "crank angle (deg aTDC)", "frequency (kHz)", height=400)
+    fig.add_trace(fg.go.Heatmap(x=fg._arr(th), y=fg._arr(f), z=[fg._arr(r, 4) for r in db], zmin=lo, zmax=0.0,
+                                colorscale="Viridis", colorbar={"title": {"text": "dB re max"}}, name="|STFT|",
+                                hovertemplate="%{x:.1f} deg, %{y:.2f} kHz: %{z:.1f} dB<extra></extra>"))
     line = row.get("line_Hz")
-    marks = [(th, np.full(th.size, line / 1e3), f"tracked line {line / 1e3:.2f} kHz")] if line and np.isfinite(line) else []
-    return svg.heatmap(z, th, f, f"Resonance window, cylinder {row['cylinder']} cycle {row['cycle']}: |STFT|",
-                       "crank angle (deg aTDC)", "frequency (kHz)", "fig-spectrogram", marks)
+    if line and np.isfinite(line):
+        fig.add_trace(fg.scatter(th, np.full(th.size, line / 1e3), f"tracked line {line / 1e3:.2f} kHz", color="#ff2d55",
+                                 dash="dash"))
+    fig.update_layout(legend={"orientation": "h", "y": -0.22}, showlegend=True)
+    return fg.to_div(fig, "fig-spectrogram")
 
 
 def figure_mass(cycles: pl.DataFrame) -> list[str]:
-    m = svg.Chart("Trapped mass per cycle: raw (points) and filtered (lines)", "cycle", "mass (mg)")
-    q = svg.Chart("Quality index per cycle (0 clean .. 1 noise)", "cycle", "quality")
-    for i, c in enumerate(sorted(set(cycles["cylinder"].to_list())) if cycles.height else []):
+    """Per cylinder: raw mass as light points, filtered as a dark line; the quality index; in-cylinder EGR."""
+    m = fg.figure("Trapped mass per cycle: raw (light points) and filtered (dark lines)", "cycle", "mass (mg)", height=400)
+    q = fg.figure("Quality index per cycle (0 clean .. 1 noise)", "cycle", "quality")
+    cylinders = sorted(set(cycles["cylinder"].to_list())) if cycles.height else []
+    for i, c in enumerate(cylinders):
         t = cycles.filter(pl.col("cylinder") == c).sort("cycle")
-        color = svg.PALETTE[i % len(svg.PALETTE)]
+        light, dark = fg.PAIRS[i % len(fg.PAIRS)]
         x = _col(t, "cycle")
-        m.series.append(svg.Series(x, _col(t, "mass_raw_kg") * 1e6, f"cyl {c} raw", "points", color))
-        m.series.append(svg.Series(x, _col(t, "mass_kg") * 1e6, f"cyl {c} filtered", "line", color))
-        q.series.append(svg.Series(x, _col(t, "quality"), f"cyl {c}", "points", color))
-    figures = [svg.render(m, "fig-mass"), svg.render(q, "fig-quality")]
+        m.add_trace(fg.scatter(x, _col(t, "mass_raw_kg") * 1e6, f"cyl {c} raw", "markers", light, size=4))
+        m.add_trace(fg.scatter(x, _col(t, "mass_kg") * 1e6, f"cyl {c} filtered", "lines", dark, dash=fg.DASHES[i % 6]))
+        q.add_trace(fg.scatter(x, _col(t, "quality"), f"cyl {c}", "markers", fg.PALETTE[i % len(fg.PALETTE)], size=4))
+    figures = [fg.to_div(m, "fig-mass"), fg.to_div(q, "fig-quality")]
     if "egr_fraction" in cycles.columns and np.isfinite(_col(cycles, "egr_fraction")).any():
-        e = svg.Chart("In-cylinder EGR per cycle (resonance mass less metered air, fuel and residual gas)", "cycle",
-                      "EGR (%)")
-        for i, c in enumerate(sorted(set(cycles["cylinder"].to_list()))):
+        e = fg.figure("In-cylinder EGR per cycle (resonance mass less metered air, fuel and residual gas)", "cycle", "EGR (%)")
+        for i, c in enumerate(cylinders):
             t = cycles.filter(pl.col("cylinder") == c).sort("cycle")
-            e.series.append(svg.Series(_col(t, "cycle"), _col(t, "egr_fraction") * 100.0, f"cyl {c}", "points",
-                                       svg.PALETTE[i % len(svg.PALETTE)]))
-        figures.append(svg.render(e, "fig-egr"))
+            e.add_trace(fg.scatter(_col(t, "cycle"), _col(t, "egr_fraction") * 100.0, f"cyl {c}", "markers",
+                                   fg.PALETTE[i % len(fg.PALETTE)], size=4))
+        figures.append(fg.to_div(e, "fig-egr"))
     return figures
 
 
 def figure_parity(points: pl.DataFrame) -> str:
-    c = svg.Chart("Steady points: estimated against measured", "measured (K)", "estimated (K)", diagonal=True)
-    if points.height:
-        c.series.append(svg.Series(_col(points, "measured_K"), _col(points, "model_K"), "pressure-based model", "points"))
-        if np.isfinite(_col(points, "lut_K")).any():
-            c.series.append(svg.Series(_col(points, "measured_K"), _col(points, "lut_K"), "look-up table", "points"))
-    return svg.render(c, "fig-parity")
+    """Estimated against measured at the steady points, with y = x; the axes hold every point with a margin."""
+    meas, model, lut = _col(points, "measured_K"), _col(points, "model_K"), _col(points, "lut_K")
+    rng = fg.padded_range(meas, model, lut if np.isfinite(lut).any() else meas)
+    fig = fg.figure("Steady points: estimated against measured", "measured (K)", "estimated (K)", height=420)
+    if rng:
+        fig.add_trace(fg.scatter(rng, rng, "y = x", "lines", "#888", dash="dot"))
+        fig.update_xaxes(range=rng)
+        fig.update_yaxes(range=rng, scaleanchor="x", scaleratio=1)
+    fig.add_trace(fg.scatter(meas, model, "pressure-based model", "markers", fg.PALETTE[0], size=8))
+    if np.isfinite(lut).any():
+        fig.add_trace(fg.scatter(meas, lut, "look-up table", "markers", fg.PALETTE[3], size=8, marker_symbol="diamond"))
+    return fg.to_div(fig, "fig-parity")
 
 
 def figure_histograms(points: pl.DataFrame) -> str:
+    fig = fg.figure("Relative errors at the steady points", "error (% of measured K)", "points", barmode="overlay")
     values = {"model": _col(points, "err_model_pct")}
     if np.isfinite(_col(points, "err_lut_pct")).any():
         values["look-up table"] = _col(points, "err_lut_pct")
-    return svg.histogram(values, "Relative errors at the steady points", "error (% of measured K)", "fig-histogram")
+    for i, (name, v) in enumerate(values.items()):
+        fig.add_trace(fg.go.Histogram(x=fg._arr(v[np.isfinite(v)]), name=name, opacity=0.6,
+                                      marker={"color": fg.PALETTE[(0, 3)[i % 2]]}))
+    return fg.to_div(fig, "fig-histogram")
 
 
 def figure_turbine(t: pl.DataFrame) -> str:
-    c = svg.Chart("Turbine-inlet temperature", "time (s)", "T (K)", width=1100, height=340)
+    """The turbine-inlet temperatures over time: the model's band, the model (gas and as the thermocouple sees it),
+    the look-up table and the thermocouple, each its own colour and dash; zoom and hover."""
+    fig = fg.figure("Turbine-inlet temperature", "time (s)", "T (K)", height=460, hovermode="x unified")
     if t.height:
         x = _col(t, "t_s")
         model, u = _col(t, "t_turbine_model_K"), _col(t, "t_turbine_model_u_K")
         sensor = _col(t, "t_turbine_sensor_model_K")
-        c.series.append(svg.Series(x, sensor - 2 * u, "model +- 2 u (seen by sensor)", "band", "#1f77b4", sensor + 2 * u))
-        c.series.append(svg.Series(x, model, "model (gas)", color="#9467bd"))
-        c.series.append(svg.Series(x, sensor, "model seen by thermocouple", color="#1f77b4"))
+        if np.isfinite(u).any():
+            fig.add_trace(fg.scatter(x, sensor - 2 * u, "model - 2 u", "lines", "rgba(31,119,180,0)", showlegend=False,
+                                     hoverinfo="skip"))
+            fig.add_trace(fg.scatter(x, sensor + 2 * u, "model +- 2 u (seen by sensor)", "lines", "rgba(31,119,180,0)",
+                                     fill="tonexty", fillcolor="rgba(31,119,180,0.18)", hoverinfo="skip"))
+        fig.add_trace(fg.scatter(x, model, "model (gas)", color="#9467bd", dash="dash"))
+        fig.add_trace(fg.scatter(x, sensor, "model seen by thermocouple", color="#1f77b4"))
         if np.isfinite(_col(t, "t_turbine_lut_sensor_K")).any():
-            c.series.append(svg.Series(x, _col(t, "t_turbine_lut_sensor_K"), "look-up table", color="#ff7f0e"))
-        c.series.append(svg.Series(x, _col(t, "t_turbine_measured_K"), "thermocouple", color="#d62728"))
-    return svg.render(c, "fig-turbine")
+            fig.add_trace(fg.scatter(x, _col(t, "t_turbine_lut_sensor_K"), "look-up table", color="#ff7f0e", dash="dashdot"))
+        fig.add_trace(fg.scatter(x, _col(t, "t_turbine_measured_K"), "thermocouple", color="#d62728", dash="dot"))
+    else:
+        return fg.to_div(fg.empty("Turbine-inlet temperature", why="no time series"), "fig-turbine")
+    return fg.to_div(fig, "fig-turbine")
 
 
 def table3(summary: dict) -> str:
@@ -268,8 +299,9 @@ def _engine(recording: dict):
         return None
 
 
-def render_report(outputs: dict[str, Any], manifest: dict) -> str:
-    """The page for one recording from its output files' values (by file name) and its manifest."""
+def render_report(outputs: dict[str, Any], manifest: dict, plotly_src: str = "../" + fg.PLOTLY_JS) -> str:
+    """The page for one recording from its output files' values (by file name) and its manifest; its figures are
+    drawn by the results folder's Plotly (``plotly_src``, relative to the page: ``RESULTS/<stem>/report.html``)."""
     empty = pl.DataFrame()
     cycles = outputs.get("cycles.parquet", empty)
     temps = outputs.get("temperatures.parquet", empty)
@@ -295,17 +327,17 @@ def render_report(outputs: dict[str, Any], manifest: dict) -> str:
                       ("MAE model against the thermocouple (K)", _num(summary.get("mae_model_K")))])
     body = [f"<h1>resotherm report: {escape(str(name))}</h1>", head,
             "<h2>Pressure, in-cylinder temperature and the eq. 3 fit</h2>",
-            '<div class="grid">' + "".join(figure_pressure(blocks, cycles, engine)) + "</div>",
-            "<h2>Resonance</h2>", '<div class="grid">' + figure_spectrogram(blocks, cycles) + "</div>",
-            "<h2>Trapped mass and quality</h2>", '<div class="grid">' + "".join(figure_mass(cycles)) + "</div>",
+            '<div class="figs">' + "".join(figure_pressure(blocks, cycles, engine)) + "</div>",
+            "<h2>Resonance</h2>", '<div class="figs">' + figure_spectrogram(blocks, cycles) + "</div>",
+            "<h2>Trapped mass and quality</h2>", '<div class="figs">' + "".join(figure_mass(cycles)) + "</div>",
             "<h2>Steady points: Table 3</h2>", table3(summary),
-            ('<div class="grid">' + figure_parity(points) + figure_histograms(points) + "</div>" if points.height else ""),
+            ('<div class="figs">' + figure_parity(points) + figure_histograms(points) + "</div>" if points.height else ""),
             points_table(points),
             "<h2>Turbine-inlet temperature over time</h2>", figure_turbine(temps), criteria_table(summary),
             "<h2>Data quality</h2>", quality_section(summary, recording),
             "<h2>Provenance</h2>", provenance_section(manifest)]
     return ("<!DOCTYPE html><html lang=\"en\"><head><meta charset=\"utf-8\">"
-            f"<title>resotherm: {escape(str(name))}</title><style>{CSS}</style></head><body>" + "".join(body) + "</body></html>")
+            f"<title>resotherm: {escape(str(name))}</title><style>{CSS}</style>{fg.script_tag(plotly_src)}</head><body>" + "".join(body) + "</body></html>")
 
 
 def _calibration_state(s: dict) -> str:

@@ -113,6 +113,13 @@ def run_batch(pipeline: Pipeline, recordings: list[Path], out_root: Path, opt: R
     return summary
 
 
+def write_plotly_js(out_root: Path) -> None:
+    """``RESULTS/plotly.min.js``, once per results folder: every report refers to it as ``../plotly.min.js``."""
+    from reports.figures import write_plotly_js as write
+
+    write(out_root)
+
+
 def write_trends(out_root: Path, rec: pl.DataFrame | None = None, unreadable: list[str] | None = None
                  ) -> tuple[Path, list[dict]]:
     """``RESULTS/trends.html`` from the whole catalogue (``rec`` if already read, with the files it could not read),
@@ -123,6 +130,7 @@ def write_trends(out_root: Path, rec: pl.DataFrame | None = None, unreadable: li
         unreadable = []
         rec = catalog.read_catalog(out_root, problems=unreadable)
     health = [{"message": m} for m in unreadable or []] + catalog.health(rec)
+    write_plotly_js(out_root)
     path = out_root / "trends.html"
     _replace(path, render_trends(rec, catalog.count_points(out_root), health))
     return path, health
@@ -139,6 +147,7 @@ def _index(summary: dict, out_root: Path) -> str:
     recording.json that exists), a link to each report that exists and to trends.html."""
     from reports.html_report import render_index
 
+    write_plotly_js(out_root)  # before the index links the reports that need it
     summaries, recordings, reports = {}, {}, set()
     for r in summary["recordings"]:
         folder = out_root / r["stem"]

@@ -22,7 +22,7 @@ from test_bad_input import ENGINE, SAMPLE, factory, record_boundaries
 
 ROOT = Path(__file__).resolve().parents[1]
 REPR = [(re.compile(r"\{'|\['|\{&#x27;|\[&#x27;|\{&#39;"), "a dict or list repr"),
-        (re.compile(r"\bNone\b"), "None"), (re.compile(r"\b(?:nan|NaN|inf|-inf)\b"), "nan / inf"),
+        (re.compile(r"\bNone\b"), "None"), (re.compile(r"\b(?:nan|inf|Infinity)\b|\bNaN\b(?! or infinite)"), "nan / inf"),  # the words, not a value
         (re.compile(r"\b(?:True|False)\b"), "True / False"),
         (re.compile(r"(?<![\d.])1[5-9]\d{17}(?!\d)"), "a raw nanosecond time")]
 

@@ -83,29 +83,58 @@ REQUIRE_BROWSER = os.environ.get("RESOTHERM_REQUIRE_BROWSER") == "1"  # set by .
 @pytest.mark.skipif(CHROMIUM is None and not REQUIRE_BROWSER,
                     reason="Debian's chromium is not installed here (.ci/run installs it where apt can)")
 def test_report_renders_in_headless_chromium(results, tmp_path):
+    """Every page loads with no console error and nothing fetched from the network; every Plotly figure renders, full
+    width, with its traces; a zoom (a mouse drag) on the turbine-inlet figure changes its axis range; the index's links
+    resolve and the reports refer to the folder's one plotly.min.js."""
     assert CHROMIUM is not None, "RESOTHERM_REQUIRE_BROWSER=1 but Debian's chromium is not installed"
     from playwright.sync_api import sync_playwright
 
     page_file = results / "steady-2pt" / "report.html"
     points = pl.read_parquet(results / "steady-2pt" / "points.parquet")
+    assert (results / "plotly.min.js").is_file() and not list(results.glob("*/plotly.min.js"))  # once per folder
+    assert 'src="../plotly.min.js"' in page_file.read_text()
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path=CHROMIUM, args=[
             "--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update", "--disable-sync",
             "--no-first-run"])
         try:
-            page = browser.new_page()
+            page = browser.new_page(viewport={"width": 1300, "height": 900})
             errors = []
             page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
             page.on("pageerror", lambda e: errors.append(str(e)))
+            page.on("requestfailed", lambda r: errors.append(f"failed: {r.url}"))
             page.on("request", lambda r: errors.append(f"network: {r.url}") if not r.url.startswith("file:") else None)
+
+            def figures_render(ids: set[str]) -> None:
+                page.wait_for_function("() => window.Plotly && [...document.querySelectorAll('.js-plotly-plot')]"
+                                       ".every(g => g._fullLayout)")
+                drawn = page.evaluate("() => Object.fromEntries([...document.querySelectorAll('.js-plotly-plot')].map(g => "
+                                      "[g.id, [g._fullData.length, g.querySelectorAll('.main-svg').length, "
+                                      "g.getBoundingClientRect().width, g.getBoundingClientRect().height]]))")
+                assert ids <= set(drawn), (ids, drawn)
+                for fig, (traces, svgs, width, height) in drawn.items():
+                    assert traces >= 1 and svgs >= 1, (fig, drawn[fig])
+                    assert width > 1000 and height > 250, (fig, drawn[fig])  # full width of a 1300 px page
+
             page.goto(page_file.as_uri())
+            figures_render({"fig-pressure", "fig-tcyl", "fig-spectrogram", "fig-mass", "fig-quality", "fig-parity",
+                            "fig-histogram", "fig-turbine"})
             assert errors == []
-            ids = {"fig-pressure", "fig-tcyl", "fig-spectrogram", "fig-mass", "fig-quality", "fig-parity", "fig-histogram",
-                   "fig-turbine"}
-            for fig in ids:
-                box = page.locator(f"#{fig}").bounding_box()
-                assert box and box["width"] > 100 and box["height"] > 100, fig
-                assert page.locator(f"#{fig} polyline, #{fig} circle, #{fig} rect").count() > 1, fig  # something drawn
+            assert page.evaluate("() => document.getElementById('fig-spectrogram')._fullData[0].showscale") is True
+            # a zoom: drag across the turbine-inlet figure's plot area
+            before = page.evaluate("() => document.getElementById('fig-turbine')._fullLayout.xaxis.range.slice()")
+            drag = page.locator("#fig-turbine .nsewdrag").first
+            drag.scroll_into_view_if_needed()
+            box = drag.bounding_box()  # in the viewport, now that the figure is in it
+            y = box["y"] + box["height"] / 2
+            page.mouse.move(box["x"] + box["width"] * 0.3, y)
+            page.mouse.down()
+            page.mouse.move(box["x"] + box["width"] * 0.5, y + 5, steps=8)
+            page.mouse.move(box["x"] + box["width"] * 0.6, y + 10, steps=8)
+            page.mouse.up()
+            page.wait_for_timeout(300)
+            after = page.evaluate("() => document.getElementById('fig-turbine')._fullLayout.xaxis.range.slice()")
+            assert after != before and after[1] - after[0] < 0.6 * (before[1] - before[0]), (before, after)
             t3 = page.locator("#table3 tr").nth(1).locator("td").all_inner_texts()
             assert float(t3[-1]) == pytest.approx(points["err_model_pct"].abs().mean(), abs=0.005)  # Table 3's 'all'
             page.locator("#points").evaluate("e => e.closest('details').open = true")
@@ -113,10 +142,20 @@ def test_report_renders_in_headless_chromium(results, tmp_path):
             assert cells[0] == points["point_id"][0]
             assert float(cells[5]) == pytest.approx(points["measured_K"][0], abs=0.005)
             page.screenshot(path=str(tmp_path / "report.png"), full_page=True)  # kept out of git: the test's temp folder
+            page.goto((results / "wltp-tipout" / "report.html").as_uri())
+            figures_render({"fig-turbine", "fig-mass", "fig-spectrogram"})
             index = results / "index.html"
             page.goto(index.as_uri())
             assert page.locator("#recordings a").count() == 2
+            hrefs = page.eval_on_selector_all("a[href]", "els => els.map(a => a.getAttribute('href'))")
+            assert "trends.html" in hrefs
+            for href in hrefs:  # every link resolves to a file of the results folder
+                assert (results / href).is_file(), href
             page.screenshot(path=str(tmp_path / "index.png"), full_page=True)
+            page.goto((results / "trends.html").as_uri())
+            page.wait_for_load_state("load")
+            for href in page.eval_on_selector_all("a[href]", "els => els.map(a => a.getAttribute('href'))"):
+                assert (results / href).is_file(), href
             assert errors == []
             for shot in ("report.png", "index.png"):
                 assert (tmp_path / shot).stat().st_size > 10_000  # a drawn page, not a blank one
@@ -137,7 +176,7 @@ def test_report_and_index_escape_what_comes_from_the_recording(results):
         "blocks.parquet": pl.read_parquet(results / "steady-2pt" / "blocks.parquet"),
     }
     page = render_report(outputs, {"tool_version": hostile, "params": {"x": hostile}})
-    assert "<script" not in page and "<img" not in page and "<b>" not in page
+    assert hostile not in page and "<img" not in page and "<b>" not in page and "<script>alert" not in page
     assert "&lt;script&gt;" in page and "../../etc/passwd&lt;b&gt;" in page
     index = render_index({"recordings": [{"stem": '"><script>x</script>', "status": "failed", "reason": hostile}]}, {})
     assert "<script" not in index

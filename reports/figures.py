@@ -1,0 +1,124 @@
+"""Interactive figures for the reports, through Plotly: zoom, pan and hover, full width, WebGL for long series.
+
+The pages do not carry Plotly's JavaScript: it is written once per results folder (``RESULTS/plotly.min.js``,
+:func:`write_plotly_js`) and each page refers to it relatively (:func:`script_tag`), so the pages open offline
+and a night's reports do not hold a copy each. Every figure is a ``<div id="fig-...">`` drawn by
+``Plotly.newPlot``; its data travel as JSON in which ``<``, ``>`` and ``&`` are escaped (Plotly's own encoder),
+so a string from a recording cannot close the script.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import plotly
+import plotly.graph_objects as go
+import plotly.io as pio
+
+PLOTLY_JS = "plotly.min.js"
+WEBGL_FROM = 1000  # points per series from which a trace is drawn with WebGL (scattergl)
+# distinct colours: per series, or per cylinder as (light, dark) pairs for raw points and filtered lines
+PALETTE = ("#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b", "#17becf", "#7f7f7f")
+PAIRS = (("#a6cee3", "#1f78b4"), ("#fb9a99", "#e31a1c"), ("#b2df8a", "#33a02c"), ("#fdbf6f", "#ff7f00"),
+         ("#cab2d6", "#6a3d9a"), ("#ffff99", "#b15928"))
+DASHES = ("solid", "dash", "dot", "dashdot", "longdash", "longdashdot")
+CONFIG = {"responsive": True, "displaylogo": False, "scrollZoom": False,
+          "toImageButtonOptions": {"format": "png", "scale": 2}}
+
+
+def plotly_js() -> str:
+    """Plotly's JavaScript bundle (the installed package's, no network)."""
+    from plotly.offline import get_plotlyjs
+
+    return get_plotlyjs()
+
+
+def write_plotly_js(folder: Path) -> Path:
+    """``folder/plotly.min.js``, written only when missing or another version (atomically: a reader sees a whole file)."""
+    path = Path(folder) / PLOTLY_JS
+    text = f"/* plotly.js bundled with plotly.py {plotly.__version__} */\n" + plotly_js()
+    try:
+        if path.stat().st_size == len(text.encode()) and path.read_text(encoding="utf-8")[:80] == text[:80]:
+            return path
+    except OSError:
+        pass
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.partial")
+    tmp.write_text(text, encoding="utf-8")
+    os.replace(tmp, path)
+    return path
+
+
+def script_tag(relative: str = PLOTLY_JS) -> str:
+    """The ``<script src>`` of the folder's Plotly (``../plotly.min.js`` from a recording's folder)."""
+    return f'<script src="{relative}" charset="utf-8"></script>'
+
+
+def _finite(*arrays: np.ndarray) -> np.ndarray:
+    ok = np.ones(np.asarray(arrays[0]).shape, dtype=bool)
+    for a in arrays:
+        ok &= np.isfinite(np.asarray(a, dtype=float))
+    return ok
+
+
+def _arr(a, digits: int = 6) -> list:
+    """An array as JSON numbers, rounded to ``digits`` significant digits, non-finite values as gaps (null)."""
+    a = np.asarray(a, dtype=float)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mag = np.where(np.isfinite(a) & (a != 0), np.floor(np.log10(np.abs(np.where(a == 0, 1, a)))), 0)
+        scale = 10.0 ** (digits - 1 - mag)
+        r = np.round(a * scale) / scale
+    return [float(v) if np.isfinite(v) else None for v in r]
+
+
+def scatter(x, y, name: str, mode: str = "lines", color: str | None = None, dash: str = "solid", size: float = 5,
+            opacity: float = 1.0, **kw) -> go.Scatter | go.Scattergl:
+    """A line or point series, WebGL from :data:`WEBGL_FROM` points."""
+    x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
+    cls = go.Scattergl if x.size >= WEBGL_FROM else go.Scatter
+    style: dict = {}
+    if "lines" in mode:
+        style["line"] = {"color": color, "dash": dash, "width": 1.6}
+    if "markers" in mode:
+        style["marker"] = {"color": color, "size": size, "opacity": opacity}
+    return cls(x=_arr(x), y=_arr(y), name=name, mode=mode, **style, **kw)
+
+
+def figure(title: str, x_title: str, y_title: str, traces=(), height: int = 360, **layout) -> go.Figure:
+    fig = go.Figure(data=list(traces))
+    fig.update_layout(**{"template": "none", "title": {"text": title, "x": 0.01, "font": {"size": 14}}, "height": height,
+                         "margin": {"l": 64, "r": 24, "t": 44, "b": 48}, "hovermode": "closest",
+                         "legend": {"orientation": "h", "y": -0.2}, "font": {"family": "system-ui, sans-serif", "size": 12},
+                         "plot_bgcolor": "white", "paper_bgcolor": "white", **layout})
+    axis = {"showgrid": True, "gridcolor": "#e6e6e6", "zeroline": False, "linecolor": "#888", "showline": True,
+            "ticks": "outside", "exponentformat": "power"}
+    fig.update_xaxes(title_text=x_title, **axis)
+    fig.update_yaxes(title_text=y_title, **axis)
+    return fig
+
+
+def empty(title: str, x_title: str = "", y_title: str = "", why: str = "no data") -> go.Figure:
+    fig = figure(title, x_title, y_title)
+    fig.add_annotation(text=why, showarrow=False, xref="paper", yref="paper", x=0.5, y=0.5, font={"size": 14, "color": "#777"})
+    fig.update_xaxes(visible=False)
+    fig.update_yaxes(visible=False)
+    return fig
+
+
+def padded_range(*arrays, pad: float = 0.05) -> list[float] | None:
+    """An axis range holding every finite value with a margin (no point clipped at the edge)."""
+    values = np.concatenate([np.asarray(a, dtype=float).ravel() for a in arrays]) if arrays else np.zeros(0)
+    values = values[np.isfinite(values)]
+    if values.size == 0:
+        return None
+    lo, hi = float(values.min()), float(values.max())
+    span = hi - lo or max(abs(hi), 1.0) * 0.1
+    return [lo - pad * span, hi + pad * span]
+
+
+def to_div(fig: go.Figure, div_id: str, height: int | None = None) -> str:
+    """The figure as a full-width ``<div>`` and its ``Plotly.newPlot`` call (no bundle: :func:`script_tag`)."""
+    h = height or int(fig.layout.height or 360)
+    return pio.to_html(fig, include_plotlyjs=False, full_html=False, div_id=div_id, default_width="100%",
+                       default_height=f"{h}px", config=CONFIG, validate=False)
