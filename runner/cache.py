@@ -365,6 +365,8 @@ def explain_change(old: dict[str, Any] | None, new: dict[str, Any]) -> str:
         elif part == "inputs" and isinstance(a, dict) and isinstance(b, dict):
             changed = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
             why.append("inputs changed: " + ", ".join(changed))
+        elif part == "stage":
+            why.append(f"stage function:version {a} -> {b}")
         elif part == "params" and isinstance(a, dict) and isinstance(b, dict):
             changed = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
             why.append("params changed: " + ", ".join(changed))

@@ -232,8 +232,8 @@ def _explain_previous(previous: dict | None, fingerprint: dict, opt: RunOptions)
             why += [f"code of stage {n}" for n in v if old.get(n) != v[n]]
         else:
             why.append(k.replace("_", " "))
-    return [f"recording: previous result not reused: {', '.join(why) or 'an output file is missing'} changed"
-            if why else "recording: previous result not reused: an output file is missing or it failed"]
+    return [f"recording: previous result not reused: {', '.join(why)} changed" if why
+            else "recording: previous result not reused: an output file is missing, or it has an error.txt"]
 
 
 def _explain_stage(name: str, keys: "_Keys", hit: bool, opt: RunOptions, cache: Cache | None) -> str:
