@@ -239,14 +239,20 @@ def identify_thermal(pipeline: Pipeline, found: list) -> tuple[dict, dict]:
         "speed_nodes_rpm": list(tparams.speed_nodes_rpm), "load_nodes_bar": list(tparams.load_nodes_bar),
         "k_w1_map_W_per_K": [[round(v, 4) for v in row] for row in c.k_w1_map.values],
         "k_w2_W_per_K": round(c.k_w2, 5), "k_wg": round(c.k_wg, 7), "k_amb_per_s": float(f"{c.k_amb_per_s:.6g}"),
-        "sensor_tau_s": round(c.tau_s, 4), "sensor_flow_exponent": round(c.tau_flow_exponent, 4), "calibrated": True}}
+        "sensor_tau_s": round(c.tau_s, 4), "sensor_flow_exponent": round(c.tau_flow_exponent, 4),
+        "map_speed_range_rpm": [round(float(v), 1) for v in c.map_speed_range_rpm],
+        "map_load_range_bar": [round(float(v), 3) for v in c.map_load_range_bar],
+        "model_u_K": round(float(ident.residual_rms_K), 3), "calibrated": True}}
     units = {"k_w2": "W/K/(kg/s)^0.8", "k_wg": "1/s/(kg/s)^0.8", "k_amb_per_s": "1/s", "tau_s": "s (at 0.05 kg/s)",
              "tau_flow_exponent": "-"}
     section = {
         "model": "first paper eq. 9-13, sign of eq. 4 corrected; k_corr load axis = IMEP (bar)",
         "k_w1_k_corr": {"unit": "W/K/(kg/s)^0.8", "speed_nodes_rpm": list(tparams.speed_nodes_rpm),
                         "load_nodes_bar": list(tparams.load_nodes_bar), "values": stage_params[THERMAL_STAGE]["k_w1_map_W_per_K"],
-                        "note": "only the product k_w1 k_corr(n, N) is identifiable; k_w1 alone is a normalisation"},
+                        "note": "only the product k_w1 k_corr(n, N) is identifiable; k_w1 alone is a normalisation",
+                        "supported_speed_rpm": stage_params[THERMAL_STAGE]["map_speed_range_rpm"],
+                        "supported_load_bar": stage_params[THERMAL_STAGE]["map_load_range_bar"],
+                        "outside": "held at the edge of the supported range"},
         **{k: {"value": getattr(c, k), "unit": units[k], "relative_std": ident.std[k],
                "max_abs_correlation": ident.correlation[k], "bounds": list(BOUNDS[k])} for k in SCALARS},
         "fit": {"residual_rms_K": ident.residual_rms_K, "samples": ident.samples, "steady_windows_step1": ident.step1_points,

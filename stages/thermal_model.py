@@ -41,6 +41,13 @@ class ThermalModelParams(Params):
     sensor_gain: float = Field(1.0, gt=0.0, description="eq. 13, K")
     sensor_flow_exponent: float = Field(0.0, ge=0.0, le=1.5, description="tau = sensor_tau_s (m_dot / 0.05 kg/s)^-exponent; "
                                                                           "0: the paper's time-invariant eq. 13")
+    cold_soak_K: float = Field(15.0, ge=0.0, description="coolant within this of ambient at the start: a cold start, the "
+                                                         "walls and the thermocouple start at ambient")
+    map_speed_range_rpm: tuple[float, float] | None = Field(None, description="the k_corr map holds its edge outside "
+                                                                              "this speed range (set by calibrate)")
+    map_load_range_bar: tuple[float, float] | None = Field(None, description="... and this IMEP range, bar")
+    model_u_K: float = Field(0.0, ge=0.0, description="standard uncertainty of the model itself, K: the identification's "
+                                                      "residual rms against the thermocouple (set by calibrate)")
     calibrated: bool = Field(False, description="set by resotherm calibrate")
     adaptation: Literal["none", "ekf"] = "none"
     ekf_event_s: float = Field(1.0, gt=0.0)
@@ -59,7 +66,7 @@ def constants(params: ThermalModelParams) -> thermal.ThermalConstants:
     else:
         k_map = Map2D.constant(*nodes, params.k_w1_W_per_K)
     return thermal.ThermalConstants(k_map, params.k_w2_W_per_K, params.k_wg, params.k_amb_per_s, params.sensor_tau_s,
-                                    params.sensor_gain, params.sensor_flow_exponent)
+                                    params.sensor_gain, params.sensor_flow_exponent, params.cold_soak_K, params.map_speed_range_rpm, params.map_load_range_bar)
 
 
 def series_arrays(series: pl.DataFrame, load: str = "imep_bar") -> dict[str, np.ndarray]:
@@ -72,12 +79,12 @@ def series_arrays(series: pl.DataFrame, load: str = "imep_bar") -> dict[str, np.
     return s
 
 
-@stage("thermal_model", kind="table", params=ThermalModelParams, inputs=("series",), outputs=("model",), version="1")
+@stage("thermal_model", kind="table", params=ThermalModelParams, inputs=("series",), outputs=("model",), version="2")
 def thermal_model(series: pl.DataFrame, params: ThermalModelParams) -> dict:
     """``model``: ``t_s``, ``t_turbine_model_K`` (eq. 11), ``t_turbine_sensor_model_K`` (eq. 13), ``t_st_K``,
-    ``t_wall2_K``, ``k_w1_eff``, the standard uncertainty ``t_turbine_model_u_K`` carried from the
-    cylinder-outlet temperature's, and with ``adaptation: ekf`` the adapted ``t_turbine_model_ekf_K`` and
-    ``k_w1_factor`` (the EKF is fed by the thermocouple: its error against it is a filter's, not a prediction's)."""
+    ``t_wall2_K``, ``k_w1_eff``, the standard uncertainty ``t_turbine_model_u_K`` (the cylinder-outlet
+    temperature's carried through the chain and the model's own, ``model_u_K``, in quadrature), and with
+    ``adaptation: ekf`` the adapted ``t_turbine_model_ekf_K`` and ``k_w1_factor`` (the EKF is fed by the thermocouple: its error against it is a filter's, not a prediction's)."""
     if series.height == 0 or "t_exp_K" not in series.columns:
         return {"model": pl.DataFrame(schema={"t_s": pl.Float64, "t_turbine_model_K": pl.Float64,
                                               "t_turbine_sensor_model_K": pl.Float64})}
@@ -90,7 +97,7 @@ def thermal_model(series: pl.DataFrame, params: ThermalModelParams) -> dict:
             * np.clip((out["t_ti_K"] - out["t_wall2_K"]) / (out["t_st_K"] - out["t_wall2_K"]), 0.0, 1.0)
     model = pl.DataFrame({"t_s": s["t_s"], "t_turbine_model_K": out["t_ti_K"], "t_turbine_sensor_model_K": out["t_sensor_K"],
                           "t_st_K": out["t_st_K"], "t_wall2_K": out["t_wall2_K"], "k_w1_eff": out["k_w1_eff"],
-                          "t_turbine_model_u_K": series["t_exp_u_K"].to_numpy() * sens,
+                          "t_turbine_model_u_K": np.hypot(series["t_exp_u_K"].to_numpy() * sens, params.model_u_K),
                           "thermal_calibrated": np.full(series.height, params.calibrated)})
     if params.adaptation == "ekf" and s["t_measured_K"] is not None:
         ekf = thermal.ekf_k_w1_scale(s, c, params.ekf_event_s, params.ekf_q_log_per_s, params.ekf_r_K2)

@@ -36,6 +36,23 @@ class ThermalConstants:
     tau_s: float
     gain: float = 1.0
     tau_flow_exponent: float = 0.0  # tau = tau_s (m_dot / 0.05 kg/s)^-exponent; 0 is the paper's eq. 13
+    cold_soak_K: float = 15.0  # a recording whose coolant starts this close to ambient starts cold (walls at ambient)
+    map_speed_range_rpm: tuple[float, float] | None = None  # where the calibration's data support the map (None: anywhere)
+    map_load_range_bar: tuple[float, float] | None = None
+
+
+def k_w1_at(c: ThermalConstants, speed_rpm, load_bar) -> np.ndarray:
+    """k_w1 k_corr(n, N) (eq. 12), W/K/(kg/s)^0.8, held at the edge of the range the calibration's data cover.
+
+    A map identified on steady points from, say, IMEP 3.5 bar up is an extrapolation below it, and a fitted
+    surface extrapolates its slope without bound (on one engine k_w1 k_corr went from 68 at 5 bar to 274 at
+    0 bar); outside its data a calibration engineer holds a map at its edge."""
+    n, N = np.asarray(speed_rpm, dtype=float), np.asarray(load_bar, dtype=float)
+    if c.map_speed_range_rpm is not None:
+        n = np.clip(n, *c.map_speed_range_rpm)
+    if c.map_load_range_bar is not None:
+        N = np.clip(N, *c.map_load_range_bar)
+    return c.k_w1_map(n, N)
 
 
 def time_step_s(t_s: np.ndarray) -> float:
@@ -43,26 +60,36 @@ def time_step_s(t_s: np.ndarray) -> float:
     return float(np.median(np.diff(t_s))) if len(t_s) > 1 else 0.1
 
 
-def _initial_states(s: dict, c: ThermalConstants, T_st0: float) -> tuple[float | None, float | None]:
-    """The wall and the sensor before the first step, from the first thermocouple reading when there is one."""
+def cold_start(s: dict, cold_soak_K: float) -> bool:
+    """Whether the recording starts from a cold, soaked engine: its first coolant reading within ``cold_soak_K``
+    of ambient (a warm engine's coolant runs 50-70 K above the cell)."""
+    return bool(len(s["t_s"]) and abs(float(s["t_cool_K"][0]) - float(s["t_amb_K"][0])) <= cold_soak_K)
+
+
+def _initial_states(s: dict, c: ThermalConstants, k_w1_0: float) -> tuple[float | None, float | None]:
+    """The manifold wall (eq. 10) and the thermocouple (eq. 13) before the first step, from what the recording says.
+
+    With a thermocouple reading at the start: the wall for which eq. 11 gives it (ambient after a cold start,
+    the gas-heated wall on a warm engine), and the sensor at its reading. Without one: a cold-soaked engine
+    (:func:`cold_start`) starts with wall and sensor at ambient; a warm one at the steady state of its first
+    step (None)."""
     meas = s.get("t_measured_K")
+    T_amb0, mdot0, lam0 = float(s["t_amb_K"][0]), float(s["mdot_exh_kg_s"][0]), s["lambda"][0]
     if meas is None or not np.isfinite(meas[0]):
-        return None, None
-    cp = float(gas.cp_J_per_kg_K(T_st0, s["lambda"][0]))
-    T_w0 = ex.wall_matching_outlet_K(float(meas[0]), T_st0, c.k_w2, float(s["mdot_exh_kg_s"][0]), cp, float(s["t_amb_K"][0]))
+        return (T_amb0, T_amb0) if cold_start(s, c.cold_soak_K) else (None, None)
+    T_st0 = float(ex.heat_exchanger_outlet_K(s["t_exp_K"][0], s["t_cool_K"][0], k_w1_0, mdot0, gas.cp_J_per_kg_K(s["t_exp_K"][0], lam0)))
+    T_w0 = ex.wall_matching_outlet_K(float(meas[0]), T_st0, c.k_w2, mdot0, float(gas.cp_J_per_kg_K(T_st0, lam0)), T_amb0)
     return T_w0, float(meas[0])
 
 
 def predict(s: dict, c: ThermalConstants) -> dict[str, np.ndarray]:
     """The model over the series: T_st (eq. 9), T_w2 (eq. 10), T_ti (eq. 11) and the thermocouple's view of T_ti (eq. 13)."""
     dt = time_step_s(s["t_s"])
-    k_w1 = c.k_w1_map(s["speed_rpm"], s["load_bar"])
+    k_w1 = k_w1_at(c, s["speed_rpm"], s["load_bar"])
     if len(s["t_s"]) == 0:
         empty = np.zeros(0)
         return {"t_st_K": empty, "t_wall2_K": empty, "t_ti_K": empty, "t_sensor_K": empty, "k_w1_eff": empty}
-    T_st0 = float(ex.heat_exchanger_outlet_K(s["t_exp_K"][:1], s["t_cool_K"][:1], k_w1[:1], s["mdot_exh_kg_s"][:1],
-                                             gas.cp_J_per_kg_K(s["t_exp_K"][:1], s["lambda"][:1]))[0])
-    T_w0, T_tc0 = _initial_states(s, c, T_st0)
+    T_w0, T_tc0 = _initial_states(s, c, float(k_w1[0]))
     T_st, T_w2, T_ti = ex.turbine_inlet_K(s["t_exp_K"], s["mdot_exh_kg_s"], s["lambda"], s["t_cool_K"], s["t_amb_K"], k_w1,
                                           c.k_w2, c.k_wg, c.k_amb_per_s, dt, T_w0)
     tau = ex.thermocouple_tau_s(c.tau_s, s["mdot_exh_kg_s"], c.tau_flow_exponent)
@@ -119,7 +146,8 @@ def identify(series: list[dict], steady: list[list[tuple[float, float]]], x_node
     by bounded least squares (``scipy.optimize.least_squares``, trust-region reflective, in
     logarithms so the constants stay positive and scale alike) on the thermocouple residual of the
     whole model (eq. 9-13) over all series, every ``stride``-th sample, with a curvature penalty on
-    the map (``smoothing``). ``initial`` gives the start of the scalar constants.
+    the map (``smoothing``). ``initial`` gives the start of the scalar constants. The constants returned
+    hold the map at the edge of the speeds and loads its steady windows cover (:func:`k_w1_at`).
     """
     nx, ny = len(x_nodes), len(y_nodes)
     pts = [steady_k_w1(s, w) for s, w in zip(series, steady) if w]
@@ -162,7 +190,16 @@ def identify(series: list[dict], steady: list[list[tuple[float, float]]], x_node
     data_r = fit.fun[:n_data]
     rms = float(np.sqrt(np.mean(data_r**2))) if data_r.size else float("nan")
     std, corr = _parameter_statistics(fit.jac, rms, nx * ny)
-    return Identification(constants(fit.x), int(good.sum()), rms, n_data, std, corr, int(fit.nfev), fit.message)
+    # where the data support the map (k_w1_at holds it at the edge outside): the steady windows' speeds and loads,
+    # else the 5-95 % of the series
+    if good.sum():
+        speed, load = step1["speed_rpm"][good], step1["load_bar"][good]
+    else:
+        speed, load = (np.concatenate([s[k][np.isfinite(s[k])] for s in used]) for k in ("speed_rpm", "load_bar"))
+        speed, load = np.percentile(speed, [5, 95]), np.percentile(load, [5, 95])
+    c = replace(constants(fit.x), map_speed_range_rpm=(float(np.min(speed)), float(np.max(speed))),
+                map_load_range_bar=(float(np.min(load)), float(np.max(load))))
+    return Identification(c, int(good.sum()), rms, n_data, std, corr, int(fit.nfev), fit.message)
 
 
 def _parameter_statistics(J: np.ndarray, rms: float, n_map: int) -> tuple[dict, dict]:
@@ -199,7 +236,7 @@ def ekf_k_w1_scale(s: dict, c: ThermalConstants, event_s: float = 1.0, q_log_per
     keys = ("t_exp_K", "mdot_exh_kg_s", "lambda", "t_cool_K", "t_amb_K", "speed_rpm", "load_bar", "t_measured_K")
     ev = {k: np.nanmean(np.asarray(s[k][: n_ev * m], dtype=float).reshape(n_ev, m), axis=1) for k in keys}
     ev["t_s"] = s["t_s"][: n_ev * m].reshape(n_ev, m)[:, -1]
-    k_w1 = c.k_w1_map(ev["speed_rpm"], ev["load_bar"])
+    k_w1 = k_w1_at(c, ev["speed_rpm"], ev["load_bar"])
     h = m * dt
 
     def step(x: np.ndarray, i: int) -> tuple[np.ndarray, float]:
