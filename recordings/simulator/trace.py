@@ -72,7 +72,7 @@ class TraceExtras:
 
     excitation_bar: np.ndarray  # initial (1,0) amplitude at combustion onset
     amplitude_window_bar: np.ndarray  # mean (1,0) amplitude over 90-140 deg aTDC
-    poorly_excited: np.ndarray  # bool
+    poorly_excited: np.ndarray  # bool: barely excited at combustion, or its ring in the window below the sensor's noise
     spikes: np.ndarray  # number of spike samples in the block
     offset_bar: np.ndarray  # charge-amplifier offset at the block start
     f10_mid_Hz: np.ndarray  # the true (1,0) frequency at TRUTH_MID_DEG, k_b sqrt(gamma R T) / (pi D)
@@ -284,6 +284,8 @@ def synthesize(
     p_bar *= np.float32(1.0 / ADC_STEP_BAR)
     np.round(p_bar, out=p_bar)
     p_bar *= np.float32(ADC_STEP_BAR)
+    # a ring that has decayed below the sensor's own noise by the window cannot be measured, however it started
+    poor = poor | (burning & (amp_window < h.sensor_noise_bar))
     extras = TraceExtras(excitation_bar=excitation, amplitude_window_bar=amp_window, poorly_excited=poor,
                          spikes=n_spikes, offset_bar=offset_bar, f10_mid_Hz=f10_mid)
     return p_bar, extras
