@@ -240,14 +240,14 @@ def ekf_k_w1_scale(s: dict, c: ThermalConstants, event_s: float = 1.0, q_log_per
     h = m * dt
 
     def step(x: np.ndarray, i: int) -> tuple[np.ndarray, float]:
+        """One event of the model (eq. 9-11, eq. 13) from the state x, with the factor e^theta on k_w1 k_corr."""
         T_w, T_tc, theta = x
-        cp = gas.cp_J_per_kg_K(ev["t_exp_K"][i], ev["lambda"][i])
-        T_st = ex.heat_exchanger_outlet_K(ev["t_exp_K"][i], ev["t_cool_K"][i], k_w1[i] * np.exp(theta), ev["mdot_exh_kg_s"][i], cp)
-        T_w = float(ex.wall_node_K(np.array([T_st]), np.array([ev["t_amb_K"][i]]), np.array([ev["mdot_exh_kg_s"][i]]),
-                                   c.k_wg, c.k_amb_per_s, h, T_w)[0])
-        T_ti = float(ex.heat_exchanger_outlet_K(T_st, T_w, c.k_w2, ev["mdot_exh_kg_s"][i], gas.cp_J_per_kg_K(T_st, ev["lambda"][i])))
-        a = np.exp(-h / ex.thermocouple_tau_s(c.tau_s, ev["mdot_exh_kg_s"][i], c.tau_flow_exponent))
-        return np.array([T_w, a * T_tc + (1 - a) * c.gain * T_ti, theta]), T_ti
+        one = {k: ev[k][i : i + 1] for k in ("t_exp_K", "mdot_exh_kg_s", "lambda", "t_cool_K", "t_amb_K")}
+        _, T_w2, T_ti = ex.turbine_inlet_K(one["t_exp_K"], one["mdot_exh_kg_s"], one["lambda"], one["t_cool_K"], one["t_amb_K"],
+                                           k_w1[i : i + 1] * np.exp(theta), c.k_w2, c.k_wg, c.k_amb_per_s, h, T_w)
+        tau = ex.thermocouple_tau_s(c.tau_s, one["mdot_exh_kg_s"], c.tau_flow_exponent)
+        T_sensor = ex.first_order_sensor_K(T_ti, tau, h, T_tc, c.gain)
+        return np.array([T_w2[0], T_sensor[0], theta]), float(T_ti[0])
 
     out = {"t_s": ev["t_s"], "theta": np.full(n_ev, np.nan), "theta_std": np.full(n_ev, np.nan), "t_ti_K": np.full(n_ev, np.nan)}
     if n_ev == 0:
