@@ -161,7 +161,8 @@ def health(rec: pl.DataFrame, limits: HealthLimits = HealthLimits()) -> list[dic
             pl.col("thermocouple_residual_mean_K").median(), pl.col("valid_share").median(),
             (pl.col("thermocouple_status") == "drift").any().alias("drift"),
             pl.col("calibration_created_at").max(), pl.col("thermocouple_residual_std_K").median(),
-            pl.col("thermal_fit_residual_K").max()).sort("night")
+            pl.col("thermal_fit_residual_K").max(), pl.len().alias("recordings"),
+            pl.col("calibration_created_at").is_null().sum().alias("uncalibrated")).sort("night")
         out += _thermocouple_trend(cell, nights, limits) + _valid_share(cell, nights, limits) + _calibration(cell, nights, limits)
     return out
 
@@ -203,11 +204,26 @@ def _valid_share(cell, nights: pl.DataFrame, limits: HealthLimits) -> list[dict]
 
 
 def _calibration(cell, nights: pl.DataFrame, limits: HealthLimits) -> list[dict]:
+    """The calibration the cell runs on now: recordings of the latest night without one (with the night the run of
+    nights with such recordings began: a calibration that was never there or went missing, not one night's slip),
+    then the age of the latest night's calibration against its limit and its thermocouple residual against the
+    residual of its own fit."""
     last = nights.row(-1, named=True)
     created, night = last["calibration_created_at"], last["night"]
     out = []
+    if last["uncalibrated"]:
+        missing = nights["uncalibrated"].to_list()
+        start = nights.height - 1
+        while start > 0 and missing[start - 1]:
+            start -= 1
+        since = nights["night"][start]
+        which = "every recording" if last["uncalibrated"] == last["recordings"] else \
+            f"{last['uncalibrated']} of {last['recordings']} recordings"
+        span = f" ({nights.height - start} nights since {since})" if start < nights.height - 1 else ""
+        out.append({"check": "calibration", "cell_id": cell, "night": str(since),
+                    "message": f"cell {cell}: {which} of the latest night ({night}) ran without a calibration{span}"})
     if created is None:
-        return [{"check": "calibration", "cell_id": cell, "night": str(night), "message": f"cell {cell}: the latest night ran without a calibration"}]
+        return out
     age = (datetime.combine(night, datetime.min.time(), tzinfo=timezone.utc) - created).total_seconds() / 86400 if night else 0
     if age > limits.calibration_max_age_days:
         out.append({"check": "calibration", "cell_id": cell, "night": str(night),
