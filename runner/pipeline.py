@@ -101,7 +101,7 @@ class Pipeline:
             stages[name] = Stage(st.name, st.spec, st.inputs, params, st.line)
         if issues:
             raise PipelineError(issues)
-        return Pipeline(self.path, self.text_hash, stages, self.outputs, self.order, self.warnings)
+        return Pipeline(self.path, self.text_hash, linked(stages), self.outputs, self.order, self.warnings)
 
 
     def without_outputs(self, files: set[str]) -> "Pipeline":
@@ -257,7 +257,19 @@ def load(path: str | Path) -> Pipeline:
         raise PipelineError(issues)
     warnings = [Issue(file, stages[ref.split('.')[0]].line, 1, f"output {ref!r} is never used", "warning")
                 for ref in sorted(produced - used)]
-    return Pipeline(path, hashlib.sha256(text.encode()).hexdigest(), stages, outputs, order, warnings)
+    return Pipeline(path, hashlib.sha256(text.encode()).hexdigest(), linked(stages), outputs, order, warnings)
+
+
+def linked(stages: dict[str, Stage]) -> dict[str, Stage]:
+    """``stages`` with each ``params_from`` parameter set to the parameters of the stage that runs the named
+    function (left at its default when the pipeline has no such stage)."""
+    by_function = {st.spec.name: st for st in stages.values()}
+    out = dict(stages)
+    for name, st in stages.items():
+        update = {param: by_function[fn].params for param, fn in st.spec.params_from if fn in by_function}
+        if update:
+            out[name] = Stage(st.name, st.spec, st.inputs, st.params.model_copy(update=update), st.line)
+    return out
 
 
 PLAIN_TAGS = {f"tag:yaml.org,2002:{t}" for t in ("map", "seq", "str", "int", "float", "bool", "null")}

@@ -86,6 +86,7 @@ class StageSpec:
     outputs: tuple[str, ...]
     version: str
     doc: str = field(default="", compare=False)
+    params_from: tuple[tuple[str, str], ...] = ()  # (parameter, function): that stage's parameters, linked by the pipeline
 
     @property
     def stateful(self) -> bool:
@@ -108,8 +109,12 @@ _REGISTRY: dict[str, StageSpec] = {}
 
 
 def stage(name: str, *, kind: str, params: type[Params], inputs: tuple[str, ...], outputs: tuple[str, ...],
-          version: str = "1"):
-    """Register ``function`` under ``name`` (decorator)."""
+          version: str = "1", params_from: dict[str, str] | None = None):
+    """Register ``function`` under ``name`` (decorator).
+
+    ``params_from`` maps a parameter to another function: the pipeline sets that parameter to the
+    parameters of the stage that runs that function (after ``--set`` and a calibration), so that a stage
+    that must see what another saw (``trace_blocks`` the resonance's window and band) never holds a copy."""
     if kind not in KINDS:
         raise ValueError(f"stage {name}: kind must be one of {KINDS}")
 
@@ -117,7 +122,7 @@ def stage(name: str, *, kind: str, params: type[Params], inputs: tuple[str, ...]
         if name in _REGISTRY and _REGISTRY[name].function is not function:
             raise ValueError(f"stage {name!r} is registered twice")
         _REGISTRY[name] = StageSpec(name, kind, function, params, tuple(inputs), tuple(outputs), version,
-                                    inspect.getdoc(function) or "")
+                                    inspect.getdoc(function) or "", tuple((params_from or {}).items()))
         return function
 
     return register

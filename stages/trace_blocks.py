@@ -24,10 +24,12 @@ class TraceBlocksParams(Params):
     max_Hz: float | None = Field(None, gt=0.0, description="top of the kept spectrogram, Hz (default: the top of "
                                  "the resonance's candidate band)")
     spectrogram_bins: int = Field(64, ge=8, le=1024, description="frequency bins from 0 to max_Hz (a grid shared by all blocks)")
+    resonance: ResonanceParams = Field(default_factory=ResonanceParams, description="the resonance stage's parameters, "
+                                       "set by the pipeline (its window, band and slices: what it analysed)")
 
 
 @stage("trace_blocks", kind="cycle", params=TraceBlocksParams, inputs=("batch", "engine"), outputs=("blocks",),
-       version="2")
+       version="3", params_from={"resonance": "resonance"})
 def trace_blocks(batch, engine: EngineGeometry, params: TraceBlocksParams) -> dict[str, np.ndarray]:
     """Per kept cycle: ``cylinder``, ``log_time_ns``, ``samples_bar`` (raw), ``theta0_deg``, ``resolution_deg``, and
     the resonance window's spectrogram ``spectrogram`` (frequency x slice, flattened), its ``spec_f_Hz`` axis and
@@ -35,7 +37,7 @@ def trace_blocks(batch, engine: EngineGeometry, params: TraceBlocksParams) -> di
     to ``max_Hz``)."""
     keep = np.flatnonzero(batch.cycle % params.every_cycles == 0)
     n = keep.size
-    res = ResonanceParams(window_deg=params.window_deg)  # the resonance's defaults: its window and slices
+    res = params.resonance if params.window_deg is None else params.resonance.model_copy(update={"window_deg": params.window_deg})
     out = {"cylinder": np.full(n, batch.cylinder, dtype=np.int64), "log_time_ns": batch.log_time_ns[keep],
            "samples_bar": batch.samples[keep].astype(np.float32), "theta0_deg": np.full(n, batch.start_angle_deg),
            "resolution_deg": np.full(n, batch.resolution_deg)}

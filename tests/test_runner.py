@@ -291,3 +291,14 @@ def test_a_path_that_does_not_exist_is_a_usage_error_and_writes_nothing(tmp_path
     assert res.exit_code == 2
     assert "nonexistent.mcap: -: no such file or folder" in res.output
     assert not (tmp_path / "R").exists()  # no folder, no error.txt, no catalogue row
+
+
+def test_trace_blocks_sees_the_resonance_parameters_the_pipeline_runs_with():
+    """``params_from``: the spectrogram kept for inspection is what resonance analysed, --set included (no copy)."""
+    root = Path(__file__).resolve().parents[1]
+    pipeline = load(root / "pipeline.yaml")
+    assert pipeline.stages["trace_blocks"].params.resonance == pipeline.stages["resonance"].params
+    changed = pipeline.with_overrides({"resonance": {"window_deg": [95.0, 130.0], "slice_periods": 5.0}})
+    seen = changed.stages["trace_blocks"].params.resonance
+    assert seen.window_deg == (95.0, 130.0) and seen.slice_periods == 5.0
+    assert changed.params_json()["trace_blocks"] != pipeline.params_json()["trace_blocks"]  # so its cache key changes
