@@ -1,4 +1,5 @@
-"""``RESULTS/trends.html``: the catalogue across nights, per cell, with the health warnings on top (self-contained)."""
+"""``RESULTS/trends.html``: the catalogue across nights, per cell, with the health warnings on top; interactive Plotly
+figures drawn by the folder's ``plotly.min.js`` (beside the page, no network)."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ from html import escape
 import numpy as np
 import polars as pl
 
-from . import svg
+from . import figures as fg
 from .html_report import CSS, _num, _text, plural
 
 TRENDS = (("mae_model_K", "MAE of the estimate against the thermocouple (K)"),
@@ -34,13 +35,16 @@ def render_trends(rec: pl.DataFrame, points: int, warnings: list[dict]) -> str:
     cells = sorted({c for c in rec["cell_id"].to_list() if c is not None}) if rec.height else []
     ok = rec.filter(pl.col("status") != "failed") if rec.height else rec
     for i, (col, title) in enumerate(TRENDS):
-        chart = svg.Chart(title, "night", col, x_format=_date)
+        chart = fg.figure(title, "night", col, height=320)
         for j, cell in enumerate(cells):
             x, y = _night_values(ok.filter(pl.col("cell_id") == cell), col)
-            color = svg.PALETTE[j % len(svg.PALETTE)]
-            chart.series.append(svg.Series(x, y, f"cell {cell}", "line", color=color))
-            chart.series.append(svg.Series(x, y, "", "points", color=color))
-        charts.append(svg.render(chart, f"trend-{i}"))
+            chart.add_trace(fg.go.Scatter(x=[_date(d) for d in x], y=fg._arr(y), name=f"cell {cell}", mode="lines+markers",
+                                          line={"color": fg.PALETTE[j % len(fg.PALETTE)], "dash": fg.DASHES[j % len(fg.DASHES)]}))
+        if not cells:
+            chart = fg.empty(title, why="no recording in the catalogue")
+        chart.update_xaxes(type="date", tickformat="%Y-%m-%d")
+        chart.update_layout(showlegend=True)
+        charts.append(fg.to_div(chart, f"trend-{i}"))
     cols = ["night", "recording", "cell_id", "status", "valid_share", "outlier_share", "mean_abs_err_model_pct", "mae_model_K",
             "thermocouple_status", "calibration_id"]
     rows = "".join("<tr>" + "".join(f'<td class="l">{_text(r.get(c))}</td>' if not isinstance(r.get(c), float)
@@ -48,9 +52,9 @@ def render_trends(rec: pl.DataFrame, points: int, warnings: list[dict]) -> str:
                    for r in rec.sort("started_at", descending=True, nulls_last=True).head(500).iter_rows(named=True)) if rec.height else ""
     head = "".join(f"<th>{escape(c)}</th>" for c in cols)
     return ("<!DOCTYPE html><html lang=\"en\"><head><meta charset=\"utf-8\"><title>resotherm trends</title>"
-            f"<style>{CSS}</style></head><body><h1>resotherm: trends across nights</h1>"
+            f"<style>{CSS}</style>{fg.script_tag(fg.PLOTLY_JS)}</head><body><h1>resotherm: trends across nights</h1>"
             f"<h2>Health</h2><ul id=\"warnings\">{warn}</ul>"
             f"<p>{plural(rec.height, 'recording')}, {plural(points, 'steady point')}, {plural(len(cells), 'cell')}</p>"
             '<p><a id="index-link" href="index.html">The latest batch</a></p>'
-            f'<div class="grid">{"".join(charts)}</div>'
+            f'<div class="figs">{"".join(charts)}</div>'
             f'<h2>Recordings (newest first)</h2><table id="catalog">{head}{rows}</table></body></html>')

@@ -153,7 +153,7 @@ def test_report_renders_in_headless_chromium(results, tmp_path):
                 assert (results / href).is_file(), href
             page.screenshot(path=str(tmp_path / "index.png"), full_page=True)
             page.goto((results / "trends.html").as_uri())
-            page.wait_for_load_state("load")
+            figures_render({f"trend-{i}" for i in range(6)})
             for href in page.eval_on_selector_all("a[href]", "els => els.map(a => a.getAttribute('href'))"):
                 assert (results / href).is_file(), href
             assert errors == []
