@@ -93,6 +93,63 @@ def test_fired_cycle_is_plausible_for_a_small_diesel():
     assert sol.T_exh_cyl_K[0] < sol.T_exh_massavg_K[0] < sol.T_evo_K[0]  # blow-down gas leaves hotter
 
 
+def _operating_point(B, speed, p_int, p_exh, fuel):
+    full = lambda v: np.full(B, float(v))  # noqa: E731
+    return CycleInputs(speed_rpm=full(speed), p_int_Pa=full(p_int), T_int_K=full(315.0), egr_fraction=full(0.0),
+                       fuel_kg=np.broadcast_to(np.asarray(fuel, dtype=float), (B,)).copy(), soi_deg=full(-4.0),
+                       p_rail_Pa=full(1000e5), p_exh_Pa=full(p_exh), T_wall_K=full(450.0), misfire=np.full(B, False))
+
+
+def test_the_residual_is_the_gas_the_previous_exhaust_stroke_left_at_evc():
+    """The truth's residual is m = p V / (R T) at EVC: p the pressure the trace shows there, T and R the end of the
+    same cylinder's previous exhaust stroke (T_K, p_Pa at +360) taken isentropically to that pressure."""
+    g = ENGINE.geometry
+    B = 12
+    cylinder = np.tile([1, 2], B // 2)
+    fuel = np.where(np.arange(B) % 4 < 2, 10e-6, 40e-6)  # each cylinder alternates light and heavy cycles
+    x = _operating_point(B, 1500.0, 1.6e5, 1.8e5, fuel)
+    sol = solve_cycles(ENGINE, x, cylinder=cylinder)
+    evc = g.evc_deg - 720.0  # the previous cycle's EVC, in this cycle's gas exchange
+    i_evc = int(np.flatnonzero(sol.theta_deg == evc)[0])
+    V_evc = geometry.cylinder_volume_m3(evc, g.bore_m, g.stroke_m, g.conrod_m, g.compression_ratio)
+    p_evc = sol.p_Pa[:, i_evc]
+    np.testing.assert_allclose(sol.p_evc_Pa, p_evc, rtol=1e-12)
+    # the trace is the coarse pressure resampled: at EVC it shows the same pressure
+    trace_p = cubic_resample(sol.p_Pa, sol.theta_deg, np.array([evc]))[:, 0]
+    np.testing.assert_allclose(trace_p, p_evc, rtol=1e-3)
+    prev = np.concatenate([[0, 1], np.arange(B - 2)])  # the same cylinder's previous cycle (the first: itself)
+    R_end = sol.R_J_per_kg_K[prev, -1]
+    y_end = (R_end - thermo.R_AIR_J_PER_KG_K) / (thermo.R_PRODUCTS_J_PER_KG_K - thermo.R_AIR_J_PER_KG_K)
+    T_end, p_end = sol.T_K[prev, -1], sol.p_Pa[prev, -1]
+    T_res = T_end * (p_evc / p_end) ** (R_end / thermo.cp_mixture_J_per_kg_K(T_end, y_end))
+    np.testing.assert_allclose(sol.T_residual_K, T_res, rtol=5e-3)  # the pre-pass's grid and guess
+    np.testing.assert_allclose(sol.R_residual_J_per_kg_K, R_end, rtol=1e-3)
+    np.testing.assert_allclose(sol.mass_residual_kg, p_evc * V_evc / (R_end * T_res), rtol=5e-3)
+    # meaningful: the previous cycle's state, not the cycle's own (a heavy cycle after a light one differs by far
+    # more), and the end of the exhaust stroke, cooler than the 250-300 deg mean after a heavy cycle
+    heavy_after_light = (fuel > 20e-6) & (fuel[prev] < 20e-6)
+    assert np.all(sol.T_K[heavy_after_light, -1] > 1.2 * sol.T_residual_K[heavy_after_light])
+    after_heavy = fuel[prev] > 20e-6
+    assert np.all(sol.T_residual_K[after_heavy] < 0.97 * sol.T_exh_cyl_K[prev][after_heavy])
+    # T = p V / (m R) still holds at EVO with the residual in the mass
+    i_evo = int(np.flatnonzero(sol.theta_deg == g.evo_deg)[0])
+    V_evo = geometry.cylinder_volume_m3(g.evo_deg, g.bore_m, g.stroke_m, g.conrod_m, g.compression_ratio)
+    m = sol.p_Pa[:, i_evo] * V_evo / (sol.R_J_per_kg_K[:, i_evo] * sol.T_K[:, i_evo])
+    np.testing.assert_allclose(m, sol.mass_trapped_kg, rtol=1e-12)
+
+
+def test_residual_share_is_a_few_percent_at_full_load_more_at_idle_and_rises_with_back_pressure():
+    share = lambda sol: sol.mass_residual_kg / sol.mass_trapped_kg  # noqa: E731
+    idle = share(solve_cycles(ENGINE, _operating_point(4, 800.0, 1.0e5, 1.05e5, 6e-6)))
+    full = share(solve_cycles(ENGINE, _operating_point(4, 2000.0, 2.5e5, 2.3e5, 50e-6)))
+    part = share(solve_cycles(ENGINE, _operating_point(4, 1500.0, 1.3e5, 1.4e5, 20e-6)))
+    back = share(solve_cycles(ENGINE, _operating_point(4, 1500.0, 1.3e5, 2.2e5, 20e-6)))
+    assert np.all((full > 0.015) & (full < 0.04)), full
+    assert np.all((idle > 0.04) & (idle < 0.10)), idle
+    assert np.all(idle > 1.5 * full)
+    assert np.all(back > 1.1 * part), (part, back)
+
+
 def quiet_engine(name="test-engine"):
     """The engine with its instrument lines, noise, spikes and offsets off: only the acoustics, its (1,0)
     mode the strongest (some engines' (2,0) is stronger: tests/test_simulator_engines.py)."""

@@ -4,7 +4,9 @@ Per cycle (rows) and crank angle (columns, a 0.5 deg grid), from the trapped mas
 p(theta), T(theta) and the exhaust outlet temperature:
 
 - trapped mass from intake pressure and temperature, a volumetric-efficiency map, the
-  EGR rate and residual gas;
+  EGR rate and the residual gas: the gas the previous exhaust stroke of the same cylinder
+  left at EVC, m_res = p V / (R T) with p the gas-exchange pressure this trace shows at EVC
+  and T the end state of that stroke taken isentropically to it (see ``solve_cycles``);
 - polytropic compression from IVC, a double Wiebe heat release (premixed + diffusion)
   timed by SOI and an ignition delay, Woschni wall heat loss, c_v(T, Y_b) from NASA-7 species polynomials (``thermo.py``);
   the first law dp = ((gamma - 1) dQ - gamma p dV) / V is linear in p for known gamma and
@@ -32,6 +34,8 @@ COARSE_STEP_DEG = 0.5
 LHV_J_PER_KG = 42.7e6
 COMBUSTION_EFFICIENCY = 0.985
 _N_ITERATIONS = 3  # gamma(T) and heat-loss fixed point: the third pass changes p by < 1e-4
+PREPASS_STEP_DEG = 2.0  # the residual's pre-pass: the exhaust stroke's end state on a coarser grid
+_N_PREPASS_ITERATIONS = _N_ITERATIONS  # two would leave T_end tens of K off
 
 
 @dataclass
@@ -47,8 +51,8 @@ class CycleInputs:
     p_rail_Pa: np.ndarray
     p_exh_Pa: np.ndarray
     T_wall_K: np.ndarray
-    T_residual_K: np.ndarray
     misfire: np.ndarray  # bool: no combustion
+    T_residual_K: np.ndarray | None = None  # first guess of the residual's temperature (None: residual_guess_K)
 
 
 @dataclass
@@ -62,7 +66,10 @@ class CycleSolution:
     R_J_per_kg_K: np.ndarray
     mass_air_kg: np.ndarray
     mass_egr_kg: np.ndarray
-    mass_residual_kg: np.ndarray
+    mass_residual_kg: np.ndarray  # gas at EVC: p_evc V_evc / (R_residual T_residual)
+    T_residual_K: np.ndarray  # the residual at EVC: the previous exhaust stroke's end state, isentropically to p_evc
+    R_residual_J_per_kg_K: np.ndarray
+    p_evc_Pa: np.ndarray  # the pressure at EVC (evc_deg - 720, in this cycle's gas exchange) the trace shows
     mass_fuel_kg: np.ndarray
     mass_trapped_kg: np.ndarray  # after combustion: air + EGR + residual + fuel
     lambda_: np.ndarray
@@ -105,14 +112,6 @@ def volumetric_efficiency(engine: Engine, speed_rpm, p_exh_over_p_int):
     return h.ve_scale * (1.0 - 0.35 * z**2) * (1.0 - 0.04 * (np.clip(p_exh_over_p_int, 0.5, 3.0) - 1.0))
 
 
-def residual_fraction(speed_rpm, p_exh_over_p_int, compression_ratio):
-    """Residual gas mass fraction of the trapped charge (a few %): rises with back-pressure.
-
-    ``speed_rpm`` is the cell-equivalent speed (same mean piston speed)."""
-    return np.clip(1.45 / compression_ratio * np.clip(p_exh_over_p_int, 0.3, 3.0) ** 0.7
-                   * (1500.0 / np.maximum(speed_rpm, 400.0)) ** 0.15 * 0.35, 0.005, 0.2)
-
-
 @dataclass
 class Charge:
     """Gas trapped per cylinder and cycle at IVC, kg (arrays)."""
@@ -127,15 +126,56 @@ class Charge:
         return self.charge_kg + self.residual_kg
 
 
-def trapped_charge(engine: Engine, speed_rpm, p_int_Pa, T_int_K, p_exh_Pa, egr_fraction) -> Charge:
-    """Speed-density with the engine's hidden volumetric efficiency, EGR and residual gas."""
+def trapped_charge(engine: Engine, speed_rpm, p_int_Pa, T_int_K, p_exh_Pa, egr_fraction, residual_kg=0.0) -> Charge:
+    """Speed-density with the engine's hidden volumetric efficiency and EGR; ``residual_kg`` the gas the previous
+    exhaust stroke left (``solve_cycles`` computes it; the meters' callers need only the air)."""
     g = engine.geometry
     ratio = p_exh_Pa / p_int_Pa
     rho_int = p_int_Pa / (gas.R_AIR_J_PER_KG_K * T_int_K)
     charge = volumetric_efficiency(engine, speed_rpm, ratio) * rho_int * g.swept_volume_m3
-    x_r = residual_fraction(speed_rpm / g.speed_scale, ratio, g.compression_ratio)
     egr = charge * egr_fraction
-    return Charge(charge, charge - egr, egr, charge * x_r / (1.0 - x_r))
+    return Charge(charge, charge - egr, egr, np.broadcast_to(np.asarray(residual_kg, dtype=float), np.shape(charge)))
+
+
+def gas_exchange_pressure_Pa(engine: Engine, speed_rpm, p_int_Pa, p_exh_Pa, theta_deg):
+    """Cylinder pressure of the gas-exchange strokes before the blend to IVC (which starts at BDC, -180), (B, n):
+    from the mean of the manifolds at the gas-exchange TDC (-360) to the intake pressure, less its drop with the
+    piston's speed, over the valve overlap (to 20 deg past EVC)."""
+    g = engine.geometry
+    th = np.asarray(theta_deg, dtype=float)
+    n_cell = np.asarray(speed_rpm) / g.speed_scale
+    dV = slider_crank.cylinder_volume_derivative_m3_per_deg(th, g.bore_m, g.stroke_m, g.conrod_m)
+    dV_max = np.abs(slider_crank.cylinder_volume_derivative_m3_per_deg(
+        np.arange(-360.0, -180.0 + 1e-9, COARSE_STEP_DEG), g.bore_m, g.stroke_m, g.conrod_m)).max()
+    intake_drop = 0.03 * (n_cell / 2000.0) ** 2
+    p_intake = p_int_Pa[:, None] * (1.0 - intake_drop[:, None] * np.clip(dV / dV_max, 0.0, None))
+    overlap_deg = max(g.evc_deg - 360.0, 0.0) + 20.0
+    w_overlap = _smoothstep((th + 360.0) / overlap_deg)[None, :]
+    p_start = 0.5 * (p_int_Pa + p_exh_Pa)[:, None]
+    return p_start + (p_intake - p_start) * w_overlap
+
+
+def previous_cycle_index(cylinder, B: int) -> np.ndarray:
+    """Index of the previous cycle of the same cylinder in a batch in time order (a cylinder's first: itself)."""
+    own = np.arange(B)
+    if cylinder is None:
+        return own
+    cyl = np.asarray(cylinder)
+    order = np.lexsort((own, cyl))
+    same = np.zeros(B, dtype=bool)
+    same[1:] = cyl[order][1:] == cyl[order][:-1]
+    prev = np.empty(B, dtype=int)
+    prev[order] = np.where(same, np.concatenate([order[:1], order[:-1]]), order)
+    return prev
+
+
+def residual_at_evc(T_end_K, p_end_Pa, y_end, p_evc_Pa):
+    """The gas an exhaust stroke leaves at EVC: its end state at the gas-exchange TDC (+360: T, p, burned share)
+    taken isentropically to the pressure at EVC, dlnT = (R/c_p) dlnp over the few degrees of the overlap.
+    Returns (T, R)."""
+    R = gas.gas_constant_J_per_kg_K(y_end)
+    cp = gas.cp_mixture_J_per_kg_K(T_end_K, y_end)
+    return T_end_K * (p_evc_Pa / p_end_Pa) ** (R / cp), R
 
 
 def woschni_h_W_per_m2_K(p_Pa, T_K, mean_piston_speed_m_s, p_motored_Pa, ref, bore_m, swept_m3, scale):
@@ -150,16 +190,57 @@ def woschni_h_W_per_m2_K(p_Pa, T_K, mean_piston_speed_m_s, p_motored_Pa, ref, bo
     return (scale * 3.26 * bore_m**-0.2) * np.exp(log_terms)
 
 
-def solve_cycles(engine: Engine, x: CycleInputs, heat_loss: bool = True) -> CycleSolution:
+def solve_cycles(engine: Engine, x: CycleInputs, heat_loss: bool = True, cylinder=None) -> CycleSolution:
     """Solve a batch of cycles on the coarse crank-angle grid -360..360 deg.
+
+    The residual gas of a cycle is what the previous exhaust stroke of the same cylinder left at EVC (``cylinder``:
+    the batch's cylinder per cycle, in time order; None: every cycle its own previous one, a steady state; a
+    cylinder's first cycle in the batch uses its own): m_res = p_evc V_evc / (R T) with p_evc the pressure this
+    cycle's trace shows at EVC and T, R from that stroke's end state (:func:`residual_at_evc`). In a vectorised
+    batch this is a fixed point, solved in one step: a pre-pass on a 2 deg grid (the residual at
+    ``T_residual_K``, or :func:`residual_guess_K`) gives each cycle's exhaust-stroke end state; shifted by one
+    cycle per cylinder it is the residual of the full solve (within a few tenths of a percent of the full solve's
+    own end state: the pre-pass's grid and its guessed residual).
 
     ``heat_loss=False`` removes the wall heat transfer (for closed-form checks).
     """
     g = engine.geometry
+    B = x.speed_rpm.shape[0]
+    evc_deg = g.evc_deg - 720.0  # the previous cycle's EVC, in this cycle's gas exchange
+    V_evc = float(slider_crank.cylinder_volume_m3(evc_deg, g.bore_m, g.stroke_m, g.conrod_m, g.compression_ratio))
+    p_evc = gas_exchange_pressure_Pa(engine, x.speed_rpm, x.p_int_Pa, x.p_exh_Pa, np.array([evc_deg]))[:, 0]
+    prev = previous_cycle_index(cylinder, B)
+    ch = trapped_charge(engine, x.speed_rpm, x.p_int_Pa, x.T_int_K, x.p_exh_Pa, x.egr_fraction)
+    with np.errstate(divide="ignore"):
+        lam = np.where(x.fuel_kg > 0.0, ch.air_kg / (x.fuel_kg * gas.AF_STOICH), np.inf)
+    # the pre-pass's residual: a guess from the previous cycle's fuel and charge
+    y_guess = gas.burned_fraction_from_lambda(np.where(x.misfire, np.inf, lam))[prev]
+    T_guess = (residual_guess_K(x.T_int_K, x.fuel_kg * ~x.misfire, ch.charge_kg)[prev] if x.T_residual_K is None
+               else np.asarray(x.T_residual_K, dtype=float))
+    pre = _solve(engine, x, heat_loss, PREPASS_STEP_DEG, _N_PREPASS_ITERATIONS, p_evc, V_evc, T_guess,
+                 y_guess, full=False)
+    T_res, _ = residual_at_evc(pre["T_end"][prev], pre["p_end"][prev], pre["y_end"][prev], p_evc)
+    return _solve(engine, x, heat_loss, COARSE_STEP_DEG, _N_ITERATIONS, p_evc, V_evc, T_res, pre["y_end"][prev],
+                  full=True)
+
+
+def residual_guess_K(T_int_K, fuel_kg, charge_kg):
+    """The pre-pass's residual temperature: the intake's plus 27 % of the heat of the fuel in the charge (the share
+    the exhaust stroke's end keeps on this simulator, 0.27-0.30 from idle to full load; a guess off by 250 K moves
+    the residual by about 1 %)."""
+    return T_int_K + 30.0 + 0.27 * COMBUSTION_EFFICIENCY * LHV_J_PER_KG * fuel_kg / (1150.0 * charge_kg)
+
+
+def _solve(engine: Engine, x: CycleInputs, heat_loss: bool, step_deg: float, n_iterations: int, p_evc, V_evc: float,
+           T_res, y_res, full: bool):
+    """One solve on a ``step_deg`` grid with the residual at EVC given (p_evc, V_evc, T_res, burned share y_res).
+
+    ``full=False`` (the residual's pre-pass): only the exhaust stroke's end state, a dict T_end, p_end, y_end."""
+    g = engine.geometry
     h = engine.hidden
     wall_scale = h.woschni_scale if heat_loss else 0.0
     B = x.speed_rpm.shape[0]
-    theta = np.arange(-360.0, 360.0 + 1e-9, COARSE_STEP_DEG)
+    theta = np.linspace(-360.0, 360.0, int(round(720.0 / step_deg)) + 1)
     V = slider_crank.cylinder_volume_m3(theta, g.bore_m, g.stroke_m, g.conrod_m, g.compression_ratio)
     area = slider_crank.chamber_wall_area_m2(theta, g.bore_m, g.stroke_m, g.conrod_m, g.compression_ratio, 1.15)
     Vd = g.swept_volume_m3
@@ -170,21 +251,24 @@ def solve_cycles(engine: Engine, x: CycleInputs, heat_loss: bool = True) -> Cycl
     size = g.unit_size
     time_scale = 1.0 / g.speed_scale  # mixing and blow-down times: in proportion to the stroke at equal piston speed
 
-    # --- trapped mass and composition
-    ch = trapped_charge(engine, n, x.p_int_Pa, x.T_int_K, x.p_exh_Pa, x.egr_fraction)
+    # --- trapped mass and composition: the charge and the residual the previous exhaust stroke left at EVC
+    R_res = gas.gas_constant_J_per_kg_K(y_res)
+    residual = p_evc * V_evc / (R_res * T_res)
+    ch = trapped_charge(engine, n, x.p_int_Pa, x.T_int_K, x.p_exh_Pa, x.egr_fraction, residual)
     m_charge, m_air, m_egr, m_res, m_ivc = ch.charge_kg, ch.air_kg, ch.egr_kg, ch.residual_kg, ch.ivc_kg
     fuel = x.fuel_kg
     with np.errstate(divide="ignore"):
         lam = np.where(fuel > 0.0, m_air / (fuel * gas.AF_STOICH), np.inf)
     y_exh = gas.burned_fraction_from_lambda(lam)
-    y_0 = (m_egr + m_res) / m_ivc * y_exh
+    y_0 = (m_egr * y_exh + m_res * y_res) / m_ivc
     burns = (~x.misfire) & (fuel > 0.0)
 
     # temperature at IVC: adiabatic mixing of charge and residual, plus wall heating
-    T_ivc = (m_charge * x.T_int_K + m_res * x.T_residual_K) / m_ivc + 12.0
-    i_ivc = int(round((g.ivc_deg + 360.0) / COARSE_STEP_DEG))
-    i_evo = int(round((g.evo_deg + 360.0) / COARSE_STEP_DEG))
-    i_bdc = int(round((180.0 + 360.0) / COARSE_STEP_DEG))
+    T_ivc = (m_charge * x.T_int_K + m_res * T_res) / m_ivc + 12.0
+    i_ivc = int(round((g.ivc_deg + 360.0) / step_deg))
+    i_evo = int(round((g.evo_deg + 360.0) / step_deg))
+    i_bdc = int(round((180.0 + 360.0) / step_deg))
+    i_tdc = int(round(360.0 / step_deg))
     ivc_deg, evo_deg = theta[i_ivc], theta[i_evo]  # the valve events on the grid
     R0 = gas.gas_constant_J_per_kg_K(y_0)
     p_ivc = m_ivc * R0 * T_ivc / V[i_ivc]
@@ -196,8 +280,8 @@ def solve_cycles(engine: Engine, x: CycleInputs, heat_loss: bool = True) -> Cycl
     lnV = np.log(Vc)
     # ignition delay from the motored state at TDC (Wolfer-type), deg
     gamma_c = 1.36
-    p_tdc_mot = p_ivc * (Vc[0] / V[720]) ** gamma_c
-    T_tdc_mot = T_ivc * (Vc[0] / V[720]) ** (gamma_c - 1.0)
+    p_tdc_mot = p_ivc * (Vc[0] / V[i_tdc]) ** gamma_c
+    T_tdc_mot = T_ivc * (Vc[0] / V[i_tdc]) ** (gamma_c - 1.0)
     id_ms = (h.ignition_delay_ms * (p_tdc_mot / 60e5) ** -1.02 * np.exp(3800.0 * (1.0 / T_tdc_mot - 1.0 / 900.0))
              * (1.0 + 1.2 * x.egr_fraction) * (100e6 / np.maximum(x.p_rail_Pa, 20e6)) ** 0.15)
     soc = x.soi_deg + id_ms * 1e-3 * deg_per_s
@@ -220,7 +304,7 @@ def solve_cycles(engine: Engine, x: CycleInputs, heat_loss: bool = True) -> Cycl
     T = T_ivc[:, None] * (Vc[0] / Vc) ** (gamma_c - 1.0)
     p = p_mot
     dt_per_deg = 1.0 / deg_per_s
-    for _ in range(_N_ITERATIONS):
+    for _ in range(n_iterations):
         cv = gas.cv_mixture_J_per_kg_K(T, y_b)
         gam = 1.0 + R / cv
         hw = woschni_h_W_per_m2_K(p, T, piston_speed, p_mot, ref, g.bore_m, Vd, wall_scale)
@@ -231,6 +315,42 @@ def solve_cycles(engine: Engine, x: CycleInputs, heat_loss: bool = True) -> Cycl
         dQnet = np.gradient(Q - Qw, th, axis=-1)
         p = np.exp(-A) * (p_ivc[:, None] + _cumtrapz(src * dQnet, th))
         T = p * Vc / (mass * R)
+
+    # blow-down after EVO towards the exhaust-port pressure
+    p_evo = p[:, i_evo - i_ivc]
+    T_evo = T[:, i_evo - i_ivc]
+    p_port = x.p_exh_Pa * (1.0 + 0.06 * (n_cell / 2000.0) ** 2)
+    rad = np.deg2rad(theta)
+    pulsation = 1.0 + 0.04 * np.sin(2.0 * rad + 0.7)
+    t_bd = 1.3e-3 * time_scale * np.clip(p_evo / p_port, 1.0, None) ** 0.3
+    dtheta_bd = t_bd * deg_per_s
+    post = theta >= evo_deg
+    V_post = V[post]
+    p_closed = np.empty((B, post.sum()))
+    k_closed = (i_bdc - i_evo) + 1
+    p_closed[:, :k_closed] = p[:, i_evo - i_ivc :]
+    # past BDC the rising piston would compress what is left
+    p_closed[:, k_closed:] = p[:, -1:] * (V[i_bdc] / V_post[k_closed:]) ** 1.3
+    decay = np.exp(-(((theta[post] - evo_deg)[None, :]) / dtheta_bd[:, None]) ** 2)
+    p_exh_line = p_port[:, None] * pulsation[post][None, :]
+    P_post = p_exh_line + (p_closed - p_exh_line) * decay
+
+    # gas left in the cylinder after EVO: dlnT = (R/c_p) dlnp - hA R (T - Tw) dt / (p V c_p)
+    y_end = np.where(burns, y_exh, y_0)
+    y_post = np.broadcast_to(y_end[:, None], (B, post.sum()))
+    R_post = gas.gas_constant_J_per_kg_K(y_post)
+    lnp = np.log(P_post)
+    th_post = theta[post]
+    T_post = T_evo[:, None] * np.exp((R_post / gas.cp_mixture_J_per_kg_K(T_evo[:, None], y_post)) * (lnp - lnp[:, :1]))
+    A_post = area[post]
+    for _ in range(2):
+        cp = gas.cp_mixture_J_per_kg_K(T_post, y_post)
+        hw = woschni_h_W_per_m2_K(P_post, T_post, piston_speed, P_post, ref, g.bore_m, Vd, wall_scale)
+        loss = hw * A_post * R_post * (T_post - x.T_wall_K[:, None]) * dt_per_deg[:, None] / (P_post * V_post * cp)
+        dlnT = (R_post / cp) * np.gradient(lnp, th_post, axis=-1) - loss
+        T_post = T_evo[:, None] * np.exp(_cumtrapz(dlnT, th_post))
+    if not full:  # the residual's pre-pass: the exhaust stroke's end state at the gas-exchange TDC
+        return {"T_end": T_post[:, -1], "p_end": P_post[:, -1], "y_end": y_end}
 
     # rate of pressure rise from the premixed burn, bar/deg (the acoustic excitation)
     dq_p = np.gradient((COMBUSTION_EFFICIENCY * LHV_J_PER_KG * fuel * beta)[:, None] * xb_p, th, axis=-1)
@@ -250,44 +370,11 @@ def solve_cycles(engine: Engine, x: CycleInputs, heat_loss: bool = True) -> Cycl
     G[:, i_ivc : i_bdc + 1] = gam
     RR[:, i_ivc : i_bdc + 1] = R
     DIFF[:, i_ivc : i_bdc + 1] = diffusion_rate
-
-    # blow-down after EVO towards the exhaust-port pressure
-    p_evo = p[:, i_evo - i_ivc]
-    T_evo = T[:, i_evo - i_ivc]
-    p_port = x.p_exh_Pa * (1.0 + 0.06 * (n_cell / 2000.0) ** 2)
-    rad = np.deg2rad(theta)
-    pulsation = 1.0 + 0.04 * np.sin(2.0 * rad + 0.7)
-    t_bd = 1.3e-3 * time_scale * np.clip(p_evo / p_port, 1.0, None) ** 0.3
-    dtheta_bd = t_bd * deg_per_s
-    post = theta >= evo_deg
-    V_post = V[post]
-    p_closed = np.empty((B, post.sum()))
-    k_closed = (i_bdc - i_evo) + 1
-    p_closed[:, :k_closed] = p[:, i_evo - i_ivc :]
-    # past BDC the rising piston would compress what is left
-    p_closed[:, k_closed:] = p[:, -1:] * (V[i_bdc] / V_post[k_closed:]) ** 1.3
-    decay = np.exp(-(((theta[post] - evo_deg)[None, :]) / dtheta_bd[:, None]) ** 2)
-    p_exh_line = p_port[:, None] * pulsation[post][None, :]
-    P[:, post] = p_exh_line + (p_closed - p_exh_line) * decay
-
-    # gas left in the cylinder after EVO: dlnT = (R/c_p) dlnp - hA R (T - Tw) dt / (p V c_p)
-    y_end = np.where(burns, y_exh, y_0)
-    y_post = np.broadcast_to(y_end[:, None], (B, post.sum()))
-    R_post = gas.gas_constant_J_per_kg_K(y_post)
-    lnp = np.log(P[:, post])
-    th_post = theta[post]
-    T_post = T_evo[:, None] * np.exp((R_post / gas.cp_mixture_J_per_kg_K(T_evo[:, None], y_post)) * (lnp - lnp[:, :1]))
-    A_post = area[post]
-    for _ in range(2):
-        cp = gas.cp_mixture_J_per_kg_K(T_post, y_post)
-        hw = woschni_h_W_per_m2_K(P[:, post], T_post, piston_speed, P[:, post], ref, g.bore_m, Vd, wall_scale)
-        loss = hw * A_post * R_post * (T_post - x.T_wall_K[:, None]) * dt_per_deg[:, None] / (P[:, post] * V_post * cp)
-        dlnT = (R_post / cp) * np.gradient(lnp, th_post, axis=-1) - loss
-        T_post = T_evo[:, None] * np.exp(_cumtrapz(dlnT, th_post))
+    P[:, post] = P_post
     TT[:, post] = T_post
     G[:, post] = 1.0 + R_post / gas.cv_mixture_J_per_kg_K(T_post, y_post)
     RR[:, post] = R_post
-    m_post = P[:, post] * V_post / (R_post * T_post)
+    m_post = P_post * V_post / (R_post * T_post)
     win = (th_post >= 250.0) & (th_post <= 300.0)
     T_exh_cyl = T_post[:, win].mean(axis=-1)
     dm_out = np.clip(-np.diff(m_post, axis=-1), 0.0, None)
@@ -298,14 +385,7 @@ def solve_cycles(engine: Engine, x: CycleInputs, heat_loss: bool = True) -> Cycl
     # gas exchange: intake stroke after the overlap, then up to IVC
     pre = theta < ivc_deg
     th_pre = theta[pre]
-    dV = slider_crank.cylinder_volume_derivative_m3_per_deg(th_pre, g.bore_m, g.stroke_m, g.conrod_m)
-    intake_drop = 0.03 * (n_cell / 2000.0) ** 2
-    p_intake = x.p_int_Pa[:, None] * (1.0 - intake_drop[:, None] * np.clip(dV / np.abs(dV).max(), 0.0, None))
-    # the valve overlap: from the mean of the manifolds at the gas-exchange TDC to the intake, 20 deg past EVC
-    overlap_deg = max(g.evc_deg - 360.0, 0.0) + 20.0
-    w_overlap = _smoothstep((th_pre + 360.0) / overlap_deg)[None, :]
-    p_start = 0.5 * (x.p_int_Pa + x.p_exh_Pa)[:, None]
-    p_gx = p_start + (p_intake - p_start) * w_overlap
+    p_gx = gas_exchange_pressure_Pa(engine, n, x.p_int_Pa, x.p_exh_Pa, th_pre)  # at EVC: p_evc
     w_ivc = _smoothstep((th_pre + 180.0) / (ivc_deg + 180.0))[None, :]
     p_gx = p_gx + (p_ivc[:, None] - p_gx) * w_ivc
     P[:, pre] = p_gx
@@ -321,7 +401,8 @@ def solve_cycles(engine: Engine, x: CycleInputs, heat_loss: bool = True) -> Cycl
 
     return CycleSolution(
         theta_deg=theta, p_Pa=P, T_K=TT, gamma=G, R_J_per_kg_K=RR,
-        mass_air_kg=m_air, mass_egr_kg=m_egr, mass_residual_kg=m_res, mass_fuel_kg=fuel,
+        mass_air_kg=m_air, mass_egr_kg=m_egr, mass_residual_kg=m_res, T_residual_K=np.asarray(T_res, dtype=float),
+        R_residual_J_per_kg_K=R_res, p_evc_Pa=p_evc, mass_fuel_kg=fuel,
         mass_trapped_kg=mass[:, i_evo - i_ivc], lambda_=lam, soc_deg=np.where(burns, soc, np.nan),
         T_evo_K=T_evo, R_evo_J_per_kg_K=R[:, i_evo - i_ivc], T_exh_cyl_K=T_exh_cyl, T_exh_massavg_K=T_massavg, mass_exhausted_kg=m_out,
         imep_Pa=imep, premixed_rise_bar_per_deg=premixed_rise, diffusion_rate=DIFF,

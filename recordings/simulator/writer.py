@@ -130,7 +130,7 @@ def _segment_physics(task: dict) -> dict:
     for lo in range(0, B, PHYSICS_BATCH):
         sl = slice(lo, min(B, lo + PHYSICS_BATCH))
         inputs = CycleInputs(**{k: v[sl] for k, v in x.items()})
-        sol = solve_cycles(engine, inputs)
+        sol = solve_cycles(engine, inputs, cylinder=task["cylinder"][sl])  # the residual: each cylinder's previous cycle
         trace, extras = synthesize(engine, sol, inputs.speed_rpm, task["cylinder"][sl], task["offset_bar"][sl], rng,
                                    layout, task["spike_rate"], task["noise_seed"])
         part = {
@@ -138,6 +138,7 @@ def _segment_physics(task: dict) -> dict:
             "mass_true_kg": sol.mass_trapped_kg, "t_evo_true_K": sol.T_evo_K, "r_evo_J_per_kg_K": sol.R_evo_J_per_kg_K, "t_exh_cyl_true_K": sol.T_exh_cyl_K,
             "t_exh_massavg_true_K": sol.T_exh_massavg_K, "mass_exhausted_kg": sol.mass_exhausted_kg,
             "mass_air_kg": sol.mass_air_kg, "mass_egr_kg": sol.mass_egr_kg, "mass_residual_kg": sol.mass_residual_kg,
+            "t_residual_true_K": sol.T_residual_K,
             "mass_fuel_kg": sol.mass_fuel_kg, "lambda": sol.lambda_, "imep_Pa": sol.imep_Pa, "soc_deg": sol.soc_deg,
             "excitation_bar": extras.excitation_bar, "amplitude_window_bar": extras.amplitude_window_bar,
             "poorly_excited": extras.poorly_excited, "spikes": extras.spikes, "f10_mid_Hz": extras.f10_mid_Hz,
@@ -198,8 +199,8 @@ def _can_schedule(duration_s: float, rng: np.random.Generator, faults: FaultSet,
 
 # ---------------------------------------------------------------- the recording
 TRUTH_FROM_PHYSICS = ("mass_true_kg", "t_evo_true_K", "r_evo_J_per_kg_K", "t_exh_cyl_true_K", "t_exh_massavg_true_K",
-                      "mass_exhausted_kg", "mass_air_kg", "mass_egr_kg", "mass_residual_kg", "mass_fuel_kg",
-                      "lambda", "soc_deg", "excitation_bar", "amplitude_window_bar", "poorly_excited", "spikes",
+                      "mass_exhausted_kg", "mass_air_kg", "mass_egr_kg", "mass_residual_kg", "t_residual_true_K",
+                      "mass_fuel_kg", "lambda", "soc_deg", "excitation_bar", "amplitude_window_bar", "poorly_excited", "spikes",
                       "f10_mid_Hz")
 SERIES_FROM_EXHAUST = ("t_turbine_true_K", "t_turbine_thermocouple_K", "mdot_exh_true_kg_s", "t_exp_true_K",
                        "t_wall2_true_K", "t_st_true_K", "t_housing_true_K")
@@ -380,7 +381,6 @@ class _Recording:
             "soi_deg": plant.soi_deg[idx] + self.jitter_soi[sl], "p_rail_Pa": plant.p_rail_Pa[idx],
             "p_exh_Pa": plant.p_exh_Pa[idx],
             "T_wall_K": plant.T_coolant_K[idx] + 60.0 + 4.0 * load,
-            "T_residual_K": 620.0 + 18.0 * load,
             "misfire": self.misfire[sl],
         }
         return {"engine": self.opt.engine, "geometry": self.engine.geometry, "layout": self.layout,
