@@ -421,3 +421,16 @@ def test_heat_loss_depends_on_speed_and_load_in_no_bilinear_way():
     resid = ks - X @ coef
     assert ks.max() / ks.min() > 1.15
     assert np.sqrt(np.mean(resid**2)) / ks.mean() > 0.002
+
+
+def test_the_exhausted_mass_is_the_net_outflow():
+    """Mass balance of the exhaust event: what leaves EVO..360 is the trapped mass less what the cylinder still holds at
+    the gas-exchange TDC (p V / (R T) there), fired or motored; the port's pulsation pushing gas back and out again
+    does not count twice (it did: 1.15 x the trapped mass on motored WLTP cycles)."""
+    g = ENGINE.geometry
+    for misfire in (False, True):
+        sol = solve_cycles(ENGINE, inputs(B=4, misfire=misfire))
+        V_end = geometry.cylinder_volume_m3(np.array([360.0]), g.bore_m, g.stroke_m, g.conrod_m, g.compression_ratio)[0]
+        m_end = sol.p_Pa[:, -1] * V_end / (sol.R_J_per_kg_K[:, -1] * sol.T_K[:, -1])
+        np.testing.assert_allclose(sol.mass_exhausted_kg, sol.mass_trapped_kg - m_end, rtol=1e-9)
+        assert ((sol.mass_exhausted_kg > 0.8 * sol.mass_trapped_kg) & (sol.mass_exhausted_kg < sol.mass_trapped_kg)).all()

@@ -379,8 +379,10 @@ def _solve(engine: Engine, x: CycleInputs, heat_loss: bool, step_deg: float, n_i
     T_exh_cyl = T_post[:, win].mean(axis=-1)
     dm_out = np.clip(-np.diff(m_post, axis=-1), 0.0, None)
     T_mid = 0.5 * (T_post[:, 1:] + T_post[:, :-1])
-    m_out = dm_out.sum(axis=-1)
-    T_massavg = (dm_out * T_mid).sum(axis=-1) / np.maximum(m_out, 1e-12)
+    # the temperature of the gas that leaves, weighted by its outflow; the mass, net: the port's pulsation pushes
+    # some gas back in and out again, and counting only the outflow counted it twice (15 % too much on motored cycles)
+    T_massavg = (dm_out * T_mid).sum(axis=-1) / np.maximum(dm_out.sum(axis=-1), 1e-12)
+    m_out = np.clip(m_post[:, 0] - m_post[:, -1], 0.0, None)
 
     # gas exchange: intake stroke after the overlap, then up to IVC
     pre = theta < ivc_deg
