@@ -5,7 +5,7 @@ import json
 import numpy as np
 import polars as pl
 import pytest
-from exhaust_truth import estimator_series, exhaust_truth
+from exhaust_truth import estimator_series, exhaust_truth, exhaust_truth_wltp
 from scipy.interpolate import RegularGridInterpolator
 from typer.testing import CliRunner
 
@@ -22,10 +22,12 @@ from stages.physics.maps import (
 )
 from stages.physics.thermal import (
     ThermalConstants,
+    cold_start,
     criteria,
     ekf_k_w1_scale,
     identify,
     predict,
+    time_step_s,
     window_means,
 )
 
@@ -184,6 +186,61 @@ def test_identified_model_fits_its_own_recording_better_than_a_held_out_one(iden
     own = criteria(s["t_s"], s["t_measured_K"], out["t_sensor_K"])
     assert own["correlation"] > 0.995
     assert own["mae_K"] <= held_out_errors(ident, held_out)["transient_mae_K"] + 0.5
+
+
+# ---------------------------------------------------------------- a shortened cold-start WLTP
+WLTP_S, COLD_START_S = 600.0, 300.0
+WLTP_CORRELATION = 0.99  # measured 0.998; the warm look-up table 0.83 over 600 s, 0.92 over the first 300 s, a constant 0
+
+
+@pytest.fixture(scope="module")
+def cold_wltp(identified):
+    """The identified model (fitted on the warm map points and steps of the same engine) on the first 600 s of a
+    cold-start WLTC of that engine (seed 11: no other test's), with the eq. 15 look-up table of its steady windows."""
+    engine, s_fit, windows, ident = identified
+    _, truth = exhaust_truth_wltp("thermal-test-engine", seed=11, duration_s=WLTP_S)
+    s = estimator_series(truth)
+    out = predict(s, ident.constants)
+    # the look-up table (eq. 15) identified on the same steady windows, ambient for T_int (no intake thermocouple
+    # here), seen through the identified thermocouple lag like the model: the trivial model the thresholds must beat
+    m = window_means({"t_s": s_fit["t_s"], "dT": s_fit["t_measured_K"] - s_fit["t_amb_K"], "n": s_fit["speed_rpm"],
+                      "load": s_fit["load_bar"]}, windows, ("dT", "n", "load"))
+    table = fit_map(SPEEDS, LOADS, m["n"], m["load"], m["dT"], smoothing=1.0)
+    c = ident.constants
+    tau = ex.thermocouple_tau_s(c.tau_s, s["mdot_exh_kg_s"], c.tau_flow_exponent)
+    lut = ex.first_order_sensor_K(s["t_amb_K"] + table(s["speed_rpm"], s["load_bar"]), tau, time_step_s(s["t_s"]),
+                                  s["t_measured_K"][0])
+    return truth, s, out, lut, c
+
+
+def _wltp_figures(s, model, lut, until_s):
+    sel = s["t_s"] < until_s
+    t, meas = s["t_s"][sel], s["t_measured_K"][sel]
+    return criteria(t, meas, model[sel]), criteria(t, meas, lut[sel]), t.size * time_step_s(t)
+
+
+@pytest.mark.parametrize("until_s", [WLTP_S, COLD_START_S], ids=["600s", "first-300s"])
+def test_identified_model_follows_the_thermocouple_through_a_cold_start_wltp(cold_wltp, until_s):
+    """A cold start (coolant, walls, housing and thermocouple at ambient; the model's states from the recording:
+    :func:`cold_start`, the first reading) the identification never saw, driven by the WLTC's speed and BMEP with
+    fuel cuts in overrun. Against the thermocouple, over 600 s and over the first 300 s alone (the warm-up, where a
+    WLTP is won or lost; judged like the rest): MAE within the first paper's WLTP 9.62 K, correlation >= 0.99, and
+    IAE / duration = MAE (within 1 %).
+
+    Measured 2026-12 (seeds 11-13 alike): MAE 5.9 K over 600 s, 5.2 K over the first 300 s; correlation 0.998 both
+    (the warm look-up table: MAE 65 K and 84 K, correlation 0.83 and 0.92). The model reads below the thermocouple
+    all along: by 10.6 K in the first minute, then 2.8-5 K in minutes 2-6 and 6.5-7.9 K in minutes 7-10. Its gas
+    is 6-44 K below the true gas and its wall 28-85 K above the true manifold wall: calibrated on a thermocouple
+    that reads low by radiation and lag (56 K in the first minute against cold walls, +4 to -24 K per minute after),
+    eq. 9-13's single wall node stands for the runners, collector and a housing that warms over many minutes."""
+    truth, s, out, lut, c = cold_wltp
+    assert cold_start(s, c.cold_soak_K)  # the recording says cold: the model starts from it
+    model, table, duration = _wltp_figures(s, out["t_sensor_K"], lut, until_s)
+    assert model["mae_K"] <= PAPER_WLTP_MAE_K
+    assert model["correlation"] >= WLTP_CORRELATION
+    assert model["iae_K_s"] / duration == pytest.approx(model["mae_K"], rel=0.01)
+    # the thresholds mean something: the trivial model misses them
+    assert table["mae_K"] > PAPER_WLTP_MAE_K and table["correlation"] < WLTP_CORRELATION
 
 
 def test_ekf_follows_a_slow_change_of_the_runner_heat_transfer(identified):
