@@ -31,7 +31,7 @@ from google.protobuf.message import DecodeError
 from . import can as can_decode
 from . import contract, wire
 from .errors import DbcError, IngestError, MissingChannel, NotAnMcapFile, SchemaMismatch
-from .scan import DEFAULT_RECORD_LIMIT, BulkSink, Problem, ScanResult, scan
+from .scan import DEFAULT_RECORD_LIMIT, MAGIC, BulkSink, Problem, ScanResult, scan
 
 if TYPE_CHECKING:
     import cantools
@@ -510,7 +510,8 @@ class Recording:
     def _finish(self) -> None:
         if contract.PRESSURE_TOPIC not in {ch.topic for ch in self.scan.channels.values()}:
             if self.scan.truncated:
-                raise MissingChannel(self.name, contract.PRESSURE_TOPIC, f"the file is cut at byte {self.scan.bytes_read} "
+                cut = max(self.scan.bytes_read, len(MAGIC))  # the magic was read: a file of the magic alone ends at 8
+                raise MissingChannel(self.name, contract.PRESSURE_TOPIC, f"the file is cut at byte {cut} "
                                                                          "before its pressure channel is defined")
             raise MissingChannel(self.name, contract.PRESSURE_TOPIC, "the recording has no pressure channel "
                                                                      "(the contract requires it)")

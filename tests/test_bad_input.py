@@ -1,14 +1,16 @@
-"""A corpus of bad recordings through ``resotherm run`` in one batch beside a good one.
+"""A corpus of bad recordings through ``resotherm run``: each case alone, with its outcome pinned in ``EXPECTED``, and all
+of them in one batch beside a good one.
 
-Each bad file either fails alone (its own ``failed`` line, one ``error:`` line naming the file, the channel
-or stage and the problem, ``error.txt`` and no table in its folder) or, where the data can be recovered,
-is processed and says what was lost (``summary.json`` counts the problems, ``recording.json`` lists them).
-Never a traceback, never a lost good recording, exit status 1.
+Each bad file either fails alone (exit status 1, one ``error: <file>: <channel>: <what>`` line, ``error.txt`` and
+nothing else in its folder) or, where the data can be recovered, is processed (exit status 0, the full set of outputs)
+and says what was lost (``recording.json`` lists each problem with its channel, ``summary.json`` counts them).
+Never a traceback, never a lost good recording; the batch exits 1.
 """
 
 import json
-import sys
 import struct
+import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +26,52 @@ SAMPLE = ROOT / "recordings" / "samples" / "steady-2pt.mcap"
 MAGIC = b"\x89MCAP0\r\n"
 ENGINE = {"cylinders": "4", "bore_mm": "73.5", "stroke_mm": "88.3", "conrod_mm": "140.5", "compression_ratio": "17",
           "firing_order": "1-3-4-2", "evo_deg": "150", "ivc_deg": "-150"}
+
+PRESSURE, AUTOMATION, CAN = contract.PRESSURE_TOPIC, contract.AUTOMATION_TOPIC, contract.CAN_TOPIC
+# what a recording that was processed leaves in its folder (with --rrd none)
+FULL = {"blocks.parquet", "cycles.parquet", "manifest.json", "points.csv", "points.parquet", "recording.json", "report.html",
+        "summary.json", "temperatures.parquet", "windows.parquet"}
+FAILED_FILES = {"error.txt"}
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """What ``resotherm run <case>.mcap`` does. ``exit`` 1: failed, one ``error: <file>: <channel>: ...`` line holding
+    ``words``, only ``error.txt`` in the folder. ``exit`` 0: recovered, the full set, and a problem of ``kind`` on
+    ``channel`` whose detail holds ``words`` in ``recording.json`` (counted in ``summary.json``). ``{size}`` in a word:
+    the file's length in bytes. ``xfail``: today's outcome is wrong, why (strict: the fix makes the test pass)."""
+
+    exit: int
+    channel: str
+    words: tuple[str, ...]
+    kind: str | None = None
+    xfail: str | None = None
+
+
+CUT_BEFORE_CHANNEL = Outcome(1, PRESSURE, ("the file is cut at byte {size}", "before its pressure channel is defined"))
+NO_FOOTER = Outcome(0, "-", ("the file ends without a footer",), "truncated")
+CUT_CHUNK = Outcome(0, "-", ("record 0x06 of", "runs past the end of the file"), "truncated")
+EXPECTED: dict[str, Outcome] = {
+    "empty": Outcome(1, "-", ("the file is empty",)),
+    "wrong-magic": Outcome(1, "-", ("not an MCAP file", "bad magic")),
+    "only-header": CUT_BEFORE_CHANNEL,
+    # the small file: header, schema, channel, metadata (4 records) before its pressure channel; then every cut keeps
+    # the chunk of 8 blocks and loses only what follows it (indexes, summary, footer)
+    **{f"cut-record-{k:02d}": CUT_BEFORE_CHANNEL for k in range(4)},
+    **{f"cut-record-{k:02d}": NO_FOOTER for k in range(4, 19)},
+    **{f"cut-random-{k}": CUT_CHUNK for k in range(4)},
+    "crc-flipped": Outcome(0, "-", ("fails its CRC", "its messages are skipped"), "crc"),
+    "chunk-beyond-file": Outcome(0, "-", ("record 0x06 declares 1099511627776 bytes", "limit"), "corrupt"),
+    "unknown-compression": Outcome(0, "-", ("uses unknown compression 'xxxx'", "skipped"), "compression"),
+    "schema-other-encoding": Outcome(1, PRESSURE, ("message encoding 'ros2'", "the contract says 'protobuf'")),
+    "payload-not-protobuf": Outcome(0, PRESSURE, ("1 messages that do not parse", "skipped"), "unparsable"),
+    "automation-not-schema": Outcome(0, AUTOMATION, ("do not follow testpoint.schema.json", "skipped"), "invalid"),
+    "metadata-missing-key": Outcome(1, "metadata engine", ("the 'engine' metadata has no 'bore_mm'",)),
+    "inconsistent-samples": Outcome(0, PRESSURE, ("1 blocks", "do not span the 720 deg cycle", "skipped"), "bad-block-span"),
+    "nan-and-inf": Outcome(0, PRESSURE, ("8 blocks with NaN or infinite samples",), "non-finite"),
+    "dbc-not-parsing": Outcome(0, CAN, ("the attached testcell.dbc does not parse", "decoded with the contract's DBC"),
+                               "dbc-unparsable"),
+}
 
 
 def record_boundaries(data: bytes) -> list[int]:
@@ -81,10 +129,9 @@ def factory(path: Path, *, samples=None, n_samples=7200, pressure_encoding="prot
 
 
 @pytest.fixture(scope="module")
-def corpus(tmp_path_factory):
-    d = tmp_path_factory.mktemp("corpus")
-    inc = d / "incoming"
-    inc.mkdir()
+def cases(tmp_path_factory) -> dict[str, bytes]:
+    """The corpus: name -> the bytes of the file."""
+    d = tmp_path_factory.mktemp("cases")
     big = SAMPLE.read_bytes()
     small = factory(d / "small.mcap").read_bytes()
     cases: dict[str, bytes] = {
@@ -117,9 +164,18 @@ def corpus(tmp_path_factory):
     cases["nan-and-inf"] = factory(d / "g.mcap", samples=lambda i: np.where(np.arange(7200) % 997 == 0, np.nan if i % 2 else np.inf,
                                                                             1.0 + np.zeros(7200))).read_bytes()
     cases["dbc-not-parsing"] = factory(d / "h.mcap", dbc=b"BO_ this is ( not a DBC", can=True).read_bytes()
+    return cases
+
+
+@pytest.fixture(scope="module")
+def corpus(tmp_path_factory, cases):
+    """Every case and the good sample in one batch."""
+    d = tmp_path_factory.mktemp("corpus")
+    inc = d / "incoming"
+    inc.mkdir()
     for name, blob in cases.items():
         (inc / f"{name}.mcap").write_bytes(blob)
-    (inc / "good.mcap").write_bytes(big)
+    (inc / "good.mcap").write_bytes(SAMPLE.read_bytes())
     r = CliRunner().invoke(app, ["run", str(inc), "--out", str(d / "R"), "--no-cache", "--rrd", "none"])
     return d / "R", cases, r
 
@@ -130,39 +186,63 @@ def test_the_batch_goes_on_and_exits_1(corpus):
     assert "Traceback" not in r.output and "internal" not in r.stderr, r.stderr
     batch = json.loads((results / "batch.json").read_text())
     status = {x["stem"]: x["status"] for x in batch["recordings"]}
-    assert status["good"] == "ok" and (results / "good" / "cycles.parquet").exists()
+    assert status["good"] == "ok" and {p.name for p in (results / "good").iterdir()} == FULL
     assert set(status) == set(cases) | {"good"}
-
-
-def test_each_bad_file_fails_alone_or_says_what_was_lost(corpus):
-    results, cases, r = corpus
-    batch = json.loads((results / "batch.json").read_text())
+    # in a batch as alone: the failed ones fail, the others are processed, each with its one error line
+    assert {n for n, st in status.items() if st == "failed"} == {n for n, o in EXPECTED.items() if o.exit == 1}
     errors = [line for line in r.stderr.splitlines() if line.startswith("error:")]
-    outcome = {}
-    for rec in batch["recordings"]:
-        stem = rec["stem"]
-        if stem == "good":
-            continue
-        folder = results / stem
-        if rec["status"] == "failed":
-            mine = [e for e in errors if f"{stem}.mcap" in e]
-            assert len(mine) == 1, (stem, mine)
-            assert mine[0].startswith(f"error: {Path(rec['recording'])}: ")  # file, then channel or stage, then what
-            assert len(mine[0].split(": ")) >= 4, mine[0]
-            assert (folder / "error.txt").is_file() and not list(folder.glob("*.parquet"))
-            outcome[stem] = "failed"
-        else:
-            summary = json.loads((folder / "summary.json").read_text())
-            lost = json.loads((folder / "recording.json").read_text())["problems"]
-            assert summary["problems"] == len(lost)
-            outcome[stem] = "recovered" if lost else "clean"
-    # what must fail, and what must be recovered with a report of the loss
-    for name in ("empty", "wrong-magic", "only-header", "schema-other-encoding", "metadata-missing-key"):
-        assert outcome[name] == "failed", name
-    for name in ("crc-flipped", "cut-random-3", "automation-not-schema", "payload-not-protobuf", "dbc-not-parsing"):
-        assert outcome[name] == "recovered", (name, outcome[name])
-    assert all(outcome[n] != "clean" for n in cases if n.startswith("cut-record-"))
-    print({k: v for k, v in sorted(outcome.items())})
+    assert sorted(e.split(": ")[1] for e in errors) == sorted(str(results.parent / "incoming" / f"{n}.mcap")
+                                                              for n, o in EXPECTED.items() if o.exit == 1)
+
+
+def test_every_case_of_the_corpus_has_a_pinned_outcome(cases):
+    assert set(cases) == set(EXPECTED)
+
+
+def _params():
+    return [pytest.param(name, marks=pytest.mark.xfail(strict=True, reason=o.xfail)) if o.xfail else name
+            for name, o in EXPECTED.items()]
+
+
+@pytest.mark.parametrize("name", _params())
+def test_a_bad_file_alone_has_its_pinned_outcome(cases, name, tmp_path):
+    """``resotherm run`` on the file alone: the exit status, the key words of its error line (the file, the channel,
+    what is wrong) or of its recorded problem, and which files its folder holds afterwards."""
+    expected = EXPECTED[name]
+    path = tmp_path / f"{name}.mcap"
+    path.write_bytes(cases[name])
+    words = [w.format(size=len(cases[name])) for w in expected.words]
+    r = CliRunner().invoke(app, ["run", str(path), "--out", str(tmp_path / "R"), "--no-cache", "--rrd", "none", "--quiet"])
+    assert "Traceback" not in r.output and (r.exception is None or isinstance(r.exception, SystemExit)), r.output
+    assert r.exit_code == expected.exit, r.output
+    errors = [line for line in r.stderr.splitlines() if line.startswith("error:")]
+    folder = tmp_path / "R" / name
+    files = {p.name for p in folder.iterdir()}
+    if expected.exit == 1:
+        assert len(errors) == 1, errors
+        assert errors[0].startswith(f"error: {path}: {expected.channel}: "), errors[0]  # the file, the channel, then what
+        assert all(w in errors[0] for w in words), (errors[0], words)
+        assert files == FAILED_FILES, files  # no table, no summary: nothing half-written
+        assert errors[0].removeprefix("error: ") in (folder / "error.txt").read_text()
+    else:
+        assert errors == [], errors
+        assert files == FULL, files ^ FULL
+        problems = json.loads((folder / "recording.json").read_text())["problems"]
+        assert json.loads((folder / "summary.json").read_text())["problems"] == len(problems) >= 1
+        mine = [p for p in problems if p["kind"] == expected.kind and p["channel"] == expected.channel
+                and all(w in p["detail"] for w in words)]
+        assert mine, (expected, problems)
+
+
+@pytest.mark.xfail(strict=True, reason="a recovered recording prints only its 'ok ... -> folder' line: what was lost is in "
+                   "summary.json and recording.json, not on the console (runner/execute.py RecordingResult.line, "
+                   "resotherm/cli.py report; outside ingest/)")
+def test_a_recovered_file_names_what_was_lost_on_the_console(cases, tmp_path):
+    path = tmp_path / "payload-not-protobuf.mcap"
+    path.write_bytes(cases["payload-not-protobuf"])
+    r = CliRunner().invoke(app, ["run", str(path), "--out", str(tmp_path / "R"), "--no-cache", "--rrd", "none"])
+    assert r.exit_code == 0, r.output
+    assert any(line.startswith(f"warning: {path}: {PRESSURE}: ") and "do not parse" in line for line in r.output.splitlines())
 
 
 def _peak_rss_mb_of_run(*args: str) -> tuple[int, float, str]:
