@@ -8,6 +8,8 @@ the simulator's hidden constants.
 from pathlib import Path
 
 SAMPLES_DIR = Path(__file__).resolve().parent / "samples"
+# the samples' engine (cell-A) calibrated on a small EGR-closed campaign: samples.json, regenerate.py
+SAMPLES_CALIBRATION = SAMPLES_DIR / "cell-A.calibration.yaml"
 
 
 def bench_recording(folder: Path) -> Path:

@@ -248,6 +248,26 @@ def _size(path: Path) -> int:
         return 0
 
 
+def _calibration_note(res, calib: dict | None) -> str:
+    """What the recording's figures are worth, after its console line: nothing when calibrated, else which part
+    is not (from its summary.json; from the calibration given when the summary cannot be read)."""
+    if res.status == "failed":
+        return ""
+    try:
+        s = json.loads((Path(res.out_dir) / "summary.json").read_text())
+        resonance, thermal = bool(s.get("calibrated")), bool(s.get("thermal_calibrated"))
+    except (OSError, ValueError):
+        params = (calib or {}).get("stage_params") or {}
+        resonance = calib is not None and "trapped_mass" in params
+        thermal = bool((params.get("thermal_model") or {}).get("calibrated"))
+    if resonance and thermal:
+        return ""
+    if not resonance and not thermal:
+        return ("; UNCALIBRATED: k_b 1.8412 and the thermal defaults, errors far above the method's "
+                "(resotherm calibrate, then --calibration)")
+    return "; thermal model UNCALIBRATED (thermocouple not judged)" if resonance else "; resonance UNCALIBRATED (k_b 1.8412)"
+
+
 @app.command()
 def run(
     recordings: Annotated[Optional[list[Path]], typer.Argument(help="Recordings or folders (searched recursively); "
@@ -263,6 +283,9 @@ def run(
     calibration_any_engine: Annotated[bool, typer.Option("--calibration-any-engine", help="Apply --calibration to "
                                                          "recordings of any engine_id (another engine's k_b and "
                                                          "thermal constants: only when that is meant).")] = False,
+    uncalibrated: Annotated[bool, typer.Option("--uncalibrated", help="Run without a calibration (k_b 1.8412 and the "
+                                               "thermal defaults), also on the bundled samples, which otherwise run "
+                                               "with their calibration.")] = False,
     cache: Annotated[Optional[Path], typer.Option(help="Stage cache folder (default: $RESOTHERM_CACHE or ~/.cache/resotherm).")] = None,
     no_cache: Annotated[bool, typer.Option("--no-cache", help="Do not read or write the stage cache.")] = False,
     force: Annotated[bool, typer.Option(help="Ignore the cache and every previous result: recompute all.")] = False,
@@ -289,7 +312,7 @@ def run(
     """
     import yaml
 
-    from recordings import SAMPLES_DIR
+    from recordings import SAMPLES_CALIBRATION, SAMPLES_DIR
     from runner.batch import EXECUTORS, find_recordings, run_batch
     from runner.cache import default_root
     from runner.execute import RunOptions, has_result_of
@@ -304,6 +327,10 @@ def run(
         if not given.exists():
             fail(str(given), "-", "no such file or folder")
     paths = find_recordings(recordings) if recordings else find_recordings([SAMPLES_DIR])
+    if uncalibrated and calibration is not None:
+        fail(str(calibration), "--calibration", "--uncalibrated runs without a calibration: give one or the other")
+    if not recordings and calibration is None and not uncalibrated and SAMPLES_CALIBRATION.is_file():
+        calibration = SAMPLES_CALIBRATION  # the samples run with the calibration of their engine (cell-A)
     cycle_workers = (os.cpu_count() or 1 if executor == "local" else 0) if cycle_workers is None else cycle_workers
     try:  # recordings smaller than this are read without cycle workers (tests set it to force them)
         parallel_min_bytes = int(os.environ.get("RESOTHERM_PARALLEL_MIN_BYTES", RunOptions.parallel_min_bytes))
@@ -353,7 +380,7 @@ def run(
     def report(res) -> None:
         bar.done(res.recording)
         if not quiet:
-            typer.echo(res.line())
+            typer.echo(res.line() + _calibration_note(res, calib))
         if explain:
             for line in res.explain:
                 typer.echo(f"explain {res.recording}: {line}")
@@ -377,7 +404,9 @@ def run(
         c = summary["counts"]
         typer.echo(f"{len(paths)} recordings: {c['ok']} ok, {c['cached']} cached, {c['failed']} failed "
                    f"({summary['seconds']:.1f} s) -> {out / 'batch.json'}"
-                   + ("" if calib is not None else "; uncalibrated (no --calibration)"))
+                   + ("" if calib is not None else "; uncalibrated (no --calibration)")
+                   + (f"; calibration {calibration} (the samples' own; --uncalibrated runs without it)"
+                      if not recordings and calib is not None and calibration == SAMPLES_CALIBRATION else ""))
     for w in summary.get("warnings", []):
         typer.echo(f"warning: {w}", err=True)
     raise typer.Exit(1 if summary["counts"]["failed"] else 0)

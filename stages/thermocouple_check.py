@@ -7,6 +7,14 @@ r = b + s max(0, t - t0) for every candidate onset t0 (all at once, one matrix),
 is kept when the ramp it explains reaches ``min_drift_K`` by the end and removes at least
 ``min_explained`` of the residual's variance. A failed thermocouple reads outside
 ``plausible_K`` or stays flat for ``flat_s`` while the model moves.
+
+Against an uncalibrated thermal model (``thermal_calibrated`` false) the residual is mostly the model's
+own error (hundreds of K, varying with the operating point), so the sensor is not judged: ``status``
+is ``not judged`` (with ``reason``) instead of ``ok``. A reading implausible or flat (``failed``)
+does not rest on the model's level, and a drift (a ramp from some instant on, where the model's
+error follows the operating point) is still reported: on a constant point the uncalibrated
+model's error is constant too, and the ramp stands out; the residual's statistics are given, for
+information.
 """
 
 from __future__ import annotations
@@ -53,9 +61,9 @@ def hinge_fit(t_s: np.ndarray, r: np.ndarray, candidates: np.ndarray, nuisance: 
 
 
 @stage("thermocouple_check", kind="table", params=ThermocoupleParams, inputs=("temperatures",), outputs=("thermocouple",),
-       version="1")
+       version="2")
 def thermocouple_check(temperatures: pl.DataFrame, params: ThermocoupleParams) -> dict:
-    """``thermocouple``: ``status`` (ok, drift, failed, absent), the onset and rate of a drift, the residual's statistics."""
+    """``thermocouple``: ``status`` (ok, drift, failed, absent, not judged), the onset and rate of a drift, the residual's statistics."""
     t = temperatures
     if t.height == 0 or "t_turbine_measured_K" not in t.columns or t["t_turbine_measured_K"].null_count() == t.height:
         return {"thermocouple": {"status": "absent"}}
@@ -80,7 +88,7 @@ def thermocouple_check(temperatures: pl.DataFrame, params: ThermocoupleParams) -
     out.update(residual_mean_K=float(np.mean(r[ok])) if ok.any() else None,
                residual_std_K=float(np.std(r[ok])) if ok.any() else None)
     if ok.sum() * dt < 4 * params.smooth_s:
-        return {"thermocouple": out}
+        return {"thermocouple": _judged(out)}
     # one sample per second is plenty for a drift of minutes; at most 4000 samples and 1000 candidate onsets
     step = max(1, int(round(1.0 / dt)), ts.size // 4000)
     width = max(1, int(round(params.smooth_s / dt)))
@@ -90,9 +98,17 @@ def thermocouple_check(temperatures: pl.DataFrame, params: ThermocoupleParams) -
     span = tt[-1] - tt[0] - 2 * params.smooth_s
     candidates = np.arange(tt[0] + params.smooth_s, tt[-1] - params.smooth_s, max(params.candidate_step_s, span / 1000.0))
     if candidates.size == 0:
-        return {"thermocouple": out}
+        return {"thermocouple": _judged(out)}
     fit = hinge_fit(tt, rs, candidates, ms)
     out["hinge"] = fit
     if out["status"] == "ok" and abs(fit["drift_at_end_K"]) >= params.min_drift_K and fit["explained"] >= params.min_explained:
         out.update(status="drift", onset_s=fit["onset_s"], rate_K_per_s=fit["slope_K_per_s"], drift_at_end_K=fit["drift_at_end_K"])
-    return {"thermocouple": out}
+    return {"thermocouple": _judged(out)}
+
+
+def _judged(out: dict) -> dict:
+    """An ``ok`` against an uncalibrated thermal model becomes ``not judged``: the residual's level is the model's."""
+    if out["status"] == "ok" and not out["model_calibrated"]:
+        out.update(status="not judged", reason="the thermal model is uncalibrated: the residual is the model's error, "
+                                               "not the sensor's (resotherm calibrate with a steps test)")
+    return out

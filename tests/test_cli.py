@@ -108,3 +108,58 @@ def test_the_engine_of_a_recording_without_a_summary_section_is_read_from_its_fi
     assert engine_id_of(tmp_path / "missing.mcap") is None
     (tmp_path / "junk.mcap").write_bytes(b"not an mcap file")
     assert engine_id_of(tmp_path / "junk.mcap") is None
+
+
+@pytest.fixture(scope="module")
+def sample_cache(tmp_path_factory):
+    return tmp_path_factory.mktemp("sample-cache")  # one cache for the sample runs below: ingest is shared
+
+
+def _sample_run(tmp_path, cache, *args):
+    out = tmp_path / "res"
+    result = runner.invoke(app, ["run", "--out", str(out), "--cache", str(cache), "--rrd", "none", *args])
+    assert result.exit_code == 0, result.output
+    stems = ("steady-2pt", "wltp-tipout")
+    return result, {s: json.loads((out / s / "summary.json").read_text()) for s in stems}, \
+        {s: json.loads((out / s / "manifest.json").read_text()) for s in stems}
+
+
+def test_the_samples_run_with_their_calibration_by_default(tmp_path, sample_cache):
+    import yaml
+
+    from recordings import SAMPLES_CALIBRATION
+
+    bundled = yaml.safe_load(SAMPLES_CALIBRATION.read_text())
+    result, summaries, manifests = _sample_run(tmp_path, sample_cache)
+    for stem, s in summaries.items():
+        assert s["calibrated"] is True and s["thermal_calibrated"] is True, stem
+        assert s["calibration_engine_ids"] == ["cell-A"] and s["calibration_reference"] == "lab"
+        assert manifests[stem]["calibration"]["id"] == bundled["id"]
+    assert summaries["steady-2pt"]["thermocouple"]["status"] in ("ok", "drift", "failed")  # judged
+    assert "UNCALIBRATED" not in result.stdout and "uncalibrated (no --calibration)" not in result.stdout
+    assert str(SAMPLES_CALIBRATION) in result.stdout and "--uncalibrated" in result.stdout
+    # the method's size on the samples: a few percent on the steady points (uncalibrated: about 45 %)
+    assert summaries["steady-2pt"]["mean_abs_err_model_pct"] < 5.0
+
+
+def test_uncalibrated_samples_say_so_per_recording_and_the_thermocouple_is_not_judged(tmp_path, sample_cache):
+    result, summaries, manifests = _sample_run(tmp_path, sample_cache, "--uncalibrated")
+    for stem, s in summaries.items():
+        assert s["calibrated"] is False and s["thermal_calibrated"] is False and s["calibration_engine_ids"] is None
+        assert manifests[stem]["calibration"] is None
+    tc = summaries["steady-2pt"]["thermocouple"]
+    assert tc["status"] == "not judged" and "uncalibrated" in tc["reason"], tc
+    lines = [line for line in result.stdout.splitlines() if line.startswith(("ok ", "cached "))]
+    assert len(lines) == 2 and all("UNCALIBRATED" in line for line in lines), result.stdout
+    assert "uncalibrated (no --calibration)" in result.stdout
+
+
+def test_an_explicit_calibration_replaces_the_samples_and_excludes_uncalibrated(tmp_path, sample_cache):
+    mine = _calibration(tmp_path, ["cell-A"])  # a cell-A calibration that sets nothing
+    result, summaries, _ = _sample_run(tmp_path, sample_cache, "--calibration", mine)
+    for s in summaries.values():
+        assert s["calibration_engine_ids"] == ["cell-A"] and s["calibrated"] is False
+    both = runner.invoke(app, ["run", "--out", str(tmp_path / "x"), "--uncalibrated", "--calibration", mine])
+    assert both.exit_code == 2
+    assert both.stderr.strip().startswith(f"error: {mine}: --calibration: ") and "--uncalibrated" in both.stderr
+    assert not (tmp_path / "x").exists()
