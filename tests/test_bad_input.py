@@ -234,6 +234,28 @@ def test_a_bad_file_alone_has_its_pinned_outcome(cases, name, tmp_path):
         assert mine, (expected, problems)
 
 
+def test_a_bad_file_where_a_good_result_was_leaves_that_result_whole(cases, tmp_path):
+    """The same stem good, then failed, then recovered: the failure keeps the previous set byte for byte with its
+    error.txt beside it (never a half-written set); the recovered run replaces both with its own full set."""
+    path, out = tmp_path / "x.mcap", tmp_path / "R"
+    folder = out / "x"
+
+    def run(blob: bytes) -> int:
+        path.write_bytes(blob)
+        return CliRunner().invoke(app, ["run", str(path), "--out", str(out), "--no-cache", "--rrd", "none", "--quiet"]).exit_code
+
+    assert run(factory(tmp_path / "good.mcap").read_bytes()) == 0
+    before = {p.name: p.read_bytes() for p in folder.iterdir()}
+    assert set(before) == FULL
+    assert run(cases["metadata-missing-key"]) == 1
+    assert {p.name for p in folder.iterdir()} == FULL | FAILED_FILES
+    assert all((folder / name).read_bytes() == data for name, data in before.items())
+    assert "the 'engine' metadata has no 'bore_mm'" in (folder / "error.txt").read_text()
+    assert run(cases["payload-not-protobuf"]) == 0
+    assert {p.name for p in folder.iterdir()} == FULL
+    assert json.loads((folder / "summary.json").read_text())["problems"] == 1
+
+
 @pytest.mark.xfail(strict=True, reason="a recovered recording prints only its 'ok ... -> folder' line: what was lost is in "
                    "summary.json and recording.json, not on the console (runner/execute.py RecordingResult.line, "
                    "resotherm/cli.py report; outside ingest/)")
