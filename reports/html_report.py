@@ -29,7 +29,7 @@ body{font-family:system-ui,-apple-system,'Segoe UI',sans-serif;margin:24px;color
 h1{font-size:22px}h2{font-size:17px;border-bottom:1px solid #ddd;padding-bottom:3px;margin-top:28px}
 table{border-collapse:collapse;font-size:13px;margin:8px 0}td,th{border:1px solid #ccc;padding:3px 8px;text-align:right}
 th{background:#f1f1f1}td.l,th.l{text-align:left}.grid{display:flex;flex-wrap:wrap;gap:12px}.figs{display:grid;grid-template-columns:minmax(0,1fr);gap:14px;width:100%}.note{color:#555;font-size:12px}
-.bad{color:#b00020;font-weight:bold}.warn{color:#8a5a00}.ok{color:#1b7f3b;font-weight:bold}code{font-size:12px}
+.banner{background:#fff4e0;border:1px solid #8a5a00;padding:8px 12px;color:#8a5a00;font-weight:bold}.bad{color:#b00020;font-weight:bold}.warn{color:#8a5a00}.ok{color:#1b7f3b;font-weight:bold}code{font-size:12px}
 """
 
 
@@ -262,8 +262,10 @@ def _counts_text(counts: dict | None) -> str:
 def quality_section(summary: dict, recording: dict) -> str:
     tc = summary.get("thermocouple") or {}
     status = tc.get("status", "absent")
-    cls = "ok" if status == "ok" else "bad"
+    cls = {"ok": "ok", "not judged": "warn"}.get(status, "bad")
     tc_text = f'<span class="{cls}">{escape(status)}</span>'
+    if status == "not judged":
+        tc_text += escape(f" ({tc.get('reason') or 'the thermal model is uncalibrated'})")
     if status == "drift":
         tc_text += escape(f" from {tc.get('onset_s', 0):.0f} s at {tc.get('rate_K_per_s', 0):.3f} K/s")
     problems = recording.get("problems") or []
@@ -299,6 +301,17 @@ def _engine(recording: dict):
         return None
 
 
+def uncalibrated_banner(summary: dict) -> str:
+    """The notice above the figures when the resonance or the thermal model ran uncalibrated ("" when both are calibrated)."""
+    missing = [part for part, key in (("the resonance (k_b 1.8412)", "calibrated"), ("the thermal model", "thermal_calibrated"))
+               if not summary.get(key)]
+    if not missing:
+        return ""
+    return ('<p id="uncalibrated" class="banner">UNCALIBRATED: ' + escape(" and ".join(missing))
+            + " ran with default constants, so the errors below are not the method's: calibrate the engine "
+              "(resotherm calibrate, then resotherm run --calibration).</p>")
+
+
 def render_report(outputs: dict[str, Any], manifest: dict, plotly_src: str = "../" + fg.PLOTLY_JS) -> str:
     """The page for one recording from its output files' values (by file name) and its manifest; its figures are
     drawn by the results folder's Plotly (``plotly_src``, relative to the page: ``RESULTS/<stem>/report.html``)."""
@@ -325,7 +338,7 @@ def render_report(outputs: dict[str, Any], manifest: dict, plotly_src: str = "..
                       ("mean |error| model / LUT (steady, %)", f"{_num(summary.get('mean_abs_err_model_pct'))} / "
                                                                f"{_num(summary.get('mean_abs_err_lut_pct'))}"),
                       ("MAE model against the thermocouple (K)", _num(summary.get("mae_model_K")))])
-    body = [f"<h1>resotherm report: {escape(str(name))}</h1>", head,
+    body = [f"<h1>resotherm report: {escape(str(name))}</h1>", uncalibrated_banner(summary), head,
             "<h2>Pressure, in-cylinder temperature and the eq. 3 fit</h2>",
             '<div class="figs">' + "".join(figure_pressure(blocks, cycles, engine)) + "</div>",
             "<h2>Resonance</h2>", '<div class="figs">' + figure_spectrogram(blocks, cycles) + "</div>",

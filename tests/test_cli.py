@@ -140,6 +140,7 @@ def test_the_samples_run_with_their_calibration_by_default(tmp_path, sample_cach
     assert str(SAMPLES_CALIBRATION) in result.stdout and "--uncalibrated" in result.stdout
     # the method's size on the samples: a few percent on the steady points (uncalibrated: about 45 %)
     assert summaries["steady-2pt"]["mean_abs_err_model_pct"] < 5.0
+    assert 'id="uncalibrated"' not in (tmp_path / "res" / "steady-2pt" / "report.html").read_text()
 
 
 def test_uncalibrated_samples_say_so_per_recording_and_the_thermocouple_is_not_judged(tmp_path, sample_cache):
@@ -152,6 +153,8 @@ def test_uncalibrated_samples_say_so_per_recording_and_the_thermocouple_is_not_j
     lines = [line for line in result.stdout.splitlines() if line.startswith(("ok ", "cached "))]
     assert len(lines) == 2 and all("UNCALIBRATED" in line for line in lines), result.stdout
     assert "uncalibrated (no --calibration)" in result.stdout
+    page = (tmp_path / "res" / "steady-2pt" / "report.html").read_text()
+    assert 'id="uncalibrated"' in page and "UNCALIBRATED" in page and "not judged" in page
 
 
 def test_an_explicit_calibration_replaces_the_samples_and_excludes_uncalibrated(tmp_path, sample_cache):
