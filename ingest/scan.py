@@ -25,10 +25,13 @@ from dataclasses import dataclass, field
 from typing import BinaryIO, Callable, Iterator
 
 import lz4.frame
+import numpy as np
 import zstandard
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
 from mcap.records import Attachment, Channel, Metadata, Schema
+
+from .wire import chunk_records, message_heads
 
 MAGIC = b"\x89MCAP0\r\n"
 OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK = 0x01, 0x02, 0x03, 0x04, 0x05, 0x06
@@ -243,13 +246,24 @@ def _chunk(body: bytes, pos: int, on_message: MessageSink, result: ScanResult, b
         result.problems.append(Problem("crc", f"chunk at offset {pos} fails its CRC: its messages are skipped",
                                        offset=pos))
         return
+    if bulk is not None and bulk.channels:
+        found = chunk_records(data)
+        if found is not None:
+            _chunk_found(data, found, on_message, result, bulk)
+            return
+    _chunk_walk(data, _records(data, 0, len(data)), on_message, result, bulk)
+
+
+def _chunk_walk(data: bytes, records, on_message: MessageSink, result: ScanResult, bulk: BulkSink | None,
+                held: dict | None = None) -> None:
+    """A chunk's records one at a time (``records``: (opcode, start, end)); ``held``: bulk messages so far."""
     view = memoryview(data)
     msg_head = _MESSAGE_HEAD
     skip = msg_head.size
     in_bulk = bulk.channels if bulk is not None else ()
-    held: dict[int, tuple[list, list, list]] = {}  # bulk channel -> its messages' log times, starts, ends
+    held = {} if held is None else held  # bulk channel -> its messages' log times, starts, ends
     try:
-        for opcode, a, b in _records(data, 0, len(data)):
+        for opcode, a, b in records:
             if opcode == OP_MESSAGE:
                 channel_id, sequence, log_time, _ = msg_head.unpack_from(data, a)
                 if channel_id in in_bulk:
@@ -266,3 +280,54 @@ def _chunk(body: bytes, pos: int, on_message: MessageSink, result: ScanResult, b
     finally:  # what was read before a broken record is kept, as for the other channels
         for channel_id, (times, starts, ends) in held.items():
             bulk.on_chunk(channel_id, times, starts, ends, data)
+
+
+def _chunk_found(data: bytes, found, on_message: MessageSink, result: ScanResult, bulk: BulkSink) -> None:
+    """A chunk whose records :func:`ingest.wire.chunk_records` found: the bulk channels' messages as arrays, the
+    rest (other channels' messages, schemas, channels) one by one in file order, as :func:`_chunk_walk` would.
+    Should a record make another channel a bulk one, the chunk's remaining records are walked one by one."""
+    opcode, starts, ends = found
+    is_msg = opcode == OP_MESSAGE
+    channel, _sequence, log_time = message_heads(data, starts[is_msg])
+    in_bulk = bulk.channels
+    known = frozenset(in_bulk)
+    to_bulk = np.zeros(opcode.size, dtype=bool)
+    to_bulk[is_msg] = np.isin(channel, np.fromiter(known, dtype=np.int64, count=len(known)))
+    rec_channel = np.zeros(opcode.size, dtype=np.int64)
+    rec_channel[is_msg] = channel
+    rec_time = np.zeros(opcode.size, dtype=np.uint64)
+    rec_time[is_msg] = log_time
+    done = opcode.size  # records handled (the bulk ones before it are handed on)
+    view = memoryview(data)
+    msg_head = _MESSAGE_HEAD
+    skip = msg_head.size
+    rest = None
+    try:
+        for j in np.flatnonzero(~to_bulk).tolist():
+            done = j
+            op, a, b = int(opcode[j]), int(starts[j]), int(ends[j])
+            if op == OP_MESSAGE:
+                channel_id, sequence, t, _ = msg_head.unpack_from(data, a)
+                on_message(channel_id, sequence, t, view[a + skip : b])
+            elif op == OP_SCHEMA:
+                _schema(Schema.read(ReadDataStream(io.BytesIO(data[a:b]))), result)
+            elif op == OP_CHANNEL:
+                _channel(Channel.read(ReadDataStream(io.BytesIO(data[a:b]))), result)
+            if len(in_bulk) != len(known):  # a channel became a bulk one: walk the rest one by one
+                done = j + 1
+                rest = zip(opcode[done:].tolist(), starts[done:].tolist(), ends[done:].tolist())
+                break
+        else:
+            done = opcode.size
+    finally:
+        rows = np.flatnonzero(to_bulk[:done])
+        held = {}
+        for cid in np.unique(rec_channel[rows]).tolist():
+            mine = rows[rec_channel[rows] == cid]
+            held[cid] = (rec_time[mine], starts[mine] + skip, ends[mine])
+        if rest is None:
+            for cid, (times, a, b) in held.items():
+                bulk.on_chunk(cid, times, a, b, data)
+    if rest is not None:
+        _chunk_walk(data, rest, on_message, result, bulk,
+                    {cid: tuple(col.tolist() for col in cols) for cid, cols in held.items()})

@@ -152,6 +152,50 @@ def decode_flat(buf: np.ndarray, starts: np.ndarray, ends: np.ndarray, fields: d
     return _columns(raw, offset, fields), regular
 
 
+def decode_canonical(buf: np.ndarray, starts: np.ndarray, ends: np.ndarray, fields: dict[int, Field]):
+    """As :func:`decode_flat`, for messages laid out as protobuf's own encoders write them: the wanted fields in
+    the order of their numbers, each at most once (absent: the default), nothing else. One numpy step per field,
+    whatever the message; a message laid out otherwise (other order, unknown or repeated fields, a wrong wire type,
+    a value out of range, cut short) is not regular: hand it to :func:`decode_flat` or the library. None when a
+    field's tag takes more than one byte (numbers from 16): then use :func:`decode_flat`."""
+    if any((num << 3 | f.wire_type) >= 0x80 for num, f in fields.items()):
+        return None
+    n = starts.size
+    pos = starts.astype(np.int64, copy=True)
+    end = ends.astype(np.int64, copy=False)
+    regular = np.ones(n, dtype=bool)
+    raw = {num: np.zeros(n, dtype=np.uint64) for num in fields}
+    offset = {num: np.zeros(n, dtype=np.int64) for num, f in fields.items() if f.kind == "bytes"}
+    last = max(buf.size - 1, 0)
+    for num in sorted(fields):
+        f = fields[num]
+        here = np.flatnonzero((pos < end) & (buf[np.minimum(pos, last)] == (num << 3 | f.wire_type)))
+        if here.size == 0:
+            continue
+        p, e = pos[here] + 1, end[here]
+        if f.wire_type == 0:
+            value, after, ok = _varints(buf, p, e)
+            if f.max_raw is not None:
+                ok &= value <= np.uint64(f.max_raw)
+        elif f.wire_type == 2:
+            length, data_at, ok = _varints(buf, p, e)
+            length = np.minimum(length, np.uint64(1 << 62)).astype(np.int64)
+            after = data_at + length
+            ok &= after <= e
+            offset[num][here] = data_at
+            value = length.astype(np.uint64)
+        else:
+            width = 8 if f.wire_type == 1 else 4
+            after = p + width
+            ok = after <= e
+            value = _fixed(buf, np.where(ok, p, 0), width)
+        raw[num][here] = np.where(ok, value, np.uint64(0))
+        regular[here[~ok]] = False
+        pos[here] = after
+    regular &= pos == end
+    return _columns(raw, offset, fields), regular
+
+
 def _columns(raw: dict[int, np.ndarray], offset: dict[int, np.ndarray], fields: dict[int, Field]) -> dict:
     columns = {}
     for num, f in fields.items():
@@ -169,3 +213,82 @@ def _columns(raw: dict[int, np.ndarray], offset: dict[int, np.ndarray], fields: 
         else:
             columns[f.name] = r
     return columns
+
+
+# ---------------------------------------------------------------------------------------------- chunk records
+MESSAGE_HEAD = 22  # an MCAP message record's fixed part: channel id u16, sequence u32, log time u64, publish time u64
+_RECORD_OPCODES = (0x03, 0x04, 0x05)  # what a chunk holds: schemas, channels, messages
+
+
+def chunk_records(data) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """(opcode uint8, body start int64, body end int64) of every record of a decompressed chunk, found with numpy
+    instead of one Python step per record; None when this shortcut cannot vouch for the result (the caller then
+    walks the records one by one, which also says what is wrong with them).
+
+    Every position that could start a message record (the opcode byte, and a length whose high bytes are zero so
+    that the record ends inside the chunk) is a candidate (schema and channel records too, when the messages alone
+    do not make the chain); the records are the chain of candidates from offset 0, each starting where the one
+    before ends, which must end exactly at the chunk's end. The chain proves itself: a candidate that merely looks
+    like a record (a 0x05 byte before zeros inside a payload) is never reached from a true record; a true record
+    the candidates miss (an unknown opcode) breaks the chain and gives None. Message records shorter than their
+    fixed head give None too.
+    """
+    buf = np.frombuffer(data, dtype=np.uint8)
+    n = buf.size
+    if n < 9:
+        return None
+    head = buf[: n - 8]  # positions where a record head (opcode, u64 length) fits
+    found = _chain(buf, np.flatnonzero(head == 0x05))  # messages only: one compare over the chunk
+    if found is None:  # schemas or channels in the chunk (or no chain at all)
+        found = _chain(buf, np.flatnonzero((head - np.uint8(_RECORD_OPCODES[0])) < np.uint8(len(_RECORD_OPCODES))))
+    if found is None:
+        return None
+    opcode, start, end = found
+    if (end[opcode == 0x05] - start[opcode == 0x05] < MESSAGE_HEAD).any():
+        return None
+    return found
+
+
+def _chain(buf: np.ndarray, cand: np.ndarray):
+    """The records among the candidate offsets ``cand`` (sorted), chained from 0 to the end, or None."""
+    n = buf.size
+    if cand.size == 0 or cand[0] != 0:
+        return None
+    high = max(1, (n.bit_length() + 7) // 8)  # a length that fits the chunk has bytes high..7 zero
+    for k in range(8, high, -1):  # the length's bytes high..7, at p + 1 + high .. p + 8
+        cand = cand[buf[cand + k] == 0]
+        if cand.size == 0 or cand[0] != 0:
+            return None
+    length = buf[cand + 1].astype(np.int64)
+    for k in range(1, high):
+        length |= buf[cand + 1 + k].astype(np.int64) << (8 * k)
+    after = cand + 9 + length
+    fits = after <= n
+    cand, after = cand[fits], after[fits]
+    if cand.size == 0 or cand[0] != 0:
+        return None
+    if not (after[-1] == n and np.array_equal(after[:-1], cand[1:])):
+        # some candidates are not records: follow the chain from 0 (Python per record, but rare)
+        succ = np.searchsorted(cand, after)
+        hit = (succ < cand.size) & (cand[np.minimum(succ, cand.size - 1)] == after)
+        path, i, after_l, succ_l, hit_l = [], 0, after.tolist(), succ.tolist(), hit.tolist()
+        while True:
+            path.append(i)
+            if after_l[i] == n:
+                break
+            if not hit_l[i]:
+                return None
+            i = succ_l[i]
+        path = np.array(path, dtype=np.int64)
+        cand, after = cand[path], after[path]
+    return buf[cand], cand + 9, after
+
+
+def message_heads(data, starts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(channel id int64, sequence int64, log time uint64) of the message records whose bodies start at ``starts``."""
+    buf = np.frombuffer(data, dtype=np.uint8)
+    head = buf[starts[:, None] + np.arange(14)]  # channel id, sequence, log time
+    channel = head[:, 0].astype(np.int64) | head[:, 1].astype(np.int64) << 8
+    sequence = np.ascontiguousarray(head[:, 2:6]).view("<u4").reshape(-1).astype(np.int64)
+    log_time = np.ascontiguousarray(head[:, 6:14]).view("<u8").reshape(-1)
+    return channel, sequence, log_time
