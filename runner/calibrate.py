@@ -38,7 +38,7 @@ import yaml
 from scipy.optimize import brentq
 
 from stages.physics import gas
-from stages.physics.resonance import BESSEL_10
+from stages.physics.resonance import BESSEL_10, MODE_ROOTS
 
 from .batch import run_batch
 from .execute import RunOptions, file_hash
@@ -97,7 +97,7 @@ def reference_cycles(out_root: Path, stems: list[str]) -> tuple[pl.DataFrame, li
                                & (pl.col("mass_ref_kg").is_not_null() | pl.col("mass_sensor_kg").is_not_null()))
         rows.append(cycles.select("cylinder", "cycle", "point_id", "mass_raw_kg", "t_res_K", "lambda", "mass_sensor_kg",
                                   "mass_ref_kg", "mass_ref_source", "mass_ref_u_rel", "k_b", "speed_rpm", "p_int_bar",
-                                  "rho_int_kg_m3", *(c for c in ("mass_residual_kg", "mass_kg") if c in cycles.columns))
+                                  "rho_int_kg_m3", *(c for c in ("mass_residual_kg", "mass_kg", "mode") if c in cycles.columns))
                     .with_columns(pl.lit(stem).alias("recording")))
         used.append({"recording": stem, "used": True, "engine_id": test.get("engine_id"), "windows": windows.height,
                      "cycles": cycles.height})
@@ -135,7 +135,10 @@ def solve_factor(ref: pl.DataFrame, u_reference: float | None = None) -> dict:
     # charge is the metered air and fuel over (1 - share).
     share = residual_share(ref)
     m_ref = ref["mass_ref_kg"].to_numpy() / (1.0 - share)
-    base = float(ref["k_b"][0]) / BESSEL_10
+    # the factor the run used: a cycle read as another mode than (1,0) has that mode's root in its k_b
+    roots = (ref["mode"].replace_strict(MODE_ROOTS, default=BESSEL_10, return_dtype=pl.Float64)
+             .fill_null(BESSEL_10).to_numpy() if "mode" in ref.columns else np.full(ref.height, BESSEL_10))
+    base = float(np.median(ref["k_b"].to_numpy() / roots))
 
     def solve(sel) -> float:
         """The factor whose rescaled resonance mass has the reference's median over the cycles ``sel``."""

@@ -164,3 +164,23 @@ def test_the_reference_falls_back_to_the_hot_film_where_the_meters_are_not_valid
     np.testing.assert_allclose(out["mass_sensor_kg"].to_numpy(), hot_kg, rtol=1e-12)  # unchanged by the meters
     w_air, w_fuel = 120.0 / 126.0, 6.0 / 126.0
     assert out["mass_ref_u_rel"][0] == pytest.approx(math.hypot(w_air * 0.01, w_fuel * 0.005) / math.sqrt(3), rel=1e-12)
+
+
+def test_the_k_b_factor_solve_reads_the_run_factor_whatever_mode_its_first_cycle_was_read_as():
+    """solve_factor: the factor the uncalibrated run used comes from every cycle's k_b over its mode's root, so a
+    first reference cycle read as the (2,0) mode (k_b 3.054 at factor 1) does not make the written k_b_factor 1.66 x."""
+    from runner.calibrate import solve_factor
+    from stages.physics.resonance import BESSEL_10, MODE_ROOTS
+
+    n = 60
+    rng = np.random.default_rng(3)
+    mass = 4e-4 * (1.0 + 0.01 * rng.standard_normal(n))
+    modes = ["2,0"] + ["1,0"] * (n - 1)
+    ref = pl.DataFrame({"mass_raw_kg": mass, "t_res_K": np.full(n, 900.0), "lambda": np.full(n, 1.8),
+                        "mass_ref_kg": mass * 1.10, "mass_ref_u_rel": np.full(n, 0.005), "recording": ["r"] * n,
+                        "point_id": [f"p{i % 3}" for i in range(n)], "mode": modes,
+                        "k_b": [MODE_ROOTS[m] for m in modes]})
+    got = solve_factor(ref)
+    plain = solve_factor(ref.with_columns(pl.lit("1,0").alias("mode"), pl.lit(BESSEL_10).alias("k_b")))
+    assert got["k_b_factor"] == pytest.approx(plain["k_b_factor"], rel=1e-12)
+    assert 1.02 < got["k_b_factor"] < 1.08  # a 10 % heavier reference: the factor of about sqrt(1.1)
