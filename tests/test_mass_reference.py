@@ -47,7 +47,8 @@ def _in_windows(d) -> pl.DataFrame:
     truth = pl.read_parquet(d / "eval.truth.parquet").rename({"mass_residual_kg": "residual_true_kg",
                                                                "egr_fraction": "egr_true"})
     windows = pl.read_parquet(d / "res" / "eval" / "windows.parquet")
-    j = cycles.join(truth.select("cylinder", "cycle", "mass_true_kg", "residual_true_kg", "egr_true", "misfire"),
+    j = cycles.join(truth.select("cylinder", "cycle", "mass_true_kg", "residual_true_kg", "egr_true", "misfire",
+                                 "t_exh_cyl_true_K", "t_evo_true_K"),
                     on=["cylinder", "cycle"])
     j = j.join_where(windows.select("point_id", "t_start_s", "t_end_s"), pl.col("t_s") >= pl.col("t_start_s"),
                      pl.col("t_s") <= pl.col("t_end_s"))
@@ -65,16 +66,35 @@ def test_with_laboratory_meters_the_calibrated_mass_is_within_2_percent_of_the_t
     assert per_cylinder.height == GEOMETRY["cylinders"] and (per_cylinder["e"] <= 0.02).all(), per_cylinder
 
 
+@pytest.mark.xfail(strict=True, reason="measured 2026-12-17: MAE 11.7-12.2 K, bias +11 K: eq. 2 goes as 1 / m and the "
+                   "lab-calibrated mass reads 1.0 % low, the lab air meter's hidden -0.9 % (inside its 1 % class) and the "
+                   "residual read 5 % low; the operating points' own k_b spread (-2.5 to +0.2 %) adds the scatter")
+def test_with_laboratory_meters_the_cylinder_outlet_temperature_is_within_10_K_of_the_truth(lab):
+    """Issue 19's threshold for eq. 2-3: the cylinder-outlet temperature (the 250-300 deg mean of the expanding gas)
+    and the temperature at EVO against the simulator's own in-cylinder temperature, per cycle: mean absolute error
+    within 10 K, bias within 10 K (the paper's gas law and polytropic expansion on the calibrated mass)."""
+    j = _in_windows(lab).filter(pl.col("resonance_valid"))
+    d_exh = j["t_exh_cyl_K"] - j["t_exh_cyl_true_K"]
+    d_evo = j["t_cyl_evo_K"] - j["t_evo_true_K"]
+    assert d_exh.abs().mean() <= 10.0, (d_exh.abs().mean(), d_exh.median())
+    assert abs(d_exh.median()) <= 10.0 and abs(d_evo.median()) <= 10.0, (d_exh.median(), d_evo.median())
+
+
 def test_the_calibration_reference_holds_the_residual_gas_the_meters_cannot_see(lab):
     doc = yaml.safe_load((lab / "cal.yaml").read_text())
     share = doc["resonance"]["fit"].get("residual_share_median")
     assert share is not None and 0.005 < share < 0.1  # a few percent of the charge, from the trace
     j = _in_windows(lab)
     assert (j["mass_residual_kg"] > 0).all()
-    # the trace's residual and the truth's agree in size (the simulator's residual is a correlation of its own, not
-    # the gas law at EVC: the per-cycle agreement is reported by bench/engines.py, not asserted here)
-    ratio = (j["mass_residual_kg"] / j["residual_true_kg"]).median()
-    assert 0.5 < ratio < 2.0
+    # per cycle against the truth (the gas the simulator's previous exhaust stroke left at EVC, from its own end
+    # state): the issue's +-20 % of the median, at the campaign's lowest and highest loads alike
+    j = j.with_columns((pl.col("mass_residual_kg") / pl.col("residual_true_kg")).alias("ratio"))
+    by_load = j.group_by("point_id").agg(pl.col("ratio").median(), pl.col("mass_true_kg").median().alias("m"),
+                                          (pl.col("residual_true_kg") / pl.col("mass_true_kg")).median().alias("share"))
+    lightest, heaviest = by_load.sort("m")[0], by_load.sort("m")[-1]
+    assert lightest["share"][0] > heaviest["share"][0]  # more residual at light load
+    for point in (lightest, heaviest):
+        assert 0.8 <= point["ratio"][0] <= 1.2, by_load.sort("m")
 
 
 def test_with_the_hot_film_the_stated_95_percent_interval_holds_the_mass_error(hot_film):

@@ -135,3 +135,32 @@ def test_a_recurrence_solved_in_pieces_equals_one_call_bit_for_bit():
             pieces.append(x)
         assert np.array_equal(np.concatenate(pieces, axis=1), whole)
         np.testing.assert_allclose(whole, linear_recurrence(a, b, x0=[1.0, -1.0]), rtol=1e-9, atol=1e-9)
+
+
+def test_residual_gas_is_the_previous_cycles_polytrope_at_the_evc_pressure():
+    """residual_gas: m = p V / (R T) at EVC with T the previous cycle's eq. 3 polytrope carried down to the EVC
+    pressure (same cylinder, across chunks through ``state``); the first cycle uses its own; a cycle whose polytrope
+    would come out hotter than its outlet temperature uses that instead."""
+    import polars as pl
+
+    from stages.residual_gas import ResidualGasParams, residual_gas
+
+    cyl, cyc = np.array([1, 1, 1, 2]), np.array([1, 2, 3, 1])
+    t_ns = np.arange(4) * 1_000_000
+    k1 = np.array([60.0, 62.0, 64.0, 58.0])
+    k2 = np.array([1.30, 1.32, 1.31, 1.29])
+    p_evc_bar = np.array([1.2, 1.3, 1.25, 1.1])
+    window_p = 3.0e5  # the exhaust window's pressure: its outlet temperature per eq. 3
+    t_exh = k1 * window_p ** ((k2 - 1) / k2)
+    cycles = pl.DataFrame({"cylinder": cyl, "cycle": cyc, "log_time_ns": t_ns, "offset_bar": np.full(4, 0.1)})
+    bins = pl.DataFrame({"cylinder": cyl, "log_time_ns": t_ns, "p_evc_raw_bar": p_evc_bar + 0.1, "v_evc_m3": np.full(4, 5e-5)})
+    temps = pl.DataFrame({"cylinder": cyl, "cycle": cyc, "t_exh_cyl_K": t_exh, "t_exh_cyl_u_K": np.full(4, 10.0), "k1": k1, "k2": k2})
+    params = ResidualGasParams()
+    first = residual_gas(bins[:2], cycles[:2], temps[:2], params, state := {})
+    rest = residual_gas(bins[2:], cycles[2:], temps[2:], params, state)
+    out = pl.concat([first["residual"], rest["residual"]]).sort(["cylinder", "cycle"])
+    src = np.array([0, 0, 1, 3])  # whose polytrope: own for a cylinder's first cycle, else the previous cycle's
+    T = k1[src] * (p_evc_bar * 1e5) ** ((k2[src] - 1) / k2[src])
+    np.testing.assert_allclose(out["t_residual_K"].to_numpy(), T, rtol=1e-12)
+    np.testing.assert_allclose(out["mass_residual_kg"].to_numpy(), p_evc_bar * 1e5 * 5e-5 / (params.R_J_per_kg_K * T), rtol=1e-12)
+    assert (out["t_residual_K"].to_numpy() < t_exh[src]).all()  # the EVC pressure lies below the window's
