@@ -111,7 +111,9 @@ def main() -> None:
                "steady": steady, "wltp": wltp, "paper": PAPER}
     judge("thermal", figures, [("steady mean", steady["model_mean_pct"], PAPER["model"]),
                                ("steady max", steady["model_max_pct"], PAPER["model_max"]),
-                               ("WLTP MAE", wltp["model_mae_K"], PAPER["wltp_mae_K"])])
+                               ("WLTP MAE", wltp["model_mae_K"], PAPER["wltp_mae_K"]),
+                               ("WLTP cylinder-outlet MAE", wltp["cylinder_outlet_mae_K"], 10.0),
+                               ("WLTP fired cycles invalid", 1.0 - wltp["fired_valid_share"], 1.0 - 0.7313)])
 
 
 def report_constants(th: dict) -> None:
@@ -176,10 +178,44 @@ def report_wltp(d: Path, args) -> dict:
           f"T_exp bias {(j['t_exp_K'] - j['t_exp_true_K']).mean():+.1f} K, m_dot bias "
           f"{100 * ((j['mdot_exh_kg_s'] / j['mdot_exh_true_kg_s']).median() - 1):+.1f} %")
     model = s["criteria"]["model"] or {}
-    return {"seconds": args.wltp_s, "model_mae_K": model.get("mae_K"), "model_max_K": model.get("max_abs_err_K"),
+    first = j.filter(pl.col("t_s") <= j["t_s"][0] + 300.0)
+    first_mae = float((first["t_turbine_sensor_model_K"] - first["t_turbine_measured_K"]).abs().mean())
+    band = j.filter(pl.col("t_turbine_model_u_K").is_finite() & pl.col("t_turbine_true_K").is_finite())
+    coverage = float(((band["t_turbine_model_K"] - band["t_turbine_true_K"]).abs() <= 1.96 * band["t_turbine_model_u_K"]).mean())
+    print(f"  the first 300 s (cold): model MAE {first_mae:.2f} K against the thermocouple; the model's 95 % band holds the "
+          f"true gas {100 * coverage:.1f} % of the time")
+    cycles = wltp_cycles(d)
+    return {"seconds": args.wltp_s, "first_300_s_model_mae_K": first_mae, "turbine_band_coverage_95": coverage, **cycles, "model_mae_K": model.get("mae_K"), "model_max_K": model.get("max_abs_err_K"),
             "model_correlation": model.get("correlation"), "model_mean_rel_pct": s["mean_rel_err_model_series_pct"],
             "criteria": s["criteria"], "ekf": ekf, "model_gas_vs_true_gas_mae_K": float(gas.abs().mean()),
             "model_gas_vs_true_gas_bias_K": float(gas.mean())}
+
+
+def wltp_cycles(d: Path) -> dict:
+    """The WLTP's cycles against the simulator's truth: the share of fired cycles valid (the paper: 73.13 % of its
+    transient test's), by IMEP, and the cylinder-outlet and EVO temperatures of the valid ones."""
+    c = pl.read_parquet(d / "res" / "eval-wltp" / "cycles.parquet")
+    t = pl.read_parquet(d / "eval-wltp.truth.parquet").select("cylinder", "cycle", "mass_true_kg", "mass_fuel_kg", "misfire",
+                                                               "imep_bar", "t_exh_cyl_true_K", "t_evo_true_K")
+    j = c.join(t, on=["cylinder", "cycle"], suffix="_true")
+    fired = j.filter((pl.col("mass_fuel_kg") > 0) & ~pl.col("misfire")).with_columns(
+        (pl.col("resonance_valid") & ~pl.col("outlier")).alias("ok"))
+    bins = {"imep <= 1": (-1e9, 1.0), "1-3": (1.0, 3.0), "3-6": (3.0, 6.0), "> 6": (6.0, 1e9)}
+    by_load = {k: float(fired.filter((pl.col("imep_bar_true") > lo) & (pl.col("imep_bar_true") <= hi))["ok"].mean() or 0.0)
+               for k, (lo, hi) in bins.items()}
+    valid = fired.filter(pl.col("ok"))
+    d_exh = (valid["t_exh_cyl_K"] - valid["t_exh_cyl_true_K"]).drop_nans().drop_nulls()
+    d_evo = (valid["t_cyl_evo_K"] - valid["t_evo_true_K"]).drop_nans().drop_nulls()
+    mass = (j["mass_kg"] / j["mass_true_kg"] - 1.0).drop_nans().drop_nulls()
+    out = {"fired_cycles": fired.height, "fired_valid_share": float(fired["ok"].mean()), "fired_valid_share_by_imep_bar": by_load,
+           "cylinder_outlet_mae_K": float(d_exh.abs().mean()), "cylinder_outlet_bias_K": float(d_exh.median()),
+           "t_evo_bias_K": float(d_evo.median()), "filtered_mass_median_err": float(mass.median()),
+           "filtered_mass_median_abs_err": float(mass.abs().median())}
+    print(f"  fired cycles valid {100 * out['fired_valid_share']:.1f} % (paper 73.13 %), by IMEP "
+          + ", ".join(f"{k}: {100 * v:.0f} %" for k, v in by_load.items())
+          + f"; cylinder outlet MAE {out['cylinder_outlet_mae_K']:.1f} K, bias {out['cylinder_outlet_bias_K']:+.1f} K; "
+          f"T_EVO bias {out['t_evo_bias_K']:+.1f} K; filtered mass median error {100 * out['filtered_mass_median_err']:+.2f} %")
+    return out
 
 
 if __name__ == "__main__":
