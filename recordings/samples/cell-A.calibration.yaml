@@ -1,14 +1,14 @@
-# resotherm calibration d1380fc63070c431
+# resotherm calibration 164952b085ec3b9f
 calibration_version: 1
-created_at: '2026-12-17T08:04:43+00:00'
+created_at: '2026-12-17T08:18:49+00:00'
 tool_version: 0.1.0
 engine_ids:
 - cell-A
 stage_params:
   trapped_mass:
-    k_b_factor: 1.263218
-    k_b_factor_u: 0.002749
-    k_b_point_u: 0.001591
+    k_b_factor: 1.263563
+    k_b_factor_u: 0.002731
+    k_b_point_u: 0.00146
   summary:
     calibration_reference: lab
   thermal_model:
@@ -27,54 +27,54 @@ stage_params:
     - 20.0
     - 25.0
     k_w1_map_W_per_K: &id001
-    - - 18.3945
-      - 139.3305
-      - 1562.579
-      - 266.5278
-      - 357.098
-      - 1045.0446
+    - - 18.7868
+      - 138.1077
+      - 1606.7014
+      - 266.7161
+      - 359.5522
+      - 1059.997
     - - 5000.0
-      - 2.6777
-      - 494.6825
-      - 7.259
-      - 262.1949
-      - 700.8967
-    - - 418.6626
-      - 3.0758
-      - 50.8575
-      - 37.0423
-      - 53.0505
-      - 215.091
-    - - 40.6159
-      - 23.9106
-      - 46.8341
-      - 2.0485
-      - 5.1617
-      - 186.5772
-    - - 7.6172
-      - 13.5495
-      - 11.756
-      - 7.3985
-      - 227.6862
-      - 997.755
-    - - 1.3847
-      - 3.6159
-      - 10.3411
-      - 76.0504
-      - 965.8534
-      - 4999.8509
-    k_w2_W_per_K: 91.20507
+      - 2.589
+      - 489.8962
+      - 7.0341
+      - 261.7798
+      - 688.9947
+    - - 401.1959
+      - 2.9104
+      - 50.6094
+      - 37.8324
+      - 50.2276
+      - 204.7709
+    - - 38.5334
+      - 23.167
+      - 46.8771
+      - 2.0297
+      - 5.102
+      - 179.8227
+    - - 7.3362
+      - 13.3355
+      - 11.7433
+      - 7.4015
+      - 227.8537
+      - 981.7537
+    - - 1.3645
+      - 3.5997
+      - 10.3655
+      - 76.6078
+      - 972.3854
+      - 4999.9964
+    k_w2_W_per_K: 90.28258
     k_wg: 0.0001
-    k_amb_per_s: 7.01661e-06
-    sensor_tau_s: 3.7608
-    sensor_flow_exponent: 0.3453
+    k_amb_per_s: 6.59212e-06
+    sensor_tau_s: 3.7613
+    sensor_flow_exponent: 0.3475
     map_speed_range_rpm: &id002
     - 1000.1
     - 1000.1
     map_load_range_bar: &id003
     - 3.702
     - 3.702
-    model_u_K: 0.842
+    model_u_K: 0.844
     calibrated: true
   lut_baseline:
     speed_nodes_rpm:
@@ -135,26 +135,26 @@ stage_params:
       - 176.11
       - 176.11
       - 176.11
-    sensor_tau_s: 3.7608
-    sensor_flow_exponent: 0.3453
+    sensor_tau_s: 3.7613
+    sensor_flow_exponent: 0.3475
 resonance:
   k_b_factor:
-    value: 1.2632180825071229
+    value: 1.263562773207992
     unit: '-'
     meaning: k_b = factor * 1.8412 (the (1,0) root)
   k_b_effective:
-    value: 2.3258166458083616
+    value: 2.3264512847363807
     unit: '-'
   k_b_factor_u:
-    value: 0.002749027927534683
+    value: 0.0027307493132021346
     unit: '-'
     meaning: 'relative standard uncertainty of k_b_factor: the windows'' standard
       error and the reference''s class, combined in quadrature'
-    scatter: 0.0007954644602443882
-    reference: 0.0026314237284887697
-    mass_exponent: 2.106467194109219
+    scatter: 0.0007299325888107242
+    reference: 0.0026313856097778606
+    mass_exponent: 2.1064977087604024
   k_b_point_u:
-    value: 0.0015909289204887765
+    value: 0.0014598651776214484
     unit: '-'
     meaning: 'relative standard deviation of the factor between operating points (the
       steady windows): part of every cycle''s mass uncertainty'
@@ -174,10 +174,10 @@ resonance:
   fit:
     cycles: 241
     windows: 4
-    residual_mad: 0.0059686146821871875
-    window_ratio_std: 0.003361406410269026
-    factor_window_std: 0.002009690180344959
-    residual_share_median: 0.026473696149596746
+    residual_mad: 0.0059214997322859595
+    window_ratio_std: 0.003083135694533269
+    factor_window_std: 0.001844631292345135
+    residual_share_median: 0.026940922485359987
   not_used:
     hot_film: 268
 volumetric_efficiency:
@@ -212,52 +212,52 @@ thermal:
     supported_load_bar: *id003
     outside: held at the edge of the supported range
   k_w2:
-    value: 91.20507375378176
+    value: 90.28257861614021
     unit: W/K/(kg/s)^0.8
-    relative_std: 0.19393741750586138
-    max_abs_correlation: 0.9327291594924241
+    relative_std: 0.19495226831213108
+    max_abs_correlation: 0.9327295905439714
     bounds:
     - 1.0
     - 5000.0
   k_wg:
-    value: 0.00010000024744744493
+    value: 0.00010000006225049269
     unit: 1/s/(kg/s)^0.8
-    relative_std: 1333.216119756178
-    max_abs_correlation: 0.6383254406908067
+    relative_std: 1348.1116559000577
+    max_abs_correlation: 0.6414139298367305
     bounds:
     - 0.0001
     - 10.0
   k_amb_per_s:
-    value: 7.016609297280568e-06
+    value: 6.592122949827779e-06
     unit: 1/s
-    relative_std: 1231.0352394136326
-    max_abs_correlation: 0.6306795896507326
+    relative_std: 1314.993723313717
+    max_abs_correlation: 0.6350962880881243
     bounds:
     - 1.0e-06
     - 0.1
   tau_s:
-    value: 3.760794443877023
+    value: 3.7613427417273497
     unit: s (at 0.05 kg/s)
-    relative_std: 0.02953971497844101
-    max_abs_correlation: 0.8646874316329146
+    relative_std: 0.029281379480959838
+    max_abs_correlation: 0.8615865433663094
     bounds:
     - 0.1
     - 60.0
   tau_flow_exponent:
-    value: 0.34529041481781575
+    value: 0.3475253066861529
     unit: '-'
-    relative_std: 0.08073034905062433
-    max_abs_correlation: 0.8646874316326174
+    relative_std: 0.0798527041424539
+    max_abs_correlation: 0.8615865433661148
     bounds:
     - 0.0
     - 1.5
   fit:
-    residual_rms_K: 0.8423825820637428
+    residual_rms_K: 0.8441866550694926
     samples: 92
     steady_windows_step1: 1
-    evaluations: 67
+    evaluations: 118
     status: '`ftol` termination condition is satisfied.'
-    seconds: 49.99
+    seconds: 106.12
     recordings:
     - cal-steady-closed
     - cal-steps
@@ -278,4 +278,4 @@ recordings:
   used: false
   why: no steady window
   sha256: 37b6c1f77a626596a25134cc1ffed5006c2e8bbbd7495223dbe8192f6e99b5c9
-id: d1380fc63070c431
+id: 164952b085ec3b9f
