@@ -58,7 +58,7 @@ def test_sigkill_during_a_run_never_leaves_a_half_written_output(medium, tmp_pat
         proc.wait()
         assert complete_or_absent(out / "medium"), f"trial {trial}"
         visible = [p.name for p in out.iterdir() if not p.name.startswith(".")] if out.exists() else []
-        assert set(visible) <= {"medium", "batch.json", "index.html", "trends.html", "catalog"}
+        assert set(visible) <= {"medium", "batch.json", "index.html", "trends.html", "catalog", "plotly.min.js"}
     # a rerun recovers: the lock of the killed run is gone, outputs complete and correct, the cache sound
     again = run_cli("run", str(medium), "--out", str(out), "--cache", str(cache), "--quiet")
     assert again.returncode == 0, again.stderr
