@@ -117,6 +117,25 @@ def _in_range(length, bus, frame_id):
     return (length <= 8) & (bus >= 0) & (bus <= 255) & (frame_id >= 0) & (frame_id <= 0x1FFFFFFF)
 
 
+def _decode_two_ways(buf, starts, ends, fields):
+    """:func:`ingest.wire.decode_canonical` for what protobuf's encoders write, :func:`ingest.wire.decode_flat` for
+    the messages it leaves (other valid encodings); what neither calls regular is the library's."""
+    found = wire.decode_canonical(buf, starts, ends, fields)
+    if found is None:
+        return wire.decode_flat(buf, starts, ends, fields)
+    columns, regular = found
+    rest = np.flatnonzero(~regular)
+    if rest.size:
+        more, more_regular = wire.decode_flat(buf, starts[rest], ends[rest], fields)
+        for name, col in more.items():
+            if isinstance(col, tuple):
+                columns[name][0][rest], columns[name][1][rest] = col
+            else:
+                columns[name][rest] = col
+        regular[rest] = more_regular
+    return columns, regular
+
+
 class _Buffer:
     """Growing columns of one cylinder and sample layout."""
 
@@ -243,6 +262,10 @@ class Recording:
         if topic == contract.PRESSURE_TOPIC:
             cls = self._protobuf_class(topic, channel, schema, contract.PRESSURE_SCHEMA, PRESSURE_FIELDS, fatal=True)
             handler = self._pressure_handler(cls)
+            fields = wire.flat_fields(cls, PRESSURE_FIELDS)
+            if fields is not None:
+                self._bulk_readers[channel_id] = self._pressure_chunk_reader(fields, handler)
+                self._bulk.channels.add(channel_id)
         elif topic == contract.CAN_TOPIC:
             cls = self._protobuf_class(topic, channel, schema, contract.CAN_SCHEMA, CAN_FIELDS, fatal=False)
             handler = self._can_handler(cls) if cls is not None else self._ignore(topic)
@@ -346,6 +369,76 @@ class Recording:
 
         return handle
 
+    def _pressure_chunk_reader(self, fields, handler):
+        """One chunk's pressure blocks: the fields decoded together (:func:`ingest.wire.decode_flat`) and checked as
+        :meth:`_pressure_handler` checks one block, the samples left in the chunk until the batch is joined; blocks
+        the decoder calls irregular go to ``handler`` (protobuf), in file order with the rest."""
+        topic = contract.PRESSURE_TOPIC
+        buffers = self._buffers
+        batch = self.batch_cycles
+        seen, seen_order = self._pressure_seen, self._pressure_seen_order
+        pending = self._channel_pending[topic]
+        # the layout protobuf's encoders write, in one step per field (else, wire.decode_flat: by then a block or two
+        # per chunk, one numpy step per field found; the rest to the library)
+        canonical = wire.decode_canonical(np.zeros(1, np.uint8), np.zeros(0, np.int64), np.zeros(0, np.int64), fields)
+        decode = wire.decode_canonical if canonical is not None else wire.decode_flat
+
+        def read(t, starts, ends, data):
+            buf = np.frombuffer(data, dtype=np.uint8)
+            view = memoryview(data)
+            columns, regular = decode(buf, starts, ends, fields)
+            cylinder, cycle, pegged = columns["cylinder"], columns["cycle"], columns["pegged"]
+            start, res, duration = columns["start_angle_deg"], columns["resolution_deg"], columns["duration_s"]
+            offset, nbytes = columns["samples"]
+            self.message_counts[topic] += int(regular.sum())  # the irregular ones: counted by the handler
+            with np.errstate(invalid="ignore", over="ignore"):
+                checks = (  # the handler's checks, in its order: a block fails the first it does not pass
+                    ("bad-samples", (nbytes % 4 != 0) | (nbytes == 0)),
+                    ("oversized-block", nbytes // 4 > MAX_SAMPLES_PER_BLOCK),
+                    ("bad-block-timing", ~(duration > 0.0) | ~np.isfinite(duration) | ~(res > 0.0) | ~np.isfinite(res)
+                     | ~np.isfinite(start)),
+                    ("bad-block-header", (cylinder < 1) | (cylinder > MAX_CYLINDERS) | (cycle > np.uint64(_MAX_CYCLE))),
+                    ("bad-block-span", np.abs((nbytes // 4) * res - CYCLE_DEG) > 0.5 * res),
+                )
+            good = regular.copy()
+            for kind, bad in checks:
+                bad &= good
+                if bad.any():
+                    self._tally(kind, topic, int(bad.sum()))
+                    good &= ~bad
+            take = np.flatnonzero(good | ~regular)
+            if take.size == 0:
+                return
+            rows = zip(regular[take].tolist(), t[take].tolist(), cylinder[take].tolist(), cycle[take].tolist(),
+                       start[take].tolist(), res[take].tolist(), duration[take].tolist(), pegged[take].tolist(),
+                       offset[take].tolist(), nbytes[take].tolist(), starts[take].tolist(), ends[take].tolist())
+            for is_regular, log_time, cyl, cyc, a0, r, d, peg, off, nb, a, b in rows:
+                if not is_regular:
+                    handler(log_time, view[a:b])
+                    continue
+                key = (cyl, log_time)  # as in the handler
+                if key in seen:
+                    self._tally("duplicate", topic)
+                    continue
+                seen.add(key)
+                seen_order.append(key)
+                if len(seen_order) > DUPLICATE_WINDOW:
+                    seen.discard(seen_order.popleft())
+                layout = (cyl, nb // 4, a0, r)
+                out = buffers.get(layout)
+                if out is None:
+                    out = buffers[layout] = _Buffer()
+                out.cycle.append(cyc)
+                out.time.append(log_time)
+                out.duration.append(d)
+                out.pegged.append(peg)
+                out.samples.append(view[off:off + nb])
+                pending.append(log_time)
+                if len(out) >= batch:
+                    self._flush(layout)
+
+        return read
+
     def _flush(self, layout) -> None:
         buf = self._buffers.pop(layout, None)
         if not buf:
@@ -425,7 +518,7 @@ class Recording:
         self.message_counts[topic] += t.size
         ends = np.cumsum(lengths)
         starts = ends - lengths
-        columns, regular = wire.decode_flat(buf, starts, ends, fields)
+        columns, regular = _decode_two_ways(buf, starts, ends, fields)
         bus, fid, ext = columns["bus"], columns["id"], columns["extended"]
         offset, length = columns["data"]
         parsed = np.ones(t.size, dtype=bool)

@@ -1,6 +1,8 @@
-"""The column decoder of the protobuf wire format (``ingest/wire.py``) against the protobuf library.
+"""The column decoders of the protobuf wire format (``ingest/wire.py``) against the protobuf library, the
+numpy record walk against the one-by-one walk, and a recording read through the chunk path against the
+same recording read one message at a time.
 
-Every message the decoder calls regular must be one the library parses, to the same values;
+Every message a decoder calls regular must be one the library parses, to the same values;
 what it calls irregular goes to the library anyway, so only its share matters (canonical
 encodings: none).
 """
@@ -17,8 +19,10 @@ from google.protobuf.message import DecodeError
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ingest import contract, wire
-from ingest.recording import CAN_FIELDS, Recording
+from ingest import contract, scan, wire
+from ingest.recording import CAN_FIELDS, PRESSURE_FIELDS, Recording
+from recordings import SAMPLES_DIR
+from recordings.simulator.writer import SimulationOptions, simulate
 
 _T = descriptor_pb2.FieldDescriptorProto
 # every type the decoder reads, one field each (numbers 1-11); a class built from a FileDescriptorSet like a file's
@@ -86,13 +90,13 @@ def encoded_message(draw, numbers=range(1, 16)):
     return body
 
 
-def _check_against_library(cls, fields, messages: list[bytes]) -> int:
+def _check_against_library(cls, fields, messages: list[bytes], decode=wire.decode_flat) -> int:
     """Decode ``messages`` packed in one buffer; every regular one equals the library's parse. Returns how many
     were regular."""
     buf = np.frombuffer(b"\xaa" + b"".join(messages) + b"\xff\xff", dtype=np.uint8)  # bytes around: no reading past
     lengths = np.array([len(m) for m in messages], dtype=np.int64)
     starts = 1 + np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
-    columns, regular = wire.decode_flat(buf, starts, starts + lengths, fields)
+    columns, regular = decode(buf, starts, starts + lengths, fields)
     for i, data in enumerate(messages):
         try:
             msg = cls.FromString(data)
@@ -207,3 +211,228 @@ def test_fixed_width_fields_are_little_endian():
     msg = ALL(f32=0x01020304, f64=0x0102030405060708, real=-2.5, single=0.75).SerializeToString()
     assert struct.pack("<I", 0x01020304) in msg
     assert _check_against_library(ALL, ALL_FIELDS, [msg]) == 1
+
+
+# ------------------------------------------------------------------ the canonical layout, one step per field
+PRESSURE = contract.contract_message_classes()[contract.PRESSURE_SCHEMA]
+
+
+@st.composite
+def canonical_message(draw, numbers=range(1, 13)):
+    """Fields in number order, each at most once (what protobuf writes), now and then one out of place."""
+    fields = sorted(draw(st.lists(encoded_field(numbers), max_size=8)), key=lambda b: b[0])
+    body = b"".join(fields)
+    if body and draw(st.integers(0, 9)) == 0:
+        body = body[: draw(st.integers(0, len(body) - 1))]
+    return body
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.one_of(canonical_message(range(1, 13)), encoded_message(range(1, 13))), min_size=1, max_size=20))
+def test_fuzzed_encodings_decode_canonically_as_the_library_parses_them(messages):
+    _check_against_library(ALL, ALL_FIELDS, messages, wire.decode_canonical)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.one_of(canonical_message(range(1, 7)), encoded_message(range(1, 7))), min_size=1, max_size=20))
+def test_fuzzed_can_frames_decode_canonically_as_the_library_parses_them(messages):
+    _check_against_library(CAN, wire.flat_fields(CAN, CAN_FIELDS), messages, wire.decode_canonical)
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.lists(st.tuples(st.integers(0, 2**32 - 1), st.integers(0, 2**32 - 1), st.booleans(),
+                          st.binary(max_size=8)), min_size=1, max_size=50))
+def test_what_the_library_writes_is_canonical(frames):
+    messages = [CAN(bus=b, id=i, extended=e, data=d).SerializeToString() for b, i, e, d in frames]
+    assert _check_against_library(CAN, wire.flat_fields(CAN, CAN_FIELDS), messages, wire.decode_canonical) == len(messages)
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.lists(st.tuples(st.integers(0, 2**32 - 1), st.integers(0, 2**64 - 1), st.floats(), st.floats(), st.floats(),
+                          st.binary(max_size=40), st.booleans()), min_size=1, max_size=20))
+def test_pressure_blocks_the_library_writes_are_canonical_but_ten_byte_varints(blocks):
+    messages = [PRESSURE(cylinder=c, cycle=n, start_angle_deg=a, resolution_deg=r, duration_s=d, samples=x,
+                         pegged=p).SerializeToString() for c, n, a, r, d, x, p in blocks]
+    long = sum(n >= 2**63 for _, n, *_ in blocks)  # a cycle beyond 2^63 is a 10-byte varint: to the library
+    fields = wire.flat_fields(PRESSURE, PRESSURE_FIELDS)
+    assert _check_against_library(PRESSURE, fields, messages, wire.decode_canonical) == len(messages) - long
+
+
+def test_canonical_decoding_refuses_tags_of_two_bytes():
+    fds = descriptor_pb2.FileDescriptorSet()
+    f = fds.file.add(name="w.proto", package="w", syntax="proto3")
+    m = f.message_type.add(name="W")
+    m.field.add(name="far", number=16, type=_T.TYPE_UINT32, label=_T.LABEL_OPTIONAL)
+    cls = contract.message_classes_from_fds(fds.SerializeToString())["w.W"]
+    fields = wire.flat_fields(cls, ["far"])
+    assert wire.decode_canonical(np.zeros(4, np.uint8), np.zeros(1, np.int64), np.ones(1, np.int64), fields) is None
+
+
+# ------------------------------------------------------------------ a chunk's records found with numpy
+def _record(opcode: int, body: bytes) -> bytes:
+    return struct.pack("<BQ", opcode, len(body)) + body
+
+
+def _message(channel: int, payload: bytes, t: int = mf.T0_NS) -> bytes:
+    return _record(0x05, struct.pack("<HIQQ", channel, 7, t, t) + payload)
+
+
+def _walked(data: bytes):
+    try:
+        return [(op, a, b) for op, a, b in scan._records(data, 0, len(data))]
+    except EOFError:
+        return None
+
+
+LOOKALIKE = b"\x05" + bytes(12) + b"\x05\x03" + bytes(7) + b"\x04\x10" + bytes(10)  # record heads inside a payload
+
+
+@pytest.mark.parametrize("records", [
+    [_message(1, b"abc"), _message(2, LOOKALIKE), _message(1, b"")],
+    [_record(0x03, b"schema"), _record(0x04, b"channel"), _message(1, LOOKALIKE * 3), _message(1, b"\x05")],
+    [_message(1, bytes(40)), _record(0x0E, b"unknown"), _message(1, b"x")],  # an unknown opcode: walked one by one
+    [_message(1, b"x")[:-1]],  # cut short
+    [_record(0x05, b"short")],  # a message record shorter than its head
+    [_message(1, LOOKALIKE + b"\x05\x1c" + bytes(7))],
+])
+def test_records_found_with_numpy_are_those_walked_one_by_one(records):
+    data = b"".join(records)
+    found = wire.chunk_records(data)
+    walked = _walked(data)
+    if found is None:
+        return  # the one-by-one walk decides
+    assert walked is not None
+    assert [(int(o), int(a), int(b)) for o, a, b in zip(*found)] == walked
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.tuples(st.sampled_from([0x03, 0x04, 0x05, 0x05, 0x05, 0x0E]),
+                          st.lists(st.sampled_from([b"\x05", b"\x03", b"\x00" * 7, b"\x04\x10", b"ab", b"\x00"]),
+                                   max_size=12).map(b"".join)), min_size=1, max_size=30),
+       st.integers(0, 3))
+def test_fuzzed_chunks_find_the_records_the_walk_finds(records, cut):
+    data = b"".join(_record(op, (struct.pack("<HIQQ", 1, 0, 0, 0) if op == 0x05 else b"") + body) for op, body in records)
+    data = data[: len(data) - cut]
+    found = wire.chunk_records(data)
+    if found is not None:
+        assert [(int(o), int(a), int(b)) for o, a, b in zip(*found)] == _walked(data)
+    elif all(op != 0x0E for op, _ in records) and not cut:
+        assert False, "a chunk of schemas, channels and messages only is found"
+
+
+# ------------------------------------------------------------------ whole recordings, both ways
+def _read_both(path, monkeypatch):
+    """The recording read one message at a time (as before the chunk path) and through the chunk path."""
+    out = []
+    for bulk in (False, True):
+        with monkeypatch.context() as m:
+            if not bulk:
+                m.setattr(wire, "flat_fields", lambda *a: None)
+                m.setattr(scan, "chunk_records", lambda data: None)
+            rec = Recording(path, batch_cycles=64)
+            batches = list(rec.stream())
+            tables = rec.can_tables() if len(rec.can) else {}
+            out.append((rec, batches, tables))
+    return out
+
+
+def _assert_identical(one, bulk):
+    (rec_a, batches_a, tables_a), (rec_b, batches_b, tables_b) = one, bulk
+    assert len(batches_a) == len(batches_b)
+    for a, b in zip(batches_a, batches_b):
+        assert (a.cylinder, a.start_angle_deg, a.resolution_deg) == (b.cylinder, b.start_angle_deg, b.resolution_deg)
+        for name in ("cycle", "log_time_ns", "duration_s", "pegged", "samples"):
+            x, y = getattr(a, name), getattr(b, name)
+            assert x.dtype == y.dtype and x.shape == y.shape and x.tobytes() == y.tobytes(), name
+    for name in ("log_time_ns", "bus", "frame_id", "extended", "length", "data"):
+        x, y = getattr(rec_a.can, name), getattr(rec_b.can, name)
+        assert x.dtype == y.dtype and np.array_equal(x, y), name
+    assert tables_a.keys() == tables_b.keys()
+    for name in tables_a:
+        assert tables_a[name].equals(tables_b[name]) and tables_a[name].schema == tables_b[name].schema, name
+    assert rec_a.automation_windows().equals(rec_b.automation_windows())
+    assert [p.as_dict() for p in rec_a.problems] == [p.as_dict() for p in rec_b.problems]
+    assert dict(rec_a.message_counts) == dict(rec_b.message_counts)
+    assert (rec_a.first_log_time_ns, rec_a.last_log_time_ns) == (rec_b.first_log_time_ns, rec_b.last_log_time_ns)
+    assert rec_a._pressure_index.keys() == rec_b._pressure_index.keys()
+
+
+@pytest.mark.parametrize("name", ["steady-2pt.mcap", "wltp-tipout.mcap"])
+def test_the_bundled_samples_read_the_same_through_the_chunk_path(name, monkeypatch):
+    one, bulk = _read_both(SAMPLES_DIR / name, monkeypatch)
+    assert len(bulk[0].can) > 1000 and bulk[1]
+    _assert_identical(one, bulk)
+
+
+def test_a_test_cell_like_recording_with_faults_reads_the_same_through_the_chunk_path(tmp_path, monkeypatch):
+    out = tmp_path / "cell.mcap"
+    simulate(SimulationOptions(test="free", out=out, duration_s=6.0, seed=5, chunk_size=200 * 1024,
+                               faults=("unknown-can-id", "clock-step", "can-gap")))
+    one, bulk = _read_both(out, monkeypatch)
+    assert len(bulk[0].can) > 2000
+    _assert_identical(one, bulk)
+
+
+@pytest.fixture
+def odd_pressure_recording(tmp_path):
+    """Pressure blocks as other encoders write them (fields reversed, an unknown field, pegged written false, a
+    10-byte cycle), and the bad ones the reader counts (duplicates, empty, cut short, out of range, wrong span)."""
+    rng = np.random.default_rng(4)
+    n = 64
+
+    def block(i, **kw):
+        values = dict(cylinder=1 + i % 2, cycle=i, start_angle_deg=-360.0, resolution_deg=720.0 / n, duration_s=0.06,
+                      samples=rng.normal(size=n).astype("<f4").tobytes())
+        values.update(kw)
+        return PRESSURE(**values).SerializeToString()
+
+    def field(number, wire_type, payload):
+        return _varint(number << 3 | wire_type) + payload
+
+    blocks = []
+    for i in range(120):
+        kind = i % 12
+        if kind == 1:
+            data = block(i)
+            data = data[-(len(data) - data.index(b"\x32")):] + data[: data.index(b"\x32")]  # samples first
+        elif kind == 2:
+            data = block(i) + field(11, 0, b"\x05")  # an unknown field
+        elif kind == 3:
+            data = block(i) + field(7, 0, b"\x00")  # pegged written out as false
+        elif kind == 4:
+            data = block(i, cycle=2**63 + 5)  # beyond 2^63: bad header (10-byte varint, to the library)
+        elif kind == 5:
+            data = block(i, samples=b"")
+        elif kind == 6:
+            data = block(i)[:-3]  # cut short: unparsable
+        elif kind == 7:
+            data = block(i, cylinder=70)
+        elif kind == 8:
+            data = block(i, resolution_deg=1.0)  # 64 samples do not span 720 deg
+        elif kind == 9:
+            data = block(i, duration_s=float("nan"))
+        else:
+            data = block(i, pegged=bool(i % 3))
+        blocks.append((mf.T0_NS + (i // 2) * 60_000_000, data))
+    blocks += blocks[10:14]  # duplicates (same cylinder and start time)
+    can = [(mf.T0_NS + 500 + i * 7_000_000, mf.can_payload(i % 2, 0x100, bytes(8))) for i in range(300)]
+    return mf.write(tmp_path / "odd-pressure.mcap", blocks, can, chunk_size=2048)
+
+
+def test_odd_pressure_blocks_read_the_same_through_the_chunk_path(odd_pressure_recording, monkeypatch):
+    one, bulk = _read_both(odd_pressure_recording, monkeypatch)
+    _assert_identical(one, bulk)
+    kinds = {p.kind: p.count for p in bulk[0].problems}
+    assert kinds["duplicate"] == 4 and kinds["unparsable"] == 10 and kinds["bad-block-header"] == 20
+    assert sum(len(b) for b in bulk[1]) == 120 - 6 * 10  # kinds 4-9 skipped; 1-3 (other encodings) kept
+
+
+@pytest.mark.parametrize("compression", ["lz4", "none"])
+def test_other_compressions_read_the_same_through_the_chunk_path(compression, tmp_path, monkeypatch):
+    rng = np.random.default_rng(5)
+    pressure = [(mf.T0_NS + i * 60_000_000, mf.pressure_payload(1 + i % 4, i, rng.normal(size=7200) + 2.0))
+                for i in range(40)]
+    can = [(mf.T0_NS + 100 + i * 2_000_000, mf.can_payload(i % 2, 0x100 + i % 3, rng.bytes(8))) for i in range(1200)]
+    path = mf.write(tmp_path / f"{compression}.mcap", pressure, can, compression=compression, chunk_size=100_000)
+    one, bulk = _read_both(path, monkeypatch)
+    _assert_identical(one, bulk)
