@@ -9,13 +9,14 @@ so a string from a recording cannot close the script.
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
 import plotly
 import plotly.graph_objects as go
 import plotly.io as pio
+
+from .atomic import write_atomic
 
 PLOTLY_JS = "plotly.min.js"
 WEBGL_FROM = 1000  # points per series from which a trace is drawn with WebGL (scattergl)
@@ -44,10 +45,7 @@ def write_plotly_js(folder: Path) -> Path:
             return path
     except OSError:
         pass
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.partial")
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, path)
-    return path
+    return write_atomic(path, text)
 
 
 def script_tag(relative: str = PLOTLY_JS) -> str:

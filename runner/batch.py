@@ -21,6 +21,7 @@ from typing import Callable, Iterable
 import polars as pl
 
 from reports import strict_json
+from reports.atomic import write_atomic
 
 from . import catalog
 from .execute import RecordingResult, RunOptions, run_recording
@@ -104,12 +105,12 @@ def run_batch(pipeline: Pipeline, recordings: list[Path], out_root: Path, opt: R
     except Exception as exc:  # noqa: BLE001  the pages must not cost the night its batch.json
         health = [{"message": f"trends.html not written: {type(exc).__name__}: {exc}"}]
     summary["warnings"] = catalog_errors + [w["message"] for w in health]
-    _replace(out_root / "batch.json", strict_json.dumps(summary, indent=2) + "\n")
+    write_atomic(out_root / "batch.json", strict_json.dumps(summary, indent=2) + "\n")
     try:
-        _replace(out_root / "index.html", _index(summary, out_root))
+        write_atomic(out_root / "index.html", _index(summary, out_root))
     except Exception as exc:  # noqa: BLE001  batch.json is written: say what is missing
         summary["warnings"].append(f"index.html not written: {type(exc).__name__}: {exc}")
-        _replace(out_root / "batch.json", strict_json.dumps(summary, indent=2) + "\n")
+        write_atomic(out_root / "batch.json", strict_json.dumps(summary, indent=2) + "\n")
     return summary
 
 
@@ -132,14 +133,8 @@ def write_trends(out_root: Path, rec: pl.DataFrame | None = None, unreadable: li
     health = [{"message": m} for m in unreadable or []] + catalog.health(rec)
     write_plotly_js(out_root)
     path = out_root / "trends.html"
-    _replace(path, render_trends(rec, catalog.count_points(out_root), health))
+    write_atomic(path, render_trends(rec, catalog.count_points(out_root), health))
     return path, health
-
-
-def _replace(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.partial")
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, path)
 
 
 def _index(summary: dict, out_root: Path) -> str:

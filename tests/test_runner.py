@@ -302,3 +302,20 @@ def test_trace_blocks_sees_the_resonance_parameters_the_pipeline_runs_with():
     seen = changed.stages["trace_blocks"].params.resonance
     assert seen.window_deg == (95.0, 130.0) and seen.slice_periods == 5.0
     assert changed.params_json()["trace_blocks"] != pipeline.params_json()["trace_blocks"]  # so its cache key changes
+
+
+def test_write_atomic_keeps_the_old_file_when_the_writer_fails(tmp_path):
+    from reports.atomic import write_atomic
+
+    target = tmp_path / "index.html"
+    write_atomic(target, "old")
+
+    def broken(tmp: Path) -> None:
+        tmp.write_text("half")
+        raise OSError("disk full")
+
+    with pytest.raises(OSError):
+        write_atomic(target, broken)
+    assert target.read_text() == "old" and [p.name for p in tmp_path.iterdir()] == ["index.html"]
+    write_atomic(target, b"new")
+    assert target.read_text() == "new"
