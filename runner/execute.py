@@ -30,6 +30,7 @@ import polars as pl
 from ingest import contract
 from ingest.errors import IngestError
 from ingest.recording import PressureBatch, Recording
+from reports import strict_json
 from stages.physics.geometry import EngineGeometry
 from stages.registry import FileOutput
 from stages.tables import take_rows
@@ -377,7 +378,7 @@ def _run_fresh(pipeline, path, out_root, stem, opt, result, final, fingerprint, 
                                                  manifest)
         if manifest["report_error"] is None:
             files.append(REPORT_FILE)
-        (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2, default=str) + "\n")
+        (tmp / "manifest.json").write_text(strict_json.dumps(manifest, indent=2) + "\n")
         fsync_tree(tmp)
         publish(tmp, final)
         result.status = "ok"
@@ -455,7 +456,7 @@ def _write_output(path: Path, value: Any) -> None:
         path.write_text(value, encoding="utf-8")
         return
     if path.suffix == ".json":
-        path.write_text(json.dumps(value, indent=2, default=str) + "\n")
+        path.write_text(strict_json.dumps(value, indent=2) + "\n")
         return
     table = _output_frame(value)
     if path.suffix == ".parquet":
