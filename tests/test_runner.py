@@ -165,7 +165,7 @@ def test_the_real_pipeline_validates_and_the_cli_exits_2_on_errors(tmp_path):
 
 def test_the_real_pipeline_on_the_samples(tmp_path):
     res = CliRunner().invoke(app, ["run", "--pipeline", str(ROOT / "pipeline.yaml"), "--out", str(tmp_path / "r"),
-                                   "--cache", str(tmp_path / "c"), "--quiet"])
+                                   "--cache", str(tmp_path / "c"), "--quiet", "--uncalibrated"])
     assert res.exit_code == 0, res.output
     for stem in ("steady-2pt", "wltp-tipout"):
         table = pl.read_parquet(tmp_path / "r" / stem / "cycles.parquet")
@@ -188,12 +188,12 @@ def test_the_real_pipeline_on_the_samples(tmp_path):
     assert batch["counts"] == {"ok": 2, "cached": 0, "failed": 0}
     # the real pipeline reruns nothing on unchanged inputs; with the outputs gone, the cache answers
     again = CliRunner().invoke(app, ["run", "--pipeline", str(ROOT / "pipeline.yaml"), "--out", str(tmp_path / "r"),
-                                     "--cache", str(tmp_path / "c"), "--quiet"])
+                                     "--cache", str(tmp_path / "c"), "--quiet", "--uncalibrated"])
     assert again.exit_code == 0
     assert json.loads((tmp_path / "r" / "batch.json").read_text())["counts"] == {"ok": 0, "cached": 2, "failed": 0}
     shutil.rmtree(tmp_path / "r")
     CliRunner().invoke(app, ["run", "--pipeline", str(ROOT / "pipeline.yaml"), "--out", str(tmp_path / "r"),
-                             "--cache", str(tmp_path / "c"), "--quiet"])
+                             "--cache", str(tmp_path / "c"), "--quiet", "--uncalibrated"])
     runs = json.loads((tmp_path / "r" / "batch.json").read_text())["recordings"]
     assert [r["executed"] for r in runs] == [[], []]
     every_stage = sorted(load(ROOT / "pipeline.yaml").without_outputs({"results.mf4"}).stages)  # no --export: no mdf4 stage

@@ -330,8 +330,9 @@ def test_drifting_thermocouple_is_flagged_with_its_onset(drift_runs):
 
 
 def test_healthy_thermocouple_is_not_flagged(drift_runs):
+    """Run without a calibration: no drift, no failure, and against the uncalibrated model 'not judged' (never 'ok')."""
     tc = json.loads((drift_runs / "res" / "clean" / "summary.json").read_text())["thermocouple"]
-    assert tc["status"] == "ok", tc
+    assert tc["status"] == "not judged", tc
 
 
 def test_calibration_file_sets_the_thermal_model_and_the_table(tmp_path):
@@ -367,7 +368,8 @@ def test_flat_or_implausible_thermocouple_is_reported_failed():
     t = np.arange(0.0, 600.0, 0.1)
     model = 800.0 + 60.0 * np.sin(2 * np.pi * t / 120.0)
     stuck = np.where(t < 200.0, model, model[np.searchsorted(t, 200.0)])  # the reading freezes at 200 s
-    table = pl.DataFrame({"t_s": t, "t_turbine_measured_K": stuck, "t_turbine_sensor_model_K": model})
+    table = pl.DataFrame({"t_s": t, "t_turbine_measured_K": stuck, "t_turbine_sensor_model_K": model,
+                          "thermal_calibrated": np.full(t.size, True)})
     out = thermocouple_check(table, ThermocoupleParams())["thermocouple"]
     assert out["status"] == "failed" and 200.0 <= out["failed_from_s"] <= 200.0 + ThermocoupleParams().flat_s
     broken = table.with_columns(pl.when(pl.col("t_s") > 300.0).then(-50.0).otherwise(pl.col("t_turbine_measured_K"))
