@@ -261,11 +261,7 @@ class Recording:
         schema = self.scan.schemas.get(channel.schema_id)
         if topic == contract.PRESSURE_TOPIC:
             cls = self._protobuf_class(topic, channel, schema, contract.PRESSURE_SCHEMA, PRESSURE_FIELDS, fatal=True)
-            handler = self._pressure_handler(cls)
-            fields = wire.flat_fields(cls, PRESSURE_FIELDS)
-            if fields is not None:
-                self._bulk_readers[channel_id] = self._pressure_chunk_reader(fields, handler)
-                self._bulk.channels.add(channel_id)
+            handler = self._pressure_handler(cls)  # one block at a time: a chunk-at-a-time reader measured no faster
         elif topic == contract.CAN_TOPIC:
             cls = self._protobuf_class(topic, channel, schema, contract.CAN_SCHEMA, CAN_FIELDS, fatal=False)
             handler = self._can_handler(cls) if cls is not None else self._ignore(topic)
@@ -368,76 +364,6 @@ class Recording:
                 self._flush(layout)
 
         return handle
-
-    def _pressure_chunk_reader(self, fields, handler):
-        """One chunk's pressure blocks: the fields decoded together (:func:`ingest.wire.decode_flat`) and checked as
-        :meth:`_pressure_handler` checks one block, the samples left in the chunk until the batch is joined; blocks
-        the decoder calls irregular go to ``handler`` (protobuf), in file order with the rest."""
-        topic = contract.PRESSURE_TOPIC
-        buffers = self._buffers
-        batch = self.batch_cycles
-        seen, seen_order = self._pressure_seen, self._pressure_seen_order
-        pending = self._channel_pending[topic]
-        # the layout protobuf's encoders write, in one step per field (else, wire.decode_flat: by then a block or two
-        # per chunk, one numpy step per field found; the rest to the library)
-        canonical = wire.decode_canonical(np.zeros(1, np.uint8), np.zeros(0, np.int64), np.zeros(0, np.int64), fields)
-        decode = wire.decode_canonical if canonical is not None else wire.decode_flat
-
-        def read(t, starts, ends, data):
-            buf = np.frombuffer(data, dtype=np.uint8)
-            view = memoryview(data)
-            columns, regular = decode(buf, starts, ends, fields)
-            cylinder, cycle, pegged = columns["cylinder"], columns["cycle"], columns["pegged"]
-            start, res, duration = columns["start_angle_deg"], columns["resolution_deg"], columns["duration_s"]
-            offset, nbytes = columns["samples"]
-            self.message_counts[topic] += int(regular.sum())  # the irregular ones: counted by the handler
-            with np.errstate(invalid="ignore", over="ignore"):
-                checks = (  # the handler's checks, in its order: a block fails the first it does not pass
-                    ("bad-samples", (nbytes % 4 != 0) | (nbytes == 0)),
-                    ("oversized-block", nbytes // 4 > MAX_SAMPLES_PER_BLOCK),
-                    ("bad-block-timing", ~(duration > 0.0) | ~np.isfinite(duration) | ~(res > 0.0) | ~np.isfinite(res)
-                     | ~np.isfinite(start)),
-                    ("bad-block-header", (cylinder < 1) | (cylinder > MAX_CYLINDERS) | (cycle > np.uint64(_MAX_CYCLE))),
-                    ("bad-block-span", np.abs((nbytes // 4) * res - CYCLE_DEG) > 0.5 * res),
-                )
-            good = regular.copy()
-            for kind, bad in checks:
-                bad &= good
-                if bad.any():
-                    self._tally(kind, topic, int(bad.sum()))
-                    good &= ~bad
-            take = np.flatnonzero(good | ~regular)
-            if take.size == 0:
-                return
-            rows = zip(regular[take].tolist(), t[take].tolist(), cylinder[take].tolist(), cycle[take].tolist(),
-                       start[take].tolist(), res[take].tolist(), duration[take].tolist(), pegged[take].tolist(),
-                       offset[take].tolist(), nbytes[take].tolist(), starts[take].tolist(), ends[take].tolist())
-            for is_regular, log_time, cyl, cyc, a0, r, d, peg, off, nb, a, b in rows:
-                if not is_regular:
-                    handler(log_time, view[a:b])
-                    continue
-                key = (cyl, log_time)  # as in the handler
-                if key in seen:
-                    self._tally("duplicate", topic)
-                    continue
-                seen.add(key)
-                seen_order.append(key)
-                if len(seen_order) > DUPLICATE_WINDOW:
-                    seen.discard(seen_order.popleft())
-                layout = (cyl, nb // 4, a0, r)
-                out = buffers.get(layout)
-                if out is None:
-                    out = buffers[layout] = _Buffer()
-                out.cycle.append(cyc)
-                out.time.append(log_time)
-                out.duration.append(d)
-                out.pegged.append(peg)
-                out.samples.append(view[off:off + nb])
-                pending.append(log_time)
-                if len(out) >= batch:
-                    self._flush(layout)
-
-        return read
 
     def _flush(self, layout) -> None:
         buf = self._buffers.pop(layout, None)

@@ -39,6 +39,10 @@ OP_ATTACHMENT, OP_METADATA, OP_DATA_END = 0x09, 0x0C, 0x0F
 _RECORD_HEAD = struct.Struct("<BQ")
 _MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
 _CHUNK_HEAD = struct.Struct("<QQQI")  # start time, end time, uncompressed size, uncompressed crc
+# Chunks of records smaller than this on average (the last chunk's) are walked with numpy (ingest.wire.chunk_records:
+# about 1 ms per MiB of records, whatever their number), larger ones one by one (about 1.5 us per record): a
+# test-cell chunk of pressure blocks and CAN frames averages 3 KB a record, a chunk of CAN frames alone 50 bytes.
+NUMPY_WALK_RECORD_BYTES = 1500.0
 DEFAULT_RECORD_LIMIT = 256 << 20  # no chunk or attachment of a test-cell recording comes near 256 MiB
 
 
@@ -70,6 +74,7 @@ class ScanResult:
     chunks: int = 0
     chunks_skipped: int = 0
     compressions: set[str] = field(default_factory=set)
+    chunk_record_bytes: float = 0.0  # mean record size of the last chunk: whether the next is walked with numpy
 
 
 MessageSink = Callable[[int, int, int, memoryview], None]  # channel id, sequence, log time, data
@@ -246,12 +251,27 @@ def _chunk(body: bytes, pos: int, on_message: MessageSink, result: ScanResult, b
         result.problems.append(Problem("crc", f"chunk at offset {pos} fails its CRC: its messages are skipped",
                                        offset=pos))
         return
-    if bulk is not None and bulk.channels:
+    if bulk is not None and bulk.channels and result.chunk_record_bytes < NUMPY_WALK_RECORD_BYTES:
         found = chunk_records(data)
         if found is not None:
+            result.chunk_record_bytes = len(data) / max(found[0].size, 1)
             _chunk_found(data, found, on_message, result, bulk)
             return
-    _chunk_walk(data, _records(data, 0, len(data)), on_message, result, bulk)
+    counted = _Counted(_records(data, 0, len(data)))
+    _chunk_walk(data, counted, on_message, result, bulk)
+    result.chunk_record_bytes = len(data) / max(counted.n, 1)
+
+
+class _Counted:
+    """An iterator that counts what it hands on."""
+
+    def __init__(self, it):
+        self.it, self.n = it, 0
+
+    def __iter__(self):
+        for item in self.it:
+            self.n += 1
+            yield item
 
 
 def _chunk_walk(data: bytes, records, on_message: MessageSink, result: ScanResult, bulk: BulkSink | None,

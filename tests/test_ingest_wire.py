@@ -322,18 +322,22 @@ def test_fuzzed_chunks_find_the_records_the_walk_finds(records, cut):
 
 # ------------------------------------------------------------------ whole recordings, both ways
 def _read_both(path, monkeypatch):
-    """The recording read one message at a time (as before the chunk path) and through the chunk path."""
+    """The recording read one message at a time (no chunk path) and through the chunk path with every chunk walked
+    with numpy; then the same with the chunk path as it chooses (:data:`ingest.scan.NUMPY_WALK_RECORD_BYTES`)."""
     out = []
-    for bulk in (False, True):
+    for mode in ("one by one", "numpy walk", "default"):
         with monkeypatch.context() as m:
-            if not bulk:
+            if mode == "one by one":
                 m.setattr(wire, "flat_fields", lambda *a: None)
                 m.setattr(scan, "chunk_records", lambda data: None)
+            elif mode == "numpy walk":
+                m.setattr(scan, "NUMPY_WALK_RECORD_BYTES", float("inf"))
             rec = Recording(path, batch_cycles=64)
             batches = list(rec.stream())
             tables = rec.can_tables() if len(rec.can) else {}
             out.append((rec, batches, tables))
-    return out
+    _assert_identical(out[0], out[2])
+    return out[:2]
 
 
 def _assert_identical(one, bulk):
