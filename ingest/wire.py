@@ -8,8 +8,12 @@ order, repeated (the last wins, as in protobuf), absent (the type's zero), and u
 fields skipped by wire type. Anything else (a varint beyond the field's range, a field with
 an unexpected wire type, a group, a message cut short) is marked irregular: the caller
 parses those with the protobuf library, so what it accepts, rejects or reads stays the
-library's. ``tests/test_ingest_wire.py`` checks the columns against the library on fuzzed
-encodings.
+library's. :func:`decode_canonical` does the same in one numpy step per field for the layout
+protobuf's own encoders write (fields in number order, each at most once), leaving the rest to
+:func:`decode_flat`. :func:`chunk_records` finds a decompressed chunk's records with numpy (the
+scan uses it for chunks of small records, where a Python step per record costs more).
+``tests/test_ingest_wire.py`` checks the columns against the library on fuzzed encodings, the
+records against the one-by-one walk, and whole recordings read both ways.
 """
 
 from __future__ import annotations
