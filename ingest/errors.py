@@ -6,11 +6,12 @@ from __future__ import annotations
 class IngestError(Exception):
     """A recording (or part of one) that cannot be read.
 
-    ``str(error)`` is the one-line form of the CLI contract: ``<file>: <channel>: <what>``.
+    ``str(error)`` is the one-line form of the CLI contract: ``<file>: <channel>: <what>``, the channel
+    ``file`` where the file as a whole is at fault (``channel`` is then ``-``).
     """
 
     def __init__(self, file: str, channel: str, what: str):
-        super().__init__(f"{file}: {channel}: {what}")
+        super().__init__(f"{file}: {'file' if channel == '-' else channel}: {what}")
         self.file, self.channel, self.what = str(file), channel, what
 
 

@@ -15,6 +15,8 @@ from typing import Annotated, Optional
 
 import typer
 
+from reports import strict_json
+
 from . import __version__
 from .progress import progress
 
@@ -24,8 +26,11 @@ _state = {"debug": False}
 
 
 def fail(file: str, where: str, what: str, code: int = 2) -> None:
-    """Print one ``error: <file>: <channel or stage>: <what>`` line and exit with ``code``."""
-    typer.echo(f"error: {file}: {where}: {what}", err=True)
+    """Print one ``error: <file>: <channel or stage>: <what>`` line and exit with ``code``.
+
+    The contract's three fields stay (scripts split on them): with no file to name, the first is ``resotherm``;
+    with no channel or stage (the file as a whole), the second is ``file``."""
+    typer.echo(f"error: {'resotherm' if file == '-' else file}: {'file' if where == '-' else where}: {what}", err=True)
     raise typer.Exit(code)
 
 
@@ -128,7 +133,7 @@ def inspect(
         if _state["debug"]:
             raise
         fail(exc.file, exc.channel, exc.what, code=1)
-    typer.echo(json.dumps(info, indent=2, default=str) if json_output else format_report(info))
+    typer.echo(strict_json.dumps(info, indent=2) if json_output else format_report(info))
 
 
 DEFAULT_PIPELINE = Path("pipeline.yaml")
@@ -152,8 +157,9 @@ def _load_pipeline(path: Path, sets: list[str], base=None):
         if sets:
             pipe = pipe.with_overrides(parse_set(sets))
     except PipelineError as exc:
-        for issue in exc.issues:
-            typer.echo(f"error: {issue.file}:{issue.line}:{issue.column}: {issue.message}", err=True)
+        for issue in exc.issues:  # a pipeline file's issue has its line and column; a --set one has none
+            at = f"{issue.file}:{issue.line}:{issue.column}" if issue.line else issue.file
+            typer.echo(f"error: {at}: {issue.message}", err=True)
         raise typer.Exit(2)
     except ValueError as exc:
         fail(str(path), "--set", str(exc))
@@ -166,7 +172,7 @@ RRD_FILE, RRD_BLOCKS = "traces.rrd", "trace_blocks"
 def _rrd_mode(pipe, mode: str):
     """``--rrd``: none drops traces.rrd (and the stages only it needs), full keeps every block."""
     if mode not in ("none", "summary", "full"):
-        fail("-", "--rrd", f"unknown mode {mode!r}: none, summary or full")
+        fail("-", "--rrd", f"unknown mode '{mode}' (known: none, summary, full)")
     if mode == "none":
         return pipe.without_outputs({RRD_FILE})
     if mode == "full" and RRD_BLOCKS in pipe.stages:
@@ -181,7 +187,7 @@ def _exports(pipe, formats: list[str]):
     """``--export``: the export files are written only when asked for."""
     unknown = sorted(set(formats) - set(EXPORTS))
     if unknown:
-        fail("-", "--export", f"unknown format {', '.join(unknown)}: {', '.join(EXPORTS)}")
+        fail("-", "--export", f"unknown format {', '.join(repr(u) for u in unknown)} (known: {', '.join(EXPORTS)})")
     return pipe.without_outputs({f for k, f in EXPORTS.items() if k not in formats})
 
 
@@ -402,7 +408,7 @@ def run(
             discard_prestarted()  # workers no recording took (all cached, or too small after all)
     if not quiet:
         c = summary["counts"]
-        typer.echo(f"{len(paths)} recordings: {c['ok']} ok, {c['cached']} cached, {c['failed']} failed "
+        typer.echo(f"{len(paths)} recording{'' if len(paths) == 1 else 's'}: {c['ok']} ok, {c['cached']} cached, {c['failed']} failed "
                    f"({summary['seconds']:.1f} s) -> {out / 'batch.json'}"
                    + ("" if calib is not None else "; uncalibrated (no --calibration)")
                    + (f"; calibration {calibration} (the samples' own; --uncalibrated runs without it)"
@@ -445,7 +451,7 @@ def catalog(
     cols = ["night", "recording", "cell_id", "status", "cycles", "valid_share", "outlier_share", "mean_abs_err_model_pct",
             "mae_model_K", "thermocouple_status", "calibration_id"]
     if json_output:
-        typer.echo(json.dumps({"recordings": rec.select(cols).to_dicts(), "warnings": warnings}, default=str, indent=1))
+        typer.echo(strict_json.dumps({"recordings": rec.select(cols).to_dicts(), "warnings": warnings}, indent=1))
         return
     from rich.console import Console
     from rich.table import Table
@@ -520,7 +526,7 @@ def run_cli() -> None:  # pragma: no cover - console entry point
     except Exception as exc:
         if "--debug" in sys.argv:
             raise
-        typer.echo(f"error: -: internal: {type(exc).__name__}: {exc} (rerun with --debug for the traceback)", err=True)
+        typer.echo(f"error: resotherm: internal: {type(exc).__name__}: {exc} (rerun with --debug for the traceback)", err=True)
         raise SystemExit(2) from None
 
 

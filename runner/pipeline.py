@@ -96,7 +96,9 @@ class Pipeline:
             try:
                 params = st.spec.params(**{**st.params.model_dump(), **values})
             except ValidationError as exc:
-                issues += [Issue("--set", 0, 0, f"{name}.{_loc(e)}: {e['msg']}") for e in exc.errors()]
+                issues += [Issue("--set", 0, 0, f"{name}.{_loc(e)}: "
+                                 + (f"unknown parameter (parameters: {', '.join(st.spec.params.model_fields)})"
+                                    if e["type"] == "extra_forbidden" else e["msg"])) for e in exc.errors()]
                 continue
             stages[name] = Stage(st.name, st.spec, st.inputs, params, st.line)
         if issues:

@@ -220,7 +220,8 @@ def test_a_bad_file_alone_has_its_pinned_outcome(cases, name, tmp_path):
     files = {p.name for p in folder.iterdir()}
     if expected.exit == 1:
         assert len(errors) == 1, errors
-        assert errors[0].startswith(f"error: {path}: {expected.channel}: "), errors[0]  # the file, the channel, then what
+        channel = "file" if expected.channel == "-" else expected.channel  # the line names the whole file "file"
+        assert errors[0].startswith(f"error: {path}: {channel}: "), errors[0]  # the file, the channel, then what
         assert all(w in errors[0] for w in words), (errors[0], words)
         assert files == FAILED_FILES, files  # no table, no summary: nothing half-written
         assert errors[0].removeprefix("error: ") in (folder / "error.txt").read_text()

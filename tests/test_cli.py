@@ -166,3 +166,18 @@ def test_an_explicit_calibration_replaces_the_samples_and_excludes_uncalibrated(
     assert both.exit_code == 2
     assert both.stderr.strip().startswith(f"error: {mine}: --calibration: ") and "--uncalibrated" in both.stderr
     assert not (tmp_path / "x").exists()
+
+
+def test_console_text_is_the_users_words():
+    """--help without a '<bool>' beside each flag; a --set of an unknown parameter names it and the stage's
+    parameters (not pydantic's 'Extra inputs are not permitted') without a ':0:0' position; an error with no file or
+    channel to name keeps the contract's three fields with words, not '-'."""
+    runner = CliRunner()
+    for command in (["run", "--help"], ["calibrate", "--help"], ["simulate", "--help"]):
+        res = runner.invoke(app, command)
+        assert res.exit_code == 0 and "<bool>" not in res.output, command
+    res = runner.invoke(app, ["validate", "--set", "resonance.band=3"])
+    assert res.exit_code == 2
+    assert "error: --set: resonance.band: unknown parameter (parameters: " in res.stderr and "Extra inputs" not in res.stderr
+    res = runner.invoke(app, ["run", "--export", "csv", "--out", "unused"])
+    assert res.exit_code == 2 and res.stderr.strip() == "error: resotherm: --export: unknown format 'csv' (known: mdf4)"

@@ -330,7 +330,7 @@ def test_inspect_reports_in_json_and_exits_1_on_a_bad_file(tmp_path):
     bad.write_bytes(b"nope")
     result = CliRunner().invoke(app, ["inspect", str(bad)])
     assert result.exit_code == 1
-    assert result.stderr.strip() == f"error: {bad}: -: not an MCAP file (bad magic)"
+    assert result.stderr.strip() == f"error: {bad}: file: not an MCAP file (bad magic)"
 
 
 def test_can_signals_come_back_within_the_dbc_resolution(tmp_path):

@@ -289,7 +289,7 @@ def test_a_path_that_does_not_exist_is_a_usage_error_and_writes_nothing(tmp_path
 
     res = CliRunner().invoke(app, ["run", str(tmp_path / "nonexistent.mcap"), "--out", str(tmp_path / "R"), "--quiet"])
     assert res.exit_code == 2
-    assert "nonexistent.mcap: -: no such file or folder" in res.output
+    assert "nonexistent.mcap: file: no such file or folder" in res.output
     assert not (tmp_path / "R").exists()  # no folder, no error.txt, no catalogue row
 
 
