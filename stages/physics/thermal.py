@@ -160,6 +160,15 @@ def identify(series: list[dict], steady: list[list[tuple[float, float]]], x_node
     used = [s for s in series if s.get("t_measured_K") is not None and np.isfinite(s["t_measured_K"]).sum() > 10]
     if not used:
         raise ValueError("no series with a turbine-inlet thermocouple to identify against")
+    # where the data support the map: the steady windows' speeds and loads (else the 5-95 % of the series); the
+    # fit and every prediction after it hold the map at that edge (k_w1_at), so both see the same model
+    if good.sum():
+        speed, load = step1["speed_rpm"][good], step1["load_bar"][good]
+    else:
+        speed, load = (np.percentile(np.concatenate([s[k][np.isfinite(s[k])] for s in used]), [5, 95])
+                       for k in ("speed_rpm", "load_bar"))
+    initial = replace(initial, map_speed_range_rpm=(float(np.min(speed)), float(np.max(speed))),
+                      map_load_range_bar=(float(np.min(load)), float(np.max(load))))
     fwd = lambda k, v: v if k in LINEAR else np.log(v)  # noqa: E731
     lo = np.array([np.log(BOUNDS["k_w1"][0])] * (nx * ny) + [fwd(k, BOUNDS[k][0]) for k in SCALARS])
     hi = np.array([np.log(BOUNDS["k_w1"][1])] * (nx * ny) + [fwd(k, BOUNDS[k][1]) for k in SCALARS])
@@ -190,16 +199,7 @@ def identify(series: list[dict], steady: list[list[tuple[float, float]]], x_node
     data_r = fit.fun[:n_data]
     rms = float(np.sqrt(np.mean(data_r**2))) if data_r.size else float("nan")
     std, corr = _parameter_statistics(fit.jac, rms, nx * ny)
-    # where the data support the map (k_w1_at holds it at the edge outside): the steady windows' speeds and loads,
-    # else the 5-95 % of the series
-    if good.sum():
-        speed, load = step1["speed_rpm"][good], step1["load_bar"][good]
-    else:
-        speed, load = (np.concatenate([s[k][np.isfinite(s[k])] for s in used]) for k in ("speed_rpm", "load_bar"))
-        speed, load = np.percentile(speed, [5, 95]), np.percentile(load, [5, 95])
-    c = replace(constants(fit.x), map_speed_range_rpm=(float(np.min(speed)), float(np.max(speed))),
-                map_load_range_bar=(float(np.min(load)), float(np.max(load))))
-    return Identification(c, int(good.sum()), rms, n_data, std, corr, int(fit.nfev), fit.message)
+    return Identification(constants(fit.x), int(good.sum()), rms, n_data, std, corr, int(fit.nfev), fit.message)
 
 
 def _parameter_statistics(J: np.ndarray, rms: float, n_map: int) -> tuple[dict, dict]:
