@@ -254,6 +254,17 @@ def _size(path: Path) -> int:
         return 0
 
 
+def _problems(res) -> list[dict]:
+    """The problems ``recording.json`` lists for a recording that was processed (none for a failed one)."""
+    if res.status == "failed" or not res.out_dir:
+        return []
+    try:
+        problems = json.loads((Path(res.out_dir) / "recording.json").read_text()).get("problems") or []
+    except (OSError, ValueError):
+        return []
+    return [{**p, "channel": None if p.get("channel") in (None, "-") else p["channel"]} for p in problems if isinstance(p, dict)]
+
+
 def _calibration_note(res, calib: dict | None) -> str:
     """What the recording's figures are worth, after its console line: nothing when calibrated, else which part
     is not (from its summary.json; from the calibration given when the summary cannot be read)."""
@@ -392,6 +403,8 @@ def run(
                 typer.echo(f"explain {res.recording}: {line}")
         if res.status == "failed":
             typer.echo(f"error: {res.recording}: {res.reason}", err=True)
+        for problem in _problems(res):  # what a recovered recording lost: one warning line each, even with --quiet
+            typer.echo(f"warning: {res.recording}: {problem.get('channel') or 'file'}: {problem.get('detail', '')}", err=True)
 
     try:
         summary = run_batch(pipe, paths, out, opt, executor=executor, jobs=jobs,

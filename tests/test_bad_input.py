@@ -257,9 +257,6 @@ def test_a_bad_file_where_a_good_result_was_leaves_that_result_whole(cases, tmp_
     assert json.loads((folder / "summary.json").read_text())["problems"] == 1
 
 
-@pytest.mark.xfail(strict=True, reason="a recovered recording prints only its 'ok ... -> folder' line: what was lost is in "
-                   "summary.json and recording.json, not on the console (runner/execute.py RecordingResult.line, "
-                   "resotherm/cli.py report; outside ingest/)")
 def test_a_recovered_file_names_what_was_lost_on_the_console(cases, tmp_path):
     path = tmp_path / "payload-not-protobuf.mcap"
     path.write_bytes(cases["payload-not-protobuf"])

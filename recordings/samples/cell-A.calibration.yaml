@@ -1,6 +1,6 @@
-# resotherm calibration 164952b085ec3b9f
+# resotherm calibration a125a124c55afc27
 calibration_version: 1
-created_at: '2026-12-17T08:18:49+00:00'
+created_at: '2026-12-17T08:50:50+00:00'
 tool_version: 0.1.0
 engine_ids:
 - cell-A
@@ -27,54 +27,54 @@ stage_params:
     - 20.0
     - 25.0
     k_w1_map_W_per_K: &id001
-    - - 18.7868
-      - 138.1077
-      - 1606.7014
-      - 266.7161
-      - 359.5522
-      - 1059.997
-    - - 5000.0
-      - 2.589
-      - 489.8962
-      - 7.0341
-      - 261.7798
-      - 688.9947
-    - - 401.1959
-      - 2.9104
-      - 50.6094
-      - 37.8324
-      - 50.2276
-      - 204.7709
-    - - 38.5334
-      - 23.167
-      - 46.8771
-      - 2.0297
-      - 5.102
-      - 179.8227
-    - - 7.3362
-      - 13.3355
-      - 11.7433
-      - 7.4015
-      - 227.8537
-      - 981.7537
-    - - 1.3645
-      - 3.5997
-      - 10.3655
-      - 76.6078
-      - 972.3854
-      - 4999.9964
-    k_w2_W_per_K: 90.28258
-    k_wg: 0.0001
-    k_amb_per_s: 6.59212e-06
-    sensor_tau_s: 3.7613
-    sensor_flow_exponent: 0.3475
+    - - 1.001
+      - 1.0
+      - 2.6278
+      - 7.9421
+      - 23.447
+      - 67.4771
+    - - 3.6808
+      - 4.7276
+      - 7.7864
+      - 14.8251
+      - 29.608
+      - 59.6085
+    - - 12.5751
+      - 15.7377
+      - 19.9075
+      - 26.6538
+      - 37.5282
+      - 54.0049
+    - - 38.0445
+      - 40.7274
+      - 42.5617
+      - 44.4497
+      - 47.2858
+      - 50.9941
+    - - 103.5005
+      - 92.3304
+      - 80.8032
+      - 69.2565
+      - 58.8103
+      - 49.8804
+    - - 267.0006
+      - 199.1272
+      - 146.323
+      - 104.4758
+      - 72.512
+      - 49.59
+    k_w2_W_per_K: 103.31525
+    k_wg: 0.0001375
+    k_amb_per_s: 0.0224498
+    sensor_tau_s: 3.8054
+    sensor_flow_exponent: 0.5352
     map_speed_range_rpm: &id002
     - 1000.1
     - 1000.1
     map_load_range_bar: &id003
     - 3.702
     - 3.702
-    model_u_K: 0.844
+    model_u_K: 3.203
     calibrated: true
   lut_baseline:
     speed_nodes_rpm:
@@ -135,8 +135,8 @@ stage_params:
       - 176.11
       - 176.11
       - 176.11
-    sensor_tau_s: 3.7613
-    sensor_flow_exponent: 0.3475
+    sensor_tau_s: 3.8054
+    sensor_flow_exponent: 0.5352
 resonance:
   k_b_factor:
     value: 1.263562773207992
@@ -212,52 +212,52 @@ thermal:
     supported_load_bar: *id003
     outside: held at the edge of the supported range
   k_w2:
-    value: 90.28257861614021
+    value: 103.31525242983702
     unit: W/K/(kg/s)^0.8
-    relative_std: 0.19495226831213108
-    max_abs_correlation: 0.9327295905439714
+    relative_std: 1.2205046577120626
+    max_abs_correlation: 0.9931053628569301
     bounds:
     - 1.0
     - 5000.0
   k_wg:
-    value: 0.00010000006225049269
+    value: 0.00013749899913378062
     unit: 1/s/(kg/s)^0.8
-    relative_std: 1348.1116559000577
-    max_abs_correlation: 0.6414139298367305
+    relative_std: 525.8773511428038
+    max_abs_correlation: 0.6386109299388624
     bounds:
     - 0.0001
     - 10.0
   k_amb_per_s:
-    value: 6.592122949827779e-06
+    value: 0.022449831651775613
     unit: 1/s
-    relative_std: 1314.993723313717
-    max_abs_correlation: 0.6350962880881243
+    relative_std: 0.6096361325300219
+    max_abs_correlation: 0.5768397218019577
     bounds:
     - 1.0e-06
     - 0.1
   tau_s:
-    value: 3.7613427417273497
+    value: 3.805386533323281
     unit: s (at 0.05 kg/s)
-    relative_std: 0.029281379480959838
-    max_abs_correlation: 0.8615865433663094
+    relative_std: 0.038393695948323044
+    max_abs_correlation: 0.8214567461764132
     bounds:
     - 0.1
     - 60.0
   tau_flow_exponent:
-    value: 0.3475253066861529
+    value: 0.5351582937906905
     unit: '-'
-    relative_std: 0.0798527041424539
-    max_abs_correlation: 0.8615865433661148
+    relative_std: 0.05768645579441703
+    max_abs_correlation: 0.8214567462469184
     bounds:
     - 0.0
     - 1.5
   fit:
-    residual_rms_K: 0.8441866550694926
+    residual_rms_K: 3.2032389337846316
     samples: 92
     steady_windows_step1: 1
-    evaluations: 118
+    evaluations: 45
     status: '`ftol` termination condition is satisfied.'
-    seconds: 106.12
+    seconds: 26.57
     recordings:
     - cal-steady-closed
     - cal-steps
@@ -278,4 +278,4 @@ recordings:
   used: false
   why: no steady window
   sha256: 37b6c1f77a626596a25134cc1ffed5006c2e8bbbd7495223dbe8192f6e99b5c9
-id: 164952b085ec3b9f
+id: a125a124c55afc27
