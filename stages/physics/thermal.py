@@ -147,7 +147,7 @@ def identify(series: list[dict], steady: list[list[tuple[float, float]]], x_node
     logarithms so the constants stay positive and scale alike) on the thermocouple residual of the
     whole model (eq. 9-13) over all series, every ``stride``-th sample, with a curvature penalty on
     the map (``smoothing``). ``initial`` gives the start of the scalar constants. The constants returned
-    hold the map at the edge of the speeds and loads its steady windows cover (:func:`k_w1_at`).
+    hold the map at the edge of the speeds and loads the fitted series cover (:func:`k_w1_at`).
     """
     nx, ny = len(x_nodes), len(y_nodes)
     pts = [steady_k_w1(s, w) for s, w in zip(series, steady) if w]
@@ -160,13 +160,11 @@ def identify(series: list[dict], steady: list[list[tuple[float, float]]], x_node
     used = [s for s in series if s.get("t_measured_K") is not None and np.isfinite(s["t_measured_K"]).sum() > 10]
     if not used:
         raise ValueError("no series with a turbine-inlet thermocouple to identify against")
-    # where the data support the map: the steady windows' speeds and loads (else the 5-95 % of the series); the
-    # fit and every prediction after it hold the map at that edge (k_w1_at), so both see the same model
-    if good.sum():
-        speed, load = step1["speed_rpm"][good], step1["load_bar"][good]
-    else:
-        speed, load = (np.percentile(np.concatenate([s[k][np.isfinite(s[k])] for s in used]), [5, 95])
-                       for k in ("speed_rpm", "load_bar"))
+    # where the data support the map: the speeds and loads the fitted series dwell at (their 2-98 %: the steady
+    # windows, their variations and the steps, not the seconds of a ramp between them); the fit and every
+    # prediction after it hold the map at that edge (k_w1_at), so both see the same model
+    speed, load = (np.percentile(np.concatenate([s[k][np.isfinite(s[k])] for s in used]), [2, 98])
+                   for k in ("speed_rpm", "load_bar"))
     initial = replace(initial, map_speed_range_rpm=(float(np.min(speed)), float(np.max(speed))),
                       map_load_range_bar=(float(np.min(load)), float(np.max(load))))
     fwd = lambda k, v: v if k in LINEAR else np.log(v)  # noqa: E731
