@@ -1,6 +1,6 @@
-# resotherm calibration a125a124c55afc27
+# resotherm calibration f2b2fabeea154c96
 calibration_version: 1
-created_at: '2026-12-17T08:50:50+00:00'
+created_at: '2026-12-17T08:58:34+00:00'
 tool_version: 0.1.0
 engine_ids:
 - cell-A
@@ -27,54 +27,54 @@ stage_params:
     - 20.0
     - 25.0
     k_w1_map_W_per_K: &id001
-    - - 1.001
-      - 1.0
-      - 2.6278
-      - 7.9421
-      - 23.447
-      - 67.4771
-    - - 3.6808
-      - 4.7276
-      - 7.7864
-      - 14.8251
-      - 29.608
-      - 59.6085
-    - - 12.5751
-      - 15.7377
-      - 19.9075
-      - 26.6538
-      - 37.5282
-      - 54.0049
-    - - 38.0445
-      - 40.7274
-      - 42.5617
-      - 44.4497
-      - 47.2858
-      - 50.9941
-    - - 103.5005
-      - 92.3304
-      - 80.8032
-      - 69.2565
-      - 58.8103
-      - 49.8804
-    - - 267.0006
-      - 199.1272
-      - 146.323
-      - 104.4758
-      - 72.512
-      - 49.59
-    k_w2_W_per_K: 103.31525
-    k_wg: 0.0001375
-    k_amb_per_s: 0.0224498
-    sensor_tau_s: 3.8054
-    sensor_flow_exponent: 0.5352
+    - - 18.4125
+      - 137.9785
+      - 1610.7586
+      - 270.1713
+      - 358.3884
+      - 1013.1518
+    - - 5000.0
+      - 2.5718
+      - 490.1218
+      - 7.2282
+      - 261.4847
+      - 683.8952
+    - - 400.5527
+      - 3.0125
+      - 50.5877
+      - 38.1846
+      - 49.4187
+      - 216.6115
+    - - 36.3459
+      - 22.1398
+      - 46.9001
+      - 2.0871
+      - 5.4268
+      - 208.9126
+    - - 6.4258
+      - 10.4573
+      - 8.1759
+      - 4.7075
+      - 237.8949
+      - 1175.8414
+    - - 1.0965
+      - 2.2342
+      - 5.4351
+      - 42.1235
+      - 729.7627
+      - 4999.9347
+    k_w2_W_per_K: 90.1245
+    k_wg: 0.0001
+    k_amb_per_s: 6.35566e-06
+    sensor_tau_s: 3.7631
+    sensor_flow_exponent: 0.3464
     map_speed_range_rpm: &id002
-    - 1000.1
-    - 1000.1
+    - 999.8
+    - 2800.2
     map_load_range_bar: &id003
-    - 3.702
-    - 3.702
-    model_u_K: 3.203
+    - 3.684
+    - 16.447
+    model_u_K: 0.839
     calibrated: true
   lut_baseline:
     speed_nodes_rpm:
@@ -135,8 +135,8 @@ stage_params:
       - 176.11
       - 176.11
       - 176.11
-    sensor_tau_s: 3.8054
-    sensor_flow_exponent: 0.5352
+    sensor_tau_s: 3.7631
+    sensor_flow_exponent: 0.3464
 resonance:
   k_b_factor:
     value: 1.263562773207992
@@ -212,52 +212,52 @@ thermal:
     supported_load_bar: *id003
     outside: held at the edge of the supported range
   k_w2:
-    value: 103.31525242983702
+    value: 90.12449606623498
     unit: W/K/(kg/s)^0.8
-    relative_std: 1.2205046577120626
-    max_abs_correlation: 0.9931053628569301
+    relative_std: 0.19141679969333655
+    max_abs_correlation: 0.9315619782878453
     bounds:
     - 1.0
     - 5000.0
   k_wg:
-    value: 0.00013749899913378062
+    value: 0.00010000025033983712
     unit: 1/s/(kg/s)^0.8
-    relative_std: 525.8773511428038
-    max_abs_correlation: 0.6386109299388624
+    relative_std: 1354.779607895617
+    max_abs_correlation: 0.6463770220556881
     bounds:
     - 0.0001
     - 10.0
   k_amb_per_s:
-    value: 0.022449831651775613
+    value: 6.355663611583932e-06
     unit: 1/s
-    relative_std: 0.6096361325300219
-    max_abs_correlation: 0.5768397218019577
+    relative_std: 1368.9012631390958
+    max_abs_correlation: 0.6351245739338921
     bounds:
     - 1.0e-06
     - 0.1
   tau_s:
-    value: 3.805386533323281
+    value: 3.763085442194072
     unit: s (at 0.05 kg/s)
-    relative_std: 0.038393695948323044
-    max_abs_correlation: 0.8214567461764132
+    relative_std: 0.02927565294747148
+    max_abs_correlation: 0.8627323344721998
     bounds:
     - 0.1
     - 60.0
   tau_flow_exponent:
-    value: 0.5351582937906905
+    value: 0.34643825874194
     unit: '-'
-    relative_std: 0.05768645579441703
-    max_abs_correlation: 0.8214567462469184
+    relative_std: 0.07982742962078306
+    max_abs_correlation: 0.8627323344722763
     bounds:
     - 0.0
     - 1.5
   fit:
-    residual_rms_K: 3.2032389337846316
+    residual_rms_K: 0.8389323728994466
     samples: 92
     steady_windows_step1: 1
-    evaluations: 45
+    evaluations: 94
     status: '`ftol` termination condition is satisfied.'
-    seconds: 26.57
+    seconds: 23.62
     recordings:
     - cal-steady-closed
     - cal-steps
@@ -278,4 +278,4 @@ recordings:
   used: false
   why: no steady window
   sha256: 37b6c1f77a626596a25134cc1ffed5006c2e8bbbd7495223dbe8192f6e99b5c9
-id: a125a124c55afc27
+id: f2b2fabeea154c96
