@@ -16,12 +16,13 @@ grew beyond its fit, a cell whose valid-cycle share dropped.
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 
 import polars as pl
+
+from reports.atomic import write_atomic
 
 SCHEMA_VERSION = 1
 RECORDING_SCHEMA = {
@@ -60,12 +61,7 @@ def _time(text) -> datetime | None:
 
 
 def _write_atomic(table: pl.DataFrame, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.partial")
-    table.write_parquet(tmp)
-    with open(tmp, "rb") as f:
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    write_atomic(path, table.write_parquet)
 
 
 def _read_json(path: Path) -> dict:
