@@ -67,7 +67,7 @@ def test_the_calibration_regenerates_within_tolerance(tmp_path):
     0.5 % is a different calibration), the thermal constants that set the samples' figures (k_w2, the
     thermocouple tau, its flow exponent) 3 %: they come from a bounded nonlinear least-squares fit
     whose iterations may end a little differently, and the thermocouple residual of the fit 0.5 K.
-    About 50 s of CPU (46 s of recordings simulated, then calibrate's two pipeline passes): under 90 s on
+    About 70 s of CPU (71 s of recordings simulated, then calibrate's two pipeline passes): under 90 s on
     an idle 2-core machine.
     """
     t0 = time.perf_counter()

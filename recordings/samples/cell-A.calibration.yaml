@@ -1,6 +1,6 @@
-# resotherm calibration f2b2fabeea154c96
+# resotherm calibration 176668799185b921
 calibration_version: 1
-created_at: '2026-12-17T08:58:34+00:00'
+created_at: '2026-12-17T09:04:33+00:00'
 tool_version: 0.1.0
 engine_ids:
 - cell-A
@@ -27,54 +27,54 @@ stage_params:
     - 20.0
     - 25.0
     k_w1_map_W_per_K: &id001
-    - - 18.4125
-      - 137.9785
-      - 1610.7586
-      - 270.1713
-      - 358.3884
-      - 1013.1518
-    - - 5000.0
-      - 2.5718
-      - 490.1218
-      - 7.2282
-      - 261.4847
-      - 683.8952
-    - - 400.5527
-      - 3.0125
-      - 50.5877
-      - 38.1846
-      - 49.4187
-      - 216.6115
-    - - 36.3459
-      - 22.1398
-      - 46.9001
-      - 2.0871
-      - 5.4268
-      - 208.9126
-    - - 6.4258
-      - 10.4573
-      - 8.1759
-      - 4.7075
-      - 237.8949
-      - 1175.8414
-    - - 1.0965
-      - 2.2342
-      - 5.4351
-      - 42.1235
-      - 729.7627
-      - 4999.9347
-    k_w2_W_per_K: 90.1245
-    k_wg: 0.0001
-    k_amb_per_s: 6.35566e-06
-    sensor_tau_s: 3.7631
-    sensor_flow_exponent: 0.3464
+    - - 76.5532
+      - 121.2283
+      - 539.2447
+      - 35.1988
+      - 12.9274
+      - 5.8637
+    - - 442.766
+      - 60.1819
+      - 36.7005
+      - 7.6575
+      - 19.17
+      - 13.9438
+    - - 216.7266
+      - 97.9097
+      - 44.3655
+      - 54.5415
+      - 16.8226
+      - 26.8316
+    - - 12.4385
+      - 224.3124
+      - 31.5618
+      - 21.0148
+      - 52.567
+      - 64.4251
+    - - 7.5048
+      - 68.4414
+      - 50.8052
+      - 64.4318
+      - 80.3368
+      - 112.2646
+    - - 4.278
+      - 16.4548
+      - 67.4321
+      - 138.2396
+      - 164.2397
+      - 195.3458
+    k_w2_W_per_K: 98.31983
+    k_wg: 0.1238975
+    k_amb_per_s: 5.96162e-05
+    sensor_tau_s: 3.4299
+    sensor_flow_exponent: 0.8249
     map_speed_range_rpm: &id002
-    - 999.8
-    - 2800.2
+    - 999.9
+    - 2800.0
     map_load_range_bar: &id003
-    - 3.684
-    - 16.447
-    model_u_K: 0.839
+    - -0.402
+    - 16.43
+    model_u_K: 1.5
     calibrated: true
   lut_baseline:
     speed_nodes_rpm:
@@ -135,8 +135,8 @@ stage_params:
       - 176.11
       - 176.11
       - 176.11
-    sensor_tau_s: 3.7631
-    sensor_flow_exponent: 0.3464
+    sensor_tau_s: 3.4299
+    sensor_flow_exponent: 0.8249
 resonance:
   k_b_factor:
     value: 1.263562773207992
@@ -212,55 +212,56 @@ thermal:
     supported_load_bar: *id003
     outside: held at the edge of the supported range
   k_w2:
-    value: 90.12449606623498
+    value: 98.31983305978378
     unit: W/K/(kg/s)^0.8
-    relative_std: 0.19141679969333655
-    max_abs_correlation: 0.9315619782878453
+    relative_std: 0.2921205022024384
+    max_abs_correlation: 0.9228306649477939
     bounds:
     - 1.0
     - 5000.0
   k_wg:
-    value: 0.00010000025033983712
+    value: 0.12389751888359186
     unit: 1/s/(kg/s)^0.8
-    relative_std: 1354.779607895617
-    max_abs_correlation: 0.6463770220556881
+    relative_std: 1.6276935685518994
+    max_abs_correlation: 0.5988125616123131
     bounds:
     - 0.0001
     - 10.0
   k_amb_per_s:
-    value: 6.355663611583932e-06
+    value: 5.9616204326043105e-05
     unit: 1/s
-    relative_std: 1368.9012631390958
-    max_abs_correlation: 0.6351245739338921
+    relative_std: 121.86099395792633
+    max_abs_correlation: 0.9110442417090959
     bounds:
     - 1.0e-06
     - 0.1
   tau_s:
-    value: 3.763085442194072
+    value: 3.429863128704241
     unit: s (at 0.05 kg/s)
-    relative_std: 0.02927565294747148
-    max_abs_correlation: 0.8627323344721998
+    relative_std: 0.03574589536428519
+    max_abs_correlation: 0.6233482653916691
     bounds:
     - 0.1
     - 60.0
   tau_flow_exponent:
-    value: 0.34643825874194
+    value: 0.8248858789606286
     unit: '-'
-    relative_std: 0.07982742962078306
-    max_abs_correlation: 0.8627323344722763
+    relative_std: 0.07095721148389379
+    max_abs_correlation: 0.9228699951141267
     bounds:
     - 0.0
     - 1.5
   fit:
-    residual_rms_K: 0.8389323728994466
-    samples: 92
+    residual_rms_K: 1.5004749143456129
+    samples: 142
     steady_windows_step1: 1
-    evaluations: 94
-    status: '`ftol` termination condition is satisfied.'
-    seconds: 23.62
+    evaluations: 39
+    status: '`xtol` termination condition is satisfied.'
+    seconds: 22.75
     recordings:
     - cal-steady-closed
     - cal-steps
+    - cal-wltp-overrun
   lut:
     model: 'eq. 15: T_ti = T_int + Delta T(n, BMEP), nominal steady windows'
     unit: K
@@ -278,4 +279,8 @@ recordings:
   used: false
   why: no steady window
   sha256: 37b6c1f77a626596a25134cc1ffed5006c2e8bbbd7495223dbe8192f6e99b5c9
-id: f2b2fabeea154c96
+- recording: cal-wltp-overrun
+  used: false
+  why: EGR not closed
+  sha256: ca03cc5ed58a7929f9c78d8bfc506548705228165cbe5c197f5708d835614419
+id: 176668799185b921
