@@ -86,7 +86,9 @@ class EngineGeometry:
         try:
             order = tuple(int(c) for c in meta.get("firing_order", "").split("-"))
         except ValueError:
-            raise ValueError(f"the 'engine' metadata 'firing_order' = {meta.get('firing_order')!r} is not like 1-3-4-2") from None
+            given = meta.get("firing_order")
+            raise ValueError("the 'engine' metadata has no 'firing_order'" if given in (None, "") else
+                             f"the 'engine' metadata 'firing_order' '{given}' is not like 1-3-4-2") from None
         optional = {key: number(key) if meta.get(key, "").strip() else None for key in ("evc_deg", "ivo_deg")}
         geo = cls(int(number("cylinders")), number("bore_mm") * 1e-3, number("stroke_mm") * 1e-3,
                   number("conrod_mm") * 1e-3, number("compression_ratio"), order, number("evo_deg"), number("ivc_deg"),
