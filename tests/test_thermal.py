@@ -260,7 +260,8 @@ def test_ekf_follows_a_slow_change_of_the_runner_heat_transfer(identified):
 
 # ---------------------------------------------------------------- the pipeline's outputs
 def test_run_writes_the_thermal_outputs_with_the_interface_columns(tmp_path):
-    result = CliRunner().invoke(app, ["run", "--out", str(tmp_path), "--cache", str(tmp_path / "cache"), "--quiet"])
+    result = CliRunner().invoke(app, ["run", "--out", str(tmp_path), "--cache", str(tmp_path / "cache"), "--quiet",
+                                      "--uncalibrated"])  # the uncalibrated samples: no look-up table (asserted below)
     assert result.exit_code == 0, result.output
     steady, wltp = tmp_path / "steady-2pt", tmp_path / "wltp-tipout"
     temps = pl.read_parquet(steady / "temperatures.parquet")
