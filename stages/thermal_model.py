@@ -48,6 +48,12 @@ class ThermalModelParams(Params):
     map_load_range_bar: tuple[float, float] | None = Field(None, description="... and this IMEP range, bar")
     model_u_K: float = Field(0.0, ge=0.0, description="standard uncertainty of the model itself, K: the identification's "
                                                       "residual rms against the thermocouple (set by calibrate)")
+    thermocouple_u_rel: float = Field(0.03, ge=0.0, le=0.5, description="the thermocouple's own standard uncertainty "
+                                      "against the gas, relative to its reading in degC (conduction and radiation of a "
+                                      "sheathed exhaust thermocouple: a few per cent, IEC 60584-1 states tolerances so)")
+    check_window_s: float = Field(60.0, gt=0.0, description="window of the running rms of the sensor model against "
+                                                            "this recording's thermocouple, in the band where larger "
+                                                            "than model_u_K, s")
     calibrated: bool = Field(False, description="set by resotherm calibrate")
     adaptation: Literal["none", "ekf"] = "none"
     ekf_event_s: float = Field(1.0, gt=0.0)
@@ -79,11 +85,12 @@ def series_arrays(series: pl.DataFrame, load: str = "imep_bar") -> dict[str, np.
     return s
 
 
-@stage("thermal_model", kind="table", params=ThermalModelParams, inputs=("series",), outputs=("model",), version="2")
+@stage("thermal_model", kind="table", params=ThermalModelParams, inputs=("series",), outputs=("model",), version="3")
 def thermal_model(series: pl.DataFrame, params: ThermalModelParams) -> dict:
     """``model``: ``t_s``, ``t_turbine_model_K`` (eq. 11), ``t_turbine_sensor_model_K`` (eq. 13), ``t_st_K``,
-    ``t_wall2_K``, ``k_w1_eff``, the standard uncertainty ``t_turbine_model_u_K`` (the cylinder-outlet
-    temperature's carried through the chain and the model's own, ``model_u_K``, in quadrature), and with
+    ``t_wall2_K``, ``k_w1_eff``, the standard uncertainty ``t_turbine_model_u_K`` (:func:`thermal.turbine_inlet_u_K`:
+    the cylinder-outlet temperature's carried through the chain, the model's own against the thermocouple, and the
+    thermocouple's own against the gas, in quadrature), and with
     ``adaptation: ekf`` the adapted ``t_turbine_model_ekf_K`` and ``k_w1_factor`` (the EKF is fed by the thermocouple: its error against it is a filter's, not a prediction's)."""
     if series.height == 0 or "t_exp_K" not in series.columns:
         return {"model": pl.DataFrame(schema={"t_s": pl.Float64, "t_turbine_model_K": pl.Float64,
@@ -95,9 +102,13 @@ def thermal_model(series: pl.DataFrame, params: ThermalModelParams) -> dict:
     with np.errstate(invalid="ignore", divide="ignore"):
         sens = np.clip((out["t_st_K"] - s["t_cool_K"]) / (s["t_exp_K"] - s["t_cool_K"]), 0.0, 1.0) \
             * np.clip((out["t_ti_K"] - out["t_wall2_K"]) / (out["t_st_K"] - out["t_wall2_K"]), 0.0, 1.0)
+    check = None if s["t_measured_K"] is None else thermal.running_rms_K(
+        out["t_sensor_K"] - s["t_measured_K"], thermal.time_step_s(s["t_s"]), params.check_window_s)
+    u = thermal.turbine_inlet_u_K(series["t_exp_u_K"].to_numpy() * sens, out["t_ti_K"], params.model_u_K,
+                                  params.thermocouple_u_rel, check)
     model = pl.DataFrame({"t_s": s["t_s"], "t_turbine_model_K": out["t_ti_K"], "t_turbine_sensor_model_K": out["t_sensor_K"],
                           "t_st_K": out["t_st_K"], "t_wall2_K": out["t_wall2_K"], "k_w1_eff": out["k_w1_eff"],
-                          "t_turbine_model_u_K": np.hypot(series["t_exp_u_K"].to_numpy() * sens, params.model_u_K),
+                          "t_turbine_model_u_K": u,
                           "thermal_calibrated": np.full(series.height, params.calibrated)})
     if params.adaptation == "ekf" and s["t_measured_K"] is not None:
         ekf = thermal.ekf_k_w1_scale(s, c, params.ekf_event_s, params.ekf_q_log_per_s, params.ekf_r_K2)

@@ -27,7 +27,9 @@ from stages.physics.thermal import (
     ekf_k_w1_scale,
     identify,
     predict,
+    running_rms_K,
     time_step_s,
+    turbine_inlet_u_K,
     window_means,
 )
 
@@ -84,6 +86,21 @@ def test_chain_at_steady_state_matches_the_nodes_in_closed_form():
 
 
 # ---------------------------------------------------------------- maps
+def test_turbine_inlet_band_adds_its_parts_in_quadrature():
+    """Closed form: chain 3 K, model 4 K (the fit's, or the running check where larger) and the thermocouple's 2 % of
+    its degC reading (500 degC: 10 K), in quadrature."""
+    T = np.full(4, 773.15)
+    u = turbine_inlet_u_K(np.full(4, 3.0), T, 4.0, 0.02)
+    assert u == pytest.approx(np.full(4, np.sqrt(9 + 16 + 100)))
+    check = np.array([1.0, 4.0, 12.0, np.nan])  # below the fit's: the fit's; above: the check's; no reading: the fit's
+    assert turbine_inlet_u_K(0.0, T, 4.0, 0.0, check) == pytest.approx([4.0, 4.0, 12.0, 4.0])
+    r = np.r_[np.full(50, 3.0), np.full(50, np.nan), np.full(50, -3.0)]
+    rms = running_rms_K(r, 0.1, 2.0)
+    assert rms[np.isfinite(rms)] == pytest.approx(np.full(int(np.isfinite(rms).sum()), 3.0))
+    assert np.isnan(rms[75])  # 2 s wide: no finite sample around the gap's middle
+    assert running_rms_K(np.full(5, 2.0), 0.1, 60.0) == pytest.approx(np.full(5, 2.0))  # a window longer than the series
+
+
 def test_bilinear_map_equals_scipy_inside_and_clamps_outside():
     rng = np.random.default_rng(0)
     values = rng.uniform(40.0, 90.0, (len(SPEEDS), len(LOADS)))
@@ -241,6 +258,24 @@ def test_identified_model_follows_the_thermocouple_through_a_cold_start_wltp(col
     assert model["iae_K_s"] / duration == pytest.approx(model["mae_K"], rel=0.01)
     # the thresholds mean something: the trivial model misses them
     assert table["mae_K"] > PAPER_WLTP_MAE_K and table["correlation"] < WLTP_CORRELATION
+
+
+THERMOCOUPLE_U_REL = 0.03  # pipeline.yaml's thermal_model.thermocouple_u_rel: a prior from the literature, not a fit
+
+
+@pytest.mark.xfail(strict=True, reason="measured 2026-12: the band holds the true gas 45.3 % of the 600 s (11.9 % "
+                   "without the thermocouple's part): the model inherits the thermocouple's own error against the gas, "
+                   "-44 K in the first minute against cold walls, -12 to -19 K later, more than a 3 % prior covers")
+def test_turbine_inlet_band_holds_the_true_gas_through_a_cold_start_wltp(cold_wltp, identified):
+    """The 95 % band of the model's gas temperature (chain, model and thermocouple parts: the inputs here are the
+    truth's, so the chain's is nil) holds the simulator's true turbine-inlet gas for 90-98 % of the 600 s."""
+    truth, s, out, lut, c = cold_wltp
+    every = truth["t_s"].size // s["t_s"].size
+    gas_T = truth["t_turbine_true_K"][::every][: s["t_s"].size]
+    check = running_rms_K(out["t_sensor_K"] - s["t_measured_K"], time_step_s(s["t_s"]), 60.0)
+    u = turbine_inlet_u_K(0.0, out["t_ti_K"], identified[3].residual_rms_K, THERMOCOUPLE_U_REL, check)
+    held = np.abs(out["t_ti_K"] - gas_T) <= 1.96 * u
+    assert 0.90 <= held.mean() <= 0.98, f"the band holds the true gas {100 * held.mean():.1f} % of the time"
 
 
 def test_ekf_follows_a_slow_change_of_the_runner_heat_transfer(identified):

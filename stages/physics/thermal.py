@@ -286,3 +286,36 @@ def criteria(t_s, measured, model) -> dict[str, float | None]:
     corr = np.corrcoef(measured[ok], model[ok])[0, 1] if np.std(measured[ok]) > 0 and np.std(model[ok]) > 0 else None
     return {"mae_K": float(np.mean(np.abs(e))), "iae_K_s": float(np.sum(np.abs(e)) * dt), "ise_K2_s": float(np.sum(e**2) * dt),
             "correlation": None if corr is None else float(corr), "max_abs_err_K": float(np.max(np.abs(e)))}
+
+
+def running_rms_K(residual_K: np.ndarray, dt_s: float, window_s: float) -> np.ndarray:
+    """Centred running root mean square of a residual over ``window_s`` (NaN samples left out), K; NaN where the
+    window holds no finite sample."""
+    r = np.asarray(residual_K, dtype=float)
+    ok = np.isfinite(r)
+    width = min(max(1, int(round(window_s / dt_s))), max(r.size, 1))  # np.convolve's "same" is the longer one's size
+    kernel = np.ones(width)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.sqrt(np.convolve(np.where(ok, r**2, 0.0), kernel, "same") / np.convolve(ok.astype(float), kernel, "same"))
+
+
+def turbine_inlet_u_K(chain_u_K, t_ti_K, model_u_K: float, thermocouple_u_rel: float, check_rms_K=None) -> np.ndarray:
+    """Standard uncertainty of the modelled turbine-inlet gas temperature (eq. 11), K, four parts in quadrature.
+
+    - ``chain_u_K``: the cylinder-outlet temperature's, carried through the model (its sensitivity to T_exp);
+    - the model's own against the thermocouple it was identified on: the identification's residual rms
+      ``model_u_K``, or where this recording has the thermocouple the running rms of the sensor model against
+      it, ``check_rms_K``, when larger (a calibration scores itself on the data it was fitted on; a transient
+      the campaign did not hold shows here);
+    - the thermocouple's own error against the gas it sits in, which no fit against it can see: conduction along
+      the sheath to a cooler boss and radiation to the pipe wall make a sheathed exhaust thermocouple read a few
+      per cent off the gas (in either direction, most at high temperature and with cold walls), as a relative
+      standard uncertainty ``thermocouple_u_rel`` of its reading in degrees Celsius (how thermocouple tolerances
+      are stated, IEC 60584-1).
+    """
+    T = np.asarray(t_ti_K, dtype=float)
+    model = np.full(T.shape, float(model_u_K))
+    if check_rms_K is not None:
+        model = np.fmax(model, np.asarray(check_rms_K, dtype=float))
+    reference = thermocouple_u_rel * np.abs(T - gas.ZERO_CELSIUS_K)
+    return np.sqrt(np.asarray(chain_u_K, dtype=float) ** 2 + model**2 + reference**2)
