@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import functools
 import json
+import sys
 from importlib import resources
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -82,12 +83,30 @@ def dbc_text() -> str:
     return contract_file("testcell.dbc").read_text(encoding="ascii")
 
 
+def import_cantools():
+    """cantools, imported only where CAN is decoded (not in every worker), without python-can's MF4 log support.
+
+    cantools imports python-can, whose ``can.io.mf4`` imports asammdf, and with it pandas, whenever asammdf is
+    installed (it is: ``results.mf4``): four fifths of cantools' import time (measured 0.9 s against 4.1 s on a
+    busy 2-core machine). We read no MF4 log through python-can, so asammdf is hidden while cantools loads;
+    ``reports.mdf4`` imports it as usual later."""
+    if "cantools" in sys.modules:
+        return sys.modules["cantools"]
+    hide = "asammdf" not in sys.modules
+    if hide:
+        sys.modules["asammdf"] = None  # an ImportError for python-can's optional import
+    try:
+        import cantools
+    finally:
+        if hide:
+            sys.modules.pop("asammdf", None)
+    return cantools
+
+
 @functools.cache
 def dbc_database() -> cantools.database.can.Database:
     """The project's copy of the DBC parsed by cantools."""
-    import cantools  # 0.37 s of imports (python-can, asammdf, pandas): only where CAN is decoded, not in every worker
-
-    return cantools.database.load_string(dbc_text(), database_format="dbc")
+    return import_cantools().database.load_string(dbc_text(), database_format="dbc")
 
 
 def file_descriptor_set_bytes() -> bytes:

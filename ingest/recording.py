@@ -573,7 +573,7 @@ class Recording:
         return self._dbc
 
     def _load_dbc(self) -> tuple[cantools.database.can.Database, str]:
-        import cantools  # see contract.dbc_database
+        cantools = contract.import_cantools()
 
         attached = [a for a in self.attachments if a.name == contract.DBC_ATTACHMENT_NAME]
         unparsable = None
