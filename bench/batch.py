@@ -25,10 +25,10 @@ import tempfile
 import time
 from pathlib import Path
 
-from recordings.simulator.writer import SimulationOptions, simulate
-from runner.batch import run_batch
-from runner.execute import RunOptions, run_recording
-from runner.pipeline import load
+from resotherm.recordings.simulator.writer import SimulationOptions, simulate
+from resotherm.runner.batch import run_batch
+from resotherm.runner.execute import RunOptions, run_recording
+from resotherm.runner.pipeline import load
 
 ROOT = Path(__file__).resolve().parents[1]
 OUT = Path(__file__).resolve().parent / "out" / "batch"
@@ -101,7 +101,7 @@ def timed(pipeline, paths, out: Path, executor: str, jobs: int, scheduler_file: 
 def _warm() -> None:
     import scipy.signal  # noqa: F401  what a worker's first task spends its imports on
 
-    import stages.registry  # noqa: F401
+    import resotherm.stages.registry  # noqa: F401
 
 
 def running_cluster(pipeline, paths, out: Path, workers: int, tmp: Path) -> float:

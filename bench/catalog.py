@@ -1,7 +1,7 @@
 """Benchmark: a per-night aggregate over a catalogue of 1,000 recordings x 342 points (synthetic rows).
 
 Writes (once, into ``bench/out/catalog/``) 1,000 ``points/<stem>.parquet`` and ``recordings/<stem>.parquet``
-files with the catalogue's own schema (``runner.catalog``), 4 cells over 250 nights, then times, each as
+files with the catalogue's own schema (``resotherm.runner.catalog``), 4 cells over 250 nights, then times, each as
 the best of 3: the per-night, per-cell mean |error| of model and LUT and the point count, with polars
 (``scan_parquet`` over the glob) and with DuckDB (``select ... from 'points/*.parquet'``); and the join of
 the two tables for the thermocouple residual per night. Goal: under 1 s for the per-night aggregate.
@@ -24,7 +24,7 @@ import time  # noqa: E402
 import numpy as np  # noqa: E402
 import polars as pl  # noqa: E402
 
-from runner.catalog import POINT_SCHEMA, RECORDING_SCHEMA, SCHEMA_VERSION  # noqa: E402
+from resotherm.runner.catalog import POINT_SCHEMA, RECORDING_SCHEMA, SCHEMA_VERSION  # noqa: E402
 
 OUT = Path(__file__).resolve().parent / "out" / "catalog"
 

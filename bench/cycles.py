@@ -29,12 +29,12 @@ def main() -> None:
     args = parser.parse_args()
     from mcap.reader import make_reader
 
-    from runner.execute import RunOptions, run_recording
-    from runner.pipeline import load
+    from resotherm.runner.execute import RunOptions, run_recording
+    from resotherm.runner.pipeline import load
 
     path = args.recording
     if path is None:
-        from recordings import bench_recording
+        from resotherm.recordings import bench_recording
 
         path = bench_recording(OUT)
     start = time.perf_counter()

@@ -108,7 +108,7 @@ def engine_figures(d: Path, result: str) -> dict:
 
 def hidden_k_eff(name: str, cylinders: int) -> float:
     """The simulator's hidden effective k_b (reported beside the uncalibrated ratio; the estimator never sees it)."""
-    from recordings.simulator.engine import hidden_constants
+    from resotherm.recordings.simulator.engine import hidden_constants
 
     return float(hidden_constants(name, cylinders).k_eff)
 

@@ -35,8 +35,8 @@ def _worker(inbox, outbox, memory_mb: int) -> None:
     import resource
 
     resource.setrlimit(resource.RLIMIT_AS, (memory_mb << 20, memory_mb << 20))
-    from ingest.errors import IngestError
-    from ingest.recording import Recording
+    from resotherm.ingest.errors import IngestError
+    from resotherm.ingest.recording import Recording
 
     while True:
         item = inbox.get()

@@ -82,7 +82,10 @@ def decompress(path: str) -> dict:
 
 
 def ingest(path: str) -> dict:
-    from ingest.recording import Recording
+    if (Path.cwd() / "resotherm" / "ingest").exists():  # the run's own tree, or a baseline checkout (its cwd)
+        from resotherm.ingest.recording import Recording
+    else:  # a baseline checkout from before the packages were installed as resotherm.*: its top-level ingest/
+        from ingest.recording import Recording
 
     start = time.perf_counter()
     rec = Recording(path)
@@ -130,7 +133,7 @@ def main() -> None:
         return
     path = args.recording
     if path is None:
-        from recordings import bench_recording
+        from resotherm.recordings import bench_recording
 
         path = bench_recording(OUT)
     print(f"recording: {path} ({path.stat().st_size / 1e6:.0f} MB)")

@@ -19,7 +19,7 @@ steady recordings: only the cycles inside the measurement windows):
 2. hot film only: the same table (no threshold), and on ``--hot-film-seeds`` engines (``held-hf-1`` ...; two
    cylinders at 0.2 deg to keep them short) a 6-point EGR-closed hot-film campaign each, whether the calibration's stated 95 % interval of the k_b factor,
    ``k_b_factor`` (1 +- 1.96 ``k_b_factor_u``), holds the true one (threshold: 19 of 20). The true factor is the one
-   a perfect reference would give: the calibration's own solve (``runner.calibrate.solve_factor``) on the same
+   a perfect reference would give: the calibration's own solve (``resotherm.runner.calibrate.solve_factor``) on the same
    cycles of the same uncalibrated run, with the truth's trapped mass (air, EGR, fuel and residual: no residual
    added) as the reference;
 3. the residual gas ``mass_residual_kg`` against the truth's, median ratio per recording at idle and at full load
@@ -57,8 +57,8 @@ import numpy as np  # noqa: E402
 import polars as pl  # noqa: E402
 import yaml  # noqa: E402
 
-from runner.calibrate import solve_factor  # noqa: E402
-from stages.physics.resonance import BESSEL_10  # noqa: E402
+from resotherm.runner.calibrate import solve_factor  # noqa: E402
+from resotherm.stages.physics.resonance import BESSEL_10  # noqa: E402
 
 # bench/bench_results.py by path (this folder is kept off the import path)
 judge = runpy.run_path(str(Path(__file__).resolve().with_name("bench_results.py")))["judge"]

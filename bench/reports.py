@@ -32,7 +32,7 @@ def main() -> None:
     args = parser.parse_args()
     path = args.recording
     if path is None:
-        from recordings import bench_recording
+        from resotherm.recordings import bench_recording
 
         path = bench_recording(OUT)
     with tempfile.TemporaryDirectory() as tmp:

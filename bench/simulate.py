@@ -24,7 +24,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from recordings.simulator.writer import SimulationOptions, simulate
+from resotherm.recordings.simulator.writer import SimulationOptions, simulate
 
 
 def run(duration_s: float, jobs: int, out: Path) -> dict:

@@ -126,8 +126,8 @@ def report_constants(th: dict) -> None:
 
 def time_identification_on_campaign(folder: Path) -> float:
     """The same identification on the whole 342-point campaign (its nominal windows start the map): its time."""
-    from stages.physics.thermal import identify
-    from stages.thermal_model import ThermalModelParams, constants, series_arrays
+    from resotherm.stages.physics.thermal import identify
+    from resotherm.stages.thermal_model import ThermalModelParams, constants, series_arrays
 
     table = pl.read_parquet(folder / "temperatures.parquet")
     windows = pl.read_parquet(folder / "windows.parquet").filter(pl.col("kind") == "nominal")

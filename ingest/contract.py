@@ -74,7 +74,7 @@ OPTIONAL_CAN_IDS = (0x304,)
 
 def contract_file(name: str) -> Path:
     """Path of one shipped contract file (``testcell.dbc``, ``testcell.proto`` ...)."""
-    return Path(str(resources.files("ingest").joinpath("contract", name)))
+    return Path(str(resources.files("resotherm.ingest").joinpath("contract", name)))
 
 
 def dbc_text() -> str:

@@ -30,7 +30,7 @@ def _plain(v) -> str:
 
 def inspect_recording(path, dbc=None) -> dict:
     """Read the whole file once and describe it: channels, counts, time span, metadata,
-    attachments and every problem found. Raises :class:`ingest.errors.IngestError` when
+    attachments and every problem found. Raises :class:`resotherm.ingest.errors.IngestError` when
     the file cannot be read at all (not MCAP, no pressure channel, pressure schema not the
     contract's)."""
     rec = Recording(path, dbc=dbc)

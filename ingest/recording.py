@@ -118,7 +118,7 @@ def _in_range(length, bus, frame_id):
 
 
 def _decode_two_ways(buf, starts, ends, fields):
-    """:func:`ingest.wire.decode_canonical` for what protobuf's encoders write, :func:`ingest.wire.decode_flat` for
+    """:func:`resotherm.ingest.wire.decode_canonical` for what protobuf's encoders write, :func:`resotherm.ingest.wire.decode_flat` for
     the messages it leaves (other valid encodings); what neither calls regular is the library's."""
     found = wire.decode_canonical(buf, starts, ends, fields)
     if found is None:
@@ -433,7 +433,7 @@ class Recording:
         return read
 
     def _decode_can(self, cls, fields) -> None:
-        """The pending CAN frames as columns (:func:`ingest.wire.decode_flat`); messages it calls irregular are
+        """The pending CAN frames as columns (:func:`resotherm.ingest.wire.decode_flat`); messages it calls irregular are
         parsed by protobuf one by one, so what is accepted or counted unparsable is protobuf's."""
         if not self._can_pending:
             return
@@ -604,7 +604,7 @@ class Recording:
         return (np.asarray(log_time_ns, dtype=np.int64) - origin) * 1e-9
 
     def can_tables(self) -> dict[str, pl.DataFrame]:
-        """One table per DBC message: ``t_s`` and ``<signal>_<unit>`` columns (see :func:`ingest.can.units`)."""
+        """One table per DBC message: ``t_s`` and ``<signal>_<unit>`` columns (see :func:`resotherm.ingest.can.units`)."""
         if self.can is None:
             raise RuntimeError("stream the recording first")
         db, _ = self.dbc()

@@ -39,7 +39,7 @@ OP_ATTACHMENT, OP_METADATA, OP_DATA_END = 0x09, 0x0C, 0x0F
 _RECORD_HEAD = struct.Struct("<BQ")
 _MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
 _CHUNK_HEAD = struct.Struct("<QQQI")  # start time, end time, uncompressed size, uncompressed crc
-# Chunks of records smaller than this on average (the last chunk's) are walked with numpy (ingest.wire.chunk_records:
+# Chunks of records smaller than this on average (the last chunk's) are walked with numpy (resotherm.ingest.wire.chunk_records:
 # about 1 ms per MiB of records, whatever their number), larger ones one by one (about 1.5 us per record): a
 # test-cell chunk of pressure blocks and CAN frames averages 3 KB a record, a chunk of CAN frames alone 50 bytes.
 NUMPY_WALK_RECORD_BYTES = 1500.0
@@ -303,7 +303,7 @@ def _chunk_walk(data: bytes, records, on_message: MessageSink, result: ScanResul
 
 
 def _chunk_found(data: bytes, found, on_message: MessageSink, result: ScanResult, bulk: BulkSink) -> None:
-    """A chunk whose records :func:`ingest.wire.chunk_records` found: the bulk channels' messages as arrays, the
+    """A chunk whose records :func:`resotherm.ingest.wire.chunk_records` found: the bulk channels' messages as arrays, the
     rest (other channels' messages, schemas, channels) one by one in file order, as :func:`_chunk_walk` would.
     Should a record make another channel a bulk one, the chunk's remaining records are walked one by one."""
     opcode, starts, ends = found

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from stages.physics.geometry import EngineGeometry
-from stages.physics.resonance import gas_law_temperature_K, polytropic_temperature_K
+from resotherm.stages.physics.geometry import EngineGeometry
+from resotherm.stages.physics.resonance import gas_law_temperature_K, polytropic_temperature_K
 
 FIT_SHOWN_DEG = (100.0, 300.0)  # the eq. 3 polytrope, drawn over the default fit and exhaust windows
 

@@ -293,7 +293,7 @@ def provenance_section(manifest: dict) -> str:
 
 def _engine(recording: dict):
     """The recording's engine geometry (None if its metadata does not describe one)."""
-    from stages.physics.geometry import EngineGeometry
+    from resotherm.stages.physics.geometry import EngineGeometry
 
     try:
         return EngineGeometry.from_metadata((recording.get("metadata") or {}).get("engine") or {})

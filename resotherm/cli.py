@@ -15,7 +15,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from reports import strict_json
+from resotherm.reports import strict_json
 
 from . import __version__
 from .progress import progress
@@ -87,8 +87,8 @@ def simulate(
     quiet: Annotated[bool, typer.Option(help="No progress output.")] = False,
 ) -> None:
     """Write a simulated test-cell recording that follows the recording contract, and its truth."""
-    from recordings.simulator.writer import SimulationOptions, truth_paths
-    from recordings.simulator.writer import simulate as run_simulation
+    from resotherm.recordings.simulator.writer import SimulationOptions, truth_paths
+    from resotherm.recordings.simulator.writer import simulate as run_simulation
 
     try:
         with progress(f"simulate {out.name}", quiet) as update:
@@ -124,8 +124,8 @@ def inspect(
     """
     import json
 
-    from ingest.errors import IngestError
-    from ingest.inspect import format_report, inspect_recording
+    from resotherm.ingest.errors import IngestError
+    from resotherm.ingest.inspect import format_report, inspect_recording
 
     try:
         info = inspect_recording(recording, dbc=dbc)
@@ -150,7 +150,7 @@ def _pipeline_path(pipeline: Optional[Path]) -> Path:
 
 def _load_pipeline(path: Path, sets: list[str], base=None):
     """The pipeline file (or ``base``, already loaded and calibrated) with ``--set`` applied; errors end the command."""
-    from runner.pipeline import PipelineError, load, parse_set
+    from resotherm.runner.pipeline import PipelineError, load, parse_set
 
     try:
         pipe = load(path) if base is None else base
@@ -197,7 +197,7 @@ def validate(
     set_: Annotated[Optional[list[str]], typer.Option("--set", help="Override stage.param=value (repeatable).")] = None,
 ) -> None:
     """Check the pipeline without running it: every error with file:line:column; exit 2 if any."""
-    from runner.pipeline import describe
+    from resotherm.runner.pipeline import describe
 
     pipe = _load_pipeline(_pipeline_path(pipeline), set_ or [])
     for w in pipe.warnings:
@@ -329,14 +329,14 @@ def run(
     """
     import yaml
 
-    from recordings import SAMPLES_CALIBRATION, SAMPLES_DIR
-    from runner.batch import EXECUTORS, find_recordings, run_batch
-    from runner.cache import default_root
-    from runner.execute import RunOptions, has_result_of
+    from resotherm.recordings import SAMPLES_CALIBRATION, SAMPLES_DIR
+    from resotherm.runner.batch import EXECUTORS, find_recordings, run_batch
+    from resotherm.runner.cache import default_root
+    from resotherm.runner.execute import RunOptions, has_result_of
 
     from . import __version__ as tool_version
 
-    from runner.parallel import sweep_segments
+    from resotherm.runner.parallel import sweep_segments
 
     sweep_segments()  # shared memory a killed run left in /dev/shm (its owner pid is dead)
     executor = executor or ("process" if jobs > 1 else "local")
@@ -355,7 +355,7 @@ def run(
         fail("-", "RESOTHERM_PARALLEL_MIN_BYTES", f"not a number of bytes: {os.environ['RESOTHERM_PARALLEL_MIN_BYTES']!r}")
     if executor == "local" and any(_size(p) >= parallel_min_bytes and (force or not has_result_of(p, out))
                                    for p in paths):
-        from runner.parallel import prestart
+        from resotherm.runner.parallel import prestart
 
         prestart(cycle_workers)  # the workers import while the pipeline loads
     pipe = _load_pipeline(_pipeline_path(pipeline), [] if calibration is not None else set_ or [])
@@ -371,7 +371,7 @@ def run(
             fail(str(calibration), "--calibration", f"cannot read the calibration: {exc}")
         if not isinstance(calib, dict) or not isinstance(calib.get("stage_params"), dict):
             fail(str(calibration), "--calibration", "not a resotherm calibration (a YAML mapping with stage_params)")
-        from runner.pipeline import PipelineError
+        from resotherm.runner.pipeline import PipelineError
 
         try:
             pipe = pipe.with_overrides(calib["stage_params"])
@@ -416,7 +416,7 @@ def run(
     finally:
         bar.close()
         if executor == "local":
-            from runner.parallel import discard_prestarted
+            from resotherm.runner.parallel import discard_prestarted
 
             discard_prestarted()  # workers no recording took (all cached, or too small after all)
     if not quiet:
@@ -444,8 +444,8 @@ def catalog(
 
     import polars as pl
 
-    from runner import catalog as cat
-    from runner.batch import write_trends
+    from resotherm.runner import catalog as cat
+    from resotherm.runner.batch import write_trends
 
     if not (results / "catalog" / "recordings").is_dir():
         fail(str(results), "catalog", "no catalogue here (RESULTS/catalog/recordings/): run resotherm run --out RESULTS first")
@@ -497,10 +497,10 @@ def calibrate(
 
     Writes the stage parameters it sets, with units, the recordings used and the fit statistics.
     """
-    from runner.batch import find_recordings
-    from runner.cache import default_root
-    from runner.calibrate import CalibrationError
-    from runner.calibrate import calibrate as run_calibration
+    from resotherm.runner.batch import find_recordings
+    from resotherm.runner.cache import default_root
+    from resotherm.runner.calibrate import CalibrationError
+    from resotherm.runner.calibrate import calibrate as run_calibration
 
     from . import __version__ as tool_version
 

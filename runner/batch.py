@@ -20,8 +20,8 @@ from typing import Callable, Iterable
 
 import polars as pl
 
-from reports import strict_json
-from reports.atomic import write_atomic
+from resotherm.reports import strict_json
+from resotherm.reports.atomic import write_atomic
 
 from . import catalog
 from .execute import RecordingResult, RunOptions, run_recording
@@ -116,7 +116,7 @@ def run_batch(pipeline: Pipeline, recordings: list[Path], out_root: Path, opt: R
 
 def write_plotly_js(out_root: Path) -> None:
     """``RESULTS/plotly.min.js``, once per results folder: every report refers to it as ``../plotly.min.js``."""
-    from reports.figures import write_plotly_js as write
+    from resotherm.reports.figures import write_plotly_js as write
 
     write(out_root)
 
@@ -125,7 +125,7 @@ def write_trends(out_root: Path, rec: pl.DataFrame | None = None, unreadable: li
                  ) -> tuple[Path, list[dict]]:
     """``RESULTS/trends.html`` from the whole catalogue (``rec`` if already read, with the files it could not read),
     its health warnings on top; returns the page and the warnings."""
-    from reports.trends import render_trends
+    from resotherm.reports.trends import render_trends
 
     if rec is None:
         unreadable = []
@@ -140,7 +140,7 @@ def write_trends(out_root: Path, rec: pl.DataFrame | None = None, unreadable: li
 def _index(summary: dict, out_root: Path) -> str:
     """``index.html``: the batch's recordings with their problems and key figures (from each summary.json and
     recording.json that exists), a link to each report that exists and to trends.html."""
-    from reports.html_report import render_index
+    from resotherm.reports.html_report import render_index
 
     write_plotly_js(out_root)  # before the index links the reports that need it
     summaries, recordings, reports = {}, {}, set()

@@ -8,7 +8,7 @@ into place, so a reader sees a whole entry or none, whatever is killed when; two
 compute the same entry keep the first. The key is a hash of the stage's name and version, the
 source of every project module its function reaches by import (:func:`module_closure`), the
 versions of the libraries those import, the recording contract's files, its parameters and its
-inputs' keys (see ``runner.execute``). Clear it by deleting
+inputs' keys (see ``resotherm.runner.execute``). Clear it by deleting
 the folder (``resotherm run --cache DIR``; default ``$RESOTHERM_CACHE`` or ``~/.cache/resotherm``).
 """
 
@@ -27,7 +27,7 @@ from typing import Any
 
 import polars as pl
 
-from stages.registry import FileOutput
+from resotherm.stages.registry import FileOutput
 
 from .spill import ArrowFile, StoredFile, TableParts, read_parts
 
@@ -174,13 +174,23 @@ def _json(o):
 # imported), and hashes each file reached; it runs once per module and process, so a cached rerun pays a few
 # milliseconds for it.
 
-PROJECT_PACKAGES = ("stages", "ingest", "reports", "recordings", "runner", "resotherm")
+PROJECT = "resotherm"  # every project module is resotherm or below it (resotherm.stages.physics.gas, ...)
+# its subpackages, each in a folder of its own (pyproject's package-dir: the repository's stages/ is resotherm.stages)
+SUBPACKAGES = ("stages", "ingest", "reports", "recordings", "runner")
 # imports that are not computing libraries: they do not change a stage's numbers
 _NOT_COMPUTING = frozenset({"typing_extensions"})
 
 
-def _project_root() -> Path:
-    return Path(__file__).resolve().parents[1]
+@functools.cache
+def _package_dir(package: str) -> Path | None:
+    """The folder of project package ``package`` (``resotherm`` or ``resotherm.<subpackage>``) where it is imported
+    from, installed or editable; found by the import system (its parent is imported, not the package itself)."""
+    import importlib.util
+
+    spec = importlib.util.find_spec(package)
+    if spec is None or not spec.submodule_search_locations:
+        return None
+    return Path(list(spec.submodule_search_locations)[0])
 
 
 @functools.cache
@@ -192,15 +202,26 @@ def _source_hash(path: str) -> str:
 @functools.cache
 def _module_file(name: str) -> str | None:
     """The source file of project module ``name`` (a package's ``__init__.py``), or None when there is none."""
-    base = _project_root().joinpath(*name.split("."))
-    for candidate in (base.with_suffix(".py"), base / "__init__.py"):
-        if candidate.is_file():
-            return str(candidate)
-    if name.split(".")[0] not in PROJECT_PACKAGES:  # a stage defined elsewhere (a test's toy stages): its own file
-        path = getattr(sys.modules.get(name), "__file__", None)
-        if path and path.endswith(".py") and os.path.isfile(path):
-            return path
+    parts = name.split(".")
+    if parts[0] == PROJECT:
+        depth = 2 if len(parts) > 1 and parts[1] in SUBPACKAGES else 1  # resotherm.stages.physics: in stages' folder
+        folder = _package_dir(".".join(parts[:depth]))
+        if folder is None:
+            return None
+        base = folder.joinpath(*parts[depth:])
+        for candidate in ((base.with_suffix(".py"),) if parts[depth:] else ()) + (base / "__init__.py",):
+            if candidate.is_file():
+                return str(candidate)
+        return None
+    # a stage defined elsewhere (a test's toy stages): its own file
+    path = getattr(sys.modules.get(name), "__file__", None)
+    if path and path.endswith(".py") and os.path.isfile(path):
+        return path
     return None
+
+
+def _is_project(name: str) -> bool:
+    return name.split(".")[0] == PROJECT
 
 
 # top-level module -> distribution where the names differ (others are looked up by their own name first)
@@ -219,7 +240,7 @@ def library_version(top: str) -> str | None:
     """``dist==version`` of the distribution that provides top-level module ``top`` (None: stdlib or unknown)."""
     import importlib.metadata as md
 
-    if top in sys.stdlib_module_names or top in _NOT_COMPUTING or top in PROJECT_PACKAGES:
+    if top in sys.stdlib_module_names or top in _NOT_COMPUTING or top == PROJECT:
         return None
     first = _DISTRIBUTION_OF.get(top, top)
     try:
@@ -258,7 +279,7 @@ def _imports_of(name: str) -> tuple[tuple[str, ...], tuple[str, ...]]:
         parts = target.split(".")
         if not all(p.isidentifier() for p in parts):
             return
-        if parts[0] not in PROJECT_PACKAGES:
+        if parts[0] != PROJECT:
             outside.add(parts[0])
             return
         for i in range(1, len(parts) + 1):  # importing a.b.c runs a/__init__.py and a/b/__init__.py first
@@ -280,10 +301,10 @@ def _imports_of(name: str) -> tuple[tuple[str, ...], tuple[str, ...]]:
         if not module:
             continue
         add(module)
-        if module.split(".")[0] in PROJECT_PACKAGES:
+        if _is_project(module):
             for item in names.strip("()").replace("\\", " ").split(","):
                 alias = item.split(" as ")[0].strip()
-                if alias and _module_file(f"{module}.{alias}") is not None:  # ``from stages.physics import gas``
+                if alias and _module_file(f"{module}.{alias}") is not None:  # ``from resotherm.stages.physics import gas``
                     add(f"{module}.{alias}")
     project.discard(name)
     return tuple(sorted(project)), tuple(sorted(outside))
@@ -317,7 +338,7 @@ def module_closure(name: str) -> tuple[dict[str, str], dict[str, str]]:
 @functools.cache
 def contract_hash() -> str:
     """The recording contract's files (``ingest/contract/*``): the DBC, the schemas, the descriptors."""
-    folder = _project_root() / "ingest" / "contract"
+    folder = _package_dir(f"{PROJECT}.ingest") / "contract"
     h = hashlib.sha256()
     for p in sorted(folder.rglob("*")):
         if p.is_file() and "__pycache__" not in p.parts:
@@ -334,8 +355,8 @@ def function_components(function: Any) -> dict[str, Any]:
 
 
 def reader_components() -> dict[str, Any]:
-    """The same for reading a recording (``ingest.recording`` and what it reaches)."""
-    modules, libraries = module_closure("ingest.recording")
+    """The same for reading a recording (``resotherm.ingest.recording`` and what it reaches)."""
+    modules, libraries = module_closure("resotherm.ingest.recording")
     return {"modules": modules, "libraries": libraries, "contract": contract_hash()}
 
 
@@ -345,7 +366,7 @@ def code_key(components: dict[str, Any]) -> str:
 
 def explain_change(old: dict[str, Any] | None, new: dict[str, Any]) -> str:
     """Why a key made of ``new`` components differs from one made of ``old``: the components that changed, named
-    (``module stages.physics.gas changed``, ``library numpy 1.26.4 -> 2.0.0``, ``params``, ``inputs``...)."""
+    (``module resotherm.stages.physics.gas changed``, ``library numpy 1.26.4 -> 2.0.0``, ``params``, ``inputs``...)."""
     if not old:
         return "no previous key to compare with"
     why = []

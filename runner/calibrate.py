@@ -2,7 +2,7 @@
 
 The resonance calibration (the first paper's reference [28]; ``../shared/method-notes.md``):
 on steady windows of recordings with the EGR valve closed, the mass entering the engine is a
-valid reference (``stages.sensor_mass``: ``mass_ref_kg``), and the effective Bessel constant
+valid reference (``resotherm.stages.sensor_mass``: ``mass_ref_kg``), and the effective Bessel constant
 k_b = factor * 1.8412 is chosen so that the median resonance mass over those windows equals it.
 The reference is the best one present: the laboratory air-flow and fuel-mass meters (contract
 1.1, 0x304; classes 1 % and 0.5 %) wherever any window has them, else the hot film + lambda
@@ -18,7 +18,7 @@ the reference used and its stated accuracy, the recordings used and the fit stat
 
 The exhaust's thermal constants (first paper, section 4, "Model calibration") follow once the
 resonance is calibrated: the pipeline runs again with the new k_b, and on every recording with a
-turbine-inlet thermocouple ``stages.physics.thermal.identify`` fits k_w1 k_corr(n, N), k_w2, k_wg,
+turbine-inlet thermocouple ``resotherm.stages.physics.thermal.identify`` fits k_w1 k_corr(n, N), k_w2, k_wg,
 k_amb and the thermocouple's tau (the steady nominal windows start the map, the whole series of
 every recording, steps test included, fix all at once). The look-up table Delta T(n, N) of eq. 15
 is fitted on the same nominal windows. Both go into the same file.
@@ -37,8 +37,8 @@ import polars as pl
 import yaml
 from scipy.optimize import brentq
 
-from stages.physics import gas
-from stages.physics.resonance import BESSEL_10, MODE_ROOTS
+from resotherm.stages.physics import gas
+from resotherm.stages.physics.resonance import BESSEL_10, MODE_ROOTS
 
 from .batch import run_batch
 from .execute import RunOptions, file_hash
@@ -130,7 +130,7 @@ def solve_factor(ref: pl.DataFrame, u_reference: float | None = None) -> dict:
     and the factor's relative standard uncertainty from both (``u_reference``: the reference's relative
     standard uncertainty, common to all windows; None: its median ``mass_ref_u_rel``)."""
     m1, T1, lam = (ref[c].to_numpy() for c in ("mass_raw_kg", "t_res_K", "lambda"))
-    # what the meters do not see and the resonance weighs: the residual gas from the trace (stages.residual_gas).
+    # what the meters do not see and the resonance weighs: the residual gas from the trace (resotherm.stages.residual_gas).
     # Its share of the trapped mass does not depend on k_b (both go as 1 / T), so the reference of the whole
     # charge is the metered air and fuel over (1 - share).
     share = residual_share(ref)
@@ -184,9 +184,9 @@ def solve_factor(ref: pl.DataFrame, u_reference: float | None = None) -> dict:
 
 
 def fit_volumetric_efficiency(ref: pl.DataFrame, swept_m3: float) -> dict:
-    """Least squares of VE = m_air / (rho_int V_d) on the terms of ``stages.speed_density`` over the
+    """Least squares of VE = m_air / (rho_int V_d) on the terms of ``resotherm.stages.speed_density`` over the
     steady windows (one median per window: the windows weigh alike), EGR closed so m_air is the charge."""
-    from stages.speed_density import TERMS, ve_terms
+    from resotherm.stages.speed_density import TERMS, ve_terms
 
     per = (ref.filter(pl.col("rho_int_kg_m3").is_not_null() & pl.col("mass_sensor_kg").is_not_null())
            .with_columns((pl.col("mass_sensor_kg") / (1.0 + gas.F_STOICH / pl.col("lambda"))
@@ -206,7 +206,7 @@ def fit_volumetric_efficiency(ref: pl.DataFrame, swept_m3: float) -> dict:
 
 def _thermal_inputs(out_root: Path, stems: list[str]):
     """Per recording with a thermocouple: its series (physics form), its nominal steady windows, the table."""
-    from stages.thermal_model import series_arrays
+    from resotherm.stages.thermal_model import series_arrays
 
     found = []
     for stem in stems:
@@ -227,10 +227,10 @@ def identify_thermal(pipeline: Pipeline, found: list) -> tuple[dict, dict]:
     """The thermal constants and the LUT from the recordings ``found``: (stage_params, the file's section)."""
     import time
 
-    from stages.lut_baseline import LutParams, lut_load
-    from stages.physics.maps import fit_map
-    from stages.physics.thermal import BOUNDS, SCALARS, identify, window_means
-    from stages.thermal_model import constants
+    from resotherm.stages.lut_baseline import LutParams, lut_load
+    from resotherm.stages.physics.maps import fit_map
+    from resotherm.stages.physics.thermal import BOUNDS, SCALARS, identify, window_means
+    from resotherm.stages.thermal_model import constants
 
     tparams = pipeline.stages[THERMAL_STAGE].params
     t0 = time.perf_counter()
@@ -287,7 +287,7 @@ def identify_thermal(pipeline: Pipeline, found: list) -> tuple[dict, dict]:
 def reference_accuracy(pipeline: Pipeline, source: str, u_rel: float) -> dict:
     """The stated accuracy of the reference ``source``: its classes (``sensor_mass``'s parameters) and the
     relative standard uncertainty of the mass they give (median over the cycles used)."""
-    from stages.sensor_mass import SensorMassParams
+    from resotherm.stages.sensor_mass import SensorMassParams
 
     p = pipeline.stages[SENSOR_STAGE].params if SENSOR_STAGE in pipeline.stages else SensorMassParams()
     classes = ({"air": p.lab_air_class, "fuel": p.lab_fuel_class} if source == "lab" else {"hot_film": p.hot_film_class})
@@ -299,7 +299,7 @@ def reference_accuracy(pipeline: Pipeline, source: str, u_rel: float) -> dict:
 
 def calibrate(pipeline: Pipeline, recordings: list[Path], out: Path, cache_root: str | None, tool_version: str) -> dict:
     """Run the uncalibrated pipeline on ``recordings``, solve the calibration, write ``out`` (YAML)."""
-    from stages.physics.geometry import EngineGeometry
+    from resotherm.stages.physics.geometry import EngineGeometry
 
     reset = {st: {"k_b_factor": 1.0} if st == MASS_STAGE else {"ve_coefficients": ()}
              for st in (MASS_STAGE, VE_STAGE) if st in pipeline.stages}

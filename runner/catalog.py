@@ -22,7 +22,7 @@ from pathlib import Path
 
 import polars as pl
 
-from reports.atomic import write_atomic
+from resotherm.reports.atomic import write_atomic
 
 SCHEMA_VERSION = 1
 RECORDING_SCHEMA = {

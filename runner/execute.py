@@ -2,9 +2,9 @@
 
 The cache key of a stage is a hash of its function's name and version, the source of every
 project module the function's module reaches by import, the versions of the libraries those
-import, the recording contract's files (``runner.cache.function_components``), its validated
+import, the recording contract's files (``resotherm.runner.cache.function_components``), its validated
 parameters and its inputs' keys; a recording input's key is the file's content hash, the ingest
-version and the same components of the reader (``ingest.recording`` and what it imports). A
+version and the same components of the reader (``resotherm.ingest.recording`` and what it imports). A
 second run on unchanged inputs does no work; a changed parameter or physics helper reruns the
 stages that see it and what depends on them, nothing else. ``explain`` lines (``run --explain``)
 say for each stage why it ran or came from the cache.
@@ -27,13 +27,13 @@ from typing import Any, Callable, Iterator
 import numpy as np
 import polars as pl
 
-from ingest import contract
-from ingest.errors import IngestError
-from ingest.recording import PressureBatch, Recording
-from reports import strict_json
-from stages.physics.geometry import EngineGeometry
-from stages.registry import FileOutput
-from stages.tables import take_rows
+from resotherm.ingest import contract
+from resotherm.ingest.errors import IngestError
+from resotherm.ingest.recording import PressureBatch, Recording
+from resotherm.reports import strict_json
+from resotherm.stages.physics.geometry import EngineGeometry
+from resotherm.stages.registry import FileOutput
+from resotherm.stages.tables import take_rows
 
 from .cache import Cache, code_key, explain_change, function_components, make_key, reader_components
 from .outputs import (
@@ -99,7 +99,7 @@ class StageFailure(Exception):
 @functools.cache
 def _report_code_hash() -> str:
     """The report writers' source: an edited report renders again even where the results are unchanged."""
-    import reports
+    from resotherm import reports
 
     folder = Path(reports.__file__).parent
     return hashlib.sha256(b"".join(p.read_bytes() for p in sorted(folder.glob("*.py")))).hexdigest()[:16]
@@ -115,7 +115,7 @@ def file_hash(path: Path) -> str:
 
 def stage_components(pipeline: Pipeline, recording_key: str) -> dict[str, dict[str, Any]]:
     """What every stage's cache key is made of (topological order): ``stage`` (function and version), ``modules``,
-    ``libraries``, ``contract`` (:func:`runner.cache.function_components`), ``params`` and ``inputs`` (argument ->
+    ``libraries``, ``contract`` (:func:`resotherm.runner.cache.function_components`), ``params`` and ``inputs`` (argument ->
     ``<key of what produces it>:<ref>``)."""
     keys: dict[str, str] = {}
     out: dict[str, dict[str, Any]] = {}
@@ -415,7 +415,7 @@ def _with_calibration_engines(file_name: str, value: Any, opt: RunOptions) -> An
 def _write_report(folder: Path, outputs: dict[str, Any], manifest: dict) -> str | None:
     """``report.html`` beside the outputs; a failure to render costs the report, not the results (returned, and in
     the manifest)."""
-    from reports.html_report import render_report
+    from resotherm.reports.html_report import render_report
 
     try:
         (folder / REPORT_FILE).write_text(render_report(outputs, manifest), encoding="utf-8")

@@ -32,7 +32,7 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from ingest.recording import PressureBatch
+from resotherm.ingest.recording import PressureBatch
 
 STAGE_ERRORS = (ValueError, KeyError, TypeError, ArithmeticError)  # a stage's failure on bad data, not a bug
 # Shared-memory slots per worker. The batches of all cylinders fill up together, so they come in bursts of one per
@@ -166,7 +166,7 @@ def _init(parent: int | None = None) -> None:
     numpy_friendly_allocator()
     import scipy.signal  # noqa: F401  what the cycle stages spend their import time on, done before work comes
 
-    import stages.registry  # noqa: F401
+    import resotherm.stages.registry  # noqa: F401
 
 
 def _started() -> None:

@@ -30,7 +30,7 @@ from typing import Any
 import yaml
 from pydantic import ValidationError
 
-from stages.registry import StageSpec, registry
+from resotherm.stages.registry import StageSpec, registry
 
 RECORDING_INPUTS = {
     "pressure": "pressure batches, streamed (cycle stages only)",

@@ -3,7 +3,7 @@
 Each cycle stage's batches are appended to an Arrow IPC file as the recording is read; after
 the pass the file is memory-mapped, so a test hour's per-cycle arrays (about 2 kB a block:
 slice frequencies, pressure bins) cost page cache, not the process's memory. The rows
-stages then read it chunk by chunk (``stages.tables.take_rows`` copies only the rows asked for).
+stages then read it chunk by chunk (``resotherm.stages.tables.take_rows`` copies only the rows asked for).
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import polars as pl
 import pyarrow as pa
 import pyarrow.ipc as ipc
 
-from stages.registry import FileOutput
+from resotherm.stages.registry import FileOutput
 
 
 class ArrowFile:

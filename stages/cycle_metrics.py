@@ -100,7 +100,7 @@ def cycle_metrics(batch, engine: EngineGeometry, params: CycleMetricsParams) -> 
         "p_bdc_raw_bar": p[:, bdc].mean(axis=1, dtype=np.float64) if bdc.any() else np.full(len(batch), np.nan),
         "offset_polytropic_bar": (polytropic_offset_bar(p[:, comp].astype(np.float64), V[comp], params.polytropic_exponent)
                                   if comp.sum() >= 3 else np.full(len(batch), np.nan)),
-        # the compression-stroke bracket of the trapped mass (stages.trapped_mass) reads p at the window's middle
+        # the compression-stroke bracket of the trapped mass (resotherm.stages.trapped_mass) reads p at the window's middle
         "p_comp_raw_bar": (p[:, mid].mean(axis=1, dtype=np.float64) if mid.any() else np.full(len(batch), np.nan)),
         "comp_angle_deg": np.full(len(batch), 0.5 * (lo + hi)),
         "finite": finite,

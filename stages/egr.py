@@ -1,8 +1,8 @@
 """In-cylinder EGR per cycle and cylinder: what the resonance weighs beyond the metered air, fuel and residual.
 
 egr = (m_resonance - m_air+fuel - m_residual) / m_resonance, with the laboratory meters' air and fuel per
-cylinder and cycle (contract 1.1, 0x304; ``stages.sensor_mass``), the residual gas from the trace
-(``stages.residual_gas``) and the filtered resonance mass (calibrated k_b). Null where the air is not
+cylinder and cycle (contract 1.1, 0x304; ``resotherm.stages.sensor_mass``), the residual gas from the trace
+(``resotherm.stages.residual_gas``) and the filtered resonance mass (calibrated k_b). Null where the air is not
 metered by the laboratory meter (the hot film's 5 % would swamp an EGR fraction of a few percent) and where k_b
 is not calibrated (the uncalibrated resonance mass reads 0.5-0.9 of the truth).
 Its standard uncertainty combines the three masses' (independent).

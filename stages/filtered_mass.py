@@ -1,7 +1,7 @@
 """Outlier rejection (eq. 16-17) and the IIR filter (eq. 18-19) of the resonance mass, per cylinder.
 
 An outlier is a cycle whose resonance was not valid (not excited, too few slices, an impossible
-temperature or a mass outside the compression bracket: ``stages.trapped_mass``), whose block
+temperature or a mass outside the compression bracket: ``resotherm.stages.trapped_mass``), whose block
 holds a spike (``cycle_metrics``' second-difference test), whose raw mass jumps from the recent
 ones, or whose volumetric efficiency is implausible (when CAN gives intake pressure and
 temperature). The jump test compares the cycle's raw mass per intake pressure with the running

@@ -1,10 +1,10 @@
-"""``results.mf4`` (``resotherm run --export mdf4``): the results for MDF tools (the writer is ``reports.mdf4``)."""
+"""``results.mf4`` (``resotherm run --export mdf4``): the results for MDF tools (the writer is ``resotherm.reports.mdf4``)."""
 
 from __future__ import annotations
 
 import polars as pl
 
-from reports.mdf4 import build_mdf4
+from resotherm.reports.mdf4 import build_mdf4
 
 from .registry import NoParams, stage
 

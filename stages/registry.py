@@ -2,7 +2,7 @@
 
 A stage is a pure function with a parameter model. Two kinds:
 
-- ``cycle``: called once per pressure batch (``ingest.recording.PressureBatch``) during the
+- ``cycle``: called once per pressure batch (``resotherm.ingest.recording.PressureBatch``) during the
   runner's single pass over a recording, with the batch, the engine geometry and its
   parameters; returns a dict of per-cycle columns (equal-length arrays). The runner
   concatenates them into one table. Cycle stages reduce each block to a few numbers, so
@@ -27,6 +27,7 @@ import hashlib
 import importlib
 import inspect
 import shutil
+import sys
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,12 +35,11 @@ from typing import Callable
 
 from pydantic import BaseModel, ConfigDict
 
-STAGE_MODULES = ("stages.cycle_metrics", "stages.pegging", "stages.resonance", "stages.trapped_mass",
-                 "stages.sensor_mass", "stages.expansion", "stages.filtered_mass", "stages.temperatures", "stages.cycle_table",
-                 "stages.steady_windows", "stages.summary", "stages.speed_density", "stages.exhaust_flow",
-                 "stages.thermal_model", "stages.lut_baseline", "stages.turbine_table", "stages.points",
-                 "stages.thermocouple_check", "stages.trace_blocks", "stages.traces",
-                 "stages.mdf4_export", "stages.residual_gas", "stages.egr")
+STAGE_MODULES = tuple(f"resotherm.stages.{name}" for name in (
+    "cycle_metrics", "pegging", "resonance", "trapped_mass", "sensor_mass", "expansion", "filtered_mass",
+    "temperatures", "cycle_table", "steady_windows", "summary", "speed_density", "exhaust_flow", "thermal_model",
+    "lut_baseline", "turbine_table", "points", "thermocouple_check", "trace_blocks", "traces", "mdf4_export",
+    "residual_gas", "egr"))
 KINDS = ("cycle", "rows", "table")
 
 
@@ -99,8 +99,8 @@ class StageSpec:
         results.mf4): an edited writer invalidates the cached output it wrote."""
         module = inspect.getmodule(self.function)
         sources = [inspect.getsource(module)]
-        if any(getattr(v, "__module__", "").startswith("reports.") for v in vars(module).values()):
-            folder = Path(inspect.getfile(module)).parents[1] / "reports"
+        if any(getattr(v, "__module__", "").startswith("resotherm.reports.") for v in vars(module).values()):
+            folder = Path(inspect.getfile(sys.modules["resotherm.reports"])).parent
             sources += [p.read_text() for p in sorted(folder.glob("*.py"))]
         return hashlib.sha256("".join(sources).encode()).hexdigest()[:16]
 

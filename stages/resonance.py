@@ -22,14 +22,14 @@ Per block, vectorised over the cycles of a batch:
    kept (not one peak), each with its frequency, amplitude, excitation ratio (expansion over
    compression energy at the line), slope and per-slice frequencies (the peak within
    ``track_tolerance`` of the line in each slice, refined by parabolic interpolation of the log spectrum).
-   Which line is the chamber's (1,0) mode is decided after pegging, in ``stages.trapped_mass``, with
+   Which line is the chamber's (1,0) mode is decided after pegging, in ``resotherm.stages.trapped_mass``, with
    the compression-stroke mass bracket.
 4. The paper's quality index: second-highest over highest peak of the window's mean spectrum (high-passed,
    the fixed lines notched), inside the (1,0) band, in [0, 1] (0 clean, 1 noise); a peak at the (2,0)/(1,0) ratio
    of the highest (the other strong mode of the same chamber) is not counted as the second.
 
 The per-slice raw (unpegged) mean pressures and volumes are returned too; the mass (eq. 1) is formed
-after pegging by ``stages.trapped_mass``.
+after pegging by ``resotherm.stages.trapped_mass``.
 """
 
 from __future__ import annotations

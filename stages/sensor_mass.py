@@ -57,7 +57,7 @@ def lab_mass_at(can: dict | None, t_s: np.ndarray, speed_rpm: np.ndarray, cylind
     nan = np.full(np.shape(t_s), np.nan)
     if table is None or table.height == 0:
         return nan, nan
-    from ingest.resample import sample_at
+    from resotherm.ingest.resample import sample_at
 
     t_frame = table["t_s"].to_numpy()
     age = t_s - sample_at(t_frame, t_frame, t_s)  # negative before the first frame

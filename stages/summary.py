@@ -14,7 +14,7 @@ from typing import Literal, Optional
 
 from pydantic import Field
 
-from reports.strict_json import clean
+from resotherm.reports.strict_json import clean
 
 from .registry import Params, stage
 

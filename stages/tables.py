@@ -49,7 +49,7 @@ REF_STATUS = ("TC_AirFuel", "RefStatus")
 
 def signal_at(can: dict | None, signal: tuple[str, str], t_s: np.ndarray) -> np.ndarray | None:
     """A decoded CAN signal held at the times ``t_s`` (s since the first message); None without it."""
-    from ingest.resample import sample_at
+    from resotherm.ingest.resample import sample_at
 
     table = (can or {}).get(signal[0])
     if table is None or table.height == 0 or signal[1] not in table.columns:

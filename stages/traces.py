@@ -1,4 +1,4 @@
-"""``traces.rrd``: the Rerun recording of a run (the writer is ``reports.rerun_traces``). The stage returns what
+"""``traces.rrd``: the Rerun recording of a run (the writer is ``resotherm.reports.rerun_traces``). The stage returns what
 to write; the file is streamed when the runner writes the outputs, so a test hour's 150 MB is never in memory."""
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ class RrdOutput(FileOutput):
 
     def build(self, path) -> None:
         # rerun (0.26 s of imports) is imported when the file is written, not while a run starts
-        from reports.rerun_traces import write_rrd
+        from resotherm.reports.rerun_traces import write_rrd
 
         write_rrd(path, *self.args, recording_id=self.recording_id)
 

@@ -1,6 +1,6 @@
 """Trapped mass from the resonance (eq. 1): which line is the chamber's mode, its mass, and whether it can be.
 
-For each candidate line of ``stages.resonance`` and each mode it may be read as ((1,0) or (2,0)), every
+For each candidate line of ``resotherm.stages.resonance`` and each mode it may be read as ((1,0) or (2,0)), every
 slice's frequency gives the gas temperature through Draper, T = (pi D f / k_b)^2 / (gamma(T, lambda) R)
 (gamma iterated on T, Lapuerta), and the mass follows from the gas law with the pegged slice pressure and
 volume, m = p V / (R T): eq. 1, m = gamma p V k_b^2 / (f pi D)^2. A cycle's mass is the median over its

@@ -6,7 +6,7 @@ full recording takes. The events are plausible, not the engine's
 (the exhaust does not care where its inputs come from): each carries the mean in-cylinder temperature
 over 250-300 deg (what the estimator reads from the trace, ``T_cyl_K``) and the blow-down gas's
 mass-averaged temperature (what drives the simulator's exhaust, ``T_exh_K``), a few % hotter at load
-as in ``recordings.simulator.cycle`` (measured there: 1.005 x at 2 bar IMEP, 1.06 x at 16 bar, 2000 rpm).
+as in ``resotherm.recordings.simulator.cycle`` (measured there: 1.005 x at 2 bar IMEP, 1.06 x at 16 bar, 2000 rpm).
 """
 
 from __future__ import annotations
@@ -14,10 +14,10 @@ from __future__ import annotations
 import numpy as np
 from scipy.ndimage import uniform_filter1d
 
-from recordings.simulator.engine import Engine
-from recordings.simulator.exhaust import ExhaustState, exhaust_segment
-from recordings.simulator.plant import simulate_plant
-from recordings.simulator.programme import DT_S, STEP_LEVELS, map_points, wltp
+from resotherm.recordings.simulator.engine import Engine
+from resotherm.recordings.simulator.exhaust import ExhaustState, exhaust_segment
+from resotherm.recordings.simulator.plant import simulate_plant
+from resotherm.recordings.simulator.programme import DT_S, STEP_LEVELS, map_points, wltp
 
 SEGMENT = 6000  # grid steps per call, as the writer streams it
 
@@ -116,7 +116,7 @@ def exhaust_truth(engine_name: str, seed: int = 0, hold_map_s: float = 60.0, hol
 def exhaust_truth_wltp(engine_name: str, seed: int = 0, duration_s: float = 600.0):
     """(engine, series at 100 Hz): the first ``duration_s`` of the WLTC from a cold start.
 
-    Speed and BMEP of ``recordings.simulator.programme.wltp``, through the simulator's plant
+    Speed and BMEP of ``resotherm.recordings.simulator.programme.wltp``, through the simulator's plant
     (``simulate_plant``: the dyno's speed lag, the fuel cut in overrun, the coolant's warm-up from 3 K below the
     cell after a cold soak); the same events as :func:`exhaust_truth` (:func:`cycle_events`), air where the plant
     cuts the fuel; the exhaust's walls, housing and thermocouple start at the cell's ambient (298 K)."""

@@ -13,15 +13,15 @@ import numpy as np
 import polars as pl
 import pytest
 
-from ingest.recording import PressureBatch
-from stages import registry
-from stages.cycle_metrics import CycleMetricsParams, cycle_metrics
-from stages.pegging import PeggingParams, pegging
-from stages.physics import gas
-from stages.physics.geometry import EngineGeometry
-from stages.physics.resonance import BESSEL_10, BESSEL_20
-from stages.resonance import ResonanceParams, band_from_engine_Hz, resonance
-from stages.trapped_mass import TrappedMassParams, trapped_mass
+from resotherm.ingest.recording import PressureBatch
+from resotherm.stages import registry
+from resotherm.stages.cycle_metrics import CycleMetricsParams, cycle_metrics
+from resotherm.stages.pegging import PeggingParams, pegging
+from resotherm.stages.physics import gas
+from resotherm.stages.physics.geometry import EngineGeometry
+from resotherm.stages.physics.resonance import BESSEL_10, BESSEL_20
+from resotherm.stages.resonance import ResonanceParams, band_from_engine_Hz, resonance
+from resotherm.stages.trapped_mass import TrappedMassParams, trapped_mass
 
 K_TRUE = 2.2  # the chamber's effective (1,0) constant: uncalibrated Draper reads the mass (1.8412 / 2.2)^2 = 0.70 x
 R = gas.R_AIR_J_PER_KG_K
@@ -158,9 +158,9 @@ def test_nothing_in_stages_names_a_frequency_in_Hz_as_a_default():
 
 
 def test_a_single_cylinder_pressure_only_recording_at_0_2_deg_runs_end_to_end_with_the_defaults(tmp_path):
-    from recordings.simulator.writer import SimulationOptions, simulate
-    from runner.execute import RunOptions, run_recording
-    from runner.pipeline import load
+    from resotherm.recordings.simulator.writer import SimulationOptions, simulate
+    from resotherm.runner.execute import RunOptions, run_recording
+    from resotherm.runner.pipeline import load
 
     out = tmp_path / "genset.mcap"
     simulate(SimulationOptions(test="free", out=out, duration_s=4.0, engine="genset-any-engine-2", can=False, cylinders=1,

@@ -10,6 +10,8 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+# the repository's top-level folders that install as resotherm.<name> (pyproject's package-dir)
+SUBPACKAGES = ("ingest", "stages", "runner", "reports", "recordings")
 
 
 def test_import_contracts_hold():
@@ -20,17 +22,21 @@ def test_import_contracts_hold():
 
 
 def test_the_import_contract_can_fail(tmp_path):
-    """A copy of the tree with a stage that imports the simulator must break the contract."""
-    for name in ("ingest", "stages", "recordings", "resotherm"):
-        shutil.copytree(ROOT / name, tmp_path / name, ignore=shutil.ignore_patterns("*.mcap", "*.parquet", "__pycache__"))
+    """A copy of the package (as installed: resotherm/stages/...) with a stage that imports the simulator must break
+    the contract."""
+    shutil.copytree(ROOT / "resotherm", tmp_path / "resotherm",
+                    ignore=shutil.ignore_patterns("*.mcap", "*.parquet", "__pycache__", *SUBPACKAGES))
+    for name in SUBPACKAGES:
+        shutil.copytree(ROOT / name, tmp_path / "resotherm" / name,
+                        ignore=shutil.ignore_patterns("*.mcap", "*.parquet", "__pycache__"))
     shutil.copy(ROOT / "pyproject.toml", tmp_path / "pyproject.toml")
-    (tmp_path / "stages" / "probe.py").write_text("import recordings.simulator.engine\n")
+    (tmp_path / "resotherm" / "stages" / "probe.py").write_text("import resotherm.recordings.simulator.engine\n")
     lint = shutil.which("lint-imports") or str(Path(sys.executable).with_name("lint-imports"))
     env = {**os.environ, "PYTHONPATH": str(tmp_path)}
     result = subprocess.run([lint, "--config", str(tmp_path / "pyproject.toml"), "--no-cache"], cwd=tmp_path,
                             capture_output=True, text=True, env=env)
     assert result.returncode != 0, result.stdout
-    assert "stages.probe -> recordings.simulator.engine" in result.stdout
+    assert "resotherm.stages.probe -> resotherm.recordings.simulator.engine" in result.stdout
 
 
 def readme_commands():
@@ -77,3 +83,4 @@ def test_compiled_descriptor_set_matches_the_proto(tmp_path):
     shipped = descriptor_pb2.FileDescriptorSet.FromString((contract_dir / "testcell.fds").read_bytes())
     assert fresh == shipped
     assert [m.name for m in shipped.file[0].message_type] == ["PressureCycle", "CanFrame"]
+

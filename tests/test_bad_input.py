@@ -18,7 +18,7 @@ import pytest
 from typer.testing import CliRunner
 
 import mcap_factory as mf
-from ingest import contract
+from resotherm.ingest import contract
 from resotherm.cli import app
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -330,7 +330,7 @@ def test_a_compression_bomb_is_refused_before_it_is_inflated(tmp_path, compressi
     import lz4.frame
     import zstandard
 
-    from ingest.scan import _decompress
+    from resotherm.ingest.scan import _decompress
 
     zeros = bytes(300 << 20)
     packed = zstandard.ZstdCompressor().compress(zeros) if compression == "zstd" else lz4.frame.compress(zeros)

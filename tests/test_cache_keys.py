@@ -13,30 +13,48 @@ from pathlib import Path
 
 import polars as pl
 
-from runner import cache as cache_mod
-from runner.cache import contract_hash, explain_change, function_components, module_closure, reader_components
-from stages.registry import registry
+from resotherm.runner import cache as cache_mod
+from resotherm.runner.cache import contract_hash, explain_change, function_components, module_closure, reader_components
+from resotherm.stages.registry import registry
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "recordings" / "samples" / "steady-2pt.mcap"
-PACKAGES = ("stages", "ingest", "runner", "reports", "resotherm")
+# the repository's folders that install as resotherm.<name> (the simulator's below recordings/ stays behind)
+SUBPACKAGES = ("stages", "ingest", "runner", "reports", "recordings")
 
 
 def test_a_stage_key_sees_the_physics_helpers_it_imports_and_the_libraries_versions():
     specs = registry()
     parts = function_components(specs["trapped_mass"].function)
-    assert {"stages.trapped_mass", "stages.physics.gas", "stages.physics.resonance", "stages.registry"} <= set(parts["modules"])
+    assert {"resotherm.stages.trapped_mass", "resotherm.stages.physics.gas", "resotherm.stages.physics.resonance",
+            "resotherm.stages.registry", "resotherm.stages"} <= set(parts["modules"])
     for lib in ("numpy", "polars", "scipy"):
         assert parts["libraries"][lib] == md.version(lib)
     assert parts["contract"] == contract_hash()
     for spec in specs.values():  # a stage reaches neither the runner, nor the simulator, nor the CLI
         reached = function_components(spec.function)["modules"]
-        assert not [m for m in reached if m.split(".")[0] in ("runner", "recordings", "resotherm")], spec.name
+        assert all(m.startswith("resotherm.") or m == "resotherm" for m in reached), (spec.name, reached)
+        assert not [m for m in reached if m.split(".")[1:2] in (["runner"], ["recordings"], ["cli"], ["progress"])], \
+            spec.name
         assert spec.function.__module__ in reached
     assert "rerun-sdk" in function_components(specs["traces"].function)["libraries"]
     reader = reader_components()
-    assert {"ingest.recording", "ingest.scan", "ingest.contract"} <= set(reader["modules"])
+    assert {"resotherm.ingest.recording", "resotherm.ingest.scan", "resotherm.ingest.contract"} <= set(reader["modules"])
     assert {"mcap", "numpy"} <= set(reader["libraries"])
+
+
+def test_the_walk_finds_every_project_module_by_its_installed_name():
+    """resotherm.stages.physics.gas and every other module of the repository's package folders (and resotherm's
+    own) resolve to their source file, wherever the install maps the folders from."""
+    for folder, package in [("resotherm", "resotherm"), *((n, f"resotherm.{n}") for n in SUBPACKAGES)]:
+        for path in (ROOT / folder).rglob("*.py"):
+            if "__pycache__" in path.parts or "samples" in path.parts:
+                continue
+            parts = path.relative_to(ROOT / folder).with_suffix("").parts
+            name = ".".join([package, *(parts[:-1] if parts[-1] == "__init__" else parts)])
+            found = cache_mod._module_file(name)
+            assert found is not None and Path(found).resolve() == path.resolve(), (name, found)
+    assert cache_mod._module_file("stages.physics.gas") is None  # the folder's own name is no module of ours
 
 
 def test_the_walk_is_cheap_and_done_once_per_process():
@@ -57,7 +75,7 @@ def test_the_walk_is_cheap_and_done_once_per_process():
 def test_the_contract_files_are_part_of_the_key(tmp_path, monkeypatch):
     (tmp_path / "ingest" / "contract").mkdir(parents=True)
     (tmp_path / "ingest" / "contract" / "testcell.dbc").write_text("VERSION \"1\"\n")
-    monkeypatch.setattr(cache_mod, "_project_root", lambda: tmp_path)
+    monkeypatch.setattr(cache_mod, "_package_dir", lambda package: tmp_path / package.rpartition(".")[2])
     contract_hash.cache_clear()
     try:
         first = contract_hash()
@@ -69,22 +87,24 @@ def test_the_contract_files_are_part_of_the_key(tmp_path, monkeypatch):
 
 
 def test_explain_names_the_component_that_changed():
-    old = {"modules": {"stages.physics.gas": "a", "stages.pegging": "b"}, "libraries": {"numpy": "1.26.4"},
+    old = {"modules": {"resotherm.stages.physics.gas": "a", "resotherm.stages.pegging": "b"}, "libraries": {"numpy": "1.26.4"},
            "contract": "c", "params": {"k": 1.0}}
-    new = {"modules": {"stages.physics.gas": "x", "stages.pegging": "b"}, "libraries": {"numpy": "2.0.0"},
+    new = {"modules": {"resotherm.stages.physics.gas": "x", "resotherm.stages.pegging": "b"}, "libraries": {"numpy": "2.0.0"},
            "contract": "d", "params": {"k": 2.0}}
     why = explain_change(old, new)
-    assert "module stages.physics.gas changed" in why
+    assert "module resotherm.stages.physics.gas changed" in why
     assert "library numpy 1.26.4 -> 2.0.0" in why
     assert "contract changed" in why and "params changed: k" in why
-    assert "stages.pegging" not in why
+    assert "resotherm.stages.pegging" not in why
 
 
 def _copy_of_the_package(dest: Path) -> Path:
-    """The project's packages and pipeline.yaml in ``dest`` (the samples stay behind: the recording is given)."""
+    """The project's package as installed (``resotherm/stages/...``) and pipeline.yaml in ``dest`` (the samples stay
+    behind: the recording is given)."""
     ignore = shutil.ignore_patterns("__pycache__", "*.pyc", "samples", "simulator")
-    for name in PACKAGES + ("recordings",):
-        shutil.copytree(ROOT / name, dest / name, ignore=ignore)
+    shutil.copytree(ROOT / "resotherm", dest / "resotherm", ignore=shutil.ignore_patterns("__pycache__", *SUBPACKAGES))
+    for name in SUBPACKAGES:
+        shutil.copytree(ROOT / name, dest / "resotherm" / name, ignore=ignore)
     shutil.copy(ROOT / "pipeline.yaml", dest / "pipeline.yaml")
     return dest
 
@@ -112,19 +132,19 @@ def test_an_edited_physics_helper_reruns_the_stages_that_use_it_and_nothing_else
     assert "cached" in again.stdout and "1 cached" in again.stdout, again.stdout
     assert why["all stages"].startswith("the previous result of this very file stands")
 
-    gas = pkg / "stages" / "physics" / "gas.py"  # the issue's edit: gamma_from_lambda by a factor 1.05
+    gas = pkg / "resotherm" / "stages" / "physics" / "gas.py"  # the issue's edit: gamma_from_lambda by a factor 1.05
     original = "    return gamma_mixture(T_K, burned_fraction_from_lambda(lambda_))"
     assert original in gas.read_text()
     gas.write_text(gas.read_text().replace(original, original.replace("return ", "return 1.05 * ")))
     edited, why = _run(pkg, out, cache)
-    assert "ran: key changed: module stages.physics.gas changed" in why["trapped_mass"], why
-    users = {n for n, spec in registry().items() if "stages.physics.gas" in function_components(spec.function)["modules"]}
+    assert "ran: key changed: module resotherm.stages.physics.gas changed" in why["trapped_mass"], why
+    users = {n for n, spec in registry().items() if "resotherm.stages.physics.gas" in function_components(spec.function)["modules"]}
     for name, line in why.items():
         if name in ("recording",):
             assert "code of stage trapped_mass" in line
             continue
         if name in users:
-            assert line.startswith("ran: key changed: module stages.physics.gas changed"), (name, line)
+            assert line.startswith("ran: key changed: module resotherm.stages.physics.gas changed"), (name, line)
         elif line.startswith("ran"):  # downstream of an edited stage: its input changed
             assert "input " in line and "changed" in line, (name, line)
     assert why["cycle_metrics"] == "from the cache" or "cycle_metrics" in users

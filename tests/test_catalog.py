@@ -1,7 +1,6 @@
 """The results catalogue across nights: rows, queries with polars and DuckDB, drift warning, replacement, kill -9."""
 
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -14,9 +13,9 @@ import yaml
 from typer.testing import CliRunner
 
 from resotherm.cli import app
-from runner import catalog
-from runner.calibrate import _thermal_inputs, identify_thermal
-from runner.pipeline import load
+from resotherm.runner import catalog
+from resotherm.runner.calibrate import _thermal_inputs, identify_thermal
+from resotherm.runner.pipeline import load
 
 ROOT = Path(__file__).resolve().parents[1]
 NIGHTS = 4
@@ -129,9 +128,9 @@ def test_kill_during_the_catalogue_write_leaves_the_previous_catalogue(nights, t
     work = tmp_path / "R"
     shutil.copytree(results, work, ignore=shutil.ignore_patterns("*.rrd"))
     reference = pl.read_parquet(work / "catalog" / "points" / "night2.parquet")
-    loop = f"from runner import catalog\nfrom pathlib import Path\nwhile True:\n    catalog.update(Path({str(work)!r}), 'night2', 'ok')\n"
+    loop = f"from resotherm.runner import catalog\nfrom pathlib import Path\nwhile True:\n    catalog.update(Path({str(work)!r}), 'night2', 'ok')\n"
     for trial in range(5):
-        proc = subprocess.Popen([sys.executable, "-c", loop], cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)})
+        proc = subprocess.Popen([sys.executable, "-c", loop], cwd=ROOT)
         time.sleep(0.8 + 0.37 * trial)
         proc.send_signal(signal.SIGKILL)
         proc.wait()

@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from reports.html_report import render_index, recording_problems
-from reports.strict_json import clean, dumps, loads_strict
+from resotherm.reports.html_report import render_index, recording_problems
+from resotherm.reports.strict_json import clean, dumps, loads_strict
 from resotherm.cli import app
 from test_bad_input import ENGINE, SAMPLE, factory, record_boundaries
 

@@ -127,7 +127,7 @@ def _sample_run(tmp_path, cache, *args):
 def test_the_samples_run_with_their_calibration_by_default(tmp_path, sample_cache):
     import yaml
 
-    from recordings import SAMPLES_CALIBRATION
+    from resotherm.recordings import SAMPLES_CALIBRATION
 
     bundled = yaml.safe_load(SAMPLES_CALIBRATION.read_text())
     result, summaries, manifests = _sample_run(tmp_path, sample_cache)

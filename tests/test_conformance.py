@@ -5,7 +5,7 @@ stream reader), ``google.protobuf`` with the FileDescriptorSet found in the file
 record, ``cantools`` with the DBC found in the file's own attachment, and ``jsonschema``.
 Nothing from ``ingest`` or ``recordings`` is used to read; the contract's constants are
 written out here again, from the contract page, so that a drift on either side shows.
-``recordings.simulator.writer`` is imported only to create the files.
+``resotherm.recordings.simulator.writer`` is imported only to create the files.
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ from plain_mcap import (
     read_recording,
     schema_of,
 )
-from recordings.simulator.writer import SimulationOptions, simulate
+from resotherm.recordings.simulator.writer import SimulationOptions, simulate
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "recording-format"
 

@@ -31,7 +31,7 @@ from plain_mcap import (
     message_class,
     read_recording,
 )
-from recordings.simulator.writer import SimulationOptions, simulate, truth_paths
+from resotherm.recordings.simulator.writer import SimulationOptions, simulate, truth_paths
 
 LAMBDA_WARMUP_S = 0.0  # a warm engine's wide-band sensor is valid from the first frame (45 s after a cold start)
 

@@ -11,13 +11,13 @@ import pytest
 from mcap.reader import make_reader
 
 import mcap_factory as mf
-from ingest import contract
-from ingest.can import decode_message, unit_suffix
-from ingest.errors import IngestError, MissingChannel, NotAnMcapFile, SchemaMismatch
-from ingest.recording import Recording
-from ingest.resample import sample_at
-from recordings import SAMPLES_DIR
-from recordings.simulator.writer import SimulationOptions, simulate
+from resotherm.ingest import contract
+from resotherm.ingest.can import decode_message, unit_suffix
+from resotherm.ingest.errors import IngestError, MissingChannel, NotAnMcapFile, SchemaMismatch
+from resotherm.ingest.recording import Recording
+from resotherm.ingest.resample import sample_at
+from resotherm.recordings import SAMPLES_DIR
+from resotherm.recordings.simulator.writer import SimulationOptions, simulate
 
 STEADY = SAMPLES_DIR / "steady-2pt.mcap"
 
@@ -335,7 +335,7 @@ def test_inspect_reports_in_json_and_exits_1_on_a_bad_file(tmp_path):
 
 def test_can_signals_come_back_within_the_dbc_resolution(tmp_path):
     """Known physical values, encoded by the simulator's packer, decode back to within half a step."""
-    from recordings.simulator.can import encode
+    from resotherm.recordings.simulator.can import encode
 
     db = contract.dbc_database()
     rng = np.random.default_rng(8)

@@ -11,8 +11,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import mcap_factory as mf
-from ingest.errors import IngestError
-from ingest.recording import Recording
+from resotherm.ingest.errors import IngestError
+from resotherm.ingest.recording import Recording
 
 
 def _small_recordings(tmp):
@@ -22,7 +22,7 @@ def _small_recordings(tmp):
     can = [(mf.T0_NS + i * 10_000_000, mf.can_payload(0, 0x100, bytes(8))) for i in range(20)]
     auto = [(mf.T0_NS + 1, {"point_id": "P", "event": "start", "kind": "nominal"}),
             (mf.T0_NS + 2, {"point_id": "P", "event": "end", "kind": "nominal"})]
-    from ingest import contract
+    from resotherm.ingest import contract
 
     files = []
     for i, opts in enumerate([dict(compression="none"), dict(compression="zstd"), dict(compression="lz4", summary=False),

@@ -19,10 +19,10 @@ from google.protobuf.message import DecodeError
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ingest import contract, scan, wire
-from ingest.recording import CAN_FIELDS, PRESSURE_FIELDS, Recording
-from recordings import SAMPLES_DIR
-from recordings.simulator.writer import SimulationOptions, simulate
+from resotherm.ingest import contract, scan, wire
+from resotherm.ingest.recording import CAN_FIELDS, PRESSURE_FIELDS, Recording
+from resotherm.recordings import SAMPLES_DIR
+from resotherm.recordings.simulator.writer import SimulationOptions, simulate
 
 _T = descriptor_pb2.FieldDescriptorProto
 # every type the decoder reads, one field each (numbers 1-11); a class built from a FileDescriptorSet like a file's
@@ -323,7 +323,7 @@ def test_fuzzed_chunks_find_the_records_the_walk_finds(records, cut):
 # ------------------------------------------------------------------ whole recordings, both ways
 def _read_both(path, monkeypatch):
     """The recording read one message at a time (no chunk path) and through the chunk path with every chunk walked
-    with numpy; then the same with the chunk path as it chooses (:data:`ingest.scan.NUMPY_WALK_RECORD_BYTES`)."""
+    with numpy; then the same with the chunk path as it chooses (:data:`resotherm.ingest.scan.NUMPY_WALK_RECORD_BYTES`)."""
     out = []
     for mode in ("one by one", "numpy walk", "default"):
         with monkeypatch.context() as m:

@@ -16,11 +16,11 @@ import pytest
 import yaml
 from typer.testing import CliRunner
 
-from ingest.recording import Recording
-from recordings.simulator.sensors import lab_meters_default
+from resotherm.ingest.recording import Recording
+from resotherm.recordings.simulator.sensors import lab_meters_default
 from resotherm.cli import app
-from stages.sensor_mass import SensorMassParams, sensor_mass
-from stages.physics.geometry import EngineGeometry
+from resotherm.stages.sensor_mass import SensorMassParams, sensor_mass
+from resotherm.stages.physics.geometry import EngineGeometry
 
 ENGINE = "lab-reference-engine-3"  # used nowhere else: its own hidden meter biases
 KEY = ["cylinder", "cycle"]
@@ -41,9 +41,9 @@ def _can_tables(path) -> dict[str, pl.DataFrame]:
 def _calibrate(folder, stem: str, monkeypatch) -> dict:
     """``resotherm calibrate`` on one recording, the resonance only: the thermal identification (half a minute
     here) is test_thermal's subject."""
-    import runner.calibrate
+    import resotherm.runner.calibrate
 
-    monkeypatch.setattr(runner.calibrate, "THERMAL_STAGE", "no thermal identification in this test")
+    monkeypatch.setattr(resotherm.runner.calibrate, "THERMAL_STAGE", "no thermal identification in this test")
     _cli("calibrate", folder / f"{stem}.mcap", "--out", folder / "cal.yaml", "--cache", folder / "cache")
     return yaml.safe_load((folder / "cal.yaml").read_text())
 
@@ -169,8 +169,8 @@ def test_the_reference_falls_back_to_the_hot_film_where_the_meters_are_not_valid
 def test_the_k_b_factor_solve_reads_the_run_factor_whatever_mode_its_first_cycle_was_read_as():
     """solve_factor: the factor the uncalibrated run used comes from every cycle's k_b over its mode's root, so a
     first reference cycle read as the (2,0) mode (k_b 3.054 at factor 1) does not make the written k_b_factor 1.66 x."""
-    from runner.calibrate import solve_factor
-    from stages.physics.resonance import BESSEL_10, MODE_ROOTS
+    from resotherm.runner.calibrate import solve_factor
+    from resotherm.stages.physics.resonance import BESSEL_10, MODE_ROOTS
 
     n = 60
     rng = np.random.default_rng(3)

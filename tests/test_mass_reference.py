@@ -12,7 +12,7 @@ import pytest
 import yaml
 from typer.testing import CliRunner
 
-from recordings.simulator.writer import SimulationOptions, simulate
+from resotherm.recordings.simulator.writer import SimulationOptions, simulate
 from resotherm.cli import app
 
 ENGINE = "mass-reference-engine-7"

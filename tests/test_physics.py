@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from stages.physics import gas, geometry
-from stages.physics.recurrence import linear_recurrence
-from stages.physics.resonance import (
+from resotherm.stages.physics import gas, geometry
+from resotherm.stages.physics.recurrence import linear_recurrence
+from resotherm.stages.physics.resonance import (
     BESSEL_01,
     BESSEL_10,
     BESSEL_20,
@@ -143,7 +143,7 @@ def test_residual_gas_is_the_previous_cycles_polytrope_at_the_evc_pressure():
     would come out hotter than its outlet temperature uses that instead."""
     import polars as pl
 
-    from stages.residual_gas import ResidualGasParams, residual_gas
+    from resotherm.stages.residual_gas import ResidualGasParams, residual_gas
 
     cyl, cyc = np.array([1, 1, 1, 2]), np.array([1, 2, 3, 1])
     t_ns = np.arange(4) * 1_000_000

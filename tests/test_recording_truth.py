@@ -5,10 +5,10 @@ import polars as pl
 import pytest
 from mcap.reader import make_reader
 
-from ingest import contract
-from recordings.simulator.engine import hidden_constants
-from recordings.simulator.writer import SimulationOptions, simulate, truth_paths
-from stages.physics import geometry
+from resotherm.ingest import contract
+from resotherm.recordings.simulator.engine import hidden_constants
+from resotherm.recordings.simulator.writer import SimulationOptions, simulate, truth_paths
+from resotherm.stages.physics import geometry
 
 
 @pytest.fixture(scope="module")

@@ -12,7 +12,7 @@ import polars as pl
 import pytest
 from typer.testing import CliRunner
 
-from reports.html_report import render_index, render_report
+from resotherm.reports.html_report import render_index, render_report
 from resotherm.cli import app
 
 SAMPLE = "recordings/samples/steady-2pt.mcap"
@@ -184,12 +184,12 @@ def test_report_and_index_escape_what_comes_from_the_recording(results):
 
 def test_a_report_failure_keeps_the_results(tmp_path, monkeypatch):
     """A bug in the report writer costs the report, not the night's tables; the manifest says why."""
-    import reports.html_report
+    import resotherm.reports.html_report
 
     def broken(*a, **k):
         raise RuntimeError("boom")
 
-    monkeypatch.setattr(reports.html_report, "render_report", broken)
+    monkeypatch.setattr(resotherm.reports.html_report, "render_report", broken)
     r = CliRunner().invoke(app, ["run", SAMPLE, "--out", str(tmp_path), "--no-cache", "--quiet"])
     assert r.exit_code == 0, r.output
     manifest = json.loads((tmp_path / "steady-2pt" / "manifest.json").read_text())

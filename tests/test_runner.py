@@ -14,12 +14,12 @@ import pytest
 from typer.testing import CliRunner
 
 import toy_stages  # noqa: F401  (registers the toy stages)
-from recordings import SAMPLES_DIR
+from resotherm.recordings import SAMPLES_DIR
 from resotherm.cli import app
-from runner.batch import find_recordings, run_batch
-from runner.execute import RunOptions, run_recording
-from runner.outputs import lock, safe_stem
-from runner.pipeline import PipelineError, load
+from resotherm.runner.batch import find_recordings, run_batch
+from resotherm.runner.execute import RunOptions, run_recording
+from resotherm.runner.outputs import lock, safe_stem
+from resotherm.runner.pipeline import PipelineError, load
 
 ROOT = Path(__file__).resolve().parents[1]
 STEADY = SAMPLES_DIR / "steady-2pt.mcap"
@@ -172,7 +172,7 @@ def test_the_real_pipeline_on_the_samples(tmp_path):
         truth = pl.read_parquet(SAMPLES_DIR / f"{stem}.truth.parquet")
         assert table.height == truth.height
         assert set(table["pegging"]) == {"intake"}
-        from stages.cycle_table import CONTRACT_COLUMNS
+        from resotherm.stages.cycle_table import CONTRACT_COLUMNS
 
         assert table.columns[: len(CONTRACT_COLUMNS)] == CONTRACT_COLUMNS  # the output interface, in order
         assert not table["calibrated"].any()
@@ -305,7 +305,7 @@ def test_trace_blocks_sees_the_resonance_parameters_the_pipeline_runs_with():
 
 
 def test_write_atomic_keeps_the_old_file_when_the_writer_fails(tmp_path):
-    from reports.atomic import write_atomic
+    from resotherm.reports.atomic import write_atomic
 
     target = tmp_path / "index.html"
     write_atomic(target, "old")

@@ -14,8 +14,8 @@ import numpy as np
 import polars as pl
 import pytest
 
-from recordings import SAMPLES_DIR
-from recordings.simulator.writer import SimulationOptions, simulate
+from resotherm.recordings import SAMPLES_DIR
+from resotherm.recordings.simulator.writer import SimulationOptions, simulate
 
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -169,7 +169,7 @@ def test_sigkill_of_the_main_process_leaves_no_worker_and_no_shared_memory(mediu
 def test_run_removes_the_shared_memory_a_dead_run_left(tmp_path):
     from multiprocessing import shared_memory
 
-    from runner.parallel import sweep_segments
+    from resotherm.runner.parallel import sweep_segments
 
     dead = subprocess.Popen([sys.executable, "-c", "pass"])
     dead.wait()  # a pid that is no process's any more

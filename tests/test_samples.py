@@ -13,7 +13,7 @@ import pytest
 import yaml
 from typer.testing import CliRunner
 
-from recordings import SAMPLES_CALIBRATION, SAMPLES_DIR
+from resotherm.recordings import SAMPLES_CALIBRATION, SAMPLES_DIR
 from resotherm.cli import app, engine_id_of
 
 SPEC = json.loads((SAMPLES_DIR / "samples.json").read_text())

@@ -12,10 +12,10 @@ import polars as pl
 import pytest
 from polars.testing import assert_frame_equal
 
-from recordings import SAMPLES_DIR
-from recordings.simulator.writer import SimulationOptions, simulate
-from runner.execute import RunOptions, run_recording
-from runner.pipeline import load
+from resotherm.recordings import SAMPLES_DIR
+from resotherm.recordings.simulator.writer import SimulationOptions, simulate
+from resotherm.runner.execute import RunOptions, run_recording
+from resotherm.runner.pipeline import load
 
 ROOT = Path(__file__).resolve().parents[1]
 STEADY = SAMPLES_DIR / "steady-2pt.mcap"
@@ -88,8 +88,8 @@ def test_a_cache_hit_of_the_pass_feeds_a_chunked_chain_the_same_rows(tmp_path):
 PEAK = textwrap.dedent("""
     import json, resource, sys, tempfile
     from pathlib import Path
-    from runner.execute import RunOptions, run_recording
-    from runner.pipeline import load
+    from resotherm.runner.execute import RunOptions, run_recording
+    from resotherm.runner.pipeline import load
     with tempfile.TemporaryDirectory() as tmp:
         r = run_recording(load(sys.argv[1]), sys.argv[2], Path(tmp), RunOptions(cache_root=None, batch_cycles=1024))
     print(json.dumps({"status": r.status, "reason": r.reason,
@@ -148,7 +148,7 @@ def test_a_spilled_table_gives_the_rows_asked_for_in_their_order(tmp_path):
     out of order, a batch visited twice, one row, none) it equals the mapped table's rows."""
     import numpy as np
 
-    from runner.spill import Spill
+    from resotherm.runner.spill import Spill
 
     rng = np.random.default_rng(7)
     spill = Spill(tmp_path / "stage")
@@ -186,7 +186,7 @@ def test_a_block_repeated_under_another_cycle_counter_is_a_duplicate(tmp_path):
     import numpy as np
     from mcap_factory import T0_NS, pressure_payload, write
 
-    from ingest.recording import Recording
+    from resotherm.ingest.recording import Recording
 
     samples = np.linspace(1.0, 2.0, 7200)
     path = write(tmp_path / "dup.mcap", pressure=[(T0_NS, pressure_payload(1, 5, samples)),
@@ -208,7 +208,7 @@ def test_a_recording_without_one_usable_block_fails_saying_so(tmp_path):
 
 
 def test_prestarted_workers_are_taken_by_the_next_pool_or_stopped_at_once():
-    from runner import parallel
+    from resotherm.runner import parallel
 
     parallel.prestart(1)
     executor, processes = parallel._PRESTARTED[1]
@@ -225,7 +225,7 @@ def test_prestarted_workers_are_taken_by_the_next_pool_or_stopped_at_once():
 def test_no_worker_processes_start_when_the_pass_comes_from_the_cache(tmp_path, monkeypatch):
     """A rerun after a change downstream of the pass (a rows parameter) takes the cycle stages from the cache: no
     worker processes are started for it. A change of a cycle stage's parameter starts them again."""
-    from runner import execute
+    from resotherm.runner import execute
 
     started = []
 

@@ -14,13 +14,13 @@ import polars as pl
 import pytest
 from typer.testing import CliRunner
 
-from ingest import contract
-from ingest.recording import Recording
-from recordings.simulator import programme
-from recordings.simulator.cycle import CycleInputs, solve_cycles
-from recordings.simulator.engine import Engine, Geometry, hidden_constants
-from recordings.simulator.trace import BESSEL_10, BESSEL_20, TraceLayout, synthesize
-from recordings.simulator.writer import SimulationOptions, _Recording, _segment_physics, simulate, truth_paths
+from resotherm.ingest import contract
+from resotherm.ingest.recording import Recording
+from resotherm.recordings.simulator import programme
+from resotherm.recordings.simulator.cycle import CycleInputs, solve_cycles
+from resotherm.recordings.simulator.engine import Engine, Geometry, hidden_constants
+from resotherm.recordings.simulator.trace import BESSEL_10, BESSEL_20, TraceLayout, synthesize
+from resotherm.recordings.simulator.writer import SimulationOptions, _Recording, _segment_physics, simulate, truth_paths
 from resotherm.cli import app
 
 SIMULATOR = Path(__file__).resolve().parents[1] / "recordings" / "simulator"
@@ -172,7 +172,7 @@ def test_acoustic_draws_cover_the_promised_ranges_over_forty_engines():
 
 
 def test_the_bowl_departure_fades_over_a_length_in_proportion_to_the_bore():
-    from recordings.simulator.trace import bessel_factor
+    from resotherm.recordings.simulator.trace import bessel_factor
 
     h = hidden_constants("eng-test")
     small = Engine("eng-test", Geometry.build(bore_mm=70.0, stroke_mm=84.0))
@@ -243,6 +243,6 @@ def _imports(path: Path) -> set[str]:
 
 def test_the_simulator_has_its_own_slider_crank_and_bessel_roots():
     """The judge and the judged do not share code: no simulator module imports the estimator's geometry or resonance."""
-    banned = {"stages.physics.geometry", "stages.physics.resonance"}
+    banned = {"resotherm.stages.physics.geometry", "resotherm.stages.physics.resonance"}
     for path in sorted(SIMULATOR.glob("*.py")):
         assert not (_imports(path) & banned), path.name

@@ -9,13 +9,13 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from recordings.simulator import programme, thermo
-from recordings.simulator.cycle import CycleInputs, solve_cycles
-from recordings.simulator.engine import Engine, hidden_constants
-from recordings.simulator.exhaust import ExhaustState, exhaust_segment, layout, thermocouple_tau_s
-from recordings.simulator.trace import TraceLayout, bessel_factor, cubic_resample, synthesize
-from stages.physics import gas, geometry
-from stages.physics.resonance import BESSEL_10, draper_frequency_Hz, trapped_mass_draper_kg
+from resotherm.recordings.simulator import programme, thermo
+from resotherm.recordings.simulator.cycle import CycleInputs, solve_cycles
+from resotherm.recordings.simulator.engine import Engine, hidden_constants
+from resotherm.recordings.simulator.exhaust import ExhaustState, exhaust_segment, layout, thermocouple_tau_s
+from resotherm.recordings.simulator.trace import TraceLayout, bessel_factor, cubic_resample, synthesize
+from resotherm.stages.physics import gas, geometry
+from resotherm.stages.physics.resonance import BESSEL_10, draper_frequency_Hz, trapped_mass_draper_kg
 
 ENGINE = Engine("test-engine")
 
@@ -290,17 +290,20 @@ def test_the_steady_campaign_is_the_papers():
 
 # ---------------------------------------------------------------- the simulator's own gas and exhaust
 def test_simulator_imports_no_stage_and_no_runner():
-    """The judge does not share the estimator's code: importing the whole simulator with every ``stages``,
-    ``runner`` or ``resotherm`` import refused must work (the import-linter contract checks the same statically)."""
+    """The judge does not share the estimator's code: importing the whole simulator with every ``resotherm.stages``,
+    ``resotherm.runner`` or CLI (``resotherm.cli``, ``resotherm.progress``) import refused must work (the import-linter
+    contract checks the same statically)."""
     probe = (
         "import sys\n"
+        "REFUSED = [['resotherm', 'stages'], ['resotherm', 'runner'], ['resotherm', 'cli'], ['resotherm', 'progress']]\n"
         "class Refuse:\n"
         "    def find_spec(self, name, path=None, target=None):\n"
-        "        if name.split('.')[0] in ('stages', 'runner', 'resotherm'):\n"
+        "        if name.split('.')[:2] in REFUSED:\n"
         "            raise ImportError('the simulator imported ' + name)\n"
         "sys.meta_path.insert(0, Refuse())\n"
-        "import recordings.simulator.writer, recordings.simulator.exhaust, recordings.simulator.sensors\n"
-        "print(sorted(m for m in sys.modules if m.split('.')[0] in ('stages', 'runner', 'resotherm')))\n"
+        "import resotherm.recordings.simulator.writer, resotherm.recordings.simulator.exhaust\n"
+        "import resotherm.recordings.simulator.sensors\n"
+        "print(sorted(m for m in sys.modules if m.split('.')[:2] in REFUSED))\n"
     )
     root = Path(__file__).resolve().parents[1]
     r = subprocess.run([sys.executable, "-c", probe], cwd=root, capture_output=True, text=True)

@@ -6,13 +6,13 @@ import pytest
 import yaml
 from typer.testing import CliRunner
 
-from recordings.simulator.writer import SimulationOptions, simulate
+from resotherm.recordings.simulator.writer import SimulationOptions, simulate
 from resotherm.cli import app
-from runner.calibrate import _rescaled_mass
-from stages.filtered_mass import reject_and_filter
-from stages.physics.resonance import BESSEL_10, polytropic_temperature_K
-from stages.sensor_mass import air_per_cycle_kg
-from stages.temperatures import polytropic_fit
+from resotherm.runner.calibrate import _rescaled_mass
+from resotherm.stages.filtered_mass import reject_and_filter
+from resotherm.stages.physics.resonance import BESSEL_10, polytropic_temperature_K
+from resotherm.stages.sensor_mass import air_per_cycle_kg
+from resotherm.stages.temperatures import polytropic_fit
 
 
 def test_outliers_take_the_previous_valid_mass_scaled_by_intake_pressure_and_its_quality():
@@ -48,7 +48,7 @@ def test_the_sensor_mass_is_air_per_cycle_and_cylinder():
 
 
 def test_the_rescaled_mass_matches_recomputing_draper():
-    from stages.trapped_mass import draper_temperature_K
+    from resotherm.stages.trapped_mass import draper_temperature_K
 
     f, lam = np.array([6000.0, 7000.0]), 1.6
     T1 = draper_temperature_K(f, 0.0735, BESSEL_10, 286.0, lam, iterations=20)
@@ -142,7 +142,7 @@ def test_the_outlier_stage_flags_spikes_and_misfires_and_spares_clean_cycles(tmp
 
 
 def test_a_one_sample_spike_is_counted_and_the_resonance_is_not():
-    from stages.cycle_metrics import spike_count
+    from resotherm.stages.cycle_metrics import spike_count
 
     theta = -360.0 + 0.1 * np.arange(7200)
     t = np.arange(7200) * 0.06 / 7200
@@ -167,7 +167,7 @@ def test_a_row_reduction_gives_nan_for_empty_rows_without_touching_the_warning_f
     ``warnings.catch_warnings`` (not thread-safe), and must equal NumPy's where a row holds a number."""
     import warnings
 
-    from stages.tables import by_row
+    from resotherm.stages.tables import by_row
 
     x = np.array([[1.0, np.nan, 3.0, 10.0], [np.nan] * 4, [2.0, 2.0, np.nan, np.inf]])
     with warnings.catch_warnings():

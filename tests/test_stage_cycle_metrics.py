@@ -4,11 +4,11 @@ import numpy as np
 import polars as pl
 import pytest
 
-from ingest.recording import PressureBatch, Recording
-from recordings import SAMPLES_DIR
-from stages.cycle_metrics import CycleMetricsParams, cycle_metrics, imep, polytropic_offset_bar
-from stages.pegging import PeggingParams, pegging
-from stages.physics.geometry import EngineGeometry
+from resotherm.ingest.recording import PressureBatch, Recording
+from resotherm.recordings import SAMPLES_DIR
+from resotherm.stages.cycle_metrics import CycleMetricsParams, cycle_metrics, imep, polytropic_offset_bar
+from resotherm.stages.pegging import PeggingParams, pegging
+from resotherm.stages.physics.geometry import EngineGeometry
 
 ENGINE = EngineGeometry.from_metadata({"cylinders": "4", "bore_mm": "73.5", "stroke_mm": "88.3", "conrod_mm": "140.5",
                                        "compression_ratio": "17", "firing_order": "1-3-4-2", "evo_deg": "150",

@@ -5,18 +5,18 @@ import polars as pl
 import pytest
 from scipy.stats import mannwhitneyu
 
-from ingest.recording import PressureBatch, Recording
-from recordings import SAMPLES_DIR
-from recordings.simulator.engine import Engine, hidden_constants
-from recordings.simulator.trace import bessel_factor
-from recordings.simulator.writer import SimulationOptions, simulate
-from stages.cycle_metrics import CycleMetricsParams, cycle_metrics
-from stages.pegging import PeggingParams, pegging
-from stages.physics import gas
-from stages.physics.geometry import EngineGeometry
-from stages.physics.resonance import BESSEL_10, draper_frequency_Hz
-from stages.resonance import ResonanceParams, resonance
-from stages.trapped_mass import TrappedMassParams, draper_temperature_K, trapped_mass
+from resotherm.ingest.recording import PressureBatch, Recording
+from resotherm.recordings import SAMPLES_DIR
+from resotherm.recordings.simulator.engine import Engine, hidden_constants
+from resotherm.recordings.simulator.trace import bessel_factor
+from resotherm.recordings.simulator.writer import SimulationOptions, simulate
+from resotherm.stages.cycle_metrics import CycleMetricsParams, cycle_metrics
+from resotherm.stages.pegging import PeggingParams, pegging
+from resotherm.stages.physics import gas
+from resotherm.stages.physics.geometry import EngineGeometry
+from resotherm.stages.physics.resonance import BESSEL_10, draper_frequency_Hz
+from resotherm.stages.resonance import ResonanceParams, resonance
+from resotherm.stages.trapped_mass import TrappedMassParams, draper_temperature_K, trapped_mass
 
 ENGINE = EngineGeometry.from_metadata({"cylinders": "4", "bore_mm": "73.5", "stroke_mm": "88.3", "conrod_mm": "140.5",
                                        "compression_ratio": "17", "firing_order": "1-3-4-2", "evo_deg": "150",
@@ -131,7 +131,7 @@ def test_zero_phase_filter_equals_scipy_sosfiltfilt_bit_for_bit():
     """The cached initial state changes the cost, not one bit of the result: random designs and lengths."""
     from scipy import signal
 
-    from stages import resonance as R
+    from resotherm.stages import resonance as R
 
     rng = np.random.default_rng(0)
     compared = 0

@@ -10,9 +10,9 @@ from scipy.interpolate import RegularGridInterpolator
 from typer.testing import CliRunner
 
 from resotherm.cli import app
-from stages.physics import exhaust as ex
-from stages.physics import gas
-from stages.physics.maps import (
+from resotherm.stages.physics import exhaust as ex
+from resotherm.stages.physics import gas
+from resotherm.stages.physics.maps import (
     Map2D,
     adapt_lut,
     bilinear_weights,
@@ -20,7 +20,7 @@ from stages.physics.maps import (
     fit_map,
     nearest_node,
 )
-from stages.physics.thermal import (
+from resotherm.stages.physics.thermal import (
     ThermalConstants,
     cold_start,
     criteria,
@@ -364,7 +364,7 @@ def test_calibration_file_sets_the_thermal_model_and_the_table(tmp_path):
 
 
 def test_flat_or_implausible_thermocouple_is_reported_failed():
-    from stages.thermocouple_check import ThermocoupleParams, thermocouple_check
+    from resotherm.stages.thermocouple_check import ThermocoupleParams, thermocouple_check
 
     t = np.arange(0.0, 600.0, 0.1)
     model = 800.0 + 60.0 * np.sin(2 * np.pi * t / 120.0)

@@ -1,11 +1,11 @@
-"""Properties of the WLTC-driven engine operating profile (recordings.simulator.vehicle)."""
+"""Properties of the WLTC-driven engine operating profile (resotherm.recordings.simulator.vehicle)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from recordings.simulator.vehicle import (
+from resotherm.recordings.simulator.vehicle import (
     MAX_ENGINE_SPEED_RATE_RPM_PER_S,
     WLTC_DURATION_S,
     Vehicle,

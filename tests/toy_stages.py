@@ -6,7 +6,7 @@ import numpy as np
 import polars as pl
 from pydantic import Field
 
-from stages.registry import Params, stage
+from resotherm.stages.registry import Params, stage
 
 
 class CountParams(Params):

@@ -1,5 +1,5 @@
 """A physics-grounded simulator of the engine test cell.
 
 It writes recordings that follow the test-cell contract (``ingest/contract``) and,
-beside them, the ground truth. Entry point: :func:`recordings.simulator.writer.simulate`.
+beside them, the ground truth. Entry point: :func:`resotherm.recordings.simulator.writer.simulate`.
 """

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ingest import contract
+from resotherm.ingest import contract
 
 
 def encode(frame_id: int, signals: dict[str, np.ndarray], n: int) -> np.ndarray:

@@ -1,7 +1,7 @@
 """Exhaust thermal truth: ports, runners, collector, turbine housing and thermocouples, streamed on the 100 Hz grid.
 
 The simulator's own physics, not the estimator's model (the first paper's eq. 9-13 in
-``stages.physics``): what the judge must not share with the judged.
+``resotherm.stages.physics``): what the judge must not share with the judged.
 
 Gas. Each cylinder's exhaust event carries its blow-down gas at the mass-averaged temperature of the
 gas leaving the cylinder (EVO to the gas-exchange TDC, ``cycle.T_exh_massavg_K``) and its exhausted

@@ -1,6 +1,6 @@
 """The simulator's own slider-crank kinematics (SI units, angles in degrees from firing TDC).
 
-Written here, not imported from the estimator (``stages.physics.geometry``): the judge and the
+Written here, not imported from the estimator (``resotherm.stages.physics.geometry``): the judge and the
 judged do not share code, and a test compares the two.
 
 References: Heywood, Internal Combustion Engine Fundamentals, eq. 2.4-2.6.

@@ -1,6 +1,6 @@
 """The simulator's own gas properties: NASA-7 polynomials of N2, O2, Ar, CO2 and H2O, mixed by a lean combustion.
 
-Written here, not imported from the estimator (``stages.physics.gas``, Lapuerta's fits): the judge and
+Written here, not imported from the estimator (``resotherm.stages.physics.gas``, Lapuerta's fits): the judge and
 the judged do not share a formula. Species heat capacities are the NASA-7 polynomials of GRI-Mech 3.0
 (Smith, Golden, Frenklach et al., http://combustion.berkeley.edu/gri-mech/, thermo30.dat; the same form
 as NASA TM-4513, McBride, Gordon and Reno 1993): c_p / R = a1 + a2 T + a3 T^2 + a4 T^3 + a5 T^4, one

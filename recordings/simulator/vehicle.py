@@ -39,7 +39,7 @@ import numpy as np
 from scipy.interpolate import PchipInterpolator
 
 # --- cycle data --------------------------------------------------------------------------
-WLTC_PACKAGE = "recordings.simulator"
+WLTC_PACKAGE = "resotherm.recordings.simulator"
 WLTC_FILE_NAME = "wltc_class3b_speed.csv"
 WLTC_DURATION_S = 1800.0  # the trace runs t = 0..1800 s and starts and ends at standstill
 

@@ -27,7 +27,7 @@ import polars as pl
 from mcap.writer import CompressionType, Writer
 from scipy.signal import lfilter
 
-from ingest import contract
+from resotherm.ingest import contract
 
 from . import can, programme
 from .cycle import CycleInputs, solve_cycles

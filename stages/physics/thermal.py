@@ -7,7 +7,7 @@ Second paper: least-squares identification with bounds, an extended Kalman filte
 varying parameter, and the validation criteria (IAE, ISE, correlation).
 
 SI units throughout: K, kg/s, s, J/(kg K); k_w1 and k_w2 in W/K/(kg/s)^0.8, k_wg in
-1/s/(kg/s)^0.8, k_amb in 1/s (``stages.physics.exhaust``). A series is a dict of equal-length
+1/s/(kg/s)^0.8, k_amb in 1/s (``resotherm.stages.physics.exhaust``). A series is a dict of equal-length
 arrays on a uniform time grid: ``t_s``, ``t_exp_K``, ``mdot_exh_kg_s``, ``lambda``, ``speed_rpm``,
 ``load_bar`` (the load axis of the k_corr map), ``t_cool_K``, ``t_amb_K`` and, where the
 thermocouple is recorded, ``t_measured_K``.
