@@ -84,3 +84,54 @@ def test_compiled_descriptor_set_matches_the_proto(tmp_path):
     assert fresh == shipped
     assert [m.name for m in shipped.file[0].message_type] == ["PressureCycle", "CanFrame"]
 
+
+# ------------------------------------------------------------------------- what the install puts in site-packages
+def _setuptools_config() -> dict:
+    import tomllib
+
+    return tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+
+
+def test_the_distribution_installs_only_under_resotherm():
+    """No generic top-level name (``stages``, ``runner``...) that another distribution could hold: every package,
+    package-dir and package-data entry is resotherm or below it, mapped from the repository's top-level folders."""
+    config = _setuptools_config()
+    names = [*config["packages"], *config["package-dir"], *config["package-data"]]
+    assert names and all(n == "resotherm" or n.startswith("resotherm.") for n in names), names
+    assert config["package-dir"] == {"resotherm": "resotherm", **{f"resotherm.{n}": n for n in SUBPACKAGES}}
+
+
+def test_every_package_of_the_tree_is_in_the_explicit_list():
+    """``packages`` is written out (package-dir maps folders that find would not see under resotherm/): a new
+    subpackage must be added there, or the install would lack it."""
+    config = _setuptools_config()
+    found = set()
+    for package, folder in config["package-dir"].items():
+        for init in (ROOT / folder).rglob("__init__.py"):
+            if "__pycache__" not in init.parts:
+                found.add(".".join([package, *init.parent.relative_to(ROOT / folder).parts]))
+    assert found == set(config["packages"])
+
+
+def test_the_installed_project_has_no_plain_top_level_packages(tmp_path):
+    """Imported outside the repository (where its folders are not on the path): resotherm.stages and the others
+    import, and no ``stages``, ``ingest``... is importable at all; no installed file lies under such a folder."""
+    code = ("import importlib.util, importlib.metadata as md, sys\n"
+            "import resotherm.cli, resotherm.ingest, resotherm.stages, resotherm.runner, resotherm.reports\n"
+            "import resotherm.recordings\n"
+            f"names = {SUBPACKAGES!r}\n"
+            "print([n for n in names if importlib.util.find_spec(n) is not None])\n"
+            "print(sorted({str(f).split('/')[0] for f in md.files('resotherm') or ()} & set(names)))\n")
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    r = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split("\n")[:2] == ["[]", "[]"], r.stdout
+
+
+def test_resotherm_links_the_folders_for_tools_that_read_the_tree():
+    """resotherm/stages -> ../stages and so on: import-linter (grimp) walks resotherm's folder and sees the
+    subpackages there, as installed; the folders themselves stay at the top of the repository."""
+    for name in SUBPACKAGES:
+        link = ROOT / "resotherm" / name
+        assert link.is_symlink() and link.resolve() == (ROOT / name).resolve(), link
+        assert (ROOT / name / "__init__.py").is_file() and not (ROOT / name).is_symlink()
