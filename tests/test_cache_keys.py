@@ -33,7 +33,8 @@ def test_a_stage_key_sees_the_physics_helpers_it_imports_and_the_libraries_versi
     assert parts["contract"] == contract_hash()
     for spec in specs.values():  # a stage reaches neither the runner, nor the simulator, nor the CLI
         reached = function_components(spec.function)["modules"]
-        assert all(m.startswith("resotherm.") or m == "resotherm" for m in reached), (spec.name, reached)
+        # every module reached is the project's, by its installed name (but a test's toy stage module itself)
+        assert all(m.split(".")[0] == "resotherm" or m == spec.function.__module__ for m in reached), (spec.name, reached)
         assert not [m for m in reached if m.split(".")[1:2] in (["runner"], ["recordings"], ["cli"], ["progress"])], \
             spec.name
         assert spec.function.__module__ in reached
