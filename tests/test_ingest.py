@@ -370,7 +370,7 @@ def test_can_signals_come_back_within_the_dbc_resolution(tmp_path):
 def test_decoding_can_does_not_import_asammdf_or_pandas():
     """cantools' python-can imports asammdf (and pandas) for MF4 logs whenever it is installed: seconds of imports
     in every process that decodes CAN. The DBC loads without them, and asammdf still imports afterwards."""
-    code = ("import sys\nfrom ingest import contract\ndb = contract.dbc_database()\nassert db.get_message_by_frame_id(0x300)\n"
+    code = ("import sys\nfrom resotherm.ingest import contract\ndb = contract.dbc_database()\nassert db.get_message_by_frame_id(0x300)\n"
             "assert 'asammdf' not in sys.modules and 'pandas' not in sys.modules, sorted(m for m in sys.modules if m.startswith(('asammdf', 'pandas')))\n"
             "import asammdf\nassert asammdf.MDF\n")
     subprocess.run([sys.executable, "-c", code], check=True, cwd=Path(__file__).resolve().parents[1])
