@@ -181,13 +181,21 @@ def _rrd_mode(pipe, mode: str):
 
 
 EXPORTS = {"mdf4": "results.mf4"}
+EXPORT_LIBRARIES = {"mdf4": ("asammdf", "resotherm[mdf4]")}  # optional: the library each format needs, and its extra
 
 
 def _exports(pipe, formats: list[str]):
-    """``--export``: the export files are written only when asked for."""
+    """``--export``: the export files are written only when asked for, and only where their library is installed."""
+    import importlib.util
+
     unknown = sorted(set(formats) - set(EXPORTS))
     if unknown:
         fail("-", "--export", f"unknown format {', '.join(repr(u) for u in unknown)} (known: {', '.join(EXPORTS)})")
+    for fmt in sorted(set(formats)):
+        module, extra = EXPORT_LIBRARIES[fmt]
+        if importlib.util.find_spec(module) is None:
+            fail("-", "--export", f"{fmt} needs {module}, which is not installed: pip install '{extra}' "
+                                  f"(or pip install -e '.[{extra.split('[')[1]}' from a checkout)")
     return pipe.without_outputs({f for k, f in EXPORTS.items() if k not in formats})
 
 

@@ -181,3 +181,17 @@ def test_console_text_is_the_users_words():
     assert "error: --set: resonance.band: unknown parameter (parameters: " in res.stderr and "Extra inputs" not in res.stderr
     res = runner.invoke(app, ["run", "--export", "csv", "--out", "unused"])
     assert res.exit_code == 2 and res.stderr.strip() == "error: resotherm: --export: unknown format 'csv' (known: mdf4)"
+
+
+def test_mdf4_export_without_asammdf_is_a_usage_error(tmp_path, monkeypatch):
+    """asammdf is the optional extra ``resotherm[mdf4]``: without it ``--export mdf4`` says so (exit 2) before any
+    recording is read, and writes nothing."""
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a, **k: None if name == "asammdf" else real(name, *a, **k))
+    res = CliRunner().invoke(app, ["run", "--export", "mdf4", "--out", str(tmp_path / "out")])
+    assert res.exit_code == 2
+    assert res.stderr.strip().startswith("error: resotherm: --export: mdf4 needs asammdf, which is not installed: "
+                                          "pip install 'resotherm[mdf4]'")
+    assert not (tmp_path / "out").exists()
