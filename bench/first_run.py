@@ -1,0 +1,49 @@
+"""Benchmark: the README's first line on a fresh clone, as a new user runs it (issue 20: under 90 s).
+
+Clones the repository's HEAD into a temporary folder (with ``../shared`` beside it, as CI has it), then
+runs the README's first line there with empty caches (pip's and resotherm's, through ``PIP_NO_CACHE_DIR``
+and ``XDG_CACHE_HOME``), timing it whole; the run's own batch time is read from its ``batch.json``.
+Writes ``bench/results/first_run.json`` and exits 1 over 90 s.
+
+    .venv/bin/python bench/first_run.py
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import runpy
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+judge = runpy.run_path(str(Path(__file__).resolve().with_name("bench_results.py")))["judge"]
+LIMIT_S = 90.0
+
+
+def main() -> None:
+    line = (ROOT / "README.md").read_text().split("```bash\n", 1)[1].splitlines()[0]
+    with tempfile.TemporaryDirectory() as tmp:
+        base = Path(tmp)
+        (base / "shared").symlink_to((ROOT.parent / "shared").resolve())
+        subprocess.run(["git", "clone", "-q", str(ROOT), str(base / "clone")], check=True)
+        env = {**os.environ, "PIP_NO_CACHE_DIR": "1", "XDG_CACHE_HOME": str(base / "cache")}
+        env.pop("VIRTUAL_ENV", None)
+        load = os.getloadavg()[0]
+        t0 = time.perf_counter()
+        done = subprocess.run(["bash", "-c", line], cwd=base / "clone", env=env, capture_output=True, text=True)
+        wall = time.perf_counter() - t0
+        if done.returncode != 0:
+            sys.exit(f"the first line failed ({done.returncode}):\n{done.stderr[-2000:]}")
+        batch = json.loads((base / "clone" / "results" / "batch.json").read_text())
+    figures = {"line": line, "wall_s": wall, "limit_s": LIMIT_S, "batch": {k: batch.get(k) for k in ("seconds", "counts")},
+               "load_average_1min_before": load}
+    print(f"README's first line on a fresh clone, empty caches: {wall:.1f} s (limit {LIMIT_S:g} s)")
+    judge("first_run", figures, [("first line wall s", wall, LIMIT_S)])
+
+
+if __name__ == "__main__":
+    main()
