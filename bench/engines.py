@@ -101,6 +101,7 @@ def engine_figures(d: Path, result: str) -> dict:
         "valid_outside_bracket": int(outside_bracket),
         "band_coverage_95": float(((valid["mass_kg"] - valid["mass_true_kg"]).abs() <= 1.96 * valid["mass_u_kg"]).mean())
         if valid.height else None,
+        "band_cycles": valid.height,
         "valid_off_truth_1_5x": int(((mass_ratio > 1.5) | (mass_ratio < 1 / 1.5)).sum()),
         "invalid_reasons": dict(zip(reasons["invalid_reason"].to_list(), reasons["count"].to_list())),
     }
@@ -155,8 +156,18 @@ def main() -> int:
     if args.dev:
         print(json.dumps(rows, indent=1))
         return 0
+    # a band's 95 % is a statement over engines as well as cycles: the part common to an engine's cycles (its
+    # calibration's reference bias, drawn once within its class) makes one engine's coverage 100 % or less than 90 %
+    # as that draw falls; pooled over the engines' valid cycles it is the band's coverage
+    pooled = [(r["calibrated"]["band_cycles"], r["calibrated"]["band_coverage_95"]) for r in rows
+              if r["calibrated"]["band_coverage_95"] is not None]
+    n_band = sum(n for n, _ in pooled)
+    band = {"pooled_coverage_95": sum(n * c for n, c in pooled) / n_band if n_band else None, "cycles": n_band,
+            "per_engine_range": [min(c for _, c in pooled), max(c for _, c in pooled)] if pooled else None}
+    print(f"calibrated 95 % mass band, pooled over {n_band} valid cycles of {len(pooled)} engines: "
+          f"{100 * (band['pooled_coverage_95'] or float('nan')):.1f} % (per engine {band['per_engine_range']})")
     write_result("engines", {"threshold_calibrated_median_abs_error": args.threshold, "engines": rows,
-                             "failed": failures})
+                             "calibrated_band": band, "failed": failures})
     if failures:
         print(f"FAILED: {', '.join(failures)}")
         return 1
