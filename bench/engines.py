@@ -111,7 +111,7 @@ def hidden_k_eff(name: str, cylinders: int) -> float:
     """The simulator's hidden effective k_b (reported beside the uncalibrated ratio; the estimator never sees it)."""
     from resotherm.recordings.simulator.engine import hidden_constants
 
-    return float(hidden_constants(name, cylinders).k_eff)
+    return float(hidden_constants(name).k_eff)
 
 
 def main() -> int:
