@@ -45,7 +45,7 @@ from .outputs import (
     safe_stem,
     sweep_partials,
 )
-from .parallel import STAGE_ERRORS, CyclePool, CycleTask, StageError, run_tasks
+from .parallel import STAGE_ERRORS, CyclePool, CycleTask, StageFailure, run_tasks
 from .pipeline import Pipeline
 from .spill import ArrowFile, Spill, TableParts
 
@@ -88,12 +88,6 @@ class RecordingResult:
             return f"cached {self.recording} -> {self.out_dir}"
         return (f"ok {self.recording} -> {self.out_dir} ({len(self.executed)} stages run, "
                 f"{len(self.from_cache)} from cache, {self.seconds:.1f} s)")
-
-
-class StageFailure(Exception):
-    def __init__(self, stage: str, what: str):
-        super().__init__(f"{stage}: {what}")
-        self.stage, self.what = stage, what
 
 
 @functools.cache
@@ -644,8 +638,6 @@ def _read_recording(pipeline, path, keys: _Keys, cache, opt, values, missing, re
             for name in cycle_stages:
                 spills[name].append(outputs[name])
                 t_stage[name] += seconds[name]
-    except StageError as exc:
-        raise StageFailure(exc.stage, exc.what) from None
     finally:
         if pool is not None:
             pool.close()  # the workers' memory is not needed beyond the pass

@@ -42,12 +42,16 @@ STAGE_ERRORS = (ValueError, KeyError, TypeError, ArithmeticError)  # a stage's f
 SLOTS_PER_WORKER = 8
 
 
-class StageError(Exception):
-    """A cycle stage failed in a worker (carried back to the runner, which names the stage)."""
+class StageFailure(Exception):
+    """A stage failed: its name and what went wrong (raised in the runner, or in a cycle worker and carried back:
+    the arguments pickle as they are)."""
 
     def __init__(self, stage: str, what: str):
         super().__init__(stage, what)
         self.stage, self.what = stage, what
+
+    def __str__(self) -> str:
+        return f"{self.stage}: {self.what}"
 
 
 @dataclass(frozen=True)
@@ -230,7 +234,7 @@ def run_tasks(tasks: list[CycleTask], batch: PressureBatch, values: dict[str, An
         try:
             outputs[task.name] = task.function(**args, params=task.params)
         except STAGE_ERRORS as exc:
-            raise StageError(task.name, str(exc)) from None
+            raise StageFailure(task.name, str(exc)) from None
         seconds[task.name] = time.perf_counter() - t0
     return outputs, seconds
 
