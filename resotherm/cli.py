@@ -140,12 +140,12 @@ DEFAULT_PIPELINE = Path("pipeline.yaml")
 
 
 def _pipeline_path(pipeline: Optional[Path]) -> Path:
-    """The pipeline given, else ./pipeline.yaml, else the one shipped beside the package."""
+    """The pipeline given, else ./pipeline.yaml, else the one shipped in the package (the repository's)."""
     if pipeline is not None:
         return pipeline
     if DEFAULT_PIPELINE.is_file():
         return DEFAULT_PIPELINE
-    return Path(__file__).resolve().parents[1] / "pipeline.yaml"
+    return Path(__file__).with_name("pipeline.yaml")
 
 
 def _load_pipeline(path: Path, sets: list[str], base=None):

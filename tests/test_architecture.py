@@ -135,3 +135,16 @@ def test_resotherm_links_the_folders_for_tools_that_read_the_tree():
         link = ROOT / "resotherm" / name
         assert link.is_symlink() and link.resolve() == (ROOT / name).resolve(), link
         assert (ROOT / name / "__init__.py").is_file() and not (ROOT / name).is_symlink()
+
+
+def test_outside_a_checkout_the_shipped_pipeline_is_the_default(tmp_path):
+    """An installed resotherm run where there is no ./pipeline.yaml uses the one shipped in the package
+    (resotherm/pipeline.yaml, a link to the repository's, package data in the wheel)."""
+    link = ROOT / "resotherm" / "pipeline.yaml"
+    assert link.is_symlink() and link.resolve() == (ROOT / "pipeline.yaml").resolve()
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    r = subprocess.run([sys.executable, "-m", "resotherm.cli", "validate"], cwd=tmp_path, env=env, capture_output=True,
+                       text=True)
+    assert r.returncode == 0, r.stderr
+    first = r.stdout.splitlines()[0]
+    assert first.split(":")[0].endswith(os.path.join("resotherm", "pipeline.yaml")) and "stages" in first, first
