@@ -117,3 +117,17 @@ def test_the_egr_fraction_is_measured_only_against_metered_air(lab, hot_film):
     assert lab_cycles["egr_true"].max() > 0.05  # the campaign does hold EGR
     hf = _in_windows(hot_film)
     assert hf["egr_fraction"].is_null().all() or np.isnan(hf["egr_fraction"].to_numpy()).all()
+
+
+def test_the_95_percent_mass_band_holds_the_truth_for_90_to_98_percent_of_the_valid_cycles(lab, hot_film):
+    """The per-cycle band (``mass_u_kg``: the slice scatter through the IIR filter and the k_b calibration's part,
+    which passes it whole) against the truth, on the valid cycles of the held-out campaign, the two calibrations'
+    cycles pooled (the calibration's part is drawn once per reference: one engine's coverage alone is 100 % or
+    less as that draw falls). Measured 2026-12-17: lab 90.6 %, hot film 100.0 % of 524 cycles each, pooled 95.3 %."""
+    shares = {}
+    for name, d in (("lab", lab), ("hot film", hot_film)):
+        j = _in_windows(d).filter(pl.col("mass_u_kg").is_finite())
+        shares[name] = ((j["mass_kg"] - j["mass_true_kg"]).abs() <= 1.96 * j["mass_u_kg"]).to_numpy()
+    pooled = float(np.concatenate(list(shares.values())).mean())
+    message = ", ".join(f"{k} {100 * v.mean():.1f} % of {v.size}" for k, v in shares.items()) + f"; pooled {100 * pooled:.1f} %"
+    assert 0.90 <= pooled <= 0.98, message
