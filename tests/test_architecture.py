@@ -148,3 +148,35 @@ def test_outside_a_checkout_the_shipped_pipeline_is_the_default(tmp_path):
     assert r.returncode == 0, r.stderr
     first = r.stdout.splitlines()[0]
     assert first.split(":")[0].endswith(os.path.join("resotherm", "pipeline.yaml")) and "stages" in first, first
+
+
+def test_the_wheel_installs_only_resotherm_and_runs_the_samples_beside_a_package_named_reports(tmp_path):
+    """Issue 21, item 5: the built wheel, installed into a fresh folder, leaves only ``resotherm`` and its
+    ``.dist-info`` at the top; with another distribution's ``reports`` package ahead of it on the path, both
+    import and ``resotherm run`` runs the bundled samples from the installed package (no checkout in sight)."""
+    pip = [sys.executable, "-m", "pip", "--disable-pip-version-check", "-q"]
+    subprocess.run([*pip, "wheel", "--no-deps", "-w", str(tmp_path / "wheel"), str(ROOT)], check=True, capture_output=True)
+    wheel = next((tmp_path / "wheel").glob("resotherm-*.whl"))
+    site = tmp_path / "site"
+    subprocess.run([*pip, "install", "--no-deps", "--no-compile", "--target", str(site), str(wheel)], check=True,
+                   capture_output=True)
+    top = sorted(p.name for p in site.iterdir() if p.name != "bin")
+    assert top[0] == "resotherm" and len(top) == 2 and top[1].startswith("resotherm-") and top[1].endswith(".dist-info"), top
+    other = tmp_path / "other" / "reports"
+    other.mkdir(parents=True)
+    (other / "__init__.py").write_text("NAME = 'another distribution'\n")
+    deps = [p for p in sys.path if p.endswith("site-packages")]
+    env = {**{k: v for k, v in os.environ.items() if k != "PYTHONPATH"},
+           "PYTHONPATH": os.pathsep.join([str(tmp_path / "other"), str(site), *deps]), "XDG_CACHE_HOME": str(tmp_path / "cache")}
+    code = ("import sys, reports, resotherm\n"
+            "assert reports.NAME == 'another distribution', reports.__file__\n"
+            f"assert resotherm.__file__.startswith({str(site)!r}), resotherm.__file__\n"
+            "from resotherm.cli import run_cli\n"
+            "sys.argv = ['resotherm', 'run', '--out', 'results', '--quiet', '--rrd', 'none']\n"
+            "run_cli()\n")
+    work = tmp_path / "work"
+    work.mkdir()
+    r = subprocess.run([sys.executable, "-c", code], cwd=work, env=env, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-3000:]
+    for stem in ("steady-2pt", "wltp-tipout"):
+        assert (work / "results" / stem / "summary.json").is_file(), stem
