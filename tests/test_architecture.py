@@ -155,7 +155,10 @@ def test_the_wheel_installs_only_resotherm_and_runs_the_samples_beside_a_package
     ``.dist-info`` at the top; with another distribution's ``reports`` package ahead of it on the path, both
     import and ``resotherm run`` runs the bundled samples from the installed package (no checkout in sight)."""
     pip = [sys.executable, "-m", "pip", "--disable-pip-version-check", "-q"]
-    subprocess.run([*pip, "wheel", "--no-deps", "-w", str(tmp_path / "wheel"), str(ROOT)], check=True, capture_output=True)
+    src = tmp_path / "src"  # built from a copy: setuptools writes build/ beside the sources
+    shutil.copytree(ROOT, src, symlinks=True, ignore=shutil.ignore_patterns(
+        ".venv", ".git", "build", "dist", "results", "out", "site", "__pycache__", "*.egg-info", ".pytest_cache"))
+    subprocess.run([*pip, "wheel", "--no-deps", "-w", str(tmp_path / "wheel"), str(src)], check=True, capture_output=True)
     wheel = next((tmp_path / "wheel").glob("resotherm-*.whl"))
     site = tmp_path / "site"
     subprocess.run([*pip, "install", "--no-deps", "--no-compile", "--target", str(site), str(wheel)], check=True,
