@@ -43,7 +43,7 @@ def table3(points: pl.DataFrame) -> dict:
     return out
 
 
-@stage("points", kind="table", params=NoParams, inputs=("temperatures", "windows"), outputs=("points", "errors"), version="1")
+@stage("points", kind="table", params=NoParams, inputs=("temperatures", "windows"), outputs=("points", "errors"), version="2")
 def points(temperatures: pl.DataFrame, windows: pl.DataFrame, params: NoParams) -> dict:
     """``points``: one row per steady window (the interface's columns, then the adapted table, the gas
     temperature, T_exp, m_dot and the samples averaged); ``errors``: Table 3, per cluster, and the criteria."""
@@ -80,6 +80,8 @@ def points(temperatures: pl.DataFrame, windows: pl.DataFrame, params: NoParams) 
         if has(a) and has(b) else criteria([], [], [])  # noqa: E731
     errors = {
         "table3": table3(table) if table.height else None,
+        "mean_abs_err_model_pct": _mean_abs(table["err_model_pct"]), "max_abs_err_model_pct": _max_abs(table["err_model_pct"]),
+        "mean_abs_err_lut_pct": _mean_abs(table["err_lut_pct"]), "max_abs_err_lut_pct": _max_abs(table["err_lut_pct"]),
         "clusters": clusters,
         "points_mae_model_K": _mean_abs(table["err_model_K"]) if table.height else None,
         "points_max_abs_err_model_K": _max_abs(table["err_model_K"]) if table.height else None,

@@ -35,17 +35,14 @@ def _median(values: pl.Series) -> float | None:
     return float(np.median(x)) if x.size else None
 
 
-def thermal_keys(errors: dict, points: pl.DataFrame) -> dict:
-    """The interface's error keys from the points table and the criteria of the series."""
-    def stat(col: str, how: str):
-        x = points[col].drop_nulls().drop_nans().abs() if points.height and col in points.columns else pl.Series([], dtype=pl.Float64)
-        return (float(x.mean()) if how == "mean" else float(x.max())) if x.len() else None
+STEADY_KEYS = ("mean_abs_err_model_pct", "max_abs_err_model_pct", "mean_abs_err_lut_pct", "max_abs_err_lut_pct")
 
+
+def thermal_keys(errors: dict) -> dict:
+    """The interface's error keys: the steady ones as ``points`` computed them, the series' criteria of the model."""
     model = errors.get("model") or {}
-    return {"mean_abs_err_model_pct": stat("err_model_pct", "mean"), "max_abs_err_model_pct": stat("err_model_pct", "max"),
-            "mean_abs_err_lut_pct": stat("err_lut_pct", "mean"), "max_abs_err_lut_pct": stat("err_lut_pct", "max"),
-            "mae_model_K": model.get("mae_K"), "iae_K_s": model.get("iae_K_s"), "ise_K2_s": model.get("ise_K2_s"),
-            "correlation": model.get("correlation")}
+    return {**{k: errors.get(k) for k in STEADY_KEYS}, "mae_model_K": model.get("mae_K"), "iae_K_s": model.get("iae_K_s"),
+            "ise_K2_s": model.get("ise_K2_s"), "correlation": model.get("correlation")}
 
 
 def _counts(cycles: pl.DataFrame, column: str) -> dict[str, int]:
@@ -57,7 +54,7 @@ def _counts(cycles: pl.DataFrame, column: str) -> dict[str, int]:
 
 
 @stage("summary", kind="table", params=SummaryParams, inputs=("cycles", "metadata", "info", "points", "errors", "thermocouple",
-                                                         "temperatures"), outputs=("summary",), version="2")
+                                                         "temperatures"), outputs=("summary",), version="3")
 def summary(cycles: pl.DataFrame, metadata: dict, info: dict, points: pl.DataFrame, errors: dict, thermocouple: dict,
             temperatures: pl.DataFrame, params: SummaryParams) -> dict:
     """Cycles seen, the valid and outlier shares, CAN gaps, calibration state, the error table's totals,
@@ -78,7 +75,7 @@ def summary(cycles: pl.DataFrame, metadata: dict, info: dict, points: pl.DataFra
         "invalid_reasons": _counts(cycles, "invalid_reason"),  # why the outliers were (null: valid)
         "modes": _counts(cycles, "mode"),  # which chamber mode the tracked lines were read as
         "can_gaps": can.get("can_gaps"),
-        **thermal_keys(errors, points),
+        **thermal_keys(errors),
         "calibrated": bool(cycles["calibrated"].any()) if "calibrated" in cycles.columns and cycles.height else False,
         "k_b": float(cycles["k_b"][0]) if "k_b" in cycles.columns and cycles.height else None,
         "calibration_reference": params.calibration_reference,  # "hot_film": the 5 % reference, not the lab meters
