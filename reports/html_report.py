@@ -23,7 +23,6 @@ from . import figures as fg
 from . import strict_json
 from .curves import block_temperatures
 
-KINDS = ("nominal", "SOI", "EGR", "p_int", "p_rail", "all")
 CSS = """
 body{font-family:system-ui,-apple-system,'Segoe UI',sans-serif;margin:24px;color:#222;max-width:1400px}
 h1{font-size:22px}h2{font-size:17px;border-bottom:1px solid #ddd;padding-bottom:3px;margin-top:28px}
@@ -215,11 +214,12 @@ def table3(summary: dict) -> str:
     t3 = summary.get("error_table")
     if not t3:
         return '<p class="note">No steady window in this recording: no error table.</p>'
-    head = "".join(f"<th>{escape(k)}</th>" for k in KINDS)
+    kinds = t3["columns"]  # the points stage's kinds and "all", as summary.json carries them
+    head = "".join(f"<th>{escape(k)}</th>" for k in kinds)
     rows = ""
     for name, label in (("model", "pressure-based model"), ("lut", "look-up table"), ("lut_adapted", "look-up table, adapted")):
-        rows += f'<tr><th class="l">{label}</th>' + "".join(f"<td>{_num(t3[name].get(k))}</td>" for k in KINDS) + "</tr>"
-    rows += '<tr><th class="l">points</th>' + "".join(f"<td>{_num(t3['count'].get(k), 'd')}</td>" for k in KINDS) + "</tr>"
+        rows += f'<tr><th class="l">{label}</th>' + "".join(f"<td>{_num(t3[name].get(k))}</td>" for k in kinds) + "</tr>"
+    rows += '<tr><th class="l">points</th>' + "".join(f"<td>{_num(t3['count'].get(k), 'd')}</td>" for k in kinds) + "</tr>"
     return (f'<table id="table3"><tr><th class="l">mean |relative error| (%)</th>{head}</tr>{rows}</table>'
             f'<p class="note">Maximum |error|: model {_num(summary.get("max_abs_err_model_pct"))} %, look-up table '
             f'{_num(summary.get("max_abs_err_lut_pct"))} %; MAE over the points: model {_num(summary.get("points_mae_model_K"))} K, '
