@@ -133,6 +133,34 @@ def stage_code(st) -> str:
     return code_key({"stage": f"{st.spec.name}:{st.spec.version}", **function_components(st.spec.function)})
 
 
+@dataclass
+class _Run:
+    """One recording's run, built once: what every step reads and writes, in the order the data flows (the file,
+    its stem and folder, the options and the result; then the cache, the keys, the values, the spill and the
+    cycle workers as the run gets to them)."""
+
+    pipeline: Pipeline
+    path: Path
+    out_root: Path
+    stem: str
+    opt: RunOptions
+    result: RecordingResult
+    cache: Cache | None = None
+    keys: "_Keys | None" = None
+    values: dict[str, Any] = field(default_factory=dict)  # "stage.output" or "recording.x" -> value
+    spill_dir: Path | None = None
+    pool: CyclePool | None = None
+
+    @property
+    def final(self) -> Path:
+        """The recording's results folder."""
+        return self.out_root / self.stem
+
+    def say(self, message: str) -> None:
+        if self.opt.progress:
+            self.opt.progress(str(self.path), message)
+
+
 def _output_frame(value: Any) -> pl.DataFrame:
     if isinstance(value, pl.DataFrame):
         return value
@@ -143,21 +171,21 @@ def run_recording(pipeline: Pipeline, path: str | os.PathLike, out_root: str | o
     """Process one recording into ``out_root/<stem>/``; never raises for a bad recording."""
     path, out_root = Path(path), Path(out_root)
     stem = safe_stem(path)
-    result = RecordingResult(str(path), stem, "failed", out_dir=str(out_root / stem))
+    run = _Run(pipeline, path, out_root, stem, opt, RecordingResult(str(path), stem, "failed", out_dir=str(out_root / stem)))
     start = time.perf_counter()
     try:
         with lock(out_root, stem, wait=opt.wait):
             sweep_partials(out_root, stem)
-            _run_locked(pipeline, path, out_root, stem, opt, result)
+            _run_locked(run)
     except LockBusy as exc:
-        result.status, result.reason = "failed", str(exc)
-    result.seconds = time.perf_counter() - start
-    return result
+        run.result.status, run.result.reason = "failed", str(exc)
+    run.result.seconds = time.perf_counter() - start
+    return run.result
 
 
-def _result_of(path: Path, out_root: Path) -> dict | None:
-    """The manifest of a good result of this very file (same size and modification time) in ``out_root``."""
-    previous = _previous_manifest(Path(out_root) / safe_stem(path))
+def _result_of(path: Path, folder: Path) -> dict | None:
+    """The manifest of a good result of this very file (same size and modification time) in its ``folder``."""
+    previous = _previous_manifest(folder)
     try:
         stat = Path(path).stat()
     except OSError:
@@ -170,7 +198,7 @@ def _result_of(path: Path, out_root: Path) -> dict | None:
 def has_result_of(path: Path, out_root: Path) -> bool:
     """Whether ``out_root`` holds a good result of this very file: a rerun most likely served from there (the
     pipeline and the code are checked by the run itself)."""
-    return _result_of(path, out_root) is not None
+    return _result_of(path, Path(out_root) / safe_stem(path)) is not None
 
 
 def _previous_manifest(folder: Path) -> dict | None:
@@ -180,15 +208,14 @@ def _previous_manifest(folder: Path) -> dict | None:
         return None
 
 
-def _run_locked(pipeline, path, out_root, stem, opt, result) -> None:
-    final = out_root / stem
-    say = (lambda msg: opt.progress(str(path), msg)) if opt.progress else (lambda msg: None)
+def _run_locked(run: _Run) -> None:
+    pipeline, path, opt, result, final = run.pipeline, run.path, run.opt, run.result, run.final
     try:
         stat = path.stat()
     except OSError as exc:
-        _fail(final, out_root, stem, result, f"-: cannot read the recording: {exc.strerror or exc}")
+        _fail(run, f"-: cannot read the recording: {exc.strerror or exc}")
         return
-    previous = _result_of(path, out_root)
+    previous = _result_of(path, final)
     fingerprint = {"pipeline_hash": pipeline.text_hash, "params": pipeline.params_json(),
                    "calibration": opt.calibration, "tool_version": opt.tool_version,
                    # a stage's code is part of its results: an edited stage invalidates the outputs too
@@ -204,12 +231,12 @@ def _run_locked(pipeline, path, out_root, stem, opt, result) -> None:
                           "parameters, calibration and contract)"]
         return
     result.explain = _explain_previous(previous, fingerprint, opt)
-    pool = _cycle_pool(pipeline, path, opt, previous)  # its workers start (import the stages) while the file is hashed
+    run.pool = _cycle_pool(pipeline, path, opt, previous)  # its workers start (import the stages) while the file is hashed
     try:
-        _run_fresh(pipeline, path, out_root, stem, opt, result, final, fingerprint, stat, say, pool)
+        _run_fresh(run, fingerprint, stat)
     finally:
-        if pool is not None:
-            pool.close()
+        if run.pool is not None:
+            run.pool.close()
 
 
 def _explain_previous(previous: dict | None, fingerprint: dict, opt: RunOptions) -> list[str]:
@@ -339,15 +366,16 @@ class _Keys:
         return self._stages[stage]
 
 
-def _run_fresh(pipeline, path, out_root, stem, opt, result, final, fingerprint, stat, say, pool) -> None:
-    cache = Cache(opt.cache_root) if opt.cache_root else None
-    keys = _Keys(pipeline, path, stem, background=cache is None)
-    keys.previous = (_previous_manifest(final) or {}).get("key_components")
-    values: dict[str, Any] = {}  # "stage.output" or "recording.x" -> value
-    spill_dir = new_folder(out_root, stem)  # swept with the other partial folders if the run is killed
+def _run_fresh(run: _Run, fingerprint: dict, stat: os.stat_result) -> None:
+    pipeline, path, stem, opt, result = run.pipeline, run.path, run.stem, run.opt, run.result
+    run.cache = Cache(opt.cache_root) if opt.cache_root else None
+    run.keys = keys = _Keys(pipeline, path, stem, background=run.cache is None)
+    keys.previous = (_previous_manifest(run.final) or {}).get("key_components")
+    values = run.values
+    run.spill_dir = new_folder(run.out_root, stem)  # swept with the other partial folders if the run is killed
     try:
-        _execute(pipeline, path, keys, cache, opt, values, result, say, spill_dir, pool)
-        tmp = new_folder(out_root, stem)
+        _execute(run)
+        tmp = new_folder(run.out_root, stem)
         files = []
         for file_name, ref in pipeline.outputs.items():
             try:
@@ -374,18 +402,17 @@ def _run_fresh(pipeline, path, out_root, stem, opt, result, final, fingerprint, 
             files.append(REPORT_FILE)
         (tmp / "manifest.json").write_text(strict_json.dumps(manifest, indent=2) + "\n")
         fsync_tree(tmp)
-        publish(tmp, final)
+        publish(tmp, run.final)
         result.status = "ok"
     except (IngestError, StageFailure) as exc:
-        _fail(final, out_root, stem, result, str(exc).split(": ", 1)[1] if isinstance(exc, IngestError) else str(exc))
+        _fail(run, str(exc).split(": ", 1)[1] if isinstance(exc, IngestError) else str(exc))
     except Exception as exc:  # a bug in a stage or the runner: this recording fails, the batch goes on
-        _fail(final, out_root, stem, result, f"-: internal error {type(exc).__name__}: {exc}",
-              traceback.format_exc())
+        _fail(run, f"-: internal error {type(exc).__name__}: {exc}", traceback.format_exc())
     finally:
         values.clear()  # the memory-mapped spills are released before their folder goes
         import shutil
 
-        shutil.rmtree(spill_dir, ignore_errors=True)
+        shutil.rmtree(run.spill_dir, ignore_errors=True)
 
 
 REPORT_FILE = "report.html"
@@ -418,12 +445,13 @@ def _write_report(folder: Path, outputs: dict[str, Any], manifest: dict) -> str 
     return None
 
 
-def _fail(final: Path, out_root: Path, stem: str, result: RecordingResult, reason: str, details: str = "") -> None:
+def _fail(run: _Run, reason: str, details: str = "") -> None:
     """Keep the previous good set (if any) and put error.txt beside it, atomically."""
     import shutil
 
+    result, final = run.result, run.final
     result.status, result.reason = "failed", reason
-    tmp = new_folder(out_root, stem)
+    tmp = new_folder(run.out_root, run.stem)
     if final.is_dir():
         for item in final.iterdir():
             if item.name != "error.txt" and item.is_file():
@@ -459,7 +487,8 @@ def _write_output(path: Path, value: Any) -> None:
         table.write_csv(path)
 
 
-def _execute(pipeline, path, keys: _Keys, cache, opt, values, result, say, spill_dir, pool=None) -> None:
+def _execute(run: _Run) -> None:
+    pipeline, keys, cache, opt, values, result = run.pipeline, run.keys, run.cache, run.opt, run.values, run.result
     # what must run: stages whose entry is missing (or all with --force)
     cached: dict[str, dict] = {}
     missing: list[str] = []
@@ -476,7 +505,7 @@ def _execute(pipeline, path, keys: _Keys, cache, opt, values, result, say, spill
     result.explain += [f"{name}: {_explain_stage(name, keys, name in cached, opt, cache)}" for name in pipeline.order]
     needs_recording = [n for n in missing if any(r.startswith("recording.") for r in pipeline.stages[n].inputs.values())]
     if needs_recording:
-        _read_recording(pipeline, path, keys, cache, opt, values, missing, result, say, spill_dir, pool)
+        _read_recording(run, missing)
     # a value no later stage reads and no output file needs is dropped as soon as its last reader has run:
     # the intermediate tables of a long recording need not all be alive at once
     keep = set(pipeline.outputs.values())
@@ -484,18 +513,18 @@ def _execute(pipeline, path, keys: _Keys, cache, opt, values, result, say, spill
     last_use = {ref: i for i, n in enumerate(table_stages) for ref in pipeline.stages[n].inputs.values()}
     rows_stages = [n for n in missing if pipeline.stages[n].spec.kind == "rows"]
     if rows_stages:
-        say("per-cycle chain")
-        _run_rows(pipeline, rows_stages, keys, cache, opt, values, result, needed=keep | set(last_use), spill_dir=spill_dir)
+        run.say("per-cycle chain")
+        _run_rows(run, rows_stages, needed=keep | set(last_use))
     for ref in [r for r in values if r not in keep and r not in last_use]:
         del values[ref]  # cycle and rows outputs and cached values nobody still to run reads
     for i, name in enumerate(table_stages):
         st = pipeline.stages[name]
-        say(f"stage {name}")
+        run.say(f"stage {name}")
         t0 = time.perf_counter()
         args = {arg: _table(values[ref]) for arg, ref in st.inputs.items()}
         out = _call(name, st, args)
         del args
-        _store(name, out, st, keys, cache, values, result, time.perf_counter() - t0)
+        _store(run, name, out, time.perf_counter() - t0)
         for ref in [r for r in values if r not in keep and last_use.get(r, -1) <= i]:
             del values[ref]
 
@@ -507,25 +536,77 @@ def _call(name: str, st, args: dict, **extra):
         raise StageFailure(name, str(exc)) from exc
 
 
-def _store(name, out, st, keys, cache, values, result, seconds) -> None:
+def _store(run: _Run, name: str, out: dict, seconds: float) -> None:
+    st, cache, values, result = run.pipeline.stages[name], run.cache, run.values, run.result
     if set(out) != set(st.spec.outputs):
         raise StageFailure(name, f"returned {sorted(out)}, its declaration says {sorted(st.spec.outputs)}")
     for o, v in out.items():
         values[f"{name}.{o}"] = v
     if cache is not None:
         try:
-            cache.put(keys[name], out)
+            cache.put(run.keys[name], out)
         except STAGE_ERRORS as exc:  # an output built as it is stored (traces.rrd) fails as its stage
             raise StageFailure(name, str(exc)) from exc
     result.executed.append(name)
     result.timings_s[name] = result.timings_s.get(name, 0.0) + seconds
 
 
-def _run_rows(pipeline, rows_stages, keys, cache, opt, values, result, needed: set[str], spill_dir: Path) -> None:
+def _read_recording(run: _Run, missing: list[str]) -> None:
+    """The single pass: every missing cycle stage sees every pressure batch, and its columns go to a spill on disk
+    as they come; then the recording tables."""
+    pipeline, keys, cache, opt, values, pool = run.pipeline, run.keys, run.cache, run.opt, run.values, run.pool
+    cycle_stages = [n for n in missing if pipeline.stages[n].spec.kind == "cycle"]
+    rec_entry = None if (opt.force or cache is None or cycle_stages) else cache.get(make_key("inputs", keys.recording))
+    if rec_entry is not None:
+        values.update({f"recording.{k}": v for k, v in rec_entry.items()})
+        values["recording.engine"] = EngineGeometry.from_metadata(values["recording.metadata"].get("engine", {}))
+        return
+    run.say("reading")
+    rec = Recording(run.path)
+    spills = {n: Spill(run.spill_dir / n) for n in cycle_stages}
+    t_stage = {n: 0.0 for n in cycle_stages}
+    tasks = _cycle_tasks(pipeline, cycle_stages)
+    batches = _batches(rec, values)
+    batches_read = 0
+    try:
+        results = pool.map(tasks, batches, values) if pool is not None and tasks else (
+            run_tasks(tasks, b, values) for b in batches)
+        for outputs, seconds in results:
+            batches_read += 1
+            for name in cycle_stages:
+                spills[name].append(outputs[name])
+                t_stage[name] += seconds[name]
+    finally:
+        if pool is not None:
+            pool.close()  # the workers' memory is not needed beyond the pass
+    if not batches_read and cycle_stages:
+        count = rec.message_counts.get(contract.PRESSURE_TOPIC, 0)
+        why = "; ".join(p.detail for p in rec.problems if p.channel == contract.PRESSURE_TOPIC)
+        raise IngestError(rec.name, contract.PRESSURE_TOPIC, f"no usable pressure block in {count} messages"
+                                                             + (f" ({why})" if why else ""))
+    engine = values.get("recording.engine")
+    if engine is None:
+        engine = _engine(rec)
+    info = {"recording": run.stem, "first_log_time_ns": rec.first_log_time_ns, "last_log_time_ns": rec.last_log_time_ns,
+            "sha256": keys.recording, "problems": [p.as_dict() for p in rec.problems], "quality": rec.quality,
+            "message_counts": dict(rec.message_counts)}
+    tables = {"can": rec.can_tables(), "automation": rec.automation_windows(), "metadata": rec.metadata, "info": info}
+    values.update({f"recording.{k}": v for k, v in tables.items()})
+    values["recording.engine"] = engine
+    if cache is not None:
+        cache.put(make_key("inputs", keys.recording), tables)
+    for name in cycle_stages:
+        st = pipeline.stages[name]
+        (output,) = st.spec.outputs
+        _store(run, name, {output: spills.pop(name).close()}, t_stage[name])
+
+
+def _run_rows(run: _Run, rows_stages: list[str], needed: set[str]) -> None:
     """The rows stages, chunk by chunk over each cylinder's cycles in time order, with each stateful stage's
     memory carried from chunk to chunk of the cylinder (a stage's ``state`` holds one cylinder's memory). Outputs
     a table stage or an output file reads are gathered in memory, in (cylinder, time) order; for the cache each
     chunk goes to a Parquet part on disk; the rest lives for one chunk."""
+    pipeline, keys, cache, opt, values, result = run.pipeline, run.keys, run.cache, run.opt, run.values, run.result
     per_cycle = [ref for n in rows_stages for ref in pipeline.stages[n].inputs.values()
                  if not ref.startswith("recording.") and pipeline.stages[ref.split(".")[0]].spec.kind == "cycle"]
     cached_rows = [ref for n in rows_stages for ref in pipeline.stages[n].inputs.values()
@@ -552,7 +633,7 @@ def _run_rows(pipeline, rows_stages, keys, cache, opt, values, result, needed: s
         order = np.arange(next(iter(heights.values()), 0))
     outputs = [f"{n}.{o}" for n in rows_stages for o in pipeline.stages[n].spec.outputs]
     gathered = {ref: [] for ref in outputs if ref in needed}  # in memory: what later stages and files read
-    parts = {ref: TableParts(Path(spill_dir) / ref) for ref in outputs if cache is not None}  # to disk: the cache
+    parts = {ref: TableParts(run.spill_dir / ref) for ref in outputs if cache is not None}  # to disk: the cache
     step = max(1, int(opt.batch_cycles))
     # each cylinder's cycles, chunk by chunk: (position in order, rows, part number); cylinders are independent
     # (a stateful stage's memory is its cylinder's), so they run two at a time: the stages spend most of a chunk
@@ -611,56 +692,6 @@ def _run_rows(pipeline, rows_stages, keys, cache, opt, values, result, needed: s
             cache.put(keys[name], {o: parts[f"{name}.{o}"] for o in st.spec.outputs})
         result.executed.append(name)
         result.timings_s[name] = seconds[name]
-
-
-def _read_recording(pipeline, path, keys: _Keys, cache, opt, values, missing, result, say, spill_dir,
-                    pool: CyclePool | None = None) -> None:
-    """The single pass: every missing cycle stage sees every pressure batch, and its columns go to a spill on disk
-    as they come; then the recording tables."""
-    cycle_stages = [n for n in missing if pipeline.stages[n].spec.kind == "cycle"]
-    rec_entry = None if (opt.force or cache is None or cycle_stages) else cache.get(make_key("inputs", keys.recording))
-    if rec_entry is not None:
-        values.update({f"recording.{k}": v for k, v in rec_entry.items()})
-        values["recording.engine"] = EngineGeometry.from_metadata(values["recording.metadata"].get("engine", {}))
-        return
-    say("reading")
-    rec = Recording(path)
-    spills = {n: Spill(Path(spill_dir) / n) for n in cycle_stages}
-    t_stage = {n: 0.0 for n in cycle_stages}
-    tasks = _cycle_tasks(pipeline, cycle_stages)
-    batches = _batches(rec, values)
-    batches_read = 0
-    try:
-        results = pool.map(tasks, batches, values) if pool is not None and tasks else (
-            run_tasks(tasks, b, values) for b in batches)
-        for outputs, seconds in results:
-            batches_read += 1
-            for name in cycle_stages:
-                spills[name].append(outputs[name])
-                t_stage[name] += seconds[name]
-    finally:
-        if pool is not None:
-            pool.close()  # the workers' memory is not needed beyond the pass
-    if not batches_read and cycle_stages:
-        count = rec.message_counts.get(contract.PRESSURE_TOPIC, 0)
-        why = "; ".join(p.detail for p in rec.problems if p.channel == contract.PRESSURE_TOPIC)
-        raise IngestError(rec.name, contract.PRESSURE_TOPIC, f"no usable pressure block in {count} messages"
-                                                             + (f" ({why})" if why else ""))
-    engine = values.get("recording.engine")
-    if engine is None:
-        engine = _engine(rec)
-    info = {"recording": safe_stem(path), "first_log_time_ns": rec.first_log_time_ns, "last_log_time_ns": rec.last_log_time_ns,
-            "sha256": keys.recording, "problems": [p.as_dict() for p in rec.problems], "quality": rec.quality,
-            "message_counts": dict(rec.message_counts)}
-    tables = {"can": rec.can_tables(), "automation": rec.automation_windows(), "metadata": rec.metadata, "info": info}
-    values.update({f"recording.{k}": v for k, v in tables.items()})
-    values["recording.engine"] = engine
-    if cache is not None:
-        cache.put(make_key("inputs", keys.recording), tables)
-    for name in cycle_stages:
-        st = pipeline.stages[name]
-        (output,) = st.spec.outputs
-        _store(name, {output: spills.pop(name).close()}, st, keys, cache, values, result, t_stage[name])
 
 
 def _batches(rec: Recording, values: dict) -> Iterator[PressureBatch]:
