@@ -275,8 +275,7 @@ def identify_thermal(pipeline: Pipeline, found: list) -> tuple[dict, dict]:
         table_map = fit_map(lparams.speed_nodes_rpm, lparams.load_nodes_bar, m["n"], m["load"], m["dT"], smoothing=1.0)
         fitted = table_map(m["n"], m["load"])
         stage_params[LUT_STAGE] = {"speed_nodes_rpm": list(lparams.speed_nodes_rpm), "load_nodes_bar": list(lparams.load_nodes_bar),
-                                   "delta_T_K": [[round(v, 3) for v in row] for row in table_map.values],
-                                   "sensor_tau_s": round(c.tau_s, 4), "sensor_flow_exponent": round(c.tau_flow_exponent, 4)}
+                                   "delta_T_K": [[round(v, 3) for v in row] for row in table_map.values]}
         ok = np.isfinite(m["dT"])
         section["lut"] = {"model": "eq. 15: T_ti = T_int + Delta T(n, BMEP), nominal steady windows", "unit": "K",
                           "windows": int(ok.sum()), "values": stage_params[LUT_STAGE]["delta_T_K"],

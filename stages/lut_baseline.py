@@ -11,6 +11,8 @@ calibrated table the columns are null.
 
 from __future__ import annotations
 
+from typing import Optional
+
 import numpy as np
 import polars as pl
 from pydantic import Field
@@ -19,6 +21,7 @@ from .physics import exhaust as ex
 from .physics.maps import Map2D, adapt_lut, correction_at, nearest_node
 from .physics.thermal import time_step_s
 from .registry import Params, stage
+from .thermal_model import ThermalModelParams
 
 SPEED_NODES_RPM = (1000.0, 1500.0, 2000.0, 2500.0, 3000.0, 3500.0)
 LOAD_NODES_BAR = (0.0, 4.0, 8.0, 12.0, 16.0, 20.0, 24.0)
@@ -31,8 +34,11 @@ class LutParams(Params):
     delta_T_K: tuple[tuple[float, ...], ...] = Field((), description="T_ti - T_int per node, K; empty: no table")
     sigma: float = Field(0.995, ge=0.9, lt=1.0, description="forgetting factor of the adaptation")
     event_s: float = Field(1.0, gt=0.0, description="one adaptation event per this many seconds")
-    sensor_tau_s: float = Field(3.1, gt=0.0, description="the thermocouple's lag (eq. 13), to compare like with like")
-    sensor_flow_exponent: float = Field(0.0, ge=0.0, le=1.5, description="as in thermal_model")
+    sensor_tau_s: float = Field(3.1, gt=0.0, description="the thermocouple's lag (eq. 13), to compare like with like: "
+                                                          "only where the pipeline has no thermal_model stage")
+    sensor_flow_exponent: float = Field(0.0, ge=0.0, le=1.5, description="as in thermal_model (idem)")
+    thermal: Optional[ThermalModelParams] = Field(None, description="the thermal_model stage's parameters, set by the "
+                                                  "pipeline: the table is seen through the thermocouple lag the model uses")
 
 
 def lut_load(series: pl.DataFrame) -> np.ndarray:
@@ -41,7 +47,8 @@ def lut_load(series: pl.DataFrame) -> np.ndarray:
     return (series["imep_bar"] if bmep.null_count() == bmep.len() else bmep).to_numpy().astype(float)
 
 
-@stage("lut_baseline", kind="table", params=LutParams, inputs=("series",), outputs=("lut",), version="1")
+@stage("lut_baseline", kind="table", params=LutParams, inputs=("series",), outputs=("lut",), version="2",
+       params_from={"thermal": "thermal_model"})
 def lut_baseline(series: pl.DataFrame, params: LutParams) -> dict:
     """``lut``: ``t_s`` and the table's turbine-inlet temperature, raw and adapted, each also seen through the
     thermocouple's lag (``*_sensor_K``); null columns without a table or an intake thermocouple."""
@@ -53,7 +60,8 @@ def lut_baseline(series: pl.DataFrame, params: LutParams) -> dict:
     n, load = series["speed_rpm"].to_numpy(), lut_load(series)
     base = series["t_int_K"].to_numpy() + table(n, load)  # eq. 15
     dt = time_step_s(t)
-    tau = ex.thermocouple_tau_s(params.sensor_tau_s, series["mdot_exh_kg_s"].to_numpy(), params.sensor_flow_exponent)
+    sensor = params.thermal if params.thermal is not None else params
+    tau = ex.thermocouple_tau_s(sensor.sensor_tau_s, series["mdot_exh_kg_s"].to_numpy(), sensor.sensor_flow_exponent)
     lag = lambda x: ex.first_order_sensor_K(x, tau, dt, x[0])  # noqa: E731
     base_sensor = lag(base)
     measured = series["t_turbine_measured_K"].to_numpy().astype(float) if series["t_turbine_measured_K"].null_count() < series.height \

@@ -381,7 +381,7 @@ def test_calibration_file_sets_the_thermal_model_and_the_table(tmp_path):
                           "k_w2_W_per_K": 200.0, "k_wg": 0.1, "k_amb_per_s": 1.5e-3, "sensor_tau_s": 3.0,
                           "sensor_flow_exponent": 0.5, "calibrated": True},
         "lut_baseline": {"speed_nodes_rpm": [1000.0, 3000.0], "load_nodes_bar": [0.0, 20.0],
-                         "delta_T_K": [[150.0, 450.0], [200.0, 500.0]], "sensor_tau_s": 3.0}}}
+                         "delta_T_K": [[150.0, 450.0], [200.0, 500.0]], "sensor_tau_s": 9.0}}}  # an old file's copy
     path = tmp_path / "cal.yaml"
     path.write_text(yaml.safe_dump(cal))
     result = CliRunner().invoke(app, ["run", "recordings/samples/steady-2pt.mcap", "--out", str(tmp_path / "res"), "--cache",
@@ -396,6 +396,12 @@ def test_calibration_file_sets_the_thermal_model_and_the_table(tmp_path):
     assert row["t_turbine_lut_K"] == pytest.approx(row["t_int_K"] + dT, rel=1e-12)
     assert summary["mean_abs_err_lut_pct"] is not None
     assert t["k_w1_eff"].min() >= 60.0 and t["k_w1_eff"].max() <= 60.0 + len(SPEEDS) + len(LOADS) - 2
+    # the table is seen through the thermal model's thermocouple (tau 3 s, exponent 0.5), linked by the pipeline,
+    # not through the lut_baseline's own copy (9 s)
+    tau = ex.thermocouple_tau_s(3.0, t["mdot_exh_kg_s"].to_numpy(), 0.5)
+    lut = t["t_turbine_lut_K"].to_numpy()
+    lagged = ex.first_order_sensor_K(lut, tau, time_step_s(t["t_s"].to_numpy()), lut[0])
+    assert t["t_turbine_lut_sensor_K"].to_numpy() == pytest.approx(lagged, rel=1e-12)
 
 
 def test_flat_or_implausible_thermocouple_is_reported_failed():

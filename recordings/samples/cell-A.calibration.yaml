@@ -135,8 +135,6 @@ stage_params:
       - 176.11
       - 176.11
       - 176.11
-    sensor_tau_s: 3.4299
-    sensor_flow_exponent: 0.8249
 resonance:
   k_b_factor:
     value: 1.263562773207992
