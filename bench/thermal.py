@@ -182,8 +182,8 @@ def report_wltp(d: Path, args) -> dict:
     first_mae = float((first["t_turbine_sensor_model_K"] - first["t_turbine_measured_K"]).abs().mean())
     band = j.filter(pl.col("t_turbine_model_u_K").is_finite() & pl.col("t_turbine_true_K").is_finite())
     coverage = float(((band["t_turbine_model_K"] - band["t_turbine_true_K"]).abs() <= 1.96 * band["t_turbine_model_u_K"]).mean())
-    print(f"  the first 300 s (cold): model MAE {first_mae:.2f} K against the thermocouple; the model's 95 % band holds the "
-          f"true gas {100 * coverage:.1f} % of the time")
+    print(f"  the first 300 s (cold): model MAE {first_mae:.2f} K against the thermocouple")
+    print(f"  the whole WLTP: the model's 95 % band holds the true gas {100 * coverage:.1f} % of the time")
     cycles = wltp_cycles(d)
     return {"seconds": args.wltp_s, "first_300_s_model_mae_K": first_mae, "turbine_band_coverage_95": coverage, **cycles, "model_mae_K": model.get("mae_K"), "model_max_K": model.get("max_abs_err_K"),
             "model_correlation": model.get("correlation"), "model_mean_rel_pct": s["mean_rel_err_model_series_pct"],
