@@ -92,12 +92,16 @@ def figure_pressure(blocks: pl.DataFrame, cycles: pl.DataFrame, engine=None) -> 
     """Fig. 1 of the paper: a kept block's pegged pressure, its T_cyl = p V / (m R) and the eq. 3 fit."""
     if blocks.height == 0 or cycles.height == 0:
         return [fg.to_div(fg.empty("Pressure trace", why="no kept block"), "fig-pressure")]
-    kept = blocks.join(cycles.select("cylinder", "log_time_ns", "cycle", "offset_bar", "mass_kg", "k1", "k2", "t_s",
-                                     "R_J_per_kg_K"), on=["cylinder", "log_time_ns"], how="inner").filter(
+    key = ["cylinder", "log_time_ns"]
+    per_cycle = cycles.select(*key, "cycle", "offset_bar", "mass_kg", "k1", "k2", "t_s", "R_J_per_kg_K").filter(
         pl.col("mass_kg").is_finite())
-    if kept.height == 0:
+    # the earliest kept block with a mass, found on the keys: the blocks (every cycle's with --rrd full) are
+    # memory-mapped, and only the one drawn is read
+    first = blocks.select(key).with_row_index("block").join(per_cycle.select(*key, "t_s"), on=key, how="inner")
+    if first.height == 0:
         return [fg.to_div(fg.empty("Pressure trace", why="no kept block with a mass"), "fig-pressure")]
-    row = kept.sort("t_s").row(0, named=True)
+    block = int(first.sort("t_s", "block")["block"][0])
+    row = blocks.slice(block, 1).join(per_cycle, on=key, how="inner").row(0, named=True)
     p = np.asarray(row["samples_bar"], dtype=float) - row["offset_bar"]
     theta = row["theta0_deg"] + row["resolution_deg"] * np.arange(p.size)
     title = f"cylinder {row['cylinder']}, cycle {row['cycle']} at {row['t_s']:.2f} s"
@@ -119,8 +123,8 @@ def figure_spectrogram(blocks: pl.DataFrame, cycles: pl.DataFrame) -> str:
     """The resonance window's |STFT| (dB, with its colour scale) and the tracked line."""
     if blocks.height == 0 or "spectrogram" not in blocks.columns or int(blocks["spec_bins"][0]) == 0:
         return fg.to_div(fg.empty("Spectrogram", why="no kept block"), "fig-spectrogram")
-    j = blocks.join(cycles.select("cylinder", "log_time_ns", "line_Hz", "cycle"), on=["cylinder", "log_time_ns"], how="left")
-    row = j.row(0, named=True)
+    row = blocks.slice(0, 1).join(cycles.select("cylinder", "log_time_ns", "line_Hz", "cycle"), on=["cylinder", "log_time_ns"],
+                                  how="left").row(0, named=True)  # the first kept block, read alone
     bins = int(row["spec_bins"])
     z = np.asarray(row["spectrogram"], dtype=float).reshape(bins, -1)
     f = np.asarray(row["spec_f_Hz"], dtype=float) / 1e3

@@ -25,6 +25,7 @@ from .curves import block_temperatures
 
 APP_ID = "resotherm"
 TIME, CYCLE = "time", "engine_cycle"
+BLOCK_ROWS = 256  # kept blocks joined and sent at a time (a block at 0.1 deg is about 0.25 MB in the recording)
 CAN_SERIES = ("speed_rpm", "imep_bar", "bmep_bar", "lambda", "t_cool_K", "t_amb_K", "t_int_K")
 
 
@@ -69,18 +70,46 @@ def write_rrd(path, cycles: pl.DataFrame, blocks: pl.DataFrame, resonance: pl.Da
     for c in cylinders:
         _per_cycle(rec, cycles.filter(pl.col("cylinder") == c).sort("cycle"), c)
     if blocks.height and cycles.height:
-        kept = blocks.join(cycles.select("cylinder", "log_time_ns", "cycle", "t_s", "offset_bar", "mass_kg", "k1", "k2",
-                                         "R_J_per_kg_K"), on=["cylinder", "log_time_ns"], how="inner")
-        if resonance.height:
-            kept = kept.join(resonance.select("cylinder", "log_time_ns", "f_slices_Hz", "theta_slices_deg"),
-                             on=["cylinder", "log_time_ns"], how="left")
-        for c in cylinders:
-            _blocks(rec, kept.filter(pl.col("cylinder") == c).sort("cycle"), c, engine)
+        for kept in _kept_blocks(blocks, cycles, resonance, BLOCK_ROWS):
+            for c in cylinders:
+                _blocks(rec, kept.filter(pl.col("cylinder") == c).sort("cycle"), c, engine)
+            rec.flush()  # what is sent is on disk before the next chunk is built: memory stays flat
     _engine(rec, temperatures)
     _windows(rec, windows)
     rec.send_blueprint(blueprint(cylinders))
     rec.flush()
     rec.disconnect()
+
+
+def _kept_blocks(blocks: pl.DataFrame, cycles: pl.DataFrame, resonance: pl.DataFrame, rows: int):
+    """The kept blocks with their cycle's mass, pegging and eq. 3 constants (and resonance's tracked slices where it
+    has them), ``rows`` blocks at a time in the blocks' order; a block without its cycle is left out. With
+    ``--rrd full`` the blocks are every cycle's whole trace: only one chunk of them is ever copied into memory
+    (``blocks`` and ``resonance`` are memory-mapped spills, sliced, never gathered whole)."""
+    key = ["cylinder", "log_time_ns"]
+    per_cycle = cycles.select(*key, "cycle", "t_s", "offset_bar", "mass_kg", "k1", "k2", "R_J_per_kg_K")
+    index = blocks.select(key).join(per_cycle.select(key).with_row_index("row"), on=key, how="left", maintain_order="left")
+    slices = resonance.height > 0
+    if slices:
+        index = index.join(resonance.select(key).with_row_index("res"), on=key, how="left", maintain_order="left")
+    for start in range(0, blocks.height, rows):
+        part = index.slice(start, rows)
+        frames = [blocks.slice(start, rows), _rows(per_cycle.drop(key), part["row"])]
+        if slices:
+            frames.append(_rows(resonance.select("f_slices_Hz", "theta_slices_deg"), part["res"]))
+        kept = pl.concat(frames, how="horizontal").filter(part["row"].is_not_null())
+        if kept.height:
+            yield kept
+
+
+def _rows(frame: pl.DataFrame, index: pl.Series) -> pl.DataFrame:
+    """``frame``'s rows at ``index`` (a null index: a row of nulls), copying only the stretch of ``frame`` from the
+    first row asked for to the last: polars gathers from a column of many chunks by joining them all first, which
+    on a memory-mapped spill would copy the whole column for every chunk."""
+    lo, hi = index.min(), index.max()
+    if lo is None:
+        lo = hi = 0
+    return frame.slice(lo, hi - lo + 1).select(pl.all().gather(index - lo))
 
 
 def _per_cycle(rec, t: pl.DataFrame, c: int) -> None:

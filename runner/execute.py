@@ -467,6 +467,9 @@ def _table(value: Any) -> Any:
 
 
 def _write_output(path: Path, value: Any) -> None:
+    if isinstance(value, ArrowFile) and path.suffix == ".parquet":
+        value.write_parquet(path)
+        return
     value = _table(value)
     if isinstance(value, FileOutput):
         value.write(path)

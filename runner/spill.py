@@ -55,6 +55,27 @@ class ArrowFile:
                 lengths = [mapped.get_batch(i).num_rows for i in range(mapped.num_record_batches)]
             self._offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
 
+    def write_parquet(self, path: Path, row_group_bytes: int = 64 << 20) -> None:
+        """The table as a Parquet file, record batches gathered into row groups of about ``row_group_bytes``: never
+        whole in memory (polars would copy the mapped table into one frame first), and read, not mapped, so that
+        the pages it reads do not stay in the process."""
+        import pyarrow.parquet as pq
+
+        with pa.OSFile(str(self.path)) as source:
+            reader = ipc.open_file(source)
+            if any(pa.types.is_fixed_size_list(f.type) and f.type.list_size == 0 for f in reader.schema):
+                # pyarrow encodes a zero-width per-cycle array (nothing per cycle) in a way polars does not read
+                self.frame().write_parquet(path)
+                return
+            with pq.ParquetWriter(str(path), reader.schema, compression="zstd") as writer:
+                held, size = [], 0
+                for i in range(reader.num_record_batches):
+                    held.append(reader.get_batch(i))
+                    size += held[-1].nbytes
+                    if size >= row_group_bytes or i == reader.num_record_batches - 1:
+                        writer.write_table(pa.Table.from_batches(held))
+                        held, size = [], 0
+
     def take(self, rows: np.ndarray) -> pl.DataFrame:
         """``frame[rows]`` in memory, from the record batches that hold them (threads may share it once open)."""
         self.open()
@@ -150,27 +171,61 @@ class Spill:
             self._writer = self._file = None
 
     def close(self) -> ArrowFile | pl.DataFrame:
-        """The stage's table: its file when it is one part, else the parts padded to one width, in memory."""
+        """The stage's table as one Arrow file: its file when it is one part, else the parts joined into
+        ``<path>.arrow`` a record batch at a time (:func:`join_parts`), never whole in memory."""
         self._close_part()
         if not self.parts:
             return pl.DataFrame()
         if len(self.parts) == 1:
             return ArrowFile(self.parts[0])
-        frames = [open_arrow(p) for p in self.parts]
-        names = list(frames[0].columns)
-        columns = {c: concat_padded([_numpy(f[c]) for f in frames]) for c in names}
-        return pl.DataFrame([pl.Series(c, v) for c, v in columns.items()])
+        joined = join_parts(self.parts, self.path.with_suffix(".arrow"))
+        for part in self.parts:
+            part.unlink()
+        return ArrowFile(joined)
 
 
-def _numpy(series: pl.Series) -> np.ndarray:
-    return series.to_numpy() if not isinstance(series.dtype, pl.Array) else np.asarray(series.to_numpy())
+def join_parts(parts: list[Path], path: Path) -> Path:
+    """Write the Arrow IPC files ``parts`` (one cycle stage's batches, in order) as one file ``path``, record batch
+    by record batch. Per-cycle arrays of different widths (a recording that changes its sample layout, or a
+    per-cycle array whose length follows the speed, like the spectrogram's slices) are padded with NaN to the
+    widest, in a floating type that holds them (an integer array becomes float64, float32 stays); columns of one
+    value per cycle take the type that holds all parts (NumPy's promotion, as ``np.concatenate``'s)."""
+    schemas = []
+    for part in parts:
+        with pa.memory_map(str(part)) as source:
+            schemas.append(ipc.open_file(source).schema)
+    names = schemas[0].names
+    schema = pa.schema([(name, _joined_type([s.field(name).type for s in schemas])) for name in names])
+    with pa.OSFile(str(path), "wb") as sink, ipc.new_file(sink, schema) as writer:
+        for part in parts:
+            with pa.memory_map(str(part)) as source:
+                reader = ipc.open_file(source)
+                for i in range(reader.num_record_batches):
+                    batch = reader.get_batch(i)
+                    writer.write_batch(pa.record_batch([_conform(batch.column(name), schema.field(name).type)
+                                                        for name in names], schema=schema))
+    return path
 
 
-def concat_padded(parts: list[np.ndarray]) -> np.ndarray:
-    """Join a cycle stage's column over the batches; per-cycle arrays of different widths (a recording that
-    changes its sample layout, e.g. its resolution) are padded with NaN to the widest."""
-    if all(p.ndim == 2 for p in parts) and len({p.shape[1] for p in parts}) > 1:
-        width = max(p.shape[1] for p in parts)
-        parts = [np.pad(p.astype(np.result_type(p.dtype, np.float32)), ((0, 0), (0, width - p.shape[1])),
-                        constant_values=np.nan) for p in parts]
-    return np.concatenate(parts)
+def _joined_type(types: list[pa.DataType]) -> pa.DataType:
+    if all(t == types[0] for t in types):
+        return types[0]
+    if all(pa.types.is_fixed_size_list(t) for t in types):
+        values = [np.dtype(t.value_type.to_pandas_dtype()) for t in types]
+        if len({t.list_size for t in types}) > 1:  # padded with NaN: a floating type
+            values = [np.result_type(v, np.float32) for v in values]
+        return pa.list_(pa.from_numpy_dtype(np.result_type(*values)), max(t.list_size for t in types))
+    return pa.from_numpy_dtype(np.result_type(*[np.dtype(t.to_pandas_dtype()) for t in types]))
+
+
+def _conform(column: pa.Array, to: pa.DataType) -> pa.Array:
+    """``column`` as type ``to``: a per-cycle array padded with NaN on the right to ``to``'s width."""
+    if column.type == to:
+        return column
+    if not pa.types.is_fixed_size_list(to):
+        return column.cast(to)
+    width = column.type.list_size
+    values = column.flatten().to_numpy(zero_copy_only=False).reshape(len(column), width)
+    values = np.pad(values.astype(to.value_type.to_pandas_dtype()), ((0, 0), (0, to.list_size - width)),
+                    constant_values=np.nan)
+    return pa.FixedSizeListArray.from_arrays(pa.array(values.ravel(), type=to.value_type), to.list_size)

@@ -62,7 +62,41 @@ def test_rrd_holds_the_per_cycle_and_engine_traces(results):
     assert len(blueprints) == 1  # the default layout travels with the data
 
 
-def test_rrd_modes_none_and_full(tmp_path):
+def test_kept_blocks_in_chunks_are_the_join_of_the_whole(tmp_path):
+    """write_rrd takes the kept blocks a chunk at a time (--rrd full keeps every cycle's trace): the chunks, put
+    together, are the join of the whole tables: a block without its cycle dropped, one without resonance's slices
+    with nulls, in the blocks' order, across chunk boundaries."""
+    from resotherm.reports.rerun_traces import _kept_blocks
+
+    n = 23
+    rng = np.random.default_rng(5)
+    blocks = pl.DataFrame({"cylinder": np.arange(n) % 3 + 1, "log_time_ns": np.arange(n) * 1000,
+                           "samples_bar": rng.normal(size=(n, 4)).astype(np.float32), "spec_bins": np.zeros(n, np.int64)})
+    cycles = pl.DataFrame({"cylinder": np.arange(n) % 3 + 1, "log_time_ns": np.arange(n) * 1000, "cycle": np.arange(n) // 3,
+                           "t_s": np.arange(n) * 1e-6, "offset_bar": rng.normal(size=n), "mass_kg": rng.normal(size=n),
+                           "k1": rng.normal(size=n), "k2": rng.normal(size=n), "R_J_per_kg_K": np.full(n, 287.0),
+                           "quality": rng.random(n)}).filter(pl.col("log_time_ns") != 4000).reverse()
+    resonance = pl.DataFrame({"cylinder": np.arange(n) % 3 + 1, "log_time_ns": np.arange(n) * 1000,
+                              "f_slices_Hz": rng.normal(size=(n, 2)), "theta_slices_deg": rng.normal(size=(n, 2)),
+                              "line_Hz": rng.normal(size=n)}).filter(pl.col("log_time_ns") != 9000)
+    key = ["cylinder", "log_time_ns"]
+    whole = (blocks.join(cycles.select(*key, "cycle", "t_s", "offset_bar", "mass_kg", "k1", "k2", "R_J_per_kg_K"), on=key,
+                         how="inner", maintain_order="left")
+             .join(resonance.select(*key, "f_slices_Hz", "theta_slices_deg"), on=key, how="left", maintain_order="left"))
+    spilled = pl.concat([blocks.slice(i, 4) for i in range(0, n, 4)], rechunk=False)  # a spill: one chunk a batch
+    assert spilled.n_chunks() > 1
+    for rows in (1, 5, 22, 1000):
+        parts = list(_kept_blocks(spilled, cycles, resonance, rows))
+        assert len(parts) == -(-n // rows) - (rows == 1) and max(p.height for p in parts) <= rows
+        got = pl.concat(parts)
+        assert got.columns == whole.columns and got.equals(whole), rows
+    assert got.filter(pl.col("log_time_ns") == 9000)["f_slices_Hz"].null_count() == 1
+
+
+def test_rrd_modes_none_and_full(tmp_path, monkeypatch):
+    import resotherm.reports.rerun_traces as rerun_traces
+
+    monkeypatch.setattr(rerun_traces, "BLOCK_ROWS", 7)  # several chunks, a short last one: every block still sent once
     runner = CliRunner()
     r = runner.invoke(app, ["run", SAMPLE, "--out", str(tmp_path / "none"), "--no-cache", "--quiet", "--rrd", "none"])
     assert r.exit_code == 0, r.output

@@ -161,6 +161,44 @@ def test_a_spilled_table_gives_the_rows_asked_for_in_their_order(tmp_path):
         assert_frame_equal(table.take(np.array(rows, dtype=np.int64)), whole[rows], check_exact=True)
 
 
+def test_a_spill_of_several_widths_is_one_padded_file_on_disk(tmp_path):
+    """A per-cycle array whose width changes between batches (the spectrogram's slices follow the speed) starts a
+    new part; closing joins the parts into one memory-mapped file, the narrower arrays padded with NaN (integers
+    as float64, float32 kept), the scalars in the type that holds every part; nothing is left in memory."""
+    import numpy as np
+
+    from resotherm.runner.spill import ArrowFile, Spill
+
+    rng = np.random.default_rng(3)
+    parts = [{"cycle": np.arange(n), "spec": rng.normal(size=(n, w)).astype(np.float32), "count": rng.integers(0, 9, (n, w)),
+              "q": (rng.random(n) if k else rng.integers(0, 5, n)), "same": rng.normal(size=(n, 2))}
+             for k, (n, w) in enumerate([(4, 3), (2, 5), (3, 3), (1, 0)])]
+    spill = Spill(tmp_path / "stage")
+    for p in parts:
+        spill.append(p)
+    assert len(spill.parts) == 4
+    table = spill.close()
+    assert isinstance(table, ArrowFile) and [f.name for f in tmp_path.iterdir()] == ["stage.arrow"]
+    frame = table.frame()
+
+    def padded(name, dtype):
+        return np.concatenate([np.pad(p[name].astype(dtype), ((0, 0), (0, 5 - p[name].shape[1])), constant_values=np.nan)
+                               for p in parts])
+
+    np.testing.assert_array_equal(frame["spec"].to_numpy(), padded("spec", np.float32))
+    assert frame["spec"].dtype == pl.Array(pl.Float32, 5) and frame["count"].dtype == pl.Array(pl.Float64, 5)
+    np.testing.assert_array_equal(frame["count"].to_numpy(), padded("count", np.float64))
+    np.testing.assert_array_equal(frame["q"].to_numpy(), np.concatenate([p["q"] for p in parts]))
+    assert frame["q"].dtype == pl.Float64 and frame["cycle"].dtype == pl.Int64
+    np.testing.assert_array_equal(frame["same"].to_numpy(), np.concatenate([p["same"] for p in parts]))
+    # written out as Parquet record batch by record batch (here a row group each), read back the same table
+    table.write_parquet(tmp_path / "out.parquet", row_group_bytes=1)
+    import pyarrow.parquet as pq
+
+    assert pq.ParquetFile(tmp_path / "out.parquet").num_row_groups == 4
+    assert_frame_equal(pl.read_parquet(tmp_path / "out.parquet"), frame, check_exact=True)
+
+
 @pytest.mark.parametrize("damage", ["file", "parts"])
 def test_a_damaged_cache_entry_is_recomputed_not_trusted(tmp_path, damage):
     cache = tmp_path / "cache"
