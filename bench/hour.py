@@ -69,12 +69,13 @@ def _tree(pid: int) -> list[int]:
 
 
 def _rollup(pid: int) -> dict[str, float]:
-    """``Pss`` and ``Rss`` of one process in MiB (nothing when it is gone)."""
+    """``Pss``, ``Pss_Anon`` and ``Rss`` of one process in MiB (nothing when it is gone); the rest of the PSS is mapped
+    files (the run's memory-mapped spills among them: page cache the kernel may drop)."""
     out = {}
     try:
         for line in Path(f"/proc/{pid}/smaps_rollup").read_text().splitlines():
             key, _, rest = line.partition(":")
-            if key in ("Pss", "Rss"):
+            if key in ("Pss", "Pss_Anon", "Rss"):
                 out[key] = int(rest.split()[0]) / 1024
     except (OSError, ValueError, IndexError):
         return {}
@@ -86,7 +87,7 @@ def watch(cmd: list[str], **kw) -> dict:
     tree PSS (the sum over the process and its descendants at one sample), the kernel's peak RSS."""
     t0 = time.perf_counter()
     proc = subprocess.Popen(cmd, **kw)
-    main_pss = main_rss = tree_pss = 0.0
+    main_pss = main_rss = tree_pss = main_anon = tree_anon = 0.0
     samples, workers = 0, 0
     while True:
         pid, status, usage = os.wait4(proc.pid, os.WNOHANG)
@@ -97,6 +98,8 @@ def watch(cmd: list[str], **kw) -> dict:
         if rolls and rolls[0]:
             main_pss, main_rss = max(main_pss, rolls[0]["Pss"]), max(main_rss, rolls[0]["Rss"])
             tree_pss = max(tree_pss, sum(r.get("Pss", 0.0) for r in rolls))
+            main_anon = max(main_anon, rolls[0].get("Pss_Anon", 0.0))
+            tree_anon = max(tree_anon, sum(r.get("Pss_Anon", 0.0) for r in rolls))
             workers = max(workers, len(pids) - 1)
             samples += 1
         time.sleep(SAMPLE_S)
@@ -105,7 +108,7 @@ def watch(cmd: list[str], **kw) -> dict:
     if proc.returncode:
         raise SystemExit(f"{' '.join(cmd[:3])} ... failed with exit status {proc.returncode}")
     return {"seconds": seconds, "main_pss_MiB": main_pss, "main_rss_MiB": main_rss, "tree_pss_MiB": tree_pss,
-            "ru_maxrss_MiB": usage.ru_maxrss / 1024, "samples": samples, "processes": 1 + workers}
+            "main_pss_anon_MiB": main_anon, "tree_pss_anon_MiB": tree_anon, "ru_maxrss_MiB": usage.ru_maxrss / 1024, "samples": samples, "processes": 1 + workers}
 
 
 def child(kind: str, path: str) -> None:
@@ -191,7 +194,8 @@ def _say(tag: str, r: dict) -> None:
           f"run / decompression floor = {r['run_over_decompress']:.2f} (goal <= {GOALS['run_over_decompress']})")
     print(f"{tag}(d) peak PSS: main {b['main_pss_MiB']:.0f} MiB (goal <= {GOALS['main_pss_MiB']:.0f}), process tree "
           f"{b['tree_pss_MiB']:.0f} MiB (goal <= {GOALS['tree_pss_MiB']:.0f}); peak main RSS {b['main_rss_MiB']:.0f} MiB "
-          f"(kernel's ru_maxrss {b['ru_maxrss_MiB']:.0f} MiB; {b['samples']} samples)" + (
+          f"(kernel's ru_maxrss {b['ru_maxrss_MiB']:.0f} MiB; {b['samples']} samples); anonymous PSS: main "
+          f"{b['main_pss_anon_MiB']:.0f} MiB, tree {b['tree_pss_anon_MiB']:.0f} MiB" + (
               f"; with --cycle-workers 0: main PSS {r['run_cycle_workers_0']['main_pss_MiB']:.0f} MiB"
               if "run_cycle_workers_0" in r else ""))
     print(f"{tag}(e) {r['real_time_factor']:.1f} x real time")
@@ -233,11 +237,13 @@ def main() -> None:
                              "tree_pss_above_baseline_pct": round(growth_tree, 2),
                              "main_pss_total_pct": round(100 * (m4 - m1) / m1, 2),
                              "tree_pss_total_pct": round(100 * (t4 - t1) / t1, 2)}
+        a1, a4 = (r["run"]["main_pss_anon_MiB"] for r in results)
+        figures["growth"]["main_pss_anon_MiB"] = [round(a1, 1), round(a4, 1)]
         g = figures["growth"]
         print(f"(g) {args.growth} x longer: main PSS {m1:.0f} -> {m4:.0f} MiB, growth {g['main_pss_above_baseline_pct']:+.1f} % "
               f"above the baseline ({g['main_pss_total_pct']:+.1f} % of the total); tree PSS {t1:.0f} -> {t4:.0f} MiB, "
               f"growth {g['tree_pss_above_baseline_pct']:+.1f} % above the baseline ({g['tree_pss_total_pct']:+.1f} % of "
-              f"the total) (goal <= {GOALS['growth_pct']:g} % above the baseline)")
+              f"the total) (goal <= {GOALS['growth_pct']:g} % above the baseline); main anonymous PSS {a1:.0f} -> {a4:.0f} MiB")
     r = results[0]
     checks = [("run / python-mcap floor", r["run_over_floor"], GOALS["run_over_floor"]),
               ("run / decompression floor", r["run_over_decompress"], GOALS["run_over_decompress"]),
