@@ -84,32 +84,24 @@ def write_rrd(path, cycles: pl.DataFrame, blocks: pl.DataFrame, resonance: pl.Da
 def _kept_blocks(blocks: pl.DataFrame, cycles: pl.DataFrame, resonance: pl.DataFrame, rows: int):
     """The kept blocks with their cycle's mass, pegging and eq. 3 constants (and resonance's tracked slices where it
     has them), ``rows`` blocks at a time in the blocks' order; a block without its cycle is left out. With
-    ``--rrd full`` the blocks are every cycle's whole trace: only one chunk of them is ever copied into memory
-    (``blocks`` and ``resonance`` are memory-mapped spills, sliced, never gathered whole)."""
+    ``--rrd full`` the blocks are every cycle's whole trace, a memory-mapped spill of many chunks: it is only
+    sliced (a polars gather on it would copy whole columns), and only one chunk of it is in memory at a time. The
+    per-cycle columns and the slices are small beside it and are made contiguous once, then gathered."""
     key = ["cylinder", "log_time_ns"]
-    per_cycle = cycles.select(*key, "cycle", "t_s", "offset_bar", "mass_kg", "k1", "k2", "R_J_per_kg_K")
+    per_cycle = cycles.select(*key, "cycle", "t_s", "offset_bar", "mass_kg", "k1", "k2", "R_J_per_kg_K").rechunk()
     index = blocks.select(key).join(per_cycle.select(key).with_row_index("row"), on=key, how="left", maintain_order="left")
     slices = resonance.height > 0
     if slices:
+        resonance = resonance.select(*key, "f_slices_Hz", "theta_slices_deg").rechunk()
         index = index.join(resonance.select(key).with_row_index("res"), on=key, how="left", maintain_order="left")
     for start in range(0, blocks.height, rows):
         part = index.slice(start, rows)
-        frames = [blocks.slice(start, rows), _rows(per_cycle.drop(key), part["row"])]
+        frames = [blocks.slice(start, rows), per_cycle.drop(key).select(pl.all().gather(part["row"]))]
         if slices:
-            frames.append(_rows(resonance.select("f_slices_Hz", "theta_slices_deg"), part["res"]))
+            frames.append(resonance.drop(key).select(pl.all().gather(part["res"])))
         kept = pl.concat(frames, how="horizontal").filter(part["row"].is_not_null())
         if kept.height:
             yield kept
-
-
-def _rows(frame: pl.DataFrame, index: pl.Series) -> pl.DataFrame:
-    """``frame``'s rows at ``index`` (a null index: a row of nulls), copying only the stretch of ``frame`` from the
-    first row asked for to the last: polars gathers from a column of many chunks by joining them all first, which
-    on a memory-mapped spill would copy the whole column for every chunk."""
-    lo, hi = index.min(), index.max()
-    if lo is None:
-        lo = hi = 0
-    return frame.slice(lo, hi - lo + 1).select(pl.all().gather(index - lo))
 
 
 def _per_cycle(rec, t: pl.DataFrame, c: int) -> None:
