@@ -2,7 +2,8 @@
 
 Clones the repository's HEAD into a temporary folder (with ``../shared`` beside it, as CI has it), then
 runs the README's first line there with empty caches (pip's and resotherm's, through ``PIP_NO_CACHE_DIR``
-and ``XDG_CACHE_HOME``), timing it whole; the run's own batch time is read from its ``batch.json``.
+and ``XDG_CACHE_HOME``), timing it whole; the run's own batch time is read from its ``batch.json``, and each sample's calibrated error
+figures (the ones the README quotes) from its ``summary.json``.
 Writes ``bench/results/first_run.json`` and exits 1 over 90 s.
 
     .venv/bin/python bench/first_run.py
@@ -22,6 +23,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 judge = runpy.run_path(str(Path(__file__).resolve().with_name("bench_results.py")))["judge"]
 LIMIT_S = 90.0
+# what the README says a new user should see (each sample's summary.json)
+SAMPLE_FIGURES = ("calibrated", "mean_abs_err_model_pct", "max_abs_err_model_pct", "mae_model_K")
 
 
 def main() -> None:
@@ -38,10 +41,15 @@ def main() -> None:
         wall = time.perf_counter() - t0
         if done.returncode != 0:
             sys.exit(f"the first line failed ({done.returncode}):\n{done.stderr[-2000:]}")
-        batch = json.loads((base / "clone" / "results" / "batch.json").read_text())
+        results = base / "clone" / "results"
+        batch = json.loads((results / "batch.json").read_text())
+        samples = {p.parent.name: {k: json.loads(p.read_text()).get(k) for k in SAMPLE_FIGURES}
+                   for p in sorted(results.glob("*/summary.json"))}
     figures = {"line": line, "wall_s": wall, "limit_s": LIMIT_S, "batch": {k: batch.get(k) for k in ("seconds", "counts")},
-               "load_average_1min_before": load}
+               "samples": samples, "load_average_1min_before": load}
     print(f"README's first line on a fresh clone, empty caches: {wall:.1f} s (limit {LIMIT_S:g} s)")
+    for name, s in samples.items():
+        print(f"  {name}: " + ", ".join(f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}" for k, v in s.items()))
     judge("first_run", figures, [("first line wall s", wall, LIMIT_S)])
 
 
