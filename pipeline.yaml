@@ -161,7 +161,7 @@ stages:
       k_wg: 0.037
       k_amb_per_s: 6.7e-4
       sensor_tau_s: 3.1
-      thermocouple_u_rel: 0.03           # the thermocouple against the gas: conduction and radiation, of its degC reading
+      thermocouple_u_rel: 0.03           # the thermocouple against the gas: conduction and radiation, of its degC reading (assumed)
       adaptation: none                   # or ekf: follow a slow factor on k_w1 k_corr against the thermocouple
 
   lut_baseline:                  # eq. 15 and its adaptation (sigma): the conventional model

@@ -78,6 +78,7 @@ def engine_figures(d: Path, result: str) -> dict:
     as10 = fired["line_Hz"].to_numpy() / fired["mode"].replace_strict(ratio, default=np.nan).to_numpy()
     tracked = np.abs(as10 / fired["f10_mid_Hz"].to_numpy() - 1.0) <= F10_TOLERANCE
     valid = fired.filter(pl.col("resonance_valid"))
+    banded = valid.filter(pl.col("mass_u_kg").is_finite())  # polars orders NaN above all: a NaN band would "hold"
     mass_ratio = (valid["mass_raw_kg"] / valid["mass_true_kg"]).to_numpy()
     # a mass is impossible when no admissible k_b puts it inside the compression bracket: uncalibrated, k_b may
     # lie anywhere from the flat chamber's root to a deep bowl's (the pipeline's k_b_range); calibrated, within 6 %
@@ -99,15 +100,15 @@ def engine_figures(d: Path, result: str) -> dict:
         "median_abs_mass_error": float(np.median(np.abs(mass_ratio - 1.0))) if mass_ratio.size else None,
         "per_cylinder_median_error": dict(zip(map(str, per_cyl["cylinder"].to_list()), per_cyl["err"].to_list())),
         "valid_outside_bracket": int(outside_bracket),
-        "band_coverage_95": float(((valid["mass_kg"] - valid["mass_true_kg"]).abs() <= 1.96 * valid["mass_u_kg"]).mean())
-        if valid.height else None,
-        "band_cycles": valid.height,
+        "band_coverage_95": float(((banded["mass_kg"] - banded["mass_true_kg"]).abs() <= 1.96 * banded["mass_u_kg"]).mean())
+        if banded.height else None,
+        "band_cycles": banded.height,
         "valid_off_truth_1_5x": int(((mass_ratio > 1.5) | (mass_ratio < 1 / 1.5)).sum()),
         "invalid_reasons": dict(zip(reasons["invalid_reason"].to_list(), reasons["count"].to_list())),
     }
 
 
-def hidden_k_eff(name: str, cylinders: int) -> float:
+def hidden_k_eff(name: str) -> float:
     """The simulator's hidden effective k_b (reported beside the uncalibrated ratio; the estimator never sees it)."""
     from resotherm.recordings.simulator.engine import hidden_constants
 
@@ -139,7 +140,7 @@ def main() -> int:
         run("calibrate", str(d / "ref.mcap"), "--out", str(d / "cal.yaml"), "--cache", str(d / "cache"))
         run("run", str(d / "held.mcap"), "--out", str(d / "cal"), "--calibration", str(d / "cal.yaml"),
             "--cache", str(d / "cache"), "--rrd", "none", "--quiet")
-        k_eff = hidden_k_eff(name, geo[0])
+        k_eff = hidden_k_eff(name)
         row = {"engine": name, "cylinders": geo[0], "bore_mm": geo[1], "resolution_deg": geo[5],
                "hidden_bowl_ratio": (1.8412 / k_eff) ** 2 if k_eff else None,
                "uncalibrated": engine_figures(d, "uncal"), "calibrated": engine_figures(d, "cal")}

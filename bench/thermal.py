@@ -11,8 +11,10 @@ the WLTP the MAE, IAE, ISE and correlation of each model against the thermocoupl
 gas temperature against the simulator's true gas.
 
 Writes ``bench/results/thermal.json`` (command, commit, machine, figures) and exits 1 when the model
-misses one of the first paper's anchors: 2.08 % mean and 7.4 % max steady relative error, 9.62 K MAE
-over the WLTP (against the thermocouple, as the paper measured).
+misses one of its anchors: the first paper's 2.08 % mean and 7.4 % max steady relative error, 9.62 K MAE
+over the WLTP (against the thermocouple, as the paper measured) and 73.13 % of the fired cycles valid; the
+cylinder-outlet temperature's MAE against the truth within 10 K; the turbine-inlet 95 % band holding the true
+gas for 90-98 % of the WLTP.
 
     .venv/bin/python bench/thermal.py [--engine NAME] [--points 342] [--settle-s 30] [--window-s 5] [--wltp-s 1800]
         [--cal-settle-s 45] [--cal-window-s 20] [--steps-hold-s 120] [--out-name NAME]
@@ -32,7 +34,6 @@ import json  # noqa: E402
 import subprocess  # noqa: E402
 import time  # noqa: E402
 
-import numpy as np  # noqa: E402
 import polars as pl  # noqa: E402
 import yaml  # noqa: E402
 
@@ -113,7 +114,10 @@ def main() -> None:
                                ("steady max", steady["model_max_pct"], PAPER["model_max"]),
                                ("WLTP MAE", wltp["model_mae_K"], PAPER["wltp_mae_K"]),
                                ("WLTP cylinder-outlet MAE", wltp["cylinder_outlet_mae_K"], 10.0),
-                               ("WLTP fired cycles invalid", 1.0 - wltp["fired_valid_share"], 1.0 - 0.7313)])
+                               ("WLTP fired cycles invalid", 1.0 - wltp["fired_valid_share"], 1.0 - 0.7313),
+                               # issue 19: the 95 % band holds the true gas 90-98 % of the time, both bounds
+                               ("WLTP turbine band coverage below 90 %", 0.90 - wltp["turbine_band_coverage_95"], 0.0),
+                               ("WLTP turbine band coverage above 98 %", wltp["turbine_band_coverage_95"] - 0.98, 0.0)])
 
 
 def report_constants(th: dict) -> None:

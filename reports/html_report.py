@@ -19,8 +19,6 @@ from typing import Any
 import numpy as np
 import polars as pl
 
-from resotherm.stages.points import CONTRACT_COLUMNS
-
 from . import figures as fg
 from . import strict_json
 from .curves import block_temperatures
@@ -235,7 +233,8 @@ def table3(summary: dict) -> str:
 def points_table(points: pl.DataFrame) -> str:
     if points.height == 0:
         return ""
-    cols = CONTRACT_COLUMNS
+    from resotherm.stages.points import CONTRACT_COLUMNS as cols  # here: the stage registry is heavy to import
+
     head = "".join(f"<th>{escape(c)}</th>" for c in cols)
     body = "".join("<tr>" + "".join(f'<td class="l">{escape(str(r[c]))}</td>' if c in ("point_id", "kind") else f"<td>{_num(r[c])}</td>"
                                     for c in cols) + "</tr>" for r in points.iter_rows(named=True))

@@ -20,8 +20,18 @@ def unit_of(name: str) -> str:
     return next((u for suffix, u in UNITS if name.endswith(suffix)), "")
 
 
+def _asammdf():
+    """asammdf, an optional dependency: without it the MDF4 export says which extra brings it."""
+    try:
+        import asammdf
+    except ModuleNotFoundError as exc:
+        raise ModuleNotFoundError("the MDF4 export needs asammdf, which is not installed: "
+                                  "pip install 'resotherm[mdf4]'") from exc
+    return asammdf
+
+
 def _signals(table: pl.DataFrame, columns, t: np.ndarray, suffix: str = ""):
-    from asammdf import Signal
+    Signal = _asammdf().Signal
 
     out = []
     for col in columns:
@@ -34,7 +44,7 @@ def _signals(table: pl.DataFrame, columns, t: np.ndarray, suffix: str = ""):
 
 def build_mdf4(cycles: pl.DataFrame, temperatures: pl.DataFrame, recording: str) -> bytes:
     """The MDF 4.10 file as bytes."""
-    from asammdf import MDF
+    MDF = _asammdf().MDF
 
     mdf = MDF(version="4.10")
     for c in sorted(set(cycles["cylinder"].to_list())) if cycles.height else []:

@@ -89,11 +89,13 @@ def _kept_blocks(blocks: pl.DataFrame, cycles: pl.DataFrame, resonance: pl.DataF
     per-cycle columns and the slices are small beside it and are made contiguous once, then gathered."""
     key = ["cylinder", "log_time_ns"]
     per_cycle = cycles.select(*key, "cycle", "t_s", "offset_bar", "mass_kg", "k1", "k2", "R_J_per_kg_K").rechunk()
-    index = blocks.select(key).join(per_cycle.select(key).with_row_index("row"), on=key, how="left", maintain_order="left")
+    index = blocks.select(key).join(per_cycle.select(key).with_row_index("row"), on=key, how="left", maintain_order="left",
+                                   validate="m:1")  # a cycle key twice would pair a block with another cycle's row
     slices = resonance.height > 0
     if slices:
         resonance = resonance.select(*key, "f_slices_Hz", "theta_slices_deg").rechunk()
-        index = index.join(resonance.select(key).with_row_index("res"), on=key, how="left", maintain_order="left")
+        index = index.join(resonance.select(key).with_row_index("res"), on=key, how="left", maintain_order="left",
+                           validate="m:1")
     for start in range(0, blocks.height, rows):
         part = index.slice(start, rows)
         frames = [blocks.slice(start, rows), per_cycle.drop(key).select(pl.all().gather(part["row"]))]

@@ -122,8 +122,6 @@ def inspect(
 
     Exit status 0 when the file was read (problems are listed, not fatal), 1 when it cannot be read at all.
     """
-    import json
-
     from resotherm.ingest.errors import IngestError
     from resotherm.ingest.inspect import format_report, inspect_recording
 
@@ -181,21 +179,24 @@ def _rrd_mode(pipe, mode: str):
 
 
 EXPORTS = {"mdf4": "results.mf4"}
-EXPORT_LIBRARIES = {"mdf4": ("asammdf", "resotherm[mdf4]")}  # optional: the library each format needs, and its extra
+EXPORT_LIBRARIES = {"mdf4": "asammdf"}  # optional: the library each format needs (the extra is named as the format)
 
 
-def _exports(pipe, formats: list[str]):
-    """``--export``: the export files are written only when asked for, and only where their library is installed."""
+def _check_exports(formats: list[str]) -> None:
+    """``--export``: a known format whose library is installed (a usage error otherwise, before any work starts)."""
     import importlib.util
 
     unknown = sorted(set(formats) - set(EXPORTS))
     if unknown:
         fail("-", "--export", f"unknown format {', '.join(repr(u) for u in unknown)} (known: {', '.join(EXPORTS)})")
     for fmt in sorted(set(formats)):
-        module, extra = EXPORT_LIBRARIES[fmt]
-        if importlib.util.find_spec(module) is None:
-            fail("-", "--export", f"{fmt} needs {module}, which is not installed: pip install '{extra}' "
-                                  f"(or pip install -e '.[{extra.split('[')[1]}' from a checkout)")
+        if importlib.util.find_spec(EXPORT_LIBRARIES[fmt]) is None:
+            fail("-", "--export", f"{fmt} needs {EXPORT_LIBRARIES[fmt]}, which is not installed: pip install "
+                                  f"'resotherm[{fmt}]' (or pip install -e '.[{fmt}]' from a checkout)")
+
+
+def _exports(pipe, formats: list[str]):
+    """The export files are written only when asked for."""
     return pipe.without_outputs({f for k, f in EXPORTS.items() if k not in formats})
 
 
@@ -361,14 +362,15 @@ def run(
         parallel_min_bytes = int(os.environ.get("RESOTHERM_PARALLEL_MIN_BYTES", RunOptions.parallel_min_bytes))
     except ValueError:
         fail("-", "RESOTHERM_PARALLEL_MIN_BYTES", f"not a number of bytes: {os.environ['RESOTHERM_PARALLEL_MIN_BYTES']!r}")
+    if executor not in EXECUTORS:
+        fail("-", "--executor", f"unknown executor {executor!r}: local, process or dask")
+    _check_exports(export or [])
     if executor == "local" and any(_size(p) >= parallel_min_bytes and (force or not has_result_of(p, out))
                                    for p in paths):
         from resotherm.runner.parallel import prestart
 
         prestart(cycle_workers)  # the workers import while the pipeline loads
     pipe = _load_pipeline(_pipeline_path(pipeline), [] if calibration is not None else set_ or [])
-    if executor not in EXECUTORS:
-        fail("-", "--executor", f"unknown executor {executor!r}: local, process or dask")
     if scheduler_file is not None and executor != "dask":
         fail(str(scheduler_file), "--scheduler-file", "only with --executor dask")
     calib = None

@@ -535,7 +535,7 @@ def _execute(run: _Run) -> None:
 def _call(name: str, st, args: dict, **extra):
     try:
         return st.spec.function(**args, params=st.params, **extra)
-    except (ValueError, KeyError, TypeError, ArithmeticError) as exc:
+    except STAGE_ERRORS as exc:
         raise StageFailure(name, str(exc)) from exc
 
 

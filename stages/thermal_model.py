@@ -49,11 +49,11 @@ class ThermalModelParams(Params):
     model_u_K: float = Field(0.0, ge=0.0, description="standard uncertainty of the model itself, K: the identification's "
                                                       "residual rms against the thermocouple (set by calibrate)")
     thermocouple_u_rel: float = Field(0.03, ge=0.0, le=0.5, description="the thermocouple's own standard uncertainty "
-                                      "against the gas, relative to its reading in degC (conduction and radiation of a "
-                                      "sheathed exhaust thermocouple: a few per cent, IEC 60584-1 states tolerances so)")
+                                      "against the gas (conduction and radiation), relative to the temperature in degC; "
+                                      "an assumption: neither paper nor the contract states an installation's error")
     check_window_s: float = Field(60.0, gt=0.0, description="window of the running rms of the sensor model against "
-                                                            "this recording's thermocouple, in the band where larger "
-                                                            "than model_u_K, s")
+                                                            "this recording's thermocouple, s; the band's model part is "
+                                                            "the larger of model_u_K and this rms")
     calibrated: bool = Field(False, description="set by resotherm calibrate")
     adaptation: Literal["none", "ekf"] = "none"
     ekf_event_s: float = Field(1.0, gt=0.0)

@@ -115,17 +115,16 @@ def test_every_package_of_the_tree_is_in_the_explicit_list():
 
 def test_the_installed_project_has_no_plain_top_level_packages(tmp_path):
     """Imported outside the repository (where its folders are not on the path): resotherm.stages and the others
-    import, and no ``stages``, ``ingest``... is importable at all; no installed file lies under such a folder."""
-    code = ("import importlib.util, importlib.metadata as md, sys\n"
+    import, and no ``stages``, ``ingest``... is importable at all (what the wheel holds: the wheel test below)."""
+    code = ("import importlib.util, sys\n"
             "import resotherm.cli, resotherm.ingest, resotherm.stages, resotherm.runner, resotherm.reports\n"
             "import resotherm.recordings\n"
             f"names = {SUBPACKAGES!r}\n"
-            "print([n for n in names if importlib.util.find_spec(n) is not None])\n"
-            "print(sorted({str(f).split('/')[0] for f in md.files('resotherm') or ()} & set(names)))\n")
+            "print([n for n in names if importlib.util.find_spec(n) is not None])\n")
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
     r = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
-    assert r.stdout.split("\n")[:2] == ["[]", "[]"], r.stdout
+    assert r.stdout.strip() == "[]", r.stdout
 
 
 def test_resotherm_links_the_folders_for_tools_that_read_the_tree():

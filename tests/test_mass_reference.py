@@ -119,15 +119,25 @@ def test_the_egr_fraction_is_measured_only_against_metered_air(lab, hot_film):
     assert hf["egr_fraction"].is_null().all() or np.isnan(hf["egr_fraction"].to_numpy()).all()
 
 
+def _band_share(d) -> tuple[float, int]:
+    """Share of the held-out campaign's valid cycles (with a finite band) whose 95 % band holds the truth."""
+    j = _in_windows(d).filter(pl.col("mass_u_kg").is_finite())
+    return float(((j["mass_kg"] - j["mass_true_kg"]).abs() <= 1.96 * j["mass_u_kg"]).mean()), j.height
+
+
 def test_the_95_percent_mass_band_holds_the_truth_for_90_to_98_percent_of_the_valid_cycles(lab, hot_film):
     """The per-cycle band (``mass_u_kg``: the slice scatter through the IIR filter and the k_b calibration's part,
-    which passes it whole) against the truth, on the valid cycles of the held-out campaign, the two calibrations'
-    cycles pooled (the calibration's part is drawn once per reference: one engine's coverage alone is 100 % or
-    less as that draw falls). Measured 2026-12-17: lab 90.6 %, hot film 100.0 % of 524 cycles each, pooled 95.3 %."""
-    shares = {}
-    for name, d in (("lab", lab), ("hot film", hot_film)):
-        j = _in_windows(d).filter(pl.col("mass_u_kg").is_finite())
-        shares[name] = ((j["mass_kg"] - j["mass_true_kg"]).abs() <= 1.96 * j["mass_u_kg"]).to_numpy()
-    pooled = float(np.concatenate(list(shares.values())).mean())
-    message = ", ".join(f"{k} {100 * v.mean():.1f} % of {v.size}" for k, v in shares.items()) + f"; pooled {100 * pooled:.1f} %"
-    assert 0.90 <= pooled <= 0.98, message
+    which passes it whole) against the truth, on the valid cycles of the held-out campaign, each calibration on its
+    own: with the laboratory meters 90-98 %; with the hot film not narrower than 90 % (its upper bound: below).
+    Measured 2026-12-17: lab 90.6 %, hot film 100.0 % of 524 cycles each."""
+    share, n = _band_share(lab)
+    assert n > 100 and 0.90 <= share <= 0.98, f"lab: {100 * share:.1f} % of {n}"
+    share, n = _band_share(hot_film)
+    assert n > 100 and share >= 0.90, f"hot film: {100 * share:.1f} % of {n}"
+
+
+@pytest.mark.xfail(strict=True, reason="measured 2026-12-17: 100.0 % of 524 cycles; the band carries the hot film's "
+                   "stated class in full, and this engine's hidden meter bias, drawn once, is well inside it")
+def test_the_hot_film_mass_band_is_not_wider_than_98_percent(hot_film):
+    share, n = _band_share(hot_film)
+    assert share <= 0.98, f"hot film: {100 * share:.1f} % of {n}"

@@ -85,12 +85,20 @@ def test_kept_blocks_in_chunks_are_the_join_of_the_whole(tmp_path):
              .join(resonance.select(*key, "f_slices_Hz", "theta_slices_deg"), on=key, how="left", maintain_order="left"))
     spilled = pl.concat([blocks.slice(i, 4) for i in range(0, n, 4)], rechunk=False)  # a spill: one chunk a batch
     assert spilled.n_chunks() > 1
+    has_cycle = np.isin(blocks["log_time_ns"].to_numpy(), cycles["log_time_ns"].to_numpy())
     for rows in (1, 5, 22, 1000):
         parts = list(_kept_blocks(spilled, cycles, resonance, rows))
-        assert len(parts) == -(-n // rows) - (rows == 1) and max(p.height for p in parts) <= rows
+        # one chunk per `rows` blocks, but none for a chunk whose blocks all lack their cycle
+        assert len(parts) == sum(has_cycle[i:i + rows].any() for i in range(0, n, rows))
+        assert max(p.height for p in parts) <= rows
         got = pl.concat(parts)
         assert got.columns == whole.columns and got.equals(whole), rows
     assert got.filter(pl.col("log_time_ns") == 9000)["f_slices_Hz"].null_count() == 1
+    # without resonance's table: the same blocks and cycles, no slice columns
+    alone = pl.concat(list(_kept_blocks(spilled, cycles, resonance.clear(), 5)))
+    assert alone.equals(whole.drop("f_slices_Hz", "theta_slices_deg"))
+    with pytest.raises(pl.exceptions.ComputeError):  # a cycle key twice: refused, not paired with the wrong row
+        next(_kept_blocks(spilled, pl.concat([cycles, cycles.head(1)]), resonance, 5))
 
 
 def test_rrd_modes_none_and_full(tmp_path, monkeypatch):

@@ -32,6 +32,7 @@ from resotherm.stages.physics.thermal import (
     turbine_inlet_u_K,
     window_means,
 )
+from resotherm.stages.thermal_model import ThermalModelParams
 
 SPEEDS = (1000.0, 1500.0, 2000.0, 2500.0, 3000.0)
 LOADS = (0.0, 5.0, 10.0, 15.0, 20.0, 25.0)
@@ -99,6 +100,10 @@ def test_turbine_inlet_band_adds_its_parts_in_quadrature():
     assert rms[np.isfinite(rms)] == pytest.approx(np.full(int(np.isfinite(rms).sum()), 3.0))
     assert np.isnan(rms[75])  # 2 s wide: no finite sample around the gap's middle
     assert running_rms_K(np.full(5, 2.0), 0.1, 60.0) == pytest.approx(np.full(5, 2.0))  # a window longer than the series
+    assert running_rms_K(np.array([]), 0.1, 60.0).size == 0
+    for dt, window in ((0.0, 2.0), (np.nan, 2.0), (0.1, 0.0)):
+        with pytest.raises(ValueError, match="must be positive"):
+            running_rms_K(r, dt, window)
 
 
 def test_bilinear_map_equals_scipy_inside_and_clamps_outside():
@@ -260,9 +265,6 @@ def test_identified_model_follows_the_thermocouple_through_a_cold_start_wltp(col
     assert table["mae_K"] > PAPER_WLTP_MAE_K and table["correlation"] < WLTP_CORRELATION
 
 
-THERMOCOUPLE_U_REL = 0.03  # pipeline.yaml's thermal_model.thermocouple_u_rel: a prior from the literature, not a fit
-
-
 @pytest.mark.xfail(strict=True, reason="measured 2026-12: the band holds the true gas 45.3 % of the 600 s (11.9 % "
                    "without the thermocouple's part): the model inherits the thermocouple's own error against the gas, "
                    "-44 K in the first minute against cold walls, -12 to -19 K later, more than a 3 % prior covers")
@@ -272,8 +274,9 @@ def test_turbine_inlet_band_holds_the_true_gas_through_a_cold_start_wltp(cold_wl
     truth, s, out, lut, c = cold_wltp
     every = truth["t_s"].size // s["t_s"].size
     gas_T = truth["t_turbine_true_K"][::every][: s["t_s"].size]
-    check = running_rms_K(out["t_sensor_K"] - s["t_measured_K"], time_step_s(s["t_s"]), 60.0)
-    u = turbine_inlet_u_K(0.0, out["t_ti_K"], identified[3].residual_rms_K, THERMOCOUPLE_U_REL, check)
+    defaults = ThermalModelParams()  # the stage's own prior and window, not copies of them
+    check = running_rms_K(out["t_sensor_K"] - s["t_measured_K"], time_step_s(s["t_s"]), defaults.check_window_s)
+    u = turbine_inlet_u_K(0.0, out["t_ti_K"], identified[3].residual_rms_K, defaults.thermocouple_u_rel, check)
     held = np.abs(out["t_ti_K"] - gas_T) <= 1.96 * u
     assert 0.90 <= held.mean() <= 0.98, f"the band holds the true gas {100 * held.mean():.1f} % of the time"
 

@@ -31,6 +31,9 @@ def main() -> None:
     except ImportError:
         raise SystemExit("error: resotherm: figure: needs matplotlib: .venv/bin/pip install -e '.[docs]'") from None
     folder = args.results / "wltp-tipout"
+    if not (folder / "cycles.parquet").is_file() or not (folder / "temperatures.parquet").is_file():
+        raise SystemExit(f"error: resotherm: figure: {folder}: no cycles.parquet and temperatures.parquet there; "
+                         f"run the samples first: .venv/bin/resotherm run --out {args.results}")
     cycles = pl.read_parquet(folder / "cycles.parquet").filter(pl.col("cylinder") == 1).sort("cycle")
     temps = pl.read_parquet(folder / "temperatures.parquet")
     fig, (ax_m, ax_t) = plt.subplots(2, 1, figsize=(8.0, 5.2), sharex=True, constrained_layout=True)

@@ -18,6 +18,7 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 
 import numpy as np
+from scipy.ndimage import uniform_filter1d
 from scipy.optimize import least_squares
 
 from . import exhaust as ex
@@ -289,18 +290,24 @@ def criteria(t_s, measured, model) -> dict[str, float | None]:
 
 
 def running_rms_K(residual_K: np.ndarray, dt_s: float, window_s: float) -> np.ndarray:
-    """Centred running root mean square of a residual over ``window_s`` (NaN samples left out), K; NaN where the
-    window holds no finite sample."""
+    """Centred running root mean square of a residual over ``window_s`` (NaN samples left out), K, on samples
+    ``dt_s`` apart; NaN where the window holds no finite sample."""
+    if not (np.isfinite(dt_s) and dt_s > 0.0 and np.isfinite(window_s) and window_s > 0.0):
+        raise ValueError(f"running rms: the time step ({dt_s} s) and the window ({window_s} s) must be positive")
     r = np.asarray(residual_K, dtype=float)
+    if r.size == 0:
+        return r.copy()
     ok = np.isfinite(r)
-    width = min(max(1, int(round(window_s / dt_s))), max(r.size, 1))  # np.convolve's "same" is the longer one's size
-    kernel = np.ones(width)
+    width = min(max(1, int(round(window_s / dt_s))), r.size)
+    # the running means of r**2 and of the finite mask over the same window: their ratio leaves the NaN out
+    sums = uniform_filter1d(np.where(ok, r**2, 0.0), width, mode="constant")
+    counts = uniform_filter1d(ok.astype(float), width, mode="constant")
     with np.errstate(invalid="ignore", divide="ignore"):
-        return np.sqrt(np.convolve(np.where(ok, r**2, 0.0), kernel, "same") / np.convolve(ok.astype(float), kernel, "same"))
+        return np.sqrt(np.where(counts > 1e-12, sums / counts, np.nan))
 
 
 def turbine_inlet_u_K(chain_u_K, t_ti_K, model_u_K: float, thermocouple_u_rel: float, check_rms_K=None) -> np.ndarray:
-    """Standard uncertainty of the modelled turbine-inlet gas temperature (eq. 11), K, four parts in quadrature.
+    """Standard uncertainty of the modelled turbine-inlet gas temperature (eq. 11), K, three parts in quadrature.
 
     - ``chain_u_K``: the cylinder-outlet temperature's, carried through the model (its sensitivity to T_exp);
     - the model's own against the thermocouple it was identified on: the identification's residual rms
@@ -310,8 +317,10 @@ def turbine_inlet_u_K(chain_u_K, t_ti_K, model_u_K: float, thermocouple_u_rel: f
     - the thermocouple's own error against the gas it sits in, which no fit against it can see: conduction along
       the sheath to a cooler boss and radiation to the pipe wall make a sheathed exhaust thermocouple read a few
       per cent off the gas (in either direction, most at high temperature and with cold walls), as a relative
-      standard uncertainty ``thermocouple_u_rel`` of its reading in degrees Celsius (how thermocouple tolerances
-      are stated, IEC 60584-1).
+      standard uncertainty ``thermocouple_u_rel`` of the temperature in degrees Celsius (the form in which
+      thermocouple tolerances are stated, IEC 60584-1; its class 1 / 2 wire tolerances, 0.4 / 0.75 %, do not
+      cover an installation's error, and neither paper gives one: the default is an assumption). It is taken
+      of the modelled ``t_ti_K``, the best estimate of what the thermocouple would read at steady state.
     """
     T = np.asarray(t_ti_K, dtype=float)
     model = np.full(T.shape, float(model_u_K))
