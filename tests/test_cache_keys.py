@@ -76,7 +76,9 @@ def test_the_walk_is_cheap_and_done_once_per_process():
 def test_the_contract_files_are_part_of_the_key(tmp_path, monkeypatch):
     (tmp_path / "ingest" / "contract").mkdir(parents=True)
     (tmp_path / "ingest" / "contract" / "testcell.dbc").write_text("VERSION \"1\"\n")
-    monkeypatch.setattr(cache_mod, "_package_dir", lambda package: tmp_path / package.rpartition(".")[2])
+    import resotherm.ingest.contract as contract
+
+    monkeypatch.setattr(contract, "contract_file", lambda name: tmp_path / "ingest" / "contract" / name)
     contract_hash.cache_clear()
     try:
         first = contract_hash()
