@@ -60,14 +60,18 @@ def _finite(*arrays: np.ndarray) -> np.ndarray:
     return ok
 
 
-def _arr(a, digits: int = 6) -> list:
-    """An array as JSON numbers, rounded to ``digits`` significant digits, non-finite values as gaps (null)."""
+def _arr(a, digits: int = 6) -> np.ndarray:
+    """An array rounded to ``digits`` significant digits, non-finite values as NaN (a gap in the figure).
+
+    A numpy array, not a list: Plotly checks a list element by element in Python (about a second for a 150 s
+    WLTP's report) and writes a numpy array as a typed array (base64), which plotly.js reads as it is. Single
+    precision: its 7 significant digits hold the 6 kept (the page half the size of doubles)."""
     a = np.asarray(a, dtype=float)
     with np.errstate(invalid="ignore", divide="ignore"):
         mag = np.where(np.isfinite(a) & (a != 0), np.floor(np.log10(np.abs(np.where(a == 0, 1, a)))), 0)
         scale = 10.0 ** (digits - 1 - mag)
         r = np.round(a * scale) / scale
-    return [float(v) if np.isfinite(v) else None for v in r]
+    return np.where(np.isfinite(r), r, np.nan).astype(np.float32)
 
 
 def scatter(x, y, name: str, mode: str = "lines", color: str | None = None, dash: str = "solid", size: float = 5,

@@ -131,7 +131,7 @@ def figure_spectrogram(blocks: pl.DataFrame, cycles: pl.DataFrame) -> str:
     lo = float(np.percentile(db, 5)) if db.size else -60.0
     fig = fg.figure(f"Resonance window, cylinder {row['cylinder']} cycle {row['cycle']}: |STFT|",
                     "crank angle (deg aTDC)", "frequency (kHz)", height=400)
-    fig.add_trace(fg.go.Heatmap(x=fg._arr(th), y=fg._arr(f), z=[fg._arr(r, 4) for r in db], zmin=lo, zmax=0.0,
+    fig.add_trace(fg.go.Heatmap(x=fg._arr(th), y=fg._arr(f), z=fg._arr(db, 4), zmin=lo, zmax=0.0,
                                 colorscale="Viridis", colorbar={"title": {"text": "dB re max"}}, name="|STFT|",
                                 hovertemplate="%{x:.1f} deg, %{y:.2f} kHz: %{z:.1f} dB<extra></extra>"))
     line = row.get("line_Hz")
