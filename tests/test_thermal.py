@@ -267,7 +267,9 @@ def test_identified_model_follows_the_thermocouple_through_a_cold_start_wltp(col
 
 @pytest.mark.xfail(strict=True, reason="measured 2026-12: the band holds the true gas 45.3 % of the 600 s (11.9 % "
                    "without the thermocouple's part): the model inherits the thermocouple's own error against the gas, "
-                   "-44 K in the first minute against cold walls, -12 to -19 K later, more than a 3 % prior covers")
+                   "-44 K in the first minute against cold walls, -12 to -19 K later, more than a 3 % prior covers; over eight "
+                   "engines' hidden probe installations 28.9-100 % by immersion (bench/results/tc_installation.json), which "
+                   "contract 1.1 does not record")
 def test_turbine_inlet_band_holds_the_true_gas_through_a_cold_start_wltp(cold_wltp, identified):
     """The 95 % band of the model's gas temperature (chain, model and thermocouple parts: the inputs here are the
     truth's, so the chain's is nil) holds the simulator's true turbine-inlet gas for 90-98 % of the 600 s."""

@@ -19,7 +19,6 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.ndimage import uniform_filter1d
-from scipy.optimize import least_squares
 
 from . import exhaust as ex
 from . import gas
@@ -193,6 +192,8 @@ def identify(series: list[dict], steady: list[list[tuple[float, float]]], x_node
             parts.append(r[np.isfinite(r)])
         parts.append(reg_weight * (D @ p[: nx * ny]))
         return np.concatenate(parts)
+
+    from scipy.optimize import least_squares  # here: a run that only predicts never pays its import (about 0.2 s)
 
     fit = least_squares(residuals, x0, bounds=(lo, hi), method="trf", x_scale=1.0, diff_step=1e-4, max_nfev=200)
     data_r = fit.fun[:n_data]
