@@ -39,7 +39,8 @@ def provenance() -> dict:
     return {
         "command": " ".join([Path(sys.executable).name, *sys.argv]),
         "commit": git("rev-parse", "HEAD"),
-        "dirty": bool(git("status", "--porcelain", "--untracked-files=no")),
+        # changes to the kept results themselves (an earlier bench of the same session) are not changes to what ran
+        "dirty": bool(git("status", "--porcelain", "--untracked-files=no", "--", ".", ":(exclude)bench/results")),
         "machine": {"cpus": os.cpu_count(), "processor": platform.processor() or platform.machine(),
                     "python": platform.python_version(), "system": platform.platform()},
         "finished_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
