@@ -119,13 +119,14 @@ def spike_count(p: np.ndarray, threshold_bar: float) -> np.ndarray:
     d2 = p[:, 2:] + p[:, :-2]
     d2 -= 2.0 * p[:, 1:-1]
     big = np.abs(d2) > threshold_bar
-    if not big.any():
+    rows, k = np.nonzero(big)  # few: the neighbours' sum is taken at these samples only
+    if rows.size == 0:
         return np.zeros(p.shape[0], dtype=np.int64)
-    total = np.zeros_like(d2)
-    total[:, 1:-1] = d2[:, :-2] + d2[:, 1:-1] + d2[:, 2:]
-    alone = big & (np.abs(total) < 0.5 * np.abs(d2))
-    alone[:, [0, -1]] = big[:, [0, -1]]  # at the block's ends a neighbour is missing: the threshold alone
-    return np.count_nonzero(alone, axis=1)
+    alone = (k == 0) | (k == d2.shape[1] - 1)  # at the block's ends a neighbour is missing: the threshold alone
+    r, c = rows[~alone], k[~alone]
+    total = d2[r, c - 1] + d2[r, c] + d2[r, c + 1]
+    alone[~alone] = np.abs(total) < 0.5 * np.abs(d2[r, c])
+    return np.bincount(rows[alone], minlength=p.shape[0]).astype(np.int64)
 
 
 def _moving_average(p: np.ndarray, width: int) -> np.ndarray:

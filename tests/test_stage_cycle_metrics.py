@@ -6,7 +6,7 @@ import pytest
 
 from resotherm.ingest.recording import PressureBatch, Recording
 from resotherm.recordings import SAMPLES_DIR
-from resotherm.stages.cycle_metrics import CycleMetricsParams, cycle_metrics, imep, polytropic_offset_bar
+from resotherm.stages.cycle_metrics import CycleMetricsParams, cycle_metrics, imep, polytropic_offset_bar, spike_count
 from resotherm.stages.pegging import PeggingParams, pegging
 from resotherm.stages.physics.geometry import EngineGeometry
 
@@ -28,6 +28,31 @@ def test_polytropic_offset_is_recovered_from_an_exact_polytrope():
     sel = (THETA >= -100) & (THETA <= -60)
     p = 2.0 * (V[sel] / V[sel][0]) ** -1.36 + np.array([[0.7], [-0.3]])
     np.testing.assert_allclose(polytropic_offset_bar(p, V[sel], 1.36), [0.7, -0.3], atol=1e-10)
+
+
+def _spikes_by_definition(p: np.ndarray, threshold_bar: float) -> np.ndarray:
+    """spike_count's definition over every sample (its docstring), not only where the threshold is crossed."""
+    d2 = p[:, 2:] + p[:, :-2] - 2.0 * p[:, 1:-1]
+    big = np.abs(d2) > threshold_bar
+    total = np.zeros_like(d2)
+    total[:, 1:-1] = d2[:, :-2] + d2[:, 1:-1] + d2[:, 2:]
+    alone = big & (np.abs(total) < 0.5 * np.abs(d2))
+    alone[:, [0, -1]] = big[:, [0, -1]]
+    return np.count_nonzero(alone, axis=1)
+
+
+def test_spike_count_is_its_definition_on_random_blocks():
+    """Random walks with spikes, NaN samples and rows as short as three samples, in single and double precision."""
+    rng = np.random.default_rng(7)
+    for trial in range(200):
+        n, m = int(rng.integers(1, 20)), int(rng.integers(3, 300))
+        p = np.cumsum(rng.normal(0.0, 0.3, (n, m)), axis=1).astype(np.float32 if trial % 2 else np.float64)
+        where = rng.integers(0, n * m, int(rng.integers(0, 20)))
+        p.flat[where] += rng.normal(0.0, 20.0, where.size)
+        if trial % 5 == 0:
+            p.flat[rng.integers(0, n * m, 3)] = np.nan
+        for threshold in (0.5, 2.0, 10.0):
+            np.testing.assert_array_equal(spike_count(p, threshold), _spikes_by_definition(p, threshold))
 
 
 def test_parameters_are_validated():
