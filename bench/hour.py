@@ -22,7 +22,7 @@ Goals (``judge``, lower is better): run / python-mcap floor <= 1.0, run / decomp
 <= 600 MiB, tree PSS <= 1024 MiB (the largest of both lengths), growth above the baseline <= 5 % (main and tree).
 The figures are kept in ``bench/results/hour.json`` (``hour-rrd-summary.json`` and so on for another ``--rrd``); the exit status is 1 when a goal is missed.
 
-    .venv/bin/python bench/hour.py [--small | --base-s S] [--growth 4] [--rrd full|summary|none]
+    .venv/bin/python bench/hour.py [--small | --base-s S] [--growth 4] [--rrd full|summary|none] [--name NAME]
 
 A full hour with its 4 x (four hours) takes well over an hour to simulate and run on 2 cores: ``--growth 1``
 skips the longer recording.
@@ -207,6 +207,7 @@ def main() -> None:
     parser.add_argument("--base-s", type=float, default=None, help="the base recording's length of test, s (default 3600)")
     parser.add_argument("--growth", type=int, default=4, help="also a recording this many times as long (1: none)")
     parser.add_argument("--rrd", default="full", choices=("full", "summary", "none"), help="traces.rrd of the run")
+    parser.add_argument("--name", default=None, help="the kept result's name (default: hour, or hour-rrd-RRD)")
     parser.add_argument("--child", nargs=2, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
@@ -252,7 +253,7 @@ def main() -> None:
     if len(results) == 2:
         checks += [("main PSS growth above baseline %", growth_main, GOALS["growth_pct"]),
                    ("tree PSS growth above baseline %", growth_tree, GOALS["growth_pct"])]
-    judge("hour" if args.rrd == "full" else f"hour-rrd-{args.rrd}", figures, checks)
+    judge(args.name or ("hour" if args.rrd == "full" else f"hour-rrd-{args.rrd}"), figures, checks)
 
 
 if __name__ == "__main__":
