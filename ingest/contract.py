@@ -73,9 +73,14 @@ CAN_PERIOD_S = {
 OPTIONAL_CAN_IDS = (0x304,)
 
 
+def contract_dir() -> Path:
+    """The folder of the shipped contract files (``ingest/contract/``)."""
+    return Path(str(resources.files("resotherm.ingest").joinpath("contract")))
+
+
 def contract_file(name: str) -> Path:
     """Path of one shipped contract file (``testcell.dbc``, ``testcell.proto`` ...)."""
-    return Path(str(resources.files("resotherm.ingest").joinpath("contract", name)))
+    return contract_dir() / name
 
 
 def dbc_text() -> str:

@@ -171,8 +171,8 @@ def _json(o):
 # A stage's results depend on more than its own module: the physics helpers it imports (and what they import), the
 # libraries that compute (numpy, scipy, polars, ...) and, for what reads the recording, the recording contract. The
 # walk below follows the imports of a module through the project's packages, by their source (a regular expression
-# over the text; only the packages' parents are imported, to find their folders), and hashes each file reached; it runs once per module and process, so a cached rerun pays a few
-# milliseconds for it.
+# over the text; only the packages' parents are imported, to find their folders), and hashes each file reached; it
+# runs once per module and process, so a cached rerun pays a few milliseconds for it.
 
 PROJECT = "resotherm"  # every project module is resotherm or below it (resotherm.stages.physics.gas, ...)
 # its subpackages, each in a folder of its own (pyproject's package-dir: the repository's stages/ is resotherm.stages)
@@ -338,9 +338,9 @@ def module_closure(name: str) -> tuple[dict[str, str], dict[str, str]]:
 @functools.cache
 def contract_hash() -> str:
     """The recording contract's files (``ingest/contract/*``): the DBC, the schemas, the descriptors."""
-    from resotherm.ingest.contract import contract_file
+    from resotherm.ingest.contract import contract_dir
 
-    folder = contract_file("").parent
+    folder = contract_dir()
     h = hashlib.sha256()
     for p in sorted(folder.rglob("*")):
         if p.is_file() and "__pycache__" not in p.parts:

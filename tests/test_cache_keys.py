@@ -78,10 +78,14 @@ def test_the_contract_files_are_part_of_the_key(tmp_path, monkeypatch):
     (tmp_path / "ingest" / "contract" / "testcell.dbc").write_text("VERSION \"1\"\n")
     import resotherm.ingest.contract as contract
 
-    monkeypatch.setattr(contract, "contract_file", lambda name: tmp_path / "ingest" / "contract" / name)
+    monkeypatch.setattr(contract, "contract_dir", lambda: tmp_path / "ingest" / "contract")
     contract_hash.cache_clear()
     try:
         first = contract_hash()
+        # the contract's folder alone: the ingest code beside it is in the module walk, not in the contract's part
+        (tmp_path / "ingest" / "recording.py").write_text("x = 1\n")
+        contract_hash.cache_clear()
+        assert contract_hash() == first
         (tmp_path / "ingest" / "contract" / "testcell.dbc").write_text("VERSION \"2\"\n")
         contract_hash.cache_clear()
         assert contract_hash() != first
