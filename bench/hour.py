@@ -20,7 +20,8 @@ that process with its prestarted worker processes) and of the totals;
 
 Goals (``judge``, lower is better): run / python-mcap floor <= 1.0, run / decompression floor <= 2.0, main PSS
 <= 600 MiB, tree PSS <= 1024 MiB (the largest of both lengths), growth above the baseline <= 5 % (main and tree).
-The figures are kept in ``bench/results/hour.json`` (``hour-rrd-summary.json`` and so on for another ``--rrd``); the exit status is 1 when a goal is missed.
+The figures are kept in ``bench/results/hour.json`` (``hour-rrd-summary.json`` and so on for another ``--rrd``,
+or ``--name``); the exit status is 1 when a goal is missed.
 
     .venv/bin/python bench/hour.py [--small | --base-s S] [--growth 4] [--rrd full|summary|none] [--name NAME]
 

@@ -117,7 +117,7 @@ def joined(d: Path, result: str, stem: str) -> pl.DataFrame:
 
 def mass_errors(frames: list[pl.DataFrame]) -> dict:
     """Median |mass_kg / truth - 1| over the valid cycles, overall and per cylinder, and the median signed error."""
-    v = pl.concat([f.filter(pl.col("valid") & pl.col("mass_u_kg").is_finite()) for f in frames], how="diagonal_relaxed").with_columns((pl.col("mass_kg") / pl.col("mass_true_kg") - 1.0).alias("e"))
+    v = pl.concat([f.filter(pl.col("valid")) for f in frames], how="diagonal_relaxed").with_columns((pl.col("mass_kg") / pl.col("mass_true_kg") - 1.0).alias("e"))
     per = v.group_by("cylinder").agg(pl.col("e").abs().median().alias("abs"), pl.col("e").median().alias("signed"),
                                      pl.len().alias("n")).sort("cylinder")
     return {"cycles": v.height, "median_abs_err": v["e"].abs().median(), "median_err": v["e"].median(),

@@ -37,9 +37,8 @@ import numpy as np  # noqa: E402
 from exhaust_truth import estimator_series, exhaust_truth, exhaust_truth_wltp  # noqa: E402
 
 from resotherm.stages.physics import exhaust as ex  # noqa: E402
-from resotherm.stages.physics.maps import Map2D  # noqa: E402
-from resotherm.stages.physics.thermal import ThermalConstants, identify, predict, running_rms_K, turbine_inlet_u_K  # noqa: E402
-from resotherm.stages.thermal_model import LOAD_NODES_BAR, SPEED_NODES_RPM, ThermalModelParams  # noqa: E402
+from resotherm.stages.physics.thermal import identify, predict, running_rms_K, turbine_inlet_u_K  # noqa: E402
+from resotherm.stages.thermal_model import LOAD_NODES_BAR, SPEED_NODES_RPM, ThermalModelParams, constants  # noqa: E402
 
 write_result = runpy.run_path(str(HERE / "bench_results.py"))["write_result"]
 
@@ -62,7 +61,7 @@ def installation_bound_K(T_gas, T_wall, tau_s, immersion_m: float) -> np.ndarray
 def one_engine(name: str, seed: int, wltp_s: float) -> dict:
     """Identify on the engine's warm map points and steps, predict its cold-start WLTC: the figures above."""
     engine, truth, windows = exhaust_truth(name, seed=seed)
-    initial = ThermalConstants(Map2D.constant(SPEED_NODES_RPM, LOAD_NODES_BAR, 74.0), 55.0, 0.037, 6.7e-4, 3.1)
+    initial = constants(ThermalModelParams())  # the stage's uncalibrated start
     ident = identify([estimator_series(truth)], [windows], SPEED_NODES_RPM, LOAD_NODES_BAR, initial, stride=10)
     c = ident.constants
     _, tw = exhaust_truth_wltp(name, seed=seed + 100, duration_s=wltp_s)
