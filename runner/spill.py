@@ -92,7 +92,8 @@ class ArrowFile:
         # one Arrow table of the stretches' record batches, the rows gathered there, one conversion to polars
         first_row = np.repeat(np.cumsum([0] + [h.num_rows for h in held[:-1]]) - self._offsets[batch[runs]],
                               np.diff(np.concatenate([runs, [rows.size]])))
-        return pl.from_arrow(pa.Table.from_batches(held, schema=held[0].schema).take(rows + first_row))
+        index = _flat_array(rows + first_row)  # an Arrow index: numpy's would go through pa.array (pandas)
+        return pl.from_arrow(pa.Table.from_batches(held, schema=held[0].schema).take(index))
 
 
 class TableParts:
@@ -135,11 +136,22 @@ def open_arrow(path: Path) -> pl.DataFrame:
     return pl.from_arrow(table, rechunk=False)
 
 
+def _flat_array(values: np.ndarray) -> pa.Array:
+    """A 1-D numeric array as Arrow, zero-copy from its buffer: ``pa.array`` would give the same, but
+    its first call imports pandas (installed with asammdf), 0.4-2 s of the main process's start on 2 cores."""
+    values = np.ascontiguousarray(values)
+    if values.dtype.kind not in "iuf":
+        return pa.array(values)
+    return pa.Array.from_buffers(pa.from_numpy_dtype(values.dtype), len(values), [None, pa.py_buffer(values)])
+
+
 def _arrow_column(values: np.ndarray) -> pa.Array:
     values = np.ascontiguousarray(values)
-    if values.ndim == 2:  # polars' export also takes a width of 0 (a stage with nothing per cycle), pyarrow's does not
-        return pl.Series(values).to_arrow()
-    return pa.array(values)
+    if values.ndim == 2 and values.shape[1] > 0 and values.dtype.kind in "iuf":
+        return pa.FixedSizeListArray.from_arrays(_flat_array(values.reshape(-1)), values.shape[1])
+    if values.ndim == 2 or values.dtype.kind == "b":  # polars' export also takes a width of 0 (a stage with nothing
+        return pl.Series(values).to_arrow()           # per cycle), pyarrow's does not; and packs bools to bits
+    return _flat_array(values)
 
 
 class Spill:
@@ -225,7 +237,7 @@ def _conform(column: pa.Array, to: pa.DataType) -> pa.Array:
     if not pa.types.is_fixed_size_list(to):
         return column.cast(to)
     width = column.type.list_size
-    values = column.flatten().to_numpy(zero_copy_only=False).reshape(len(column), width)
+    values = pl.from_arrow(column.flatten()).to_numpy().reshape(len(column), width)  # polars: no pandas import
     values = np.pad(values.astype(to.value_type.to_pandas_dtype()), ((0, 0), (0, to.list_size - width)),
                     constant_values=np.nan)
-    return pa.FixedSizeListArray.from_arrays(pa.array(values.ravel(), type=to.value_type), to.list_size)
+    return pa.FixedSizeListArray.from_arrays(_flat_array(values.ravel()), to.list_size)

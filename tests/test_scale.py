@@ -161,6 +161,42 @@ def test_a_spilled_table_gives_the_rows_asked_for_in_their_order(tmp_path):
         assert_frame_equal(table.take(np.array(rows, dtype=np.int64)), whole[rows], check_exact=True)
 
 
+def test_spilled_columns_are_pyarrows_conversion_without_importing_pandas(tmp_path):
+    """Every kind a stage gives per cycle (integers, floats of both widths with NaN, bools, a non-contiguous slice,
+    per-cycle arrays, a width of 0) is spilled as ``pa.array`` / polars convert it, type and values; and spilling,
+    joining parts of two widths among them, does not import pandas (``pa.array`` does on its first call: seconds of a 2-core run's start)."""
+    code = textwrap.dedent(f"""
+        import sys
+        import numpy as np
+        from resotherm.runner.spill import Spill
+        rng = np.random.default_rng(5)
+        f = rng.normal(size=(6, 4)); f[1, 2] = np.nan
+        columns = {{"i8": np.arange(6, dtype=np.int8), "u64": np.arange(6, dtype=np.uint64), "i64": rng.integers(-9, 9, 6),
+                   "f32": f[:, 0].astype(np.float32), "f64": f[:, 2], "strided": f[:, 1], "ok": f[:, 3] > 0,
+                   "arr": f, "arr32": f.astype(np.float32), "iarr": rng.integers(0, 5, (6, 3)), "barr": f > 0,
+                   "none": np.zeros((6, 0))}}
+        spill = Spill({str(tmp_path / "stage")!r})
+        spill.append(columns)
+        frame = spill.close().frame()
+        widths = Spill({str(tmp_path / "widths")!r})  # parts of two widths, joined and padded
+        for w in (3, 5):
+            widths.append({{"q": rng.integers(0, 5, 4) if w == 3 else rng.random(4), "spec": rng.random((4, w))}})
+        assert widths.close().frame()["spec"].to_numpy().shape == (8, 5)
+        assert "pandas" not in sys.modules, "the spill imported pandas"
+        import polars as pl
+        import pyarrow as pa
+        for name, v in columns.items():
+            want = pl.Series(v).to_arrow() if v.ndim == 2 or v.dtype == bool else pa.array(v)
+            got = frame[name].to_arrow()
+            assert got.type == want.type, (name, got.type, want.type)
+            assert np.array_equal(np.asarray(got.to_pylist(), dtype=float), np.asarray(want.to_pylist(), dtype=float),
+                                  equal_nan=True), name
+        print("ok")
+    """)
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0 and done.stdout.strip() == "ok", done.stderr
+
+
 def test_a_spill_of_several_widths_is_one_padded_file_on_disk(tmp_path):
     """A per-cycle array whose width changes between batches (the spectrogram's slices follow the speed) starts a
     new part; closing joins the parts into one memory-mapped file, the narrower arrays padded with NaN (integers
