@@ -13,7 +13,7 @@ import json
 import multiprocessing
 import os
 import time
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Callable, Iterable
@@ -26,7 +26,7 @@ from resotherm.reports.atomic import write_atomic
 from . import catalog
 from .execute import RecordingResult, RunOptions, run_recording
 from .outputs import safe_stem
-from .parallel import numpy_friendly_allocator
+from .parallel import close_idle, numpy_friendly_allocator
 from .pipeline import Pipeline
 
 EXECUTORS = ("local", "process", "dask")
@@ -80,8 +80,11 @@ def run_batch(pipeline: Pipeline, recordings: list[Path], out_root: Path, opt: R
             on_result(res)
 
     if executor == "local" or len(recordings) <= 1 and executor != "dask":
-        for r in recordings:
-            done(run_recording(pipeline, r, out_root, opt))
+        try:  # one recording after the other: each but the last leaves its cycle workers to the next
+            for i, r in enumerate(recordings):
+                done(run_recording(pipeline, r, out_root, replace(opt, keep_workers=i < len(recordings) - 1)))
+        finally:
+            close_idle()
     elif executor == "process":
         # spawn, not fork: a fork of a process whose polars / BLAS thread pools already run can deadlock
         with cf.ProcessPoolExecutor(max_workers=max(1, jobs), mp_context=multiprocessing.get_context("spawn")) as pool:

@@ -65,6 +65,7 @@ class RunOptions:
     batch_cycles: int = 4096
     cycle_workers: int = 0  # worker processes for the cycle stages (0: in this process)
     parallel_min_bytes: int = 64 << 20  # smaller recordings are not worth starting workers for
+    keep_workers: bool = False  # another recording follows: the cycle workers stay for it (run_batch sets it)
     progress: Callable[[str, str], None] | None = field(default=None, repr=False)  # (recording, message)
 
 
@@ -297,7 +298,7 @@ def _cycle_pool(pipeline, path: Path, opt: RunOptions, previous: dict | None) ->
     tasks = _cycle_tasks(pipeline, [n for n, st in pipeline.stages.items() if st.spec.kind == "cycle"])
     if not tasks or not _workers(opt, path, tasks) or _pass_cached(pipeline, previous, opt):
         return None
-    return CyclePool(opt.cycle_workers)
+    return CyclePool.get(opt.cycle_workers)
 
 
 def _pass_cached(pipeline, previous: dict | None, opt: RunOptions) -> bool:
@@ -581,7 +582,7 @@ def _read_recording(run: _Run, missing: list[str]) -> None:
                 t_stage[name] += seconds[name]
     finally:
         if pool is not None:
-            pool.close()  # the workers' memory is not needed beyond the pass
+            pool.close(keep=opt.keep_workers)  # the workers' memory is not needed beyond the pass, but by a next recording
     if not batches_read and cycle_stages:
         count = rec.message_counts.get(contract.PRESSURE_TOPIC, 0)
         why = "; ".join(p.detail for p in rec.problems if p.channel == contract.PRESSURE_TOPIC)

@@ -62,7 +62,7 @@ class CycleTask:
     inputs: dict[str, str]
 
 
-_ATTACHED: dict[str, shared_memory.SharedMemory] = {}
+_ATTACHED: dict[int, shared_memory.SharedMemory] = {}  # in a worker: slot index -> its mapping
 
 
 def numpy_friendly_allocator() -> None:
@@ -202,7 +202,8 @@ def prestart(workers: int) -> None:
 
 def discard_prestarted() -> None:
     """Stop the workers nobody took at once: they may still be importing, and a cached night should not wait
-    for that."""
+    for that; and close the pool a batch kept for a next recording (:func:`close_idle`)."""
+    close_idle()
     while _PRESTARTED:
         pool, processes = _PRESTARTED.popitem()[1]
         for p in processes:
@@ -217,11 +218,15 @@ def discard_prestarted() -> None:
 atexit.register(discard_prestarted)
 
 
-def _attach(name: str) -> shared_memory.SharedMemory:
-    shm = _ATTACHED.get(name)
-    if shm is None:
+def _attach(index: int, name: str) -> shared_memory.SharedMemory:
+    """Slot ``index`` mapped in this worker. A slot the reader replaced (a larger batch: another recording of a
+    batch, whose pool this is too) is unmapped here, so that its memory goes when the reader unlinks it."""
+    shm = _ATTACHED.get(index)
+    if shm is None or shm.name.lstrip("/") != name.lstrip("/"):
+        if shm is not None:
+            shm.close()
         # spawned workers share the reader's resource tracker: the reader unlinks the slot, the worker only maps it
-        shm = _ATTACHED[name] = shared_memory.SharedMemory(name=name)
+        shm = _ATTACHED[index] = shared_memory.SharedMemory(name=name)
     return shm
 
 
@@ -239,24 +244,41 @@ def run_tasks(tasks: list[CycleTask], batch: PressureBatch, values: dict[str, An
     return outputs, seconds
 
 
-def _compute(slot: str, shape: tuple[int, int], meta: dict, tasks: list[CycleTask],
+def _compute(index: int, slot: str, shape: tuple[int, int], meta: dict, tasks: list[CycleTask],
              values: dict[str, Any]) -> tuple[dict[str, dict], dict[str, float]]:
-    samples = np.ndarray(shape, dtype="<f4", buffer=_attach(slot).buf)
+    samples = np.ndarray(shape, dtype="<f4", buffer=_attach(index, slot).buf)
     samples.flags.writeable = False
     outputs, seconds = run_tasks(tasks, PressureBatch(samples=samples, **meta), values)
     # nothing sent back may point into the slot: it is reused once this returns
     return {name: {k: np.array(v, copy=True) for k, v in out.items()} for name, out in outputs.items()}, seconds
 
 
+_IDLE: dict[int, "CyclePool"] = {}  # workers -> the pool a finished recording left for the next one of its batch
+
+
+def close_idle() -> None:
+    """Close the pool kept for a next recording (its workers and slots): the batch is over."""
+    while _IDLE:
+        _IDLE.popitem()[1]._shutdown()
+
+
 class CyclePool:
     """``workers`` processes running the cycle stages on each batch of :meth:`map`, results in input order. The
-    workers start at once (they take a second or two to import), or were started by :func:`prestart`."""
+    workers start at once (they take a second or two to import), or were started by :func:`prestart`; or the whole
+    pool is the one the previous recording of a batch kept (:meth:`get`, :meth:`close` with ``keep``)."""
 
     def __init__(self, workers: int):
         self.workers = workers
         resource_tracker.ensure_running()  # before the workers start, so that they share it
         self.pool = _PRESTARTED.pop(workers, (None,))[0] or _executor(workers)
         self.slots: list[shared_memory.SharedMemory] = []
+        self._finished = False  # the last map ran to its end: nothing in flight, no worker lost
+
+    @classmethod
+    def get(cls, workers: int) -> "CyclePool":
+        """The pool the previous recording kept, workers and slots (nothing to spawn, import or map again: a
+        second or two of CPU per worker and recording on a night of many), else a new one."""
+        return _IDLE.pop(workers, None) or cls(workers)
 
     def map(self, tasks: list[CycleTask], batches: Iterator[PressureBatch],
             values: dict[str, Any]) -> Iterator[tuple[dict, dict[str, float]]]:
@@ -264,6 +286,7 @@ class CyclePool:
         a slot is free; when every slot is in flight this process computes it itself (with ``values``), so the
         reader and the workers share the cores whichever is the slower. At most 8 results per worker wait for an
         older one. What the tasks read besides the batch is taken from ``values`` when the first batch comes."""
+        self._finished = False
         free = deque(range(SLOTS_PER_WORKER * self.workers))
         queue: deque[tuple[int | None, Any]] = deque()  # (slot, future) or (None, result), in read order
         shared = None
@@ -276,7 +299,7 @@ class CyclePool:
                 np.ndarray(batch.samples.shape, dtype="<f4", buffer=shm.buf)[...] = batch.samples
                 meta = {f: getattr(batch, f) for f in ("cylinder", "start_angle_deg", "resolution_deg", "cycle",
                                                       "log_time_ns", "duration_s", "pegged")}
-                queue.append((slot, self.pool.submit(_compute, shm.name, batch.samples.shape, meta, tasks, shared)))
+                queue.append((slot, self.pool.submit(_compute, slot, shm.name, batch.samples.shape, meta, tasks, shared)))
             else:
                 queue.append((None, run_tasks(tasks, batch, values)))
             del batch  # the samples are in the slot: nothing queued holds a batch
@@ -284,6 +307,7 @@ class CyclePool:
                 yield self._pop(queue, free)
         while queue:
             yield self._pop(queue, free)
+        self._finished = True
 
     @staticmethod
     def _pop(queue: deque, free: deque):
@@ -305,9 +329,21 @@ class CyclePool:
                                                                  size=max(nbytes, 1 << 20))
         return shm
 
-    def close(self) -> None:
-        """Stop the workers and free the slots (again: nothing)."""
+    def close(self, keep: bool = False) -> None:
+        """Stop the workers and free the slots (again: nothing). With ``keep`` (another recording of the batch comes)
+        a pool whose last map ran to its end is kept whole for :meth:`get` instead; :func:`close_idle` closes it."""
+        if _IDLE.get(self.workers) is self:
+            return  # kept already: the caller's own close at the end of the recording
+        if keep and self._finished and self.workers not in _IDLE and self.pool is not None:
+            _IDLE[self.workers] = self
+            return
+        self._shutdown()
+
+    def _shutdown(self) -> None:
+        if self.pool is None:
+            return
         self.pool.shutdown(wait=True, cancel_futures=True)
+        self.pool = None
         for shm in self.slots:
             if shm is not None:
                 shm.close()

@@ -134,6 +134,41 @@ def test_worker_processes_give_the_results_of_one_process(tmp_path):
     assert manifest["stages"]["resonance"]["wall_s"] > 0  # the workers' stage times come back
 
 
+def test_a_batch_spawns_its_cycle_workers_once_and_stops_them_at_its_end(tmp_path, monkeypatch):
+    """Three recordings one after the other: the first's pool (workers and slots) is kept for the second and the
+    third, which give the same tables as in this process; the last closes it: no worker and no slot is left."""
+    import multiprocessing
+    import os
+    import shutil
+
+    from resotherm.runner import execute, parallel
+    from resotherm.runner.batch import run_batch
+
+    made = []
+
+    class Watched(execute.CyclePool):
+        def __init__(self, workers):
+            made.append(self)
+            super().__init__(workers)
+
+    monkeypatch.setattr(execute, "CyclePool", Watched)
+    files = []
+    for name in ("a", "b", "c"):
+        files.append(tmp_path / f"{name}.mcap")
+        shutil.copyfile(STEADY, files[-1])
+    opt = RunOptions(cache_root=None, cycle_workers=1, parallel_min_bytes=0)
+    summary = run_batch(load(ROOT / "pipeline.yaml"), files, tmp_path / "out", opt)
+    assert summary["counts"]["ok"] == 3 and len(made) == 1  # one pool for the three
+    assert not parallel._IDLE and made[0].pool is None and not multiprocessing.active_children()
+    shm = Path(parallel.SHM_DIR)
+    assert not shm.is_dir() or not list(shm.glob(f"{parallel.SEGMENT_PREFIX}{os.getpid()}_*"))  # no slot left
+    here = _run(tmp_path, "here", STEADY, cycle_workers=0)
+    for stem in ("a", "c"):
+        for name in TABLES:
+            assert_frame_equal(pl.read_parquet(tmp_path / "out" / stem / name), pl.read_parquet(here / name),
+                               check_exact=True)
+
+
 def test_a_cycle_stage_with_nothing_per_cycle_is_spilled(tmp_path):
     """A trace window too narrow for one spectrogram slice gives width-0 columns: the run still completes."""
     pipe = load(ROOT / "pipeline.yaml").with_overrides({"trace_blocks": {"window_deg": [90.0, 91.0]}})
