@@ -11,10 +11,10 @@ traces and no export; wall time and the CPU time of the whole process tree (user
 
 The recording is ``bench/out/hour/wltp-150s.mcap`` (``bench/hour.py --base-s 150`` makes it) unless ``--recording``
 names another; it must be above ``RunOptions.parallel_min_bytes`` (64 MiB) for the cycle workers to start. Kept in
-``bench/results/night.json``; nothing is judged (there is no goal for this figure in the issue beyond the
+``bench/results/night.json`` (or ``--name``); nothing is judged (there is no goal for this figure in the issue beyond the
 ratios of ``bench/hour.py``).
 
-    .venv/bin/python bench/night.py [--count 4] [--repeat 2] [--recording PATH]
+    .venv/bin/python bench/night.py [--count 4] [--repeat 2] [--recording PATH] [--name NAME]
 """
 
 from __future__ import annotations
@@ -57,6 +57,7 @@ def main() -> None:
     parser.add_argument("--count", type=int, default=4, help="recordings in the night")
     parser.add_argument("--repeat", type=int, default=2, help="runs of each, alternated; the best is kept")
     parser.add_argument("--recording", type=Path, default=HERE / "out" / "hour" / "wltp-150s.mcap")
+    parser.add_argument("--name", default="night", help="the kept result's name (bench/results/NAME.json)")
     args = parser.parse_args()
     if not args.recording.is_file():
         raise SystemExit(f"{args.recording}: not found (bench/hour.py --base-s 150 --growth 1 makes it)")
@@ -87,7 +88,7 @@ def main() -> None:
           f"{figures['night_per_recording_wall_s']:.1f} s wall, {figures['night_per_recording_cpu_s']:.1f} s CPU; "
           f"against {n} single runs {figures['night_over_single_runs_wall']:.2f} x wall, "
           f"{figures['night_over_single_runs_cpu']:.2f} x CPU")
-    print(f"wrote {write_result('night', figures)}")
+    print(f"wrote {write_result(args.name, figures)}")
 
 
 if __name__ == "__main__":
