@@ -5,7 +5,9 @@ worth of a test hour; in one process they add up. Here each pressure batch is co
 shared-memory slot and handed to a pool of worker processes, which run the cycle stages on it and
 send back the per-cycle columns (a few kB per block); the batches come back in the order they were
 read, so the spilled tables are the same as a serial pass, row for row. A bounded ring of slots
-bounds the memory: when every slot is in flight the reader computes the batch itself.
+bounds the memory: when every slot is in flight the reader waits for the oldest. It never computes a batch
+itself, so it never imports what only the cycle stages need (``scipy.signal``: a second of CPU); with two workers
+and the reader on two cores, the kernel shares the cores among the three whichever is the slower.
 
 A run killed outright (SIGKILL, the OOM killer, a scheduler's timeout) leaves nothing behind: each
 worker asks the kernel for a signal when its parent dies (Linux ``PR_SET_PDEATHSIG``) and watches
@@ -36,9 +38,9 @@ from resotherm.ingest.recording import PressureBatch
 
 STAGE_ERRORS = (ValueError, KeyError, TypeError, ArithmeticError)  # a stage's failure on bad data, not a bug
 # Shared-memory slots per worker. The batches of all cylinders fill up together, so they come in bursts of one per
-# cylinder; with too few slots the reader computes part of each burst itself and the workers then run dry while it
-# reads on. Measured on a test hour (batches of 7.4 MB, 2 workers): 2 slots per worker 39.3-40.1 s, 4: 34.0-35.1 s,
-# 8: 32.9-33.3 s, for at most 118 MB of slots.
+# cylinder; with too few slots the reader waits in each burst and the workers then run dry while it reads on.
+# Measured on a test hour (batches of 7.4 MB, 2 workers, when the reader computed a batch itself where it now waits):
+# 2 slots per worker 39.3-40.1 s, 4: 34.0-35.1 s, 8: 32.9-33.3 s, for at most 118 MB of slots.
 SLOTS_PER_WORKER = 8
 
 
@@ -283,27 +285,25 @@ class CyclePool:
     def map(self, tasks: list[CycleTask], batches: Iterator[PressureBatch],
             values: dict[str, Any]) -> Iterator[tuple[dict, dict[str, float]]]:
         """({stage: columns}, {stage: seconds}) of ``tasks`` for every batch, in order. A batch goes to a worker when
-        a slot is free; when every slot is in flight this process computes it itself (with ``values``), so the
-        reader and the workers share the cores whichever is the slower. At most 8 results per worker wait for an
-        older one. What the tasks read besides the batch is taken from ``values`` when the first batch comes."""
+        a slot is free; when every slot is in flight the oldest batch's result is waited for (and given) first. What
+        the tasks read besides the batch is taken from ``values`` when the first batch comes."""
         self._finished = False
         free = deque(range(SLOTS_PER_WORKER * self.workers))
-        queue: deque[tuple[int | None, Any]] = deque()  # (slot, future) or (None, result), in read order
+        queue: deque[tuple[int, cf.Future]] = deque()  # (slot, future), in read order
         shared = None
         for batch in batches:
             if shared is None:
                 shared = {ref: values[ref] for t in tasks for ref in t.inputs.values() if ref != "recording.pressure"}
-            if free:
-                slot = free.popleft()
-                shm = self._slot(slot, batch.samples.nbytes)
-                np.ndarray(batch.samples.shape, dtype="<f4", buffer=shm.buf)[...] = batch.samples
-                meta = {f: getattr(batch, f) for f in ("cylinder", "start_angle_deg", "resolution_deg", "cycle",
-                                                      "log_time_ns", "duration_s", "pegged")}
-                queue.append((slot, self.pool.submit(_compute, slot, shm.name, batch.samples.shape, meta, tasks, shared)))
-            else:
-                queue.append((None, run_tasks(tasks, batch, values)))
+            while not free:  # every slot in flight: the workers have the cores, this process only reads
+                yield self._pop(queue, free)
+            slot = free.popleft()
+            shm = self._slot(slot, batch.samples.nbytes)
+            np.ndarray(batch.samples.shape, dtype="<f4", buffer=shm.buf)[...] = batch.samples
+            meta = {f: getattr(batch, f) for f in ("cylinder", "start_angle_deg", "resolution_deg", "cycle",
+                                                  "log_time_ns", "duration_s", "pegged")}
+            queue.append((slot, self.pool.submit(_compute, slot, shm.name, batch.samples.shape, meta, tasks, shared)))
             del batch  # the samples are in the slot: nothing queued holds a batch
-            while queue and (len(queue) > 8 * self.workers or queue[0][0] is None or queue[0][1].done()):
+            while queue and queue[0][1].done():
                 yield self._pop(queue, free)
         while queue:
             yield self._pop(queue, free)
@@ -312,10 +312,9 @@ class CyclePool:
     @staticmethod
     def _pop(queue: deque, free: deque):
         slot, work = queue.popleft()
-        if slot is None:
-            return work
+        result = work.result()
         free.append(slot)
-        return work.result()
+        return result
 
     def _slot(self, index: int, nbytes: int) -> shared_memory.SharedMemory:
         while len(self.slots) <= index:

@@ -39,7 +39,6 @@ import math
 
 import numpy as np
 from pydantic import Field, field_validator
-from scipy import signal
 
 from .physics import gas
 from .physics.geometry import EngineGeometry, piston_distance_m
@@ -83,14 +82,22 @@ class ResonanceParams(Params):
         return v
 
 
+def _signal():
+    """``scipy.signal``, imported at first use: about 0.8 s of imports (it brings ``scipy.stats``) that the main
+    process of a run whose blocks go to worker processes never needs (the workers import it as they start)."""
+    from scipy import signal
+
+    return signal
+
+
 @functools.lru_cache(maxsize=512)
 def _highpass_sos(order: int, wn: float) -> np.ndarray:
-    return signal.butter(order, wn, btype="highpass", output="sos")
+    return _signal().butter(order, wn, btype="highpass", output="sos")
 
 
 @functools.lru_cache(maxsize=512)
 def _notch_ba(w0: float, q: float) -> tuple[np.ndarray, np.ndarray]:
-    return signal.iirnotch(w0, q, fs=2.0)
+    return _signal().iirnotch(w0, q, fs=2.0)
 
 
 @functools.lru_cache(maxsize=512)
@@ -99,7 +106,7 @@ def _cascade(order: int, wn: float, notches: tuple[float, ...], q: float) -> np.
     sections = [_highpass_sos(order, wn)]
     for w0 in notches:
         b, a = _notch_ba(w0, q)
-        sections.append(signal.tf2sos(b, a))
+        sections.append(_signal().tf2sos(b, a))
     return np.concatenate(sections)
 
 
@@ -107,7 +114,7 @@ def _cascade(order: int, wn: float, notches: tuple[float, ...], q: float) -> np.
 def _initial_state(order: int, wn: float, notches: tuple[float, ...], q: float) -> np.ndarray:
     """scipy's ``sosfilt_zi`` of the cascade, (sections, 1, 2): a linear solve per section, half of what a
     ``sosfiltfilt`` call on a few hundred samples costs when it is redone on every call."""
-    zi = signal.sosfilt_zi(_cascade(order, wn, notches, q))
+    zi = _signal().sosfilt_zi(_cascade(order, wn, notches, q))
     return zi.reshape(zi.shape[0], 1, 2)
 
 
@@ -120,8 +127,8 @@ def zero_phase(sos: np.ndarray, zi: np.ndarray, x: np.ndarray) -> np.ndarray:
     if x.shape[-1] <= edge:
         raise ValueError(f"The length of the input vector x must be greater than padlen, which is {edge}.")
     ext = np.concatenate((2 * x[:, :1] - x[:, edge:0:-1], x, 2 * x[:, -1:] - x[:, -2:-(edge + 2):-1]), axis=-1)
-    y, _ = signal.sosfilt(sos, ext, axis=-1, zi=zi * ext[:, :1])
-    y, _ = signal.sosfilt(sos, y[:, ::-1], axis=-1, zi=zi * y[:, -1:])
+    y, _ = _signal().sosfilt(sos, ext, axis=-1, zi=zi * ext[:, :1])
+    y, _ = _signal().sosfilt(sos, y[:, ::-1], axis=-1, zi=zi * y[:, -1:])
     return y[:, ::-1][:, edge:-edge]
 
 
@@ -145,7 +152,7 @@ def background_lines_Hz(x_ref: np.ndarray, fs_Hz: np.ndarray, band_Hz, count: in
     if count == 0 or x_ref.shape[0] == 0:
         return []
     n = x_ref.shape[1]
-    spec = np.abs(np.fft.rfft(x_ref * signal.windows.hann(n, sym=False), axis=1))
+    spec = np.abs(np.fft.rfft(x_ref * _signal().windows.hann(n, sym=False), axis=1))
     f = np.fft.rfftfreq(n, 1.0)[None, :] * fs_Hz[:, None]
     lines: list[float] = []
     in_band = (f >= band_Hz[0]) & (f <= band_Hz[1])
@@ -166,7 +173,7 @@ def background_lines_Hz(x_ref: np.ndarray, fs_Hz: np.ndarray, band_Hz, count: in
 
 def stft_slices(x: np.ndarray, slice_samples: int, hop: int):
     """|STFT| of each row over slices that lie wholly inside it: (rows, freqs, slices), and the slice centres."""
-    sft = signal.ShortTimeFFT(signal.windows.hann(slice_samples, sym=False), hop, fs=1.0)
+    sft = _signal().ShortTimeFFT(_signal().windows.hann(slice_samples, sym=False), hop, fs=1.0)
     n = x.shape[-1]
     p0, p1 = sft.lower_border_end[1], sft.upper_border_begin(n)[1]
     if p1 <= p0:

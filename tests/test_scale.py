@@ -169,6 +169,27 @@ def test_a_batch_spawns_its_cycle_workers_once_and_stops_them_at_its_end(tmp_pat
                                check_exact=True)
 
 
+def test_the_reader_of_a_run_with_workers_never_imports_scipy_signal(tmp_path):
+    """With cycle workers the reading process leaves every batch to them (it waits for a slot when all are in
+    flight), so it never imports what only the cycle stages need: ``scipy.signal`` is a second of its CPU."""
+    code = textwrap.dedent(f"""
+        import sys
+        from pathlib import Path
+        from resotherm.runner.execute import RunOptions, run_recording
+        from resotherm.runner import parallel
+        from resotherm.runner.pipeline import load
+        parallel.SLOTS_PER_WORKER = 1  # one slot: every batch after the first finds it in flight
+        opt = RunOptions(cache_root=None, cycle_workers=1, parallel_min_bytes=0)
+        result = run_recording(load(Path({str(ROOT / "pipeline.yaml")!r})), {str(STEADY)!r}, {str(tmp_path / "out")!r}, opt)
+        assert result.status == "ok", result.reason
+        assert result.timings_s["resonance"] > 0
+        print("scipy.signal" in sys.modules)
+    """)
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "False", "the reading process imported scipy.signal"
+
+
 def test_a_cycle_stage_with_nothing_per_cycle_is_spilled(tmp_path):
     """A trace window too narrow for one spectrogram slice gives width-0 columns: the run still completes."""
     pipe = load(ROOT / "pipeline.yaml").with_overrides({"trace_blocks": {"window_deg": [90.0, 91.0]}})
