@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import atexit
 import concurrent.futures as cf
+import importlib
 import multiprocessing
 import os
 import secrets
@@ -29,7 +30,7 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass
-from multiprocessing import resource_tracker, shared_memory
+from multiprocessing import forkserver, resource_tracker, shared_memory
 from typing import Any, Iterator
 
 import numpy as np
@@ -138,11 +139,17 @@ def _parent_died(parent: int) -> None:
 
 
 def _watch_parent(parent: int) -> None:
-    """End this worker when its parent dies: a parent-death signal (Linux), and a thread that notices the parent
-    pid change (any system, and a parent-death signal is sent when the parent's *thread* ends, not only the
-    process: the handler checks the pid)."""
+    """End this worker when the run (``parent``) dies: a parent-death signal (Linux), and a thread that notices
+    the parent pid change (any system, and a parent-death signal is sent when the parent's *thread* ends, not only
+    the process: the handler checks). The worker's own parent is the run, or the fork server the run started,
+    which ends with the run."""
+    ppid = os.getppid()
+
+    def orphaned() -> bool:
+        return os.getppid() != ppid or not _alive(parent)
+
     def on_signal(signum, frame):
-        if os.getppid() != parent:
+        if orphaned():
             _parent_died(parent)
 
     signal.signal(_PARENT_GONE, on_signal)
@@ -154,25 +161,41 @@ def _watch_parent(parent: int) -> None:
             ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, int(_PARENT_GONE), 0, 0, 0)
         except (OSError, AttributeError):
             pass
-    if os.getppid() != parent:  # died before the signal was asked for
+    if orphaned():  # died before the signal was asked for
         _parent_died(parent)
 
     def watch() -> None:
         while True:
             time.sleep(0.5)
-            if os.getppid() != parent:
+            if orphaned():
                 _parent_died(parent)
 
     threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+
+
+# what a worker imports before work comes (the cycle stages spend their import time on scipy.signal): in the fork
+# server once, where there is one, and the workers forked from it share the pages
+WORKER_IMPORTS = ("scipy.signal", "resotherm.stages.registry", "resotherm.runner.parallel")
+
+
+def _context() -> multiprocessing.context.BaseContext:
+    """How workers start: forked from a fork server that imported :data:`WORKER_IMPORTS` once (Linux, macOS), so
+    that a worker costs no second or two of imports of its own; else spawned. Never forked from the run itself:
+    a fork of a process whose polars threads already run can deadlock (the fork server is a fresh process that
+    imports polars but never runs it)."""
+    if "forkserver" in multiprocessing.get_all_start_methods():
+        ctx = multiprocessing.get_context("forkserver")
+        ctx.set_forkserver_preload(list(WORKER_IMPORTS))
+        return ctx
+    return multiprocessing.get_context("spawn")
 
 
 def _init(parent: int | None = None) -> None:
     if parent is not None:
         _watch_parent(parent)
     numpy_friendly_allocator()
-    import scipy.signal  # noqa: F401  what the cycle stages spend their import time on, done before work comes
-
-    import resotherm.stages.registry  # noqa: F401
+    for name in WORKER_IMPORTS:  # nothing to do when forked from the fork server
+        importlib.import_module(name)
 
 
 def _started() -> None:
@@ -181,8 +204,8 @@ def _started() -> None:
 
 
 def _executor(workers: int) -> cf.ProcessPoolExecutor:
-    pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
-                                  initializer=_init, initargs=(os.getpid(),))
+    pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=_context(), initializer=_init,
+                                  initargs=(os.getpid(),))
     for _ in range(workers):  # the executor spawns a worker per submission until it has them all
         pool.submit(_started)
     return pool
@@ -192,11 +215,17 @@ _PRESTARTED: dict[int, tuple[cf.ProcessPoolExecutor, list]] = {}  # workers -> (
 
 
 def prestart(workers: int) -> None:
-    """Start ``workers`` worker processes now, for the next :class:`CyclePool` of that size to take: spawning and
-    importing takes a worker a second or two, which then overlaps the caller's own start (loading the pipeline).
-    Workers nobody takes are stopped by :func:`discard_prestarted` (or at exit)."""
-    if workers > 0 and workers not in _PRESTARTED:
-        resource_tracker.ensure_running()  # before the workers start, so that they share it
+    """Get the workers' imports going now, overlapping the caller's own start (loading the pipeline): the fork
+    server starts and imports (the workers are forked from it when the first :class:`CyclePool` maps); without
+    one, ``workers`` worker processes are spawned for the next pool of that size to take. Workers nobody takes
+    are stopped by :func:`discard_prestarted` (or at exit); the fork server ends with this process."""
+    if workers <= 0:
+        return
+    resource_tracker.ensure_running()  # before the workers start, so that they share it
+    if _context().get_start_method() == "forkserver":
+        forkserver.ensure_running()  # returns at once: the server imports on its own
+        return
+    if workers not in _PRESTARTED:
         before = set(multiprocessing.active_children())
         pool = _executor(workers)  # its processes start in the submissions
         _PRESTARTED[workers] = pool, [p for p in multiprocessing.active_children() if p not in before]
@@ -271,8 +300,10 @@ class CyclePool:
 
     def __init__(self, workers: int):
         self.workers = workers
-        resource_tracker.ensure_running()  # before the workers start, so that they share it
-        self.pool = _PRESTARTED.pop(workers, (None,))[0] or _executor(workers)
+        prestart(workers)  # the fork server's imports begin (nothing when it runs), or the workers are spawned
+        # the executor: from prestart, else made at the first batch (forking waits for the fork server's imports)
+        self.pool: cf.ProcessPoolExecutor | None = _PRESTARTED.pop(workers, (None,))[0]
+        self._closed = False
         self.slots: list[shared_memory.SharedMemory] = []
         self._finished = False  # the last map ran to its end: nothing in flight, no worker lost
 
@@ -297,6 +328,8 @@ class CyclePool:
             while not free:  # every slot in flight: the workers have the cores, this process only reads
                 yield self._pop(queue, free)
             slot = free.popleft()
+            if self.pool is None:
+                self.pool = _executor(self.workers)
             shm = self._slot(slot, batch.samples.nbytes)
             np.ndarray(batch.samples.shape, dtype="<f4", buffer=shm.buf)[...] = batch.samples
             meta = {f: getattr(batch, f) for f in ("cylinder", "start_angle_deg", "resolution_deg", "cycle",
@@ -333,15 +366,17 @@ class CyclePool:
         a pool whose last map ran to its end is kept whole for :meth:`get` instead; :func:`close_idle` closes it."""
         if _IDLE.get(self.workers) is self:
             return  # kept already: the caller's own close at the end of the recording
-        if keep and self._finished and self.workers not in _IDLE and self.pool is not None:
+        if keep and self._finished and self.workers not in _IDLE and not self._closed:
             _IDLE[self.workers] = self
             return
         self._shutdown()
 
     def _shutdown(self) -> None:
-        if self.pool is None:
+        if self._closed:
             return
-        self.pool.shutdown(wait=True, cancel_futures=True)
+        self._closed = True
+        if self.pool is not None:
+            self.pool.shutdown(wait=True, cancel_futures=True)
         self.pool = None
         for shm in self.slots:
             if shm is not None:

@@ -117,16 +117,23 @@ def test_a_real_dask_cluster_gives_the_in_process_results_bit_for_bit(tmp_path):
 
 
 def _children(pid: int) -> set[int]:
-    """The processes whose parent is ``pid`` (Linux /proc)."""
-    found = set()
+    """The processes descended from ``pid`` (Linux /proc): its children and theirs (workers forked from a fork
+    server are the server's children)."""
+    parents = {}
     for entry in Path("/proc").iterdir():
         if entry.name.isdigit():
             try:
                 stat = (entry / "stat").read_text()
             except OSError:
                 continue
-            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
-                found.add(int(entry.name))
+            parents[int(entry.name)] = int(stat.rsplit(")", 1)[1].split()[1])
+    found, todo = set(), [pid]
+    while todo:
+        parent = todo.pop()
+        for child, p in parents.items():
+            if p == parent and child not in found:
+                found.add(child)
+                todo.append(child)
     return found
 
 
@@ -155,7 +162,7 @@ def test_sigkill_of_the_main_process_leaves_no_worker_and_no_shared_memory(mediu
             assert time.monotonic() < end, "no shared-memory slot appeared"
             time.sleep(0.05)
         children = _children(proc.pid)
-        assert len(children) >= 2, children  # the workers (and the resource tracker)
+        assert len(children) >= 3, children  # the two workers (and the resource tracker, the fork server)
     finally:
         proc.send_signal(signal.SIGKILL)
         proc.wait()

@@ -337,9 +337,14 @@ def test_a_recording_without_one_usable_block_fails_saying_so(tmp_path):
     assert "/indicating/pressure" in result.reason and "no usable pressure block" in result.reason, result.reason
 
 
-def test_prestarted_workers_are_taken_by_the_next_pool_or_stopped_at_once():
+def test_prestarted_workers_are_taken_by_the_next_pool_or_stopped_at_once(monkeypatch):
+    """Where workers are spawned, prestart spawns them at once for the next pool to take, and discard stops the
+    ones nobody took at once."""
+    import multiprocessing
+
     from resotherm.runner import parallel
 
+    monkeypatch.setattr(parallel, "_context", lambda: multiprocessing.get_context("spawn"))
     parallel.prestart(1)
     executor, processes = parallel._PRESTARTED[1]
     assert len(processes) == 1 and processes[0].is_alive()  # spawned at once, before any pool asks
@@ -350,6 +355,30 @@ def test_prestarted_workers_are_taken_by_the_next_pool_or_stopped_at_once():
     _, processes = parallel._PRESTARTED[1]
     parallel.discard_prestarted()  # nobody took them: stopped, even while they may still be importing
     assert not parallel._PRESTARTED and not any(p.is_alive() for p in processes)
+
+
+@pytest.mark.skipif("forkserver" not in __import__("multiprocessing").get_all_start_methods(), reason="no fork server")
+def test_workers_fork_from_a_server_that_imported_once():
+    """Where there is a fork server, the workers are forked from it when the first batch comes: their parent is the
+    server, and a worker has used well under the second of CPU that importing the stages costs when its first
+    batch arrives (a spawned worker imports them itself); each batch comes back in order."""
+    import os
+
+    import toy_stages
+
+    from resotherm.ingest.recording import Recording
+    from resotherm.runner import parallel
+
+    pool = parallel.CyclePool(2)
+    assert pool.pool is None and not parallel._PRESTARTED  # nothing spawned: forked at the first batch
+    batches = list(Recording(STEADY).stream())
+    tasks = [parallel.CycleTask("probe", toy_stages.worker_probe, None, {"batch": "recording.pressure"})]
+    got = [out["probe"] for out, _ in pool.map(tasks, iter(batches), {})]
+    pool.close()
+    assert [int(g["n"][0]) for g in got] == [len(b) for b in batches]
+    parents = {int(g["parent"][0]) for g in got}
+    assert len(parents) == 1 and os.getpid() not in parents  # the fork server
+    assert min(float(g["cpu_s"][0]) for g in got) < 0.5, [float(g["cpu_s"][0]) for g in got]
 
 
 def test_no_worker_processes_start_when_the_pass_comes_from_the_cache(tmp_path, monkeypatch):

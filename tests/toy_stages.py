@@ -40,3 +40,11 @@ def toy_double(total: pl.DataFrame, params: NoParams) -> dict:
 @stage("toy_windows", kind="table", params=NoParams, inputs=("automation", "info"), outputs=("windows",), version="1")
 def toy_windows(automation: pl.DataFrame, info: dict, params: NoParams) -> dict:
     return {"windows": automation.with_columns(pl.lit(info["first_log_time_ns"]).alias("origin_ns"))}
+
+
+def worker_probe(batch, params) -> dict:
+    """Run in a cycle worker: its parent's pid and the CPU seconds the worker process has used so far."""
+    import os
+    import time
+
+    return {"parent": np.array([os.getppid()]), "cpu_s": np.array([time.process_time()]), "n": np.array([len(batch)])}
