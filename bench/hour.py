@@ -8,14 +8,15 @@ measured in a fresh process:
 (a) the python-mcap raw read floor (every message read, best of two) and (z) the zstd-decompression floor
 (every chunk decompressed, nothing else, best of two), both as bench/ingest.py measures them;
 (b) the whole ``resotherm run --no-cache`` with every output (``--rrd full`` unless ``--rrd`` says otherwise,
-``--export mdf4``): wall time, the ratios run / (a) and run / (z), its stage timings (batch.json), and once with
-``--cycle-workers 0`` (all in one process) for comparison;
+``--export mdf4``), the fastest of ``--repeat`` (2) runs and the most memory any of them took: wall time, the
+ratios run / (a) and run / (z), its stage timings (batch.json), and once with ``--cycle-workers 0`` (all in one
+process) for comparison;
 (d) peak memory: proportional set size (PSS, ``/proc/<pid>/smaps_rollup``, sampled every 0.2 s) of the main
 process and of the whole process tree (its worker processes too; PSS counts a shared page once over the
 processes sharing it), and the main process's peak RSS;
 (g) the growth for the recording ``--growth`` times as long: peak main and tree PSS of both, and the growth in %
 above the import baseline (the PSS of a process that only imports what ``resotherm run`` imports; for the tree,
-that process with its prestarted worker processes) and of the totals;
+that process with its idle worker processes, started as a run starts them) and of the totals;
 (e) the speed against real time (test duration / run time).
 
 Goals (``judge``, lower is better): run / python-mcap floor <= 1.0, run / decompression floor <= 2.0, main PSS
@@ -24,6 +25,7 @@ The figures are kept in ``bench/results/hour.json`` (``hour-rrd-summary.json`` a
 or ``--name``); the exit status is 1 when a goal is missed.
 
     .venv/bin/python bench/hour.py [--small | --base-s S] [--growth 4] [--rrd full|summary|none] [--name NAME]
+                                   [--repeat 2]
 
 A full hour with its 4 x (four hours) takes well over an hour to simulate and run on 2 cores: ``--growth 1``
 skips the longer recording.
@@ -55,8 +57,9 @@ SAMPLE_S = 0.2
 # what `resotherm run` imports before it reads a recording; the tree's baseline also prestarts its workers
 IMPORTS = "import resotherm.runner.execute, resotherm.cli"
 BASELINE = {"main": f"{IMPORTS}; import time; time.sleep(3)",
-            "tree": f"{IMPORTS}; import os, time; from resotherm.runner.parallel import prestart, discard_prestarted; "
-                    "prestart(os.cpu_count() or 1); time.sleep(8); discard_prestarted()"}
+            "tree": f"{IMPORTS}; import os, time; from resotherm.runner.parallel import CyclePool, prestart; "
+                    "prestart(os.cpu_count() or 1); pool = CyclePool(os.cpu_count() or 1); pool.start(); time.sleep(8); "
+                    "pool.close()"}
 GOALS = {"run_over_floor": 1.0, "run_over_decompress": 2.0, "main_pss_MiB": 600.0, "tree_pss_MiB": 1024.0,
          "growth_pct": 5.0}
 
@@ -157,9 +160,19 @@ def run(path: Path, rrd: str, workers: str = "auto") -> dict:
     return out
 
 
-def measure(path: Path, duration: float, rrd: str, compare: bool) -> dict:
+def best_run(path: Path, rrd: str, repeat: int) -> dict:
+    """The fastest of ``repeat`` runs, as the floors are the fastest of theirs (this machine's times vary by a
+    fifth from one run to the next); its memory is the most any of them took (``*_MiB``)."""
+    runs = [run(path, rrd) for _ in range(max(1, repeat))]
+    best = dict(min(runs, key=lambda r: r["seconds"]))
+    best.update({k: max(r[k] for r in runs) for k in best if k.endswith("_MiB")})
+    best["all_seconds"] = [round(r["seconds"], 3) for r in runs]
+    return best
+
+
+def measure(path: Path, duration: float, rrd: str, compare: bool, repeat: int = 2) -> dict:
     a, z = floor("floor", path), floor("decompress", path)
-    b = run(path, rrd)
+    b = best_run(path, rrd, repeat)
     res = {"recording": path.name, "recording_MB": round(path.stat().st_size / 1e6, 1), "test_s": duration,
            "messages": a["messages"], "chunks": z["chunks"], "uncompressed_MB": round(z["uncompressed_bytes"] / 1e6, 1),
            "floor_s": round(a["seconds"], 3), "floor_all_s": a["all_seconds"],
@@ -184,7 +197,8 @@ def _say(tag: str, r: dict) -> None:
     print(f"{tag}(a) python-mcap read floor (every message, best of 2 fresh processes): {r['floor_s']:.2f} s "
           f"({r['floor_process_s']:.2f} s with the process's start)")
     print(f"{tag}(z) decompression floor (every chunk, best of 2): {r['decompress_s']:.2f} s")
-    mode = (f"{b['processes'] - 1} child processes (workers, resource tracker)" if b["processes"] > 1
+    mode = (f"{b['processes'] - 1} descendant processes (workers, fork server, resource tracker)"
+            if b["processes"] > 1
             else "no worker processes")
     print(f"{tag}(b) resotherm run --no-cache, every output: {b['seconds']:.1f} s ({mode}; {b['run_seconds']:.1f} s in the "
           f"run itself, {b['outputs_MB']:.0f} MB written)" + (
@@ -209,6 +223,8 @@ def main() -> None:
     parser.add_argument("--growth", type=int, default=4, help="also a recording this many times as long (1: none)")
     parser.add_argument("--rrd", default="full", choices=("full", "summary", "none"), help="traces.rrd of the run")
     parser.add_argument("--name", default=None, help="the kept result's name (default: hour, or hour-rrd-RRD)")
+    parser.add_argument("--repeat", type=int, default=2, help="runs of each recording: the fastest is kept, the "
+                        "most memory any took")
     parser.add_argument("--child", nargs=2, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
@@ -220,11 +236,11 @@ def main() -> None:
     paths = [recording(d) for d in lengths]
     baseline = {k: _round(watch([sys.executable, "-c", code])) for k, code in BASELINE.items()}
     base_main, base_tree = baseline["main"]["main_pss_MiB"], baseline["tree"]["tree_pss_MiB"]
-    results = [measure(p, d, args.rrd, compare=i == 0) for i, (p, d) in enumerate(zip(paths, lengths))]
+    results = [measure(p, d, args.rrd, compare=i == 0, repeat=args.repeat) for i, (p, d) in enumerate(zip(paths, lengths))]
     for i, r in enumerate(results):
         _say("" if i == 0 else f"[{args.growth} x] ", r)
     print(f"baseline (only the imports of resotherm run): main PSS {base_main:.0f} MiB; with its "
-          f"{baseline['tree']['processes'] - 1} child processes (prestarted workers, resource tracker), "
+          f"{baseline['tree']['processes'] - 1} descendant processes (its idle workers, the fork server, resource tracker), "
           f"tree PSS {base_tree:.0f} MiB")
     figures = {"rrd": args.rrd, "export": ["mdf4"], "sample_s": SAMPLE_S, "goals": GOALS, "baseline": baseline,
                "recordings": results}

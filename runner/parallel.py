@@ -313,6 +313,12 @@ class CyclePool:
         second or two of CPU per worker and recording on a night of many), else a new one."""
         return _IDLE.pop(workers, None) or cls(workers)
 
+    def start(self) -> None:
+        """Have the workers now (:meth:`map` starts them at its first batch): forked from the fork server, which
+        waits for its imports, or spawned."""
+        if self.pool is None and not self._closed:
+            self.pool = _executor(self.workers)
+
     def map(self, tasks: list[CycleTask], batches: Iterator[PressureBatch],
             values: dict[str, Any]) -> Iterator[tuple[dict, dict[str, float]]]:
         """({stage: columns}, {stage: seconds}) of ``tasks`` for every batch, in order. A batch goes to a worker when
@@ -328,8 +334,7 @@ class CyclePool:
             while not free:  # every slot in flight: the workers have the cores, this process only reads
                 yield self._pop(queue, free)
             slot = free.popleft()
-            if self.pool is None:
-                self.pool = _executor(self.workers)
+            self.start()
             shm = self._slot(slot, batch.samples.nbytes)
             np.ndarray(batch.samples.shape, dtype="<f4", buffer=shm.buf)[...] = batch.samples
             meta = {f: getattr(batch, f) for f in ("cylinder", "start_angle_deg", "resolution_deg", "cycle",
