@@ -5,7 +5,8 @@ tail) weigh on a night more than its length does. This copies one recording ``--
 so that every run does the same work) and times, in fresh processes each:
 
 (a) ``resotherm run --no-cache`` over one copy, and (b) over all ``--count`` copies in one call, with the default
-traces and no export; wall time and the CPU time of the whole process tree (user + system, the workers too);
+traces and no export; wall time and the machine's busy CPU time (``/proc/stat``: the run, its workers and its fork
+server; the machine should be otherwise idle);
 (c) per recording of the night against the single run: wall and CPU, and what the night saves against
 ``--count`` single runs.
 
@@ -37,18 +38,28 @@ write_result = runpy.run_path(str(HERE / "bench_results.py"))["write_result"]
 RESOTHERM = str(Path(sys.executable).parent / "resotherm")
 
 
+def machine_busy_s() -> float:
+    """CPU seconds the whole machine has been busy (``/proc/stat``: user, nice, system, irq, softirq): what a run
+    and every process it started used, the fork server's workers among them (not children the run waits for,
+    so ``os.times`` misses them). The machine should be otherwise idle."""
+    fields = Path("/proc/stat").read_text().splitlines()[0].split()[1:]
+    user, nice, system, _idle, _iowait, irq, softirq = (int(v) for v in fields[:7])
+    return (user + nice + system + irq + softirq) / os.sysconf("SC_CLK_TCK")
+
+
 def timed_run(paths: list[Path], out: Path) -> dict:
-    """One ``resotherm run --no-cache`` over ``paths`` in a fresh process: wall and process-tree CPU seconds."""
+    """One ``resotherm run --no-cache`` over ``paths`` in a fresh process: wall seconds and the machine's busy CPU
+    seconds, counted until 1.5 s after the run (its fork server ends when it does)."""
     shutil.rmtree(out, ignore_errors=True)
-    before = os.times()
+    busy = machine_busy_s()
     start = time.perf_counter()
     done = subprocess.run([RESOTHERM, "run", "--no-cache", "--quiet", "--out", str(out), *map(str, paths)],
                           capture_output=True, text=True)
     wall = time.perf_counter() - start
-    after = os.times()
+    time.sleep(1.5)
+    cpu = machine_busy_s() - busy
     if done.returncode != 0:
         raise SystemExit(f"resotherm run failed ({done.returncode}): {done.stderr.strip()}")
-    cpu = (after.children_user - before.children_user) + (after.children_system - before.children_system)
     return {"wall_s": round(wall, 3), "cpu_s": round(cpu, 3)}
 
 
