@@ -9,9 +9,11 @@ bounds the memory: when every slot is in flight the reader waits for the oldest.
 itself, so it never imports what only the cycle stages need (``scipy.signal``: a second of CPU); with two workers
 and the reader on two cores, the kernel shares the cores among the three whichever is the slower.
 
-A run killed outright (SIGKILL, the OOM killer, a scheduler's timeout) leaves nothing behind: each
-worker asks the kernel for a signal when its parent dies (Linux ``PR_SET_PDEATHSIG``) and watches
-its parent's pid besides, and then removes the dead run's slots and exits; the slots are named
+Workers are forked from a fork server that imported the stages once (where there is one: Linux, macOS), else
+spawned. A run killed outright (SIGKILL, the OOM killer, a scheduler's timeout) leaves nothing behind: each
+worker asks the kernel for a signal when its parent dies (Linux ``PR_SET_PDEATHSIG``; the parent is the run,
+or its fork server, which ends with the run) and watches its parent's and the run's pid besides, and then
+removes the dead run's slots and exits; the slots are named
 ``resotherm_<owner pid>_<random>`` in ``/dev/shm``, so :func:`sweep_segments` (``resotherm run``
 calls it at start) removes whatever a dead run still left there.
 """
@@ -199,8 +201,8 @@ def _init(parent: int | None = None) -> None:
 
 
 def _started() -> None:
-    """Nothing: submitted once per worker when the pool starts, so that the workers spawn and import while the
-    reader still loads the pipeline and hashes the recording."""
+    """Nothing: submitted once per worker when the pool starts, so that the executor starts them all now (forked, or
+    spawned to import while the reader still loads the pipeline and hashes the recording)."""
 
 
 def _executor(workers: int) -> cf.ProcessPoolExecutor:
@@ -294,9 +296,10 @@ def close_idle() -> None:
 
 
 class CyclePool:
-    """``workers`` processes running the cycle stages on each batch of :meth:`map`, results in input order. The
-    workers start at once (they take a second or two to import), or were started by :func:`prestart`; or the whole
-    pool is the one the previous recording of a batch kept (:meth:`get`, :meth:`close` with ``keep``)."""
+    """``workers`` processes running the cycle stages on each batch of :meth:`map`, results in input order. They
+    are forked from the fork server at the first batch, or were spawned by :func:`prestart` (a second or two of
+    imports each); or the whole pool is the one the previous recording of a batch kept (:meth:`get`,
+    :meth:`close` with ``keep``)."""
 
     def __init__(self, workers: int):
         self.workers = workers
