@@ -134,15 +134,10 @@ def test_worker_processes_give_the_results_of_one_process(tmp_path):
     assert manifest["stages"]["resonance"]["wall_s"] > 0  # the workers' stage times come back
 
 
-def test_a_batch_spawns_its_cycle_workers_once_and_stops_them_at_its_end(tmp_path, monkeypatch):
-    """Three recordings one after the other: the first's pool (workers and slots) is kept for the second and the
-    third, which give the same tables as in this process; the last closes it: no worker and no slot is left."""
-    import multiprocessing
-    import os
-    import shutil
-
-    from resotherm.runner import execute, parallel
-    from resotherm.runner.batch import run_batch
+@pytest.fixture
+def pools_made(monkeypatch):
+    """The CyclePools the runner makes, in order (the runner's class is replaced by one that records them)."""
+    from resotherm.runner import execute
 
     made = []
 
@@ -152,6 +147,20 @@ def test_a_batch_spawns_its_cycle_workers_once_and_stops_them_at_its_end(tmp_pat
             super().__init__(workers)
 
     monkeypatch.setattr(execute, "CyclePool", Watched)
+    return made
+
+
+def test_a_batch_spawns_its_cycle_workers_once_and_stops_them_at_its_end(tmp_path, pools_made):
+    """Three recordings one after the other: the first's pool (workers and slots) is kept for the second and the
+    third, which give the same tables as in this process; the last closes it: no worker and no slot is left."""
+    import multiprocessing
+    import os
+    import shutil
+
+    from resotherm.runner import parallel
+    from resotherm.runner.batch import run_batch
+
+    made = pools_made
     files = []
     for name in ("a", "b", "c"):
         files.append(tmp_path / f"{name}.mcap")
@@ -381,26 +390,19 @@ def test_workers_fork_from_a_server_that_imported_once():
     assert min(float(g["cpu_s"][0]) for g in got) < 0.5, [float(g["cpu_s"][0]) for g in got]
 
 
-def test_no_worker_processes_start_when_the_pass_comes_from_the_cache(tmp_path, monkeypatch):
+def test_no_worker_processes_start_when_the_pass_comes_from_the_cache(tmp_path, pools_made):
     """A rerun after a change downstream of the pass (a rows parameter) takes the cycle stages from the cache: no
     worker processes are started for it. A change of a cycle stage's parameter starts them again."""
-    from resotherm.runner import execute
+    def started():
+        return [pool.workers for pool in pools_made]
 
-    started = []
-
-    class Watched(execute.CyclePool):
-        def __init__(self, workers):
-            started.append(workers)
-            super().__init__(workers)
-
-    monkeypatch.setattr(execute, "CyclePool", Watched)
     opt = RunOptions(cache_root=str(tmp_path / "cache"), cycle_workers=2, parallel_min_bytes=0)
     pipe = load(ROOT / "pipeline.yaml")
-    assert run_recording(pipe, STEADY, tmp_path / "out", opt).status == "ok" and started == [2]
+    assert run_recording(pipe, STEADY, tmp_path / "out", opt).status == "ok" and started() == [2]
     downstream = pipe.with_overrides({"filtered_mass": {"max_change": 0.2}})
     again = run_recording(downstream, STEADY, tmp_path / "out", opt)
     assert again.status == "ok" and "resonance" in again.from_cache and "filtered_mass" in again.executed
-    assert started == [2]  # nothing started for a pass served by the cache
+    assert started() == [2]  # nothing started for a pass served by the cache
     upstream = downstream.with_overrides({"resonance": {"hop_fraction": 0.125}})
     third = run_recording(upstream, STEADY, tmp_path / "out", opt)
-    assert third.status == "ok" and "resonance" in third.executed and started == [2, 2]
+    assert third.status == "ok" and "resonance" in third.executed and started() == [2, 2]
