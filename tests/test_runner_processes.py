@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import multiprocessing
 import os
 import signal
 import subprocess
@@ -157,12 +158,13 @@ def test_sigkill_of_the_main_process_leaves_no_worker_and_no_shared_memory(mediu
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         end = time.monotonic() + 120
-        while not _segments(proc.pid):  # mid-pass: the slots exist once batches go to the workers
+        # mid-pass: the slots exist once batches come, the two workers (and the resource tracker, the fork server)
+        # once they have started
+        expected = 4 if "forkserver" in multiprocessing.get_all_start_methods() else 3
+        while not _segments(proc.pid) or len(children := _children(proc.pid)) < expected:
             assert proc.poll() is None, "the run ended before its pass was seen"
-            assert time.monotonic() < end, "no shared-memory slot appeared"
+            assert time.monotonic() < end, f"no shared-memory slot or no workers appeared: {_children(proc.pid)}"
             time.sleep(0.05)
-        children = _children(proc.pid)
-        assert len(children) >= 3, children  # the two workers (and the resource tracker, the fork server)
     finally:
         proc.send_signal(signal.SIGKILL)
         proc.wait()
