@@ -185,11 +185,19 @@ def _context() -> multiprocessing.context.BaseContext:
     that a worker costs no second or two of imports of its own; else spawned. Never forked from the run itself:
     a fork of a process whose polars threads already run can deadlock (the fork server is a fresh process that
     imports polars but never runs it)."""
-    if "forkserver" in multiprocessing.get_all_start_methods():
+    if "forkserver" in multiprocessing.get_all_start_methods() and not _NO_FORKSERVER:
         ctx = multiprocessing.get_context("forkserver")
         ctx.set_forkserver_preload(list(WORKER_IMPORTS))
         return ctx
     return multiprocessing.get_context("spawn")
+
+
+_NO_FORKSERVER: list[str] = []  # why the fork server could not be used in this process (then workers are spawned)
+
+
+def _without_forkserver(exc: BaseException) -> None:
+    """The fork server failed to start or to fork (a sandbox without Unix sockets, say): spawn from now on."""
+    _NO_FORKSERVER.append(f"{type(exc).__name__}: {exc}")
 
 
 def _init(parent: int | None = None) -> None:
@@ -206,10 +214,17 @@ def _started() -> None:
 
 
 def _executor(workers: int) -> cf.ProcessPoolExecutor:
-    pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=_context(), initializer=_init,
-                                  initargs=(os.getpid(),))
-    for _ in range(workers):  # the executor spawns a worker per submission until it has them all
-        pool.submit(_started)
+    ctx = _context()
+    pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init, initargs=(os.getpid(),))
+    try:
+        for _ in range(workers):  # the executor starts a worker per submission until it has them all
+            pool.submit(_started)
+    except (OSError, EOFError) as exc:
+        if ctx.get_start_method() != "forkserver":
+            raise
+        pool.shutdown(wait=True, cancel_futures=True)
+        _without_forkserver(exc)
+        return _executor(workers)
     return pool
 
 
@@ -225,8 +240,11 @@ def prestart(workers: int) -> None:
         return
     resource_tracker.ensure_running()  # before the workers start, so that they share it
     if _context().get_start_method() == "forkserver":
-        forkserver.ensure_running()  # returns at once: the server imports on its own
-        return
+        try:
+            forkserver.ensure_running()  # returns at once: the server imports on its own
+            return
+        except (OSError, EOFError) as exc:
+            _without_forkserver(exc)
     if workers not in _PRESTARTED:
         before = set(multiprocessing.active_children())
         pool = _executor(workers)  # its processes start in the submissions

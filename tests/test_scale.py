@@ -390,6 +390,34 @@ def test_workers_fork_from_a_server_that_imported_once():
     assert min(float(g["cpu_s"][0]) for g in got) < 0.5, [float(g["cpu_s"][0]) for g in got]
 
 
+@pytest.mark.skipif("forkserver" not in __import__("multiprocessing").get_all_start_methods(), reason="no fork server")
+@pytest.mark.parametrize("broken", ["ensure_running", "connect_to_new_process"])
+def test_workers_are_spawned_when_the_fork_server_fails(monkeypatch, broken):
+    """A fork server that cannot start or fork (a sandbox without Unix sockets) costs nothing but its speed: the
+    workers are spawned instead, say why, and give the batches back in order."""
+    import multiprocessing.forkserver
+    import os
+
+    import toy_stages
+
+    from resotherm.ingest.recording import Recording
+    from resotherm.runner import parallel
+
+    def fail(*args, **kwargs):
+        raise OSError("no Unix sockets here")
+
+    monkeypatch.setattr(parallel, "_NO_FORKSERVER", [])
+    monkeypatch.setattr(multiprocessing.forkserver, broken, fail)
+    pool = parallel.CyclePool(1)
+    batches = list(Recording(STEADY).stream())
+    tasks = [parallel.CycleTask("probe", toy_stages.worker_probe, None, {"batch": "recording.pressure"})]
+    got = [out["probe"] for out, _ in pool.map(tasks, iter(batches), {})]
+    pool.close()
+    assert [int(g["n"][0]) for g in got] == [len(b) for b in batches]
+    assert {int(g["parent"][0]) for g in got} == {os.getpid()}  # spawned by this process
+    assert parallel._NO_FORKSERVER == ["OSError: no Unix sockets here"]
+
+
 def test_no_worker_processes_start_when_the_pass_comes_from_the_cache(tmp_path, pools_made):
     """A rerun after a change downstream of the pass (a rows parameter) takes the cycle stages from the cache: no
     worker processes are started for it. A change of a cycle stage's parameter starts them again."""
