@@ -30,6 +30,7 @@ import signal
 import sys
 import threading
 import time
+import warnings
 from collections import deque
 from dataclasses import dataclass
 from multiprocessing import forkserver, resource_tracker, shared_memory
@@ -196,8 +197,11 @@ _NO_FORKSERVER: list[str] = []  # why the fork server could not be used in this 
 
 
 def _without_forkserver(exc: BaseException) -> None:
-    """The fork server failed to start or to fork (a sandbox without Unix sockets, say): spawn from now on."""
+    """The fork server failed to start or to fork (a sandbox without Unix sockets, say): spawn from now on, and
+    say so once (each worker then imports the stages itself, a second or two)."""
     _NO_FORKSERVER.append(f"{type(exc).__name__}: {exc}")
+    warnings.warn(f"cycle workers are spawned, not forked from a fork server: {_NO_FORKSERVER[0]}", RuntimeWarning,
+                  stacklevel=2)
 
 
 def _init(parent: int | None = None) -> None:

@@ -408,10 +408,11 @@ def test_workers_are_spawned_when_the_fork_server_fails(monkeypatch, broken):
 
     monkeypatch.setattr(parallel, "_NO_FORKSERVER", [])
     monkeypatch.setattr(multiprocessing.forkserver, broken, fail)
-    pool = parallel.CyclePool(1)
     batches = list(Recording(STEADY).stream())
     tasks = [parallel.CycleTask("probe", toy_stages.worker_probe, None, {"batch": "recording.pressure"})]
-    got = [out["probe"] for out, _ in pool.map(tasks, iter(batches), {})]
+    with pytest.warns(RuntimeWarning, match="cycle workers are spawned.*no Unix sockets here"):
+        pool = parallel.CyclePool(1)
+        got = [out["probe"] for out, _ in pool.map(tasks, iter(batches), {})]
     pool.close()
     assert [int(g["n"][0]) for g in got] == [len(b) for b in batches]
     assert {int(g["parent"][0]) for g in got} == {os.getpid()}  # spawned by this process
