@@ -354,12 +354,12 @@ class CyclePool:
         queue: deque[tuple[int, cf.Future]] = deque()  # (slot, future), in read order
         shared = None
         for batch in batches:
-            if shared is None:
+            if shared is None:  # the first batch: the workers start now (reading has begun), not before
                 shared = {ref: values[ref] for t in tasks for ref in t.inputs.values() if ref != "recording.pressure"}
+                self.start()
             while not free:  # every slot in flight: the workers have the cores, this process only reads
                 yield self._pop(queue, free)
             slot = free.popleft()
-            self.start()
             shm = self._slot(slot, batch.samples.nbytes)
             np.ndarray(batch.samples.shape, dtype="<f4", buffer=shm.buf)[...] = batch.samples
             meta = {f: getattr(batch, f) for f in ("cylinder", "start_angle_deg", "resolution_deg", "cycle",

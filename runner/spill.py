@@ -138,8 +138,11 @@ def open_arrow(path: Path) -> pl.DataFrame:
 
 def _flat_array(values: np.ndarray) -> pa.Array:
     """A 1-D numeric array as Arrow, zero-copy from its buffer: ``pa.array`` would give the same, but
-    its first call imports pandas (installed with asammdf), 0.4-2 s of the main process's start on 2 cores."""
+    its first call imports pandas (installed with asammdf), 0.4-2 s of the main process's start on 2 cores. A
+    byte-swapped array is swapped to this machine's order first (Arrow's buffers are in it)."""
     values = np.ascontiguousarray(values)
+    if not values.dtype.isnative:
+        values = values.astype(values.dtype.newbyteorder("="))
     if values.dtype.kind not in "iuf":
         return pa.array(values)
     return pa.Array.from_buffers(pa.from_numpy_dtype(values.dtype), len(values), [None, pa.py_buffer(values)])

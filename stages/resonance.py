@@ -83,8 +83,9 @@ class ResonanceParams(Params):
 
 
 def _signal():
-    """``scipy.signal``, imported at first use: about 0.8 s of imports (it brings ``scipy.stats``) that the main
-    process of a run whose blocks go to worker processes never needs (the workers import it as they start)."""
+    """``scipy.signal``, imported at first use: about 0.8 s of imports (it brings ``scipy.stats``) that the reading
+    process of a run whose blocks go to worker processes never needs (the workers have it before work comes:
+    ``resotherm.runner.parallel.WORKER_IMPORTS``)."""
     from scipy import signal
 
     return signal

@@ -228,7 +228,7 @@ def test_a_spilled_table_gives_the_rows_asked_for_in_their_order(tmp_path):
 
 def test_spilled_columns_are_pyarrows_conversion_without_importing_pandas(tmp_path):
     """Every kind a stage gives per cycle (integers, floats of both widths with NaN, bools, a non-contiguous slice,
-    per-cycle arrays, a width of 0) is spilled as ``pa.array`` / polars convert it, type and values; and spilling,
+    per-cycle arrays, a width of 0, byte-swapped floats) is spilled as ``pa.array`` / polars convert it, type and values; and spilling,
     joining parts of two widths among them, does not import pandas (``pa.array`` does on its first call: seconds of a 2-core run's start)."""
     code = textwrap.dedent(f"""
         import sys
@@ -239,6 +239,7 @@ def test_spilled_columns_are_pyarrows_conversion_without_importing_pandas(tmp_pa
         columns = {{"i8": np.arange(6, dtype=np.int8), "u64": np.arange(6, dtype=np.uint64), "i64": rng.integers(-9, 9, 6),
                    "f32": f[:, 0].astype(np.float32), "f64": f[:, 2], "strided": f[:, 1], "ok": f[:, 3] > 0,
                    "arr": f, "arr32": f.astype(np.float32), "iarr": rng.integers(0, 5, (6, 3)), "barr": f > 0,
+                   "swapped": f[:, 2].astype(">f8"), "swapped_arr": f.astype(">f4"),
                    "none": np.zeros((6, 0))}}
         spill = Spill({str(tmp_path / "stage")!r})
         spill.append(columns)
@@ -251,6 +252,7 @@ def test_spilled_columns_are_pyarrows_conversion_without_importing_pandas(tmp_pa
         import polars as pl
         import pyarrow as pa
         for name, v in columns.items():
+            v = v.astype(v.dtype.newbyteorder("="))  # what a byte-swapped array holds, in this machine's order
             want = pl.Series(v).to_arrow() if v.ndim == 2 or v.dtype == bool else pa.array(v)
             got = frame[name].to_arrow()
             assert got.type == want.type, (name, got.type, want.type)
