@@ -27,15 +27,14 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != HERE]  # bench/ingest.py shadows the package
-sys.path.insert(0, str(HERE.parent / "tests"))  # the simulator's exhaust driven directly, as the suite does
 
 import argparse  # noqa: E402
 import runpy  # noqa: E402
 import time  # noqa: E402
 
 import numpy as np  # noqa: E402
-from exhaust_truth import estimator_series, exhaust_truth, exhaust_truth_wltp  # noqa: E402
 
+from resotherm.recordings.simulator.exhaust_truth import estimator_series, exhaust_truth, exhaust_truth_wltp  # noqa: E402
 from resotherm.stages.physics import exhaust as ex  # noqa: E402
 from resotherm.stages.physics.thermal import identify, predict, running_rms_K, turbine_inlet_u_K  # noqa: E402
 from resotherm.stages.thermal_model import LOAD_NODES_BAR, SPEED_NODES_RPM, ThermalModelParams, constants  # noqa: E402

@@ -5,11 +5,11 @@ import json
 import numpy as np
 import polars as pl
 import pytest
-from exhaust_truth import estimator_series, exhaust_truth, exhaust_truth_wltp
 from scipy.interpolate import RegularGridInterpolator
 from typer.testing import CliRunner
 
 from resotherm.cli import app
+from resotherm.recordings.simulator.exhaust_truth import estimator_series, exhaust_truth, exhaust_truth_wltp
 from resotherm.stages.physics import exhaust as ex
 from resotherm.stages.physics import gas
 from resotherm.stages.physics.maps import (

@@ -1,8 +1,8 @@
 """The simulator's exhaust truth without the pressure traces: its own exhaust code driven by cycle events.
 
-For identification tests that need the hidden exhaust's response over an hour of warm map points and steps
-(:func:`exhaust_truth`) or a cold-start WLTP (:func:`exhaust_truth_wltp`) in seconds rather than the minutes a
-full recording takes. The events are plausible, not the engine's
+For the identification tests (``tests/test_thermal.py``) and ``bench/tc_installation.py``, which need the hidden
+exhaust's response over an hour of warm map points and steps (:func:`exhaust_truth`) or a cold-start WLTP
+(:func:`exhaust_truth_wltp`) in seconds rather than the minutes a full recording takes. The events are plausible, not the engine's
 (the exhaust does not care where its inputs come from): each carries the mean in-cylinder temperature
 over 250-300 deg (what the estimator reads from the trace, ``T_cyl_K``) and the blow-down gas's
 mass-averaged temperature (what drives the simulator's exhaust, ``T_exh_K``), a few % hotter at load
