@@ -175,7 +175,8 @@ def _json(o):
 # runs once per module and process, so a cached rerun pays a few milliseconds for it.
 
 PROJECT = "resotherm"  # every project module is resotherm or below it (resotherm.stages.physics.gas, ...)
-# its subpackages, each in a folder of its own (pyproject's package-dir: the repository's stages/ is resotherm.stages)
+# its subpackages, each in a folder of its own (pyproject's package-dir: the repository's stages/ is resotherm.stages;
+# tests/test_architecture.py holds the two to one another)
 SUBPACKAGES = ("stages", "ingest", "reports", "recordings", "runner")
 # imports that are not computing libraries: they do not change a stage's numbers
 _NOT_COMPUTING = frozenset({"typing_extensions"})

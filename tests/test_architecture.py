@@ -9,9 +9,9 @@ from pathlib import Path
 
 import pytest
 
+from resotherm.runner.cache import SUBPACKAGES  # the repository's folders that install as resotherm.<name>
+
 ROOT = Path(__file__).resolve().parents[1]
-# the repository's top-level folders that install as resotherm.<name> (pyproject's package-dir)
-SUBPACKAGES = ("ingest", "stages", "runner", "reports", "recordings")
 
 
 def test_import_contracts_hold():

@@ -14,13 +14,11 @@ from pathlib import Path
 import polars as pl
 
 from resotherm.runner import cache as cache_mod
-from resotherm.runner.cache import contract_hash, explain_change, function_components, module_closure, reader_components
+from resotherm.runner.cache import SUBPACKAGES, contract_hash, explain_change, function_components, module_closure, reader_components
 from resotherm.stages.registry import registry
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "recordings" / "samples" / "steady-2pt.mcap"
-# the repository's folders that install as resotherm.<name> (the simulator's below recordings/ stays behind)
-SUBPACKAGES = ("stages", "ingest", "runner", "reports", "recordings")
 
 
 def test_a_stage_key_sees_the_physics_helpers_it_imports_and_the_libraries_versions():
