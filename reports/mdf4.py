@@ -5,15 +5,17 @@ names' unit suffixes."""
 
 from __future__ import annotations
 
+import importlib
 import io
+from collections.abc import Sequence
 
 import numpy as np
 import polars as pl
 
 UNITS = (("_kg_s", "kg/s"), ("_kg_m3", "kg/m^3"), ("_kg", "kg"), ("_K", "K"), ("_bar", "bar"), ("_rpm", "rpm"),
          ("_Hz", "Hz"), ("_Pa", "Pa"), ("_pct", "%"), ("_deg", "deg"), ("_s", "s"))
-CYCLE_CHANNELS = ("speed_rpm", "imep_bar", "pmax_bar", "mass_raw_kg", "quality", "outlier", "mass_kg", "t_cyl_evo_K", "k1", "k2",
-                  "t_exh_cyl_K", "mass_sensor_kg", "mass_u_kg", "t_exh_cyl_u_K", "line_Hz", "excitation_ratio")
+LIBRARY = "asammdf"  # optional, the extra resotherm[mdf4]: `resotherm run --export mdf4` checks for it before any work
+NOT_INSTALLED = f"{LIBRARY}, which is not installed: pip install 'resotherm[mdf4]' (or pip install -e '.[mdf4]' from a checkout)"
 
 
 def unit_of(name: str) -> str:
@@ -23,11 +25,9 @@ def unit_of(name: str) -> str:
 def _asammdf():
     """asammdf, an optional dependency: without it the MDF4 export says which extra brings it."""
     try:
-        import asammdf
+        return importlib.import_module(LIBRARY)
     except ModuleNotFoundError as exc:
-        raise ModuleNotFoundError("the MDF4 export needs asammdf, which is not installed: "
-                                  "pip install 'resotherm[mdf4]'") from exc
-    return asammdf
+        raise ModuleNotFoundError(f"the MDF4 export needs {NOT_INSTALLED}") from exc
 
 
 def _signals(table: pl.DataFrame, columns, t: np.ndarray, suffix: str = ""):
@@ -42,14 +42,15 @@ def _signals(table: pl.DataFrame, columns, t: np.ndarray, suffix: str = ""):
     return out
 
 
-def build_mdf4(cycles: pl.DataFrame, temperatures: pl.DataFrame, recording: str) -> bytes:
-    """The MDF 4.10 file as bytes."""
+def build_mdf4(cycles: pl.DataFrame, temperatures: pl.DataFrame, recording: str, cycle_channels: Sequence[str]) -> bytes:
+    """The MDF 4.10 file as bytes: per cylinder the numeric and boolean ``cycle_channels`` of ``cycles`` (others are
+    left out), and every column of ``temperatures``."""
     MDF = _asammdf().MDF
 
     mdf = MDF(version="4.10")
     for c in sorted(set(cycles["cylinder"].to_list())) if cycles.height else []:
         mine = cycles.filter(pl.col("cylinder") == c).sort("t_s")
-        signals = _signals(mine, ("cycle", *CYCLE_CHANNELS), mine["t_s"].to_numpy(), f"_cyl{c}")
+        signals = _signals(mine, cycle_channels, mine["t_s"].to_numpy(), f"_cyl{c}")
         if signals:
             mdf.append(signals, comment=f"{recording}: cylinder {c}, one sample per engine cycle", common_timebase=True)
     if temperatures.height:

@@ -179,7 +179,13 @@ def _rrd_mode(pipe, mode: str):
 
 
 EXPORTS = {"mdf4": "results.mf4"}
-EXPORT_LIBRARIES = {"mdf4": "asammdf"}  # optional: the library each format needs (the extra is named as the format)
+
+
+def _export_library(fmt: str) -> tuple[str, str]:
+    """The optional library format ``fmt`` needs and what to install for it (its writer says so; imported late)."""
+    from resotherm.reports import mdf4
+
+    return {"mdf4": (mdf4.LIBRARY, mdf4.NOT_INSTALLED)}[fmt]
 
 
 def _check_exports(formats: list[str]) -> None:
@@ -190,9 +196,9 @@ def _check_exports(formats: list[str]) -> None:
     if unknown:
         fail("-", "--export", f"unknown format {', '.join(repr(u) for u in unknown)} (known: {', '.join(EXPORTS)})")
     for fmt in sorted(set(formats)):
-        if importlib.util.find_spec(EXPORT_LIBRARIES[fmt]) is None:
-            fail("-", "--export", f"{fmt} needs {EXPORT_LIBRARIES[fmt]}, which is not installed: pip install "
-                                  f"'resotherm[{fmt}]' (or pip install -e '.[{fmt}]' from a checkout)")
+        library, missing = _export_library(fmt)
+        if importlib.util.find_spec(library) is None:
+            fail("-", "--export", f"{fmt} needs {missing}")
 
 
 def _exports(pipe, formats: list[str]):

@@ -14,6 +14,7 @@ from typer.testing import CliRunner
 
 from resotherm.reports.html_report import render_index, render_report
 from resotherm.cli import app
+from resotherm.stages.cycle_table import CONTRACT_COLUMNS
 
 SAMPLE = "recordings/samples/steady-2pt.mcap"
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
@@ -256,6 +257,11 @@ def test_mdf4_export_reads_back_with_asammdf(tmp_path):
     assert model.unit == "K"
     np.testing.assert_array_equal(model.samples, temps["t_turbine_model_K"].to_numpy())
     assert {f"imep_bar_cyl{c}" for c in range(1, 5)} <= set(mdf.channels_db)
+    # every numeric interface column of cycles.parquet (the contract 1.1 ones too), no string column
+    numeric = [c for c, t in cycles.schema.items() if c in CONTRACT_COLUMNS and (t.is_numeric() or t == pl.Boolean)]
+    assert {f"{c}_cyl2" for c in numeric} - {"cylinder_cyl2", "t_s_cyl2"} <= set(mdf.channels_db)
+    assert {"mass_bracket_lo_kg_cyl2", "mass_ref_kg_cyl2", "egr_fraction_cyl2"} <= set(mdf.channels_db)
+    assert not {"mode_cyl2", "invalid_reason_cyl2"} & set(mdf.channels_db)
     mdf.close()
     r = CliRunner().invoke(app, ["run", SAMPLE, "--out", str(tmp_path / "x"), "--no-cache", "--quiet", "--export", "csv3"])
     assert r.exit_code == 2 and "--export" in r.output
