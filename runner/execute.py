@@ -186,11 +186,15 @@ def run_recording(pipeline: Pipeline, path: str | os.PathLike, out_root: str | o
 
 def _result_of(path: Path, folder: Path) -> dict | None:
     """The manifest of a good result of this very file (same size and modification time) in its ``folder``."""
-    previous = _previous_manifest(folder)
     try:
         stat = Path(path).stat()
     except OSError:
         return None
+    return _good_result(_previous_manifest(folder), stat)
+
+
+def _good_result(previous: dict | None, stat: os.stat_result) -> dict | None:
+    """``previous`` (a manifest) when it is a good result of the file of ``stat`` (same size and modification time)."""
     same = (previous and previous.get("status") == "ok" and previous.get("input", {}).get("size") == stat.st_size
             and previous.get("input", {}).get("mtime_ns") == stat.st_mtime_ns)
     return previous if same else None
@@ -216,7 +220,8 @@ def _run_locked(run: _Run) -> None:
     except OSError as exc:
         _fail(run, f"-: cannot read the recording: {exc.strerror or exc}")
         return
-    previous = _result_of(path, final)
+    manifest = _previous_manifest(final)  # read once: the whole result's reuse, then the stages' explanations
+    previous = _good_result(manifest, stat)
     fingerprint = {"pipeline_hash": pipeline.text_hash, "params": pipeline.params_json(),
                    "calibration": opt.calibration, "tool_version": opt.tool_version,
                    # a stage's code is part of its results: an edited stage invalidates the outputs too
@@ -234,7 +239,7 @@ def _run_locked(run: _Run) -> None:
     result.explain = _explain_previous(previous, fingerprint, opt)
     run.pool = _cycle_pool(pipeline, path, opt, previous)  # its workers start (import the stages) while the file is hashed
     try:
-        _run_fresh(run, fingerprint, stat)
+        _run_fresh(run, fingerprint, stat, (manifest or {}).get("key_components"))
     finally:
         if run.pool is not None:
             run.pool.close()
@@ -367,11 +372,13 @@ class _Keys:
         return self._stages[stage]
 
 
-def _run_fresh(run: _Run, fingerprint: dict, stat: os.stat_result) -> None:
+def _run_fresh(run: _Run, fingerprint: dict, stat: os.stat_result, previous_keys: dict | None) -> None:
+    """The run itself; ``previous_keys`` are the key components of the previous result in the folder, any file's (what
+    ``--explain`` compares the stages' keys with)."""
     pipeline, path, stem, opt, result = run.pipeline, run.path, run.stem, run.opt, run.result
     run.cache = Cache(opt.cache_root) if opt.cache_root else None
     run.keys = keys = _Keys(pipeline, path, stem, background=run.cache is None)
-    keys.previous = (_previous_manifest(run.final) or {}).get("key_components")
+    keys.previous = previous_keys
     values = run.values
     run.spill_dir = new_folder(run.out_root, stem)  # swept with the other partial folders if the run is killed
     try:
