@@ -32,7 +32,7 @@ from resotherm.stages.physics.thermal import (
     turbine_inlet_u_K,
     window_means,
 )
-from resotherm.stages.thermal_model import ThermalModelParams
+from resotherm.stages.thermal_model import ThermalModelParams, constants
 
 SPEEDS = (1000.0, 1500.0, 2000.0, 2500.0, 3000.0)
 LOADS = (0.0, 5.0, 10.0, 15.0, 20.0, 25.0)
@@ -156,7 +156,7 @@ PAPER_STEADY_MEAN_PCT, PAPER_STEADY_MAX_PCT, PAPER_WLTP_MAE_K = 2.08, 7.4, 9.62 
 def identified():
     engine, truth, windows = exhaust_truth("thermal-test-engine", seed=3)
     s = estimator_series(truth)
-    initial = ThermalConstants(Map2D.constant(SPEEDS, LOADS, 74.0), 55.0, 0.037, 6.7e-4, 3.1)
+    initial = constants(ThermalModelParams(speed_nodes_rpm=SPEEDS, load_nodes_bar=LOADS))  # the stage's defaults
     return engine, s, windows, identify([s], [windows], SPEEDS, LOADS, initial, stride=10)  # 1 s: half the cost of 0.5 s
 
 
