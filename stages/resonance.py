@@ -43,6 +43,7 @@ from pydantic import Field, field_validator
 from .physics import gas
 from .physics.geometry import EngineGeometry, piston_distance_m
 from .physics.resonance import BESSEL_10, BESSEL_20, admissible_band_Hz
+from .physics.robust import nanmedian_rows
 from .registry import Params, stage
 
 _FS_GROUP = 0.04  # cycles whose sampling rates differ by < 4 % share one filter design
@@ -308,7 +309,7 @@ def resonance(batch, engine: EngineGeometry, params: ResonanceParams) -> dict[st
 
     # prominence: each line's mean amplitude over the compression stroke's median level in the band (its noise floor)
     masked_bg = np.where(searchable, background[:, :, 0], np.nan)
-    floor = np.nanmedian(masked_bg, axis=1) if n and searchable.any() else np.full(n, np.nan)
+    floor = nanmedian_rows(masked_bg) if n and searchable.any() else np.full(n, np.nan)
     prominence = np.zeros((n, K))
     for c in range(K):
         k = np.clip(np.round(np.nan_to_num(cand[:, c]) / np.where(step > 0, step, 1.0)).astype(int), 0, mean_full.shape[1] - 1)

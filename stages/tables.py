@@ -7,7 +7,7 @@ import polars as pl
 
 
 def by_row(reduce, x: np.ndarray) -> np.ndarray:
-    """``reduce(x, axis=1)`` (``np.nanmedian``, ``np.nanmean``) of each row of a 2-D array, NaN for a row of NaN only,
+    """``reduce(x, axis=1)`` (``np.nanmean``; the median: ``physics.robust.nanmedian_rows``) of each row of a 2-D array, NaN for a row of NaN only,
     without the warning NumPy gives for those rows: the rows stages run two cylinders at a time in threads, and
     ``warnings.catch_warnings`` is not thread-safe (one thread's exit restores the filters under the other)."""
     x = np.asarray(x, dtype=float)

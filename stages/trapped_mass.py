@@ -34,8 +34,9 @@ from pydantic import Field, field_validator
 from .physics import gas
 from .physics.geometry import EngineGeometry
 from .physics.resonance import BESSEL_10, MODE_ROOTS
+from .physics.robust import nanmedian_rows
 from .registry import Params, stage
-from .tables import INTAKE_TEMP_DEGC, INTAKE_TEMP_TC_DEGC, array_column, by_row, lambda_at, signal_at
+from .tables import INTAKE_TEMP_DEGC, INTAKE_TEMP_TC_DEGC, array_column, lambda_at, signal_at
 
 HYPOTHESES = ("1,0", "2,0")  # the modes a tracked line is read as
 RATIO_MODES = ("2,0", "0,1", "3,0")  # lines above a (1,0) line that confirm it
@@ -165,9 +166,9 @@ def trapped_mass(resonance: pl.DataFrame, cycles: pl.DataFrame, can: dict, info:
                                      params.gamma_iterations)
             m = p_Pa * V / (params.R_J_per_kg_K * T)
             m = np.where(np.isfinite(m) & (m > 0), m, np.nan)
-            mass[:, c, h] = by_row(np.nanmedian, m)
-            temp[:, c, h] = by_row(np.nanmedian, T)
-            mad[:, c, h] = by_row(np.nanmedian, np.abs(m - mass[:, c, h][:, None]))
+            mass[:, c, h] = nanmedian_rows(m)
+            temp[:, c, h] = nanmedian_rows(T)
+            mad[:, c, h] = nanmedian_rows(np.abs(m - mass[:, c, h][:, None]))
         found[:, c] = np.isfinite(m).sum(axis=1)  # the same under every hypothesis (T differs by a constant factor)
 
     # the k_b the check allows for, relative to the one in use: uncalibrated, the admissible range
@@ -238,7 +239,7 @@ def trapped_mass(resonance: pl.DataFrame, cycles: pl.DataFrame, can: dict, info:
         pl.Series("resonance_reason", reason.astype(str), dtype=pl.String).replace("", None),
         pl.Series("mode", mode.astype(str), dtype=pl.String).replace("", None),
         pl.Series("excitation_ratio", excitation[rows, c_pick]),
-        pl.Series("line_Hz", by_row(np.nanmedian, f_pick)),
+        pl.Series("line_Hz", nanmedian_rows(f_pick)),
         pl.Series("line_slope_Hz_per_deg", slope[rows, c_pick]),
         pl.Series("lines_Hz", lines),
         pl.Series("lines_mode", classes.astype(str), dtype=pl.String),

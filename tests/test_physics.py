@@ -1,10 +1,13 @@
 """Closed forms of the shared physics (stages/physics) against their analytic values."""
 
+import warnings
+
 import numpy as np
 import pytest
 
 from resotherm.stages.physics import gas, geometry
 from resotherm.stages.physics.recurrence import linear_recurrence
+from resotherm.stages.physics.robust import nanmedian_rows
 from resotherm.stages.physics.resonance import (
     BESSEL_01,
     BESSEL_10,
@@ -164,3 +167,24 @@ def test_residual_gas_is_the_previous_cycles_polytrope_at_the_evc_pressure():
     np.testing.assert_allclose(out["t_residual_K"].to_numpy(), T, rtol=1e-12)
     np.testing.assert_allclose(out["mass_residual_kg"].to_numpy(), p_evc_bar * 1e5 * 5e-5 / (params.R_J_per_kg_K * T), rtol=1e-12)
     assert (out["t_residual_K"].to_numpy() < t_exh[src]).all()  # the EVC pressure lies below the window's
+
+
+@pytest.mark.parametrize("width", [1, 2, 15, 16, 599, 600, 701])
+def test_row_median_is_numpys_nanmedian_bit_for_bit(width):
+    """NumPy takes a masked array's median below 600 values per row and partitions at and above: both agree with
+    nanmedian_rows to the bit (odd and even counts, ties, infinities); a row of NaN only gives NaN, with no warning."""
+    rng = np.random.default_rng(width)
+    x = rng.lognormal(-7.0, 0.3, (300, width))  # masses in kg
+    x[rng.random(x.shape) < 0.3] = np.nan
+    x[1] = np.nan
+    x[2] = 1e-3
+    x[3, : (width + 1) // 2] = np.inf
+    x[4, :] = np.round(x[4], 2)  # ties
+    x[5, ::2] = -np.inf
+    some = ~np.isnan(x).all(axis=1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        got = nanmedian_rows(x)
+    want = np.nanmedian(x[some], axis=1)
+    assert np.isnan(got[~some]).all() and (~some).sum() >= 1
+    assert got[some].tobytes() == want.tobytes()
