@@ -118,15 +118,17 @@ def spike_count(p: np.ndarray, threshold_bar: float) -> np.ndarray:
     count as no spike."""
     d2 = p[:, 2:] + p[:, :-2]
     d2 -= 2.0 * p[:, 1:-1]
-    big = np.abs(d2) > threshold_bar
-    rows, k = np.nonzero(big)  # few: the neighbours' sum is taken at these samples only
-    if rows.size == 0:
+    big = np.flatnonzero(np.abs(d2) > threshold_bar)  # few: the neighbours' sum is taken at these samples only
+    if big.size == 0:
         return np.zeros(p.shape[0], dtype=np.int64)
-    alone = (k == 0) | (k == d2.shape[1] - 1)  # at the block's ends a neighbour is missing: the threshold alone
-    r, c = rows[~alone], k[~alone]
-    total = d2[r, c - 1] + d2[r, c] + d2[r, c + 1]
-    alone[~alone] = np.abs(total) < 0.5 * np.abs(d2[r, c])
-    return np.bincount(rows[alone], minlength=p.shape[0]).astype(np.int64)
+    width = d2.shape[1]
+    rows, k = np.divmod(big, width)
+    inner = (k > 0) & (k < width - 1)  # at the block's ends a neighbour is missing: the threshold alone decides
+    d = d2.reshape(-1)  # d2 is a new array: a view
+    at = big[inner]
+    spike = np.ones(big.size, dtype=bool)
+    spike[inner] = np.abs(d[at - 1] + d[at] + d[at + 1]) < 0.5 * np.abs(d[at])
+    return np.bincount(rows[spike], minlength=p.shape[0]).astype(np.int64)
 
 
 def _moving_average(p: np.ndarray, width: int) -> np.ndarray:
