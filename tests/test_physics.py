@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from resotherm.stages.physics import gas, geometry
+from resotherm.stages.physics import recurrence
 from resotherm.stages.physics.recurrence import linear_recurrence
 from resotherm.stages.physics.robust import nanmedian_rows
 from resotherm.stages.physics.resonance import (
@@ -167,6 +168,31 @@ def test_residual_gas_is_the_previous_cycles_polytrope_at_the_evc_pressure():
     np.testing.assert_allclose(out["t_residual_K"].to_numpy(), T, rtol=1e-12)
     np.testing.assert_allclose(out["mass_residual_kg"].to_numpy(), p_evc_bar * 1e5 * 5e-5 / (params.R_J_per_kg_K * T), rtol=1e-12)
     assert (out["t_residual_K"].to_numpy() < t_exh[src]).all()  # the EVC pressure lies below the window's
+
+
+def test_runs_of_resets_are_the_step_loops_numbers_bit_for_bit():
+    """A run of resets (alpha ~ 0, the quality index of clean cycles) is swept at once: the same bits as the steps
+    taken one by one, also where beta is 0 (the guess beta is then wrong) and where alpha is small but not 0; a
+    sequence of such runs between ordinary blocks stays within the loop's precision and splits bit for bit."""
+    rng = np.random.default_rng(7)
+    a = np.where(rng.random((2, 3000)) < 0.6, 0.0, rng.uniform(0.0, 1.0, (2, 3000)))
+    a[:, 100:400] = rng.uniform(0.0, 1e-50, (2, 300))  # tiny, not 0
+    b = rng.normal(size=a.shape) * 1e-3
+    b[:, ::7] = 0.0
+    x_before = np.array([2e-3, -1e-3])
+    run = slice(100, 400)
+    swept = recurrence._single_steps(a[:, run], b[:, run], x_before)
+    one_by_one = recurrence._single_steps(a[:, run], b[:, run], x_before, sweeps=0)
+    assert swept.tobytes() == one_by_one.tobytes()
+    ref, s = np.empty_like(b), np.array([1.0, -1.0])
+    for k in range(a.shape[1]):
+        s = a[:, k] * s + b[:, k]
+        ref[:, k] = s
+    whole, _ = linear_recurrence(a, b, x0=[1.0, -1.0], return_carry=True)
+    np.testing.assert_allclose(whole, ref, rtol=1e-12, atol=1e-15)
+    first, carry = linear_recurrence(a[:, :1234], b[:, :1234], x0=[1.0, -1.0], return_carry=True)
+    rest, _ = linear_recurrence(a[:, 1234:], b[:, 1234:], carry=carry, return_carry=True)
+    assert np.concatenate([first, rest], axis=1).tobytes() == whole.tobytes()
 
 
 @pytest.mark.parametrize("width", [1, 2, 15, 16, 599, 600, 701])

@@ -20,6 +20,7 @@ import numpy as np
 
 _MAX_LOG_DECAY = 100.0  # P >= exp(-100) inside a block: beta / P finite, error ~1e-14 of |x| (30: 4e-15, 3.3x the blocks)
 _LOOKAHEAD = 4096  # steps per block at most
+_FIRST_WINDOW = 64  # steps searched first for the end of a block
 _TINY = 1e-300  # alpha == 0 (a reset) becomes a one-step block
 
 
@@ -57,14 +58,31 @@ def linear_recurrence(alpha, beta, x0=0.0, axis: int = -1, carry: Carry | None =
     # one-call form); a piece of a longer sequence cannot know, so it keeps the block formula
     direct_single = not return_carry
     start = 0
+    reset = (-log_alpha).reshape(-1, n).max(axis=0) > _MAX_LOG_DECAY if n else np.zeros(0, dtype=bool)
     while start < n:
         if c.steps >= _LOOKAHEAD:
             c.steps, c.base = 0, c.x.copy()
-        window = log_alpha[..., start : start + _LOOKAHEAD - c.steps]
-        log_p = np.cumsum(_continue(c.log_p, window, c.steps), axis=-1)[..., 1 if c.steps else 0 :]
-        worst = (-log_p).reshape(-1, log_p.shape[-1]).max(axis=0)
-        # the longest stretch whose cumulative decay stays bounded
-        length = int(np.searchsorted(worst, _MAX_LOG_DECAY, side="right"))
+        if not c.steps and reset[start]:  # resets (alpha ~ 0) from here on: each step is a block of its own
+            stop = start + int(np.argmin(reset[start:])) if not reset[start:].all() else n
+            x = _single_steps(alpha[..., start:stop], beta[..., start:stop], c.x)
+            out[..., start:stop] = x
+            last = x[..., -1].copy()
+            c = Carry(last, last.copy(), np.zeros(lead), np.zeros(lead))
+            start = stop
+            continue
+        # the longest stretch (of the next _LOOKAHEAD - c.steps steps at most) whose cumulative decay stays bounded:
+        # searched over a window that grows fourfold until the bound closes it, since a cumulative sum's first values
+        # do not depend on how many follow (a block of a few steps no longer sums thousands)
+        span = min(n - start, _LOOKAHEAD - c.steps)
+        trial = min(span, _FIRST_WINDOW)
+        while True:
+            window = log_alpha[..., start : start + trial]
+            log_p = np.cumsum(_continue(c.log_p, window, c.steps), axis=-1)[..., 1 if c.steps else 0 :]
+            worst = (-log_p).reshape(-1, log_p.shape[-1]).max(axis=0)
+            length = int(np.searchsorted(worst, _MAX_LOG_DECAY, side="right"))
+            if length < trial or trial == span:
+                break
+            trial = min(span, 4 * trial)
         if length == 0 and c.steps:  # the open block is full: the next step starts a new one
             c.steps, c.base = 0, c.x.copy()
             continue
@@ -85,6 +103,25 @@ def linear_recurrence(alpha, beta, x0=0.0, axis: int = -1, carry: Carry | None =
         start = stop
     out = np.moveaxis(out, -1, axis)
     return (out, c) if return_carry else out
+
+
+def _single_steps(alpha: np.ndarray, beta: np.ndarray, x_before: np.ndarray, sweeps: int = 8) -> np.ndarray:
+    """x[k] = alpha[k] x[k-1] + beta[k] step by step from ``x_before``, as the loop above would take them one at a time,
+    the same numbers: a guess (beta) is swept through the steps at once until a sweep changes no bit; it then solves
+    every step exactly as computed one by one (a few sweeps where alpha ~ 0 makes each step forget the last); else
+    the steps are taken one by one."""
+    y = np.ascontiguousarray(beta, dtype=float)
+    for _ in range(sweeps):
+        new = alpha * np.concatenate([x_before[..., None], y[..., :-1]], axis=-1) + beta
+        if np.array_equal(new.view(np.uint64), y.view(np.uint64)):
+            return new
+        y = new
+    x = np.empty(beta.shape, dtype=float)
+    last = x_before
+    for k in range(beta.shape[-1]):
+        last = alpha[..., k] * last + beta[..., k]
+        x[..., k] = last
+    return x
 
 
 def _continue(last: np.ndarray, values: np.ndarray, open_steps: int) -> np.ndarray:
