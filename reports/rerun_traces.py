@@ -16,8 +16,11 @@ never one log call per sample. Entities:
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import polars as pl
+import pyarrow as pa
 import rerun as rr
 import rerun.blueprint as rrb
 
@@ -128,10 +131,61 @@ def _per_cycle(rec, t: pl.DataFrame, c: int) -> None:
             _scalars(rec, f"{base}/{path}", ts, _f(t[column]), cyc)
 
 
-def _strips(rec, path: str, t_s, cyc, strips: list[np.ndarray]) -> None:
-    if strips:
-        rec.send_columns(path, indexes=[rr.TimeColumn(TIME, duration=t_s), rr.TimeColumn(CYCLE, sequence=cyc)],
-                         columns=rr.LineStrips2D.columns(strips=strips).partition([1] * len(strips)))
+@functools.cache
+def _strip_type() -> pa.DataType:
+    """The Arrow type of Rerun's LineStrip2D component (a list of float32 pairs), as its own batch builds it."""
+    return rr.components.LineStrip2DBatch([np.zeros((2, 2), dtype=np.float32)]).as_arrow_array().type
+
+
+def _strips(rec, path: str, t_s, cyc, x: np.ndarray, y: np.ndarray) -> None:
+    """One line strip per row of ``y`` over ``x`` (shared by the rows), sent by columns. The strips go to Rerun as
+    one Arrow array built from the (rows, points, 2) float32 array: what LineStrips2D makes of a list of (points, 2)
+    arrays, without its Python work per strip (most of a --rrd full run's time)."""
+    rows, points = y.shape
+    if rows == 0:
+        return
+    xy = np.empty((rows, points, 2), dtype=np.float32)
+    xy[:, :, 0] = x
+    xy[:, :, 1] = y
+    kind = _strip_type()
+    pairs = pa.FixedSizeListArray.from_arrays(pa.array(xy.reshape(-1), type=kind.value_type.value_type), type=kind.value_type)
+    strips = pa.ListArray.from_arrays(pa.array(np.arange(rows + 1, dtype=np.int32) * points, type=pa.int32()), pairs, type=kind)
+    rec.send_columns(path, indexes=[rr.TimeColumn(TIME, duration=t_s), rr.TimeColumn(CYCLE, sequence=cyc)],
+                     columns=rr.LineStrips2D.columns(strips=strips).partition(np.ones(rows, dtype=np.int32)))
+
+
+@functools.cache
+def _tensor_type() -> pa.DataType:
+    """The Arrow type of Rerun's TensorData component (shape, names, a union of typed buffers), as rr.Tensor builds it."""
+    (data,) = [b for b in rr.Tensor(np.zeros((1, 1), dtype=np.float32), dim_names=["a", "b"]).as_component_batches()
+               if b.component_descriptor().component == "Tensor:data"]
+    return data.as_arrow_array().type
+
+
+def _tensors(rec, path: str, t_s, cyc, values: np.ndarray, dim_names: list[str]) -> None:
+    """One float32 tensor per row of ``values`` (rows, *shape), sent by columns: the TensorData column built as one
+    Arrow array (what rr.Tensor makes of each tensor, a struct of its shape, dimension names and F32 buffer) instead
+    of one rr.Tensor and one log call per block."""
+    rows, shape = values.shape[0], values.shape[1:]
+    if rows == 0:
+        return
+    kind = _tensor_type()
+    size = int(np.prod(shape))
+    per_row = lambda width: pa.array(np.arange(rows + 1, dtype=np.int32) * width, type=pa.int32())  # noqa: E731
+    shapes = pa.ListArray.from_arrays(per_row(len(shape)), pa.array(np.tile(np.asarray(shape, dtype=np.uint64), rows)),
+                                      type=kind.field("shape").type)
+    names = pa.ListArray.from_arrays(per_row(len(dim_names)), pa.array(dim_names * rows, type=pa.string()),
+                                     type=kind.field("names").type)
+    union = kind.field("buffer").type
+    f32 = [f.name for f in union].index("F32")
+    children = [pa.nulls(0, type=f.type) for f in union]
+    children[f32] = pa.ListArray.from_arrays(per_row(size), pa.array(np.ascontiguousarray(values, dtype=np.float32).reshape(-1)),
+                                             type=union[f32].type)
+    buffers = pa.Array.from_buffers(union, rows, [None, pa.array(np.full(rows, union.type_codes[f32], dtype=np.int8)).buffers()[1],
+                                                  pa.array(np.arange(rows, dtype=np.int32)).buffers()[1]], children=children)
+    data = pa.StructArray.from_arrays([shapes, names, buffers], fields=list(kind))
+    rec.send_columns(path, indexes=[rr.TimeColumn(TIME, duration=t_s), rr.TimeColumn(CYCLE, sequence=cyc)],
+                     columns=rr.Tensor.columns(data=data).partition(np.ones(rows, dtype=np.int32)))
 
 
 def _blocks(rec, k: pl.DataFrame, c: int, engine) -> None:
@@ -143,22 +197,18 @@ def _blocks(rec, k: pl.DataFrame, c: int, engine) -> None:
     theta = k["theta0_deg"][0] + k["resolution_deg"][0] * np.arange(raw.shape[1])
     pegged = raw - _f(k["offset_bar"])[:, None]
     # y grows downwards in a 2D view: plot -p so that pressure rises upwards
-    _strips(rec, f"{base}/pressure/raw", ts, cyc, [np.column_stack([theta, -p]) for p in raw])
-    _strips(rec, f"{base}/pressure/pegged", ts, cyc, [np.column_stack([theta, -p]) for p in pegged])
+    _strips(rec, f"{base}/pressure/raw", ts, cyc, theta, -raw)
+    _strips(rec, f"{base}/pressure/pegged", ts, cyc, theta, -pegged)
     # eq. 2 on the valves-closed part and the eq. 3 fit, from the cycle's own mass and (k1, k2)
     th_c, T_gas, th_f, T_fit = block_temperatures(theta, pegged, _f(k["mass_kg"]), _f(k["k1"]), _f(k["k2"]),
                                                   _f(k["R_J_per_kg_K"]), engine)
-    _strips(rec, f"{base}/t_cyl/gas_law", ts, cyc, [np.column_stack([th_c, -T]) for T in T_gas])
-    _strips(rec, f"{base}/t_cyl/eq3_fit", ts, cyc, [np.column_stack([th_f, -T]) for T in T_fit])
+    _strips(rec, f"{base}/t_cyl/gas_law", ts, cyc, th_c, -T_gas)
+    _strips(rec, f"{base}/t_cyl/eq3_fit", ts, cyc, th_f, -T_fit)
     bins = int(k["spec_bins"][0])
     if bins:
         spec = np.asarray(k["spectrogram"].to_numpy(), dtype=np.float32).reshape(k.height, bins, -1)
         f_top = float(np.asarray(k["spec_f_Hz"][0])[-1])
-        for i in range(k.height):  # one tensor per kept block (a tensor is one row; the per-cycle series go by columns)
-            rec.set_time(TIME, duration=float(ts[i]))
-            rec.set_time(CYCLE, sequence=int(cyc[i]))
-            rec.log(f"{base}/spectrogram", rr.Tensor(spec[i][::-1], dim_names=[f"frequency ({f_top / 1e3:.0f} kHz at top)", "slice"]))
-        rec.reset_time()
+        _tensors(rec, f"{base}/spectrogram", ts, cyc, spec[:, ::-1, :], [f"frequency ({f_top / 1e3:.0f} kHz at top)", "slice"])
     if "f_slices_Hz" in k.columns and k["f_slices_Hz"].null_count() < k.height:
         f = np.asarray(k["f_slices_Hz"].to_numpy(), dtype=np.float64)
         th = np.asarray(k["theta_slices_deg"].to_numpy(), dtype=np.float64)

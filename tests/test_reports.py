@@ -116,6 +116,35 @@ def test_rrd_modes_none_and_full(tmp_path, monkeypatch):
     rows, _, _ = rrd_rows(tmp_path / "full" / "steady-2pt" / "traces.rrd")
     cycles = pl.read_parquet(tmp_path / "full" / "steady-2pt" / "cycles.parquet")
     assert rows["/cylinders/1/pressure/raw"] == cycles.filter(pl.col("cylinder") == 1).height  # every block
+    # a strip's points: the block's crank angles and its raw pressure (drawn as -p), in float32
+    import rerun.chunk as rc
+
+    blocks = pl.read_parquet(tmp_path / "full" / "steady-2pt" / "blocks.parquet").filter(pl.col("cylinder") == 1)
+    mine = cycles.filter(pl.col("cylinder") == 1).select("log_time_ns", "cycle")
+    by_cycle = dict(zip(mine["cycle"], blocks.join(mine, on="log_time_ns")["samples_bar"].to_numpy()))
+    spectra = dict(zip(mine["cycle"], blocks.join(mine, on="log_time_ns")["spectrogram"].to_numpy()))
+    checked = tensors = 0
+    for chunk in rc.RrdReader(str(tmp_path / "full" / "steady-2pt" / "traces.rrd")).stream():
+        if chunk.entity_path == "/cylinders/1/spectrogram" and not chunk.is_static:  # frequency x slice, highest on top
+            batch = chunk.to_record_batch()
+            for cycle, (tensor,) in zip(batch.column("engine_cycle").to_pylist(), batch.column("Tensor:data").to_pylist()):
+                bins = int(blocks["spec_bins"][0])
+                assert tensor["shape"] == [bins, spectra[cycle].size // bins] and tensor["names"][1] == "slice"
+                want = np.asarray(spectra[cycle], dtype=np.float32).reshape(bins, -1)[::-1]
+                np.testing.assert_array_equal(np.array(tensor["buffer"], dtype=np.float32), want.reshape(-1))
+                tensors += 1
+        if chunk.entity_path != "/cylinders/1/pressure/raw" or chunk.is_static:
+            continue
+        batch = chunk.to_record_batch()
+        for cycle, strips in zip(batch.column("engine_cycle").to_pylist(), batch.column("LineStrips2D:strips").to_pylist()):
+            xy = np.array(strips[0], dtype=np.float32)
+            p = by_cycle[cycle]
+            assert xy.shape == (p.size, 2)
+            np.testing.assert_array_equal(xy[:, 1], (-p.astype(np.float64)).astype(np.float32))
+            theta = blocks["theta0_deg"][0] + blocks["resolution_deg"][0] * np.arange(p.size)
+            np.testing.assert_array_equal(xy[:, 0], theta.astype(np.float32))
+            checked += 1
+    assert checked == tensors == len(by_cycle)
     r = runner.invoke(app, ["run", SAMPLE, "--out", str(tmp_path / "bad"), "--no-cache", "--quiet", "--rrd", "some"])
     assert r.exit_code == 2 and "--rrd" in r.output
 
