@@ -48,6 +48,7 @@ from .outputs import (
 from .parallel import STAGE_ERRORS, CyclePool, CycleTask, StageFailure, run_tasks
 from .pipeline import Pipeline
 from .spill import ArrowFile, Spill, TableParts
+from .warm import REPORT_IMPORTS, start as start_imports
 
 INGEST_VERSION = "1"
 RECORDING_TABLE_INPUTS = ("can", "automation", "metadata", "info", "engine")
@@ -577,6 +578,9 @@ def _read_recording(run: _Run, missing: list[str]) -> None:
     spills = {n: Spill(run.spill_dir / n) for n in cycle_stages}
     t_stage = {n: 0.0 for n in cycle_stages}
     tasks = _cycle_tasks(pipeline, cycle_stages)
+    # the writers' imports while the workers compute (with no workers the pass has no time to spare)
+    warm = start_imports([*REPORT_IMPORTS, *(m for s in pipeline.stages.values() for m in s.spec.imports)]) \
+        if pool is not None and tasks else None
     batches = _batches(rec, values)
     batches_read = 0
     try:
@@ -590,6 +594,8 @@ def _read_recording(run: _Run, missing: list[str]) -> None:
     finally:
         if pool is not None:
             pool.close(keep=opt.keep_workers)  # the workers' memory is not needed beyond the pass, but by a next recording
+        if warm is not None:
+            warm.join()
     if not batches_read and cycle_stages:
         count = rec.message_counts.get(contract.PRESSURE_TOPIC, 0)
         why = "; ".join(p.detail for p in rec.problems if p.channel == contract.PRESSURE_TOPIC)

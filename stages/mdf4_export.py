@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import polars as pl
 
-from resotherm.reports.mdf4 import build_mdf4
+from resotherm.reports.mdf4 import LIBRARY, build_mdf4
 
 from .cycle_table import CONTRACT_COLUMNS
 from .registry import NoParams, stage
@@ -14,7 +14,8 @@ from .registry import NoParams, stage
 CHANNELS = (*(c for c in CONTRACT_COLUMNS if c not in ("cylinder", "t_s")), "t_exh_cyl_u_K", "line_Hz", "excitation_ratio")
 
 
-@stage("mdf4_export", kind="table", params=NoParams, inputs=("cycles", "temperatures", "info"), outputs=("mf4",), version="2")
+@stage("mdf4_export", kind="table", params=NoParams, inputs=("cycles", "temperatures", "info"), outputs=("mf4",), version="2",
+       imports=(LIBRARY,))
 def mdf4_export(cycles: pl.DataFrame, temperatures: pl.DataFrame, info: dict, params: NoParams) -> dict:
     """``mf4``: per-cylinder channel groups of the per-cycle results (:data:`CHANNELS`, the strings left out) and one
     of the time series, with units."""

@@ -87,6 +87,7 @@ class StageSpec:
     version: str
     doc: str = field(default="", compare=False)
     params_from: tuple[tuple[str, str], ...] = ()  # (parameter, function): that stage's parameters, linked by the pipeline
+    imports: tuple[str, ...] = field(default=(), compare=False)  # modules its outputs import late (the runner warms them)
 
     @property
     def stateful(self) -> bool:
@@ -109,12 +110,14 @@ _REGISTRY: dict[str, StageSpec] = {}
 
 
 def stage(name: str, *, kind: str, params: type[Params], inputs: tuple[str, ...], outputs: tuple[str, ...],
-          version: str = "1", params_from: dict[str, str] | None = None):
+          version: str = "1", params_from: dict[str, str] | None = None, imports: tuple[str, ...] = ()):
     """Register ``function`` under ``name`` (decorator).
 
     ``params_from`` maps a parameter to another function: the pipeline sets that parameter to the
     parameters of the stage that runs that function (after ``--set`` and a calibration), so that a stage
-    that must see what another saw (``trace_blocks`` the resonance's window and band) never holds a copy."""
+    that must see what another saw (``trace_blocks`` the resonance's window and band) never holds a copy.
+    ``imports`` names the modules the stage or its outputs import only when they run or are written (rerun,
+    asammdf): the runner imports them in a thread while worker processes compute the pass, not after it."""
     if kind not in KINDS:
         raise ValueError(f"stage {name}: kind must be one of {KINDS}")
 
@@ -122,7 +125,7 @@ def stage(name: str, *, kind: str, params: type[Params], inputs: tuple[str, ...]
         if name in _REGISTRY and _REGISTRY[name].function is not function:
             raise ValueError(f"stage {name!r} is registered twice")
         _REGISTRY[name] = StageSpec(name, kind, function, params, tuple(inputs), tuple(outputs), version,
-                                    inspect.getdoc(function) or "", tuple((params_from or {}).items()))
+                                    inspect.getdoc(function) or "", tuple((params_from or {}).items()), tuple(imports))
         return function
 
     return register

@@ -10,6 +10,11 @@ from .registry import FileOutput, NoParams, stage
 from .tables import rows_matching
 
 
+# what writing the file imports: the writer with rerun, and pandas, which pyarrow imports (when it is installed, as
+# asammdf brings it) at the first pa.array of a NumPy array, as rerun's columns are (0.4-0.5 s)
+WRITER_IMPORTS = ("resotherm.reports.rerun_traces", "pandas")
+
+
 class RrdOutput(FileOutput):
     """``traces.rrd``, streamed to its file when the runner writes it."""
 
@@ -17,14 +22,15 @@ class RrdOutput(FileOutput):
         self.args, self.recording_id = args, recording_id
 
     def build(self, path) -> None:
-        # rerun (0.26 s of imports) is imported when the file is written, not while a run starts
+        # rerun (0.3-0.6 s of imports) is imported when the file is written, not while a run starts (see WRITER_IMPORTS)
         from resotherm.reports.rerun_traces import write_rrd
 
         write_rrd(path, *self.args, recording_id=self.recording_id)
 
 
 @stage("traces", kind="table", params=NoParams,
-       inputs=("cycles", "blocks", "resonance", "temperatures", "windows", "info", "engine"), outputs=("rrd",), version="2")
+       inputs=("cycles", "blocks", "resonance", "temperatures", "windows", "info", "engine"), outputs=("rrd",), version="2",
+       imports=WRITER_IMPORTS)
 def traces(cycles: pl.DataFrame, blocks: pl.DataFrame, resonance: pl.DataFrame, temperatures: pl.DataFrame,
            windows: pl.DataFrame, info: dict, engine: EngineGeometry, params: NoParams) -> dict:
     """``rrd``: per-cycle mass, quality, outliers and temperatures, the kept blocks with their spectrogram, the

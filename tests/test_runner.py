@@ -319,3 +319,28 @@ def test_write_atomic_keeps_the_old_file_when_the_writer_fails(tmp_path):
     assert target.read_text() == "old" and [p.name for p in tmp_path.iterdir()] == ["index.html"]
     write_atomic(target, b"new")
     assert target.read_text() == "new"
+
+
+def test_late_imports_are_made_in_a_thread_and_a_failing_one_is_left_to_fail_where_it_is_used(tmp_path, monkeypatch):
+    """runner.warm imports the writers' libraries while the workers compute: installed modules not imported yet, in
+    a thread the run joins; a module that raises is not kept half-imported (its real import raises again, with its
+    own error), one that is not installed is skipped, and nothing left to import starts no thread."""
+    import sys
+
+    from resotherm.runner import warm
+
+    (tmp_path / "warm_probe_ok.py").write_text("import threading\nTHREAD = threading.current_thread().name\n")
+    (tmp_path / "warm_probe_bad.py").write_text("raise RuntimeError('broken library')\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    for name in ("warm_probe_ok", "warm_probe_bad"):
+        monkeypatch.delitem(sys.modules, name, raising=False)
+    thread = warm.start(["warm_probe_bad", "warm_probe_ok", "warm_probe_not_installed", "warm_probe_ok"])
+    assert thread is not None
+    thread.join(timeout=30)
+    assert not thread.is_alive()
+    assert sys.modules["warm_probe_ok"].THREAD == "resotherm-warm-imports"
+    assert "warm_probe_bad" not in sys.modules
+    with pytest.raises(RuntimeError, match="broken library"):
+        __import__("warm_probe_bad")
+    assert warm.start(["warm_probe_ok", "warm_probe_not_installed"]) is None
+    assert "resotherm.reports.rerun_traces" in set(m for s in load(ROOT / "pipeline.yaml").stages.values() for m in s.spec.imports)
