@@ -229,6 +229,24 @@ class Recording:
             yield self._ready.popleft()
         self._finish()
 
+    def close(self) -> None:
+        """Let go of what the pass gathered for the tables (the raw CAN frames, every channel's times, the pressure
+        index) once they have been taken (:meth:`can_tables` and the rest), and of the message handlers: they refer
+        to the recording, a reference cycle that would keep all of it until the garbage collector runs (a test
+        hour's raw frames through the per-cycle chain). Metadata, counts, problems and quality stay."""
+        self._handlers.clear()
+        self._bulk_readers.clear()
+        self._bulk = self._can_decoder = None
+        self._buffers.clear()
+        self._ready.clear()
+        self._pressure_index.clear()
+        self._pressure_seen.clear()
+        self._pressure_seen_order.clear()
+        self._can_parts, self._can_rows, self._can_pending = [], [], []
+        self._channel_times.clear()
+        self._channel_pending.clear()
+        self.can = None
+
     def read(self) -> dict[int, PressureBatch]:
         """The whole recording at once: one batch per cylinder (small files and tests)."""
         per_cylinder: dict[int, list[PressureBatch]] = defaultdict(list)

@@ -548,6 +548,9 @@ def calibrate(
 
 def run_cli() -> None:  # pragma: no cover - console entry point
     """The console script: a bug shows as one ``error:`` line (the traceback with --debug)."""
+    from resotherm.runner.allocators import configure
+
+    configure()  # before polars and pyarrow load
     try:
         app(standalone_mode=True)
     except SystemExit:

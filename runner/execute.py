@@ -35,6 +35,7 @@ from resotherm.stages.physics.geometry import EngineGeometry
 from resotherm.stages.registry import FileOutput
 from resotherm.stages.tables import take_rows
 
+from .allocators import release
 from .cache import Cache, code_key, explain_change, function_components, make_key, reader_components
 from .outputs import (
     LockBusy,
@@ -384,6 +385,7 @@ def _run_fresh(run: _Run, fingerprint: dict, stat: os.stat_result, previous_keys
     run.spill_dir = new_folder(run.out_root, stem)  # swept with the other partial folders if the run is killed
     try:
         _execute(run)
+        release()  # what the table stages freed (the CAN tables' working copies) before the writers' own memory
         tmp = new_folder(run.out_root, stem)
         files = []
         for file_name, ref in pipeline.outputs.items():
@@ -405,6 +407,7 @@ def _run_fresh(run: _Run, fingerprint: dict, stat: os.stat_result, previous_keys
             # what the cache keys were made of: the next run's --explain names what changed
             "key_components": {"recording": keys.recording_components, "stages": keys.components},
         }
+        release()
         manifest["report_error"] = _write_report(tmp, {f: _table(values[ref]) for f, ref in pipeline.outputs.items()},
                                                  manifest)
         if manifest["report_error"] is None:
@@ -610,6 +613,9 @@ def _read_recording(run: _Run, missing: list[str]) -> None:
     tables = {"can": rec.can_tables(), "automation": rec.automation_windows(), "metadata": rec.metadata, "info": info}
     values.update({f"recording.{k}": v for k, v in tables.items()})
     values["recording.engine"] = engine
+    rec.close()  # the raw CAN frames and the channels' times, now decoded: freed here, not when the collector runs
+    del rec, batches, results
+    release()
     if cache is not None:
         cache.put(make_key("inputs", keys.recording), tables)
     for name in cycle_stages:
@@ -701,6 +707,7 @@ def _run_rows(run: _Run, rows_stages: list[str], needed: set[str]) -> None:
                     gathered[ref].append(v)
             for name, t in took.items():
                 seconds[name] += t
+    release()  # the chunks' memory, freed, back to the system before the table stages and the writers
     for name in rows_stages:
         st = pipeline.stages[name]
         values.update({f"{name}.{o}": pl.concat(gathered.pop(f"{name}.{o}"), rechunk=True) for o in st.spec.outputs

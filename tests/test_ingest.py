@@ -374,3 +374,27 @@ def test_decoding_can_does_not_import_asammdf_or_pandas():
             "assert 'asammdf' not in sys.modules and 'pandas' not in sys.modules, sorted(m for m in sys.modules if m.startswith(('asammdf', 'pandas')))\n"
             "import asammdf\nassert asammdf.MDF\n")
     subprocess.run([sys.executable, "-c", code], check=True, cwd=Path(__file__).resolve().parents[1])
+
+
+def test_a_closed_recording_is_freed_at_once_and_keeps_what_it_found():
+    """Recording.close after the tables are taken: its message handlers (closures over the recording, a reference
+    cycle) and the raw frames go, so that dropping the last reference frees it without the garbage collector (the
+    run calls it after the pass); metadata, counts, problems and quality stay."""
+    import gc
+    import weakref
+
+    rec = Recording(SAMPLES_DIR / "steady-2pt.mcap")
+    for _ in rec.stream():
+        pass
+    tables = rec.can_tables()
+    counts, problems, metadata = dict(rec.message_counts), list(rec.problems), rec.metadata
+    rec.close()
+    assert dict(rec.message_counts) == counts and rec.problems == problems and rec.metadata == metadata
+    assert tables and all(t.height for t in tables.values())
+    ref = weakref.ref(rec)
+    gc.disable()
+    try:
+        del rec
+        assert ref() is None
+    finally:
+        gc.enable()

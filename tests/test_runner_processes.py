@@ -196,3 +196,26 @@ def test_run_removes_the_shared_memory_a_dead_run_left(tmp_path):
             left.unlink()
         except FileNotFoundError:
             pass
+
+
+@pytest.mark.parametrize("env, expect", [
+    ({}, ("dirty_decay_ms:0,muzzy_decay_ms:0", "system", "system")),
+    ({"ARROW_DEFAULT_MEMORY_POOL": "mimalloc"}, ("dirty_decay_ms:0,muzzy_decay_ms:0", "mimalloc", "mimalloc")),
+    ({"RESOTHERM_ALLOCATORS": "default"}, (None, None, None)),
+])
+def test_the_console_script_sets_the_allocators_unless_told_not_to(env, expect):
+    """runner.allocators.configure (the console script's first step): polars' jemalloc returns freed pages at once and
+    pyarrow allocates from the system allocator, unless the environment already says otherwise or
+    RESOTHERM_ALLOCATORS=default; release() gives back what they hold free. A library import changes nothing."""
+    code = ("import os\nfrom resotherm.runner.allocators import configure, release\nconfigure()\nimport pyarrow as pa\n"
+            "release()\nbackend = pa.default_memory_pool().backend_name if os.environ.get('ARROW_DEFAULT_MEMORY_POOL') "
+            "else None\nprint(repr((os.environ.get('_RJEM_MALLOC_CONF'), os.environ.get('ARROW_DEFAULT_MEMORY_POOL'), "
+            "backend)))\n")
+    clean = {k: v for k, v in os.environ.items()
+             if k not in ("_RJEM_MALLOC_CONF", "ARROW_DEFAULT_MEMORY_POOL", "RESOTHERM_ALLOCATORS")}
+    r = subprocess.run([sys.executable, "-c", code], env={**clean, **env}, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert eval(r.stdout.strip()) == expect
+    r = subprocess.run([sys.executable, "-c", "import os, resotherm.cli\nprint(os.environ.get('ARROW_DEFAULT_MEMORY_POOL'))"],
+                       env=clean, capture_output=True, text=True, timeout=60)
+    assert r.stdout.strip() == "None"
