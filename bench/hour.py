@@ -54,8 +54,9 @@ judge = runpy.run_path(str(HERE / "bench_results.py"))["judge"]
 OUT = HERE / "out" / "hour"
 RESOTHERM = [str(Path(sys.executable).parent / "resotherm")]
 SAMPLE_S = 0.2
-# what `resotherm run` imports before it reads a recording; the tree's baseline also prestarts its workers
-IMPORTS = "import resotherm.runner.execute, resotherm.cli"
+# what `resotherm run` does and imports before it reads a recording; the tree's baseline also prestarts its workers
+IMPORTS = ("from resotherm.runner.allocators import configure; configure(); "  # as the console script starts
+           "import resotherm.runner.execute, resotherm.cli")
 BASELINE = {"main": f"{IMPORTS}; import time; time.sleep(3)",
             "tree": f"{IMPORTS}; import os, time; from resotherm.runner.parallel import CyclePool, prestart; "
                     "prestart(os.cpu_count() or 1); pool = CyclePool(os.cpu_count() or 1); pool.start(); time.sleep(8); "
