@@ -9,9 +9,12 @@ memory the allocators held free, not data):
 - polars' jemalloc keeps freed pages for 10 s (``dirty_decay_ms``): returned at once instead;
 - pyarrow's default pool (mimalloc) keeps the segments a thread freed, the rows threads' among them: pyarrow uses
   the system allocator instead (no slower for the run's few, large buffers);
-- glibc raises its mmap threshold to the size of a freed large block (up to 32 MiB), so that NumPy arrays of a chunk
-  then come from the heap and their holes stay resident: the threshold is fixed at 4 MiB (and the heap's top is
-  trimmed beyond 4 MiB free).
+- glibc raises its mmap threshold to the size of a freed large block (up to 32 MiB), so that the heap a phase grew
+  stays as it was left: the thresholds are fixed at that 32 MiB from the start, and :func:`release` trims the heap
+  after each phase. A 4 MiB threshold held the peak lower (316 / 339 MiB main at 150 / 600 s, against 353 / 368)
+  but grew more with the length (+10 % above the baseline against +6 %) and cost about 0.5 s of system time on
+  the 5-minute WLTP (mmap and page faults for every large array; 1.65-1.86 s against 1.14-1.27 s); 128-256 KiB
+  tripled trapped_mass's time.
 
 A setting already in the environment is left as it is; ``RESOTHERM_ALLOCATORS=default`` leaves all three alone.
 None changes a value, only where freed memory goes.
@@ -22,7 +25,7 @@ from __future__ import annotations
 import os
 
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # glibc's mallopt parameters
-THRESHOLD = 4 << 20  # 128 or 256 KiB: the same memory, but trapped_mass's arrays then cost page faults (1.5 -> 3.4 s at 600 s)
+THRESHOLD = 32 << 20  # glibc's own upper bound for its dynamic mmap threshold (64-bit)
 
 
 def configure() -> None:
