@@ -131,6 +131,11 @@ def _per_cycle(rec, t: pl.DataFrame, c: int) -> None:
             _scalars(rec, f"{base}/{path}", ts, _f(t[column]), cyc)
 
 
+def _offsets(rows: int, width: int) -> pa.Array:
+    """The int32 offsets of ``rows`` lists of ``width`` items each, as Arrow's list arrays take them."""
+    return pa.array(np.arange(rows + 1, dtype=np.int32) * width, type=pa.int32())
+
+
 @functools.cache
 def _strip_type() -> pa.DataType:
     """The Arrow type of Rerun's LineStrip2D component (a list of float32 pairs), as its own batch builds it."""
@@ -149,7 +154,7 @@ def _strips(rec, path: str, t_s, cyc, x: np.ndarray, y: np.ndarray) -> None:
     xy[:, :, 1] = y
     kind = _strip_type()
     pairs = pa.FixedSizeListArray.from_arrays(pa.array(xy.reshape(-1), type=kind.value_type.value_type), type=kind.value_type)
-    strips = pa.ListArray.from_arrays(pa.array(np.arange(rows + 1, dtype=np.int32) * points, type=pa.int32()), pairs, type=kind)
+    strips = pa.ListArray.from_arrays(_offsets(rows, points), pairs, type=kind)
     rec.send_columns(path, indexes=[rr.TimeColumn(TIME, duration=t_s), rr.TimeColumn(CYCLE, sequence=cyc)],
                      columns=rr.LineStrips2D.columns(strips=strips).partition(np.ones(rows, dtype=np.int32)))
 
@@ -171,15 +176,14 @@ def _tensors(rec, path: str, t_s, cyc, values: np.ndarray, dim_names: list[str])
         return
     kind = _tensor_type()
     size = int(np.prod(shape))
-    per_row = lambda width: pa.array(np.arange(rows + 1, dtype=np.int32) * width, type=pa.int32())  # noqa: E731
-    shapes = pa.ListArray.from_arrays(per_row(len(shape)), pa.array(np.tile(np.asarray(shape, dtype=np.uint64), rows)),
+    shapes = pa.ListArray.from_arrays(_offsets(rows, len(shape)), pa.array(np.tile(np.asarray(shape, dtype=np.uint64), rows)),
                                       type=kind.field("shape").type)
-    names = pa.ListArray.from_arrays(per_row(len(dim_names)), pa.array(dim_names * rows, type=pa.string()),
+    names = pa.ListArray.from_arrays(_offsets(rows, len(dim_names)), pa.array(dim_names * rows, type=pa.string()),
                                      type=kind.field("names").type)
     union = kind.field("buffer").type
     f32 = [f.name for f in union].index("F32")
     children = [pa.nulls(0, type=f.type) for f in union]
-    children[f32] = pa.ListArray.from_arrays(per_row(size), pa.array(np.ascontiguousarray(values, dtype=np.float32).reshape(-1)),
+    children[f32] = pa.ListArray.from_arrays(_offsets(rows, size), pa.array(np.ascontiguousarray(values, dtype=np.float32).reshape(-1)),
                                              type=union[f32].type)
     buffers = pa.Array.from_buffers(union, rows, [None, pa.array(np.full(rows, union.type_codes[f32], dtype=np.int8)).buffers()[1],
                                                   pa.array(np.arange(rows, dtype=np.int32)).buffers()[1]], children=children)

@@ -49,7 +49,7 @@ from .outputs import (
 from .parallel import STAGE_ERRORS, CyclePool, CycleTask, StageFailure, run_tasks
 from .pipeline import Pipeline
 from .spill import ArrowFile, Spill, TableParts
-from .warm import REPORT_IMPORTS, start as start_imports
+from .warm import start as start_imports
 
 INGEST_VERSION = "1"
 RECORDING_TABLE_INPUTS = ("can", "automation", "metadata", "info", "engine")
@@ -428,6 +428,7 @@ def _run_fresh(run: _Run, fingerprint: dict, stat: os.stat_result, previous_keys
 
 
 REPORT_FILE = "report.html"
+REPORT_IMPORTS = ("resotherm.reports.html_report",)  # what _write_report imports (warmed during the pass)
 SUMMARY_FILE = "summary.json"
 
 

@@ -9,8 +9,6 @@ import sys
 import threading
 from collections.abc import Iterable
 
-REPORT_IMPORTS = ("resotherm.reports.html_report",)  # report.html, written after every run
-
 
 def _importable(name: str) -> bool:
     try:

@@ -7,9 +7,10 @@ import polars as pl
 
 
 def by_row(reduce, x: np.ndarray) -> np.ndarray:
-    """``reduce(x, axis=1)`` (``np.nanmean``; the median: ``physics.robust.nanmedian_rows``) of each row of a 2-D array, NaN for a row of NaN only,
-    without the warning NumPy gives for those rows: the rows stages run two cylinders at a time in threads, and
-    ``warnings.catch_warnings`` is not thread-safe (one thread's exit restores the filters under the other)."""
+    """``reduce(x, axis=1)`` (``np.nanmean``; the median is ``physics.robust.nanmedian_rows``) of each row of a 2-D
+    array, NaN for a row of NaN only, without the warning NumPy gives for those rows: the rows stages run two
+    cylinders at a time in threads, and ``warnings.catch_warnings`` is not thread-safe (one thread's exit restores
+    the filters under the other)."""
     x = np.asarray(x, dtype=float)
     out = np.full(x.shape[0], np.nan)
     some = ~np.isnan(x).all(axis=1) if x.shape[1] else np.zeros(x.shape[0], dtype=bool)

@@ -209,13 +209,13 @@ def test_the_console_script_sets_the_allocators_unless_told_not_to(env, expect):
     RESOTHERM_ALLOCATORS=default; release() gives back what they hold free. A library import changes nothing."""
     code = ("import os\nfrom resotherm.runner.allocators import configure, release\nconfigure()\nimport pyarrow as pa\n"
             "release()\nbackend = pa.default_memory_pool().backend_name if os.environ.get('ARROW_DEFAULT_MEMORY_POOL') "
-            "else None\nprint(repr((os.environ.get('_RJEM_MALLOC_CONF'), os.environ.get('ARROW_DEFAULT_MEMORY_POOL'), "
-            "backend)))\n")
+            "else None\nimport json\nprint(json.dumps([os.environ.get('_RJEM_MALLOC_CONF'), "
+            "os.environ.get('ARROW_DEFAULT_MEMORY_POOL'), backend]))\n")
     clean = {k: v for k, v in os.environ.items()
              if k not in ("_RJEM_MALLOC_CONF", "ARROW_DEFAULT_MEMORY_POOL", "RESOTHERM_ALLOCATORS")}
     r = subprocess.run([sys.executable, "-c", code], env={**clean, **env}, capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
-    assert eval(r.stdout.strip()) == expect
+    assert tuple(json.loads(r.stdout)) == expect
     r = subprocess.run([sys.executable, "-c", "import os, resotherm.cli\nprint(os.environ.get('ARROW_DEFAULT_MEMORY_POOL'))"],
                        env=clean, capture_output=True, text=True, timeout=60)
     assert r.stdout.strip() == "None"
