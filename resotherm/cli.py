@@ -7,6 +7,7 @@ Errors are one line on stderr, ``error: <file>: <channel or stage>: <what is wro
 
 from __future__ import annotations
 
+import atexit
 import json
 import os
 import sys
@@ -551,15 +552,39 @@ def run_cli() -> None:  # pragma: no cover - console entry point
     from resotherm.runner.allocators import configure
 
     configure()  # before polars and pyarrow load
+    atexit.register(_exit_without_teardown)  # the first registered runs last
     try:
         app(standalone_mode=True)
-    except SystemExit:
+    except SystemExit as exc:
+        _EXIT_STATUS[0] = exc.code if isinstance(exc.code, int) else int(exc.code is not None)
         raise
     except Exception as exc:
         if "--debug" in sys.argv:
+            atexit.unregister(_exit_without_teardown)  # the interpreter prints the traceback and exits as it would
             raise
         typer.echo(f"error: resotherm: internal: {type(exc).__name__}: {exc} (rerun with --debug for the traceback)", err=True)
+        _EXIT_STATUS[0] = 2
         raise SystemExit(2) from None
+    except BaseException:  # Ctrl-C: the interpreter's own exit (status 130 by SIGINT)
+        atexit.unregister(_exit_without_teardown)
+        raise
+
+
+_EXIT_STATUS = [1]  # what the console script exits with (set from its SystemExit)
+
+
+def _exit_without_teardown() -> None:
+    """The console script's last step, after every other exit function (they were registered later, so they
+    ran first; the interpreter joined the non-daemon threads before any): flush stdout and stderr and leave with
+    the exit status, skipping the interpreter's teardown. That teardown frees every module's objects one by one,
+    0.7-1.1 s of CPU after a run of a 150 s WLTP (strace: from the last exit function to ``exit_group``), for
+    nothing: every output is written, flushed and renamed into place before ``run`` returns."""
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe: what was lost is lost either way
+            pass
+    os._exit(_EXIT_STATUS[0])
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -195,3 +195,25 @@ def test_mdf4_export_without_asammdf_is_a_usage_error(tmp_path, monkeypatch):
     assert res.stderr.strip().startswith("error: resotherm: --export: mdf4 needs asammdf, which is not installed: "
                                           "pip install 'resotherm[mdf4]'")
     assert not (tmp_path / "out").exists()
+
+
+def test_the_console_script_exits_with_its_status_and_all_it_printed(tmp_path):
+    """The console script leaves without the interpreter's teardown (``_exit_without_teardown``): its exit status
+    is still the command's, and what it printed to a pipe is all there, flushed."""
+    import subprocess
+    import sys
+
+    script = str(Path(sys.executable).parent / "resotherm")
+    (tmp_path / "junk.mcap").write_bytes(b"not an mcap file at all" * 8)
+    cases = [(["--version"], 0, f"resotherm {__version__}", ""),
+             (["run", "--help"], 0, "╰", ""),  # the help's last line, a box's corner
+             (["run", str(tmp_path / "junk.mcap"), "--out", str(tmp_path / "R"), "--no-cache", "--quiet"], 1, "",
+              f"error: {tmp_path / 'junk.mcap'}: "),
+             (["run", str(tmp_path / "missing.mcap")], 2, "", "error: ")]
+    for args, status, out_tail, err_head in cases:
+        p = subprocess.run([script, *args], capture_output=True, text=True, timeout=120)
+        assert p.returncode == status, (args, p.stdout, p.stderr)
+        if out_tail:
+            assert p.stdout.rstrip().splitlines()[-1].startswith(out_tail), (args, p.stdout)
+        assert p.stderr.startswith(err_head), (args, p.stderr)
+        assert "Traceback" not in p.stderr, p.stderr
