@@ -328,6 +328,7 @@ class CyclePool:
         prestart(workers)  # the fork server's imports begin (nothing when it runs), or the workers are spawned
         # the executor: from prestart, else made at the first batch (forking waits for the fork server's imports)
         self.pool: cf.ProcessPoolExecutor | None = _PRESTARTED.pop(workers, (None,))[0]
+        self._starting: cf.Future | None = None  # the executor being made in a thread (:meth:`start`)
         self._closed = False
         self.slots: list[shared_memory.SharedMemory] = []
         self._finished = False  # the last map ran to its end: nothing in flight, no worker lost
@@ -339,10 +340,27 @@ class CyclePool:
         return _IDLE.pop(workers, None) or cls(workers)
 
     def start(self) -> None:
-        """Have the workers now (:meth:`map` starts them at its first batch): forked from the fork server, which
-        waits for its imports, or spawned."""
-        if self.pool is None and not self._closed:
-            self.pool = _executor(self.workers)
+        """Start the workers (:meth:`map` does at its first batch), in a thread: forking from the fork server
+        waits until the server has imported :data:`WORKER_IMPORTS`, 1.2 s into the reading of a 150 s WLTP on
+        2 cores, and the reader goes on filling the slots meanwhile. :meth:`_ready` takes the executor."""
+        if self.pool is None and self._starting is None and not self._closed:
+            starting = self._starting = cf.Future()
+
+            def make() -> None:
+                try:
+                    starting.set_result(_executor(self.workers))
+                except BaseException as exc:  # given to the reader by _ready
+                    starting.set_exception(exc)
+
+            threading.Thread(target=make, name="resotherm-workers-start", daemon=True).start()
+
+    def _ready(self, wait: bool) -> bool:
+        """Whether the executor is there, taking it from :meth:`start`'s thread once made (waiting for it with
+        ``wait``); a failure to start is raised here."""
+        if self.pool is None and self._starting is not None and (wait or self._starting.done()):
+            starting, self._starting = self._starting, None
+            self.pool = starting.result()
+        return self.pool is not None
 
     def map(self, tasks: list[CycleTask], batches: Iterator[PressureBatch],
             values: dict[str, Any]) -> Iterator[tuple[dict, dict[str, float]]]:
@@ -352,25 +370,36 @@ class CyclePool:
         self._finished = False
         free = deque(range(SLOTS_PER_WORKER * self.workers))
         queue: deque[tuple[int, cf.Future]] = deque()  # (slot, future), in read order
+        waiting: deque[tuple] = deque()  # (slot, _compute's arguments) read while the workers still start
         shared = None
         for batch in batches:
             if shared is None:  # the first batch: the workers start now (reading has begun), not before
                 shared = {ref: values[ref] for t in tasks for ref in t.inputs.values() if ref != "recording.pressure"}
                 self.start()
             while not free:  # every slot in flight: the workers have the cores, this process only reads
+                self._submit(waiting, queue, wait=True)
                 yield self._pop(queue, free)
             slot = free.popleft()
             shm = self._slot(slot, batch.samples.nbytes)
             np.ndarray(batch.samples.shape, dtype="<f4", buffer=shm.buf)[...] = batch.samples
             meta = {f: getattr(batch, f) for f in ("cylinder", "start_angle_deg", "resolution_deg", "cycle",
                                                   "log_time_ns", "duration_s", "pegged")}
-            queue.append((slot, self.pool.submit(_compute, slot, shm.name, batch.samples.shape, meta, tasks, shared)))
+            waiting.append((slot, (slot, shm.name, batch.samples.shape, meta, tasks, shared)))
             del batch  # the samples are in the slot: nothing queued holds a batch
+            self._submit(waiting, queue, wait=False)
             while queue and queue[0][1].done():
                 yield self._pop(queue, free)
+        self._submit(waiting, queue, wait=True)
         while queue:
             yield self._pop(queue, free)
         self._finished = True
+
+    def _submit(self, waiting: deque, queue: deque, wait: bool) -> None:
+        """Hand the batches read while the workers started to them, in read order, once they are there."""
+        if waiting and self._ready(wait):
+            while waiting:
+                slot, args = waiting.popleft()
+                queue.append((slot, self.pool.submit(_compute, *args)))
 
     @staticmethod
     def _pop(queue: deque, free: deque):
@@ -405,6 +434,11 @@ class CyclePool:
         if self._closed:
             return
         self._closed = True
+        if self._starting is not None:  # a map that ended before the workers were there
+            try:
+                self._ready(wait=True)
+            except Exception:  # they never started: nothing to stop
+                pass
         if self.pool is not None:
             self.pool.shutdown(wait=True, cancel_futures=True)
         self.pool = None
