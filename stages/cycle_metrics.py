@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import numpy as np
 from pydantic import Field, field_validator
-from scipy.ndimage import uniform_filter1d
 
 from .physics.geometry import EngineGeometry
 from .registry import Params, stage
@@ -133,4 +132,6 @@ def spike_count(p: np.ndarray, threshold_bar: float) -> np.ndarray:
 
 def _moving_average(p: np.ndarray, width: int) -> np.ndarray:
     """Centred moving average along each row over ``width`` samples (edges repeat the end samples)."""
+    from scipy.ndimage import uniform_filter1d  # here: the run's own process loads this module before it reads
+
     return uniform_filter1d(p, width, axis=1, mode="nearest")

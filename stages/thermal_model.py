@@ -85,7 +85,8 @@ def series_arrays(series: pl.DataFrame, load: str = "imep_bar") -> dict[str, np.
     return s
 
 
-@stage("thermal_model", kind="table", params=ThermalModelParams, inputs=("series",), outputs=("model",), version="3")
+@stage("thermal_model", kind="table", params=ThermalModelParams, inputs=("series",), outputs=("model",), version="3",
+       imports=("scipy.ndimage",))  # thermal.running_rms_K's
 def thermal_model(series: pl.DataFrame, params: ThermalModelParams) -> dict:
     """``model``: ``t_s``, ``t_turbine_model_K`` (eq. 11), ``t_turbine_sensor_model_K`` (eq. 13), ``t_st_K``,
     ``t_wall2_K``, ``k_w1_eff``, the standard uncertainty ``t_turbine_model_u_K`` (:func:`thermal.turbine_inlet_u_K`:

@@ -22,7 +22,6 @@ from __future__ import annotations
 import numpy as np
 import polars as pl
 from pydantic import Field
-from scipy.ndimage import uniform_filter1d
 
 from .physics.thermal import time_step_s
 from .registry import Params, stage
@@ -61,9 +60,11 @@ def hinge_fit(t_s: np.ndarray, r: np.ndarray, candidates: np.ndarray, nuisance: 
 
 
 @stage("thermocouple_check", kind="table", params=ThermocoupleParams, inputs=("temperatures",), outputs=("thermocouple",),
-       version="2")
+       version="2", imports=("scipy.ndimage",))
 def thermocouple_check(temperatures: pl.DataFrame, params: ThermocoupleParams) -> dict:
     """``thermocouple``: ``status`` (ok, drift, failed, absent, not judged), the onset and rate of a drift, the residual's statistics."""
+    from scipy.ndimage import uniform_filter1d  # here, warmed during the pass: loading the stages imports no scipy
+
     t = temperatures
     if t.height == 0 or "t_turbine_measured_K" not in t.columns or t["t_turbine_measured_K"].null_count() == t.height:
         return {"thermocouple": {"status": "absent"}}

@@ -71,6 +71,12 @@ def test_bessel_constants_are_the_derivative_zeros():
     assert BESSEL_10 == pytest.approx(1.8412, abs=1e-4)
     assert BESSEL_20 == pytest.approx(3.0542, abs=1e-4)
     assert BESSEL_01 == pytest.approx(3.8317, abs=1e-4)
+    from scipy.special import jnp_zeros
+
+    from resotherm.stages.physics.resonance import BESSEL_30
+
+    # the literals are scipy's zeros of J_m' to the last bit
+    assert [BESSEL_10, BESSEL_20, BESSEL_01, BESSEL_30] == [float(jnp_zeros(m, 1)[0]) for m in (1, 2, 0, 3)]
 
 
 def test_figure_1_numbers_reproduce_through_eq_3():

@@ -9,13 +9,14 @@ combustion engines" (``../shared/papers/exhaust-temperature-from-pressure-resona
 from __future__ import annotations
 
 import numpy as np
-from scipy.special import jnp_zeros
 
-# Bessel constants k_b of the transverse modes (m, n) of a cylinder: zeros of J_m'.
+# Bessel constants k_b of the transverse modes (m, n) of a cylinder: the first zeros of J_m', as
+# scipy.special.jnp_zeros(m, 1) gives them to the last bit (tests/test_physics.py holds them to it). Literals, so
+# that the run's own process does not import scipy.special (0.2-0.3 s) before it can start reading.
 # (1,0): first circumferential mode, the one a diesel combustion excites most.
-BESSEL_10 = float(jnp_zeros(1, 1)[0])  # 1.8412
-BESSEL_20 = float(jnp_zeros(2, 1)[0])  # 3.0542
-BESSEL_01 = float(jnp_zeros(0, 1)[0])  # 3.8317 (first radial mode)
+BESSEL_10 = 1.8411837813406595
+BESSEL_20 = 3.0542369282271404
+BESSEL_01 = 3.8317059702075125  # the first radial mode
 
 
 def draper_frequency_Hz(T_K, gamma, R_J_per_kg_K, bore_m, k_b=BESSEL_10):
@@ -44,7 +45,7 @@ def polytropic_temperature_K(p_Pa, k1, k2):
     return np.asarray(k1) * np.asarray(p_Pa, dtype=float) ** ((k2 - 1.0) / k2)
 
 
-BESSEL_30 = float(jnp_zeros(3, 1)[0])  # 4.2012
+BESSEL_30 = 4.201188941210528
 # The chamber modes a line may be read as, by name ("m,n"), with their roots.
 MODE_ROOTS = {"1,0": BESSEL_10, "2,0": BESSEL_20, "0,1": BESSEL_01, "3,0": BESSEL_30}
 

@@ -18,7 +18,6 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 
 import numpy as np
-from scipy.ndimage import uniform_filter1d
 
 from . import exhaust as ex
 from . import gas
@@ -300,6 +299,8 @@ def running_rms_K(residual_K: np.ndarray, dt_s: float, window_s: float) -> np.nd
         return r.copy()
     ok = np.isfinite(r)
     width = min(max(1, int(round(window_s / dt_s))), r.size)
+    from scipy.ndimage import uniform_filter1d  # here: importing this module does not import scipy (0.3 s)
+
     # the running means of r**2 and of the finite mask over the same window: their ratio leaves the NaN out
     sums = uniform_filter1d(np.where(ok, r**2, 0.0), width, mode="constant")
     counts = uniform_filter1d(ok.astype(float), width, mode="constant")
