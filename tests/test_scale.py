@@ -392,6 +392,43 @@ def test_workers_fork_from_a_server_that_imported_once():
     assert min(float(g["cpu_s"][0]) for g in got) < 0.5, [float(g["cpu_s"][0]) for g in got]
 
 
+def test_the_reader_goes_on_while_the_workers_start(monkeypatch):
+    """The workers start in a thread (forking waits for the fork server's imports): the reader goes on filling the
+    slots meanwhile, and the batches it read come back in read order once the workers are there."""
+    import threading
+
+    import toy_stages
+
+    from resotherm.ingest.recording import Recording
+    from resotherm.runner import parallel
+
+    batches = list(Recording(STEADY).stream())
+    assert len(batches) >= 3
+    read_on = threading.Event()  # set when the reader has given a third batch
+    made = parallel._executor
+
+    read_first = []
+
+    def slow_executor(workers):  # the workers are only there once the reader has read on
+        read_first.append(read_on.wait(timeout=10))  # False: the reader waited for the workers
+        return made(workers)
+
+    def reading():
+        for k, batch in enumerate(batches):
+            if k == 2:
+                read_on.set()
+            yield batch
+
+    monkeypatch.setattr(parallel, "_executor", slow_executor)
+    monkeypatch.setattr(parallel, "prestart", lambda workers: None)  # no spawned executor waiting to be taken
+    tasks = [parallel.CycleTask("probe", toy_stages.worker_probe, None, {"batch": "recording.pressure"})]
+    pool = parallel.CyclePool(1)
+    got = list(pool.map(tasks, reading(), {}))
+    pool.close()
+    assert read_first == [True]
+    assert [int(out["probe"]["n"][0]) for out, _ in got] == [len(b) for b in batches]
+
+
 @pytest.mark.skipif("forkserver" not in __import__("multiprocessing").get_all_start_methods(), reason="no fork server")
 @pytest.mark.parametrize("broken", ["ensure_running", "connect_to_new_process"])
 def test_workers_are_spawned_when_the_fork_server_fails(monkeypatch, broken):
