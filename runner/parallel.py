@@ -38,7 +38,7 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from resotherm.ingest.recording import PressureBatch
+from resotherm.ingest.batch import PressureBatch
 
 STAGE_ERRORS = (ValueError, KeyError, TypeError, ArithmeticError)  # a stage's failure on bad data, not a bug
 # Shared-memory slots per worker. The batches of all cylinders fill up together, so they come in bursts of one per

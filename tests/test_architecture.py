@@ -1,5 +1,6 @@
 """The layout's promises: the estimator never sees the simulator; CI runs the README's command."""
 
+import json
 import os
 import re
 import shutil
@@ -182,3 +183,27 @@ def test_the_wheel_installs_only_resotherm_and_runs_the_samples_beside_a_package
     assert r.returncode == 0, r.stderr[-3000:]
     for stem in ("steady-2pt", "wltp-tipout"):
         assert (work / "results" / stem / "summary.json").is_file(), stem
+
+
+def test_what_each_process_imports_before_it_works():
+    """The cycle workers' fork server imports no reader (mcap, protobuf, jsonschema: about 300 modules, 0.4-0.7 s
+    before the workers exist), and the run's own process no scipy before it reads (the stages load without it)."""
+    code = ("import json, sys\n"
+            "from resotherm.runner.parallel import WORKER_IMPORTS\n"
+            "import importlib\n"
+            "for name in WORKER_IMPORTS:\n"
+            "    importlib.import_module(name)\n"
+            "print(json.dumps(sorted({m.split('.')[0] for m in sys.modules})))\n")
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    worker = set(json.loads(r.stdout))
+    assert "scipy" in worker and not worker & {"mcap", "google", "jsonschema", "zstandard", "lz4", "cantools"}, worker
+    code = ("import json, sys\n"
+            "import resotherm.cli, resotherm.runner.batch, resotherm.runner.execute\n"
+            "from resotherm.runner.pipeline import load\n"
+            "load('pipeline.yaml')\n"
+            "print(json.dumps(sorted({m.split('.')[0] for m in sys.modules})))\n")
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    run = set(json.loads(r.stdout))
+    assert "polars" in run and "mcap" in run and not run & {"scipy", "rerun", "plotly", "pandas"}, run
