@@ -120,6 +120,31 @@ def _initial_state(order: int, wn: float, notches: tuple[float, ...], q: float) 
     return zi.reshape(zi.shape[0], 1, 2)
 
 
+@functools.lru_cache(maxsize=1)
+def _sosfilt_kernel():
+    """scipy's compiled kernel behind ``sosfilt`` (``scipy.signal._sosfilt._sosfilt(sos, x, zi)``, in place on
+    C-contiguous rows), or None where a scipy lacks it. ``sosfilt`` itself spends 110-130 us a call on checks,
+    axis moves and copies before it calls the kernel: a fifth of this stage's time at about 100 calls per batch of
+    256 blocks. ``tests/test_stage_resonance.py`` holds both ways to ``sosfiltfilt`` bit for bit."""
+    _signal()
+    try:
+        from scipy.signal._sosfilt import _sosfilt
+    except ImportError:  # another scipy's layout: the public function
+        return None
+    return _sosfilt
+
+
+def _sosfilt_rows(sos: np.ndarray, x: np.ndarray, zi: np.ndarray) -> np.ndarray:
+    """``scipy.signal.sosfilt(sos, x, axis=-1, zi=zi)[0]`` of the float64 rows of ``x`` (``zi``: (sections, rows,
+    2)), by scipy's own kernel where there is one: the same arithmetic on the same numbers."""
+    kernel = _sosfilt_kernel()
+    if kernel is None or sos.dtype != np.float64 or x.dtype != np.float64:
+        return _signal().sosfilt(sos, x, axis=-1, zi=zi)[0]
+    y = np.array(x, dtype=np.float64, order="C")  # filtered in place, as sosfilt does its copy
+    kernel(np.ascontiguousarray(sos), y, np.ascontiguousarray(np.moveaxis(zi, 0, -2), dtype=np.float64))
+    return y
+
+
 def zero_phase(sos: np.ndarray, zi: np.ndarray, x: np.ndarray) -> np.ndarray:
     """``scipy.signal.sosfiltfilt(sos, x, axis=-1)`` (odd padding of scipy's default length) of each row of ``x``,
     with the initial state ``zi`` (:func:`_initial_state`) given: the same operations in the same order, so the
@@ -129,8 +154,8 @@ def zero_phase(sos: np.ndarray, zi: np.ndarray, x: np.ndarray) -> np.ndarray:
     if x.shape[-1] <= edge:
         raise ValueError(f"The length of the input vector x must be greater than padlen, which is {edge}.")
     ext = np.concatenate((2 * x[:, :1] - x[:, edge:0:-1], x, 2 * x[:, -1:] - x[:, -2:-(edge + 2):-1]), axis=-1)
-    y, _ = _signal().sosfilt(sos, ext, axis=-1, zi=zi * ext[:, :1])
-    y, _ = _signal().sosfilt(sos, y[:, ::-1], axis=-1, zi=zi * y[:, -1:])
+    y = _sosfilt_rows(sos, ext, zi * ext[:, :1])
+    y = _sosfilt_rows(sos, y[:, ::-1], zi * y[:, -1:])
     return y[:, ::-1][:, edge:-edge]
 
 

@@ -127,11 +127,17 @@ def test_a_motored_recording_is_rated_invalid(tmp_path):
     assert (~j["resonance_valid"]).mean() >= 0.99
 
 
-def test_zero_phase_filter_equals_scipy_sosfiltfilt_bit_for_bit():
-    """The cached initial state changes the cost, not one bit of the result: random designs and lengths."""
+@pytest.mark.parametrize("kernel", ["scipy's kernel", "sosfilt"])
+def test_zero_phase_filter_equals_scipy_sosfiltfilt_bit_for_bit(kernel, monkeypatch):
+    """The cached initial state and the call of scipy's compiled kernel (or of sosfilt, where a scipy lacks the
+    kernel) change the cost, not one bit of the result: random designs and lengths."""
     from scipy import signal
 
     from resotherm.stages import resonance as R
+
+    assert R._sosfilt_kernel() is not None  # this scipy (the pinned range) has it
+    if kernel == "sosfilt":
+        monkeypatch.setattr(R, "_sosfilt_kernel", lambda: None)
 
     rng = np.random.default_rng(0)
     compared = 0
