@@ -11,9 +11,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import base64
+
 import numpy as np
 import plotly
-import plotly.graph_objects as go
 import plotly.io as pio
 
 from .atomic import write_atomic
@@ -74,33 +75,99 @@ def _arr(a, digits: int = 6) -> np.ndarray:
     return np.where(np.isfinite(r), r, np.nan).astype(np.float32)
 
 
+class Figure:
+    """A figure as the plain ``data`` (a list of trace dicts) and ``layout`` that plotly.js draws, built without
+    plotly.py's figure objects: their validation of every property cost 0.3-0.5 s of CPU per report of a 5-minute
+    WLTP (and the import of a validator module per property), for dicts that are ours and fixed. The methods are
+    the few of ``plotly.graph_objects.Figure`` the pages use, with nested dicts instead of Plotly's magic
+    underscores; the page's test draws every figure in Chromium."""
+
+    def __init__(self, data=(), layout: dict | None = None):
+        self.data: list[dict] = list(data)
+        self.layout: dict = dict(layout or {})
+
+    def add_trace(self, trace: dict) -> "Figure":
+        self.data.append(trace)
+        return self
+
+    def update_layout(self, **layout) -> "Figure":
+        _merge(self.layout, layout)
+        return self
+
+    def update_xaxes(self, **axis) -> "Figure":
+        _merge(self.layout.setdefault("xaxis", {}), axis)
+        return self
+
+    def update_yaxes(self, **axis) -> "Figure":
+        _merge(self.layout.setdefault("yaxis", {}), axis)
+        return self
+
+    def add_annotation(self, **annotation) -> "Figure":
+        self.layout.setdefault("annotations", []).append(annotation)
+        return self
+
+    def to_dict(self) -> dict:
+        """``{"data", "layout"}`` with every numpy array of the traces as a typed array (what plotly.py's
+        ``to_dict`` writes: base64 of the values, which plotly.js reads as they are)."""
+        return {"data": [_typed(trace) for trace in self.data], "layout": self.layout}
+
+
+def _merge(into: dict, update: dict) -> None:
+    """``update`` into ``into``, nested dicts merged key by key (as plotly.py's ``update``)."""
+    for key, value in update.items():
+        if isinstance(value, dict) and isinstance(into.get(key), dict):
+            _merge(into[key], value)
+        else:
+            into[key] = value
+
+
+def _typed(value):
+    """A trace with its numpy arrays as plotly.js typed arrays (``{"dtype", "bdata", "shape"}``)."""
+    if isinstance(value, dict):
+        return {k: _typed(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_typed(v) for v in value]
+    if isinstance(value, np.ndarray) and value.size and value.dtype == np.float32:
+        spec = {"dtype": "f4", "bdata": base64.b64encode(np.ascontiguousarray(value, dtype="<f4")).decode("ascii")}
+        if value.ndim > 1:
+            spec["shape"] = ", ".join(str(n) for n in value.shape)
+        return spec
+    return value
+
+
+def colorscale(name: str) -> list[list]:
+    """One of Plotly's sequential colour scales by name, as the evenly spaced stops plotly.py would write for it."""
+    from plotly.colors import sequential
+
+    colours = getattr(sequential, name)
+    return [[i / (len(colours) - 1), c] for i, c in enumerate(colours)]
+
+
 def scatter(x, y, name: str, mode: str = "lines", color: str | None = None, dash: str = "solid", size: float = 5,
-            opacity: float = 1.0, **kw) -> go.Scatter | go.Scattergl:
-    """A line or point series, WebGL from :data:`WEBGL_FROM` points."""
+            opacity: float = 1.0, symbol: str | None = None, **kw) -> dict:
+    """A line or point series, WebGL (``scattergl``) from :data:`WEBGL_FROM` points."""
     x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
-    cls = go.Scattergl if x.size >= WEBGL_FROM else go.Scatter
-    style: dict = {}
+    trace = {"type": "scattergl" if x.size >= WEBGL_FROM else "scatter", "x": _arr(x), "y": _arr(y), "name": name,
+             "mode": mode}
     if "lines" in mode:
-        style["line"] = {"color": color, "dash": dash, "width": 1.6}
+        trace["line"] = {"color": color, "dash": dash, "width": 1.6}
     if "markers" in mode:
-        style["marker"] = {"color": color, "size": size, "opacity": opacity}
-    return cls(x=_arr(x), y=_arr(y), name=name, mode=mode, **style, **kw)
+        trace["marker"] = {"color": color, "size": size, "opacity": opacity, **({"symbol": symbol} if symbol else {})}
+    return {**trace, **kw}
 
 
-def figure(title: str, x_title: str, y_title: str, traces=(), height: int = 360, **layout) -> go.Figure:
-    fig = go.Figure(data=list(traces))
-    fig.update_layout(**{"template": "none", "title": {"text": title, "x": 0.01, "font": {"size": 14}}, "height": height,
-                         "margin": {"l": 64, "r": 24, "t": 44, "b": 48}, "hovermode": "closest",
-                         "legend": {"orientation": "h", "y": -0.2}, "font": {"family": "system-ui, sans-serif", "size": 12},
-                         "plot_bgcolor": "white", "paper_bgcolor": "white", **layout})
+def figure(title: str, x_title: str, y_title: str, traces=(), height: int = 360, **layout) -> Figure:
     axis = {"showgrid": True, "gridcolor": "#e6e6e6", "zeroline": False, "linecolor": "#888", "showline": True,
             "ticks": "outside", "exponentformat": "power"}
-    fig.update_xaxes(title_text=x_title, **axis)
-    fig.update_yaxes(title_text=y_title, **axis)
-    return fig
+    return Figure(traces, {"title": {"text": title, "x": 0.01, "font": {"size": 14}}, "height": height,
+                           "margin": {"l": 64, "r": 24, "t": 44, "b": 48}, "hovermode": "closest",
+                           "legend": {"orientation": "h", "y": -0.2}, "font": {"family": "system-ui, sans-serif", "size": 12},
+                           "plot_bgcolor": "white", "paper_bgcolor": "white",
+                           "xaxis": {"title": {"text": x_title}, **axis}, "yaxis": {"title": {"text": y_title}, **axis},
+                           **layout})
 
 
-def empty(title: str, x_title: str = "", y_title: str = "", why: str = "no data") -> go.Figure:
+def empty(title: str, x_title: str = "", y_title: str = "", why: str = "no data") -> Figure:
     fig = figure(title, x_title, y_title)
     fig.add_annotation(text=why, showarrow=False, xref="paper", yref="paper", x=0.5, y=0.5, font={"size": 14, "color": "#777"})
     fig.update_xaxes(visible=False)
@@ -119,8 +186,8 @@ def padded_range(*arrays, pad: float = 0.05) -> list[float] | None:
     return [lo - pad * span, hi + pad * span]
 
 
-def to_div(fig: go.Figure, div_id: str, height: int | None = None) -> str:
+def to_div(fig: Figure, div_id: str, height: int | None = None) -> str:
     """The figure as a full-width ``<div>`` and its ``Plotly.newPlot`` call (no bundle: :func:`script_tag`)."""
-    h = height or int(fig.layout.height or 360)
-    return pio.to_html(fig, include_plotlyjs=False, full_html=False, div_id=div_id, default_width="100%",
+    h = height or int(fig.layout.get("height") or 360)
+    return pio.to_html(fig.to_dict(), include_plotlyjs=False, full_html=False, div_id=div_id, default_width="100%",
                        default_height=f"{h}px", config=CONFIG, validate=False)

@@ -131,9 +131,9 @@ def figure_spectrogram(blocks: pl.DataFrame, cycles: pl.DataFrame) -> str:
     lo = float(np.percentile(db, 5)) if db.size else -60.0
     fig = fg.figure(f"Resonance window, cylinder {row['cylinder']} cycle {row['cycle']}: |STFT|",
                     "crank angle (deg aTDC)", "frequency (kHz)", height=400)
-    fig.add_trace(fg.go.Heatmap(x=fg._arr(th), y=fg._arr(f), z=fg._arr(db, 4), zmin=lo, zmax=0.0,
-                                colorscale="Viridis", colorbar={"title": {"text": "dB re max"}}, name="|STFT|",
-                                hovertemplate="%{x:.1f} deg, %{y:.2f} kHz: %{z:.1f} dB<extra></extra>"))
+    fig.add_trace({"type": "heatmap", "x": fg._arr(th), "y": fg._arr(f), "z": fg._arr(db, 4), "zmin": lo, "zmax": 0.0,
+                   "colorscale": fg.colorscale("Viridis"), "colorbar": {"title": {"text": "dB re max"}}, "name": "|STFT|",
+                   "hovertemplate": "%{x:.1f} deg, %{y:.2f} kHz: %{z:.1f} dB<extra></extra>"})
     line = row.get("line_Hz")
     if line and np.isfinite(line):
         fig.add_trace(fg.scatter(th, np.full(th.size, line / 1e3), f"tracked line {line / 1e3:.2f} kHz", color="#ff2d55",
@@ -176,7 +176,7 @@ def figure_parity(points: pl.DataFrame) -> str:
         fig.update_yaxes(range=rng, scaleanchor="x", scaleratio=1)
     fig.add_trace(fg.scatter(meas, model, "pressure-based model", "markers", fg.PALETTE[0], size=8))
     if np.isfinite(lut).any():
-        fig.add_trace(fg.scatter(meas, lut, "look-up table", "markers", fg.PALETTE[3], size=8, marker_symbol="diamond"))
+        fig.add_trace(fg.scatter(meas, lut, "look-up table", "markers", fg.PALETTE[3], size=8, symbol="diamond"))
     return fg.to_div(fig, "fig-parity")
 
 
@@ -186,8 +186,8 @@ def figure_histograms(points: pl.DataFrame) -> str:
     if np.isfinite(_col(points, "err_lut_pct")).any():
         values["look-up table"] = _col(points, "err_lut_pct")
     for i, (name, v) in enumerate(values.items()):
-        fig.add_trace(fg.go.Histogram(x=fg._arr(v[np.isfinite(v)]), name=name, opacity=0.6,
-                                      marker={"color": fg.PALETTE[(0, 3)[i % 2]]}))
+        fig.add_trace({"type": "histogram", "x": fg._arr(v[np.isfinite(v)]), "name": name, "opacity": 0.6,
+                       "marker": {"color": fg.PALETTE[(0, 3)[i % 2]]}})
     return fg.to_div(fig, "fig-histogram")
 
 

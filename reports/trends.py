@@ -38,8 +38,9 @@ def render_trends(rec: pl.DataFrame, points: int, warnings: list[dict]) -> str:
         chart = fg.figure(title, "night", col, height=320)
         for j, cell in enumerate(cells):
             x, y = _night_values(ok.filter(pl.col("cell_id") == cell), col)
-            chart.add_trace(fg.go.Scatter(x=[_date(d) for d in x], y=fg._arr(y), name=f"cell {cell}", mode="lines+markers",
-                                          line={"color": fg.PALETTE[j % len(fg.PALETTE)], "dash": fg.DASHES[j % len(fg.DASHES)]}))
+            chart.add_trace({"type": "scatter", "x": [_date(d) for d in x], "y": fg._arr(y), "name": f"cell {cell}",
+                             "mode": "lines+markers",
+                             "line": {"color": fg.PALETTE[j % len(fg.PALETTE)], "dash": fg.DASHES[j % len(fg.DASHES)]}})
         if not cells:
             chart = fg.empty(title, why="no recording in the catalogue")
         chart.update_xaxes(type="date", tickformat="%Y-%m-%d")

@@ -294,3 +294,38 @@ def test_mdf4_export_reads_back_with_asammdf(tmp_path):
     mdf.close()
     r = CliRunner().invoke(app, ["run", SAMPLE, "--out", str(tmp_path / "x"), "--no-cache", "--quiet", "--export", "csv3"])
     assert r.exit_code == 2 and "--export" in r.output
+
+
+def test_the_figures_dicts_are_what_plotly_py_would_write():
+    """The report's figures are plain dicts (reports/figures.py), not plotly.py's validated objects: the same
+    figure built both ways gives the same data and layout (plotly.py's template "none" is plotly.js's default),
+    typed arrays included, and the named colour scale the same stops."""
+    import plotly.graph_objects as go
+    from _plotly_utils.utils import to_typed_array_spec
+
+    from resotherm.reports import figures as fg
+
+    rng = np.random.default_rng(3)
+    x, y = rng.normal(size=1500), rng.normal(size=1500)
+    ours = fg.figure("title", "x (s)", "y (K)", height=400, hovermode="x unified")
+    ours.add_trace(fg.scatter(x[:20], y[:20], "points", "markers", "#123456", size=4, symbol="diamond"))
+    ours.add_trace(fg.scatter(x, y, "line", color="#654321", dash="dash", showlegend=False))
+    ours.update_xaxes(range=[0.0, 1.0])
+    ours.update_yaxes(range=[0.0, 1.0], scaleanchor="x", scaleratio=1)
+    ours.update_layout(legend={"y": -0.3}, showlegend=True)
+    theirs = go.Figure([go.Scatter(x=fg._arr(x[:20]), y=fg._arr(y[:20]), name="points", mode="markers",
+                                   marker={"color": "#123456", "size": 4, "opacity": 1.0, "symbol": "diamond"}),
+                        go.Scattergl(x=fg._arr(x), y=fg._arr(y), name="line", mode="lines", showlegend=False,
+                                     line={"color": "#654321", "dash": "dash", "width": 1.6})])
+    theirs.update_layout(template="none", **{k: v for k, v in ours.layout.items() if k not in ("xaxis", "yaxis", "legend")},
+                         legend={"orientation": "h", "y": -0.3})
+    theirs.update_xaxes(**ours.layout["xaxis"])
+    theirs.update_yaxes(**ours.layout["yaxis"])
+    want = theirs.to_dict()
+    want["layout"].pop("template")
+    got = ours.to_dict()
+    assert got["data"] == want["data"]
+    assert got["layout"] == want["layout"]
+    z = fg._arr(rng.normal(size=(3, 5)))
+    assert fg._typed({"z": z})["z"] == to_typed_array_spec(z)
+    assert fg.colorscale("Viridis") == [list(s) for s in go.Heatmap(colorscale="Viridis").colorscale]
