@@ -12,6 +12,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import base64
+import functools
 
 import numpy as np
 import plotly
@@ -37,16 +38,24 @@ def plotly_js() -> str:
     return get_plotlyjs()
 
 
+@functools.lru_cache(maxsize=1)
+def _bundle() -> bytes:
+    """What ``plotly.min.js`` holds: a header naming plotly.py's version, then its bundle (4.6 MB, read once a run)."""
+    return (f"/* plotly.js bundled with plotly.py {plotly.__version__} */\n" + plotly_js()).encode()
+
+
 def write_plotly_js(folder: Path) -> Path:
     """``folder/plotly.min.js``, written only when missing or another version (atomically: a reader sees a whole file)."""
     path = Path(folder) / PLOTLY_JS
-    text = f"/* plotly.js bundled with plotly.py {plotly.__version__} */\n" + plotly_js()
+    bundle = _bundle()
     try:
-        if path.stat().st_size == len(text.encode()) and path.read_text(encoding="utf-8")[:80] == text[:80]:
-            return path
+        if path.stat().st_size == len(bundle):
+            with open(path, "rb") as f:
+                if f.read(80) == bundle[:80]:
+                    return path
     except OSError:
         pass
-    return write_atomic(path, text)
+    return write_atomic(path, bundle)
 
 
 def script_tag(relative: str = PLOTLY_JS) -> str:
