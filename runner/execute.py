@@ -537,7 +537,8 @@ def _execute(run: _Run) -> None:
         st = pipeline.stages[name]
         run.say(f"stage {name}")
         t0 = time.perf_counter()
-        args = {arg: _table(values[ref]) for arg, ref in st.inputs.items()}
+        # a spilled table is given as itself to an input the stage reads by slices (read, not mapped)
+        args = {arg: values[ref] if arg in st.spec.sliced else _table(values[ref]) for arg, ref in st.inputs.items()}
         out = _call(name, st, args)
         del args
         _store(run, name, out, time.perf_counter() - t0)

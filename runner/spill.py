@@ -76,12 +76,36 @@ class ArrowFile:
                         writer.write_table(pa.Table.from_batches(held))
                         held, size = [], 0
 
-    def take(self, rows: np.ndarray) -> pl.DataFrame:
-        """``frame[rows]`` in memory, from the record batches that hold them (threads may share it once open)."""
+    def select(self, *columns: str) -> pl.DataFrame:
+        """Whole columns of the mapped table (a few small ones: only their pages are read)."""
+        return self.frame().select(*columns)
+
+    def slice(self, offset: int, length: int) -> pl.DataFrame:
+        """Rows ``offset`` to ``offset + length`` (clipped to the table) in memory, read from the record batches
+        that hold them: a pass over the table in slices holds one slice, where the mapping (:meth:`frame`) would
+        keep every page it touched resident. A stage gets this object for its ``sliced`` inputs."""
         self.open()
+        lo = min(max(int(offset), 0), self.height)
+        hi = min(lo + max(int(length), 0), self.height)
+        if hi == lo:
+            return self.frame().clear()
+        first, last = (np.searchsorted(self._offsets, [lo, hi - 1], side="right") - 1).tolist()
+        reader = self._reader()
+        held = [reader.get_batch(b) for b in range(first, last + 1)]
+        table = pa.Table.from_batches(held, schema=held[0].schema).slice(lo - int(self._offsets[first]), hi - lo)
+        return pl.from_arrow(table, rechunk=False)
+
+    def _reader(self) -> ipc.RecordBatchFileReader:
+        """This thread's reader of the file (read, not mapped)."""
         reader = getattr(self._readers, "reader", None)
         if reader is None:
             reader = self._readers.reader = ipc.open_file(pa.OSFile(str(self.path)))
+        return reader
+
+    def take(self, rows: np.ndarray) -> pl.DataFrame:
+        """``frame[rows]`` in memory, from the record batches that hold them (threads may share it once open)."""
+        self.open()
+        reader = self._reader()
         rows = np.asarray(rows, dtype=np.int64)
         if rows.size == 0:
             return self.frame().clear()

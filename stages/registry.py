@@ -31,9 +31,12 @@ import sys
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import TYPE_CHECKING, Callable, Protocol
 
 from pydantic import BaseModel, ConfigDict
+
+if TYPE_CHECKING:
+    import polars as pl
 
 STAGE_MODULES = tuple(f"resotherm.stages.{name}" for name in (
     "cycle_metrics", "pegging", "resonance", "trapped_mass", "sensor_mass", "expansion", "filtered_mass",
@@ -76,6 +79,18 @@ class NoParams(Params):
     """For stages without parameters."""
 
 
+class SlicedTable(Protocol):
+    """What a stage's ``sliced`` input offers (a polars DataFrame has it too): the row count, a few whole columns,
+    and rows ``offset`` to ``offset + length`` as a DataFrame."""
+
+    @property
+    def height(self) -> int: ...
+
+    def select(self, *columns: str) -> pl.DataFrame: ...
+
+    def slice(self, offset: int, length: int) -> pl.DataFrame: ...
+
+
 @dataclass(frozen=True)
 class StageSpec:
     name: str
@@ -88,6 +103,7 @@ class StageSpec:
     doc: str = field(default="", compare=False)
     params_from: tuple[tuple[str, str], ...] = ()  # (parameter, function): that stage's parameters, linked by the pipeline
     imports: tuple[str, ...] = field(default=(), compare=False)  # modules its outputs import late (the runner warms them)
+    sliced: tuple[str, ...] = field(default=(), compare=False)  # inputs it reads by slices (see stage())
 
     @property
     def stateful(self) -> bool:
@@ -110,22 +126,30 @@ _REGISTRY: dict[str, StageSpec] = {}
 
 
 def stage(name: str, *, kind: str, params: type[Params], inputs: tuple[str, ...], outputs: tuple[str, ...],
-          version: str = "1", params_from: dict[str, str] | None = None, imports: tuple[str, ...] = ()):
+          version: str = "1", params_from: dict[str, str] | None = None, imports: tuple[str, ...] = (),
+          sliced: tuple[str, ...] = ()):
     """Register ``function`` under ``name`` (decorator).
 
     ``params_from`` maps a parameter to another function: the pipeline sets that parameter to the
     parameters of the stage that runs that function (after ``--set`` and a calibration), so that a stage
     that must see what another saw (``trace_blocks`` the resonance's window and band) never holds a copy.
     ``imports`` names the modules the stage or its outputs import only when they run or are written (rerun,
-    asammdf): the runner imports them in a thread while worker processes compute the pass, not after it."""
+    asammdf): the runner imports them in a thread while worker processes compute the pass, not after it.
+    ``sliced`` names inputs the stage (or its output's writer) reads only through ``height``, ``select`` of a few
+    columns and ``slice``: a per-cycle table the runner spilled to disk is then given as itself
+    (:class:`SlicedTable`), whose slices are read, not memory-mapped, so that a pass over every pressure trace of
+    a recording (``--rrd full``) keeps one slice resident, where a mapping keeps every page it touched."""
     if kind not in KINDS:
         raise ValueError(f"stage {name}: kind must be one of {KINDS}")
+    if not set(sliced) <= set(inputs):
+        raise ValueError(f"stage {name}: sliced inputs {sorted(set(sliced) - set(inputs))} are not among its inputs")
 
     def register(function: Callable) -> Callable:
         if name in _REGISTRY and _REGISTRY[name].function is not function:
             raise ValueError(f"stage {name!r} is registered twice")
         _REGISTRY[name] = StageSpec(name, kind, function, params, tuple(inputs), tuple(outputs), version,
-                                    inspect.getdoc(function) or "", tuple((params_from or {}).items()), tuple(imports))
+                                    inspect.getdoc(function) or "", tuple((params_from or {}).items()), tuple(imports),
+                                    tuple(sliced))
         return function
 
     return register

@@ -344,3 +344,11 @@ def test_late_imports_are_made_in_a_thread_and_a_failing_one_is_left_to_fail_whe
         __import__("warm_probe_bad")
     assert warm.start(["warm_probe_ok", "warm_probe_not_installed"]) is None
     assert "resotherm.reports.rerun_traces" in set(m for s in load(ROOT / "pipeline.yaml").stages.values() for m in s.spec.imports)
+
+
+def test_a_sliced_input_must_be_an_input():
+    """``stage(sliced=...)`` names inputs the stage reads by slices: a name that is not an input is refused."""
+    from resotherm.stages.registry import NoParams, stage
+
+    with pytest.raises(ValueError, match=r"sliced inputs \['blocks'\] are not among its inputs"):
+        stage("bogus_sliced", kind="table", params=NoParams, inputs=("cycles",), outputs=("x",), sliced=("blocks",))

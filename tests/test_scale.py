@@ -226,6 +226,39 @@ def test_a_spilled_table_gives_the_rows_asked_for_in_their_order(tmp_path):
         assert_frame_equal(table.take(np.array(rows, dtype=np.int64)), whole[rows], check_exact=True)
 
 
+def test_a_spilled_table_read_by_slices_keeps_none_of_its_pages(tmp_path):
+    """``ArrowFile.slice`` (what a stage's ``sliced`` input is given) equals the table's slice wherever it falls
+    (across record batches, past the end, empty), and a pass over every slice leaves none of the file's pages in
+    this process, where the same pass over the mapped table keeps them all (/proc/self/smaps)."""
+    import numpy as np
+
+    from resotherm.runner.spill import Spill
+
+    rng = np.random.default_rng(11)
+    spill = Spill(tmp_path / "stage")
+    for n in (300, 7, 500, 193):  # 4 MB of traces in record batches of uneven sizes
+        spill.append({"cycle": np.arange(n), "samples_bar": rng.normal(size=(n, 1000)).astype(np.float32)})
+    table = spill.close()
+
+    def resident_kib() -> int:  # of the spill file's mappings in this process
+        kib, inside = 0, False
+        for line in Path("/proc/self/smaps").read_text().splitlines():
+            if line[:1].isdigit() or line[:1] in "abcdef":  # a mapping's header: address range, ..., path
+                inside = line.endswith(str(table.path))
+            elif inside and line.startswith("Rss:"):
+                kib += int(line.split()[1])
+        return kib
+
+    table.select("cycle")
+    sums = [float(table.slice(k, 256)["samples_bar"].to_numpy().sum()) for k in range(0, table.height, 256)]
+    assert resident_kib() < 1024, resident_kib()  # the small key column's pages at most
+    whole = table.frame()
+    for offset, length in ((0, 256), (250, 100), (299, 9), (900, 500), (1000, 5), (10, 0)):
+        assert_frame_equal(table.slice(offset, length), whole.slice(offset, length), check_exact=True)
+    mapped = [float(whole.slice(k, 256)["samples_bar"].to_numpy().sum()) for k in range(0, whole.height, 256)]
+    assert mapped == sums and resident_kib() > 3 * 1024, resident_kib()  # the whole 4 MB, mapped and touched
+
+
 def test_spilled_columns_are_pyarrows_conversion_without_importing_pandas(tmp_path):
     """Every kind a stage gives per cycle (integers, floats of both widths with NaN, bools, a non-contiguous slice,
     per-cycle arrays, a width of 0, byte-swapped floats) is spilled as ``pa.array`` / polars convert it, type and values; and spilling,
@@ -474,3 +507,22 @@ def test_no_worker_processes_start_when_the_pass_comes_from_the_cache(tmp_path, 
     upstream = downstream.with_overrides({"resonance": {"hop_fraction": 0.125}})
     third = run_recording(upstream, STEADY, tmp_path / "out", opt)
     assert third.status == "ok" and "resonance" in third.executed and started() == [2, 2]
+
+
+def test_the_traces_get_the_spilled_blocks_to_read_by_slices(tmp_path, monkeypatch):
+    """The traces stage's blocks (with --rrd full every cycle's trace) come as the spill itself, read a slice at a
+    time when traces.rrd is written, not as a mapping of the whole file."""
+    from resotherm.runner.spill import ArrowFile
+    from resotherm.stages import traces
+
+    given = []
+    built = traces.RrdOutput.__init__
+
+    def record(self, *args, recording_id):
+        given.append(type(args[1]))
+        built(self, *args, recording_id=recording_id)
+
+    monkeypatch.setattr(traces.RrdOutput, "__init__", record)
+    result = run_recording(load(ROOT / "pipeline.yaml"), STEADY, tmp_path / "out", RunOptions(cache_root=None))
+    assert result.status == "ok", result.reason
+    assert given == [ArrowFile]
