@@ -217,3 +217,23 @@ def test_the_console_script_exits_with_its_status_and_all_it_printed(tmp_path):
             assert p.stdout.rstrip().splitlines()[-1].startswith(out_tail), (args, p.stdout)
         assert p.stderr.startswith(err_head), (args, p.stderr)
         assert "Traceback" not in p.stderr, p.stderr
+
+
+def test_no_exit_function_is_registered_before_the_console_scripts_own():
+    """``_exit_without_teardown`` runs last only if every other exit function (multiprocessing's, logging's,
+    a pool's) is registered after it: importing the console script's module and configuring the allocators
+    register none."""
+    import subprocess
+    import sys
+
+    code = ("import atexit, json\n"
+            "seen = []\n"
+            "register = atexit.register\n"
+            "atexit.register = lambda f, *a, **k: (seen.append(getattr(f, '__qualname__', repr(f))), register(f, *a, **k))[1]\n"
+            "import resotherm.cli\n"
+            "from resotherm.runner.allocators import configure\n"
+            "configure()\n"
+            "print(json.dumps(seen))\n")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    assert json.loads(p.stdout) == []
