@@ -26,8 +26,13 @@ def test_a_stage_key_sees_the_physics_helpers_it_imports_and_the_libraries_versi
     parts = function_components(specs["trapped_mass"].function)
     assert {"resotherm.stages.trapped_mass", "resotherm.stages.physics.gas", "resotherm.stages.physics.resonance",
             "resotherm.stages.registry", "resotherm.stages"} <= set(parts["modules"])
-    for lib in ("numpy", "polars", "scipy"):
+    for lib in ("numpy", "polars"):
         assert parts["libraries"][lib] == md.version(lib)
+    # scipy through a helper that imports it inside a function (physics.thermal's uniform_filter1d): the Bessel
+    # zeros trapped_mass takes from physics.resonance are literals, so its key holds no scipy
+    thermal = function_components(specs["thermal_model"].function)
+    assert "resotherm.stages.physics.thermal" in thermal["modules"] and thermal["libraries"]["scipy"] == md.version("scipy")
+    assert "scipy" not in parts["libraries"]
     assert parts["contract"] == contract_hash()
     for spec in specs.values():  # a stage reaches neither the runner, nor the simulator, nor the CLI
         reached = function_components(spec.function)["modules"]
