@@ -185,25 +185,20 @@ def test_the_wheel_installs_only_resotherm_and_runs_the_samples_beside_a_package
         assert (work / "results" / stem / "summary.json").is_file(), stem
 
 
+def _top_level_modules_after(code: str) -> set[str]:
+    """The top-level packages in ``sys.modules`` after ``code`` runs in a fresh interpreter in the repository."""
+    code += "\nimport json, sys\nprint(json.dumps(sorted({m.split('.')[0] for m in sys.modules})))\n"
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    return set(json.loads(r.stdout))
+
+
 def test_what_each_process_imports_before_it_works():
     """The cycle workers' fork server imports no reader (mcap, protobuf, jsonschema: about 300 modules, 0.4-0.7 s
     before the workers exist), and the run's own process no scipy before it reads (the stages load without it)."""
-    code = ("import json, sys\n"
-            "from resotherm.runner.parallel import WORKER_IMPORTS\n"
-            "import importlib\n"
-            "for name in WORKER_IMPORTS:\n"
-            "    importlib.import_module(name)\n"
-            "print(json.dumps(sorted({m.split('.')[0] for m in sys.modules})))\n")
-    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
-    assert r.returncode == 0, r.stderr
-    worker = set(json.loads(r.stdout))
+    worker = _top_level_modules_after("import importlib\nfrom resotherm.runner.parallel import WORKER_IMPORTS\n"
+                                      "for name in WORKER_IMPORTS:\n    importlib.import_module(name)")
     assert "scipy" in worker and not worker & {"mcap", "google", "jsonschema", "zstandard", "lz4", "cantools"}, worker
-    code = ("import json, sys\n"
-            "import resotherm.cli, resotherm.runner.batch, resotherm.runner.execute\n"
-            "from resotherm.runner.pipeline import load\n"
-            "load('pipeline.yaml')\n"
-            "print(json.dumps(sorted({m.split('.')[0] for m in sys.modules})))\n")
-    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
-    assert r.returncode == 0, r.stderr
-    run = set(json.loads(r.stdout))
+    run = _top_level_modules_after("import resotherm.cli, resotherm.runner.batch, resotherm.runner.execute\n"
+                                   "from resotherm.runner.pipeline import load\nload('pipeline.yaml')")
     assert "polars" in run and "mcap" in run and not run & {"scipy", "rerun", "plotly", "pandas"}, run
