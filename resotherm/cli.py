@@ -555,6 +555,7 @@ def run_cli() -> None:  # pragma: no cover - console entry point
     atexit.register(_exit_without_teardown)  # the first registered runs last
     try:
         app(standalone_mode=True)
+        _EXIT_STATUS[0] = 0  # (standalone, click always leaves by SystemExit)
     except SystemExit as exc:
         _EXIT_STATUS[0] = exc.code if isinstance(exc.code, int) else int(exc.code is not None)
         raise

@@ -124,8 +124,9 @@ def _initial_state(order: int, wn: float, notches: tuple[float, ...], q: float) 
 def _sosfilt_kernel():
     """scipy's compiled kernel behind ``sosfilt`` (``scipy.signal._sosfilt._sosfilt(sos, x, zi)``, in place on
     C-contiguous rows), or None where a scipy lacks it. ``sosfilt`` itself spends 110-130 us a call on checks,
-    axis moves and copies before it calls the kernel: a fifth of this stage's time at about 100 calls per batch of
-    256 blocks. ``tests/test_stage_resonance.py`` holds both ways to ``sosfiltfilt`` bit for bit."""
+    axis moves and copies before it calls the kernel, at about 100 calls per batch of 256 blocks: without
+    them the stage takes 62 against 68 ms a batch of the 150 s WLTP. ``tests/test_stage_resonance.py`` holds
+    both ways to ``sosfiltfilt`` bit for bit."""
     _signal()
     try:
         from scipy.signal._sosfilt import _sosfilt
