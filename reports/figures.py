@@ -11,7 +11,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import base64
 import functools
 
 import numpy as np
@@ -131,17 +130,15 @@ def _merge(into: dict, update: dict) -> None:
 
 
 def _typed(value):
-    """A trace with its numpy arrays as plotly.js typed arrays (``{"dtype", "bdata", "shape"}``)."""
+    """A trace with its numpy arrays as plotly.js typed arrays (``{"dtype", "bdata", "shape"}``), by plotly.py's own
+    conversion (the one its ``to_dict`` applies, in place; here on a copy of the dicts, the figure left as it is)."""
+    from _plotly_utils.utils import to_typed_array_spec
+
     if isinstance(value, dict):
         return {k: _typed(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
         return [_typed(v) for v in value]
-    if isinstance(value, np.ndarray) and value.size and value.dtype == np.float32:
-        spec = {"dtype": "f4", "bdata": base64.b64encode(np.ascontiguousarray(value, dtype="<f4")).decode("ascii")}
-        if value.ndim > 1:
-            spec["shape"] = ", ".join(str(n) for n in value.shape)
-        return spec
-    return value
+    return to_typed_array_spec(value) if isinstance(value, np.ndarray) else value
 
 
 def colorscale(name: str) -> list[list]:

@@ -22,6 +22,7 @@ None changes a value, only where freed memory goes.
 
 from __future__ import annotations
 
+import functools
 import os
 
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # glibc's mallopt parameters
@@ -37,14 +38,10 @@ def configure() -> None:
     os.environ.setdefault("ARROW_DEFAULT_MEMORY_POOL", "system")
     if "MALLOC_MMAP_THRESHOLD_" in os.environ or "MALLOC_TRIM_THRESHOLD_" in os.environ:
         return  # glibc read them itself
-    try:
-        import ctypes
-
-        libc = ctypes.CDLL(None)
+    libc = _glibc()
+    if libc is not None:
         libc.mallopt(_M_MMAP_THRESHOLD, THRESHOLD)  # a fixed threshold: no dynamic raising
         libc.mallopt(_M_TRIM_THRESHOLD, THRESHOLD)
-    except (OSError, AttributeError):  # not glibc
-        pass
 
 
 def release() -> None:
@@ -53,9 +50,19 @@ def release() -> None:
     import pyarrow as pa
 
     pa.default_memory_pool().release_unused()
-    try:
-        import ctypes
+    libc = _glibc()
+    if libc is not None:
+        libc.malloc_trim(0)
 
-        ctypes.CDLL(None).malloc_trim(0)
-    except (OSError, AttributeError):  # not glibc
-        pass
+
+@functools.cache
+def _glibc():
+    """The C library when it is glibc (it has mallopt and malloc_trim), else None."""
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL(None)
+        libc.mallopt, libc.malloc_trim  # noqa: B018: AttributeError where the C library has none
+    except (OSError, AttributeError):
+        return None
+    return libc

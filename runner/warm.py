@@ -10,9 +10,12 @@ import threading
 from collections.abc import Iterable
 
 
-def _importable(name: str) -> bool:
+def _installed(name: str) -> bool:
+    """Whether ``name``'s top-level package is installed: found without importing anything (``find_spec`` of a
+    dotted name imports its parents, scipy's for scipy.ndimage, in the reading thread; the warm thread's own
+    import then finds out about the submodule)."""
     try:
-        return importlib.util.find_spec(name) is not None
+        return importlib.util.find_spec(name.partition(".")[0]) is not None
     except (ImportError, ValueError):
         return False
 
@@ -20,7 +23,7 @@ def _importable(name: str) -> bool:
 def start(modules: Iterable[str]) -> threading.Thread | None:
     """A started thread importing ``modules`` (those not imported yet and installed), or None when none is left.
     An import that fails is left to fail again where the module is used, with that place's error message."""
-    todo = [m for m in dict.fromkeys(modules) if m not in sys.modules and _importable(m)]
+    todo = [m for m in dict.fromkeys(modules) if m not in sys.modules and _installed(m)]
     if not todo:
         return None
 
