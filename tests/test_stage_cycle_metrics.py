@@ -5,6 +5,7 @@ import polars as pl
 import pytest
 
 from resotherm.ingest.recording import PressureBatch, Recording
+import resotherm.stages.cycle_metrics as cycle_metrics_module
 from resotherm.recordings import SAMPLES_DIR
 from resotherm.stages.cycle_metrics import CycleMetricsParams, cycle_metrics, imep, polytropic_offset_bar, spike_count
 from resotherm.stages.pegging import PeggingParams, pegging
@@ -41,8 +42,11 @@ def _spikes_by_definition(p: np.ndarray, threshold_bar: float) -> np.ndarray:
     return np.count_nonzero(alone, axis=1)
 
 
-def test_spike_count_is_its_definition_on_random_blocks():
-    """Random walks with spikes, NaN samples and rows as short as three samples, in single and double precision."""
+@pytest.mark.parametrize("rows_at_a_time", [3, 32])
+def test_spike_count_is_its_definition_on_random_blocks(monkeypatch, rows_at_a_time):
+    """Random walks with spikes, NaN samples and rows as short as three samples, in single and double precision,
+    taken a few rows at a time (a batch's rows fall into several groups, the last one short) or all at once."""
+    monkeypatch.setattr(cycle_metrics_module, "SPIKE_ROWS", rows_at_a_time)
     rng = np.random.default_rng(7)
     for trial in range(200):
         n, m = int(rng.integers(1, 20)), int(rng.integers(3, 300))
