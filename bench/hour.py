@@ -17,7 +17,10 @@ processes sharing it), and the main process's peak RSS;
 (g) the growth for the recording ``--growth`` times as long: peak main and tree PSS of both, and the growth in %
 above the import baseline (the PSS of a process that only imports what ``resotherm run`` imports; for the tree,
 that process with its idle worker processes, started as a run starts them) and of the totals;
-(e) the speed against real time (test duration / run time).
+(e) the speed against real time (test duration / run time);
+(c') the CPU seconds of the run's main process and of its descendants (workers, fork server), and what they bound:
+no run on this machine's cores is faster than their sum spread evenly over the cores (printed as a ratio to both
+floors, as the run is).
 
 Goals (``judge``, lower is better): run / python-mcap floor <= 1.0, run / decompression floor <= 2.0, main PSS
 <= 600 MiB, tree PSS <= 1024 MiB (the largest of both lengths), growth above the baseline <= 5 % (main and tree).
@@ -54,6 +57,8 @@ judge = runpy.run_path(str(HERE / "bench_results.py"))["judge"]
 OUT = HERE / "out" / "hour"
 RESOTHERM = [str(Path(sys.executable).parent / "resotherm")]
 SAMPLE_S = 0.2
+CLOCK_TICKS = os.sysconf("SC_CLK_TCK")
+CPUS = os.cpu_count() or 1
 # what `resotherm run` does and imports before it reads a recording; the tree's baseline also prestarts its workers
 IMPORTS = ("from resotherm.runner.allocators import configure; configure(); "  # as the console script starts
            "import resotherm.runner.execute, resotherm.cli")
@@ -87,18 +92,34 @@ def _rollup(pid: int) -> dict[str, float]:
     return out
 
 
+def _cpu_s(pid: int) -> float | None:
+    """User + system CPU seconds of one process so far (its own, not its children's), None when it is gone."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()
+        return (int(fields[11]) + int(fields[12])) / CLOCK_TICKS
+    except (OSError, ValueError, IndexError):
+        return None
+
+
 def watch(cmd: list[str], **kw) -> dict:
     """Run ``cmd`` in a fresh process, sampling its memory every SAMPLE_S: wall time, peak main PSS and RSS, peak
-    tree PSS (the sum over the process and its descendants at one sample), the kernel's peak RSS."""
+    tree PSS (the sum over the process and its descendants at one sample), the kernel's peak RSS; and the CPU
+    seconds of the main process and of the whole tree (user + system, each process's last sample: up to SAMPLE_S
+    short of its total each, so a lower bound)."""
     t0 = time.perf_counter()
     proc = subprocess.Popen(cmd, **kw)
     main_pss = main_rss = tree_pss = main_anon = tree_anon = 0.0
     samples, workers = 0, 0
+    cpu: dict[int, float] = {}
     while True:
         pid, status, usage = os.wait4(proc.pid, os.WNOHANG)
         if pid:
             break
         pids = _tree(proc.pid)
+        for p in pids:
+            c = _cpu_s(p)
+            if c is not None:
+                cpu[p] = max(cpu.get(p, 0.0), c)
         rolls = [_rollup(p) for p in pids]
         if rolls and rolls[0]:
             main_pss, main_rss = max(main_pss, rolls[0]["Pss"]), max(main_rss, rolls[0]["Rss"])
@@ -112,8 +133,14 @@ def watch(cmd: list[str], **kw) -> dict:
     proc.returncode = os.waitstatus_to_exitcode(status)
     if proc.returncode:
         raise SystemExit(f"{' '.join(cmd[:3])} ... failed with exit status {proc.returncode}")
+    # wait4's usage would add the children the main process reaped (the fork server, the resource tracker: or not, as
+    # the run ends) to its own: every process's CPU is its last sample instead, a lower bound
+    main_cpu = cpu.pop(proc.pid, 0.0)
     return {"seconds": seconds, "main_pss_MiB": main_pss, "main_rss_MiB": main_rss, "tree_pss_MiB": tree_pss,
-            "main_pss_anon_MiB": main_anon, "tree_pss_anon_MiB": tree_anon, "ru_maxrss_MiB": usage.ru_maxrss / 1024, "samples": samples, "processes": 1 + workers}
+            "main_pss_anon_MiB": main_anon, "tree_pss_anon_MiB": tree_anon, "ru_maxrss_MiB": usage.ru_maxrss / 1024,
+            "samples": samples, "processes": 1 + workers, "main_cpu_s": main_cpu,
+            "tree_cpu_s": main_cpu + sum(cpu.values()), "descendants_cpu_s": sorted((round(c, 2) for c in cpu.values()),
+                                                                                   reverse=True)}
 
 
 def child(kind: str, path: str) -> None:
@@ -181,6 +208,9 @@ def measure(path: Path, duration: float, rrd: str, compare: bool, repeat: int = 
            "decompress_s": round(z["seconds"], 3), "decompress_all_s": z["all_seconds"],
            "run": _round(b), "run_over_floor": round(b["seconds"] / a["seconds"], 3),
            "run_over_decompress": round(b["seconds"] / z["seconds"], 3),
+           # no run on CPUS cores is faster than its CPU seconds spread evenly over them
+           "cpu_bound_s": round(b["tree_cpu_s"] / CPUS, 3), "cpu_bound_over_floor": round(b["tree_cpu_s"] / CPUS / a["seconds"], 3),
+           "cpu_bound_over_decompress": round(b["tree_cpu_s"] / CPUS / z["seconds"], 3),
            "real_time_factor": round(duration / b["seconds"], 2)}
     if compare:
         res["run_cycle_workers_0"] = _round(run(path, rrd, "0"))
@@ -208,6 +238,11 @@ def _say(tag: str, r: dict) -> None:
           + f" s (stage sum {sum(b['timings_s'].values()):.1f} s)")
     print(f"{tag}(c) run / python-mcap floor = {r['run_over_floor']:.2f} (goal <= {GOALS['run_over_floor']}); "
           f"run / decompression floor = {r['run_over_decompress']:.2f} (goal <= {GOALS['run_over_decompress']})")
+    descendants = " + ".join(f"{c:.1f}" for c in b["descendants_cpu_s"]) or "0"
+    print(f"{tag}(c') CPU: main {b['main_cpu_s']:.1f} s, its descendants {descendants} s, tree {b['tree_cpu_s']:.1f} s: on {CPUS} cores no faster than {r['cpu_bound_s']:.1f} s, "
+          f"{r['cpu_bound_over_floor']:.2f} x the python-mcap floor, {r['cpu_bound_over_decompress']:.2f} x the "
+          f"decompression floor" + (f"; with --cycle-workers 0: {r['run_cycle_workers_0']['tree_cpu_s']:.1f} s of CPU"
+                                    if "run_cycle_workers_0" in r else ""))
     print(f"{tag}(d) peak PSS: main {b['main_pss_MiB']:.0f} MiB (goal <= {GOALS['main_pss_MiB']:.0f}), process tree "
           f"{b['tree_pss_MiB']:.0f} MiB (goal <= {GOALS['tree_pss_MiB']:.0f}); peak main RSS {b['main_rss_MiB']:.0f} MiB "
           f"(kernel's ru_maxrss {b['ru_maxrss_MiB']:.0f} MiB; {b['samples']} samples); anonymous PSS: main "
