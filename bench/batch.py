@@ -1,10 +1,13 @@
 """Benchmark: a batch of 8 recordings through the real pipeline, 1 process vs 2 vs Dask with 1 and 2 workers.
 
 Prints each executor's wall time and speed-up over one process, Dask with 2 workers against Dask with
-one (goal >= 1.8 x; the cluster's start in both), the same against a cluster already running (connected
-through its scheduler file, as a ``dask scheduler`` + ``dask worker`` deployment is), and
-the time of a cached rerun of the same batch (goal < 2 s). The recordings (8 x 120 s,
-1200-2800 rpm) are simulated once into ``bench/out/batch/``. Run by hand:
+one (the cluster's start in both) as a share of this workload's own ceiling measured in the same run (the same
+recording twice in two warm processes against one after the other; goal >= 90 %, issue 22), the same against a
+cluster already running (connected through its scheduler file, as a ``dask scheduler`` + ``dask worker``
+deployment is), and the time of a cached rerun of the same batch (goal < 2 s), in this process and as
+``resotherm run`` in a fresh one (its start and imports in the time). The recordings (8 x 120 s, 1200-2800 rpm)
+are simulated once into ``bench/out/batch/``. Kept in ``bench/results/batch.json``; the exit status is 1 when a
+goal is missed. Run by hand:
 
     .venv/bin/python bench/batch.py
 """
@@ -20,7 +23,9 @@ sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__)
 
 import argparse
 import os
+import runpy
 import shutil
+import subprocess
 import tempfile
 import time
 from pathlib import Path
@@ -31,6 +36,8 @@ from resotherm.runner.execute import RunOptions, run_recording
 from resotherm.runner.pipeline import load
 
 ROOT = Path(__file__).resolve().parents[1]
+judge = runpy.run_path(str(Path(__file__).resolve().parent / "bench_results.py"))["judge"]
+GOALS = {"cached_rerun_s": 2.0, "dask_share_of_ceiling": 0.90}
 OUT = Path(__file__).resolve().parent / "out" / "batch"
 
 
@@ -128,9 +135,10 @@ def main() -> None:
     size = sum(p.stat().st_size for p in paths) / 1e6
     pipeline = load(ROOT / "pipeline.yaml")
     print(f"machine: {os.cpu_count()} cores; {len(paths)} recordings, {size:.0f} MB")
-    print(f"baseline: two pure-Python loops in 2 processes run {ceiling():.2f} x faster than one after the other "
+    machine, workload = ceiling(), workload_ceiling(paths[-1])
+    print(f"baseline: two pure-Python loops in 2 processes run {machine:.2f} x faster than one after the other "
           "(the ceiling of this machine)")
-    print(f"baseline: the same recording twice in 2 processes runs {workload_ceiling(paths[-1]):.2f} x faster than one "
+    print(f"baseline: the same recording twice in 2 processes runs {workload:.2f} x faster than one "
           "after the other (this workload's ceiling: memory bandwidth and caches are shared)")
     with tempfile.TemporaryDirectory() as tmp:
         results = {}
@@ -142,16 +150,38 @@ def main() -> None:
             results[label] = seconds
             print(f"{label:>16}: {seconds:6.2f} s  ({results['1 process'] / seconds:.2f} x one process)")
         out = Path(tmp) / "1_process"
-        seconds, summary = timed(pipeline, paths, out, "local", 1)
+        cached, summary = timed(pipeline, paths, out, "local", 1)
         assert summary["counts"]["cached"] == len(paths), summary["counts"]
-        print(f"cached rerun of the batch: {seconds:.3f} s (goal < 2 s)")
+        print(f"cached rerun of the batch: {cached:.3f} s (goal < {GOALS['cached_rerun_s']:g} s)")
+        cli = cli_cached_rerun(paths, out)
+        print(f"cached rerun of the batch as resotherm run in a fresh process (its start and imports in it): {cli:.3f} s")
         dask = results["dask, 1 worker"] / results["dask, 2 workers"]
-        print(f"dask, 2 workers against 1 worker (the cluster's start in both): {dask:.2f} x (goal >= 1.8 x)")
+        print(f"dask, 2 workers against 1 worker (the cluster's start in both): {dask:.2f} x, {dask / workload:.0%} of "
+              f"this workload's ceiling (goal >= {GOALS['dask_share_of_ceiling']:.0%})")
         print(f"process pool, 2 against 1 process: {results['1 process'] / results['2 processes']:.2f} x")
         running = {n: running_cluster(pipeline, paths, Path(tmp) / f"running_{n}", n, Path(tmp)) for n in (1, 2)}
         print(f"dask against a running cluster (scheduler file, warm workers): 1 worker {running[1]:.2f} s, "
               f"2 workers {running[2]:.2f} s: {running[1] / running[2]:.2f} x")
         shutil.rmtree(tmp, ignore_errors=True)
+    figures = {"recordings": len(paths), "duration_s": args.duration_s, "recordings_MB": round(size, 1), "goals": GOALS,
+               "machine_ceiling": round(machine, 3), "workload_ceiling": round(workload, 3),
+               "seconds": {k: round(v, 3) for k, v in results.items()},
+               "dask_2_over_1": round(dask, 3), "dask_share_of_ceiling": round(dask / workload, 3),
+               "process_2_over_1": round(results["1 process"] / results["2 processes"], 3),
+               "running_cluster_s": {str(n): round(v, 3) for n, v in running.items()},
+               "cached_rerun_s": round(cached, 3), "cached_rerun_cli_s": round(cli, 3)}
+    # judge's checks are "lower is better": the share of the ceiling enters as its shortfall below 1
+    judge("batch", figures, [("cached rerun s", cached, GOALS["cached_rerun_s"]),
+                             ("dask share of the workload ceiling, shortfall", 1.0 - dask / workload,
+                              1.0 - GOALS["dask_share_of_ceiling"])])
+
+
+def cli_cached_rerun(paths: list[Path], out: Path) -> float:
+    """``resotherm run`` over the batch into ``out``, whose results are all current, in a fresh process, seconds."""
+    cmd = [str(Path(sys.executable).parent / "resotherm"), "run", *map(str, paths), "--out", str(out), "--quiet"]
+    start = time.perf_counter()
+    subprocess.run(cmd, check=True, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    return time.perf_counter() - start
 
 
 if __name__ == "__main__":
