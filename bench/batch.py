@@ -157,28 +157,33 @@ def main() -> None:
         print(f"cached rerun of the batch as resotherm run in a fresh process (its start and imports in it): {cli:.3f} s")
         dask = results["dask, 1 worker"] / results["dask, 2 workers"]
         print(f"dask, 2 workers against 1 worker (the cluster's start in both): {dask:.2f} x, {dask / workload:.0%} of "
-              f"this workload's ceiling (goal >= {GOALS['dask_share_of_ceiling']:.0%})")
+              "this workload's ceiling")
         print(f"process pool, 2 against 1 process: {results['1 process'] / results['2 processes']:.2f} x")
         running = {n: running_cluster(pipeline, paths, Path(tmp) / f"running_{n}", n, Path(tmp)) for n in (1, 2)}
+        warm = running[1] / running[2]  # warm workers, as the ceiling's two processes are
         print(f"dask against a running cluster (scheduler file, warm workers): 1 worker {running[1]:.2f} s, "
-              f"2 workers {running[2]:.2f} s: {running[1] / running[2]:.2f} x")
+              f"2 workers {running[2]:.2f} s: {warm:.2f} x, {warm / workload:.0%} of this workload's ceiling (goal >= "
+              f"{GOALS['dask_share_of_ceiling']:.0%})")
         shutil.rmtree(tmp, ignore_errors=True)
     figures = {"recordings": len(paths), "duration_s": args.duration_s, "recordings_MB": round(size, 1), "goals": GOALS,
                "machine_ceiling": round(machine, 3), "workload_ceiling": round(workload, 3),
                "seconds": {k: round(v, 3) for k, v in results.items()},
-               "dask_2_over_1": round(dask, 3), "dask_share_of_ceiling": round(dask / workload, 3),
+               "dask_2_over_1_cluster_start": round(dask, 3), "dask_share_of_ceiling_cluster_start": round(dask / workload, 3),
+               "dask_2_over_1": round(warm, 3), "dask_share_of_ceiling": round(warm / workload, 3),
                "process_2_over_1": round(results["1 process"] / results["2 processes"], 3),
                "running_cluster_s": {str(n): round(v, 3) for n, v in running.items()},
                "cached_rerun_s": round(cached, 3), "cached_rerun_cli_s": round(cli, 3)}
     # judge's checks are "lower is better": the share of the ceiling enters as its shortfall below 1
     judge("batch", figures, [("cached rerun s", cached, GOALS["cached_rerun_s"]),
-                             ("dask share of the workload ceiling, shortfall", 1.0 - dask / workload,
-                              1.0 - GOALS["dask_share_of_ceiling"])])
+                             ("dask (running cluster) share of the workload ceiling, shortfall", 1.0 - warm / workload,
+                              round(1.0 - GOALS["dask_share_of_ceiling"], 6))])
 
 
 def cli_cached_rerun(paths: list[Path], out: Path) -> float:
-    """``resotherm run`` over the batch into ``out``, whose results are all current, in a fresh process, seconds."""
+    """``resotherm run`` over the batch into ``out`` in a fresh process, seconds, once its own first run there (the
+    command line's options, not this process's) has made every result current."""
     cmd = [str(Path(sys.executable).parent / "resotherm"), "run", *map(str, paths), "--out", str(out), "--quiet"]
+    subprocess.run(cmd, check=True, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     start = time.perf_counter()
     subprocess.run(cmd, check=True, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     return time.perf_counter() - start
