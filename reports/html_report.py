@@ -93,8 +93,8 @@ def figure_pressure(blocks: pl.DataFrame, cycles: pl.DataFrame, engine=None) -> 
     key = ["cylinder", "log_time_ns"]
     per_cycle = cycles.select(*key, "cycle", "offset_bar", "mass_kg", "k1", "k2", "t_s", "R_J_per_kg_K").filter(
         pl.col("mass_kg").is_finite())
-    # the earliest kept block with a mass, found on the keys: the blocks (every cycle's with --rrd full) are
-    # memory-mapped, and only the one drawn is read
+    # the earliest kept block with a mass, found on the keys: of the blocks (every cycle's with --rrd full) only
+    # the key columns and the one drawn are read
     first = blocks.select(key).with_row_index("block").join(per_cycle.select(*key, "t_s"), on=key, how="inner")
     if first.height == 0:
         return [fg.to_div(fg.empty("Pressure trace", why="no kept block with a mass"), "fig-pressure")]
@@ -119,7 +119,7 @@ def figure_pressure(blocks: pl.DataFrame, cycles: pl.DataFrame, engine=None) -> 
 
 def figure_spectrogram(blocks: pl.DataFrame, cycles: pl.DataFrame) -> str:
     """The resonance window's |STFT| (dB, with its colour scale) and the tracked line."""
-    if blocks.height == 0 or "spectrogram" not in blocks.columns or int(blocks["spec_bins"][0]) == 0:
+    if blocks.height == 0 or "spectrogram" not in blocks.columns or int(blocks.slice(0, 1)["spec_bins"][0]) == 0:
         return fg.to_div(fg.empty("Spectrogram", why="no kept block"), "fig-spectrogram")
     row = blocks.slice(0, 1).join(cycles.select("cylinder", "log_time_ns", "line_Hz", "cycle"), on=["cylinder", "log_time_ns"],
                                   how="left").row(0, named=True)  # the first kept block, read alone
@@ -315,6 +315,12 @@ def uncalibrated_banner(summary: dict) -> str:
     return ('<p id="uncalibrated" class="banner">UNCALIBRATED: ' + escape(" and ".join(missing))
             + " ran with default constants, so the errors below are not the method's: calibrate the engine "
               "(resotherm calibrate, then resotherm run --calibration).</p>")
+
+
+# the output files the page reads only by height, columns, select and slice (``resotherm.stages.registry.SlicedTable``):
+# the runner gives a spilled one as it is, read where a figure needs it, not mapped whole (blocks.parquet: with
+# --rrd full every cycle's trace)
+SLICED_OUTPUTS = frozenset({"blocks.parquet"})
 
 
 def render_report(outputs: dict[str, Any], manifest: dict, plotly_src: str = "../" + fg.PLOTLY_JS) -> str:

@@ -408,8 +408,7 @@ def _run_fresh(run: _Run, fingerprint: dict, stat: os.stat_result, previous_keys
             "key_components": {"recording": keys.recording_components, "stages": keys.components},
         }
         release()
-        manifest["report_error"] = _write_report(tmp, {f: _table(values[ref]) for f, ref in pipeline.outputs.items()},
-                                                 manifest)
+        manifest["report_error"] = _write_report(tmp, {f: values[ref] for f, ref in pipeline.outputs.items()}, manifest)
         if manifest["report_error"] is None:
             files.append(REPORT_FILE)
         (tmp / "manifest.json").write_text(strict_json.dumps(manifest, indent=2) + "\n")
@@ -449,8 +448,9 @@ def _with_calibration_engines(file_name: str, value: Any, opt: RunOptions) -> An
 def _write_report(folder: Path, outputs: dict[str, Any], manifest: dict) -> str | None:
     """``report.html`` beside the outputs; a failure to render costs the report, not the results (returned, and in
     the manifest)."""
-    from resotherm.reports.html_report import render_report
+    from resotherm.reports.html_report import SLICED_OUTPUTS, render_report
 
+    outputs = {f: (v if f in SLICED_OUTPUTS else _table(v)) for f, v in outputs.items()}
     try:
         (folder / REPORT_FILE).write_text(render_report(outputs, manifest), encoding="utf-8")
     except Exception as exc:  # a report bug must not lose a night's results
@@ -642,9 +642,10 @@ def _run_rows(run: _Run, rows_stages: list[str], needed: set[str]) -> None:
         raise StageFailure(rows_stages[0], "the per-cycle tables it reads have different row counts: "
                            + ", ".join(f"{r} {h}" for r, h in heights.items()))
     if per_cycle:
-        first = _table(values[per_cycle[0]])
+        first = values[per_cycle[0]]
         if first.height and not {"cylinder", "log_time_ns"} <= set(first.columns):
             raise StageFailure(rows_stages[0], f"{per_cycle[0]} has no cylinder and log_time_ns columns to order by")
+        first = first.select("cylinder", "log_time_ns") if first.height else first  # a spill's two columns, read
         cylinder, start = (first["cylinder"].to_numpy(), first["log_time_ns"].to_numpy()) if first.height else ((), ())
         order = np.lexsort((start, cylinder)) if first.height else np.zeros(0, dtype=np.int64)
         del first

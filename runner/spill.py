@@ -26,10 +26,11 @@ class ArrowFile:
     record batches that hold the rows asked for into memory and nothing else, so a chunked pass over it never
     holds more than a chunk (a mapping would keep every page it touched resident)."""
 
-    def __init__(self, path: Path):
+    def __init__(self, path: Path, batch_rows: list[int] | None = None):
         self.path = Path(path)
         self._frame: pl.DataFrame | None = None
-        self._offsets: np.ndarray | None = None
+        # where the record batches start: from the writer (Spill) when it knows their rows, else read at open()
+        self._offsets = None if batch_rows is None else np.concatenate([[0], np.cumsum(batch_rows)]).astype(np.int64)
         self._readers = threading.local()  # a file reader per thread: the rows chain takes from two at once
 
     def check(self) -> None:
@@ -44,11 +45,20 @@ class ArrowFile:
 
     @property
     def height(self) -> int:
-        return self.frame().height
+        return int(self._offsets[-1]) if self._offsets is not None else self.frame().height
+
+    @property
+    def columns(self) -> list[str]:
+        return self._reader().schema.names
+
+    def _empty(self) -> pl.DataFrame:
+        """No rows, the table's columns (as the mapped frame's ``clear()``, without mapping the file)."""
+        return pl.from_arrow(self._reader().schema.empty_table())
 
     def open(self) -> None:
-        """Map the file and read where its record batches start (once; :meth:`take` then only reads)."""
-        self.frame()
+        """Where the record batches start (once; :meth:`take` then only reads). A spill's writer gave them; a file
+        from the cache has them read from its batches' headers, through a mapping (a page and its neighbours per
+        batch stay mapped: the kernel maps 64 kB around a fault)."""
         if self._offsets is None:
             with pa.memory_map(str(self.path)) as source:  # the batches' row counts: their headers only
                 mapped = ipc.open_file(source)
@@ -77,8 +87,12 @@ class ArrowFile:
                         held, size = [], 0
 
     def select(self, *columns: str) -> pl.DataFrame:
-        """Whole columns of the mapped table (a few small ones: only their pages are read)."""
-        return self.frame().select(*columns)
+        """Whole columns (a few small ones), read from the file into memory, not mapped: a mapping would keep the
+        pages around every record batch's header besides, about 64 kB a batch (48 MiB for a test hour's)."""
+        import pyarrow.feather as feather
+
+        names = [c for group in columns for c in ([group] if isinstance(group, str) else group)]  # as polars takes them
+        return pl.from_arrow(feather.read_table(str(self.path), columns=names, memory_map=False), rechunk=False)
 
     def slice(self, offset: int, length: int) -> pl.DataFrame:
         """Rows ``offset`` to ``offset + length`` (clipped to the table) in memory, read from the record batches
@@ -88,7 +102,7 @@ class ArrowFile:
         lo = min(max(int(offset), 0), self.height)
         hi = min(lo + max(int(length), 0), self.height)
         if hi == lo:
-            return self.frame().clear()
+            return self._empty()
         first, last = (np.searchsorted(self._offsets, [lo, hi - 1], side="right") - 1).tolist()
         reader = self._reader()
         held = [reader.get_batch(b) for b in range(first, last + 1)]
@@ -108,7 +122,7 @@ class ArrowFile:
         reader = self._reader()
         rows = np.asarray(rows, dtype=np.int64)
         if rows.size == 0:
-            return self.frame().clear()
+            return self._empty()
         batch = np.searchsorted(self._offsets, rows, side="right") - 1
         breaks = np.flatnonzero(np.diff(batch) != 0) + 1
         runs = np.concatenate([[0], breaks])  # where each stretch of rows from one record batch starts
@@ -191,6 +205,7 @@ class Spill:
         self._file = None
         self._writer = None
         self._schema = None
+        self._batch_rows: list[int] = []  # every part's record batches' rows, in order: the file's batches
 
     def append(self, columns: dict[str, np.ndarray]) -> None:
         batch = pa.record_batch({name: _arrow_column(np.asarray(v)) for name, v in columns.items()})
@@ -202,6 +217,7 @@ class Spill:
             self._writer = ipc.new_file(self._file, batch.schema)
             self._schema = batch.schema
         self._writer.write_batch(batch)
+        self._batch_rows.append(batch.num_rows)
 
     def _close_part(self) -> None:
         if self._writer is not None:
@@ -216,11 +232,11 @@ class Spill:
         if not self.parts:
             return pl.DataFrame()
         if len(self.parts) == 1:
-            return ArrowFile(self.parts[0])
-        joined = join_parts(self.parts, self.path.with_suffix(".arrow"))
+            return ArrowFile(self.parts[0], self._batch_rows)
+        joined = join_parts(self.parts, self.path.with_suffix(".arrow"))  # batch by batch, in order
         for part in self.parts:
             part.unlink()
-        return ArrowFile(joined)
+        return ArrowFile(joined, self._batch_rows)
 
 
 def join_parts(parts: list[Path], path: Path) -> Path:

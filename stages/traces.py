@@ -30,8 +30,9 @@ class RrdOutput(FileOutput):
 
 @stage("traces", kind="table", params=NoParams,
        inputs=("cycles", "blocks", "resonance", "temperatures", "windows", "info", "engine"), outputs=("rrd",), version="2",
-       imports=WRITER_IMPORTS, sliced=("blocks",))  # with --rrd full, every cycle's trace: read a slice at a time
-def traces(cycles: pl.DataFrame, blocks: SlicedTable, resonance: pl.DataFrame, temperatures: pl.DataFrame,
+       imports=WRITER_IMPORTS, sliced=("blocks", "resonance"))  # blocks: with --rrd full, every cycle's trace, read a
+# slice at a time; resonance: every cycle's lines, of which four columns are read (not mapped: see ArrowFile.select)
+def traces(cycles: pl.DataFrame, blocks: SlicedTable, resonance: SlicedTable, temperatures: pl.DataFrame,
            windows: pl.DataFrame, info: dict, engine: EngineGeometry, params: NoParams) -> dict:
     """``rrd``: per-cycle mass, quality, outliers and temperatures, the kept blocks with their spectrogram, the
     turbine-inlet temperatures with their band, the CAN signals used and the steady windows, and a blueprint."""

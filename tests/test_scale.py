@@ -226,6 +226,52 @@ def test_a_spilled_table_gives_the_rows_asked_for_in_their_order(tmp_path):
         assert_frame_equal(table.take(np.array(rows, dtype=np.int64)), whole[rows], check_exact=True)
 
 
+def _mapped_kib(path: Path) -> int | None:
+    """Resident KiB of ``path``'s mappings in this process, None when it is not mapped at all (/proc/self/smaps)."""
+    kib, inside, seen = 0, False, False
+    for line in Path("/proc/self/smaps").read_text().splitlines():
+        if line[:1].isdigit() or line[:1] in "abcdef":  # a mapping's header: address range, ..., path
+            inside = line.endswith(str(path))
+            seen |= inside
+        elif inside and line.startswith("Rss:"):
+            kib += int(line.split()[1])
+    return kib if seen else None
+
+
+def test_a_spill_is_read_without_mapping_it(tmp_path):
+    """What the per-cycle chain and a ``sliced`` input use of a spill (its height, columns, a few whole columns,
+    rows, slices, no rows) is read from the file, never through a mapping of it: a mapping keeps the pages around
+    every record batch's header (the kernel maps 64 kB around a fault), 48 MiB per spill of a test hour. The
+    values are the mapped table's; a file whose batches' rows nobody gave (from the cache) finds them, also
+    where the spill was two parts joined."""
+    import numpy as np
+
+    from resotherm.runner.spill import ArrowFile, Spill
+
+    rng = np.random.default_rng(5)
+    spill = Spill(tmp_path / "stage")
+    for n, width in ((40, 3), (7, 3), (25, 5), (9, 5)):  # a width change: two parts, joined (padded with NaN)
+        spill.append({"cylinder": np.full(n, 1), "log_time_ns": rng.integers(0, 10**12, n),
+                      "f_slices_Hz": rng.normal(size=(n, width))})
+    table = spill.close()
+    assert table.height == 81 and table.columns == ["cylinder", "log_time_ns", "f_slices_Hz"]
+    keys = table.select(["cylinder", "log_time_ns"])
+    rows = table.take(np.array([0, 39, 40, 47, 80], dtype=np.int64))
+    part = table.slice(45, 10)
+    none = table.take(np.zeros(0, dtype=np.int64))
+    assert _mapped_kib(table.path) is None, "a spill was mapped"
+    whole = ArrowFile(table.path).frame()  # the mapped table, to compare with
+    assert_frame_equal(keys, whole.select("cylinder", "log_time_ns"), check_exact=True)
+    assert_frame_equal(rows, whole[[0, 39, 40, 47, 80]], check_exact=True)
+    assert_frame_equal(part, whole.slice(45, 10), check_exact=True)
+    assert_frame_equal(none, whole.clear(), check_exact=True)
+    found = ArrowFile(table.path)  # as the cache gives it: the batches' rows read from the file
+    assert found.height == 81
+    assert_frame_equal(found.take(np.arange(81)), whole, check_exact=True)
+    found.open()
+    np.testing.assert_array_equal(found._offsets, table._offsets)
+
+
 def test_a_spilled_table_read_by_slices_keeps_none_of_its_pages(tmp_path):
     """``ArrowFile.slice`` (what a stage's ``sliced`` input is given) equals the table's slice wherever it falls
     (across record batches, past the end, empty), and a pass over every slice leaves none of the file's pages in
