@@ -87,12 +87,14 @@ class ArrowFile:
                         held, size = [], 0
 
     def select(self, *columns: str) -> pl.DataFrame:
-        """Whole columns (a few small ones), read from the file into memory, not mapped: a mapping would keep the
-        pages around every record batch's header besides, about 64 kB a batch (48 MiB for a test hour's)."""
-        import pyarrow.feather as feather
-
+        """Whole columns (a few small ones) copied out of a mapping that is let go at once: only their pages and
+        those around every record batch's header (the kernel maps 64 kB around a fault, 48 MiB for a test hour's
+        spill) are read, and none stays in the process. (pyarrow's feather reader, asked for a few columns of a
+        file it does not map, reads the whole record batches: 240 MiB for two columns of 864 MB of traces.)"""
         names = [c for group in columns for c in ([group] if isinstance(group, str) else group)]  # as polars takes them
-        return pl.from_arrow(feather.read_table(str(self.path), columns=names, memory_map=False), rechunk=False)
+        with pa.memory_map(str(self.path)) as source:
+            table = ipc.open_file(source).read_all().select(names)
+            return pl.DataFrame([pl.Series(name, table.column(name).combine_chunks()).clone() for name in names])
 
     def slice(self, offset: int, length: int) -> pl.DataFrame:
         """Rows ``offset`` to ``offset + length`` (clipped to the table) in memory, read from the record batches

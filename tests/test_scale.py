@@ -240,10 +240,10 @@ def _mapped_kib(path: Path) -> int | None:
 
 def test_a_spill_is_read_without_mapping_it(tmp_path):
     """What the per-cycle chain and a ``sliced`` input use of a spill (its height, columns, a few whole columns,
-    rows, slices, no rows) is read from the file, never through a mapping of it: a mapping keeps the pages around
-    every record batch's header (the kernel maps 64 kB around a fault), 48 MiB per spill of a test hour. The
-    values are the mapped table's; a file whose batches' rows nobody gave (from the cache) finds them, also
-    where the spill was two parts joined."""
+    rows, slices, no rows) leaves no mapping of it in the process: a mapping keeps the pages around every record
+    batch's header (the kernel maps 64 kB around a fault), 48 MiB per spill of a test hour. The values are the
+    mapped table's; a file whose batches' rows nobody gave (from the cache) finds them, also where the spill was
+    two parts joined."""
     import numpy as np
 
     from resotherm.runner.spill import ArrowFile, Spill
@@ -255,13 +255,13 @@ def test_a_spill_is_read_without_mapping_it(tmp_path):
                       "f_slices_Hz": rng.normal(size=(n, width))})
     table = spill.close()
     assert table.height == 81 and table.columns == ["cylinder", "log_time_ns", "f_slices_Hz"]
-    keys = table.select(["cylinder", "log_time_ns"])
+    keys = table.select(["cylinder", "log_time_ns"], "f_slices_Hz")
     rows = table.take(np.array([0, 39, 40, 47, 80], dtype=np.int64))
     part = table.slice(45, 10)
     none = table.take(np.zeros(0, dtype=np.int64))
     assert _mapped_kib(table.path) is None, "a spill was mapped"
     whole = ArrowFile(table.path).frame()  # the mapped table, to compare with
-    assert_frame_equal(keys, whole.select("cylinder", "log_time_ns"), check_exact=True)
+    assert_frame_equal(keys, whole.select("cylinder", "log_time_ns", "f_slices_Hz"), check_exact=True)
     assert_frame_equal(rows, whole[[0, 39, 40, 47, 80]], check_exact=True)
     assert_frame_equal(part, whole.slice(45, 10), check_exact=True)
     assert_frame_equal(none, whole.clear(), check_exact=True)
