@@ -1,9 +1,10 @@
 """Per-cycle columns on disk: what the single pass produces, kept out of memory.
 
-Each cycle stage's batches are appended to an Arrow IPC file as the recording is read; after
-the pass the file is memory-mapped, so a test hour's per-cycle arrays (about 2 kB a block:
-slice frequencies, pressure bins) cost page cache, not the process's memory. The rows
-stages then read it chunk by chunk (``resotherm.stages.tables.take_rows`` copies only the rows asked for).
+Each cycle stage's batches are appended to an Arrow IPC file as the recording is read, so a test
+hour's per-cycle arrays (about 2 kB a block: slice frequencies, pressure bins) cost disk and page
+cache, not the process's memory. The rows stages then read it chunk by chunk, a stage's ``sliced``
+inputs slice by slice, both by record batches (:meth:`ArrowFile.take`, :meth:`ArrowFile.slice`); a
+table stage's other inputs get the file memory-mapped (:meth:`ArrowFile.frame`).
 """
 
 from __future__ import annotations
@@ -89,8 +90,10 @@ class ArrowFile:
     def select(self, *columns: str) -> pl.DataFrame:
         """Whole columns (a few small ones) copied out of a mapping that is let go at once: only their pages and
         those around every record batch's header (the kernel maps 64 kB around a fault, 48 MiB for a test hour's
-        spill) are read, and none stays in the process. (pyarrow's feather reader, asked for a few columns of a
-        file it does not map, reads the whole record batches: 240 MiB for two columns of 864 MB of traces.)"""
+        spill) are read, and none stays mapped once the copies are made (a file of one record batch, a short
+        recording's, keeps its columns' few pages: one chunk is not copied). pyarrow's feather reader, asked for
+        a few columns of a file it does not map, reads the whole record batches: 240 MiB for two columns of 864 MB
+        of traces."""
         names = [c for group in columns for c in ([group] if isinstance(group, str) else group)]  # as polars takes them
         with pa.memory_map(str(self.path)) as source:
             table = ipc.open_file(source).read_all().select(names)
