@@ -643,11 +643,14 @@ def _run_rows(run: _Run, rows_stages: list[str], needed: set[str]) -> None:
                            + ", ".join(f"{r} {h}" for r, h in heights.items()))
     if per_cycle:
         first = values[per_cycle[0]]
-        if first.height and not {"cylinder", "log_time_ns"} <= set(first.columns):
-            raise StageFailure(rows_stages[0], f"{per_cycle[0]} has no cylinder and log_time_ns columns to order by")
-        first = first.select("cylinder", "log_time_ns") if first.height else first  # a spill's two columns, read
-        cylinder, start = (first["cylinder"].to_numpy(), first["log_time_ns"].to_numpy()) if first.height else ((), ())
-        order = np.lexsort((start, cylinder)) if first.height else np.zeros(0, dtype=np.int64)
+        cylinder, start, order = (), (), np.zeros(0, dtype=np.int64)
+        if first.height:
+            if not {"cylinder", "log_time_ns"} <= set(first.columns):
+                raise StageFailure(rows_stages[0], f"{per_cycle[0]} has no cylinder and log_time_ns columns to order by")
+            by = first.select("cylinder", "log_time_ns")  # of a spill, the two columns read
+            cylinder, start = by["cylinder"].to_numpy(), by["log_time_ns"].to_numpy()
+            order = np.lexsort((start, cylinder))
+            del by
         del first
         same = (np.diff(np.asarray(cylinder)[order]) == 0) & (np.diff(np.asarray(start)[order]) == 0)
         if same.any():  # the per-cycle tables are joined on (cylinder, start time): it must name one block

@@ -50,6 +50,7 @@ class ArrowFile:
 
     @property
     def columns(self) -> list[str]:
+        """The column names, from the file's footer."""
         return self._reader().schema.names
 
     def _empty(self) -> pl.DataFrame:
@@ -97,7 +98,7 @@ class ArrowFile:
         names = [c for group in columns for c in ([group] if isinstance(group, str) else group)]  # as polars takes them
         with pa.memory_map(str(self.path)) as source:
             table = ipc.open_file(source).read_all().select(names)
-            return pl.DataFrame([pl.Series(name, table.column(name).combine_chunks()).clone() for name in names])
+            return pl.DataFrame([pl.Series(name, table.column(name).combine_chunks()) for name in names])
 
     def slice(self, offset: int, length: int) -> pl.DataFrame:
         """Rows ``offset`` to ``offset + length`` (clipped to the table) in memory, read from the record batches

@@ -80,11 +80,14 @@ class NoParams(Params):
 
 
 class SlicedTable(Protocol):
-    """What a stage's ``sliced`` input offers (a polars DataFrame has it too): the row count, a few whole columns,
-    and rows ``offset`` to ``offset + length`` as a DataFrame."""
+    """What a stage's ``sliced`` input offers (a polars DataFrame has it too): the row count, the column names, a few
+    whole columns, and rows ``offset`` to ``offset + length`` as a DataFrame."""
 
     @property
     def height(self) -> int: ...
+
+    @property
+    def columns(self) -> list[str]: ...
 
     def select(self, *columns: str) -> pl.DataFrame: ...
 
@@ -135,8 +138,8 @@ def stage(name: str, *, kind: str, params: type[Params], inputs: tuple[str, ...]
     that must see what another saw (``trace_blocks`` the resonance's window and band) never holds a copy.
     ``imports`` names the modules the stage or its outputs import only when they run or are written (rerun,
     asammdf): the runner imports them in a thread while worker processes compute the pass, not after it.
-    ``sliced`` names inputs the stage (or its output's writer) reads only through ``height``, ``select`` of a few
-    columns and ``slice``: a per-cycle table the runner spilled to disk is then given as itself
+    ``sliced`` names inputs the stage (or its output's writer) reads only through ``height``, ``columns``, ``select``
+    of a few columns and ``slice``: a per-cycle table the runner spilled to disk is then given as itself
     (:class:`SlicedTable`), whose slices are read, not memory-mapped, so that a pass over every pressure trace of
     a recording (``--rrd full``) keeps one slice resident, where a mapping keeps every page it touched."""
     if kind not in KINDS:

@@ -287,13 +287,7 @@ def test_a_spilled_table_read_by_slices_keeps_none_of_its_pages(tmp_path):
     table = spill.close()
 
     def resident_kib() -> int:  # of the spill file's mappings in this process
-        kib, inside = 0, False
-        for line in Path("/proc/self/smaps").read_text().splitlines():
-            if line[:1].isdigit() or line[:1] in "abcdef":  # a mapping's header: address range, ..., path
-                inside = line.endswith(str(table.path))
-            elif inside and line.startswith("Rss:"):
-                kib += int(line.split()[1])
-        return kib
+        return _mapped_kib(table.path) or 0
 
     table.select("cycle")
     sums = [float(table.slice(k, 256)["samples_bar"].to_numpy().sum()) for k in range(0, table.height, 256)]
