@@ -145,6 +145,74 @@ def _uniform(rng: np.random.Generator, low: float, high: float) -> float:
 
 
 @dataclass(frozen=True)
+class RealisticAcoustics:
+    """What ``--acoustics realistic`` adds to an engine's chamber (``trace.py``), as measured traces show it.
+
+    Drawn per engine after every other constant (so those keep their values for a name); ``classic``
+    recordings never read them. Frequencies are relative to the engine's (1,0) at mid-expansion for a
+    reference gas (:data:`REFERENCE_GAS`): the lines that do not follow the gas are fixed in Hz.
+    """
+
+    # a structural or transducer line, excited by combustion, nearly fixed in frequency, stronger than the (1,0)
+    struct_ratio: float = 2.7  # its frequency / the reference (1,0): 2.2-3.2, or 1.15-1.45 (between (1,0) and (2,0))
+    struct_gain: float = 2.5  # its amplitude at mid-expansion / the cycle's typical (1,0) amplitude there, 1.5-4
+    struct_drift: float = 0.01  # its relative frequency change from TDC to 150 deg aTDC, -0.03-0.03
+    struct_decay_s: float = 0.015  # its damping time, 8-25 ms (the chamber's: 3.5-5.5 ms)
+    # a compression-stroke line (present motored too) whose frequency moves against the gas, with the piston
+    comp_ratio: float = 1.2  # its frequency at mid-stroke / the reference (1,0): 0.8-0.9 or 1.12-1.3
+    comp_gain: float = 1.0  # its compression-stroke amplitude / the typical (1,0) window amplitude, 0.6-1.4
+    comp_slope: float = 0.15  # f = f0 (1 + slope (x / S - 0.5)), x the piston distance from TDC: 0.08-0.25
+    comp_expansion_share: float = 0.45  # its amplitude in the expansion / in the compression, 0.25-0.6
+    # broadband acoustic noise over the (1,0) band in the compression stroke
+    comp_noise_share: float = 0.5  # its rms / the typical (1,0) window amplitude, 1/3-2/3
+    # an early (1,0) below Draper's (on DISTORTED_P of engines): k_eff low by early_deficit from 40 deg,
+    # half of it by clean_from_deg, then a step to the true value
+    early_deficit: float = 0.0  # 0 (clean), or 0.05-0.15
+    clean_from_deg: float = 95.0  # 80-110
+    # the (2,0) as the (1,0)'s family partner, at a bowl-shifted ratio
+    mode20_freq_ratio: float = 1.56  # (2,0) / (1,0) frequency, 1.49-1.62 (a flat chamber: 1.659)
+    mode20_gain: float = 0.0  # its amplitude / the (1,0)'s, 0 (absent) or 0.2-0.8
+    # the (1,0) clear in a fraction of a cycle's slices only, and a factor of three cycle to cycle
+    dropout_share: float = 0.4  # mean share of the window in dropouts, 0.2-0.6 (per cycle +-0.15)
+    excitation_sigma: float = 0.55  # lognormal sigma of the (1,0) excitation, 0.45-0.65 (ln 3 / 2 = 0.549)
+    # the indicating channel's ADC
+    adc_bits: int = 14  # 12-16
+    adc_full_scale_bar: float = 225.0  # 200-250: the quantisation step is full scale / 2**bits
+
+    @property
+    def adc_step_bar(self) -> float:
+        return self.adc_full_scale_bar / 2.0**self.adc_bits
+
+
+# the reference gas of the realistic fixed lines: gamma, R (J/kg/K), T (K) of a mid-load expansion at 115 deg
+REFERENCE_GAS = (1.3, 288.0, 1150.0)
+STRUCT_BETWEEN_P = 0.3  # engines whose structural line sits between the (1,0) and the (2,0)
+DISTORTED_P = 0.4  # engines whose early (1,0) is below Draper's
+MODE20_PARTNER_P = 0.6  # engines whose (2,0) rings with the (1,0)
+
+
+def draw_realistic_acoustics(rng: np.random.Generator) -> RealisticAcoustics:
+    """The realistic acoustics' constants, from the engine's generator (a fixed number of draws)."""
+    u = lambda lo, hi: _uniform(rng, lo, hi)  # noqa: E731
+    between = rng.random() < STRUCT_BETWEEN_P
+    struct_high, struct_low = u(2.2, 3.2), u(1.15, 1.45)
+    struct = dict(struct_ratio=struct_low if between else struct_high, struct_gain=u(1.5, 4.0),
+                  struct_drift=u(-0.03, 0.03), struct_decay_s=u(8e-3, 25e-3))
+    comp_low = rng.random() < 0.5
+    comp_lo_ratio, comp_hi_ratio = u(0.8, 0.9), u(1.12, 1.3)
+    comp = dict(comp_ratio=comp_lo_ratio if comp_low else comp_hi_ratio, comp_gain=u(0.6, 1.4),
+                comp_slope=u(0.08, 0.25), comp_expansion_share=u(0.25, 0.6), comp_noise_share=u(1.0 / 3.0, 2.0 / 3.0))
+    distorted = rng.random() < DISTORTED_P
+    deficit, clean_from = u(0.05, 0.15), u(80.0, 110.0)
+    partner = rng.random() < MODE20_PARTNER_P
+    ratio20, gain20 = u(1.49, 1.62), u(0.2, 0.8)
+    rest = dict(dropout_share=u(0.2, 0.6), excitation_sigma=u(0.45, 0.65),
+                adc_bits=int(rng.integers(12, 17)), adc_full_scale_bar=u(200.0, 250.0))
+    return RealisticAcoustics(**struct, **comp, early_deficit=deficit if distorted else 0.0, clean_from_deg=clean_from,
+                              mode20_freq_ratio=ratio20, mode20_gain=gain20 if partner else 0.0, **rest)
+
+
+@dataclass(frozen=True)
 class Hidden:
     """Hidden constants of one simulated engine and its instrumentation (SI units)."""
 
@@ -207,6 +275,8 @@ class Hidden:
     mount_line2_Hz: float = 0.0
     mount_line2_bar: float = 0.0
     mode20_dominant: bool = False
+    # ``--acoustics realistic`` (drawn after everything above)
+    realistic: RealisticAcoustics = field(default_factory=RealisticAcoustics)
 
 
 def engine_seed(name: str) -> int:
@@ -308,4 +378,5 @@ def hidden_constants(name: str) -> Hidden:
         noise_band_bar=drawn["noise_band_bar"] if has_band else 0.0,
         mode20_dominant=bool(dominant), mode20_ratio=ratio20_strong if dominant else drawn["mode20_ratio"],
     )
+    drawn["realistic"] = draw_realistic_acoustics(rng)  # drawn last: every constant above keeps its value
     return Hidden(**drawn)
