@@ -84,6 +84,9 @@ def simulate(
     ivc_deg: Annotated[float, typer.Option(help="Engine: intake valve closing, deg after firing TDC (negative: before).")] = -150.0,
     evc_deg: Annotated[float, typer.Option(help="Engine: exhaust valve closing, deg after firing TDC (near the gas-exchange TDC at 360).")] = 365.0,
     ivo_deg: Annotated[float, typer.Option(help="Engine: intake valve opening, deg after firing TDC (near the gas-exchange TDC at 360).")] = 355.0,
+    acoustics: Annotated[str, typer.Option(help="Chamber acoustics: classic, or realistic (a structural line stronger than "
+                                                "the (1,0), a compression-stroke line, dropouts, a 12-16-bit ADC: as "
+                                                "measured traces are).")] = "classic",
     jobs: Annotated[int, typer.Option(help="Worker processes for the cycle physics (the file is identical for any value).")] = 1,
     quiet: Annotated[bool, typer.Option(help="No progress output.")] = False,
 ) -> None:
@@ -99,7 +102,7 @@ def simulate(
                 speed_rpm=speed_rpm, bmep_bar=bmep_bar, started_at=started_at, can=not no_can, lab_meters=lab_meters, jobs=max(1, jobs),
                 cylinders=cylinders, bore_mm=bore_mm, stroke_mm=stroke_mm, conrod_mm=conrod_mm,
                 compression_ratio=compression_ratio, resolution_deg=resolution_deg, evo_deg=evo_deg, ivc_deg=ivc_deg,
-                evc_deg=evc_deg, ivo_deg=ivo_deg, progress=update))
+                evc_deg=evc_deg, ivo_deg=ivo_deg, acoustics=acoustics, progress=update))
     except (ValueError, OSError) as exc:
         if _state["debug"]:
             raise

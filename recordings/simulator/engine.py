@@ -160,11 +160,12 @@ class RealisticAcoustics:
     struct_decay_s: float = 0.015  # its damping time, 8-25 ms (the chamber's: 3.5-5.5 ms)
     # a compression-stroke line (present motored too) whose frequency moves against the gas, with the piston
     comp_ratio: float = 1.2  # its frequency at mid-stroke / the reference (1,0): 0.8-0.9 or 1.12-1.3
-    comp_gain: float = 1.0  # its compression-stroke amplitude / the typical (1,0) window amplitude, 0.6-1.4
+    comp_gain: float = 0.55  # its compression-stroke amplitude / the (1,0)'s expected window amplitude, 0.4-0.75
     comp_slope: float = 0.15  # f = f0 (1 + slope (x / S - 0.5)), x the piston distance from TDC: 0.08-0.25
     comp_expansion_share: float = 0.45  # its amplitude in the expansion / in the compression, 0.25-0.6
-    # broadband acoustic noise over the (1,0) band in the compression stroke
-    comp_noise_share: float = 0.5  # its rms / the typical (1,0) window amplitude, 1/3-2/3
+    # broadband acoustic noise over the (1,0) band in the compression stroke: with the compression line, the band
+    # at the mirrored compression angles holds about 1/3-2/3 of the (1,0)'s expansion amplitude
+    comp_noise_share: float = 0.35  # its rms / the (1,0)'s expected window amplitude, 0.25-0.5
     # an early (1,0) below Draper's (on DISTORTED_P of engines): k_eff low by early_deficit from 40 deg,
     # half of it by clean_from_deg, then a step to the true value
     early_deficit: float = 0.0  # 0 (clean), or 0.05-0.15
@@ -200,8 +201,8 @@ def draw_realistic_acoustics(rng: np.random.Generator) -> RealisticAcoustics:
                   struct_drift=u(-0.03, 0.03), struct_decay_s=u(8e-3, 25e-3))
     comp_low = rng.random() < 0.5
     comp_lo_ratio, comp_hi_ratio = u(0.8, 0.9), u(1.12, 1.3)
-    comp = dict(comp_ratio=comp_lo_ratio if comp_low else comp_hi_ratio, comp_gain=u(0.6, 1.4),
-                comp_slope=u(0.08, 0.25), comp_expansion_share=u(0.25, 0.6), comp_noise_share=u(1.0 / 3.0, 2.0 / 3.0))
+    comp = dict(comp_ratio=comp_lo_ratio if comp_low else comp_hi_ratio, comp_gain=u(0.4, 0.75),
+                comp_slope=u(0.08, 0.25), comp_expansion_share=u(0.25, 0.6), comp_noise_share=u(0.25, 0.5))
     distorted = rng.random() < DISTORTED_P
     deficit, clean_from = u(0.05, 0.15), u(80.0, 110.0)
     partner = rng.random() < MODE20_PARTNER_P

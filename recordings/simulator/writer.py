@@ -37,7 +37,7 @@ from .faults import BASELINE_SPIKE_RATE, FaultSet, parse_faults
 from .plant import friction_mep_bar, simulate_plant
 from .sensors import KELVIN, LAMBDA_WARMUP_S, displacement_torque_Nm, grid_index, grid_signals
 from .timeline import Blocks, block_timeline
-from .trace import TraceLayout, synthesize
+from .trace import ACOUSTICS, TraceLayout, synthesize
 
 RESOLUTION_RANGE_DEG = (0.1, 0.5)  # what the cell's indicating system records
 
@@ -93,6 +93,7 @@ class SimulationOptions:
     evc_deg: float = 365.0
     ivo_deg: float = 355.0
     resolution_deg: float = 0.1
+    acoustics: str = "classic"  # the chamber's acoustics (trace.py): classic, or realistic as measured traces are
     jobs: int = 1
     chunk_size: int = 1 << 20
     progress: Callable[[float], None] | None = field(default=None, repr=False)
@@ -132,7 +133,7 @@ def _segment_physics(task: dict) -> dict:
         inputs = CycleInputs(**{k: v[sl] for k, v in x.items()})
         sol = solve_cycles(engine, inputs, cylinder=task["cylinder"][sl])  # the residual: each cylinder's previous cycle
         trace, extras = synthesize(engine, sol, inputs.speed_rpm, task["cylinder"][sl], task["offset_bar"][sl], rng,
-                                   layout, task["spike_rate"], task["noise_seed"])
+                                   layout, task["spike_rate"], task["noise_seed"], task["acoustics"])
         part = {
             "pressure": trace,
             "mass_true_kg": sol.mass_trapped_kg, "t_evo_true_K": sol.T_evo_K, "r_evo_J_per_kg_K": sol.R_evo_J_per_kg_K, "t_exh_cyl_true_K": sol.T_exh_cyl_K,
@@ -216,6 +217,8 @@ def _validate(opt: SimulationOptions) -> None:
         raise ValueError(f"unknown compression {opt.compression!r}: expected zstd, lz4 or none")
     if opt.start_s < 0:
         raise ValueError("--start-s must not be negative")
+    if opt.acoustics not in ACOUSTICS:
+        raise ValueError(f"unknown acoustics {opt.acoustics!r}: expected {' or '.join(ACOUSTICS)}")
     res = float(opt.resolution_deg)
     lo, hi = RESOLUTION_RANGE_DEG
     if not (np.isfinite(res) and lo - 1e-12 <= res <= hi + 1e-12):
@@ -385,7 +388,8 @@ class _Recording:
         }
         return {"engine": self.opt.engine, "geometry": self.engine.geometry, "layout": self.layout,
                 "seed": self.opt.seed, "segment": i, "inputs": inputs, "cylinder": b.cylinder,
-                "offset_bar": self.offsets[sl], "spike_rate": self.spike_rate, "noise_seed": self.noise_seed}
+                "offset_bar": self.offsets[sl], "spike_rate": self.spike_rate, "noise_seed": self.noise_seed,
+                "acoustics": self.opt.acoustics}
 
     def segment_messages(self, i: int, phys: dict, channels: dict[int, int]) -> list[tuple[float, int, int, bytes, int]]:
         """All messages of segment ``i`` as (true time, kind, channel, payload, log time), and its truth rows."""
@@ -555,6 +559,7 @@ class _Recording:
         if "misfire" in faults:
             record["misfire"] = {"share": self.misfire_share, "cycles": int(self.misfire.sum())}
         record.update({"options": {k: v for k, v in asdict(self.opt).items() if k not in ("progress", "out")},
+                       "acoustics": self.opt.acoustics,
                        "engine": {**self.engine.geometry.summary(), "resolution_deg": self.layout.resolution_deg,
                                   "samples_per_block": self.layout.n_samples},
                        "counts": self.counts, "duration_s": self.duration, "file_bytes": file_bytes,
