@@ -36,7 +36,7 @@ stages:
       evo_margin_deg: 10.0               # ... and ends this far before the metadata's EVO
       slice_periods: 6.0                 # slice: periods of the band's lowest frequency (a duration)
       hop_fraction: 0.25
-      candidates: 4                      # strongest lines kept per cycle; trapped_mass says which is the mode
+      candidates: 6                      # strongest lines kept per cycle; trapped_mass says which is the mode
       highpass_order: 4
       # window_deg, reference_window_deg, band_Hz: set them to override what the engine gives
 
@@ -51,8 +51,11 @@ stages:
     params:
       k_b_factor: 1.0                    # uncalibrated until resotherm calibrate
       lambda_default: 1.6
-      min_excitation_ratio: 10.0               # energy at the line, expansion over compression
-      min_slice_share: 0.5
+      min_excitation_ratio: 1.5          # energy at the line, expansion over compression (a real (1,0): 2-7)
+      min_slice_share: 0.25              # the line in a quarter of the window's slices
+      family_cycles: 60.0                # the mode family is pooled over the cylinder's recent cycles (forgetting 1 - 1/60)
+      family_tolerance: 0.06             # a line is the family's (1,0) or (2,0) within 6 % of its k_eff
+      window_tolerance: 0.05             # the window: slices where the members keep the family's k_eff
       intake_heating_K: [-10.0, 100.0]   # gas at IVC against the CAN intake temperature
       intake_temperature_range_K: [275.0, 450.0]  # ... without CAN
 
@@ -94,7 +97,8 @@ stages:
       can: recording.can
       engine: recording.engine
     params:
-      max_change: 0.12                   # relative jump from the running median
+      jump_sigmas: 4.0                   # a jump: 4 robust sigmas of the cylinder's own cycle-to-cycle scatter
+      scatter_cycles: 25
       median_cycles: 9
       ve_range: [0.5, 1.4]
 

@@ -31,7 +31,10 @@ from .tables import INTAKE_TEMP_TC_DEGC, signal_at
 
 
 class FilteredMassParams(Params):
-    max_change: float = Field(0.12, gt=0.0, le=1.0, description="largest relative jump from the running median")
+    jump_sigmas: float = Field(4.0, gt=1.0, le=20.0, description="a jump: this many robust standard deviations of the "
+                               "cylinder's own recent cycle-to-cycle scatter (or of the cycle's own uncertainty, if larger)")
+    scatter_cycles: int = Field(25, ge=3, le=501, description="previous valid cycles whose relative deviations from "
+                                "the running median give the scatter (1.4826 x their median absolute value)")
     median_cycles: int = Field(9, ge=1, le=201, description="previous valid cycles in the running median")
     ve_range: tuple[float, float] = Field((0.5, 1.4), description="plausible volumetric efficiency of the raw mass")
 
@@ -63,6 +66,21 @@ def running_reference(values: np.ndarray, valid: np.ndarray, history: np.ndarray
     series = np.concatenate([history, filled])
     reference = np.median(sliding_window_view(series, size)[:-1], axis=1) if filled.size else np.zeros(0)
     return reference, series[-size:]
+
+
+def jump_threshold(deviation: np.ndarray, valid: np.ndarray, own_u: np.ndarray, memory: dict,
+                   params: FilteredMassParams) -> np.ndarray:
+    """The relative deviation from the running median above which a cycle's raw mass is a jump: ``jump_sigmas`` robust
+    standard deviations of the cylinder's recent cycle-to-cycle scatter (1.4826 x the median |deviation| of the
+    previous ``scatter_cycles`` valid cycles, ``memory`` continuing it across chunks), or of the cycle's own relative
+    uncertainty where that is larger. Infinite until a valid cycle has been seen."""
+    ok = valid & np.isfinite(deviation)
+    typical, memory["scatter"] = running_reference(deviation, ok, memory.get("scatter"), params.scatter_cycles)
+    seen = np.maximum.accumulate(ok) | (memory.get("seen", False))
+    if ok.any():
+        memory["seen"] = True
+    sigma = np.maximum(1.4826 * typical, np.nan_to_num(own_u, nan=0.0))
+    return np.where(seen & (sigma > 0), params.jump_sigmas * sigma, np.inf)
 
 
 def reject_and_filter(m_raw, quality, outlier, p_int, u_raw, memory: dict, u_common=None):
@@ -104,7 +122,7 @@ def _ratio(m, m_raw):
 
 
 @stage("filtered_mass", kind="rows", params=FilteredMassParams, inputs=("mass", "cycles", "can", "engine"),
-       outputs=("mass",), version="3")
+       outputs=("mass",), version="4")
 def filtered_mass(mass: pl.DataFrame, cycles: pl.DataFrame, can: dict, engine: EngineGeometry,
                   params: FilteredMassParams, state: dict | None = None) -> dict:
     """Per cycle: ``outlier``, ``invalid_reason`` (the resonance's reason, else ``spike``, ``jump`` or
@@ -125,6 +143,8 @@ def filtered_mass(mass: pl.DataFrame, cycles: pl.DataFrame, can: dict, engine: E
     own_reason = (table["resonance_reason"].fill_null("not_valid").to_numpy() if "resonance_reason" in table.columns
                   else np.full(table.height, "not_valid", dtype=object))
     cylinders = table["cylinder"].to_numpy()
+    # a spike inside the resonance's window spoils the cycle; one elsewhere in the block does not touch it
+    spikes = (table["spikes_in_window"] if "spikes_in_window" in table.columns else table["spike_count"]).to_numpy()
     for cyl in np.unique(cylinders):
         rows = np.flatnonzero(cylinders == cyl)
         memory = state.setdefault(int(cyl), {})
@@ -133,9 +153,12 @@ def filtered_mass(mass: pl.DataFrame, cycles: pl.DataFrame, can: dict, engine: E
         scale = np.where(np.isfinite(p_int[rows]) & (p_int[rows] > 0), p_int[rows], 1.0)
         ref, memory["window"] = running_reference(mr / scale, valid, memory.get("window"), params.median_cycles)
         ref_m = ref * scale
-        jump = np.abs(mr / np.where(ref_m > 0, ref_m, np.nan) - 1.0) > params.max_change
+        with np.errstate(invalid="ignore", divide="ignore"):
+            deviation = np.abs(mr / np.where(ref_m > 0, ref_m, np.nan) - 1.0)
+            own = table["mass_raw_u_kg"].to_numpy()[rows] / mr
+        jump = deviation > jump_threshold(deviation, valid, own, memory, params)
         implausible = np.isfinite(ve[rows]) & ((ve[rows] < params.ve_range[0]) | (ve[rows] > params.ve_range[1]))
-        spiked = table["spike_count"].to_numpy()[rows] > 0
+        spiked = spikes[rows] > 0
         jumped = np.nan_to_num(jump, nan=True).astype(bool)
         outlier = ~valid | jumped | implausible | spiked
         reasons[rows] = np.select([~valid, spiked, jumped, implausible],

@@ -43,6 +43,7 @@ from pydantic import Field, field_validator
 from .physics import gas
 from .physics.geometry import EngineGeometry, piston_distance_m
 from .physics.resonance import BESSEL_10, BESSEL_20, admissible_band_Hz
+from .cycle_metrics import spike_count
 from .physics.robust import nanmedian_rows
 from .registry import Params, stage
 
@@ -65,13 +66,17 @@ class ResonanceParams(Params):
     slice_periods: float = Field(6.0, ge=2.0, le=50.0, description="slice length in periods of the band's lowest frequency")
     hop_fraction: float = Field(0.25, gt=0.0, le=1.0, description="hop between slices, share of the slice")
     max_slices: int = Field(16, ge=1, le=64, description="slices per cycle at most (the hop grows instead)")
-    candidates: int = Field(4, ge=1, le=8, description="strongest lines kept per cycle")
+    candidates: int = Field(6, ge=1, le=8, description="strongest lines kept per cycle (a real chamber's (1,0) is rarely "
+                            "the strongest: structural, transducer and higher lines stand above it)")
     line_separation: float = Field(0.08, gt=0.0, lt=0.5, description="relative distance between two lines")
     track_tolerance: float = Field(0.12, gt=0.0, lt=0.5, description="a slice's peak is searched this close to its line (relative)")
     highpass_order: int = Field(4, ge=1, le=10)
     notch_background_lines: int = Field(2, ge=0, le=4, description="strongest compression-stroke lines notched out")
-    background_factor: float = Field(2.0, ge=1.0, le=10.0, description="what combustion excited: the expansion "
-                                     "spectrum less this many times the compression stroke's mean spectrum")
+    background_factor: float = Field(1.0, ge=0.0, le=10.0, description="what combustion excited: the expansion "
+                                     "spectrum less this many times the compression stroke's mean spectrum (a real "
+                                     "(1,0) stands only 1.5-3 x above its level at the mirrored compression angles)")
+    spike_threshold_bar: float = Field(5.0, gt=0.0, description="|second difference| above which a sample of the "
+                                       "analysis window is a spike (cycle_metrics' test, inside the window only)")
     notch_q: float = Field(12.0, gt=1.0, le=100.0, description="quality factor of those notches")
     notch_prominence: float = Field(4.0, ge=1.0, description="a line must stand this far above the band's mean level")
 
@@ -288,7 +293,7 @@ def layout(batch, engine: EngineGeometry, params: ResonanceParams):
     return band, cand_hi, win_deg, win, ref, slice_n, hop
 
 
-@stage("resonance", kind="cycle", params=ResonanceParams, inputs=("batch", "engine"), outputs=("resonance",), version="2")
+@stage("resonance", kind="cycle", params=ResonanceParams, inputs=("batch", "engine"), outputs=("resonance",), version="3")
 def resonance(batch, engine: EngineGeometry, params: ResonanceParams) -> dict[str, np.ndarray]:
     """Per cycle: the candidate lines (Hz), their amplitudes, excitation ratios, slopes and per-slice
     frequencies (Hz), the raw pressure (bar) and volume (m^3) at the slice centres, the quality index and
@@ -333,8 +338,8 @@ def resonance(batch, engine: EngineGeometry, params: ResonanceParams) -> dict[st
         amp[:, c] = np.where(got, a, 0.0)
         free &= ~(np.abs(f_Hz - np.where(got, f_c, -1.0)[:, None]) <= params.line_separation * np.where(got, f_c, 0.0)[:, None])
 
-    # prominence: each line's mean amplitude over the compression stroke's median level in the band (its noise floor)
-    masked_bg = np.where(searchable, background[:, :, 0], np.nan)
+    # prominence: each line's mean amplitude over the window's own median level in the band (its noise floor)
+    masked_bg = np.where(searchable, mean_full, np.nan)
     floor = nanmedian_rows(masked_bg) if n and searchable.any() else np.full(n, np.nan)
     prominence = np.zeros((n, K))
     for c in range(K):
@@ -395,6 +400,7 @@ def resonance(batch, engine: EngineGeometry, params: ResonanceParams) -> dict[st
         "v_slices_m3": np.broadcast_to(V_c, (n, V_c.size)).copy(),
         "theta_slices_deg": np.broadcast_to(th, (n, th.size)).copy(),
         "quality": quality,
+        "spikes_in_window": spike_count(p[:, win], params.spike_threshold_bar),
         "independent_share": np.full(n, min(1.0, hop / slice_n)),  # slices overlap: independent ones per slice
         "band_Hz": np.broadcast_to(np.array(band, dtype=float), (n, 2)).copy(),
         "window_deg": np.broadcast_to(np.array(win_deg, dtype=float), (n, 2)).copy(),

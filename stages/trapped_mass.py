@@ -13,13 +13,23 @@ polytropic window, m = p V / (R T), with T from a bounded temperature at IVC (th
 temperature plus the heating by walls and residual gas, or a wide range without CAN) compressed
 polytropically with a bounded exponent, widened by a pegging margin and by the fuel injected after.
 
-The line and mode chosen are the excited ones whose mass sits nearest the bracket's centre, a line
-that another excited line stands above at the (2,0)/(1,0) ratio of Bessel roots being the (1,0) mode.
-A cycle is valid only if its chosen line was excited, tracked in enough slices, and both its Draper
-temperature and its mass are possible: inside the admissible gas temperatures of the window and inside
-the bracket, given the k_b in use and its uncertainty (uncalibrated: the whole admissible range of k_b).
-``resonance_reason`` says why not (``not_excited``, ``few_slices``, ``impossible_temperature``,
-``outside_mass_bracket``).
+Which line is the mode is decided over the cycles of a condition, not cycle by cycle
+(``resotherm.stages.physics.modes``): each line's k_eff, the Bessel root it would need at the bracket's mass,
+slice by slice; an exponentially weighted histogram of the lines' k_eff over the cylinder's recent cycles
+(``family_cycles``); the (1,0) member the peak inside the admissible range that, with its (2,0) partner,
+explains most of it. The crank-angle window is the family's too: the slices where the recent cycles' member
+lines keep the family's k_eff (``window_tolerance``); the others are left out of the mass. Every cycle is
+then read with the family: its line within ``family_tolerance`` of the (1,0) member (else of the (2,0)
+partner, read with the family's measured ratio), found in enough of the window's slices and keeping its
+k_eff there (a line that does not follow the gas is not the mode). A cycle with an excited line that fits no
+member is ``mode_unconfirmed``, never read as another mode.
+
+A cycle is valid only if its line was excited (standing ``min_prominence`` above the window's own spectral
+floor, and at least as strong in the expansion as at the mirrored compression angles), read with the family,
+and both its Draper temperature and its mass are possible: inside the admissible gas temperatures of the
+window and inside the bracket, given the k_b in use and its uncertainty (uncalibrated: the whole admissible
+range of k_b). ``resonance_reason`` says why not (``not_excited``, ``mode_unconfirmed``, ``not_gas_following``,
+``few_slices``, ``impossible_temperature``, ``outside_mass_bracket``).
 
 ``k_b`` defaults to the (1,0) root (scipy.special.jnp_zeros); a calibration (``resotherm calibrate``,
 reference [28] of the paper) scales it per engine, with its relative standard uncertainty.
@@ -31,15 +41,14 @@ import numpy as np
 import polars as pl
 from pydantic import Field, field_validator
 
-from .physics import gas
+from .physics import gas, modes
 from .physics.geometry import EngineGeometry
-from .physics.resonance import BESSEL_10, MODE_ROOTS
+from .physics.resonance import BESSEL_10
 from .physics.robust import nanmedian_rows
 from .registry import Params, stage
 from .tables import INTAKE_TEMP_DEGC, INTAKE_TEMP_TC_DEGC, array_column, lambda_at, signal_at
 
-HYPOTHESES = ("1,0", "2,0")  # the modes a tracked line is read as
-RATIO_MODES = ("2,0", "0,1", "3,0")  # lines above a (1,0) line that confirm it
+MODES = ("1,0", "2,0")  # the family's members a line is read as
 
 
 class TrappedMassParams(Params):
@@ -51,10 +60,13 @@ class TrappedMassParams(Params):
     R_J_per_kg_K: float = Field(gas.R_MIXTURE_PAPER_J_PER_KG_K, gt=250.0, lt=320.0)
     lambda_default: float = Field(1.6, ge=1.0, le=20.0, description="lambda when CAN gives none")
     gamma_iterations: int = Field(4, ge=1, le=20)
-    min_excitation_ratio: float = Field(10.0, ge=1.0, description="expansion/compression energy for a valid cycle")
-    min_prominence: float = Field(2.0, ge=1.0, description="a line's amplitude over the band's median level in the "
-                                  "expansion, for a valid cycle")
-    min_slice_share: float = Field(0.5, gt=0.0, le=1.0, description="share of slices with a line for a valid cycle")
+    min_excitation_ratio: float = Field(1.5, ge=0.0, description="expansion over compression energy at the line: a "
+                                        "line combustion did not strengthen is the compression stroke's or the mount's")
+    min_prominence: float = Field(2.0, ge=1.0, description="a line's amplitude over the window's own median spectral "
+                                  "level in the band (6 dB), for a valid cycle")
+    min_slice_share: float = Field(0.25, gt=0.0, le=1.0, description="share of the window's slices with the line "
+                                   "for a valid cycle (a real (1,0) stands clear in a quarter of the slices of 80 % of "
+                                   "cycles, in half of them of only 20 %)")
     intake_heating_K: tuple[float, float] = Field((-10.0, 100.0), description="gas at IVC minus the CAN intake "
                                                   "temperature (walls, residual gas), K")
     intake_temperature_range_K: tuple[float, float] = Field((275.0, 450.0), description="gas at IVC without a CAN "
@@ -63,13 +75,36 @@ class TrappedMassParams(Params):
                                                             "the bracket's angle")
     bracket_pressure_margin: float = Field(0.08, ge=0.0, lt=0.5, description="relative pegging and gain margin of "
                                            "the bracket's pressure")
-    min_relative_amplitude: float = Field(0.2, gt=0.0, le=1.0, description="a line weaker than this share of the "
-                                          "strongest excited line is not the mode (unless a Bessel-root ratio confirms it)")
-    ratio_tolerance: float = Field(0.04, gt=0.0, lt=0.2, description="relative match of two lines to a Bessel-root ratio")
     calibrated_k_sigmas: float = Field(3.0, gt=0.0, le=10.0, description="k_b range of a calibrated run: this many "
                                        "standard uncertainties (at least 2 %)")
+    family_cycles: float = Field(60.0, ge=1.0, le=10000.0, description="memory of the pooled line evidence, cycles "
+                                 "of the cylinder (forgetting factor 1 - 1 / family_cycles)")
+    family_tolerance: float = Field(0.06, gt=0.0, lt=0.3, description="a line is a member within this relative "
+                                    "distance of the family's k_eff")
+    family_ratio_range: tuple[float, float] = Field((1.45, 1.72), description="(2,0)/(1,0) k_eff ratio of the "
+                                                    "partner: a bowl lowers the flat chamber's 1.659 by 5-10 %")
+    max_drift: float = Field(0.10, gt=0.0, lt=1.0, description="the pooled evidence weighs a line by how little its "
+                             "k_eff changes over the window (Gaussian of this relative width)")
+    min_gas_following: float = Field(0.5, ge=0.0, le=1.0, description="the slope of log f against 0.5 log(gamma p V) "
+                                     "over the window: 1 a chamber mode (Draper), 0 a line that keeps its frequency; "
+                                     "a member's lies within 1 - this of 1")
+    min_gas_span: float = Field(0.03, gt=0.0, le=0.5, description="the gas-following slope is judged only where "
+                                "log sqrt(gamma p V) changes by this much over the line's slices (else: all slices)")
+    min_agree_share: float = Field(0.5, gt=0.0, le=1.0, description="share of a member's slices within "
+                                   "family_tolerance of its median k_eff")
+    window_tolerance: float = Field(0.05, gt=0.0, lt=0.3, description="a slice is in the window where the recent "
+                                    "members' k_eff there is within this of the family's")
+    fixed_line_ratio: float = Field(2.0, ge=1.0, description="a line that is no member, with less expansion over "
+                                    "compression energy than this, is labelled fixed (in every stroke)")
+    min_family_cycles: float = Field(3.0, ge=0.0, description="the family's (1,0) member needs the pooled evidence "
+                                     "of this many cycles' lines (each line weighs at most 1)")
+    min_family_share: float = Field(0.2, ge=0.0, le=1.0, description="... and to explain this share of all the "
+                                    "lines' pooled evidence")
+    seed_cycles: int = Field(16, ge=0, le=256, description="a recording's first cycles are read with the evidence of "
+                             "its first this many cycles too (the runner's chunks hold thousands)")
+    smoothing_bins: float = Field(1.5, gt=0.2, le=10.0, description="Gaussian width of the k_eff histogram, 1 % bins")
 
-    @field_validator("intake_heating_K", "intake_temperature_range_K", "compression_exponent_range")
+    @field_validator("intake_heating_K", "intake_temperature_range_K", "compression_exponent_range", "family_ratio_range")
     @classmethod
     def _ordered(cls, v):
         if not v[0] < v[1]:
@@ -115,24 +150,30 @@ def _overlaps(value, lo_factor, hi_factor, lo, hi):
         return (value * hi_factor >= lo) & (value * lo_factor <= hi)
 
 
+
 @stage("trapped_mass", kind="rows", params=TrappedMassParams, inputs=("resonance", "cycles", "can", "info", "engine"),
-       outputs=("mass",), version="2")
+       outputs=("mass",), version="3")
 def trapped_mass(resonance: pl.DataFrame, cycles: pl.DataFrame, can: dict, info: dict, engine: EngineGeometry,
-                 params: TrappedMassParams) -> dict:
-    """Per cycle: ``mass_raw_kg`` (eq. 1, median of slices of the chosen line), its uncertainty, the Draper
-    temperature, the ``mode`` read, the compression bracket, the paper's ``quality`` index, the excitation
-    ratio, ``resonance_valid`` and ``resonance_reason``."""
+                 params: TrappedMassParams, state: dict | None = None) -> dict:
+    """Per cycle: ``mass_raw_kg`` (eq. 1, median over the window's slices of the line read with the family), its
+    uncertainty, the Draper temperature, the ``mode`` read, the family (``family_k_eff``, ``family_ratio``,
+    ``family_share``), the window used, the compression bracket, the paper's ``quality`` index, the excitation
+    ratio, ``resonance_valid`` and ``resonance_reason``. ``state`` carries each cylinder's pooled evidence across
+    chunks (None: the whole recording in one call)."""
+    state = {} if state is None else state
     table = cycles.select("cylinder", "cycle", "log_time_ns", "t_s", "offset_bar", "p_comp_raw_bar", "comp_angle_deg").join(
         resonance, on=["cylinder", "log_time_ns"], how="left", maintain_order="left")
     n = table.height
     lines = array_column(table["lines_Hz"])  # (n, K), K >= 1
     K = lines.shape[1]
     f_all = array_column(table["lines_f_slices_Hz"]).reshape(n, K, -1)  # (n, K, S)
+    S = f_all.shape[2]
     p_raw = array_column(table["p_raw_slices_bar"])
     V = array_column(table["v_slices_m3"])
-    S_used = np.isfinite(V).sum(axis=1)
+    theta = array_column(table["theta_slices_deg"])
     amp = array_column(table["lines_amplitude_bar"])
     excitation = array_column(table["lines_excitation"])
+    prominence = array_column(table["lines_prominence"])
     slope = array_column(table["lines_slope_Hz_per_deg"])
     k_range = array_column(table["k_b_range"])
     t_range = array_column(table["t_range_K"])
@@ -140,6 +181,7 @@ def trapped_mass(resonance: pl.DataFrame, cycles: pl.DataFrame, can: dict, info:
     lam = lambda_at(can, t_s)
     lam = np.where(np.isfinite(lam), np.clip(lam, 1.0, 20.0), params.lambda_default)
     offset = table["offset_bar"].to_numpy()
+    rows = np.arange(n)
 
     # the compression-stroke bracket
     T_int = _intake_temperature_K(can, t_s)
@@ -149,27 +191,69 @@ def trapped_mass(resonance: pl.DataFrame, cycles: pl.DataFrame, can: dict, info:
     V_comp = engine.volume_m3(table["comp_angle_deg"].to_numpy())
     bracket_lo, bracket_hi = mass_bracket_kg(p_comp, V_comp, engine.volume_m3(engine.ivc_deg), (T_ivc_lo, T_ivc_hi),
                                              params.compression_exponent_range, params.bracket_pressure_margin)
+    centre = np.sqrt(bracket_lo * bracket_hi)
 
-    # every candidate under every hypothesis: slice masses and temperatures
+    # every line's k_eff slice by slice at the bracket's mass (the gas law gives the temperature for gamma)
+    p_Pa = (p_raw - offset[:, None]) * 1e5
+    with np.errstate(invalid="ignore", divide="ignore"):
+        T_gas = p_Pa * V / (centre[:, None] * params.R_J_per_kg_K)
+    gamma = gas.gamma_from_lambda(np.clip(np.nan_to_num(T_gas, nan=1000.0), 250.0, 4000.0), lam[:, None])
+    k_all = modes.k_eff(f_all, p_Pa[:, None, :], V[:, None, :], centre[:, None, None], gamma[:, None, :], engine.bore_m)
+    k_all = np.where(np.isfinite(k_all) & (T_gas[:, None, :] > 0), k_all, np.nan)
+    excited = ((excitation >= params.min_excitation_ratio) & (prominence >= params.min_prominence)
+               & np.isfinite(lines) & np.isfinite(centre)[:, None])
+
+    # the admissible (1,0) k_eff at the bracket's mass: the true k_b anywhere in k_b_range, the mass anywhere in the bracket
+    with np.errstate(invalid="ignore", divide="ignore"):
+        log_lo = np.log(k_range[:, 0]) + 0.5 * np.log(centre / bracket_hi)
+        log_hi = np.log(k_range[:, 1]) + 0.5 * np.log(centre / bracket_lo)
     calibrated = params.k_b_factor != 1.0 or params.k_b_factor_u > 0.0 or params.k_b_point_u > 0.0
     factor = params.k_b_factor * params.k_b / BESSEL_10
-    p_Pa = (p_raw - offset[:, None]) * 1e5
-    H = len(HYPOTHESES)
-    mass = np.full((n, K, H), np.nan)
-    temp = np.full((n, K, H), np.nan)
-    mad = np.full((n, K, H), np.nan)
-    found = np.zeros((n, K), dtype=np.int64)
-    for c in range(K):
-        for h, mode in enumerate(HYPOTHESES):
-            k_b = MODE_ROOTS[mode] * factor
-            T = draper_temperature_K(f_all[:, c, :], engine.bore_m, k_b, params.R_J_per_kg_K, lam[:, None],
-                                     params.gamma_iterations)
-            m = p_Pa * V / (params.R_J_per_kg_K * T)
-            m = np.where(np.isfinite(m) & (m > 0), m, np.nan)
-            mass[:, c, h] = nanmedian_rows(m)
-            temp[:, c, h] = nanmedian_rows(T)
-            mad[:, c, h] = nanmedian_rows(np.abs(m - mass[:, c, h][:, None]))
-        found[:, c] = np.isfinite(m).sum(axis=1)  # the same under every hypothesis (T differs by a constant factor)
+
+    family = {k: np.full(n, np.nan) for k in ("k10", "k20", "share")}
+    window = np.zeros((n, S), dtype=bool)
+    cylinders = table["cylinder"].to_numpy()
+    for cyl in np.unique(cylinders):
+        at = np.flatnonzero(cylinders == cyl)
+        memory = state.setdefault(int(cyl), {})
+        k10, k20, share, win = _family(k_all[at], excited[at], log_lo[at], log_hi[at], params, memory)
+        family["k10"][at], family["k20"][at], family["share"][at], window[at] = k10, k20, share, win
+
+    # every line read against the family, over the window's slices
+    k_win = np.where(window[:, None, :], k_all, np.nan)
+    k_med, agree, drift = modes.line_tracks(k_win, params.family_tolerance)
+    ratio = family["k20"] / family["k10"]
+    tol = np.log1p(params.family_tolerance)
+    with np.errstate(invalid="ignore"):
+        member = np.stack([np.abs(np.log(k_med / family["k10"][:, None])) <= tol,
+                           np.abs(np.log(k_med / family["k20"][:, None])) <= tol], axis=2)  # (n, K, 2)
+    found = np.isfinite(np.where(window[:, None, :], f_all, np.nan)).sum(axis=2)
+    in_window = window.sum(axis=1)
+    enough = found >= params.min_slice_share * np.maximum(in_window, 1)[:, None]
+    # the gas-following test, over the window, or over every slice where the window is too short to tell
+    gamma_pV = gamma * p_Pa * V
+    beta = modes.gas_following(np.where(window[:, None, :], f_all, np.nan), gamma_pV[:, None, :], params.min_gas_span)
+    beta = np.where(np.isfinite(beta), beta, modes.gas_following(f_all, gamma_pV[:, None, :], params.min_gas_span))
+    # where the gas changed too little over the line's slices to tell (NaN), keeping its k_eff is all it can show
+    beta_ok = np.isnan(beta) | (np.abs(beta - 1.0) <= 1.0 - params.min_gas_following)
+    follows = (agree >= params.min_agree_share) & beta_ok
+    usable = member & (excited & enough & follows)[:, :, None]
+    # the strongest usable (1,0) member, else the strongest usable (2,0) member
+    score = np.where(usable, amp[:, :, None] + np.array([1.0, 0.0]) * (1.0 + amp.max(initial=0.0)), -1.0)
+    flat = np.argmax(score.reshape(n, K * 2), axis=1)
+    c_pick, h_pick = flat // 2, flat % 2
+    read = score.reshape(n, K * 2)[rows, flat] >= 0.0
+
+    # eq. 1 over the window's slices of the line read, with the family's k_b (the (2,0) partner's measured ratio)
+    k_b = BESSEL_10 * factor * np.where(h_pick == 1, ratio, 1.0)
+    f_pick = np.where(window, f_all[rows, c_pick, :], np.nan)
+    T = draper_temperature_K(f_pick, engine.bore_m, k_b[:, None], params.R_J_per_kg_K, lam[:, None], params.gamma_iterations)
+    m = p_Pa * V / (params.R_J_per_kg_K * T)
+    m = np.where(np.isfinite(m) & (m > 0) & read[:, None], m, np.nan)
+    m_pick = nanmedian_rows(m)
+    t_pick = nanmedian_rows(np.where(np.isfinite(m), T, np.nan))
+    scatter = 1.4826 * nanmedian_rows(np.abs(m - m_pick[:, None]))
+    used = np.isfinite(m).sum(axis=1)
 
     # the k_b the check allows for, relative to the one in use: uncalibrated, the admissible range
     if calibrated:
@@ -178,95 +262,108 @@ def trapped_mass(resonance: pl.DataFrame, cycles: pl.DataFrame, can: dict, info:
         k_lo_rel, k_hi_rel = np.full(n, 1.0 - u), np.full(n, 1.0 + u)
     else:
         k_lo_rel, k_hi_rel = k_range[:, 0] / (BESSEL_10 * factor), k_range[:, 1] / (BESSEL_10 * factor)
-    T_ok = _overlaps(temp, (1.0 / k_hi_rel**2)[:, None, None], (1.0 / k_lo_rel**2)[:, None, None],
-                     t_range[:, 0, None, None], t_range[:, 1, None, None])
-    m_ok = _overlaps(mass, (k_lo_rel**2)[:, None, None], (k_hi_rel**2)[:, None, None],
-                     bracket_lo[:, None, None], bracket_hi[:, None, None])
-    prominence = array_column(table["lines_prominence"])
-    excited = (excitation >= params.min_excitation_ratio) & (prominence >= params.min_prominence) & np.isfinite(lines)
-    enough = found >= params.min_slice_share * np.maximum(S_used, 1)[:, None]
-
-    # Bessel-root ratios: a line with an excited line above it at (2,0)/(1,0), (0,1)/(1,0) or (3,0)/(1,0)
-    ratio = lines[:, None, :] / lines[:, :, None]  # [i, a, b] = f_b / f_a
-    confirmed = np.zeros((n, K), dtype=bool)
-    best_ratio = np.full(n, np.nan)
-    for mode in RATIO_MODES:
-        target = MODE_ROOTS[mode] / MODE_ROOTS["1,0"]
-        with np.errstate(invalid="ignore"):
-            match = (np.abs(ratio / target - 1.0) <= params.ratio_tolerance) & excited[:, None, :] & excited[:, :, None]
-        confirmed |= match.any(axis=2)
-        hit = match.any(axis=(1, 2))
-        best_ratio = np.where(hit & ~np.isfinite(best_ratio), target, best_ratio)
-
-    # choose: excited, possible, mass nearest the bracket's centre (at the middle of the allowed k_b)
-    centre = np.sqrt(bracket_lo * bracket_hi)
-    k_mid2 = (k_lo_rel * k_hi_rel)[:, None, None]  # (k_mid / k_used)^2, geometric middle
-    with np.errstate(invalid="ignore", divide="ignore"):
-        distance = np.abs(np.log(mass * k_mid2 / centre[:, None, None]))
-    distance = np.where(np.isfinite(distance), distance, 50.0)
-    distance[:, :, 1] += 0.3  # the (1,0) mode is the one combustion excites most
-    distance[:, :, 0] -= np.where(confirmed, 0.3, 0.0)
-    strongest = np.where(excited, amp, 0.0).max(axis=1, initial=0.0)
-    standing = (amp >= params.min_relative_amplitude * strongest[:, None]) | confirmed
-    usable = np.broadcast_to((excited & enough & standing)[:, :, None], (n, K, H))
-    possible = usable & T_ok & m_ok
-    score = np.where(possible, distance, np.where(usable, 100.0 + distance, 1000.0 - amp[:, :, None] / (1.0 + amp.max())))
-    flat = np.argmin(score.reshape(n, K * H), axis=1)
-    c_pick, h_pick = flat // H, flat % H
-    rows = np.arange(n)
-    any_line = np.isfinite(lines).any(axis=1)
-    valid = possible[rows, c_pick, h_pick]
+    T_ok = _overlaps(t_pick, 1.0 / k_hi_rel**2, 1.0 / k_lo_rel**2, t_range[:, 0], t_range[:, 1])
+    m_ok = _overlaps(m_pick, k_lo_rel**2, k_hi_rel**2, bracket_lo, bracket_hi)
+    valid = read & T_ok & m_ok
+    is_member = member.any(axis=2)
     reason = np.select(
-        [valid, ~excited.any(axis=1), ~(excited & enough).any(axis=1), ~T_ok[rows, c_pick, h_pick],
-         ~m_ok[rows, c_pick, h_pick]],
-        ["", "not_excited", "few_slices", "impossible_temperature", "outside_mass_bracket"], default="")
+        [valid, ~excited.any(axis=1), ~np.isfinite(family["k10"]) | ~(excited & is_member).any(axis=1),
+         ~(excited & is_member & enough).any(axis=1), ~read, ~T_ok, ~m_ok],
+        ["", "not_excited", "mode_unconfirmed", "few_slices", "not_gas_following", "impossible_temperature",
+         "outside_mass_bracket"], default="")
 
-    m_pick = mass[rows, c_pick, h_pick]
-    scatter = 1.4826 * mad[rows, c_pick, h_pick]
-    independent = np.maximum(found[rows, c_pick] * np.nan_to_num(table["independent_share"].to_numpy(), nan=1.0), 1.0)
+    independent = np.maximum(used * np.nan_to_num(table["independent_share"].to_numpy(), nan=1.0), 1.0)
     u_k = float(np.hypot(params.k_b_factor_u, params.k_b_point_u)) if calibrated else 0.0
     u_mass = np.sqrt((scatter / np.sqrt(independent)) ** 2 + (2.0 * u_k * m_pick) ** 2)
-    f_pick = f_all[rows, c_pick, :]
-    mode = np.where(any_line, np.array(HYPOTHESES)[h_pick], "")
-    classes = _line_classes(lines, excited, possible, c_pick, h_pick, params.ratio_tolerance)
+    mode = np.where(read, np.array(MODES)[h_pick], "")
+    # what an unread cycle shows: its line nearest the family's (1,0) member (the strongest without a family)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        off = np.abs(np.log(k_med / family["k10"][:, None]))
+    c_show = np.where(read, c_pick, np.argmin(np.where(np.isfinite(off), off, np.inf), axis=1))
+    f_show = np.where(window, f_all[rows, c_show, :], np.nan)
+    th_win = np.where(window, theta, np.nan)
     out = table.select("cylinder", "cycle", "t_s", "quality").with_columns(
         pl.Series("mass_raw_kg", m_pick),
         pl.Series("mass_raw_u_kg", u_mass),
         pl.Series("mass_k_b_u_kg", 2.0 * u_k * m_pick),  # the part of it common to all cycles (k_b's uncertainty)
-        pl.Series("t_res_K", temp[rows, c_pick, h_pick]),
+        pl.Series("t_res_K", t_pick),
         pl.Series("lambda", lam),
         pl.Series("resonance_valid", valid),
         pl.Series("resonance_reason", reason.astype(str), dtype=pl.String).replace("", None),
         pl.Series("mode", mode.astype(str), dtype=pl.String).replace("", None),
-        pl.Series("excitation_ratio", excitation[rows, c_pick]),
-        pl.Series("line_Hz", nanmedian_rows(f_pick)),
-        pl.Series("line_slope_Hz_per_deg", slope[rows, c_pick]),
+        pl.Series("excitation_ratio", excitation[rows, c_show]),
+        pl.Series("line_Hz", nanmedian_rows(f_show)),
+        pl.Series("line_slope_Hz_per_deg", slope[rows, c_show]),
+        pl.Series("line_k_eff", k_med[rows, c_show]),
+        pl.Series("line_drift", drift[rows, c_show]),
+        pl.Series("line_gas_following", beta[rows, c_show]),
         pl.Series("lines_Hz", lines),
-        pl.Series("lines_mode", classes.astype(str), dtype=pl.String),
-        pl.Series("line_ratio", best_ratio),
+        pl.Series("lines_k_eff", k_med),
+        pl.Series("lines_mode", _line_classes(lines, excited & (excitation >= params.fixed_line_ratio) & beta_ok, excited, member,
+                                               follows, read, c_pick, h_pick), dtype=pl.String),
+        pl.Series("line_ratio", ratio),
+        pl.Series("family_k_eff", family["k10"]),
+        pl.Series("family_ratio", ratio),
+        pl.Series("family_share", family["share"]),
+        pl.Series("window_lo_deg", np.nanmin(np.where(window, th_win, np.inf), axis=1, initial=np.inf)).fill_nan(None),
+        pl.Series("window_hi_deg", np.nanmax(np.where(window, th_win, -np.inf), axis=1, initial=-np.inf)).fill_nan(None),
         pl.Series("fixed_lines_Hz", array_column(table["notched_Hz"]).reshape(n, -1)),  # in every stroke: notched
         pl.Series("mass_bracket_lo_kg", bracket_lo),
         pl.Series("mass_bracket_hi_kg", bracket_hi),
-        pl.Series("k_b", np.array([MODE_ROOTS[m] for m in HYPOTHESES])[h_pick] * factor),
+        pl.Series("k_b", k_b),
+        pl.Series("spikes_in_window", table["spikes_in_window"].fill_null(0).to_numpy()),
         pl.lit(calibrated).alias("calibrated"),
     )
+    out = out.with_columns(pl.when(pl.col(c).is_infinite()).then(None).otherwise(pl.col(c)).alias(c)
+                           for c in ("window_lo_deg", "window_hi_deg"))
     return {"mass": out}
 
 
-def _line_classes(lines, excited, possible, c_pick, h_pick, tolerance: float) -> np.ndarray:
-    """What each candidate line was read as, joined with ';' in the candidates' order (strongest first):
-    the chosen line's mode, a higher mode at a Bessel-root ratio above the chosen (1,0) line, ``fixed``
-    (not excited by combustion: as strong in the compression stroke), ``possible`` (excited and possible as
-    another reading), ``other`` (excited, impossible as a chamber mode) or empty (no line)."""
+def _family(k_all, excited, log_lo, log_hi, params: TrappedMassParams, memory: dict):
+    """One cylinder's cycles in time order: the pooled family ((1,0) and (2,0) k_eff, the share it explains) and the
+    window (slices where the recent members keep the family's k_eff), each cycle's decided from the evidence of
+    its own and the earlier cycles (``memory`` carries it across chunks)."""
+    n, K, S = k_all.shape
+    forget = 1.0 - 1.0 / params.family_cycles
+    _, _, drift = modes.line_tracks(k_all, params.family_tolerance)
+    weight = np.where(excited, np.exp(-np.square(np.nan_to_num(drift, nan=np.inf) / params.max_drift)), 0.0)
+    weight = weight / np.maximum(np.isfinite(k_all).sum(axis=2), 1)  # each line counts once, however many slices found it
+    seed = params.seed_cycles
+    H, memory["evidence"] = modes.pooled(modes.line_evidence(k_all, weight, params.smoothing_bins), forget,
+                                         memory.get("evidence"), seed)
+    k10, k20, share = modes.decide_family(H, log_lo, log_hi, params.family_ratio_range, params.family_tolerance,
+                                          params.min_family_cycles, params.min_family_share)
+    # per slice: how far the members' k_eff lies from the family's, pooled over the recent cycles
+    with np.errstate(invalid="ignore", divide="ignore"):
+        dev10 = np.log(k_all / k10[:, None, None])
+        dev20 = np.log(k_all / k20[:, None, None])
+    near = 2.0 * np.log1p(params.family_tolerance)
+    dev = np.where(np.abs(dev10) <= near, dev10, np.where(np.abs(dev20) <= near, dev20, np.nan))
+    dev = np.where(excited[:, :, None], dev, np.nan)
+    w = np.isfinite(dev).sum(axis=1).astype(float)  # (n, S)
+    total = np.nansum(dev, axis=1)
+    sums, memory["dev"] = modes.pooled(total, forget, memory.get("dev"), seed)
+    counts, memory["count"] = modes.pooled(w, forget, memory.get("count"), seed)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean_dev = sums / counts
+    window = (np.abs(mean_dev) <= np.log1p(params.window_tolerance)) & (counts > 0)
+    narrow = window.sum(axis=1) < 2  # too few slices agree yet: the whole window
+    window[narrow] = True
+    return k10, k20, share, window
+
+
+def _line_classes(lines, strong, excited, member, follows, read, c_pick, h_pick) -> np.ndarray:
+    """What each candidate line was read as, joined with ';' in the candidates' order (strongest first): the line read
+    (its mode), another member of the family (``1,0`` or ``2,0``), ``drifting`` (at a member's k_eff but not keeping
+    it), ``fixed`` (no member, and not ``strong``: about as strong in the compression stroke, below the floor, or
+    not following the gas),
+    ``other`` (excited, no member of the family) or empty (no line)."""
     n, K = lines.shape
     rows = np.arange(n)
-    label = np.where(excited, np.where(possible.any(axis=2), "possible", "other"), "fixed").astype(object)
-    f10 = np.where(h_pick == 0, lines[rows, c_pick], lines[rows, c_pick] * MODE_ROOTS["1,0"] / MODE_ROOTS["2,0"])
-    for mode in ("2,0", "0,1", "3,0"):
-        with np.errstate(invalid="ignore"):
-            at = np.abs(lines / f10[:, None] / (MODE_ROOTS[mode] / MODE_ROOTS["1,0"]) - 1.0) <= tolerance
-        label = np.where(at & excited, mode, label)
-    label[rows, c_pick] = np.array(HYPOTHESES, dtype=object)[h_pick]
+    label = np.where(strong, "other", "fixed").astype(object)
+    for h, mode in enumerate(MODES):
+        label = np.where(excited & member[:, :, h], np.where(follows, mode, "drifting"), label)
+    label[rows[read], c_pick[read]] = np.array(MODES, dtype=object)[h_pick[read]]
     label = np.where(np.isfinite(lines), label, "")
     if n == 0:
         return np.full(n, "", dtype=object)

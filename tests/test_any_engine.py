@@ -122,7 +122,8 @@ def test_a_stronger_2_0_mode_does_not_make_the_tracker_read_it_as_1_0():
     batch, m_true = trace(engine, 0.1, 1600.0, 24, mode_bar=0.4, mode20_bar=0.9)
     out = chain(batch, engine)
     assert (out["mode"] == "1,0").mean() >= 0.9
-    assert np.nanmean(out["line_ratio"].to_numpy()) == pytest.approx(BESSEL_20 / BESSEL_10)
+    # the family's ratio as measured: the k_eff histogram's bins are 1 % wide
+    assert np.nanmedian(out["line_ratio"].to_numpy()) == pytest.approx(BESSEL_20 / BESSEL_10, rel=0.015)
     assert out["mass_raw_kg"].median() / m_true == pytest.approx((BESSEL_10 / K_TRUE) ** 2, rel=0.06)
 
 
@@ -131,7 +132,9 @@ def test_a_motored_recording_is_invalid():
     batch, _ = trace(engine, 0.2, 1800.0, 24, fired=False, fixed=[(7500.0, 0.05)], noise_band=(15000.0, 0.03, 800.0))
     out = chain(batch, engine)
     assert not out["resonance_valid"].any()
-    assert set(out["resonance_reason"].to_list()) <= {"not_excited", "few_slices"}
+    # no line combustion excited, or lines that noise makes excited now and then that no family explains
+    assert set(out["resonance_reason"].to_list()) <= {"not_excited", "few_slices", "mode_unconfirmed"}
+    assert (out["resonance_reason"] == "not_excited").mean() > 0.5
 
 
 @pytest.mark.parametrize("calibrated", [False, True])
@@ -145,7 +148,9 @@ def test_a_line_that_implies_5000_K_is_invalid_with_its_reason(calibrated):
     params = {"k_b_factor": K_TRUE / BESSEL_10, "k_b_factor_u": 0.02} if calibrated else {}
     out = chain(batch, engine, **params)
     assert not out["resonance_valid"].any()
-    assert set(out["resonance_reason"].to_list()) <= {"impossible_temperature", "outside_mass_bracket"}
+    # at its k_eff the line cannot be the (1,0) member of any admissible chamber (mode_unconfirmed), and, read as one,
+    # its temperature or mass would be impossible
+    assert set(out["resonance_reason"].to_list()) <= {"impossible_temperature", "outside_mass_bracket", "mode_unconfirmed"}
 
 
 def test_nothing_in_stages_names_a_frequency_in_Hz_as_a_default():

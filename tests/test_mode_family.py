@@ -1,0 +1,141 @@
+"""The mode family (issue 31): which line is the chamber's (1,0) is decided over the cycles of a condition from
+how the lines follow the gas, and every cycle is read with it.
+
+Closed-form traces as in ``test_any_engine.py`` (gas law with a known mass, a (1,0) mode at Draper's frequency
+with an effective k_b of 2.2), with what measured traces show: a structural line stronger than the chamber
+modes that combustion excites but that keeps its frequency, a (2,0) partner that a bowl pulls 5-10 % below the
+flat chamber's ratio, and cycles that show only part of the family.
+"""
+
+import numpy as np
+import polars as pl
+import pytest
+
+from test_any_engine import K_TRUE, R, chain, geometry
+
+from resotherm.ingest.recording import PressureBatch
+from resotherm.stages.physics import gas, modes
+from resotherm.stages.physics.resonance import BESSEL_10
+
+RATIO_BOWL = 1.55  # (2,0)/(1,0) of a bowl-shaped chamber (the flat chamber's: 1.659)
+
+
+def trace(engine, res_deg, rpm, cycles, *, a10, a20=None, structural=None, T_window_K=1100.0, k_true=K_TRUE,
+          chamber_follows=True, seed=0):
+    """(PressureBatch, true mass kg) of one cylinder. ``a10`` / ``a20``: per-cycle amplitudes (bar) of the (1,0) mode
+    and of its (2,0) partner at RATIO_BOWL; ``structural``: (frequency Hz, amplitude bar) of a line combustion
+    excites but that keeps its frequency. ``chamber_follows=False`` holds the (1,0) at its mid-window frequency."""
+    rng = np.random.default_rng(seed)
+    theta = -360.0 + res_deg * np.arange(int(round(720.0 / res_deg)))
+    dt = res_deg / (6.0 * rpm)
+    t = np.arange(theta.size) * dt
+    V = engine.volume_m3(theta)
+    V_ivc = engine.volume_m3(engine.ivc_deg)
+    T_ivc, p_ivc = 340.0, 1.5e5
+    m = p_ivc * V_ivc / (R * T_ivc)
+    T_comp = T_ivc * np.maximum(V_ivc / V, 1.0) ** 0.35
+    T_exp = T_window_K * (engine.volume_m3(115.0) / V) ** 0.3
+    burn = np.clip(theta / 10.0, 0.0, 1.0)
+    T = np.where(theta < 0, T_comp, (1 - burn) * T_comp + burn * np.maximum(T_exp, T_comp))
+    p = np.repeat((m * R * T / V * 1e-5)[None, :], cycles, axis=0)
+    c = np.sqrt(gas.gamma_from_lambda(T, 2.0) * R * T)
+    f10 = k_true * c / (np.pi * engine.bore_m)
+    if not chamber_follows:
+        f10 = np.full(theta.size, f10[np.argmin(np.abs(theta - 115.0))])
+    on = theta >= 10.0
+    phase = np.cumsum(np.where(on, f10, 0.0)) * dt
+    env = np.where(on, np.exp(-np.clip(t - t[np.argmax(on)], 0.0, None) / 6e-3), 0.0)
+    psi = rng.uniform(0, 1, (cycles, 3))
+    a10 = np.broadcast_to(np.asarray(a10, dtype=float), (cycles,))[:, None]
+    p += a10 * env * np.sin(2 * np.pi * (phase + psi[:, :1]))
+    if a20 is not None:
+        a20 = np.broadcast_to(np.asarray(a20, dtype=float), (cycles,))[:, None]
+        p += a20 * env * np.sin(2 * np.pi * (phase * RATIO_BOWL + psi[:, 1:2]))
+    if structural is not None:
+        f_s, a_s = structural
+        ring = np.where(on, np.exp(-np.clip(t - t[np.argmax(on)], 0.0, None) / 12e-3), 0.0)  # rings longer than the gas
+        p += a_s * ring * np.sin(2 * np.pi * (f_s * t + psi[:, 2:3]))
+    p += 0.004 * rng.standard_normal(p.shape) + 0.4
+    duration = 720.0 / (6.0 * rpm)
+    batch = PressureBatch(1, -360.0, res_deg, np.arange(cycles), np.arange(cycles, dtype=np.int64) * int(duration * 1e9),
+                          np.full(cycles, duration), np.zeros(cycles, bool), p.astype(np.float32))
+    return batch, m
+
+
+def f10_window_Hz(engine, T_K=1100.0):
+    return K_TRUE * np.sqrt(gas.gamma_from_lambda(T_K, 2.0) * R * T_K) / (np.pi * engine.bore_m)
+
+
+@pytest.mark.parametrize("bore, res, rpm", [(86.0, 0.2, 1800.0), (104.0, 0.2, 1500.0)])
+def test_a_structural_line_stronger_than_the_mode_inside_the_band_does_not_take_the_reading(bore, res, rpm):
+    engine = geometry(bore)
+    f_struct = 1.3 * f10_window_Hz(engine)  # where a hotter gas's (1,0) could be: inside the admissible range
+    batch, m_true = trace(engine, res, rpm, 40, a10=0.3, a20=0.15, structural=(f_struct, 1.2))
+    out = chain(batch, engine)
+    lines = np.asarray(out["lines_Hz"].to_numpy())
+    assert (np.abs(lines[:, 0] / f_struct - 1.0) < 0.03).mean() > 0.8  # it is the strongest line
+    assert (out["mode"] == "1,0").mean() >= 0.9
+    assert out["family_k_eff"].median() == pytest.approx(K_TRUE, rel=0.10)  # k_eff at the bracket's mass, not the truth's
+    assert out["resonance_valid"].mean() >= 0.85
+    assert out["mass_raw_kg"].median() / m_true == pytest.approx((BESSEL_10 / K_TRUE) ** 2, rel=0.06)
+    labels = np.array([s.split(";") for s in out["lines_mode"]])
+    at_struct = np.abs(lines / f_struct - 1.0) < 0.03
+    assert set(labels[at_struct]) <= {"fixed", "other", "drifting"}  # never read as a mode
+
+
+def test_a_steady_point_where_each_cycle_shows_part_of_the_family_reads_one_mass():
+    engine = geometry(104.0)
+    n = 60
+    shows_10 = np.arange(n) % 3 != 0  # a third of the cycles show only the (2,0) partner, the rest only the (1,0)
+    batch, m_true = trace(engine, 0.2, 1500.0, n, a10=np.where(shows_10, 0.5, 0.0), a20=np.where(shows_10, 0.0, 0.5))
+    out = chain(batch, engine)
+    valid = out.filter(pl.col("resonance_valid"))
+    assert out["resonance_valid"].mean() >= 0.85
+    assert set(valid["mode"].to_list()) == {"1,0", "2,0"}
+    # the partner is read with the family's own measured ratio: one mass, not two clusters a ratio^2 apart
+    assert out["family_ratio"].median() == pytest.approx(RATIO_BOWL, rel=0.02)
+    by_mode = valid.group_by("mode").agg(pl.col("mass_raw_kg").median()).sort("mode")["mass_raw_kg"].to_numpy()
+    assert by_mode[1] / by_mode[0] == pytest.approx(1.0, abs=0.03)
+    q25, q75 = np.quantile(valid["mass_raw_kg"].to_numpy(), [0.25, 0.75])
+    assert (q75 - q25) / np.median(valid["mass_raw_kg"].to_numpy()) < 0.04
+    assert valid["mass_raw_kg"].median() / m_true == pytest.approx((BESSEL_10 / K_TRUE) ** 2, rel=0.06)
+
+
+def test_a_line_that_does_not_follow_the_gas_is_never_valid():
+    engine = geometry(86.0)
+    # a combustion-excited line at the (1,0)'s mid-window frequency, held there while the gas cools
+    batch, _ = trace(engine, 0.2, 1800.0, 40, a10=0.6, chamber_follows=False)
+    out = chain(batch, engine)
+    assert not out["resonance_valid"].any()
+    assert set(out["resonance_reason"].to_list()) <= {"not_gas_following", "mode_unconfirmed"}
+    assert (np.abs(out["line_gas_following"].to_numpy()) < 0.5).mean() > 0.8  # the slope of log f on log sqrt(gamma p V)
+
+
+def test_a_cycle_that_fits_no_member_of_the_family_is_mode_unconfirmed():
+    engine = geometry(95.8)
+    n = 60
+    odd = (np.arange(n) >= 40) & (np.arange(n) % 2 == 0)  # late cycles whose only line is at 1.25 x the family's k_eff
+    batch, _ = trace(engine, 0.1, 1600.0, n, a10=np.where(odd, 0.0, 0.5))
+    other, _ = trace(engine, 0.1, 1600.0, n, a10=0.5, k_true=1.25 * K_TRUE, seed=1)
+    samples = np.where(odd[:, None], other.samples, batch.samples)
+    batch = PressureBatch(1, batch.start_angle_deg, batch.resolution_deg, batch.cycle, batch.log_time_ns,
+                          batch.duration_s, batch.pegged, samples)
+    out = chain(batch, engine)
+    assert (out.filter(pl.Series(odd))["resonance_reason"] == "mode_unconfirmed").all()
+    assert out.filter(pl.Series(~odd))["resonance_valid"].mean() >= 0.9
+
+
+def test_the_k_eff_of_a_chamber_mode_is_its_bessel_root_and_a_fixed_lines_drifts_with_the_gas():
+    # closed form: f = k sqrt(gamma p V / m) / (pi D) gives back k in every slice; a fixed f drifts as T^-1/2
+    bore, m = 0.1, 1.2e-3
+    V = np.linspace(3e-4, 7e-4, 12)
+    T = 1300.0 * (V[0] / V) ** 0.3
+    p = m * R * T / V
+    gamma = gas.gamma_from_lambda(T, 2.0)
+    f_mode = 2.3 * np.sqrt(gamma * p * V / m) / (np.pi * bore)
+    k = modes.k_eff(np.stack([f_mode, np.full(12, f_mode[6])])[None], p, V, m, gamma, bore)
+    med, share, drift = modes.line_tracks(k, 0.02)
+    assert med[0, 0] == pytest.approx(2.3, rel=1e-9) and share[0, 0] == 1.0 and abs(drift[0, 0]) < 1e-9
+    assert drift[0, 1] == pytest.approx(-0.5 * np.log(T[-1] / T[0]), rel=0.1)  # a least-squares slope, not the ends
+    beta = modes.gas_following(np.stack([f_mode, np.full(12, f_mode[6])]), gamma * p * V, 0.01)
+    assert beta == pytest.approx([1.0, 0.0], abs=1e-9)
