@@ -97,7 +97,7 @@ stages:
       can: recording.can
       engine: recording.engine
     params:
-      jump_sigmas: 4.0                   # a jump: 4 robust sigmas of the cylinder's own cycle-to-cycle scatter
+      jump_sigmas: 5.0                   # a jump: 5 robust sigmas of the cylinder's own cycle-to-cycle scatter
       scatter_cycles: 25
       median_cycles: 9
       ve_range: [0.5, 1.4]

@@ -19,7 +19,13 @@ calibration. Per engine it reports:
 It writes ``bench/results/engines.json`` (with the command, commit and machine) and fails (exit 1) when an
 impossible result was rated valid or the calibrated median error exceeds the threshold.
 
-    .venv/bin/python bench/engines.py [--only NAME ...] [--threshold 0.05]
+    .venv/bin/python bench/engines.py [--acoustics classic|realistic] [--baseline PATH/TO/resotherm] [--only NAME ...]
+
+``--acoustics realistic`` writes the recordings with the simulator's realistic acoustics (structural and
+compression-stroke lines stronger than the chamber's modes, a (1,0) barely above its compression-stroke level,
+dropouts, bowl-shifted ratios, 12-16-bit ADCs) over the engines of ``engine_lists.json``'s ``realistic`` list, and
+keeps ``bench/results/engines-realistic.json``. ``--baseline COMMIT`` runs another checkout's ``resotherm`` (the chain
+before a change, its path in ``RESOTHERM_BASELINE``) on the same recordings and keeps its figures beside this chain's.
 """
 
 from __future__ import annotations
@@ -31,6 +37,7 @@ from pathlib import Path
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
 
 import argparse  # noqa: E402
+import os  # noqa: E402
 import runpy  # noqa: E402
 import json  # noqa: E402
 import subprocess  # noqa: E402
@@ -43,17 +50,7 @@ write_result = runpy.run_path(str(Path(__file__).resolve().with_name("bench_resu
 
 OUT = Path(__file__).resolve().parent / "out" / "engines"
 RESOTHERM = [str(Path(sys.executable).parent / "resotherm")]
-# name, cylinders, bore, stroke, conrod (mm), compression ratio, resolution (deg), EVO, IVC (deg)
-ENGINES = [
-    ("bench-e1-kestrel", 1, 86.0, 90.0, 150.0, 17.5, 0.2, 135.0, -145.0),
-    ("bench-e2-heron", 1, 104.0, 118.0, 205.0, 17.0, 0.2, 125.0, -150.0),
-    ("bench-e3-plover", 2, 70.0, 78.0, 130.0, 18.0, 0.1, 145.0, -150.0),
-    ("bench-e4-stork", 3, 95.8, 104.0, 170.0, 16.5, 0.1, 140.0, -140.0),
-    ("bench-e5-egret", 4, 110.0, 125.0, 210.0, 17.0, 0.25, 130.0, -145.0),
-    ("bench-e6-crane", 6, 131.0, 150.0, 250.0, 17.0, 0.5, 128.0, -140.0),
-    ("bench-e7-ibis", 5, 81.0, 93.0, 145.0, 16.0, 0.4, 150.0, -155.0),
-    ("bench-e8-rail", 6, 140.0, 160.0, 265.0, 16.5, 0.3, 125.0, -145.0),
-]
+ENGINE_LISTS = Path(__file__).resolve().with_name("engine_lists.json")  # declared before a bench runs
 SEEDS = {"ref": 7101, "held": 7102}
 F10_TOLERANCE = 0.08
 K_B_RANGE = (1.8412, 2.6)  # pipeline.yaml's resonance.k_b_range
@@ -64,8 +61,8 @@ def geometry_options(cyl, bore, stroke, conrod, cr, res, evo, ivc) -> list[str]:
             "--compression-ratio", str(cr), "--resolution-deg", str(res), "--evo-deg", str(evo), "--ivc-deg", str(ivc)]
 
 
-def run(*args: str) -> None:
-    subprocess.run([*RESOTHERM, *args], check=True)
+def run(*args: str, exe: list[str] = RESOTHERM) -> None:
+    subprocess.run([*exe, *args], check=True)
 
 
 def engine_figures(d: Path, result: str) -> dict:
@@ -76,7 +73,12 @@ def engine_figures(d: Path, result: str) -> dict:
     fired = j.filter(~pl.col("misfire") & (pl.col("mass_true_kg") > 0))
     ratio = {"1,0": 1.0, "2,0": 3.0542 / 1.8412}
     as10 = fired["line_Hz"].to_numpy() / fired["mode"].replace_strict(ratio, default=np.nan).to_numpy()
-    tracked = np.abs(as10 / fired["f10_mid_Hz"].to_numpy() - 1.0) <= F10_TOLERANCE
+    if "family_ratio" in fired.columns:  # a (2,0) reading is the family's measured ratio above its (1,0)
+        as10 = np.where(fired["mode"].to_numpy() == "2,0", fired["line_Hz"].to_numpy() / fired["family_ratio"].to_numpy(),
+                        as10)
+    on_mode = np.abs(as10 / fired["f10_mid_Hz"].to_numpy() - 1.0) <= F10_TOLERANCE
+    tracked = on_mode
+    used = fired["invalid_reason"].is_null().to_numpy()
     valid = fired.filter(pl.col("resonance_valid"))
     banded = valid.filter(pl.col("mass_u_kg").is_finite())  # polars orders NaN above all: a NaN band would "hold"
     mass_ratio = (valid["mass_raw_kg"] / valid["mass_true_kg"]).to_numpy()
@@ -96,6 +98,8 @@ def engine_figures(d: Path, result: str) -> dict:
         "tracked_mode_share": float(tracked.mean()) if tracked.size else None,
         "modes": dict(zip(*[fired["mode"].fill_null("none").value_counts(sort=True)[k].to_list() for k in ("mode", "count")])),
         "valid_share": float(j["resonance_valid"].mean()) if j.height else None,
+        "used_share_fired": float(used.mean()) if used.size else None,  # no invalid_reason: the resonance and the outliers'
+        "true_mode_share_of_used": float(on_mode[used].mean()) if used.any() else None,
         "median_mass_ratio": float(np.median(mass_ratio)) if mass_ratio.size else None,
         "median_abs_mass_error": float(np.median(np.abs(mass_ratio - 1.0))) if mass_ratio.size else None,
         "per_cylinder_median_error": dict(zip(map(str, per_cyl["cylinder"].to_list()), per_cyl["err"].to_list())),
@@ -119,11 +123,18 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--only", nargs="*", default=None, help="engine names to run (default: all)")
     parser.add_argument("--threshold", type=float, default=0.05, help="calibrated median |mass error| allowed")
+    parser.add_argument("--acoustics", choices=("classic", "realistic"), default="classic",
+                        help="the simulator's acoustics (and the engine list of that name)")
+    parser.add_argument("--baseline", default=None, help="a label (the commit) of another checkout whose resotherm, "
+                        "named by the environment variable RESOTHERM_BASELINE (kept out of the result: a path of this "
+                        "machine), runs on the same recordings")
     parser.add_argument("--dev", action="store_true", help="development: other engine names and seeds (the table's "
                         "stay unseen), results not kept")
     args = parser.parse_args()
+    engines = json.loads(ENGINE_LISTS.read_text())[args.acoustics]
+    print(f"engines ({args.acoustics}, declared in {ENGINE_LISTS.name}): {', '.join(e[0] for e in engines)}", flush=True)
     rows = []
-    for name, *geo in ENGINES:
+    for name, *geo in engines:
         if args.only and name not in args.only:
             continue
         if args.dev:
@@ -135,21 +146,36 @@ def main() -> int:
         for stem, egr, seed in (("ref", "closed", seeds["ref"]), ("held", "nominal", seeds["held"])):
             if not (d / f"{stem}.mcap").exists():
                 run("simulate", "--test", "steady", "--engine", name, "--egr-mode", egr, "--points", "6", "--window-s", "4",
-                    "--settle-s", "3", "--seed", str(seed), "--out", str(d / f"{stem}.mcap"), "--quiet", *options)
-        run("run", str(d / "held.mcap"), "--out", str(d / "uncal"), "--cache", str(d / "cache"), "--rrd", "none", "--quiet")
-        run("calibrate", str(d / "ref.mcap"), "--out", str(d / "cal.yaml"), "--cache", str(d / "cache"))
-        run("run", str(d / "held.mcap"), "--out", str(d / "cal"), "--calibration", str(d / "cal.yaml"),
-            "--cache", str(d / "cache"), "--rrd", "none", "--quiet")
+                    "--settle-s", "3", "--seed", str(seed), "--out", str(d / f"{stem}.mcap"), "--quiet",
+                    "--acoustics", args.acoustics, *options)
+        chains = {"this": RESOTHERM} | ({"baseline": [os.environ["RESOTHERM_BASELINE"]]} if args.baseline else {})
+        figures = {}
+        for label, exe in chains.items():
+            tag = "" if label == "this" else f"-{label}"
+            run("run", str(d / "held.mcap"), "--out", str(d / f"uncal{tag}"), "--cache", str(d / f"cache{tag}"), "--rrd",
+                "none", "--quiet", exe=exe)
+            run("calibrate", str(d / "ref.mcap"), "--out", str(d / f"cal{tag}.yaml"), "--cache", str(d / f"cache{tag}"),
+                exe=exe)
+            run("run", str(d / "held.mcap"), "--out", str(d / f"cal{tag}"), "--calibration", str(d / f"cal{tag}.yaml"),
+                "--cache", str(d / f"cache{tag}"), "--rrd", "none", "--quiet", exe=exe)
+            figures[label] = {"uncalibrated": engine_figures(d, f"uncal{tag}"), "calibrated": engine_figures(d, f"cal{tag}")}
         k_eff = hidden_k_eff(name)
         row = {"engine": name, "cylinders": geo[0], "bore_mm": geo[1], "resolution_deg": geo[5],
-               "hidden_bowl_ratio": (1.8412 / k_eff) ** 2 if k_eff else None,
-               "uncalibrated": engine_figures(d, "uncal"), "calibrated": engine_figures(d, "cal")}
+               "hidden_bowl_ratio": (1.8412 / k_eff) ** 2 if k_eff else None, **figures["this"]}
+        if "baseline" in figures:
+            row["baseline"] = figures["baseline"]
         rows.append(row)
         u, c = row["uncalibrated"], row["calibrated"]
         print(f"{name}: {geo[0]} cyl {geo[1]:.0f} mm {geo[5]} deg | tracked {u['tracked_mode_share']:.3f} | "
               f"uncal ratio {u['median_mass_ratio'] or float('nan'):.3f} (bowl {row['hidden_bowl_ratio']:.3f}) | "
-              f"valid {u['valid_share']:.3f} | impossible valid {u['valid_outside_bracket']} + {c['valid_outside_bracket']} | "
+              f"valid {u['valid_share']:.3f} | used {u['used_share_fired']:.3f} | true mode {u['true_mode_share_of_used'] or 0:.3f} | "
+              f"impossible valid {u['valid_outside_bracket']} + {c['valid_outside_bracket']} | "
               f"calibrated |err| {c['median_abs_mass_error'] or float('nan'):.4f}", flush=True)
+        if "baseline" in row:
+            b = row["baseline"]["uncalibrated"]
+            print(f"  baseline {args.baseline}: used {b['used_share_fired']:.3f} | true mode {b['true_mode_share_of_used'] or 0:.3f} | "
+                  f"impossible valid {b['valid_outside_bracket']} | calibrated |err| "
+                  f"{row['baseline']['calibrated']['median_abs_mass_error'] or float('nan'):.4f}", flush=True)
     failures = [r["engine"] for r in rows
                 if r["uncalibrated"]["valid_outside_bracket"] or r["calibrated"]["valid_outside_bracket"]
                 or r["calibrated"]["valid_off_truth_1_5x"]
@@ -167,7 +193,8 @@ def main() -> int:
             "per_engine_range": [min(c for _, c in pooled), max(c for _, c in pooled)] if pooled else None}
     print(f"calibrated 95 % mass band, pooled over {n_band} valid cycles of {len(pooled)} engines: "
           f"{100 * (band['pooled_coverage_95'] or float('nan')):.1f} % (per engine {band['per_engine_range']})")
-    write_result("engines", {"threshold_calibrated_median_abs_error": args.threshold, "engines": rows,
+    write_result("engines" if args.acoustics == "classic" else f"engines-{args.acoustics}", {"acoustics": args.acoustics,
+                 "baseline": args.baseline, "threshold_calibrated_median_abs_error": args.threshold, "engines": rows,
                              "calibrated_band": band, "failed": failures})
     if failures:
         print(f"FAILED: {', '.join(failures)}")

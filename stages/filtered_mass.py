@@ -31,7 +31,7 @@ from .tables import INTAKE_TEMP_TC_DEGC, signal_at
 
 
 class FilteredMassParams(Params):
-    jump_sigmas: float = Field(4.0, gt=1.0, le=20.0, description="a jump: this many robust standard deviations of the "
+    jump_sigmas: float = Field(5.0, gt=1.0, le=20.0, description="a jump: this many robust standard deviations of the "
                                "cylinder's own recent cycle-to-cycle scatter (or of the cycle's own uncertainty, if larger)")
     scatter_cycles: int = Field(25, ge=3, le=501, description="previous valid cycles whose relative deviations from "
                                 "the running median give the scatter (1.4826 x their median absolute value)")

@@ -351,9 +351,17 @@ def resonance(batch, engine: EngineGeometry, params: ResonanceParams) -> dict[st
     f_slices = np.full((n, K, params.max_slices), np.nan)
     excitation = np.zeros((n, K))
     slope = np.full((n, K), np.nan)
+    # each line's slices are searched within track_tolerance of it, and never past half-way to another candidate:
+    # a stronger neighbour (a structural line 10-20 % off the (1,0)) would otherwise take the weaker line's slices
+    others = np.where(np.isfinite(cand), cand, np.nan)
     for c in range(K):
         fc = cand[:, c]
-        near = np.abs(f_Hz - np.nan_to_num(fc)[:, None]) <= params.track_tolerance * np.nan_to_num(fc)[:, None]
+        with np.errstate(invalid="ignore"):
+            below = np.nanmax(np.where(others < fc[:, None], others, -np.inf), axis=1, initial=-np.inf)
+            above = np.nanmin(np.where(others > fc[:, None], others, np.inf), axis=1, initial=np.inf)
+        lo_edge = np.maximum((1.0 - params.track_tolerance) * np.nan_to_num(fc), 0.5 * (np.nan_to_num(fc) + below))
+        hi_edge = np.minimum((1.0 + params.track_tolerance) * np.nan_to_num(fc), 0.5 * (np.nan_to_num(fc) + above))
+        near = (f_Hz >= lo_edge[:, None]) & (f_Hz <= hi_edge[:, None])
         masked = np.where(near[:, :, None], excited, 0.0)
         k = np.argmax(masked, axis=1)  # (n, S)
         peak = np.take_along_axis(masked, k[:, None, :], axis=1)[:, 0, :]

@@ -50,7 +50,8 @@ def test_rrd_holds_the_per_cycle_and_engine_traces(results):
     for c in range(1, 5):
         mine = cycles.filter(pl.col("cylinder") == c)
         assert rows[f"/cylinders/{c}/mass/filtered"] == mine["mass_kg"].is_finite().sum()
-        assert rows[f"/cylinders/{c}/mass/outliers"] == mine["outlier"].sum()
+        # an outlier is drawn at its raw mass: one whose line was read (a cycle no family member fits has none)
+        assert rows[f"/cylinders/{c}/mass/outliers"] == (mine["outlier"] & mine["mass_raw_kg"].is_finite()).sum()
         assert rows[f"/cylinders/{c}/pressure/raw"] >= 1 and rows[f"/cylinders/{c}/spectrogram"] >= 1
     temps = pl.read_parquet(results / "steady-2pt" / "temperatures.parquet")
     assert rows["/engine/t_turbine/measured"] == temps["t_turbine_measured_K"].is_finite().sum()

@@ -76,7 +76,7 @@ def test_a_cache_hit_of_the_pass_feeds_a_chunked_chain_the_same_rows(tmp_path):
     pipe = load(ROOT / "pipeline.yaml")
     first = run_recording(pipe, STEADY, tmp_path / "a", RunOptions(cache_root=cache))
     assert first.status == "ok"
-    changed = pipe.with_overrides({"filtered_mass": {"max_change": 0.2}})
+    changed = pipe.with_overrides({"filtered_mass": {"jump_sigmas": 6.0}})
     again = run_recording(changed, STEADY, tmp_path / "b", RunOptions(cache_root=cache, batch_cycles=61))
     fresh = run_recording(changed, STEADY, tmp_path / "c", RunOptions(cache_root=None))
     assert "resonance" in again.from_cache and "filtered_mass" in again.executed
@@ -540,7 +540,7 @@ def test_no_worker_processes_start_when_the_pass_comes_from_the_cache(tmp_path, 
     opt = RunOptions(cache_root=str(tmp_path / "cache"), cycle_workers=2, parallel_min_bytes=0)
     pipe = load(ROOT / "pipeline.yaml")
     assert run_recording(pipe, STEADY, tmp_path / "out", opt).status == "ok" and started() == [2]
-    downstream = pipe.with_overrides({"filtered_mass": {"max_change": 0.2}})
+    downstream = pipe.with_overrides({"filtered_mass": {"jump_sigmas": 6.0}})
     again = run_recording(downstream, STEADY, tmp_path / "out", opt)
     assert again.status == "ok" and "resonance" in again.from_cache and "filtered_mass" in again.executed
     assert started() == [2]  # nothing started for a pass served by the cache

@@ -128,17 +128,21 @@ def test_speed_density_with_the_identified_ve_table_sees_the_egr(campaign):
 
 def test_the_outlier_stage_flags_spikes_and_misfires_and_spares_clean_cycles(tmp_path):
     out = tmp_path / "faulty.mcap"
-    simulate(SimulationOptions(test="free", out=out, duration_s=8.0, seed=24, faults=("spikes=0.08", "misfire=0.04")))
+    simulate(SimulationOptions(test="free", out=out, duration_s=8.0, seed=24, faults=("spikes=0.5", "misfire=0.04")))
     res = CliRunner().invoke(app, ["run", str(out), "--out", str(tmp_path / "r"), "--no-cache", "--quiet"])
     assert res.exit_code == 0, res.output
     cycles = pl.read_parquet(tmp_path / "r" / "faulty" / "cycles.parquet")
     truth = pl.read_parquet(tmp_path / "faulty.truth.parquet")
     j = cycles.join(truth.select("cylinder", "cycle", "spikes", "misfire", "poorly_excited"), on=["cylinder", "cycle"])
-    injected = (j["spikes"] > 0) | j["misfire"]
-    assert injected.sum() > 40
+    # a spike spoils the resonance only inside its analysis window (issue 31): the cycles whose window holds one
+    # are outliers, and a spike elsewhere in the block leaves the cycle alone
+    in_window = j["spikes_in_window"] > 0
+    injected = in_window | j["misfire"]
+    assert in_window.sum() > 5 and (j["spikes"] > 0).sum() > 3 * in_window.sum()  # most spikes fall outside the window
+    assert (j.filter(in_window)["spikes"] > 0).all()  # the window's count finds only injected spikes
     assert j.filter(injected)["outlier"].mean() >= 0.95  # the issue's 95 %
     clean = j.filter(~injected & ~pl.col("poorly_excited"))
-    assert clean["outlier"].mean() <= 0.02  # and at most 2 % false positives
+    assert clean["outlier"].mean() <= 0.02  # and at most 2 % false positives, among them the cycles spiked elsewhere
 
 
 def test_a_one_sample_spike_is_counted_and_the_resonance_is_not():
