@@ -62,7 +62,9 @@ def geometry_options(cyl, bore, stroke, conrod, cr, res, evo, ivc) -> list[str]:
 
 
 def run(*args: str, exe: list[str] = RESOTHERM) -> None:
-    subprocess.run([*exe, *args], check=True)
+    """``resotherm ARGS`` of this checkout, or of another (``exe``), in that checkout (its own pipeline.yaml)."""
+    cwd = None if exe is RESOTHERM else Path(exe[0]).resolve().parents[2]
+    subprocess.run([*exe, *args], check=True, cwd=cwd)
 
 
 def engine_figures(d: Path, result: str) -> dict:

@@ -53,8 +53,20 @@ def _counts(cycles: pl.DataFrame, column: str) -> dict[str, int]:
     return {str(k): int(v) for k, v in zip(counts[column].to_list(), counts["count"].to_list())}
 
 
+def mode_family(cycles: pl.DataFrame) -> dict | None:
+    """The chamber's mode family as the cycles read it (``resotherm.stages.trapped_mass``): the median k_eff of its
+    (1,0) member and the (2,0)/(1,0) ratio, the share of cycles with a family decided and of cycles read with one of
+    its members, and the median crank-angle window used (deg aTDC). None for a table without the family's columns."""
+    if "family_k_eff" not in cycles.columns or cycles.height == 0:
+        return None
+    return {"k_eff_1_0": _median(cycles["family_k_eff"]), "ratio_2_0": _median(cycles["family_ratio"]),
+            "decided_share": _share(cycles["family_k_eff"].is_not_nan() & cycles["family_k_eff"].is_not_null()),
+            "confirm_share": _share(cycles["mode"].is_not_null()),
+            "window_deg": [_median(cycles["window_lo_deg"]), _median(cycles["window_hi_deg"])]}
+
+
 @stage("summary", kind="table", params=SummaryParams, inputs=("cycles", "metadata", "info", "points", "errors", "thermocouple",
-                                                         "temperatures"), outputs=("summary",), version="3")
+                                                         "temperatures"), outputs=("summary",), version="4")
 def summary(cycles: pl.DataFrame, metadata: dict, info: dict, points: pl.DataFrame, errors: dict, thermocouple: dict,
             temperatures: pl.DataFrame, params: SummaryParams) -> dict:
     """Cycles seen, the valid and outlier shares, CAN gaps, calibration state, the error table's totals,
@@ -72,6 +84,9 @@ def summary(cycles: pl.DataFrame, metadata: dict, info: dict, points: pl.DataFra
         "cycles": int(cycles.height),
         "valid_share": _share(cycles["resonance_valid"]) if "resonance_valid" in cycles.columns else None,
         "outlier_share": _share(cycles["outlier"]) if "outlier" in cycles.columns else None,
+        # the share of cycles whose own mass was used: neither the resonance's verdict nor the outlier tests rejected it
+        "used_share": _share(cycles["invalid_reason"].is_null()) if "invalid_reason" in cycles.columns else None,
+        "mode_family": mode_family(cycles),
         "invalid_reasons": _counts(cycles, "invalid_reason"),  # why the outliers were (null: valid)
         "modes": _counts(cycles, "mode"),  # which chamber mode the tracked lines were read as
         "can_gaps": can.get("can_gaps"),

@@ -210,13 +210,16 @@ def trapped_mass(resonance: pl.DataFrame, cycles: pl.DataFrame, can: dict, info:
     calibrated = params.k_b_factor != 1.0 or params.k_b_factor_u > 0.0 or params.k_b_point_u > 0.0
     factor = params.k_b_factor * params.k_b / BESSEL_10
 
+    # how each line follows the gas over the whole window (1: Draper's chamber mode, 0: a fixed line)
+    gamma_pV = gamma * p_Pa * V
+    beta_all = modes.gas_following(f_all, gamma_pV[:, None, :], params.min_gas_span)
     family = {k: np.full(n, np.nan) for k in ("k10", "k20", "share")}
     window = np.zeros((n, S), dtype=bool)
     cylinders = table["cylinder"].to_numpy()
     for cyl in np.unique(cylinders):
         at = np.flatnonzero(cylinders == cyl)
         memory = state.setdefault(int(cyl), {})
-        k10, k20, share, win = _family(k_all[at], excited[at], log_lo[at], log_hi[at], params, memory)
+        k10, k20, share, win = _family(k_all[at], beta_all[at], excited[at], log_lo[at], log_hi[at], params, memory)
         family["k10"][at], family["k20"][at], family["share"][at], window[at] = k10, k20, share, win
 
     # every line read against the family, over the window's slices
@@ -231,9 +234,8 @@ def trapped_mass(resonance: pl.DataFrame, cycles: pl.DataFrame, can: dict, info:
     in_window = window.sum(axis=1)
     enough = found >= params.min_slice_share * np.maximum(in_window, 1)[:, None]
     # the gas-following test, over the window, or over every slice where the window is too short to tell
-    gamma_pV = gamma * p_Pa * V
     beta = modes.gas_following(np.where(window[:, None, :], f_all, np.nan), gamma_pV[:, None, :], params.min_gas_span)
-    beta = np.where(np.isfinite(beta), beta, modes.gas_following(f_all, gamma_pV[:, None, :], params.min_gas_span))
+    beta = np.where(np.isfinite(beta), beta, beta_all)
     # where the gas changed too little over the line's slices to tell (NaN), keeping its k_eff is all it can show
     beta_ok = np.isnan(beta) | (np.abs(beta - 1.0) <= 1.0 - params.min_gas_following)
     follows = (agree >= params.min_agree_share) & beta_ok
@@ -319,14 +321,17 @@ def trapped_mass(resonance: pl.DataFrame, cycles: pl.DataFrame, can: dict, info:
     return {"mass": out}
 
 
-def _family(k_all, excited, log_lo, log_hi, params: TrappedMassParams, memory: dict):
+def _family(k_all, beta, excited, log_lo, log_hi, params: TrappedMassParams, memory: dict):
     """One cylinder's cycles in time order: the pooled family ((1,0) and (2,0) k_eff, the share it explains) and the
     window (slices where the recent members keep the family's k_eff), each cycle's decided from the evidence of
     its own and the earlier cycles (``memory`` carries it across chunks)."""
     n, K, S = k_all.shape
     forget = 1.0 - 1.0 / params.family_cycles
     _, _, drift = modes.line_tracks(k_all, params.family_tolerance)
-    weight = np.where(excited, np.exp(-np.square(np.nan_to_num(drift, nan=np.inf) / params.max_drift)), 0.0)
+    # a line weighs by how little its k_eff drifts and how closely its frequency follows the gas (beta near 1; a
+    # fixed line's is 0; where the gas changed too little to tell, the drift alone)
+    follows = np.exp(-np.square((np.nan_to_num(beta, nan=1.0) - 1.0) / (1.0 - params.min_gas_following)))
+    weight = np.where(excited, np.exp(-np.square(np.nan_to_num(drift, nan=np.inf) / params.max_drift)) * follows, 0.0)
     weight = weight / np.maximum(np.isfinite(k_all).sum(axis=2), 1)  # each line counts once, however many slices found it
     seed = params.seed_cycles
     H, memory["evidence"] = modes.pooled(modes.line_evidence(k_all, weight, params.smoothing_bins), forget,
