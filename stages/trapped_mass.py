@@ -87,7 +87,7 @@ class TrappedMassParams(Params):
                              "k_eff changes over the window (Gaussian of this relative width)")
     min_gas_following: float = Field(0.5, ge=0.0, le=1.0, description="the slope of log f against 0.5 log(gamma p V) "
                                      "over the window: 1 a chamber mode (Draper), 0 a line that keeps its frequency; "
-                                     "a member's lies within 1 - this of 1")
+                                     "a member's lies within 1 - this of 1, give or take two standard errors")
     min_gas_span: float = Field(0.03, gt=0.0, le=0.5, description="the gas-following slope is judged only where "
                                 "log sqrt(gamma p V) changes by this much over the line's slices (else: all slices)")
     min_agree_share: float = Field(0.5, gt=0.0, le=1.0, description="share of a member's slices within "
@@ -212,7 +212,7 @@ def trapped_mass(resonance: pl.DataFrame, cycles: pl.DataFrame, can: dict, info:
 
     # how each line follows the gas over the whole window (1: Draper's chamber mode, 0: a fixed line)
     gamma_pV = gamma * p_Pa * V
-    beta_all = modes.gas_following(f_all, gamma_pV[:, None, :], params.min_gas_span)
+    beta_all, se_all = modes.gas_following(f_all, gamma_pV[:, None, :], params.min_gas_span)
     family = {k: np.full(n, np.nan) for k in ("k10", "k20", "share")}
     window = np.zeros((n, S), dtype=bool)
     cylinders = table["cylinder"].to_numpy()
@@ -234,11 +234,13 @@ def trapped_mass(resonance: pl.DataFrame, cycles: pl.DataFrame, can: dict, info:
     in_window = window.sum(axis=1)
     enough = found >= params.min_slice_share * np.maximum(in_window, 1)[:, None]
     # the gas-following test, over the window, or over every slice where the window is too short to tell
-    beta = modes.gas_following(np.where(window[:, None, :], f_all, np.nan), gamma_pV[:, None, :], params.min_gas_span)
-    beta = np.where(np.isfinite(beta), beta, beta_all)
-    # where the gas changed too little over the line's slices to tell (NaN), keeping its k_eff is all it can show
-    beta_ok = np.isnan(beta) | (np.abs(beta - 1.0) <= 1.0 - params.min_gas_following)
+    beta, se = modes.gas_following(np.where(window[:, None, :], f_all, np.nan), gamma_pV[:, None, :], params.min_gas_span)
+    beta, se = np.where(np.isfinite(beta), beta, beta_all), np.where(np.isfinite(beta), se, se_all)
+    # a member fails only where its slope is, beyond two standard errors, nearer a fixed line's 0 than Draper's 1 (or
+    # as far above); where the gas changed too little to tell (NaN), keeping its k_eff is all it can show
+    beta_ok = np.isnan(beta) | (np.abs(beta - 1.0) - 2.0 * se <= 1.0 - params.min_gas_following)
     follows = (agree >= params.min_agree_share) & beta_ok
+    beta_near = np.isnan(beta) | (np.abs(beta - 1.0) <= 1.0 - params.min_gas_following)  # the labels: its slope alone
     usable = member & (excited & enough & follows)[:, :, None]
     # the strongest usable (1,0) member, else the strongest usable (2,0) member
     score = np.where(usable, amp[:, :, None] + np.array([1.0, 0.0]) * (1.0 + amp.max(initial=0.0)), -1.0)
@@ -301,7 +303,7 @@ def trapped_mass(resonance: pl.DataFrame, cycles: pl.DataFrame, can: dict, info:
         pl.Series("line_gas_following", beta[rows, c_show]),
         pl.Series("lines_Hz", lines),
         pl.Series("lines_k_eff", k_med),
-        pl.Series("lines_mode", _line_classes(lines, excited & (excitation >= params.fixed_line_ratio) & beta_ok, excited, member,
+        pl.Series("lines_mode", _line_classes(lines, excited & (excitation >= params.fixed_line_ratio) & beta_near, excited, member,
                                                follows, read, c_pick, h_pick), dtype=pl.String),
         pl.Series("line_ratio", ratio),
         pl.Series("family_k_eff", family["k10"]),

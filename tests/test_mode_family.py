@@ -137,5 +137,5 @@ def test_the_k_eff_of_a_chamber_mode_is_its_bessel_root_and_a_fixed_lines_drifts
     med, share, drift = modes.line_tracks(k, 0.02)
     assert med[0, 0] == pytest.approx(2.3, rel=1e-9) and share[0, 0] == 1.0 and abs(drift[0, 0]) < 1e-9
     assert drift[0, 1] == pytest.approx(-0.5 * np.log(T[-1] / T[0]), rel=0.1)  # a least-squares slope, not the ends
-    beta = modes.gas_following(np.stack([f_mode, np.full(12, f_mode[6])]), gamma * p * V, 0.01)
-    assert beta == pytest.approx([1.0, 0.0], abs=1e-9)
+    beta, se = modes.gas_following(np.stack([f_mode, np.full(12, f_mode[6])]), gamma * p * V, 0.01)
+    assert beta == pytest.approx([1.0, 0.0], abs=1e-9) and se == pytest.approx([0.0, 0.0], abs=1e-6)

@@ -161,8 +161,10 @@ def gas_following(f_Hz: np.ndarray, gamma_pV: np.ndarray, min_span: float):
     """How a line's frequency moves with the gas over the slices where it was found: the least-squares slope beta of
     log f against 0.5 log(gamma p V) (``f_Hz`` (..., slices), ``gamma_pV`` broadcast to it, J). Draper's chamber
     mode has beta = 1 (f^2 proportional to gamma p V / m, the mass fixed while the valves are closed); a line that
-    keeps its frequency (structural, transducer) has beta = 0. NaN where the gas's own change over those slices is
-    below ``min_span`` (of log sqrt(gamma p V)): too little to tell the two apart."""
+    keeps its frequency (structural, transducer) has beta = 0. Returns beta and its standard error (from the fit's
+    residuals: a slice's frequency is a few per cent uncertain, the gas changes 5-15 % over a window); both NaN
+    where the gas's own change over those slices is below ``min_span`` (of log sqrt(gamma p V)): too little to tell
+    the two apart."""
     y = np.log(np.where(f_Hz > 0, f_Hz, np.nan))
     with np.errstate(invalid="ignore", divide="ignore"):
         x = np.broadcast_to(0.5 * np.log(np.where(gamma_pV > 0, gamma_pV, np.nan)), y.shape)
@@ -175,4 +177,7 @@ def gas_following(f_Hz: np.ndarray, gamma_pV: np.ndarray, min_span: float):
     var = (dx * dx).sum(axis=-1)
     span = np.where(ok, x, -np.inf).max(axis=-1, initial=-np.inf) - np.where(ok, x, np.inf).min(axis=-1, initial=np.inf)
     beta = (dx * dy).sum(axis=-1) / np.where(var > 0, var, 1.0)
-    return np.where((n >= 3) & (span >= min_span) & (var > 0), beta, np.nan)
+    residual = np.where(ok, dy - beta[..., None] * dx, 0.0)
+    se = np.sqrt((residual * residual).sum(axis=-1) / np.maximum(n - 2, 1) / np.where(var > 0, var, np.inf))
+    judged = (n >= 3) & (span >= min_span) & (var > 0)
+    return np.where(judged, beta, np.nan), np.where(judged, se, np.nan)
