@@ -127,14 +127,17 @@ def main() -> int:
     parser.add_argument("--threshold", type=float, default=0.05, help="calibrated median |mass error| allowed")
     parser.add_argument("--acoustics", choices=("classic", "realistic"), default="classic",
                         help="the simulator's acoustics (and the engine list of that name)")
+    parser.add_argument("--list", default=None, help="the engine list of engine_lists.json (default: the acoustics')")
     parser.add_argument("--baseline", default=None, help="a label (the commit) of another checkout whose resotherm, "
                         "named by the environment variable RESOTHERM_BASELINE (kept out of the result: a path of this "
                         "machine), runs on the same recordings")
     parser.add_argument("--dev", action="store_true", help="development: other engine names and seeds (the table's "
                         "stay unseen), results not kept")
     args = parser.parse_args()
-    engines = json.loads(ENGINE_LISTS.read_text())[args.acoustics]
-    print(f"engines ({args.acoustics}, declared in {ENGINE_LISTS.name}): {', '.join(e[0] for e in engines)}", flush=True)
+    listed = args.list or args.acoustics
+    engines = json.loads(ENGINE_LISTS.read_text())[listed]
+    print(f"engines ({listed}, {args.acoustics} acoustics, declared in {ENGINE_LISTS.name}): "
+          f"{', '.join(e[0] for e in engines)}", flush=True)
     rows = []
     for name, *geo in engines:
         if args.only and name not in args.only:
@@ -195,7 +198,7 @@ def main() -> int:
             "per_engine_range": [min(c for _, c in pooled), max(c for _, c in pooled)] if pooled else None}
     print(f"calibrated 95 % mass band, pooled over {n_band} valid cycles of {len(pooled)} engines: "
           f"{100 * (band['pooled_coverage_95'] or float('nan')):.1f} % (per engine {band['per_engine_range']})")
-    write_result("engines" if args.acoustics == "classic" else f"engines-{args.acoustics}", {"acoustics": args.acoustics,
+    write_result("engines" if listed == "classic" else f"engines-{listed}", {"acoustics": args.acoustics, "list": listed,
                  "baseline": args.baseline, "threshold_calibrated_median_abs_error": args.threshold, "engines": rows,
                              "calibrated_band": band, "failed": failures})
     if failures:
