@@ -7,7 +7,8 @@ defaults (uncalibrated), then ``resotherm calibrate`` runs on the reference and 
 calibration. Per engine it reports:
 
 - tracked-mode share: fired cycles whose chosen line, read as its mode, is the chamber's (1,0) mode of the
-  truth (within 8 % of the simulator's (1,0) frequency at 115 deg aTDC);
+  truth (within 8 % of the simulator's synthesised (1,0) frequency at the centre of the cycle's window, from the
+  truth's f10 at 60-130 deg; at 115 deg for a chain that reports no window);
 - the uncalibrated median mass ratio (``mass_raw_kg`` over the truth, valid cycles) beside the one the
   engine's hidden bowl gives, (1.8412 / k_eff)^2 (the simulator's hidden k_eff, read here only to report);
 - the valid share, the reasons of the invalid cycles;
@@ -70,7 +71,9 @@ def run(*args: str, exe: list[str] = RESOTHERM) -> None:
 def engine_figures(d: Path, result: str) -> dict:
     """The figures of one run of the held-out recording against its truth."""
     c = pl.read_parquet(d / result / "held" / "cycles.parquet")
-    truth = pl.read_parquet(d / "held.truth.parquet").select("cylinder", "cycle", "mass_true_kg", "misfire", "f10_mid_Hz")
+    truth = pl.read_parquet(d / "held.truth.parquet")
+    angles = [(float(c[4:-6]), c) for c in truth.columns if c.startswith("f10_") and c.endswith("deg_Hz")]
+    truth = truth.select("cylinder", "cycle", "mass_true_kg", "misfire", "f10_mid_Hz", *(c for _, c in angles))
     j = c.join(truth, on=["cylinder", "cycle"], how="inner")
     fired = j.filter(~pl.col("misfire") & (pl.col("mass_true_kg") > 0))
     ratio = {"1,0": 1.0, "2,0": 3.0542 / 1.8412}
@@ -78,7 +81,16 @@ def engine_figures(d: Path, result: str) -> dict:
     if "family_ratio" in fired.columns:  # a (2,0) reading is the family's measured ratio above its (1,0)
         as10 = np.where(fired["mode"].to_numpy() == "2,0", fired["line_Hz"].to_numpy() / fired["family_ratio"].to_numpy(),
                         as10)
-    on_mode = np.abs(as10 / fired["f10_mid_Hz"].to_numpy() - 1.0) <= F10_TOLERANCE
+    # the true (1,0) where the chain read it: the simulator's synthesised (1,0) at the centre of the cycle's window
+    # (a chain that says no window, and where the truth has no such columns: at 115 deg)
+    f10_true = fired["f10_mid_Hz"].to_numpy()
+    if angles and "window_lo_deg" in fired.columns:
+        centre = 0.5 * (fired["window_lo_deg"].to_numpy() + fired["window_hi_deg"].to_numpy())
+        table = fired.select(*(c for _, c in angles)).to_numpy()
+        at = np.array([a for a, _ in angles])
+        f10_window = np.array([np.interp(x, at, row) for x, row in zip(centre, table)]) if fired.height else f10_true
+        f10_true = np.where(np.isfinite(centre), f10_window, f10_true)
+    on_mode = np.abs(as10 / f10_true - 1.0) <= F10_TOLERANCE
     tracked = on_mode
     used = fired["invalid_reason"].is_null().to_numpy()
     valid = fired.filter(pl.col("resonance_valid"))

@@ -274,7 +274,15 @@ def quality_section(summary: dict, recording: dict) -> str:
     if status == "drift":
         tc_text += escape(f" from {tc.get('onset_s', 0):.0f} s at {tc.get('rate_K_per_s', 0):.3f} K/s")
     problems = recording.get("problems") or []
-    rows = [("cycles", summary.get("cycles")), ("valid share", _num(summary.get("valid_share"), ".3f")),
+    family = summary.get("mode_family") or {}
+    window = family.get("window_deg") or [None, None]
+    family_text = (f"(1,0) k_eff {_num(family.get('k_eff_1_0'), '.3f')}, (2,0)/(1,0) {_num(family.get('ratio_2_0'), '.3f')}, "
+                   f"read with it {_num(family.get('confirm_share'), '.3f')} of cycles, window "
+                   f"{_num(window[0], '.0f')}-{_num(window[1], '.0f')} deg") if family else "-"
+    rows = [("cycles", summary.get("cycles")),
+            ("cycles used (own mass)", _num(summary.get("used_share"), ".3f")),
+            ("valid share (the resonance's verdict)", _num(summary.get("valid_share"), ".3f")),
+            ("mode family", family_text),
             ("outlier share", _num(summary.get("outlier_share"), ".3f")),
             ("why cycles were outliers", _counts_text(summary.get("invalid_reasons"))),
             ("chamber mode read", _counts_text(summary.get("modes"))), ("CAN gaps", summary.get("can_gaps")),

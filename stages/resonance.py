@@ -79,6 +79,8 @@ class ResonanceParams(Params):
                                        "analysis window is a spike (cycle_metrics' test, inside the window only)")
     notch_q: float = Field(12.0, gt=1.0, le=100.0, description="quality factor of those notches")
     notch_prominence: float = Field(4.0, ge=1.0, description="a line must stand this far above the band's mean level")
+    slice_prominence: float = Field(2.0, ge=1.0, description="a slice reads a line only where it stands this far (6 dB) "
+                                    "above that slice's median level in the band")
 
     @field_validator("window_deg", "reference_window_deg", "band_Hz", "k_b_range", "gas_temperature_range_K")
     @classmethod
@@ -346,6 +348,10 @@ def resonance(batch, engine: EngineGeometry, params: ResonanceParams) -> dict[st
         k = np.clip(np.round(np.nan_to_num(cand[:, c]) / np.where(step > 0, step, 1.0)).astype(int), 0, mean_full.shape[1] - 1)
         prominence[:, c] = np.where(np.isfinite(cand[:, c]), mean_full[rows, k] / np.maximum(floor, 1e-30), 0.0)
 
+    # per slice and candidate: the peak near the line, where it stands slice_prominence above the slice's own floor
+    # (the median level of the band in that slice): a line that drops out of a slice leaves noise there, not a reading
+    slice_floor = nanmedian_rows(np.where(searchable[:, :, None], spec, np.nan).transpose(0, 2, 1).reshape(n * S, -1)
+                                 ).reshape(n, S) if n and searchable.any() else np.full((n, S), np.nan)
     # per slice and candidate: the peak near the line
     theta_c = theta[np.flatnonzero(win)[0] + centres]
     f_slices = np.full((n, K, params.max_slices), np.nan)
@@ -366,7 +372,8 @@ def resonance(batch, engine: EngineGeometry, params: ResonanceParams) -> dict[st
         k = np.argmax(masked, axis=1)  # (n, S)
         peak = np.take_along_axis(masked, k[:, None, :], axis=1)[:, 0, :]
         f_sl = f_Hz[:, :1] + _refine(spec, k) * step[:, None]  # on the spectrum itself, not the searched part
-        f_slices[:, c, :S] = np.where((peak > 0.0) & np.isfinite(fc)[:, None], f_sl, np.nan)
+        standing = np.take_along_axis(spec, k[:, None, :], axis=1)[:, 0, :] >= params.slice_prominence * slice_floor
+        f_slices[:, c, :S] = np.where((peak > 0.0) & standing & np.isfinite(fc)[:, None], f_sl, np.nan)
         close = np.abs(f_Hz - np.nan_to_num(fc)[:, None]) <= np.maximum(0.5 * params.line_separation * np.nan_to_num(fc),
                                                                        step)[:, None]
         e_exp = np.where(close, mean_full**2, 0.0).sum(axis=1)

@@ -219,7 +219,8 @@ def trapped_mass(resonance: pl.DataFrame, cycles: pl.DataFrame, can: dict, info:
     for cyl in np.unique(cylinders):
         at = np.flatnonzero(cylinders == cyl)
         memory = state.setdefault(int(cyl), {})
-        k10, k20, share, win = _family(k_all[at], beta_all[at], excited[at], log_lo[at], log_hi[at], params, memory)
+        k10, k20, share, win = _family(k_all[at], beta_all[at], se_all[at], excited[at], log_lo[at], log_hi[at], params,
+                                       memory)
         family["k10"][at], family["k20"][at], family["share"][at], window[at] = k10, k20, share, win
 
     # every line read against the family, over the window's slices
@@ -323,16 +324,17 @@ def trapped_mass(resonance: pl.DataFrame, cycles: pl.DataFrame, can: dict, info:
     return {"mass": out}
 
 
-def _family(k_all, beta, excited, log_lo, log_hi, params: TrappedMassParams, memory: dict):
+def _family(k_all, beta, se, excited, log_lo, log_hi, params: TrappedMassParams, memory: dict):
     """One cylinder's cycles in time order: the pooled family ((1,0) and (2,0) k_eff, the share it explains) and the
     window (slices where the recent members keep the family's k_eff), each cycle's decided from the evidence of
     its own and the earlier cycles (``memory`` carries it across chunks)."""
     n, K, S = k_all.shape
     forget = 1.0 - 1.0 / params.family_cycles
     _, _, drift = modes.line_tracks(k_all, params.family_tolerance)
-    # a line weighs by how little its k_eff drifts and how closely its frequency follows the gas (beta near 1; a
-    # fixed line's is 0; where the gas changed too little to tell, the drift alone)
-    follows = np.exp(-np.square((np.nan_to_num(beta, nan=1.0) - 1.0) / (1.0 - params.min_gas_following)))
+    # a line weighs by how little its k_eff drifts and how closely its frequency follows the gas (beta near 1 within
+    # two standard errors; a fixed line's is 0; where the gas changed too little to tell, the drift alone)
+    off = np.maximum(np.abs(np.nan_to_num(beta, nan=1.0) - 1.0) - 2.0 * np.nan_to_num(se, nan=0.0), 0.0)
+    follows = np.exp(-np.square(off / (1.0 - params.min_gas_following)))
     weight = np.where(excited, np.exp(-np.square(np.nan_to_num(drift, nan=np.inf) / params.max_drift)) * follows, 0.0)
     weight = weight / np.maximum(np.isfinite(k_all).sum(axis=2), 1)  # each line counts once, however many slices found it
     seed = params.seed_cycles

@@ -67,6 +67,7 @@ NOISE_TABLE_SIZE = 1 << 22
 MAX_EXCITATION_BAR = 2.0  # saturation of the (1,0) amplitude at combustion onset
 ANTI_ALIAS_PASS = 0.8  # the indicating system's anti-aliasing filter passes up to this share of Nyquist
 TRUTH_MID_DEG = 115.0  # where the truth gives the (1,0) frequency (mid of the 90-140 deg window)
+TRUTH_ANGLES_DEG = (60.0, 80.0, 100.0, 115.0, 130.0)  # ... and the synthesised (1,0)'s frequency along the expansion
 ACOUSTICS = ("classic", "realistic")  # synthesize's acoustics, --acoustics
 # realistic acoustics
 DISTORTION_FROM_DEG = 40.0  # the early (1,0)'s deficit is full up to here, half of it at clean_from_deg
@@ -110,6 +111,7 @@ class TraceExtras:
     spikes: np.ndarray  # number of spike samples in the block
     offset_bar: np.ndarray  # charge-amplifier offset at the block start
     f10_mid_Hz: np.ndarray  # the true (1,0) frequency at TRUTH_MID_DEG, k_b sqrt(gamma R T) / (pi D)
+    f10_at_Hz: np.ndarray | None = None  # (B, TRUTH_ANGLES_DEG): the (1,0) as synthesised there (an early distortion in)
 
 
 def catmull_rom_matrix(grid_deg: np.ndarray, at_deg: np.ndarray) -> sparse.csr_matrix:
@@ -301,6 +303,8 @@ def synthesize(
     p_bar = cubic_resample((sol.p_Pa * 1e-5).astype(np.float32), sol.theta_deg, theta)
     f10_coarse = mode10_frequency_Hz(engine, sol)
     f10_mid = f10_coarse[:, int(np.argmin(np.abs(sol.theta_deg - TRUTH_MID_DEG)))]
+    f10_synth = f10_coarse * early_distortion(ra, sol.theta_deg)[None, :] if realistic and ra.early_deficit > 0.0 else f10_coarse
+    f10_at = np.stack([f10_synth[:, int(np.argmin(np.abs(sol.theta_deg - a)))] for a in TRUTH_ANGLES_DEG], axis=1)
 
     # --- chamber acoustics after combustion onset
     burning = np.isfinite(sol.soc_deg)
@@ -416,7 +420,7 @@ def synthesize(
     # a ring that has decayed below the sensor's own noise by the window cannot be measured, however it started
     poor = poor | (burning & (amp_window < h.sensor_noise_bar))
     extras = TraceExtras(excitation_bar=excitation, amplitude_window_bar=amp_window, poorly_excited=poor,
-                         spikes=n_spikes, offset_bar=offset_bar, f10_mid_Hz=f10_mid)
+                         spikes=n_spikes, offset_bar=offset_bar, f10_mid_Hz=f10_mid, f10_at_Hz=f10_at)
     return p_bar, extras
 
 

@@ -37,7 +37,7 @@ from .faults import BASELINE_SPIKE_RATE, FaultSet, parse_faults
 from .plant import friction_mep_bar, simulate_plant
 from .sensors import KELVIN, LAMBDA_WARMUP_S, displacement_torque_Nm, grid_index, grid_signals
 from .timeline import Blocks, block_timeline
-from .trace import ACOUSTICS, TraceLayout, synthesize
+from .trace import ACOUSTICS, TRUTH_ANGLES_DEG, TraceLayout, synthesize
 
 RESOLUTION_RANGE_DEG = (0.1, 0.5)  # what the cell's indicating system records
 
@@ -143,6 +143,7 @@ def _segment_physics(task: dict) -> dict:
             "mass_fuel_kg": sol.mass_fuel_kg, "lambda": sol.lambda_, "imep_Pa": sol.imep_Pa, "soc_deg": sol.soc_deg,
             "excitation_bar": extras.excitation_bar, "amplitude_window_bar": extras.amplitude_window_bar,
             "poorly_excited": extras.poorly_excited, "spikes": extras.spikes, "f10_mid_Hz": extras.f10_mid_Hz,
+            **{f"f10_{a:g}deg_Hz": extras.f10_at_Hz[:, i] for i, a in enumerate(TRUTH_ANGLES_DEG)},
         }
         for k, v in part.items():
             results.setdefault(k, []).append(v)
@@ -202,7 +203,7 @@ def _can_schedule(duration_s: float, rng: np.random.Generator, faults: FaultSet,
 TRUTH_FROM_PHYSICS = ("mass_true_kg", "t_evo_true_K", "r_evo_J_per_kg_K", "t_exh_cyl_true_K", "t_exh_massavg_true_K",
                       "mass_exhausted_kg", "mass_air_kg", "mass_egr_kg", "mass_residual_kg", "t_residual_true_K",
                       "mass_fuel_kg", "lambda", "soc_deg", "excitation_bar", "amplitude_window_bar", "poorly_excited", "spikes",
-                      "f10_mid_Hz")
+                      "f10_mid_Hz", *(f"f10_{a:g}deg_Hz" for a in TRUTH_ANGLES_DEG))
 SERIES_FROM_EXHAUST = ("t_turbine_true_K", "t_turbine_thermocouple_K", "mdot_exh_true_kg_s", "t_exp_true_K",
                        "t_wall2_true_K", "t_st_true_K", "t_housing_true_K")
 PRESSURE, CAN, AUTOMATION = 0, 1, 2  # message kinds, in this order at equal times

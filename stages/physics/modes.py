@@ -123,6 +123,10 @@ def decide_family(H: np.ndarray, log_k10_lo: np.ndarray, log_k10_hi: np.ndarray,
     idx = np.arange(B)
     lo, hi = np.clip(idx - half, 0, B), np.clip(idx + half + 1, 0, B)
     near = c[:, hi] - c[:, lo]  # evidence within the tolerance of each bin
+    # the partner's evidence within half the tolerance: a chamber mode's k_eff is sharp over a campaign, a fixed line's
+    # smears over 10-20 % as the load moves the gas temperature
+    q = max(1, half // 2)
+    narrow = c[:, np.clip(idx + q + 1, 0, B)] - c[:, np.clip(idx - q, 0, B)]
     r_lo = int(np.floor(np.log(ratio_range[0]) / LOG_K_STEP))
     r_hi = int(np.ceil(np.log(ratio_range[1]) / LOG_K_STEP))
     partner = np.zeros((n, B))
@@ -130,7 +134,7 @@ def decide_family(H: np.ndarray, log_k10_lo: np.ndarray, log_k10_hi: np.ndarray,
     for d in range(r_lo, r_hi + 1):  # a few tens of offsets, each vectorised over cycles and bins
         shifted = np.full((n, B), 0.0)
         if d < B:
-            shifted[:, : B - d] = near[:, d:]
+            shifted[:, : B - d] = narrow[:, d:]
         better = shifted > partner
         partner = np.where(better, shifted, partner)
         partner_at = np.where(better, idx[None, :] + d, partner_at)
