@@ -302,6 +302,8 @@ def trapped_mass(resonance: pl.DataFrame, cycles: pl.DataFrame, can: dict, info:
         pl.Series("line_k_eff", k_med[rows, c_show]),
         pl.Series("line_drift", drift[rows, c_show]),
         pl.Series("line_gas_following", beta[rows, c_show]),
+        pl.Series("line_gas_following_u", se[rows, c_show]),
+        pl.Series("line_agree_share", agree[rows, c_show]),
         pl.Series("lines_Hz", lines),
         pl.Series("lines_k_eff", k_med),
         pl.Series("lines_mode", _line_classes(lines, excited & (excitation >= params.fixed_line_ratio) & beta_near, excited, member,
