@@ -77,9 +77,9 @@ class TrappedMassParams(Params):
                                            "the bracket's pressure")
     calibrated_k_sigmas: float = Field(3.0, gt=0.0, le=10.0, description="k_b range of a calibrated run: this many "
                                        "standard uncertainties (at least 2 %)")
-    family_cycles: float = Field(60.0, ge=1.0, le=10000.0, description="memory of the pooled line evidence, cycles "
+    family_cycles: float = Field(250.0, ge=1.0, le=10000.0, description="memory of the pooled line evidence, cycles "
                                  "of the cylinder (forgetting factor 1 - 1 / family_cycles)")
-    family_tolerance: float = Field(0.06, gt=0.0, lt=0.3, description="a line is a member within this relative "
+    family_tolerance: float = Field(0.10, gt=0.0, lt=0.3, description="a line is a member within this relative "
                                     "distance of the family's k_eff")
     family_ratio_range: tuple[float, float] = Field((1.45, 1.72), description="(2,0)/(1,0) k_eff ratio of the "
                                                     "partner: a bowl lowers the flat chamber's 1.659 by 5-10 %")
