@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import matplotlib
@@ -188,7 +189,7 @@ def numbers(table: pl.DataFrame) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--work", type=Path, default=Path("/tmp/mf"), help="where the recording and the run go")
+    parser.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "resotherm-mode-family", help="where the recording and the run go")
     parser.add_argument("--out", type=Path, default=ROOT / "docs" / "img", help="where the PNGs go")
     parser.add_argument("--reuse", action="store_true", help="draw from an earlier run in --work")
     args = parser.parse_args()
