@@ -34,10 +34,10 @@ def geometry(bore_mm: float, evo_deg: float = 140.0) -> EngineGeometry:
                                          "evo_deg": f"{evo_deg}", "ivc_deg": "-150"})
 
 
-def trace(engine: EngineGeometry, res_deg: float, rpm: float, cycles: int, *, T_window_K=1100.0, fired=True,
-          mode_bar=1.0, mode20_bar=0.0, fixed=(), noise_band=None, k_true=K_TRUE, f_override_Hz=None, seed=0):
-    """(PressureBatch, true mass kg): pressure blocks of one cylinder, -360..360 deg, bar, with an offset."""
-    rng = np.random.default_rng(seed)
+def gas_law_cycle(engine: EngineGeometry, res_deg: float, rpm: float, T_window_K: float, fired: bool = True):
+    """One cycle from the gas law with a known mass: crank angle (deg), time (s) and step, gas temperature (K),
+    pressure (bar) and the trapped mass (kg); compression polytropic from IVC, a 10 deg burn, expansion at
+    ``T_window_K`` at 115 deg."""
     theta = -360.0 + res_deg * np.arange(int(round(720.0 / res_deg)))
     dt = res_deg / (6.0 * rpm)
     t = np.arange(theta.size) * dt
@@ -47,9 +47,16 @@ def trace(engine: EngineGeometry, res_deg: float, rpm: float, cycles: int, *, T_
     m = p_ivc * V_ivc / (R * T_ivc)
     T_comp = T_ivc * np.maximum(V_ivc / V, 1.0) ** 0.35
     T_exp = T_window_K * (engine.volume_m3(115.0) / V) ** 0.3
-    burn = np.clip((theta - 0.0) / 10.0, 0.0, 1.0) if fired else np.zeros(theta.size)
+    burn = np.clip(theta / 10.0, 0.0, 1.0) if fired else np.zeros(theta.size)
     T = np.where(theta < 0, T_comp, (1 - burn) * T_comp + burn * np.maximum(T_exp, T_comp))
-    p_bar = m * R * T / V * 1e-5
+    return theta, t, dt, T, m * R * T / V * 1e-5, m
+
+
+def trace(engine: EngineGeometry, res_deg: float, rpm: float, cycles: int, *, T_window_K=1100.0, fired=True,
+          mode_bar=1.0, mode20_bar=0.0, fixed=(), noise_band=None, k_true=K_TRUE, f_override_Hz=None, seed=0):
+    """(PressureBatch, true mass kg): pressure blocks of one cylinder, -360..360 deg, bar, with an offset."""
+    rng = np.random.default_rng(seed)
+    theta, t, dt, T, p_bar, m = gas_law_cycle(engine, res_deg, rpm, T_window_K, fired)
     p = np.repeat(p_bar[None, :], cycles, axis=0)
     if fired:
         c = np.sqrt(gas.gamma_from_lambda(T, 2.0) * R * T)

@@ -11,7 +11,7 @@ import numpy as np
 import polars as pl
 import pytest
 
-from test_any_engine import K_TRUE, R, chain, geometry
+from test_any_engine import K_TRUE, R, chain, gas_law_cycle, geometry
 
 from resotherm.ingest.recording import PressureBatch
 from resotherm.stages.physics import gas, modes
@@ -26,18 +26,8 @@ def trace(engine, res_deg, rpm, cycles, *, a10, a20=None, structural=None, T_win
     and of its (2,0) partner at RATIO_BOWL; ``structural``: (frequency Hz, amplitude bar) of a line combustion
     excites but that keeps its frequency. ``chamber_follows=False`` holds the (1,0) at its mid-window frequency."""
     rng = np.random.default_rng(seed)
-    theta = -360.0 + res_deg * np.arange(int(round(720.0 / res_deg)))
-    dt = res_deg / (6.0 * rpm)
-    t = np.arange(theta.size) * dt
-    V = engine.volume_m3(theta)
-    V_ivc = engine.volume_m3(engine.ivc_deg)
-    T_ivc, p_ivc = 340.0, 1.5e5
-    m = p_ivc * V_ivc / (R * T_ivc)
-    T_comp = T_ivc * np.maximum(V_ivc / V, 1.0) ** 0.35
-    T_exp = T_window_K * (engine.volume_m3(115.0) / V) ** 0.3
-    burn = np.clip(theta / 10.0, 0.0, 1.0)
-    T = np.where(theta < 0, T_comp, (1 - burn) * T_comp + burn * np.maximum(T_exp, T_comp))
-    p = np.repeat((m * R * T / V * 1e-5)[None, :], cycles, axis=0)
+    theta, t, dt, T, p_bar, m = gas_law_cycle(engine, res_deg, rpm, T_window_K)
+    p = np.repeat(p_bar[None, :], cycles, axis=0)
     c = np.sqrt(gas.gamma_from_lambda(T, 2.0) * R * T)
     f10 = k_true * c / (np.pi * engine.bore_m)
     if not chamber_follows:
