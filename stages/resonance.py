@@ -295,7 +295,7 @@ def layout(batch, engine: EngineGeometry, params: ResonanceParams):
     return band, cand_hi, win_deg, win, ref, slice_n, hop
 
 
-@stage("resonance", kind="cycle", params=ResonanceParams, inputs=("batch", "engine"), outputs=("resonance",), version="3")
+@stage("resonance", kind="cycle", params=ResonanceParams, inputs=("batch", "engine"), outputs=("resonance",), version="4")
 def resonance(batch, engine: EngineGeometry, params: ResonanceParams) -> dict[str, np.ndarray]:
     """Per cycle: the candidate lines (Hz), their amplitudes, excitation ratios, slopes and per-slice
     frequencies (Hz), the raw pressure (bar) and volume (m^3) at the slice centres, the quality index and
@@ -416,6 +416,9 @@ def resonance(batch, engine: EngineGeometry, params: ResonanceParams) -> dict[st
         "theta_slices_deg": np.broadcast_to(th, (n, th.size)).copy(),
         "quality": quality,
         "spikes_in_window": spike_count(p[:, win], params.spike_threshold_bar),
+        # samples the analysis or compression window lacks (NaN, inf): zero-filled for the filters, so the cycle
+        # cannot be read (trapped_mass: missing_samples)
+        "missing_in_window": (~np.isfinite(p[:, win])).sum(axis=1) + (~np.isfinite(p[:, ref])).sum(axis=1),
         "independent_share": np.full(n, min(1.0, hop / slice_n)),  # slices overlap: independent ones per slice
         "band_Hz": np.broadcast_to(np.array(band, dtype=float), (n, 2)).copy(),
         "window_deg": np.broadcast_to(np.array(win_deg, dtype=float), (n, 2)).copy(),

@@ -4,8 +4,9 @@ For each candidate line of ``resotherm.stages.resonance`` and each mode it may b
 slice's frequency gives the gas temperature through Draper, T = (pi D f / k_b)^2 / (gamma(T, lambda) R)
 (gamma iterated on T, Lapuerta), and the mass follows from the gas law with the pegged slice pressure and
 volume, m = p V / (R T): eq. 1, m = gamma p V k_b^2 / (f pi D)^2. A cycle's mass is the median over its
-slices (robust to the slices where another line or a spike won); its standard uncertainty is
-1.4826 MAD over the square root of the independent slices (overlapping slices are not independent),
+slices (robust to the slices where another line or a spike won); its standard uncertainty is the
+median's own, sqrt(pi/2) x 1.4826 MAD over the square root of the independent slices (overlapping slices are
+not independent; a median's efficiency is 2/pi),
 combined with the uncertainty of k_b itself (the mass scales with k_b^2).
 
 The compression stroke brackets the mass independently of the resonance: at the middle of the
@@ -28,7 +29,8 @@ A cycle is valid only if its line was excited (standing ``min_prominence`` above
 floor, and at least as strong in the expansion as at the mirrored compression angles), read with the family,
 and both its Draper temperature and its mass are possible: inside the admissible gas temperatures of the
 window and inside the bracket, given the k_b in use and its uncertainty (uncalibrated: the whole admissible
-range of k_b). ``resonance_reason`` says why not (``not_excited``, ``mode_unconfirmed``, ``not_gas_following``,
+range of k_b). ``resonance_reason`` says why not (``missing_samples``: the window holds NaN or infinite samples, which the
+filters would have read as zeros; ``not_excited``, ``mode_unconfirmed``, ``not_gas_following``,
 ``few_slices``, ``impossible_temperature``, ``outside_mass_bracket``).
 
 ``k_b`` defaults to the (1,0) root (scipy.special.jnp_zeros); a calibration (``resotherm calibrate``,
@@ -49,6 +51,7 @@ from .registry import Params, stage
 from .tables import INTAKE_TEMP_DEGC, INTAKE_TEMP_TC_DEGC, array_column, lambda_at, signal_at
 
 MODES = ("1,0", "2,0")  # the family's members a line is read as
+MEDIAN_SE_FACTOR = float(np.sqrt(np.pi / 2.0))  # standard error of a median over that of a mean, normal samples
 
 
 class TrappedMassParams(Params):
@@ -152,7 +155,7 @@ def _overlaps(value, lo_factor, hi_factor, lo, hi):
 
 
 @stage("trapped_mass", kind="rows", params=TrappedMassParams, inputs=("resonance", "cycles", "can", "info", "engine"),
-       outputs=("mass",), version="3")
+       outputs=("mass",), version="4")
 def trapped_mass(resonance: pl.DataFrame, cycles: pl.DataFrame, can: dict, info: dict, engine: EngineGeometry,
                  params: TrappedMassParams, state: dict | None = None) -> dict:
     """Per cycle: ``mass_raw_kg`` (eq. 1, median over the window's slices of the line read with the family), its
@@ -257,7 +260,9 @@ def trapped_mass(resonance: pl.DataFrame, cycles: pl.DataFrame, can: dict, info:
     m = np.where(np.isfinite(m) & (m > 0) & read[:, None], m, np.nan)
     m_pick = nanmedian_rows(m)
     t_pick = nanmedian_rows(np.where(np.isfinite(m), T, np.nan))
-    scatter = 1.4826 * nanmedian_rows(np.abs(m - m_pick[:, None]))
+    # the median's own standard error: sqrt(pi / 2) sigma / sqrt(n) for a normal scatter (its efficiency is 2 / pi),
+    # sigma from 1.4826 MAD; the independent slices give n below
+    scatter = MEDIAN_SE_FACTOR * 1.4826 * nanmedian_rows(np.abs(m - m_pick[:, None]))
     used = np.isfinite(m).sum(axis=1)
 
     # the k_b the check allows for, relative to the one in use: uncalibrated, the admissible range
@@ -269,12 +274,14 @@ def trapped_mass(resonance: pl.DataFrame, cycles: pl.DataFrame, can: dict, info:
         k_lo_rel, k_hi_rel = k_range[:, 0] / (BESSEL_10 * factor), k_range[:, 1] / (BESSEL_10 * factor)
     T_ok = _overlaps(t_pick, 1.0 / k_hi_rel**2, 1.0 / k_lo_rel**2, t_range[:, 0], t_range[:, 1])
     m_ok = _overlaps(m_pick, k_lo_rel**2, k_hi_rel**2, bracket_lo, bracket_hi)
-    valid = read & T_ok & m_ok
+    missing = table["missing_in_window"].fill_null(0).to_numpy() > 0 if "missing_in_window" in table.columns \
+        else np.zeros(n, dtype=bool)
+    valid = read & T_ok & m_ok & ~missing
     is_member = member.any(axis=2)
     reason = np.select(
-        [valid, ~excited.any(axis=1), ~np.isfinite(family["k10"]) | ~(excited & is_member).any(axis=1),
+        [valid, missing, ~excited.any(axis=1), ~np.isfinite(family["k10"]) | ~(excited & is_member).any(axis=1),
          ~(excited & is_member & enough).any(axis=1), ~read, ~T_ok, ~m_ok],
-        ["", "not_excited", "mode_unconfirmed", "few_slices", "not_gas_following", "impossible_temperature",
+        ["", "missing_samples", "not_excited", "mode_unconfirmed", "few_slices", "not_gas_following", "impossible_temperature",
          "outside_mass_bracket"], default="")
 
     independent = np.maximum(used * np.nan_to_num(table["independent_share"].to_numpy(), nan=1.0), 1.0)
@@ -319,6 +326,8 @@ def trapped_mass(resonance: pl.DataFrame, cycles: pl.DataFrame, can: dict, info:
         pl.Series("mass_bracket_hi_kg", bracket_hi),
         pl.Series("k_b", k_b),
         pl.Series("spikes_in_window", table["spikes_in_window"].fill_null(0).to_numpy()),
+        pl.Series("missing_in_window", table["missing_in_window"].fill_null(0).to_numpy()
+                  if "missing_in_window" in table.columns else np.zeros(n, dtype=np.int64)),
         pl.lit(calibrated).alias("calibrated"),
     )
     out = out.with_columns(pl.when(pl.col(c).is_infinite()).then(None).otherwise(pl.col(c)).alias(c)

@@ -129,3 +129,18 @@ def test_the_k_eff_of_a_chamber_mode_is_its_bessel_root_and_a_fixed_lines_drifts
     assert drift[0, 1] == pytest.approx(-0.5 * np.log(T[-1] / T[0]), rel=0.1)  # a least-squares slope, not the ends
     beta, se = modes.gas_following(np.stack([f_mode, np.full(12, f_mode[6])]), gamma * p * V, 0.01)
     assert beta == pytest.approx([1.0, 0.0], abs=1e-9) and se == pytest.approx([0.0, 0.0], abs=1e-6)
+
+
+def test_a_cycle_with_missing_samples_in_its_window_is_invalid_with_its_reason():
+    engine = geometry(86.0)
+    batch, _ = trace(engine, 0.2, 1800.0, 30, a10=0.6, a20=0.2)
+    samples = batch.samples.copy()
+    theta = batch.start_angle_deg + batch.resolution_deg * np.arange(samples.shape[1])
+    samples[5, np.argmin(np.abs(theta - 110.0))] = np.nan  # one lost sample inside the analysis window
+    samples[9, np.argmin(np.abs(theta - 300.0))] = np.nan  # one in the exhaust stroke, outside both windows
+    batch = PressureBatch(1, batch.start_angle_deg, batch.resolution_deg, batch.cycle, batch.log_time_ns,
+                          batch.duration_s, batch.pegged, samples)
+    out = chain(batch, engine)
+    assert out["resonance_reason"][5] == "missing_samples" and not out["resonance_valid"][5]
+    assert out["resonance_valid"][9]  # the resonance never read that sample
+    assert out["resonance_valid"].mean() >= 0.9
