@@ -246,3 +246,30 @@ def test_unknown_acoustics_is_refused(tmp_path):
     result = CliRunner().invoke(app, ["simulate", "--test", "free", "--duration-s", "1", "--acoustics", "loud",
                                       "--out", str(tmp_path / "x.mcap"), "--quiet"])
     assert result.exit_code != 0 and "acoustics" in result.output
+
+
+def test_the_simulators_can_packer_is_cantools_own_encoding_of_the_dbc():
+    """The simulator parses the DBC with cantools itself (not the reader's contract module) and its vectorised packer
+    gives cantools' encode_message bytes for the same physical values (rounded to the raw step as an ECU sends them)."""
+    import ast
+    import inspect
+
+    from resotherm.recordings.simulator import can
+
+    tree = ast.parse(inspect.getsource(can))
+    imported = {a.name for n in ast.walk(tree) if isinstance(n, (ast.Import, ast.ImportFrom)) for a in n.names}
+    imported |= {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
+    assert not any("contract" in m for m in imported if m), imported
+    db = can.dbc_database()
+    rng = np.random.default_rng(31)
+    n = 50
+    for message in db.messages:
+        values = {s.name: rng.uniform(s.minimum if s.minimum is not None else 0.0,
+                                      s.maximum if s.maximum is not None else 1.0, n) for s in message.signals}
+        raw = {k: np.rint((v - message.get_signal_by_name(k).offset) / message.get_signal_by_name(k).scale)
+               for k, v in values.items()}
+        phys = {k: r * message.get_signal_by_name(k).scale + message.get_signal_by_name(k).offset for k, r in raw.items()}
+        payload = can.encode(message.frame_id, phys, n)
+        for i in range(n):
+            expected = db.encode_message(message.frame_id, {k: float(v[i]) for k, v in phys.items()}, strict=False)
+            assert payload[i].tobytes() == expected, (message.name, i)

@@ -1,15 +1,29 @@
 """CAN frames of the test cell: sensor signals per DBC message, encoded vectorised.
 
 The encoder packs physical values into payload bytes from the DBC's signal metadata
-(start bit, length, sign, scale, offset), all frames of one id at once; the
-conformance tests check it against cantools' own ``decode_message``.
+(start bit, length, sign, scale, offset), all frames of one id at once, from the DBC as cantools parses it
+(not the reader's contract module); the tests check it against cantools' own ``encode_message`` and
+``decode_message``.
 """
 
 from __future__ import annotations
 
+import functools
+from importlib.resources import files
+
 import numpy as np
 
-from resotherm.ingest import contract
+DBC_FILE = ("contract", "testcell.dbc")  # the cell's DBC, in the package that ships the contract's files
+
+
+@functools.cache
+def dbc_database():
+    """The cell's DBC parsed by cantools itself, not through the reader's ``ingest.contract``: the judge and the judged
+    must not share the step from the file to the signals' scaling."""
+    import cantools
+
+    text = files("resotherm.ingest").joinpath(*DBC_FILE).read_text(encoding="ascii")
+    return cantools.database.load_string(text, database_format="dbc")
 
 
 def encode(frame_id: int, signals: dict[str, np.ndarray], n: int) -> np.ndarray:
@@ -19,7 +33,7 @@ def encode(frame_id: int, signals: dict[str, np.ndarray], n: int) -> np.ndarray:
     would; signals not given are sent as raw 0. Only little-endian (Intel) layouts, the
     only ones in the cell's DBC, are supported here.
     """
-    message = contract.dbc_database().get_message_by_frame_id(frame_id)
+    message = dbc_database().get_message_by_frame_id(frame_id)
     acc = np.zeros(n, dtype=np.uint64)
     for sig in message.signals:
         if sig.byte_order != "little_endian":

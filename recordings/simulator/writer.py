@@ -478,7 +478,7 @@ class _Recording:
             gi = grid_index(t_frames, self.plant.t_s.size)
             li = np.clip(gi - i0, 0, max(i1 - i0 - 1, 0))
             values = {}
-            for sig in contract.dbc_database().get_message_by_frame_id(fid).signals:
+            for sig in can.dbc_database().get_message_by_frame_id(fid).signals:
                 if sig.name == "AliveCounter":
                     values[sig.name] = self.schedule.counters[fid][a:z]
                 else:
