@@ -54,15 +54,15 @@ def _forward_fill_index(ok: np.ndarray) -> np.ndarray:
 
 def running_reference(values: np.ndarray, valid: np.ndarray, history: np.ndarray | None, size: int):
     """Median of the previous ``size`` valid values at each position (an invalid position repeats the last valid
-    value into the window), continuing ``history`` (the window so far; None at the start, where the first value
-    fills it). Returns (reference, the window to continue with)."""
+    value into the window), continuing ``history`` (the window so far; None at the start, where the first valid value
+    fills it: a window of zeros made the first valid cycles jumps). NaN, and the history still None, while nothing has
+    been valid. Returns (reference, the window to continue with)."""
     last = _forward_fill_index(valid)
-    filled = np.where(last >= 0, values[np.clip(last, 0, None)], np.nan)
-    if history is not None:
-        filled = np.where(last >= 0, filled, history[-1])
-    filled = np.nan_to_num(filled)
-    if history is None:
-        history = np.full(size, filled[0] if filled.size else 0.0)
+    if history is None:  # nothing valid yet: the window starts from the first valid value, never from zeros
+        if not valid.any():
+            return np.full(values.size, np.nan), None
+        history = np.full(size, np.nan_to_num(values[int(np.argmax(valid))]))
+    filled = np.nan_to_num(np.where(last >= 0, values[np.clip(last, 0, None)], history[-1]))
     series = np.concatenate([history, filled])
     reference = np.median(sliding_window_view(series, size)[:-1], axis=1) if filled.size else np.zeros(0)
     return reference, series[-size:]
@@ -122,7 +122,7 @@ def _ratio(m, m_raw):
 
 
 @stage("filtered_mass", kind="rows", params=FilteredMassParams, inputs=("mass", "cycles", "can", "engine"),
-       outputs=("mass",), version="4")
+       outputs=("mass",), version="5")
 def filtered_mass(mass: pl.DataFrame, cycles: pl.DataFrame, can: dict, engine: EngineGeometry,
                   params: FilteredMassParams, state: dict | None = None) -> dict:
     """Per cycle: ``outlier``, ``invalid_reason`` (the resonance's reason, else ``spike``, ``jump`` or

@@ -181,3 +181,20 @@ def test_a_row_reduction_gives_nan_for_empty_rows_without_touching_the_warning_f
     np.testing.assert_array_equal(median[[0, 2]], np.nanmedian(x[[0, 2]], axis=1))
     np.testing.assert_array_equal(mean[[0, 2]], np.nanmean(x[[0, 2]], axis=1))
     assert np.isnan(median[1]) and np.isnan(mean[1])
+
+
+def test_the_running_median_starts_from_the_first_valid_mass_not_from_zeros():
+    from resotherm.stages.filtered_mass import running_reference
+
+    m = np.array([np.nan, 5.0, np.nan, 1.00, 1.02, 0.98, 1.01, 0.99, 1.03])
+    valid = np.array([False, False, False, True, True, True, True, True, True])
+    ref, history = running_reference(m, valid, None, 9)
+    np.testing.assert_allclose(ref[:3], np.full(3, 1.0))  # before it, the first valid mass too (those cycles are invalid)
+    np.testing.assert_allclose(ref[3:], np.full(6, 1.0))  # the window holds the first valid mass, so no jump at once
+    assert np.abs(m[3:] / ref[3:] - 1.0).max() < 0.031
+    # in chunks, a chunk with nothing valid leaves the window unset: the same numbers from the first valid cycle on
+    head, h1 = running_reference(m[:3], valid[:3], None, 9)
+    assert h1 is None and np.isnan(head).all()
+    tail, h2 = running_reference(m[3:], valid[3:], h1, 9)
+    np.testing.assert_array_equal(tail, ref[3:])
+    np.testing.assert_array_equal(h2, history)
