@@ -26,7 +26,7 @@ k_eff there (a line that does not follow the gas is not the mode). A cycle with 
 member is ``mode_unconfirmed``, never read as another mode.
 
 A cycle is valid only if its line was excited (standing ``min_prominence`` above the window's own spectral
-floor, and at least as strong in the expansion as at the mirrored compression angles), read with the family,
+floor, with ``min_excitation_ratio`` (1.5) times the energy at the mirrored compression angles), read with the family,
 and both its Draper temperature and its mass are possible: inside the admissible gas temperatures of the
 window and inside the bracket, given the k_b in use and its uncertainty (uncalibrated: the whole admissible
 range of k_b). ``resonance_reason`` says why not (``missing_samples``: the window holds NaN or infinite samples, which the
@@ -48,7 +48,7 @@ from .physics.geometry import EngineGeometry
 from .physics.resonance import BESSEL_10
 from .physics.robust import nanmedian_rows
 from .registry import Params, stage
-from .tables import INTAKE_TEMP_DEGC, INTAKE_TEMP_TC_DEGC, array_column, lambda_at, signal_at
+from .tables import INTAKE_TEMP_DEGC, INTAKE_TEMP_TC_DEGC, array_column, by_row, lambda_at, signal_at
 
 MODES = ("1,0", "2,0")  # the family's members a line is read as
 MEDIAN_SE_FACTOR = float(np.sqrt(np.pi / 2.0))  # standard error of a median over that of a mean, normal samples
@@ -202,7 +202,6 @@ def trapped_mass(resonance: pl.DataFrame, cycles: pl.DataFrame, can: dict, info:
         T_gas = p_Pa * V / (centre[:, None] * params.R_J_per_kg_K)
     gamma = gas.gamma_from_lambda(np.clip(np.nan_to_num(T_gas, nan=1000.0), 250.0, 4000.0), lam[:, None])
     k_all = modes.k_eff(f_all, p_Pa[:, None, :], V[:, None, :], centre[:, None, None], gamma[:, None, :], engine.bore_m)
-    k_all = np.where(np.isfinite(k_all) & (T_gas[:, None, :] > 0), k_all, np.nan)
     excited = ((excitation >= params.min_excitation_ratio) & (prominence >= params.min_prominence)
                & np.isfinite(lines) & np.isfinite(centre)[:, None])
 
@@ -274,8 +273,7 @@ def trapped_mass(resonance: pl.DataFrame, cycles: pl.DataFrame, can: dict, info:
         k_lo_rel, k_hi_rel = k_range[:, 0] / (BESSEL_10 * factor), k_range[:, 1] / (BESSEL_10 * factor)
     T_ok = _overlaps(t_pick, 1.0 / k_hi_rel**2, 1.0 / k_lo_rel**2, t_range[:, 0], t_range[:, 1])
     m_ok = _overlaps(m_pick, k_lo_rel**2, k_hi_rel**2, bracket_lo, bracket_hi)
-    missing = table["missing_in_window"].fill_null(0).to_numpy() > 0 if "missing_in_window" in table.columns \
-        else np.zeros(n, dtype=bool)
+    missing = table["missing_in_window"].fill_null(0).to_numpy() > 0
     valid = read & T_ok & m_ok & ~missing
     is_member = member.any(axis=2)
     reason = np.select(
@@ -294,6 +292,7 @@ def trapped_mass(resonance: pl.DataFrame, cycles: pl.DataFrame, can: dict, info:
     c_show = np.where(read, c_pick, np.argmin(np.where(np.isfinite(off), off, np.inf), axis=1))
     f_show = np.where(window, f_all[rows, c_show, :], np.nan)
     th_win = np.where(window, theta, np.nan)
+    window_deg = (by_row(np.nanmin, th_win), by_row(np.nanmax, th_win))  # NaN: a cycle without slices has no window
     out = table.select("cylinder", "cycle", "t_s", "quality").with_columns(
         pl.Series("mass_raw_kg", m_pick),
         pl.Series("mass_raw_u_kg", u_mass),
@@ -319,19 +318,16 @@ def trapped_mass(resonance: pl.DataFrame, cycles: pl.DataFrame, can: dict, info:
         pl.Series("family_k_eff", family["k10"]),
         pl.Series("family_ratio", ratio),
         pl.Series("family_share", family["share"]),
-        pl.Series("window_lo_deg", np.nanmin(np.where(window, th_win, np.inf), axis=1, initial=np.inf)).fill_nan(None),
-        pl.Series("window_hi_deg", np.nanmax(np.where(window, th_win, -np.inf), axis=1, initial=-np.inf)).fill_nan(None),
+        pl.Series("window_lo_deg", window_deg[0]).fill_nan(None),
+        pl.Series("window_hi_deg", window_deg[1]).fill_nan(None),
         pl.Series("fixed_lines_Hz", array_column(table["notched_Hz"]).reshape(n, -1)),  # in every stroke: notched
         pl.Series("mass_bracket_lo_kg", bracket_lo),
         pl.Series("mass_bracket_hi_kg", bracket_hi),
         pl.Series("k_b", k_b),
         pl.Series("spikes_in_window", table["spikes_in_window"].fill_null(0).to_numpy()),
-        pl.Series("missing_in_window", table["missing_in_window"].fill_null(0).to_numpy()
-                  if "missing_in_window" in table.columns else np.zeros(n, dtype=np.int64)),
+        pl.Series("missing_in_window", table["missing_in_window"].fill_null(0).to_numpy()),
         pl.lit(calibrated).alias("calibrated"),
     )
-    out = out.with_columns(pl.when(pl.col(c).is_infinite()).then(None).otherwise(pl.col(c)).alias(c)
-                           for c in ("window_lo_deg", "window_hi_deg"))
     return {"mass": out}
 
 

@@ -61,8 +61,7 @@ def line_tracks(k: np.ndarray, tolerance: float):
     ds = (s[None, :] - sm[:, None]) * w
     num = (ds * (np.where(found, logk, 0.0) - ym[:, None])).sum(axis=1)
     den = (ds * ds).sum(axis=1)
-    span = np.where(found, s, np.nan)
-    width = np.nanmax(np.where(found, span, -np.inf), axis=1, initial=-np.inf) - np.nanmin(np.where(found, span, np.inf), axis=1, initial=np.inf)
+    width = np.where(found, s, -np.inf).max(axis=1, initial=-np.inf) - np.where(found, s, np.inf).min(axis=1, initial=np.inf)
     drift = np.where((n >= 3) & (den > 0), num / np.where(den > 0, den, 1.0) * np.maximum(width, 0.0), np.nan)
     return med.reshape(shape[:-1]), share.reshape(shape[:-1]), drift.reshape(shape[:-1])
 
