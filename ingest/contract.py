@@ -1,4 +1,4 @@
-"""The test-cell recording contract (version 1.1), as files shipped with the project.
+"""The test-cell recording contract (version 1.2), as files shipped with the project.
 
 The contract belongs to the test cell (`../shared/recording-format/` in the
 steering repository); copies live in ``ingest/contract/`` so that nothing is
@@ -50,6 +50,10 @@ ENGINE_METADATA_KEYS = (
     "evo_deg",
     "ivc_deg",
 )
+# Contract 1.2: the optional metadata record ``probes``, the cell's probe sheet (nominal values), per location
+PROBE_LOCATIONS = ("turbine_inlet_", "runner_")
+PROBE_NUMBERS = ("sheath_mm", "immersion_mm", "pipe_id_mm", "boss_length_mm")  # lengths, mm, positive
+PROBE_CHOICES = {"junction": ("exposed", "grounded", "insulated"), "sheath_material": ("inconel600", "ss316", "ss310")}
 TEST_TYPES = ("steady", "steps", "wltp", "free")
 EGR_MODES = ("closed", "nominal")
 POINT_KINDS = ("nominal", "SOI", "EGR", "p_int", "p_rail")
@@ -71,6 +75,40 @@ CAN_PERIOD_S = {
 # Ids sent only by cells that have the equipment (contract 1.1: 0x304 TC_AirFuel, the laboratory air-flow and
 # fuel-mass meters); every other id is sent by every cell that records CAN.
 OPTIONAL_CAN_IDS = (0x304,)
+
+
+def probe_sheet(metadata: dict[str, dict[str, str]]) -> tuple[dict[str, float | str] | None, list[str]]:
+    """The probe sheet (contract 1.2, metadata ``probes``) parsed: lengths as floats in mm, the junction and the
+    sheath material as their names, every key optional; and what was wrong with it, one message per key
+    ignored (a value that is not a positive number or not one of the contract's names, a key the contract does
+    not define). (None, []) for a recording without the record (contract 1.1, or a cell with no sheet)."""
+    record = metadata.get("probes")
+    if record is None:
+        return None, []
+    sheet: dict[str, float | str] = {}
+    problems = []
+    for key, raw in record.items():
+        prefix = next((p for p in PROBE_LOCATIONS if key.startswith(p)), None)
+        field = key[len(prefix):] if prefix else None
+        value = str(raw).strip()
+        if field in PROBE_NUMBERS:
+            try:
+                number = float(value)
+            except ValueError:
+                number = float("nan")
+            if not (number > 0.0 and number < 1e4):
+                problems.append(f"metadata probes: {key}={raw!r} is not a positive length in mm: ignored")
+                continue
+            sheet[key] = number
+        elif field in PROBE_CHOICES:
+            if value.lower() not in PROBE_CHOICES[field]:
+                problems.append(f"metadata probes: {key}={raw!r} is not one of {', '.join(PROBE_CHOICES[field])}: ignored")
+                continue
+            sheet[key] = value.lower()
+        else:
+            problems.append(f"metadata probes: {key!r} is not a key of contract 1.2 (prefix {' or '.join(PROBE_LOCATIONS)} "
+                            f"before {', '.join(PROBE_NUMBERS + tuple(PROBE_CHOICES))}): ignored")
+    return sheet, problems
 
 
 def contract_dir() -> Path:

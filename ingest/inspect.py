@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from datetime import datetime, timezone
 
+from .contract import probe_sheet
 from .recording import Recording
 
 
@@ -64,6 +65,7 @@ def inspect_recording(path, dbc=None) -> dict:
         "channels": channels,
         "time_span": span,
         "metadata": rec.metadata,
+        "probe_sheet": probe_sheet_summary(rec.metadata),
         "attachments": [{"name": a.name, "media_type": a.media_type, "bytes": len(a.data)} for a in rec.attachments],
         "pressure": {"blocks_per_cylinder": {str(c): n for c, n in sorted(per_cylinder.items())},
                      "layouts": [{"n_samples": n, "start_angle_deg": s, "resolution_deg": r} for n, s, r in sorted(layouts)],
@@ -73,6 +75,12 @@ def inspect_recording(path, dbc=None) -> dict:
         "quality": {k: v for k, v in rec.quality.items() if k != "can"},
         "problems": [p.as_dict() for p in rec.problems],
     }
+
+
+def probe_sheet_summary(metadata: dict) -> dict:
+    """The probe sheet (contract 1.2) as read: its parsed keys and what was ignored, or that there is none."""
+    sheet, problems = probe_sheet(metadata)
+    return {"present": sheet is not None, "parsed": sheet, "ignored": problems}
 
 
 def format_report(info: dict) -> str:
@@ -89,6 +97,13 @@ def format_report(info: dict) -> str:
     for name, values in info["metadata"].items():
         lines.append(f"metadata {name}: " + (", ".join(f"{k}={_plain(v)}" for k, v in values.items())
                                               if isinstance(values, dict) else _plain(values)))
+    probes = info.get("probe_sheet") or {}
+    if not probes.get("present"):
+        lines.append("probe sheet: none (contract 1.2 metadata probes absent): the probe installation is unknown, "
+                     "a run assumes it (wider band)")
+    else:
+        lines.append("probe sheet: " + (", ".join(f"{k}={_plain(v)}" for k, v in probes["parsed"].items()) or "no usable key"))
+        lines += [f"  ignored: {msg}" for msg in probes["ignored"]]
     for att in info["attachments"]:
         lines.append(f"attachment {att['name']} ({att['media_type']}, {att['bytes']} bytes)")
     p = info["pressure"]
