@@ -168,6 +168,18 @@ def test_engine_metadata_has_exactly_contract_keys_and_cell_values(rec):
     assert float(meta["ivc_deg"]) < 0.0 < float(meta["evo_deg"])  # IVC before, EVO after firing TDC
 
 
+def test_probe_sheet_when_written_follows_contract_1_2(rec):
+    """The optional ``probes`` record: every key the contract's, every value parseable without a problem."""
+    from resotherm.ingest.contract import probe_sheet
+
+    sheet, problems = probe_sheet(rec.metadata)
+    assert problems == []
+    if sheet is not None:
+        assert all(isinstance(v, str) for v in rec.metadata["probes"].values())
+        assert set(sheet) <= {f"{loc}{k}" for loc in ("turbine_inlet_", "runner_")
+                              for k in ("sheath_mm", "immersion_mm", "junction", "sheath_material", "pipe_id_mm", "boss_length_mm")}
+
+
 # ---------------------------------------------------------------- DBC attachment
 def test_dbc_attached_as_testcell_dbc_with_x_dbc_media_type(rec):
     dbcs = [a for a in rec.attachments if a.name == "testcell.dbc"]
@@ -371,4 +383,4 @@ def test_pressure_only_file_still_has_pressure_blocks(files):
     assert len(blocks) > 150
     assert {b.cylinder for b in blocks} == {1, 2, 3, 4}
     assert all(len(b.samples) == 4 * SAMPLES_PER_BLOCK for b in blocks)
-    assert set(po.metadata) == {"test", "engine"}
+    assert {"test", "engine"} <= set(po.metadata) <= {"test", "engine", "probes"}  # probes: optional since 1.2

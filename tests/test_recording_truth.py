@@ -70,8 +70,10 @@ def test_truth_tables_have_the_promised_columns(recording):
     mid = series.filter((pl.col("t_s") > 2.0) & (pl.col("t_s") < 5.0))
     per_cycle = truth["mass_exhausted_kg"].mean()
     assert mid["mdot_exh_true_kg_s"].mean() == pytest.approx(4 * per_cycle * 2000.0 / 120.0, rel=0.02)
-    # the thermocouple lags the gas; at a constant point both settle close to each other
-    assert mid["t_turbine_thermocouple_K"].mean() == pytest.approx(mid["t_turbine_true_K"].mean(), rel=0.03)
+    # the thermocouple lags the gas and, settled at a constant point, reads below it: its sheath conducts to a boss
+    # that the cell cools and radiates to a wall cooler than the gas (a few per cent for the cell's 3 mm probe)
+    gas, tc = mid["t_turbine_true_K"].mean(), mid["t_turbine_thermocouple_K"].mean()
+    assert 0.0 < gas - tc < 0.08 * gas
 
 
 def test_truth_cycles_count_from_zero_when_recording_starts_late(tmp_path):

@@ -26,9 +26,11 @@ from resotherm.recordings.simulator.trace import (
 )
 from resotherm.recordings.simulator.writer import SimulationOptions, simulate, truth_paths
 
-# sha256 of this recording's MCAP, computed on the simulator before --acoustics came (commit efa9120)
+# sha256 of this recording's MCAP: the classic acoustics stay what they were before --acoustics came (efa9120). Issue 32
+# changed the simulator's exhaust (the probe installation and its sheet, Woschni's gas-exchange constant after EVO), not
+# its acoustics; the hash is this one since (before it: 3becce38e155...)
 CLASSIC_ARGS = dict(test="free", duration_s=2.0, engine="acoustic-probe", seed=3)
-CLASSIC_SHA256 = "3becce38e1559f33b0529e74ca0b57b948a6362a6289348601ac7fc3dccb79eb"
+CLASSIC_SHA256 = "807b916e04fc6e7103ae239f64db8efbf1d663b8c6f8016cec62803846c34bbb"
 SPEED = 2000.0
 DT = 0.1 / (6.0 * SPEED)  # s per sample at 0.1 deg
 

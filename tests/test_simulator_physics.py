@@ -390,9 +390,10 @@ def test_cold_exhaust_heats_from_the_cell_over_minutes():
 def test_thermocouple_time_constant_comes_from_a_cross_flow_nusselt():
     """2-5 s at mid flow (the paper's 3.1 s), faster at high flow (tau ~ Re^-0.5), and temperature-dependent."""
     lay = layout(ENGINE)
-    d = ENGINE.hidden.tc_diameter_mm * 1e-3
+    d = ENGINE.hidden.probe.diameter_mm * 1e-3
     mid = float(thermocouple_tau_s(0.06 * ENGINE.geometry.size, lay.D_m, 850.0, d))
-    assert 2.0 < mid < 5.5
+    # the paper's 3.1 s is a 1.8-2.6 mm sheath's: tau = rho c d / (4 h) with h ~ d^(m - 1), so tau ~ d^(2 - m), m 0.5-0.6
+    assert 2.0 * (d / 2.2e-3) ** 1.4 < mid < 5.5 * (d / 2.2e-3) ** 1.5
     fast = float(thermocouple_tau_s(0.24 * ENGINE.geometry.size, lay.D_m, 850.0, d))
     assert 0.4 < fast / mid < 0.65  # 4x the flow: tau / 4^0.5 within the Reynolds exponent's range 0.3-0.6
     assert thermocouple_tau_s(0.06, lay.D_m, 650.0, d) != pytest.approx(mid, rel=0.01)
@@ -401,7 +402,7 @@ def test_thermocouple_time_constant_comes_from_a_cross_flow_nusselt():
     step, _ = run_exhaust(ENGINE, 30.0, mass_kg=0.8e-3, T_K=900.0, state=state)
     tc, gas_T = step["t_turbine_thermocouple_K"], step["t_turbine_true_K"]
     i63 = int(np.argmax(tc - tc[0] > 0.63 * (tc[-1] - tc[0])))
-    tau_here = float(thermocouple_tau_s(4 * 0.8e-3 * 2000 / 120, lay.D_m, gas_T[-1], d))
+    tau_here = float(thermocouple_tau_s(4 * 0.8e-3 * 2000 / 120, lay.D_m, gas_T[-1], d)) * ENGINE.hidden.probe.capacity_factor
     assert 0.5 * tau_here < i63 * programme.DT_S < 1.5 * tau_here
 
 

@@ -1,14 +1,14 @@
-# resotherm calibration 176668799185b921
-calibration_version: 1
-created_at: '2026-12-17T09:04:33+00:00'
+# resotherm calibration 331d946356d3d956
+calibration_version: 2
+created_at: '2026-12-24T23:51:33+00:00'
 tool_version: 0.1.0
 engine_ids:
 - cell-A
 stage_params:
   trapped_mass:
-    k_b_factor: 1.263563
-    k_b_factor_u: 0.002731
-    k_b_point_u: 0.00146
+    k_b_factor: 1.262601
+    k_b_factor_u: 0.002857
+    k_b_point_u: 0.002226
   summary:
     calibration_reference: lab
   thermal_model:
@@ -27,55 +27,137 @@ stage_params:
     - 20.0
     - 25.0
     k_w1_map_W_per_K: &id001
-    - - 76.5532
-      - 121.2283
-      - 539.2447
-      - 35.1988
-      - 12.9274
-      - 5.8637
-    - - 442.766
-      - 60.1819
-      - 36.7005
-      - 7.6575
-      - 19.17
-      - 13.9438
-    - - 216.7266
-      - 97.9097
-      - 44.3655
-      - 54.5415
-      - 16.8226
-      - 26.8316
-    - - 12.4385
-      - 224.3124
-      - 31.5618
-      - 21.0148
-      - 52.567
-      - 64.4251
-    - - 7.5048
-      - 68.4414
-      - 50.8052
-      - 64.4318
-      - 80.3368
-      - 112.2646
-    - - 4.278
-      - 16.4548
-      - 67.4321
-      - 138.2396
-      - 164.2397
-      - 195.3458
-    k_w2_W_per_K: 98.31983
-    k_wg: 0.1238975
-    k_amb_per_s: 5.96162e-05
-    sensor_tau_s: 3.4299
-    sensor_flow_exponent: 0.8249
+    - - 5.2321
+      - 128.2579
+      - 23.2277
+      - 11.6715
+      - 2.3948
+      - 1.0
+    - - 182.0382
+      - 125.6215
+      - 144.6943
+      - 167.9692
+      - 8.9157
+      - 5.7502
+    - - 144.8218
+      - 68.2355
+      - 177.025
+      - 73.5897
+      - 336.7497
+      - 66.5969
+    - - 31.6057
+      - 168.1487
+      - 146.291
+      - 158.8673
+      - 81.3483
+      - 257.4403
+    - - 13.0418
+      - 42.0081
+      - 50.9366
+      - 56.8464
+      - 383.472
+      - 1273.4735
+    - - 4.5428
+      - 8.522
+      - 18.8671
+      - 71.458
+      - 629.8479
+      - 4999.9998
+    k_w2_W_per_K: 102.77395
+    k_wg: 3.732222
+    k_amb_per_s: 0.1
     map_speed_range_rpm: &id002
     - 999.9
     - 2800.0
     map_load_range_bar: &id003
     - -0.402
-    - 16.43
-    model_u_K: 1.5
+    - 16.434
+    model_u_K: 0.611
+    probe_model: physical
     calibrated: true
+    probe:
+      sheath_m: 0.0045
+      immersion_m: 0.036
+      pipe_id_m: 0.0518866
+      emissivity: 0.72
+      h_scale: 1.15
+      capacity_factor: 0.579112
+      root_link: 0.289706
+      wall_loss_scale: 1.0
+      sheath_k_W_per_m_K: 12.0
+    probe_cov:
+    - - 0.0009
+      - 0.0
+      - 0.0
+      - 0.0
+      - 0.0
+      - 0.0
+      - 0.0
+      - 0.0
+    - - 0.0
+      - 0.025625
+      - 0.0
+      - 0.0
+      - 0.0
+      - 0.0
+      - 0.0
+      - 0.0
+    - - 0.0
+      - 0.0
+      - 0.1225
+      - 0.0
+      - 0.0
+      - 0.0
+      - 0.0
+      - 0.0
+    - - 0.0
+      - 0.0
+      - 0.0
+      - 0.0081
+      - 0.0
+      - 0.0
+      - 0.0
+      - 0.0
+    - - 0.0
+      - 0.0
+      - 0.0
+      - 0.0
+      - 0.0625
+      - 0.0
+      - 0.0
+      - 0.0
+    - - 0.0
+      - 0.0
+      - 0.0
+      - 0.0
+      - 0.0
+      - 0.00210336
+      - 0.0
+      - 0.0
+    - - 0.0
+      - 0.0
+      - 0.0
+      - 0.0
+      - 0.0
+      - 0.0
+      - 0.0379678
+      - 0.0
+    - - 0.0
+      - 0.0
+      - 0.0
+      - 0.0
+      - 0.0
+      - 0.0
+      - 0.0
+      - 0.49
+    probe_sheet: &id004
+      turbine_inlet_sheath_mm: 4.5
+      turbine_inlet_immersion_mm: 36.0
+      turbine_inlet_junction: exposed
+      turbine_inlet_sheath_material: ss310
+      turbine_inlet_boss_length_mm: 35.0
+      runner_sheath_mm: 1.0
+      runner_junction: grounded
   lut_baseline:
     speed_nodes_rpm:
     - 1000.0
@@ -92,67 +174,67 @@ stage_params:
     - 16.0
     - 20.0
     - 24.0
-    delta_T_K: &id004
-    - - 176.11
-      - 176.11
-      - 176.11
-      - 176.11
-      - 176.11
-      - 176.11
-      - 176.11
-    - - 176.11
-      - 176.11
-      - 176.11
-      - 176.11
-      - 176.11
-      - 176.11
-      - 176.11
-    - - 176.11
-      - 176.11
-      - 176.11
-      - 176.11
-      - 176.11
-      - 176.11
-      - 176.11
-    - - 176.11
-      - 176.11
-      - 176.11
-      - 176.11
-      - 176.11
-      - 176.11
-      - 176.11
-    - - 176.11
-      - 176.11
-      - 176.11
-      - 176.11
-      - 176.11
-      - 176.11
-      - 176.11
-    - - 176.11
-      - 176.11
-      - 176.11
-      - 176.11
-      - 176.11
-      - 176.11
-      - 176.11
+    delta_T_K: &id005
+    - - 171.465
+      - 171.465
+      - 171.465
+      - 171.465
+      - 171.465
+      - 171.465
+      - 171.465
+    - - 171.465
+      - 171.465
+      - 171.465
+      - 171.465
+      - 171.465
+      - 171.465
+      - 171.465
+    - - 171.465
+      - 171.465
+      - 171.465
+      - 171.465
+      - 171.465
+      - 171.465
+      - 171.465
+    - - 171.465
+      - 171.465
+      - 171.465
+      - 171.465
+      - 171.465
+      - 171.465
+      - 171.465
+    - - 171.465
+      - 171.465
+      - 171.465
+      - 171.465
+      - 171.465
+      - 171.465
+      - 171.465
+    - - 171.465
+      - 171.465
+      - 171.465
+      - 171.465
+      - 171.465
+      - 171.465
+      - 171.465
 resonance:
   k_b_factor:
-    value: 1.263562773207992
+    value: 1.262600568656355
     unit: '-'
     meaning: k_b = factor * 1.8412 (the (1,0) root)
   k_b_effective:
-    value: 2.3264512847363807
+    value: 2.3246796893215746
     unit: '-'
   k_b_factor_u:
-    value: 0.0027307493132021346
+    value: 0.0028569405281983064
     unit: '-'
     meaning: 'relative standard uncertainty of k_b_factor: the windows'' standard
       error and the reference''s class, combined in quadrature'
-    scatter: 0.0007299325888107242
-    reference: 0.0026313856097778606
-    mass_exponent: 2.1064977087604024
+    scatter: 0.00111278770760583
+    reference: 0.0026313138732320363
+    mass_exponent: 2.106555137435465
   k_b_point_u:
-    value: 0.0014598651776214484
+    value: 0.00222557541521166
     unit: '-'
     meaning: 'relative standard deviation of the factor between operating points (the
       steady windows): part of every cycle''s mass uncertainty'
@@ -170,14 +252,14 @@ resonance:
     u_rel_meaning: 'relative standard uncertainty of the reference mass (lab: air
       and fuel weighted by their shares of the mass)'
   fit:
-    cycles: 241
+    cycles: 260
     windows: 4
-    residual_mad: 0.0059214997322859595
-    window_ratio_std: 0.003083135694533269
-    factor_window_std: 0.001844631292345135
-    residual_share_median: 0.026940922485359987
+    residual_mad: 0.0069158764025021
+    window_ratio_std: 0.004711345747044229
+    factor_window_std: 0.0028100127848338452
+    residual_share_median: 0.027594368585115294
   not_used:
-    hot_film: 268
+    hot_film: 274
 volumetric_efficiency:
   identified: false
   why: 4 steady windows with intake density, 5 needed
@@ -187,7 +269,9 @@ volumetric_efficiency:
   reference: m_air / (rho_int V_d), hot-film air mass, EGR closed
 thermal:
   identified: true
-  model: first paper eq. 9-13, sign of eq. 4 corrected; k_corr load axis = IMEP (bar)
+  model: 'first paper eq. 9-12, sign of eq. 4 corrected; k_corr load axis = IMEP (bar);
+    the thermocouple: the probe''s physics (film, radiation, conduction to the boss,
+    a flow-dependent lag)'
   k_w1_k_corr:
     unit: W/K/(kg/s)^0.8
     speed_nodes_rpm:
@@ -210,52 +294,126 @@ thermal:
     supported_load_bar: *id003
     outside: held at the edge of the supported range
   k_w2:
-    value: 98.31983305978378
+    value: 102.77394512873633
     unit: W/K/(kg/s)^0.8
-    relative_std: 0.2921205022024384
-    max_abs_correlation: 0.9228306649477939
+    relative_std: 0.23700744888204936
+    max_abs_correlation: 0.8919515109924505
     bounds:
     - 1.0
     - 5000.0
   k_wg:
-    value: 0.12389751888359186
+    value: 3.7322219659240092
     unit: 1/s/(kg/s)^0.8
-    relative_std: 1.6276935685518994
-    max_abs_correlation: 0.5988125616123131
+    relative_std: 0.4610771663494921
+    max_abs_correlation: 0.7433784579527127
     bounds:
     - 0.0001
     - 10.0
   k_amb_per_s:
-    value: 5.9616204326043105e-05
+    value: 0.09999999999999998
     unit: 1/s
-    relative_std: 121.86099395792633
-    max_abs_correlation: 0.9110442417090959
+    relative_std: 0.4252389129877259
+    max_abs_correlation: 0.7433784579530884
     bounds:
     - 1.0e-06
     - 0.1
-  tau_s:
-    value: 3.429863128704241
-    unit: s (at 0.05 kg/s)
-    relative_std: 0.03574589536428519
-    max_abs_correlation: 0.6233482653916691
-    bounds:
-    - 0.1
-    - 60.0
-  tau_flow_exponent:
-    value: 0.8248858789606286
-    unit: '-'
-    relative_std: 0.07095721148389379
-    max_abs_correlation: 0.9228699951141267
-    bounds:
-    - 0.0
-    - 1.5
+  probe:
+    sheet: *id004
+    stated:
+    - sheath_mm
+    - immersion_mm
+    - boss_length_mm
+    - sheath_material
+    - junction
+    assumed:
+    - pipe_id_m
+    - emissivity
+    - h_scale
+    - capacity_factor
+    - wall_loss_scale
+    installation: from the probe sheet
+    parameters:
+      sheath_m:
+        value: 0.0045
+        unit: m
+        std: 0.03
+        std_kind: relative (log)
+        prior: 0.0045000000000000005
+        prior_std: 0.03
+        from: 'held at its prior: the thermocouple cannot tell it from the manifold''s
+          heat loss'
+      immersion_m:
+        value: 0.036000000000000004
+        unit: 'm (effective: with the sheath''s conductivity)'
+        std: 0.16007810593582122
+        std_kind: relative (log)
+        prior: 0.036000000000000004
+        prior_std: 0.16007810593582122
+        from: 'held at its prior: the thermocouple cannot tell it from the manifold''s
+          heat loss'
+      pipe_id_m:
+        value: 0.05188664793559249
+        unit: m
+        std: 0.35
+        std_kind: relative (log)
+        prior: 0.051886647935592486
+        prior_std: 0.35
+        from: 'held at its prior: the thermocouple cannot tell it from the manifold''s
+          heat loss'
+      emissivity:
+        value: 0.72
+        unit: '-'
+        std: 0.09
+        std_kind: absolute
+        prior: 0.72
+        prior_std: 0.09
+        from: 'held at its prior: the thermocouple cannot tell it from the manifold''s
+          heat loss'
+      h_scale:
+        value: 1.15
+        unit: '- (on Hilpert''s cross-flow Nusselt)'
+        std: 0.25
+        std_kind: relative (log)
+        prior: 1.15
+        prior_std: 0.25
+        from: 'held at its prior: the thermocouple cannot tell it from the manifold''s
+          heat loss'
+      capacity_factor:
+        value: 0.5791118089366226
+        unit: '- (tip against a solid sheath)'
+        std: 0.045862449714643136
+        std_kind: relative (log)
+        prior: 0.45
+        prior_std: 0.35
+        from: identified on the thermocouple
+      root_link:
+        value: 0.28970646860145155
+        unit: '- (root = wall - b (wall - ambient))'
+        std: 0.19485323430072576
+        std_kind: absolute
+        prior: 0.28970646860145155
+        prior_std: 0.19485323430072576
+        from: 'held at its prior: the thermocouple cannot tell it from the manifold''s
+          heat loss'
+      wall_loss_scale:
+        value: 1.0
+        unit: '- (the duct''s outer loss at the probe)'
+        std: 0.7
+        std_kind: relative (log)
+        prior: 1.0
+        prior_std: 0.7
+        from: 'held at its prior: the thermocouple cannot tell it from the manifold''s
+          heat loss'
+    sheath_k_W_per_m_K: 12.0
+    residual_weight: the residual's own rms and correlation time (n samples count
+      as n step / (2 T))
   fit:
-    residual_rms_K: 1.5004749143456129
+    residual_rms_K: 0.6107837006736689
     samples: 142
     steady_windows_step1: 1
-    evaluations: 39
-    status: '`xtol` termination condition is satisfied.'
-    seconds: 22.75
+    evaluations: 72
+    status: '`ftol` termination condition is satisfied.'
+    seconds: 20.0
     recordings:
     - cal-steady-closed
     - cal-steps
@@ -264,21 +422,21 @@ thermal:
     model: 'eq. 15: T_ti = T_int + Delta T(n, BMEP), nominal steady windows'
     unit: K
     windows: 1
-    values: *id004
-    residual_rms_K: 1.1368683772161603e-13
+    values: *id005
+    residual_rms_K: 1.7053025658242404e-13
 recordings:
 - recording: cal-steady-closed
   used: true
   engine_id: cell-A
   windows: 4
-  cycles: 509
-  sha256: a157ef4e6ada1def585aa4dbc53a0991d02908c2ad7781386cb347ba516430df
+  cycles: 534
+  sha256: 7b3a7c38a472739f2407d705e8d47092527f02acf3300af656c775db3c506a58
 - recording: cal-steps
   used: false
   why: no steady window
-  sha256: 37b6c1f77a626596a25134cc1ffed5006c2e8bbbd7495223dbe8192f6e99b5c9
+  sha256: 8f64301a1c5182dcb20a09c2c3773cf01424f399f30c87cbab589682b3ffe0ae
 - recording: cal-wltp-overrun
   used: false
   why: EGR not closed
-  sha256: ca03cc5ed58a7929f9c78d8bfc506548705228165cbe5c197f5708d835614419
-id: 176668799185b921
+  sha256: 870a80f25f54422d20fe4902b27e752abb30755a9c92b59050dca851c034e208
+id: 331d946356d3d956

@@ -13,7 +13,8 @@ p(theta), T(theta) and the exhaust outlet temperature:
   dQ, so it is solved in closed form with an integrating factor (cumulative sums along
   the crank angle) and iterated on gamma(T) and the heat loss;
 - after EVO a blow-down to the exhaust pressure; the gas left in the cylinder expands
-  with dT/T = (R/c_p) dp/p minus its wall heat loss;
+  with dT/T = (R/c_p) dp/p minus its wall heat loss (Woschni with the gas-exchange constant: the valve flow
+  stirs the charge);
 - the gas-exchange strokes as smooth pressure levels near the manifold pressures.
 
 T(theta) = p V / (m R) holds by construction, with m the gas mass (air + EGR + residual +
@@ -178,13 +179,17 @@ def residual_at_evc(T_end_K, p_end_Pa, y_end, p_evc_Pa):
     return T_end_K * (p_evc_Pa / p_end_Pa) ** (R / cp), R
 
 
-def woschni_h_W_per_m2_K(p_Pa, T_K, mean_piston_speed_m_s, p_motored_Pa, ref, bore_m, swept_m3, scale):
+WOSCHNI_C1_CLOSED, WOSCHNI_C1_GAS_EXCHANGE = 2.28, 6.18  # Heywood eq. 12.19: compression to EVO; gas exchange
+
+
+def woschni_h_W_per_m2_K(p_Pa, T_K, mean_piston_speed_m_s, p_motored_Pa, ref, bore_m, swept_m3, scale, c1=WOSCHNI_C1_CLOSED):
     """Woschni's heat-transfer coefficient, W/(m^2 K) (Heywood eq. 12.19), p in kPa inside.
 
-    w = 2.28 S_p + 3.24e-3 V_d T_r / (p_r V_r) (p - p_mot).
+    w = C1 S_p + 3.24e-3 V_d T_r / (p_r V_r) (p - p_mot), C1 2.28 with the valves closed and 6.18 in the gas
+    exchange (the flow through the valves stirs the charge: the exhaust stroke loses heat faster than the expansion).
     """
     T_r, p_r, V_r = ref
-    w = 2.28 * mean_piston_speed_m_s[:, None] + 3.24e-3 * swept_m3 * (T_r / (p_r * V_r))[:, None] * np.maximum(p_Pa - p_motored_Pa, 0.0)
+    w = c1 * mean_piston_speed_m_s[:, None] + 3.24e-3 * swept_m3 * (T_r / (p_r * V_r))[:, None] * np.maximum(p_Pa - p_motored_Pa, 0.0)
     # p^0.8 T^-0.55 w^0.8 through one exp of logs: numpy's power is several times slower
     log_terms = 0.8 * np.log(p_Pa * 1e-3 * w) - 0.55 * np.log(np.maximum(T_K, 200.0))
     return (scale * 3.26 * bore_m**-0.2) * np.exp(log_terms)
@@ -345,7 +350,7 @@ def _solve(engine: Engine, x: CycleInputs, heat_loss: bool, step_deg: float, n_i
     A_post = area[post]
     for _ in range(2):
         cp = gas.cp_mixture_J_per_kg_K(T_post, y_post)
-        hw = woschni_h_W_per_m2_K(P_post, T_post, piston_speed, P_post, ref, g.bore_m, Vd, wall_scale)
+        hw = woschni_h_W_per_m2_K(P_post, T_post, piston_speed, P_post, ref, g.bore_m, Vd, wall_scale, WOSCHNI_C1_GAS_EXCHANGE)
         loss = hw * A_post * R_post * (T_post - x.T_wall_K[:, None]) * dt_per_deg[:, None] / (P_post * V_post * cp)
         dlnT = (R_post / cp) * np.gradient(lnp, th_post, axis=-1) - loss
         T_post = T_evo[:, None] * np.exp(_cumtrapz(dlnT, th_post))

@@ -214,6 +214,69 @@ def draw_realistic_acoustics(rng: np.random.Generator) -> RealisticAcoustics:
 
 
 @dataclass(frozen=True)
+class ProbeInstallation:
+    """The turbine-inlet thermocouple as installed (``exhaust.py``), and the probe sheet the cell writes of it.
+
+    The sheet (contract 1.2, metadata ``probes``) states nominal values; the installation varies around them
+    (a sheath's tolerance, a probe pushed a few mm further or less into the pipe, a boss cut to another
+    length), its emissivity is nowhere written, and the wire has aged: its EMF reads ``ageing_rel`` of the
+    temperature in degC off (a thermocouple drifts after hundreds of hours at exhaust temperature; IEC 60584's
+    class 2 tolerance is 0.75 %). ``sheet`` None: the cell keeps no probe sheet for this engine; a key missing
+    from it: not on the sheet.
+    """
+
+    diameter_mm: float = 2.2  # the sheath's outer diameter
+    immersion_mm: float = 18.0  # tip to the inner pipe wall: the fin's length
+    emissivity: float = 0.7  # the oxidised sheath's, for its radiation to the pipe wall
+    sheath_W_per_m_K: float = 15.0  # the mineral-insulated sheath's effective conductivity
+    capacity_factor: float = 1.0  # the tip's heat capacity against a solid sheath's: exposed 0.3-0.6, insulated 1.3-2
+    boss_length_mm: float = 0.0  # the mounting boss outside the pipe wall, cooled by the cell (0: the sheath at the wall)
+    ageing_rel: float = 0.0
+    sheet: tuple[tuple[str, str], ...] | None = None  # (key, value) as the metadata record carries them
+
+
+SHEATHS_MM = (1.5, 3.0, 3.0, 4.5, 6.0)  # mineral-insulated sizes; 3 mm the usual exhaust probe
+JUNCTIONS = {"exposed": (0.3, 0.6), "grounded": (0.85, 1.15), "insulated": (1.3, 2.0)}
+SHEATH_EMISSIVITY = {"inconel600": (0.65, 0.9), "ss316": (0.55, 0.85), "ss310": (0.6, 0.88)}  # oxidised, 600-900 K
+NO_PROBE_SHEET_P = 0.25  # cells that keep no probe sheet
+SHEET_KEY_MISSING_P = 0.1  # a key the sheet leaves out
+
+
+def draw_probe(rng: np.random.Generator) -> ProbeInstallation:
+    """An installation and its sheet (a fixed number of draws). ``pipe_id_mm`` is added by the writer, which knows
+    the engine's pipes (:func:`probe_sheet`)."""
+    u = lambda lo, hi: _uniform(rng, lo, hi)  # noqa: E731
+    d_nom = float(SHEATHS_MM[int(rng.integers(len(SHEATHS_MM)))])
+    L_nom = float(round(u(max(5.0, 4.0 * d_nom), 40.0)))
+    boss_nom = float(round(u(15.0, 50.0)))
+    junction = list(JUNCTIONS)[int(rng.integers(3))]
+    material = list(SHEATH_EMISSIVITY)[int(rng.integers(3))]
+    diameter = d_nom * (1.0 + u(-0.03, 0.03))
+    immersion = max(3.0, L_nom + u(-3.0, 3.0))
+    boss = max(0.0, boss_nom + u(-4.0, 4.0))
+    emissivity = u(*SHEATH_EMISSIVITY[material])
+    k_sheath = u(10.0, 20.0)
+    capacity = u(*JUNCTIONS[junction])
+    ageing = u(-0.005, 0.005)
+    has_sheet = rng.random() >= NO_PROBE_SHEET_P
+    missing = rng.random(6) < SHEET_KEY_MISSING_P
+    items = [("turbine_inlet_sheath_mm", f"{d_nom:g}"), ("turbine_inlet_immersion_mm", f"{L_nom:g}"),
+             ("turbine_inlet_junction", junction), ("turbine_inlet_sheath_material", material),
+             ("turbine_inlet_boss_length_mm", f"{boss_nom:g}"), ("turbine_inlet_pipe_id_mm", "")]
+    sheet = tuple(kv for kv, gone in zip(items, missing) if not gone) if has_sheet else None
+    return ProbeInstallation(diameter, immersion, emissivity, k_sheath, capacity, boss, ageing, sheet)
+
+
+def probe_sheet(probe: ProbeInstallation, pipe_id_mm: float, runner_sheath_mm: float) -> dict[str, str] | None:
+    """The metadata record ``probes`` as the cell writes it (None: no sheet), with the pipe's nominal bore."""
+    if probe.sheet is None:
+        return None
+    out = {k: (f"{round(pipe_id_mm):g}" if k == "turbine_inlet_pipe_id_mm" else v) for k, v in probe.sheet}
+    out.update(runner_sheath_mm=f"{round(runner_sheath_mm * 2) / 2:g}", runner_junction="grounded")
+    return out
+
+
+@dataclass(frozen=True)
 class Hidden:
     """Hidden constants of one simulated engine and its instrumentation (SI units)."""
 
@@ -254,10 +317,9 @@ class Hidden:
     pulsation_gain: float  # Nusselt enhancement of the pulsating flow at unit pulse strength and Womersley 10
     port_length_m: float
     structure_kg: float  # turbine housing and flange, cast steel
-    tc_diameter_mm: float  # turbine-inlet thermocouple sheath: its time constant from a cross-flow Nusselt
-    runner_tc_diameter_mm: float
-    tc_emissivity: float  # the sheath's, for its radiation to the housing wall
-    tc_immersion_mm: float  # sheath length in the flow (conduction to its boss on the housing)
+    runner_tc_diameter_mm: float  # the runner thermocouples' sheath (the turbine inlet's: ``probe``)
+    tc_emissivity: float  # the runner sheaths', for their radiation to the runner wall
+    tc_immersion_mm: float  # the runner sheaths' length in the flow (conduction to the runner wall)
     tc_noise_K: float
     maf_gain: float  # hot-film relative error
     maf_lag_s: float
@@ -278,6 +340,8 @@ class Hidden:
     mode20_dominant: bool = False
     # ``--acoustics realistic`` (drawn after everything above)
     realistic: RealisticAcoustics = field(default_factory=RealisticAcoustics)
+    # the turbine-inlet probe as installed and its sheet (drawn after everything above)
+    probe: ProbeInstallation = field(default_factory=ProbeInstallation)
 
 
 def engine_seed(name: str) -> int:
@@ -347,7 +411,7 @@ def hidden_constants(name: str) -> Hidden:
         pulsation_gain=u(0.5, 1.2),
         port_length_m=u(0.06, 0.10),
         structure_kg=u(4.0, 8.0),
-        tc_diameter_mm=u(1.8, 2.6),
+        tc_diameter_mm=u(1.8, 2.6),  # no longer used (the probe's diameter is drawn last): drawn to keep the sequence
         runner_tc_diameter_mm=u(1.2, 1.6),
         tc_noise_K=u(0.3, 0.8),
         maf_gain=u(-0.05, 0.05),
@@ -380,4 +444,6 @@ def hidden_constants(name: str) -> Hidden:
         mode20_dominant=bool(dominant), mode20_ratio=ratio20_strong if dominant else drawn["mode20_ratio"],
     )
     drawn["realistic"] = draw_realistic_acoustics(rng)  # drawn last: every constant above keeps its value
+    drawn["probe"] = draw_probe(rng)  # after that
+    drawn.pop("tc_diameter_mm")
     return Hidden(**drawn)

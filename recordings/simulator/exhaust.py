@@ -33,12 +33,15 @@ steel, scaled with the engine) is heated by the gas of the flange and the collec
 loses to the cell and, through the bearing housing, to the coolant: it warms over many minutes.
 
 Thermocouples. A mineral-insulated sheath of diameter d in cross flow: Churchill-Bernstein's
-Nu(Re_d, Pr) gives h, so its time constant rho c d / (4 h) falls with the flow and depends on the gas
-temperature (about 2-5 s at mid flow); its tip reads the gas less its conduction loss along the sheath
-(a fin of immersion L: (T_g - T_boss) / cosh(m L), m = sqrt(4 h / (k_s d))) and radiates to the pipe
-wall it sits in: rho c d / 4 dT/dt = h (T_seen - T) - eps sigma (T^4 - T_wall^4). The turbine-inlet one
-sits at the collector's end, just before the flange (its wall and boss: the last collector node); the
-runner ones in the middle of their runners.
+Nu(Re_d, Pr) gives h, so its time constant f rho c d / (4 h) falls with the flow and depends on the gas
+temperature; its tip reads the gas less its conduction loss along the sheath (a fin of immersion L:
+(T_g - T_boss) / cosh(m L), m = sqrt(4 h / (k_s d))) and radiates to the pipe wall it sits in:
+f rho c d / 4 dT/dt = h (T_seen - T) - eps sigma (T^4 - T_wall^4). The turbine-inlet one sits at the collector's
+end, just before the flange (its wall: the last collector node); it is the engine's ``probe``
+(``engine.ProbeInstallation``): 1.5-6 mm, 5-40 mm deep, its junction setting f (exposed 0.3-0.6, insulated
+1.3-2), its boss a steel fin standing ``boss_length_mm`` out into the cell (:func:`boss_K`), its wire aged by
++-0.5 % of degC, and the probe sheet the cell writes of it (nominal values, some keys or the whole sheet
+missing). The runner ones sit in the middle of their runners, their sheaths' roots at the runner wall.
 
 States (carried from one segment to the next): C x RUNNER_NODES runner walls, COLLECTOR_NODES collector
 walls, the housing, the turbine-inlet thermocouple and one runner thermocouple per cylinder; they move on
@@ -208,12 +211,15 @@ def thermocouple_tau_s(mdot_kg_s, pipe_D_m, T_K, d_m):
     return SHEATH_RHO_C_J_PER_M3_K * d_m / 4.0 / thermocouple_h_W_per_m2_K(mdot_kg_s, pipe_D_m, T_K, d_m)
 
 
-def _thermocouple_steps(T0, T_gas, T_wall, hc, d_m, emissivity, immersion_m, k_sheath):
+def _thermocouple_steps(T0, T_gas, T_wall, hc, d_m, emissivity, immersion_m, k_sheath, T_boss=None, capacity_factor=1.0):
     """The tip over the grid steps of one wall step (leading axis): exact for held coefficients, the radiation
-    linearised first at the start value, then at the mean of that first pass."""
+    linearised first at the start value, then at the mean of that first pass. The sheath conducts to its boss
+    (``T_boss``, the wall when None) and radiates to the pipe wall; ``capacity_factor`` scales the tip's heat
+    capacity (the junction: exposed wires are lighter than a solid sheath, an insulated junction heavier)."""
     m_fin = np.sqrt(4.0 * hc / (k_sheath * d_m))
-    seen = T_gas - (T_gas - T_wall) / np.cosh(np.minimum(m_fin * immersion_m, 50.0))
-    cap = SHEATH_RHO_C_J_PER_M3_K * d_m / 4.0
+    base = T_wall if T_boss is None else T_boss
+    seen = T_gas - (T_gas - base) / np.cosh(np.minimum(m_fin * immersion_m, 50.0))
+    cap = SHEATH_RHO_C_J_PER_M3_K * d_m / 4.0 * capacity_factor
     T_lin = np.asarray(T0, dtype=float)
     for _ in range(2):
         h_rad = emissivity * thermo.STEFAN_BOLTZMANN_W_PER_M2_K4 * (T_lin**2 + T_wall**2) * (T_lin + T_wall)
@@ -223,6 +229,19 @@ def _thermocouple_steps(T0, T_gas, T_wall, hc, d_m, emissivity, immersion_m, k_s
         out = P * (T0 + np.cumsum((1.0 - a) * target / P, axis=0))
         T_lin = out.mean(axis=0)
     return out
+
+
+BOSS_D_M = 0.020  # the mounting boss's outer diameter (a welded hex fitting)
+
+
+def boss_K(T_wall_K, T_amb_K, boss_length_m: float, outer_h: float, wall_emissivity: float):
+    """The sheath's root: the far end of a boss that stands ``boss_length_m`` out of the pipe wall, a steel fin
+    from the wall into the cell (natural convection and radiation), K."""
+    if boss_length_m <= 0.0:
+        return T_wall_K
+    h_out = outer_h + 4.0 * wall_emissivity * thermo.STEFAN_BOLTZMANN_W_PER_M2_K4 * (0.5 * (T_wall_K + T_amb_K)) ** 3
+    m = np.sqrt(4.0 * h_out / (STEEL_K_W_PER_M_K * BOSS_D_M))
+    return T_amb_K + (T_wall_K - T_amb_K) / np.cosh(m * boss_length_m)
 
 
 def _outer_loss_W(T_K, T_amb_K, area_m2, h_out, emissivity):
@@ -285,8 +304,20 @@ def _wall_rates(lay: Layout, h, Tr, Tm, Ts, Q_r, Q_m, Q_s, T_amb, T_port_wall, T
 
 
 def _tc_params(engine: Engine):
+    """The runner thermocouples' constants (the turbine inlet's probe: ``engine.hidden.probe``)."""
     h = engine.hidden
-    return h.tc_diameter_mm * 1e-3, h.runner_tc_diameter_mm * 1e-3, h.tc_emissivity, h.tc_immersion_mm * 1e-3, h.tc_sheath_W_per_m_K
+    return h.runner_tc_diameter_mm * 1e-3, h.tc_emissivity, h.tc_immersion_mm * 1e-3, h.tc_sheath_W_per_m_K
+
+
+def _turbine_probe(engine: Engine, lay: Layout, g: dict, T_wall, T_amb_K, T0):
+    """The turbine-inlet probe's tip over the grid steps of ``g`` (the wall ``T_wall`` held), K."""
+    h, p = engine.hidden, engine.hidden.probe
+    d = p.diameter_mm * 1e-3
+    T_w = np.broadcast_to(T_wall, g["T_ti"].shape)
+    T_boss = boss_K(T_w, np.broadcast_to(T_amb_K, g["T_ti"].shape), p.boss_length_mm * 1e-3, h.outer_h_W_per_m2_K,
+                    h.wall_emissivity)
+    return _thermocouple_steps(T0, g["T_ti"], T_w, thermocouple_h_W_per_m2_K(g["mdot"], lay.D_m, g["T_ti"], d), d,
+                               p.emissivity, p.immersion_mm * 1e-3, p.sheath_W_per_m_K, T_boss, p.capacity_factor)
 
 
 def _start(engine: Engine, lay: Layout, state: ExhaustState, mdot_c, T_c, y_b, n, T_cool, T_amb):
@@ -309,11 +340,11 @@ def _start(engine: Engine, lay: Layout, state: ExhaustState, mdot_c, T_c, y_b, n
         x = root(rates, guess, method="hybr").x
         Tr, Tm, Ts = x[: C * RUNNER_NODES].reshape(shape), x[C * RUNNER_NODES : -1].copy(), float(x[-1])
         g = _chain(lay, h, *args, Tr, Tm, Ts)
-        d, d_r, eps, L_imm, k_s = _tc_params(engine)
+        d_r, eps, L_imm, k_s = _tc_params(engine)
         T_tc, T_rtc = float(g["T_ti"][0]), g["T_runner_mid"][0].copy()
+        first = {"T_ti": np.repeat(g["T_ti"][:1], 1000), "mdot": np.repeat(g["mdot"][:1], 1000)}
         for _ in range(30):  # the tips' steady state: 30 s at the first point, 10 times over
-            hc = thermocouple_h_W_per_m2_K(g["mdot"][:1], lay.D_m, g["T_ti"][:1], d)
-            T_tc = float(_thermocouple_steps(T_tc, np.repeat(g["T_ti"][:1], 1000), np.full(1000, Tm[-1]), np.repeat(hc, 1000), d, eps, L_imm, k_s)[-1])
+            T_tc = float(_turbine_probe(engine, lay, first, Tm[-1], Ta, T_tc)[-1])
             hr = thermocouple_h_W_per_m2_K(mdot_c[:1], lay.D_r, g["T_runner_mid"][:1], d_r)
             T_rtc = _thermocouple_steps(T_rtc, np.repeat(g["T_runner_mid"][:1], 1000, axis=0),
                                         np.repeat(Tr[None, :, 1 % RUNNER_NODES], 1000, axis=0), np.repeat(hr, 1000, axis=0), d_r, eps, L_imm, k_s)[-1]
@@ -367,11 +398,11 @@ def exhaust_segment(engine: Engine, state: ExhaustState, grid_t, speed_rpm, T_co
     bmep = np.nan_to_num(imep * 1e-5, nan=0.0) - fmep_bar
 
     N = grid_t.size
-    out = {k: np.empty(N) for k in ("T_st", "T_ti", "T_tc", "T_wall", "T_housing")}
+    out = {k: np.empty(N) for k in ("T_st", "T_ti", "T_tc", "T_wall", "T_housing", "T_probe_wall")}
     T_run_tc = np.empty((N, C))
     if N and not state.started:
         _start(engine, lay, state, mdot_c, T_c, y_b, speed_rpm, T_cool_K, T_amb_K)
-    d, d_r, eps, L_imm, k_s = _tc_params(engine)
+    d_r, eps, L_imm, k_s = _tc_params(engine)
     wall_mass = np.concatenate([np.full(C * RUNNER_NODES, lay.C_r), np.full(COLLECTOR_NODES, lay.C_m)])
     Tr, Tm, Ts = state.T_runner_wall_K, state.T_collector_wall_K, state.T_housing_K
     T_tc, T_rtc = state.T_tc_K, state.T_runner_tc_K
@@ -381,8 +412,8 @@ def exhaust_segment(engine: Engine, state: ExhaustState, grid_t, speed_rpm, T_co
         out["T_st"][sl], out["T_ti"][sl] = g["T_st"], g["T_ti"]
         out["T_wall"][sl] = (np.concatenate([Tr.ravel(), Tm]) * wall_mass).sum() / wall_mass.sum()
         out["T_housing"][sl] = Ts
-        tc = _thermocouple_steps(T_tc, g["T_ti"], np.full(g["T_ti"].size, Tm[-1]), thermocouple_h_W_per_m2_K(g["mdot"], lay.D_m, g["T_ti"], d),
-                                 d, eps, L_imm, k_s)
+        out["T_probe_wall"][sl] = Tm[-1]
+        tc = _turbine_probe(engine, lay, g, Tm[-1], T_amb_K[sl], T_tc)
         rtc = _thermocouple_steps(T_rtc, g["T_runner_mid"], np.broadcast_to(Tr[:, 1 % RUNNER_NODES], g["T_runner_mid"].shape),
                                   thermocouple_h_W_per_m2_K(mdot_c[sl], lay.D_r, g["T_runner_mid"], d_r), d_r, eps, L_imm, k_s)
         out["T_tc"][sl], T_run_tc[sl] = tc, rtc
@@ -395,13 +426,14 @@ def exhaust_segment(engine: Engine, state: ExhaustState, grid_t, speed_rpm, T_co
     if N:
         state.T_runner_wall_K, state.T_collector_wall_K, state.T_housing_K = Tr, Tm, Ts
         state.T_tc_K, state.T_runner_tc_K = T_tc, T_rtc
-    measured = out["T_tc"] + rng.normal(0.0, h.tc_noise_K, N)
+    # the aged wire reads ageing_rel of degC off what its tip is at
+    measured = out["T_tc"] + h.probe.ageing_rel * (out["T_tc"] - 273.15) + rng.normal(0.0, h.tc_noise_K, N)
     if tc_drift_K is not None:
         measured = measured + tc_drift_K
     return {
         "t_turbine_true_K": out["T_ti"], "t_turbine_thermocouple_K": out["T_tc"], "t_turbine_measured_K": measured,
         "mdot_exh_true_kg_s": mdot, "t_exp_true_K": T_exp, "t_wall2_true_K": out["T_wall"], "t_st_true_K": out["T_st"],
-        "t_housing_true_K": out["T_housing"],
+        "t_housing_true_K": out["T_housing"], "t_probe_wall_true_K": out["T_probe_wall"],
         "t_runner_measured_K": T_run_tc + rng.normal(0.0, h.tc_noise_K, T_run_tc.shape), "bmep_actual_bar": bmep,
         "lambda_true": lam,
     }

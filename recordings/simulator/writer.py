@@ -31,8 +31,9 @@ from resotherm.ingest import contract
 
 from . import can, programme
 from .cycle import CycleInputs, solve_cycles
-from .engine import REFERENCE, Engine, Geometry
+from .engine import REFERENCE, Engine, Geometry, probe_sheet
 from .exhaust import ExhaustState, exhaust_segment
+from .exhaust import layout as exhaust_layout
 from .faults import BASELINE_SPIKE_RATE, FaultSet, parse_faults
 from .plant import friction_mep_bar, simulate_plant
 from .sensors import KELVIN, LAMBDA_WARMUP_S, displacement_torque_Nm, grid_index, grid_signals
@@ -519,6 +520,9 @@ class _Recording:
             "cell_id": CELL_ID, "engine_id": opt.engine, "started_at": opt.started_at,
         })
         writer.add_metadata("engine", self.engine.geometry.metadata())
+        sheet = probe_sheet(self.engine.hidden.probe, exhaust_layout(self.engine).D_m * 1e3, self.engine.hidden.runner_tc_diameter_mm)
+        if sheet is not None:  # contract 1.2: the cell's probe sheet, when it keeps one
+            writer.add_metadata("probes", sheet)
         if opt.can:
             writer.add_attachment(create_time=self.clock.t0_ns, log_time=self.clock.t0_ns, name=contract.DBC_ATTACHMENT_NAME,
                                   media_type=contract.DBC_MEDIA_TYPE, data=contract.dbc_text().encode("ascii"))
