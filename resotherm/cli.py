@@ -286,22 +286,27 @@ def _problems(res) -> list[dict]:
 
 def _calibration_note(res, calib: dict | None) -> str:
     """What the recording's figures are worth, after its console line: nothing when calibrated, else which part
-    is not (from its summary.json; from the calibration given when the summary cannot be read)."""
+    is not (from its summary.json; from the calibration given when the summary cannot be read), and whether the
+    probe installation had to be assumed."""
     if res.status == "failed":
         return ""
     try:
         s = json.loads((Path(res.out_dir) / "summary.json").read_text())
         resonance, thermal = bool(s.get("calibrated")), bool(s.get("thermal_calibrated"))
+        probe = s.get("probe") or {}
+        unknown = "; probe installation unknown (no probe sheet): the gas band is wider" if (
+            probe.get("model") == "physical" and not probe.get("stated")) else ""
     except (OSError, ValueError):
+        unknown = ""
         params = (calib or {}).get("stage_params") or {}
         resonance = calib is not None and "trapped_mass" in params
         thermal = bool((params.get("thermal_model") or {}).get("calibrated"))
     if resonance and thermal:
-        return ""
+        return unknown
     if not resonance and not thermal:
         return ("; UNCALIBRATED: k_b 1.8412 and the thermal defaults, errors far above the method's "
-                "(resotherm calibrate, then --calibration)")
-    return "; thermal model UNCALIBRATED (thermocouple not judged)" if resonance else "; resonance UNCALIBRATED (k_b 1.8412)"
+                "(resotherm calibrate, then --calibration)") + unknown
+    return ("; thermal model UNCALIBRATED (thermocouple not judged)" if resonance else "; resonance UNCALIBRATED (k_b 1.8412)") + unknown
 
 
 @app.command()
@@ -391,8 +396,12 @@ def run(
             fail(str(calibration), "--calibration", f"cannot read the calibration: {exc}")
         if not isinstance(calib, dict) or not isinstance(calib.get("stage_params"), dict):
             fail(str(calibration), "--calibration", "not a resotherm calibration (a YAML mapping with stage_params)")
+        from resotherm.runner.calibrate import as_current
         from resotherm.runner.pipeline import PipelineError
 
+        calib, notes = as_current(calib)
+        for note in notes:
+            typer.echo(f"note: {calibration}: {note}", err=True)
         try:
             pipe = pipe.with_overrides(calib["stage_params"])
         except PipelineError as exc:
@@ -542,8 +551,11 @@ def calibrate(
     thermal = doc.get("thermal", {})
     if thermal.get("identified"):
         tf = thermal["fit"]
+        probe = thermal.get("probe")
+        lag = (f"probe capacity {probe['parameters']['capacity_factor']['value']:.2f} ({probe['installation']})" if probe
+               else f"tau {thermal['tau_s']['value']:.2f} s")
         typer.echo(f"{out}: exhaust k_w2 {thermal['k_w2']['value']:.1f} W/K/(kg/s)^0.8, k_wg {thermal['k_wg']['value']:.4g}, "
-                   f"k_amb {thermal['k_amb_per_s']['value']:.3g} 1/s, tau {thermal['tau_s']['value']:.2f} s; "
+                   f"k_amb {thermal['k_amb_per_s']['value']:.3g} 1/s, {lag}; "
                    f"thermocouple residual {tf['residual_rms_K']:.2f} K rms over {len(tf['recordings'])} recordings "
                    f"({tf['seconds']:.1f} s)" + (f"; LUT from {thermal['lut']['windows']} windows" if "lut" in thermal else ""))
     else:

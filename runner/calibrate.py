@@ -19,8 +19,10 @@ the reference used and its stated accuracy, the recordings used and the fit stat
 The exhaust's thermal constants (first paper, section 4, "Model calibration") follow once the
 resonance is calibrated: the pipeline runs again with the new k_b, and on every recording with a
 turbine-inlet thermocouple ``resotherm.stages.physics.thermal.identify`` fits k_w1 k_corr(n, N), k_w2, k_wg,
-k_amb and the thermocouple's tau (the steady nominal windows start the map, the whole series of
-every recording, steps test included, fix all at once). The look-up table Delta T(n, N) of eq. 15
+k_amb and, through the probe's physics (``stages/physics/probe.py``, its prior from the recordings' probe sheet,
+contract 1.2), the probe's lag (the steady nominal windows start the map, the whole series of every recording,
+steps test included, fix all at once); the file's ``thermal.probe`` lists every probe parameter with its prior and
+standard deviation. With ``probe_model: first_order`` the thermocouple is eq. 13 and its tau is fitted instead. The look-up table Delta T(n, N) of eq. 15
 is fitted on the same nominal windows. Both go into the same file.
 """
 
@@ -29,6 +31,7 @@ from __future__ import annotations
 import hashlib
 import json
 import tempfile
+from dataclasses import replace
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -44,7 +47,7 @@ from .batch import run_batch
 from .execute import RunOptions, file_hash
 from .pipeline import Pipeline
 
-CALIBRATION_VERSION = 1
+CALIBRATION_VERSION = 2  # 2: the thermal constants identified with the probe's physics (probe_model, probe, probe_cov)
 MASS_STAGE = "trapped_mass"
 VE_STAGE = "speed_density"
 THERMAL_STAGE = "thermal_model"
@@ -61,6 +64,20 @@ REFERENCES = {
 
 class CalibrationError(Exception):
     pass
+
+
+def as_current(calib: dict) -> tuple[dict, list[str]]:
+    """A calibration as this version applies it, and what that assumed. A thermal calibration without
+    ``probe_model`` (version 1) was identified with the paper's eq. 13 for the thermocouple: its constants hold only
+    with it, so it is applied with ``probe_model: first_order`` (calibrate again for the probe's physics)."""
+    thermal = (calib.get("stage_params") or {}).get(THERMAL_STAGE)
+    if not isinstance(thermal, dict) or not thermal.get("calibrated") or "probe_model" in thermal:
+        return calib, []
+    params = {**calib["stage_params"], THERMAL_STAGE: {**thermal, "probe_model": "first_order"}}
+    return {**calib, "stage_params": params}, [
+        "the calibration's thermal constants were identified with eq. 13 (calibration version 1): applied with "
+        "probe_model first_order, so t_turbine_model_K is what the thermocouple reads, installation error included "
+        "(resotherm calibrate again for the gas)"]
 
 
 def _rescaled_mass(m1, T1, lam, factor: float, iterations: int = 6):
@@ -218,9 +235,30 @@ def _thermal_inputs(out_root: Path, stems: list[str]):
             continue
         windows = pl.read_parquet(folder / "windows.parquet")
         nominal = windows.filter(pl.col("kind") == "nominal") if windows.height else windows
+        metadata = json.loads((folder / "recording.json").read_text()).get("metadata") or {}
         found.append((stem, table, series_arrays(table), [(float(a), float(b)) for a, b in
-                                                           zip(nominal["t_start_s"], nominal["t_end_s"])] if nominal.height else []))
+                                                           zip(nominal["t_start_s"], nominal["t_end_s"])] if nominal.height else [],
+                      metadata))
     return found
+
+
+def probe_prior(found: list, read_sheet: bool = True):
+    """The probe's prior for the thermal identification, from the recordings' probe sheet (contract 1.2), and the
+    sheet: one installation, so the recordings must state the same sheet (or all none). ``read_sheet`` false: the
+    sheets are not read (the thermal stage's ``read_probe_sheet``)."""
+    from resotherm.ingest.contract import probe_sheet
+    from resotherm.stages.physics import probe as pb
+    from resotherm.stages.physics.geometry import EngineGeometry
+
+    sheets = {f[0]: probe_sheet(f[4])[0] if read_sheet else None for f in found}
+    distinct = {json.dumps(v, sort_keys=True) for v in sheets.values()}
+    if len(distinct) > 1:
+        raise CalibrationError("the recordings state different probe sheets (metadata probes): one thermocouple installation "
+                               "per calibration; calibrate each installation on its own recordings ("
+                               + "; ".join(f"{k}: {v}" for k, v in sheets.items()) + ")")
+    sheet = next(iter(sheets.values()))
+    engine = EngineGeometry.from_metadata(found[0][4].get("engine", {}))
+    return pb.prior(sheet, engine.swept_volume_m3 * engine.cylinders), sheet
 
 
 def identify_thermal(pipeline: Pipeline, found: list) -> tuple[dict, dict]:
@@ -229,27 +267,39 @@ def identify_thermal(pipeline: Pipeline, found: list) -> tuple[dict, dict]:
 
     from resotherm.stages.lut_baseline import LutParams, lut_load
     from resotherm.stages.physics.maps import fit_map
-    from resotherm.stages.physics.thermal import BOUNDS, SCALARS, identify, window_means
+    from resotherm.stages.physics import probe as pb
+    from resotherm.stages.physics.thermal import BOUNDS, PROBE_SCALARS, SCALARS, identify, window_means
     from resotherm.stages.thermal_model import constants
 
     tparams = pipeline.stages[THERMAL_STAGE].params
+    physical = tparams.probe_model == "physical"
+    prior, sheet = probe_prior(found, tparams.read_probe_sheet) if physical else (None, None)
+    initial = constants(tparams) if prior is None else replace(constants(tparams), probe=prior.centre)
     t0 = time.perf_counter()
     ident = identify([f[2] for f in found], [f[3] for f in found], tparams.speed_nodes_rpm, tparams.load_nodes_bar,
-                     constants(tparams))
+                     initial, probe_prior=prior)
     seconds = time.perf_counter() - t0
     c = ident.constants
     stage_params = {THERMAL_STAGE: {
         "speed_nodes_rpm": list(tparams.speed_nodes_rpm), "load_nodes_bar": list(tparams.load_nodes_bar),
         "k_w1_map_W_per_K": [[round(v, 4) for v in row] for row in c.k_w1_map.values],
         "k_w2_W_per_K": round(c.k_w2, 5), "k_wg": round(c.k_wg, 7), "k_amb_per_s": float(f"{c.k_amb_per_s:.6g}"),
-        "sensor_tau_s": round(c.tau_s, 4), "sensor_flow_exponent": round(c.tau_flow_exponent, 4),
         "map_speed_range_rpm": [round(float(v), 1) for v in c.map_speed_range_rpm],
         "map_load_range_bar": [round(float(v), 3) for v in c.map_load_range_bar],
-        "model_u_K": round(float(ident.residual_rms_K), 3), "calibrated": True}}
+        "model_u_K": round(float(ident.residual_rms_K), 3), "probe_model": tparams.probe_model, "calibrated": True}}
+    if physical:
+        stage_params[THERMAL_STAGE].update(
+            probe={k: float(f"{v:.6g}") for k, v in pb.as_dict(c.probe).items()},
+            probe_cov=[[float(f"{v:.6g}") for v in row] for row in ident.probe_cov], probe_sheet=sheet)
+    else:
+        stage_params[THERMAL_STAGE].update(sensor_tau_s=round(c.tau_s, 4), sensor_flow_exponent=round(c.tau_flow_exponent, 4))
     units = {"k_w2": "W/K/(kg/s)^0.8", "k_wg": "1/s/(kg/s)^0.8", "k_amb_per_s": "1/s", "tau_s": "s (at 0.05 kg/s)",
              "tau_flow_exponent": "-"}
+    scalars = PROBE_SCALARS if physical else SCALARS
     section = {
-        "model": "first paper eq. 9-13, sign of eq. 4 corrected; k_corr load axis = IMEP (bar)",
+        "model": "first paper eq. 9-12, sign of eq. 4 corrected; k_corr load axis = IMEP (bar); the thermocouple: "
+                 + ("the probe's physics (film, radiation, conduction to the boss, a flow-dependent lag)" if physical
+                    else "eq. 13"),
         "k_w1_k_corr": {"unit": "W/K/(kg/s)^0.8", "speed_nodes_rpm": list(tparams.speed_nodes_rpm),
                         "load_nodes_bar": list(tparams.load_nodes_bar), "values": stage_params[THERMAL_STAGE]["k_w1_map_W_per_K"],
                         "note": "only the product k_w1 k_corr(n, N) is identifiable; k_w1 alone is a normalisation",
@@ -257,14 +307,15 @@ def identify_thermal(pipeline: Pipeline, found: list) -> tuple[dict, dict]:
                         "supported_load_bar": stage_params[THERMAL_STAGE]["map_load_range_bar"],
                         "outside": "held at the edge of the supported range"},
         **{k: {"value": getattr(c, k), "unit": units[k], "relative_std": ident.std[k],
-               "max_abs_correlation": ident.correlation[k], "bounds": list(BOUNDS[k])} for k in SCALARS},
+               "max_abs_correlation": ident.correlation[k], "bounds": list(BOUNDS[k])} for k in scalars},
+        **({"probe": probe_section(ident, prior, sheet)} if physical else {}),
         "fit": {"residual_rms_K": ident.residual_rms_K, "samples": ident.samples, "steady_windows_step1": ident.step1_points,
                 "evaluations": ident.cost_evaluations, "status": ident.status, "seconds": round(seconds, 2),
                 "recordings": [f[0] for f in found]},
     }
     lparams = pipeline.stages[LUT_STAGE].params if LUT_STAGE in pipeline.stages else LutParams()
     rows = []
-    for _stem, table, s, windows in found:
+    for _stem, table, s, windows, _meta in found:
         if not windows or table["t_int_K"].null_count() == table.height:
             continue
         lut_s = {"t_s": s["t_s"], "dT": table["t_turbine_measured_K"].to_numpy() - table["t_int_K"].to_numpy(),
@@ -281,6 +332,30 @@ def identify_thermal(pipeline: Pipeline, found: list) -> tuple[dict, dict]:
                           "windows": int(ok.sum()), "values": stage_params[LUT_STAGE]["delta_T_K"],
                           "residual_rms_K": float(np.sqrt(np.nanmean((fitted - m["dT"]) ** 2)))}
     return stage_params, section
+
+
+def probe_section(ident, prior, sheet) -> dict:
+    """The calibration file's account of the probe: each parameter's identified value, its standard deviation
+    (relative for the logarithmic ones), its prior and whether the thermocouple informed it or the prior holds it."""
+    from resotherm.stages.physics import probe as pb
+
+    sd = np.sqrt(np.clip(np.diag(ident.probe_cov), 0.0, None))
+    units = {"sheath_m": "m", "immersion_m": "m (effective: with the sheath's conductivity)", "pipe_id_m": "m",
+             "emissivity": "-", "h_scale": "- (on Hilpert's cross-flow Nusselt)", "capacity_factor": "- (tip against a solid sheath)",
+             "root_link": "- (root = wall - b (wall - ambient))", "wall_loss_scale": "- (the duct's outer loss at the probe)"}
+    free = {k.removeprefix("probe.") for k in ident.std if k.startswith("probe.")}
+    return {
+        "sheet": sheet, "stated": list(prior.stated), "assumed": list(prior.assumed),
+        "installation": "from the probe sheet" if prior.sheet else "probe installation unknown: assumed, with wider priors",
+        "parameters": {k: {"value": float(getattr(ident.constants.probe, k)), "unit": units[k],
+                           "std": float(sd[i]), "std_kind": "absolute" if k in pb.LINEAR else "relative (log)",
+                           "prior": float(getattr(prior.centre, k)), "prior_std": float(prior.sd[k]),
+                           "from": "identified on the thermocouple" if k in free else
+                                   "held at its prior: the thermocouple cannot tell it from the manifold's heat loss"}
+                       for i, k in enumerate(pb.IDENTIFIED)},
+        "sheath_k_W_per_m_K": float(ident.constants.probe.sheath_k_W_per_m_K),
+        "residual_weight": "the residual's own rms and correlation time (n samples count as n step / (2 T))",
+    }
 
 
 def reference_accuracy(pipeline: Pipeline, source: str, u_rel: float) -> dict:

@@ -66,11 +66,12 @@ def mode_family(cycles: pl.DataFrame) -> dict | None:
 
 
 @stage("summary", kind="table", params=SummaryParams, inputs=("cycles", "metadata", "info", "points", "errors", "thermocouple",
-                                                         "temperatures"), outputs=("summary",), version="4")
+                                                         "temperatures", "probe"), outputs=("summary",), version="5")
 def summary(cycles: pl.DataFrame, metadata: dict, info: dict, points: pl.DataFrame, errors: dict, thermocouple: dict,
-            temperatures: pl.DataFrame, params: SummaryParams) -> dict:
+            temperatures: pl.DataFrame, probe: dict, params: SummaryParams) -> dict:
     """Cycles seen, the valid and outlier shares, CAN gaps, calibration state, the error table's totals,
-    the transient criteria and the thermocouple's diagnosis."""
+    the transient criteria, the thermocouple's diagnosis, and the probe installation the gas was read through
+    (``probe``: from the probe sheet, the calibration, or assumed)."""
     quality = info.get("quality", {}) or {}
     can = quality.get("can", {}) or {}
     has_can = bool((info.get("message_counts") or {}).get("/can/frames"))
@@ -110,5 +111,6 @@ def summary(cycles: pl.DataFrame, metadata: dict, info: dict, points: pl.DataFra
         "mean_rel_err_model_series_pct": errors.get("relative_mean_abs_err_model_pct"),
         "criteria": {k: errors.get(k) for k in ("model", "lut", "lut_adapted", "ekf")},
         "thermocouple": thermocouple,
+        "probe": probe,
     }
     return {"summary": clean(out)}  # strict JSON: NaN and infinities as null (an all-motored recording has no mass)

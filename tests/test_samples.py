@@ -65,7 +65,7 @@ def test_the_calibration_regenerates_within_tolerance(tmp_path):
     recordings' paths differ). The tolerances leave room for other BLAS/LAPACK builds and CPUs only:
     the k_b factor 0.5 % (its own uncertainty k_b_factor_u is about 0.3 %: a regenerated factor outside
     0.5 % is a different calibration), the thermal constants that set the samples' figures (k_w2, the
-    thermocouple tau, its flow exponent) 3 %: they come from a bounded nonlinear least-squares fit
+    probe's capacity factor, which sets its lag) 3 %: they come from a bounded nonlinear least-squares fit
     whose iterations may end a little differently, and the thermocouple residual of the fit 0.5 K.
     About 70 s of CPU (71 s of recordings simulated, then calibrate's two pipeline passes): under 90 s on
     an idle 2-core machine.
@@ -79,8 +79,9 @@ def test_the_calibration_regenerates_within_tolerance(tmp_path):
     assert nm["k_b_factor"] == pytest.approx(om["k_b_factor"], rel=0.005)
     nt, ot = new["stage_params"]["thermal_model"], old["stage_params"]["thermal_model"]
     assert nt["calibrated"] and ot["calibrated"]
-    for key in ("k_w2_W_per_K", "sensor_tau_s", "sensor_flow_exponent"):
+    for key in ("k_w2_W_per_K",):
         assert nt[key] == pytest.approx(ot[key], rel=0.03), key
+    assert nt["probe"]["capacity_factor"] == pytest.approx(ot["probe"]["capacity_factor"], rel=0.03)  # the probe's lag
     assert nt["model_u_K"] == pytest.approx(ot["model_u_K"], abs=0.5)
     assert [r.get("used") for r in new["recordings"]] == [r.get("used") for r in old["recordings"]]
     print(f"calibration regenerated in {seconds:.0f} s")

@@ -21,6 +21,7 @@ import numpy as np
 
 from . import exhaust as ex
 from . import gas
+from . import probe as pb
 from .maps import Map2D, fit_map, smoothness_operator
 
 
@@ -38,6 +39,7 @@ class ThermalConstants:
     cold_soak_K: float = 15.0  # a recording whose coolant starts this close to ambient starts cold (walls at ambient)
     map_speed_range_rpm: tuple[float, float] | None = None  # where the calibration's data support the map (None: anywhere)
     map_load_range_bar: tuple[float, float] | None = None
+    probe: pb.Probe | None = None  # None: the thermocouple is the paper's eq. 13 (tau_s, gain); else the probe's physics
 
 
 def k_w1_at(c: ThermalConstants, speed_rpm, load_bar) -> np.ndarray:
@@ -77,23 +79,36 @@ def _initial_states(s: dict, c: ThermalConstants, k_w1_0: float) -> tuple[float 
     if meas is None or not np.isfinite(meas[0]):
         return (T_amb0, T_amb0) if cold_start(s, c.cold_soak_K) else (None, None)
     T_st0 = float(ex.heat_exchanger_outlet_K(s["t_exp_K"][0], s["t_cool_K"][0], k_w1_0, mdot0, gas.cp_J_per_kg_K(s["t_exp_K"][0], lam0)))
-    T_w0 = ex.wall_matching_outlet_K(float(meas[0]), T_st0, c.k_w2, mdot0, float(gas.cp_J_per_kg_K(T_st0, lam0)), T_amb0)
+    gas0 = float(meas[0])
+    if c.probe is not None:  # the gas the reading stands for (the wall taken at the reading: a start's approximation)
+        gas0 = float(pb.gas_for_reading_K(np.array([gas0]), np.array([gas0]), T_amb0, np.array([mdot0]), c.probe)[0])
+    T_w0 = ex.wall_matching_outlet_K(gas0, T_st0, c.k_w2, mdot0, float(gas.cp_J_per_kg_K(T_st0, lam0)), T_amb0)
     return T_w0, float(meas[0])
 
 
 def predict(s: dict, c: ThermalConstants) -> dict[str, np.ndarray]:
-    """The model over the series: T_st (eq. 9), T_w2 (eq. 10), T_ti (eq. 11) and the thermocouple's view of T_ti (eq. 13)."""
+    """The model over the series: T_st (eq. 9), T_w2 (eq. 10), T_ti (eq. 11) and the thermocouple's view of T_ti:
+    the paper's first-order lag (eq. 13) or, with ``c.probe``, the probe's physics (``probe.reading_K``: film,
+    radiation to the wall T_w2, conduction to the boss, a lag that follows the flow), whose steady reading less
+    the gas is ``probe_error_K`` and its time constant ``probe_tau_s``."""
     dt = time_step_s(s["t_s"])
     k_w1 = k_w1_at(c, s["speed_rpm"], s["load_bar"])
     if len(s["t_s"]) == 0:
         empty = np.zeros(0)
-        return {"t_st_K": empty, "t_wall2_K": empty, "t_ti_K": empty, "t_sensor_K": empty, "k_w1_eff": empty}
+        return {"t_st_K": empty, "t_wall2_K": empty, "t_ti_K": empty, "t_sensor_K": empty, "k_w1_eff": empty,
+                **({} if c.probe is None else {"probe_error_K": empty, "probe_tau_s": empty})}
     T_w0, T_tc0 = _initial_states(s, c, float(k_w1[0]))
     T_st, T_w2, T_ti = ex.turbine_inlet_K(s["t_exp_K"], s["mdot_exh_kg_s"], s["lambda"], s["t_cool_K"], s["t_amb_K"], k_w1,
                                           c.k_w2, c.k_wg, c.k_amb_per_s, dt, T_w0)
-    tau = ex.thermocouple_tau_s(c.tau_s, s["mdot_exh_kg_s"], c.tau_flow_exponent)
-    T_sensor = ex.first_order_sensor_K(T_ti, tau, dt, T_ti[0] if T_tc0 is None else T_tc0, c.gain)
-    return {"t_st_K": T_st, "t_wall2_K": T_w2, "t_ti_K": T_ti, "t_sensor_K": T_sensor, "k_w1_eff": k_w1}
+    out = {"t_st_K": T_st, "t_wall2_K": T_w2, "t_ti_K": T_ti, "k_w1_eff": k_w1}
+    if c.probe is None:
+        tau = ex.thermocouple_tau_s(c.tau_s, s["mdot_exh_kg_s"], c.tau_flow_exponent)
+        out["t_sensor_K"] = ex.first_order_sensor_K(T_ti, tau, dt, T_ti[0] if T_tc0 is None else T_tc0, c.gain)
+        return out
+    # the duct's wall at the probe starts where the manifold's does (ambient after a cold start)
+    r = pb.reading_K(T_ti, s["t_amb_K"], s["mdot_exh_kg_s"], dt, c.probe, T_tc0, T_wall0_K=T_w0)
+    out.update(t_sensor_K=r["t_probe_K"], probe_error_K=r["steady_K"] - T_ti, probe_tau_s=r["tau_s"], t_probe_wall_K=r["t_wall_K"])
+    return out
 
 
 def window_means(s: dict, windows: list[tuple[float, float]], keys: tuple[str, ...]) -> dict[str, np.ndarray]:
@@ -124,20 +139,28 @@ class Identification:
     step1_points: int
     residual_rms_K: float
     samples: int
-    std: dict[str, float]  # relative standard deviation of each scalar constant (from the Jacobian)
+    std: dict[str, float]  # standard deviation of each scalar constant (relative for the logarithms), from the Jacobian
     correlation: dict[str, float]  # strongest correlation of each scalar constant with another parameter
     cost_evaluations: int
     status: str
+    probe_cov: np.ndarray | None = None  # covariance of the probe's parameters in fit coordinates (probe.IDENTIFIED)
+    probe_prior: pb.Prior | None = None
 
 
 SCALARS = ("k_w2", "k_wg", "k_amb_per_s", "tau_s", "tau_flow_exponent")
+PROBE_SCALARS = SCALARS[:3]  # with the probe's physics, its parameters replace eq. 13's tau and exponent
 BOUNDS = {"k_w1": (1.0, 5000.0), "k_w2": (1.0, 5000.0), "k_wg": (1e-4, 10.0), "k_amb_per_s": (1e-6, 0.1), "tau_s": (0.1, 60.0),
           "tau_flow_exponent": (0.0, 1.5)}
 LINEAR = ("tau_flow_exponent",)  # identified as is; the others as logarithms (positive, scaled alike)
+# With a prior on the probe, the thermocouple residual is weighed as what it is: about 3 K of model error
+# (the identification's residual on the kept thermal benches, 2.7-6 K) that stays correlated over about 30 s
+# (the probe's lag and the walls' slow errors), so that n samples count as n / (30 s / step) independent ones.
+RESIDUAL_SD_K, RESIDUAL_CORRELATION_S = 3.0, 30.0
 
 
 def identify(series: list[dict], steady: list[list[tuple[float, float]]], x_nodes, y_nodes, initial: ThermalConstants,
-             smoothing: float = 1.0, stride: int = 5) -> Identification:
+             smoothing: float = 1.0, stride: int = 5, probe_prior: pb.Prior | None = None,
+             probe_free: tuple[str, ...] = ("capacity_factor",)) -> Identification:
     """Identify the thermal constants on recorded series against the thermocouple (first paper, section 4).
 
     Step 1 (the paper's): k_w1 k_corr per steady window of ``steady`` with the ambient loss neglected
@@ -147,6 +170,19 @@ def identify(series: list[dict], steady: list[list[tuple[float, float]]], x_node
     whole model (eq. 9-13) over all series, every ``stride``-th sample, with a curvature penalty on
     the map (``smoothing``). ``initial`` gives the start of the scalar constants. The constants returned
     hold the map at the edge of the speeds and loads the fitted series cover (:func:`k_w1_at`).
+
+    With ``probe_prior`` (``probe.prior``: the probe sheet's installation and the literature's priors) the
+    thermocouple is the probe's physics instead of eq. 13, and the probe parameters named in ``probe_free`` are
+    identified jointly with the exhaust's, each pulled towards its prior (a maximum a posteriori fit: the residual
+    weighed by :data:`RESIDUAL_SD_K` and :data:`RESIDUAL_CORRELATION_S` first, each prior by its standard
+    deviation); the others stay at their priors. The default frees the capacity factor alone: the thermocouple
+    shows the probe's lag, but it cannot tell a probe that reads low from a manifold that loses heat (the k_corr map
+    absorbs any steady pattern; freed, the emissivity and the root link went to their bounds on every development
+    engine, 2-3 standard deviations from their priors, and the gas with them).
+    The first fit's residual then weighs the data again, by its own rms and correlation time
+    (:func:`correlation_time_s`: n samples count as n step / (2 T) independent ones), and the fit is repeated from
+    where it stopped. The parameters' covariance (Gauss-Newton, the prior included) goes with the result: the band
+    of the gas estimate carries the probe's part of it.
     """
     nx, ny = len(x_nodes), len(y_nodes)
     pts = [steady_k_w1(s, w) for s, w in zip(series, steady) if w]
@@ -166,52 +202,111 @@ def identify(series: list[dict], steady: list[list[tuple[float, float]]], x_node
                    for k in ("speed_rpm", "load_bar"))
     initial = replace(initial, map_speed_range_rpm=(float(np.min(speed)), float(np.max(speed))),
                       map_load_range_bar=(float(np.min(load)), float(np.max(load))))
+    scalars = SCALARS if probe_prior is None else PROBE_SCALARS
+    n_map, n_sc = nx * ny, len(scalars)
     fwd = lambda k, v: v if k in LINEAR else np.log(v)  # noqa: E731
-    lo = np.array([np.log(BOUNDS["k_w1"][0])] * (nx * ny) + [fwd(k, BOUNDS[k][0]) for k in SCALARS])
-    hi = np.array([np.log(BOUNDS["k_w1"][1])] * (nx * ny) + [fwd(k, BOUNDS[k][1]) for k in SCALARS])
-    x0 = np.clip(np.concatenate([np.log(np.clip(np.ravel(map0.values), 2.0, None)),
-                                 [fwd(k, getattr(initial, k)) for k in SCALARS]]), lo + 1e-9, hi - 1e-9)
+    lo = [np.log(BOUNDS["k_w1"][0])] * n_map + [fwd(k, BOUNDS[k][0]) for k in scalars]
+    hi = [np.log(BOUNDS["k_w1"][1])] * n_map + [fwd(k, BOUNDS[k][1]) for k in scalars]
+    x0 = list(np.log(np.clip(np.ravel(map0.values), 2.0, None))) + [fwd(k, getattr(initial, k)) for k in scalars]
+    if probe_prior is not None:
+        free = np.array([pb.IDENTIFIED.index(k) for k in probe_free], dtype=int)
+        p_lo, p_hi = (b[free] for b in pb.fit_bounds())
+        x_prior = pb.to_vector(probe_prior.centre)
+        p_sd = np.array([probe_prior.sd[k] for k in pb.IDENTIFIED])[free]
+        lo, hi, x0 = lo + list(p_lo), hi + list(p_hi), x0 + list(x_prior[free])
+
+        def probe_vector(q: np.ndarray) -> np.ndarray:
+            full = x_prior.copy()
+            full[free] = q
+            return full
+    lo, hi = np.array(lo), np.array(hi)
+    x0 = np.clip(np.array(x0), lo + 1e-9, hi - 1e-9)
     D = smoothness_operator(nx, ny)
     n_data = sum(int(np.isfinite(s["t_measured_K"][::stride]).sum()) for s in used)
     # the curvature penalty scales with the data so that ``smoothing`` means the same for an hour or a day of data;
     # 0.05 was chosen on the tuning engines (id-engine-1, tune-engine-3), not on the evaluation one
     reg_weight = np.sqrt(smoothing * n_data / max(D.shape[0], 1)) * 0.05
+    step_s = time_step_s(used[0]["t_s"]) * stride
+    weight = lambda sd_K, corr_s: 1.0 / (sd_K * np.sqrt(max(2.0 * corr_s / step_s, 1.0)))  # noqa: E731
+    w = 1.0 if probe_prior is None else weight(RESIDUAL_SD_K, RESIDUAL_CORRELATION_S)
 
     def constants(p: np.ndarray) -> ThermalConstants:
-        e = np.exp(p[: nx * ny])
+        e = np.exp(p[:n_map])
+        probe = initial.probe if probe_prior is None else pb.from_vector(probe_vector(p[n_map + n_sc:]), probe_prior.centre)
         return replace(initial, k_w1_map=Map2D(tuple(map(float, x_nodes)), tuple(map(float, y_nodes)),
                                                tuple(tuple(r) for r in e.reshape(nx, ny).tolist())),
-                       **{k: float(v if k in LINEAR else np.exp(v)) for k, v in zip(SCALARS, p[nx * ny:])})
+                       probe=probe, **{k: float(v if k in LINEAR else np.exp(v)) for k, v in zip(scalars, p[n_map:n_map + n_sc])})
 
     def residuals(p: np.ndarray) -> np.ndarray:
         c = constants(p)
         parts = []
         for s in used:
             r = (predict(s, c)["t_sensor_K"] - s["t_measured_K"])[::stride]
-            parts.append(r[np.isfinite(r)])
-        parts.append(reg_weight * (D @ p[: nx * ny]))
+            parts.append(w * r[np.isfinite(r)])
+        parts.append(w * reg_weight * (D @ p[:n_map]))
+        if probe_prior is not None:
+            parts.append((p[n_map + n_sc:] - x_prior[free]) / p_sd)
         return np.concatenate(parts)
 
     from scipy.optimize import least_squares  # here: a run that only predicts never pays its import (about 0.2 s)
 
     fit = least_squares(residuals, x0, bounds=(lo, hi), method="trf", x_scale=1.0, diff_step=1e-4, max_nfev=200)
-    data_r = fit.fun[:n_data]
+    data_r = fit.fun[:n_data] / w
     rms = float(np.sqrt(np.mean(data_r**2))) if data_r.size else float("nan")
-    std, corr = _parameter_statistics(fit.jac, rms, nx * ny)
-    return Identification(constants(fit.x), int(good.sum()), rms, n_data, std, corr, int(fit.nfev), fit.message)
+    corr_s = None
+    if probe_prior is not None and data_r.size > 10:
+        # the residual as it came out weighs the data a second time: its own rms and correlation time (per series)
+        sizes = [int(np.isfinite((predict(s, constants(fit.x))["t_sensor_K"] - s["t_measured_K"])[::stride]).sum()) for s in used]
+        pieces = np.split(data_r, np.cumsum(sizes)[:-1])
+        corr_s = float(np.average([correlation_time_s(r, step_s) for r in pieces], weights=[max(r.size, 1) for r in pieces]))
+        w = weight(max(rms, 0.5), corr_s)
+        fit = least_squares(residuals, fit.x, bounds=(lo, hi), method="trf", x_scale=1.0, diff_step=1e-4, max_nfev=200)
+        data_r = fit.fun[:n_data] / w
+        rms = float(np.sqrt(np.mean(data_r**2)))
+    c = constants(fit.x)
+    if probe_prior is None:
+        std, corr = _parameter_statistics(fit.jac, rms, n_map)
+        return Identification(c, int(good.sum()), rms, n_data, std, corr, int(fit.nfev), fit.message)
+    names = list(scalars) + [f"probe.{k}" for k in probe_free]
+    cov = _covariance(fit.jac)
+    std, corr = _statistics(cov, names, n_map)
+    # the probe's covariance: the prior's for the parameters held at it, the fit's for those identified
+    probe_cov = pb.prior_covariance(probe_prior)
+    probe_cov[np.ix_(free, free)] = cov[n_map + n_sc:, n_map + n_sc:]
+    return Identification(c, int(good.sum()), rms, n_data, std, corr, int(fit.nfev), fit.message,
+                          probe_cov=probe_cov, probe_prior=probe_prior)
 
 
-def _parameter_statistics(J: np.ndarray, rms: float, n_map: int) -> tuple[dict, dict]:
-    """Standard deviations (relative for the logarithms, absolute for ``LINEAR``) and strongest correlations of the scalars."""
+def correlation_time_s(residual: np.ndarray, step_s: float) -> float:
+    """The integral time scale of a residual, s: its autocorrelation summed up to the first lag where it falls
+    below zero (at least one step). n samples of it count as about n step / (2 T) independent ones."""
+    r = np.asarray(residual, dtype=float)
+    r = r[np.isfinite(r)] - np.mean(r[np.isfinite(r)]) if np.isfinite(r).sum() > 2 else np.zeros(0)
+    if r.size < 4 or not np.any(r):
+        return step_s
+    n = 1 << int(np.ceil(np.log2(2 * r.size)))
+    f = np.fft.rfft(r, n)
+    acf = np.fft.irfft(f * np.conj(f), n)[: r.size]
+    acf = acf / acf[0]
+    stop = int(np.argmax(acf < 0.0)) if np.any(acf < 0.0) else r.size
+    return float(max(step_s, step_s * (acf[:stop].sum() - 0.5)))
+
+
+def _covariance(J: np.ndarray) -> np.ndarray:
     try:
-        cov = np.linalg.pinv(J.T @ J) * rms**2
+        return np.linalg.pinv(J.T @ J)
     except np.linalg.LinAlgError:
-        return {k: float("nan") for k in SCALARS}, {k: float("nan") for k in SCALARS}
+        return np.full((J.shape[1], J.shape[1]), np.nan)
+
+
+def _statistics(cov: np.ndarray, names: list[str], n_map: int) -> tuple[dict, dict]:
+    """Standard deviations (in fit coordinates: relative for the logarithms) and strongest correlations of the
+    parameters after the map's ``n_map``."""
     sd = np.sqrt(np.clip(np.diag(cov), 0.0, None))
     with np.errstate(invalid="ignore", divide="ignore"):
         R = cov / np.outer(sd, sd)
     std, corr = {}, {}
-    for i, k in enumerate(SCALARS):
+    for i, k in enumerate(names):
         j = n_map + i
         std[k] = float(sd[j])
         others = np.abs(np.delete(R[j], j))
@@ -219,12 +314,17 @@ def _parameter_statistics(J: np.ndarray, rms: float, n_map: int) -> tuple[dict, 
     return std, corr
 
 
+def _parameter_statistics(J: np.ndarray, rms: float, n_map: int) -> tuple[dict, dict]:
+    """Standard deviations (relative for the logarithms, absolute for ``LINEAR``) and strongest correlations of the scalars."""
+    return _statistics(_covariance(J) * rms**2, list(SCALARS), n_map)
+
+
 def ekf_k_w1_scale(s: dict, c: ThermalConstants, event_s: float = 1.0, q_log_per_s: float = 1e-5,
                    r_K2: float = 1.0, p0_log: float = 0.01) -> dict[str, np.ndarray]:
     """Extended Kalman filter (second paper, section "on-line adaptation") for a slowly varying parameter.
 
-    State x = (T_w2, T_tc, theta): the manifold wall (eq. 10), the thermocouple (eq. 13) and the
-    logarithm of a factor on k_w1 k_corr (a random walk of variance ``q_log_per_s`` per second,
+    State x = (T_w2, T_tc, theta): the manifold wall (eq. 10), the thermocouple (eq. 13, or the probe's
+    physics, with its duct wall as a fourth state) and the logarithm of a factor on k_w1 k_corr (a random walk of variance ``q_log_per_s`` per second,
     ageing or fouling of the runner); measurement: the thermocouple. Runs at one event every
     ``event_s`` seconds (inputs averaged over the event), the Jacobians by finite differences.
     Returns per event: ``t_s``, ``theta``, its standard deviation, and the adapted gas ``t_ti_K``.
@@ -239,29 +339,34 @@ def ekf_k_w1_scale(s: dict, c: ThermalConstants, event_s: float = 1.0, q_log_per
     h = m * dt
 
     def step(x: np.ndarray, i: int) -> tuple[np.ndarray, float]:
-        """One event of the model (eq. 9-11, eq. 13) from the state x, with the factor e^theta on k_w1 k_corr."""
-        T_w, T_tc, theta = x
+        """One event of the model (eq. 9-11, the thermocouple) from the state x, with the factor e^theta on k_w1 k_corr."""
+        T_w, T_tc, theta = x[:3]
         one = {k: ev[k][i : i + 1] for k in ("t_exp_K", "mdot_exh_kg_s", "lambda", "t_cool_K", "t_amb_K")}
         _, T_w2, T_ti = ex.turbine_inlet_K(one["t_exp_K"], one["mdot_exh_kg_s"], one["lambda"], one["t_cool_K"], one["t_amb_K"],
                                            k_w1[i : i + 1] * np.exp(theta), c.k_w2, c.k_wg, c.k_amb_per_s, h, T_w)
-        tau = ex.thermocouple_tau_s(c.tau_s, one["mdot_exh_kg_s"], c.tau_flow_exponent)
-        T_sensor = ex.first_order_sensor_K(T_ti, tau, h, T_tc, c.gain)
-        return np.array([T_w2[0], T_sensor[0], theta]), float(T_ti[0])
+        if c.probe is None:
+            tau = ex.thermocouple_tau_s(c.tau_s, one["mdot_exh_kg_s"], c.tau_flow_exponent)
+            T_sensor = ex.first_order_sensor_K(T_ti, tau, h, T_tc, c.gain)
+            return np.array([T_w2[0], T_sensor[0], theta]), float(T_ti[0])
+        r = pb.reading_K(T_ti, one["t_amb_K"], one["mdot_exh_kg_s"], h, c.probe, T_tc, T_wall0_K=x[3])
+        return np.array([T_w2[0], r["t_probe_K"][0], theta, r["t_wall_K"][0]]), float(T_ti[0])
 
     out = {"t_s": ev["t_s"], "theta": np.full(n_ev, np.nan), "theta_std": np.full(n_ev, np.nan), "t_ti_K": np.full(n_ev, np.nan)}
     if n_ev == 0:
         return out
     pred0 = predict({k: s[k][:m] for k in s}, c)
-    x = np.array([pred0["t_wall2_K"][-1], pred0["t_sensor_K"][-1], 0.0])
-    P = np.diag([25.0, 4.0, p0_log])
-    Q = np.diag([1e-2 * h, 1e-3 * h, q_log_per_s * h])
-    H = np.array([0.0, 1.0, 0.0])
-    eps = np.array([0.05, 0.05, 1e-4])
+    # with the probe's physics its duct wall is a fourth state (carried, not observed)
+    x = np.array([pred0["t_wall2_K"][-1], pred0["t_sensor_K"][-1], 0.0] + ([] if c.probe is None else [pred0["t_probe_wall_K"][-1]]))
+    n = x.size
+    P = np.diag([25.0, 4.0, p0_log, 25.0][:n])
+    Q = np.diag([1e-2 * h, 1e-3 * h, q_log_per_s * h, 1e-2 * h][:n])
+    H = np.eye(n)[1]
+    eps = np.array([0.05, 0.05, 1e-4, 0.05][:n])
     for i in range(n_ev):
         x_new, T_ti = step(x, i)
-        F = np.empty((3, 3))
-        for j in range(3):
-            d = np.zeros(3)
+        F = np.empty((n, n))
+        for j in range(n):
+            d = np.zeros(n)
             d[j] = eps[j]
             F[:, j] = (step(x + d, i)[0] - x_new) / eps[j]
         x, P = x_new, F @ P @ F.T + Q
@@ -308,8 +413,9 @@ def running_rms_K(residual_K: np.ndarray, dt_s: float, window_s: float) -> np.nd
         return np.sqrt(np.where(counts > 1e-12, sums / counts, np.nan))
 
 
-def turbine_inlet_u_K(chain_u_K, t_ti_K, model_u_K: float, thermocouple_u_rel: float, check_rms_K=None) -> np.ndarray:
-    """Standard uncertainty of the modelled turbine-inlet gas temperature (eq. 11), K, three parts in quadrature.
+def turbine_inlet_u_K(chain_u_K, t_ti_K, model_u_K: float, thermocouple_u_rel: float, check_rms_K=None,
+                      probe_u_K=None) -> np.ndarray:
+    """Standard uncertainty of the modelled turbine-inlet gas temperature (eq. 11), K, three or four parts in quadrature.
 
     - ``chain_u_K``: the cylinder-outlet temperature's, carried through the model (its sensitivity to T_exp);
     - the model's own against the thermocouple it was identified on: the identification's residual rms
@@ -323,10 +429,14 @@ def turbine_inlet_u_K(chain_u_K, t_ti_K, model_u_K: float, thermocouple_u_rel: f
       thermocouple tolerances are stated, IEC 60584-1; its class 1 / 2 wire tolerances, 0.4 / 0.75 %, do not
       cover an installation's error, and neither paper gives one: the default is an assumption). It is taken
       of the modelled ``t_ti_K``, the best estimate of what the thermocouple would read at steady state.
+      With the probe's physics (``probe_u_K`` given) the installation's error is modelled, and what stays is
+      ``probe_u_K``, the uncertainty of that model's steady error from its identified parameters
+      (``probe.error_u_K``), and the wire's own tolerance and ageing as ``thermocouple_u_rel`` of degC.
     """
     T = np.asarray(t_ti_K, dtype=float)
     model = np.full(T.shape, float(model_u_K))
     if check_rms_K is not None:
         model = np.fmax(model, np.asarray(check_rms_K, dtype=float))
     reference = thermocouple_u_rel * np.abs(T - gas.ZERO_CELSIUS_K)
-    return np.sqrt(np.asarray(chain_u_K, dtype=float) ** 2 + model**2 + reference**2)
+    probe = 0.0 if probe_u_K is None else np.asarray(probe_u_K, dtype=float)
+    return np.sqrt(np.asarray(chain_u_K, dtype=float) ** 2 + model**2 + reference**2 + probe**2)
