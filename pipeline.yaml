@@ -102,14 +102,19 @@ stages:
       median_cycles: 9
       ve_range: [0.5, 1.4]
 
-  temperatures:                  # eq. 2 and eq. 3
+  temperatures:                  # eq. 2, eq. 3, and the first law after EVO (the outlet temperature)
     function: temperatures
     inputs:
       bins: expansion.bins
       cycles: pegging.cycles
       mass: filtered_mass.mass
+      resonance: trapped_mass.mass       # lambda per cycle (c_p)
+      engine: recording.engine
     params:
       R_J_per_kg_K: 286.0
+      exhaust_stroke: first_law          # or eq3: the paper's polytrope carried into the exhaust stroke
+      wall_K: 480.0                      # the chamber's wall after EVO (an assumption, Heywood 12.1)
+      heat_loss_u_rel: 0.4               # Hohenberg's h after EVO, relative standard uncertainty
 
   residual_gas:                  # the gas the previous exhaust stroke left: p V / (R T) at EVC
     function: residual_gas
@@ -154,18 +159,23 @@ stages:
     params:
       grid_hz: 10.0
       residual: gas_law                  # residual gas p_exh V_c / (R T) stays in the cylinder
+      outlet: massavg                    # the exhaust is driven by the outflow's mass-averaged temperature (window: 250-300 deg)
 
-  thermal_model:                 # eq. 9-13: runners, manifold wall, manifold gas, thermocouple
+  thermal_model:                 # eq. 9-12: runners, manifold wall, manifold gas; the thermocouple through its probe's physics
     function: thermal_model
     inputs:
       series: exhaust_flow.series
+      metadata: recording.metadata       # the probe sheet (contract 1.2, metadata probes)
+      engine: recording.engine
     params:                              # uncalibrated: pipe-flow estimates; resotherm calibrate sets them
       k_w1_W_per_K: 74.0
       k_w2_W_per_K: 55.0
       k_wg: 0.037
       k_amb_per_s: 6.7e-4
-      sensor_tau_s: 3.1
-      thermocouple_u_rel: 0.03           # the thermocouple against the gas: conduction and radiation, of its degC reading (assumed)
+      probe_model: physical              # film, radiation, conduction to the boss, a lag that follows the flow; first_order: eq. 13
+      wire_u_rel: 0.0043                 # the wire's own tolerance and ageing, of degC (IEC 60584-1 class 2 as a uniform bound)
+      sensor_tau_s: 3.1                  # eq. 13 (probe_model: first_order)
+      thermocouple_u_rel: 0.03           # eq. 13 only: the thermocouple against the gas, of its degC reading (assumed)
       adaptation: none                   # or ekf: follow a slow factor on k_w1 k_corr against the thermocouple
 
   lut_baseline:                  # eq. 15 and its adaptation (sigma): the conventional model
@@ -230,6 +240,7 @@ stages:
       errors: points.errors
       thermocouple: thermocouple_check.thermocouple
       temperatures: turbine_table.temperatures
+      probe: thermal_model.probe
 
 outputs:
   cycles.parquet: cycle_table.cycles

@@ -36,6 +36,9 @@ from .tables import (
 class ExhaustFlowParams(Params):
     grid_hz: float = Field(10.0, gt=0.0, le=100.0, description="the time grid of temperatures.parquet")
     residual: Literal["gas_law", "none"] = "gas_law"
+    outlet: Literal["massavg", "window"] = Field("massavg", description="what drives the exhaust: the mass-averaged "
+                                                 "temperature of the gas leaving the cylinder, or the exhaust window's mean "
+                                                 "(the paper's; also where the outflow's is not computed)")
     lambda_default: float = Field(1.6, gt=1.0, description="where the lambda sensor is absent or not valid")
     coolant_default_K: float = Field(363.15, gt=250.0, description="without CAN")
     ambient_default_K: float = Field(298.15, gt=200.0, description="without CAN")
@@ -73,7 +76,7 @@ def _signal_K(can, signal, t, default):
 
 
 @stage("exhaust_flow", kind="table", params=ExhaustFlowParams, inputs=("cycles", "can", "engine"), outputs=("series",),
-       version="1")
+       version="2")
 def exhaust_flow(cycles: pl.DataFrame, can: dict | None, engine: EngineGeometry, params: ExhaustFlowParams) -> dict:
     """``series``: on a uniform grid, ``t_s``, ``mdot_exh_kg_s``, ``t_exp_K`` (and ``t_exp_u_K``), ``speed_rpm``,
     ``imep_bar``, ``bmep_bar``, ``lambda``, ``t_cool_K``, ``t_amb_K``, ``t_int_K``, ``p_exh_Pa``,
@@ -89,7 +92,9 @@ def exhaust_flow(cycles: pl.DataFrame, can: dict | None, engine: EngineGeometry,
     cyl = ok["cylinder"].to_numpy()
     C = engine.cylinders
     hold = lambda col: hold_per_cylinder(t_exh, cyl, ok[col].to_numpy().astype(float), t, C)  # noqa: E731
-    m, T, T_u, speed, imep = hold("mass_kg"), hold("t_exh_cyl_K"), hold("t_exh_cyl_u_K"), hold("speed_rpm"), hold("imep_bar")
+    m, T_win, speed, imep = hold("mass_kg"), hold("t_exh_cyl_K"), hold("speed_rpm"), hold("imep_bar")
+    outflow = params.outlet == "massavg" and "t_exh_massavg_K" in ok.columns and bool(ok["t_exh_massavg_K"].is_finite().any())
+    T, T_u = (hold("t_exh_massavg_K"), hold("t_exh_massavg_u_K")) if outflow else (T_win, hold("t_exh_cyl_u_K"))
     lam = lambda_at(can, t)
     lam = fill_gaps(lam, params.lambda_default)
     p_exh = signal_at(can, EXHAUST_PRESSURE_KPA, t)
@@ -97,7 +102,7 @@ def exhaust_flow(cycles: pl.DataFrame, can: dict | None, engine: EngineGeometry,
     if params.residual == "gas_law":
         R = gas.gas_constant_J_per_kg_K(gas.burned_fraction_from_lambda(lam))
         V_c = clearance_volume_m3(engine.bore_m, engine.stroke_m, engine.compression_ratio)
-        m = m - p_exh[:, None] * V_c / (R[:, None] * T)  # each cylinder's residual at its own outlet temperature
+        m = m - p_exh[:, None] * V_c / (R[:, None] * T_win)  # each cylinder's residual at its own late exhaust-stroke temperature
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # grid rows before any cylinder has exhausted
         held = ~np.isfinite(m).any(axis=1) | ~np.isfinite(T).any(axis=1)

@@ -2,8 +2,9 @@
 
 What the temperature stage needs after pegging and after the mass is filtered: eq. 2 and
 the polytropic fit of eq. 3 over the 50 deg before EVO (100-150 deg aTDC on the cell's engine), and eq. 3
-over 250-300 deg (first paper, section 2 step 2); and the pressure at the previous EVC for the residual gas. Bin means, not samples: the resonance averages out and the table stays
-small (100 floats per cycle).
+over 250-300 deg (first paper, section 2 step 2); the exhaust stroke from EVO in 2 deg bins (the first law after
+EVO, ``physics/exhaust_stroke.py``); and the pressure at the previous EVC for the residual gas. Bin means, not
+samples: the resonance averages out and the table stays small (about 400 floats per cycle).
 """
 
 from __future__ import annotations
@@ -22,6 +23,9 @@ class ExpansionParams(Params):
     evc_default_deg: float = Field(365.0, ge=340.0, le=420.0, description="EVC when the metadata gives none, deg")
     exhaust_window_deg: tuple[float, float] = Field((250.0, 300.0), description="cylinder-outlet window, deg aTDC")
     bin_deg: float = Field(1.0, gt=0.0, le=10.0)
+    exhaust_stroke_bin_deg: float = Field(2.0, gt=0.0, le=10.0, description="bins of the exhaust stroke from EVO (the "
+                                          "first law after EVO and the outflow's mean temperature), deg")
+    exhaust_stroke_end_deg: float = Field(358.0, gt=200.0, le=359.9, description="... up to the gas-exchange TDC, deg aTDC")
 
     @field_validator("fit_window_deg", "exhaust_window_deg")
     @classmethod
@@ -52,7 +56,7 @@ def fit_window_deg(engine: EngineGeometry, params: ExpansionParams) -> tuple[flo
     return (engine.evo_deg - params.fit_span_deg, engine.evo_deg)
 
 
-@stage("expansion", kind="cycle", params=ExpansionParams, inputs=("batch", "engine"), outputs=("bins",), version="2")
+@stage("expansion", kind="cycle", params=ExpansionParams, inputs=("batch", "engine"), outputs=("bins",), version="3")
 def expansion(batch, engine: EngineGeometry, params: ExpansionParams) -> dict[str, np.ndarray]:
     """Per block: raw pressure bin means (bar) and volumes (m^3) over the fit and exhaust windows, and the raw
     pressure (bar) and volume (m^3) at the previous exhaust stroke's EVC (the block starts at the gas-exchange TDC
@@ -63,6 +67,7 @@ def expansion(batch, engine: EngineGeometry, params: ExpansionParams) -> dict[st
     evc = (engine.evc_deg if engine.evc_deg is not None else params.evc_default_deg) - 720.0
     at_evc = np.abs(theta - evc) <= max(2.0, batch.resolution_deg)
     exh, th_exh = bin_means(p, theta, params.exhaust_window_deg, params.bin_deg)
+    post, th_post = bin_means(p, theta, (engine.evo_deg, params.exhaust_stroke_end_deg), params.exhaust_stroke_bin_deg)
     n = len(batch)
     return {
         "cylinder": np.full(n, batch.cylinder, dtype=np.int64),
@@ -70,6 +75,8 @@ def expansion(batch, engine: EngineGeometry, params: ExpansionParams) -> dict[st
         "p_fit_raw_bar": fit,
         "v_fit_m3": np.broadcast_to(engine.volume_m3(th_fit), fit.shape).copy(),
         "p_exh_raw_bar": exh,
+        "p_post_raw_bar": post,
+        "v_post_m3": np.broadcast_to(engine.volume_m3(th_post), post.shape).copy(),
         "p_evc_raw_bar": p[:, at_evc].mean(axis=1, dtype=np.float64) if at_evc.any() else np.full(n, np.nan),
         "v_evc_m3": np.full(n, float(engine.volume_m3(evc))),
     }

@@ -1,9 +1,13 @@
-"""In-cylinder and cylinder-outlet temperature of each cycle (first paper, eq. 2 and 3).
+"""In-cylinder and cylinder-outlet temperature of each cycle (first paper, eq. 2 and 3, and the exhaust stroke).
 
 T_cyl = p V / (m R) (eq. 2) with the filtered mass over the fit window (default 100-150 deg
 aTDC, valves closed, combustion over); ln T = ln k1 + ((k2 - 1) / k2) ln p fitted there by least
-squares (eq. 3, p in Pa); the cylinder-outlet temperature is eq. 3 averaged over the exhaust
-window (default 250-300 deg), where expansion is finished and the exhaust valve still open.
+squares (eq. 3, p in Pa). After EVO the gas left in the cylinder follows the measured pressure by the first law
+with Hohenberg's wall heat loss (``physics/exhaust_stroke.py``), from eq. 2's temperature at EVO: the
+cylinder-outlet temperature ``t_exh_cyl_K`` is its mean over the exhaust window (default 250-300 deg, the paper's),
+``t_exh_massavg_K`` the mass-averaged temperature of the gas that leaves between EVO and the gas-exchange TDC (what
+carries enthalpy into the exhaust), and ``t_exh_cyl_eq3_K`` the paper's eq. 3 over the window, kept beside them
+(``exhaust_stroke: eq3`` makes it the outlet temperature again).
 """
 
 from __future__ import annotations
@@ -12,7 +16,12 @@ import numpy as np
 import polars as pl
 from pydantic import Field
 
+from typing import Literal, Optional
+
+from .expansion import ExpansionParams
+from .physics import exhaust_stroke as xs
 from .physics import gas
+from .physics.geometry import EngineGeometry
 from .physics.resonance import gas_law_temperature_K, polytropic_temperature_K
 from .registry import Params, stage
 from .tables import array_column, by_row
@@ -21,6 +30,14 @@ from .tables import array_column, by_row
 class TemperatureParams(Params):
     R_J_per_kg_K: float = Field(gas.R_MIXTURE_PAPER_J_PER_KG_K, gt=250.0, lt=320.0, description="eq. 2")
     min_pressure_bar: float = Field(0.2, gt=0.0, description="bins below this absolute pressure are not fitted")
+    exhaust_stroke: Literal["first_law", "eq3"] = Field("first_law", description="the outlet temperature: the first law "
+                                                        "after EVO, or the paper's eq. 3 polytrope")
+    wall_K: float = Field(480.0, gt=300.0, lt=900.0, description="the chamber's mean wall temperature after EVO, K: "
+                          "liner 400-450 K, head and piston 500-600 K (Heywood, section 12.1), an assumption")
+    heat_loss_u_rel: float = Field(0.4, ge=0.0, le=2.0, description="relative standard uncertainty of Hohenberg's h after "
+                                   "EVO (a closed-cycle correlation used in the gas exchange)")
+    lambda_default: float = Field(1.6, gt=1.0, lt=20.0, description="lambda where the cycle has none (c_p only)")
+    expansion: Optional[ExpansionParams] = Field(None, description="the expansion stage's parameters, set by the pipeline")
 
 
 def polytropic_fit(p_Pa: np.ndarray, T_K: np.ndarray):
@@ -40,8 +57,8 @@ def polytropic_fit(p_Pa: np.ndarray, T_K: np.ndarray):
     return k1, k2
 
 
-def _rows(table: pl.DataFrame, params: TemperatureParams) -> dict[str, np.ndarray]:
-    """Eq. 2 and eq. 3 for the cycles of ``table`` (the runner's chunk bounds the work arrays: about 7 kB a cycle)."""
+def _rows(table: pl.DataFrame, engine: EngineGeometry | None, params: TemperatureParams) -> dict[str, np.ndarray]:
+    """Eq. 2, eq. 3 and the exhaust stroke for the cycles of ``table`` (the runner's chunk bounds the work arrays)."""
     offset = table["offset_bar"].to_numpy()[:, None]
     p_fit = (array_column(table["p_fit_raw_bar"]) - offset) * 1e5
     V = array_column(table["v_fit_m3"])
@@ -51,24 +68,69 @@ def _rows(table: pl.DataFrame, params: TemperatureParams) -> dict[str, np.ndarra
     T = gas_law_temperature_K(p_fit, V, m, params.R_J_per_kg_K)  # eq. 2
     k1, k2 = polytropic_fit(p_fit, T)
     with np.errstate(invalid="ignore"):  # cycles without a mass yet: NaN
-        t_exh = by_row(np.nanmean, polytropic_temperature_K(np.where(p_exh > 0, p_exh, np.nan), k1[:, None], k2[:, None])) \
+        t_eq3 = by_row(np.nanmean, polytropic_temperature_K(np.where(p_exh > 0, p_exh, np.nan), k1[:, None], k2[:, None])) \
             if p_exh.size else np.full(table.height, np.nan)
     last = np.where(np.isfinite(T), np.arange(T.shape[1])[None, :], -1).max(axis=1) if T.size else np.zeros(0, int)
     t_evo = np.where(last >= 0, T[np.arange(T.shape[0]), np.clip(last, 0, None)], np.nan) if T.size else np.zeros(0)
     # both temperatures go as 1 / m (eq. 2, and k1 of eq. 3): the mass's relative uncertainty carries over
     rel_u = (table["mass_u_kg"] / table["mass_kg"]).to_numpy()
-    return {"t_cyl_evo_K": t_evo, "k1": k1, "k2": k2, "t_exh_cyl_K": t_exh, "t_cyl_evo_u_K": t_evo * rel_u,
-            "t_exh_cyl_u_K": t_exh * rel_u, "R_J_per_kg_K": np.full(table.height, params.R_J_per_kg_K)}
+    out = {"t_cyl_evo_K": t_evo, "k1": k1, "k2": k2, "t_exh_cyl_eq3_K": t_eq3, "t_cyl_evo_u_K": t_evo * rel_u,
+           "R_J_per_kg_K": np.full(table.height, params.R_J_per_kg_K)}
+    stroke = _exhaust_stroke(table, engine, offset, m, params)
+    if stroke is None or params.exhaust_stroke == "eq3":
+        out.update(t_exh_cyl_K=t_eq3, t_exh_cyl_u_K=t_eq3 * rel_u, t_exh_massavg_K=np.full(table.height, np.nan),
+                   t_exh_massavg_u_K=np.full(table.height, np.nan))
+        return out
+    window, massavg, window_u, massavg_u = stroke
+    out.update(t_exh_cyl_K=window, t_exh_cyl_u_K=np.hypot(window * rel_u, window_u),
+               t_exh_massavg_K=massavg, t_exh_massavg_u_K=np.hypot(massavg * rel_u, massavg_u))
+    return out
 
 
-@stage("temperatures", kind="rows", params=TemperatureParams, inputs=("bins", "cycles", "mass"), outputs=("temperatures",),
-       version="1")
-def temperatures(bins: pl.DataFrame, cycles: pl.DataFrame, mass: pl.DataFrame, params: TemperatureParams) -> dict:
-    """Per cycle: ``t_cyl_evo_K`` (eq. 2 at the end of the fit window), ``k1``, ``k2``, ``t_exh_cyl_K`` and
-    their standard uncertainties from the mass's (``*_u_K``)."""
-    table = cycles.select("cylinder", "cycle", "log_time_ns", "offset_bar").join(
+def _exhaust_stroke(table, engine, offset, m, params: TemperatureParams):
+    """The first law after EVO (``physics/exhaust_stroke.py``) from eq. 2 at the first bin: the exhaust window's mean,
+    the outflow's mass-averaged temperature, and each one's part of the heat loss's uncertainty (the change for h
+    times 1 + ``heat_loss_u_rel``); None where the bins or the engine are missing."""
+    if engine is None or "p_post_raw_bar" not in table.columns:
+        return None
+    ex_params = params.expansion or ExpansionParams()
+    p = (array_column(table["p_post_raw_bar"]) - offset) * 1e5
+    V = array_column(table["v_post_m3"])
+    if p.size == 0:
+        return None
+    step = ex_params.exhaust_stroke_bin_deg
+    centres = engine.evo_deg + step * (np.arange(p.shape[1]) + 0.5)
+    in_window = (centres >= ex_params.exhaust_window_deg[0]) & (centres <= ex_params.exhaust_window_deg[1])
+    p = np.where(p > params.min_pressure_bar * 1e5, p, np.nan)
+    T_evo = gas_law_temperature_K(p[:, 0], V[:, 0], m[:, 0], params.R_J_per_kg_K)
+    lam = table["lambda"].fill_null(params.lambda_default).fill_nan(params.lambda_default).to_numpy() \
+        if "lambda" in table.columns else np.full(table.height, params.lambda_default)
+    speed = table["speed_rpm"].to_numpy().astype(float)
+    results = []
+    for scale in (1.0, 1.0 + params.heat_loss_u_rel):
+        T = xs.exhaust_stroke_K(p, V, T_evo, lam, speed, step, engine.bore_m, engine.stroke_m, params.wall_K,
+                                params.R_J_per_kg_K, scale)
+        with np.errstate(invalid="ignore"):
+            window = by_row(np.nanmean, T[:, in_window]) if in_window.any() else np.full(table.height, np.nan)
+        results.append((window, xs.outflow_mean_K(p, V, T, params.R_J_per_kg_K)))
+    (w0, m0), (w_hi, m_hi) = results  # the temperatures fall nearly linearly with h over +-40 %
+    return w0, m0, np.abs(w_hi - w0), np.abs(m_hi - m0)
+
+
+@stage("temperatures", kind="rows", params=TemperatureParams, inputs=("bins", "cycles", "mass", "resonance", "engine"),
+       outputs=("temperatures",), version="2", params_from={"expansion": "expansion"})
+def temperatures(bins: pl.DataFrame, cycles: pl.DataFrame, mass: pl.DataFrame, resonance: pl.DataFrame,
+                 engine: EngineGeometry | None, params: TemperatureParams) -> dict:
+    """Per cycle: ``t_cyl_evo_K`` (eq. 2 at the end of the fit window), ``k1``, ``k2``, the cylinder-outlet
+    ``t_exh_cyl_K`` (the exhaust window's mean after EVO), ``t_exh_massavg_K`` (the outflow's), ``t_exh_cyl_eq3_K``
+    (the paper's eq. 3) and their standard uncertainties (``*_u_K``: the mass's, and after EVO the heat loss's).
+    ``resonance``: the trapped-mass table, for each cycle's lambda (c_p)."""
+    table = cycles.select("cylinder", "cycle", "log_time_ns", "offset_bar", "speed_rpm").join(
         bins, on=["cylinder", "log_time_ns"], how="left", maintain_order="left").join(
         mass.select("cylinder", "cycle", "mass_kg", "mass_u_kg"), on=["cylinder", "cycle"], how="left", maintain_order="left")
+    if "lambda" in resonance.columns:
+        table = table.join(resonance.select("cylinder", "cycle", "lambda"), on=["cylinder", "cycle"], how="left",
+                           maintain_order="left")
     # row blocks: every quantity is per cycle, so blocks give the same numbers with a bounded working set
-    out = table.select("cylinder", "cycle").with_columns(*(pl.Series(k, v) for k, v in _rows(table, params).items()))
+    out = table.select("cylinder", "cycle").with_columns(*(pl.Series(k, v) for k, v in _rows(table, engine, params).items()))
     return {"temperatures": out}
