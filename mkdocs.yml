@@ -16,6 +16,7 @@ nav:
   - Home: index.md
   - The method and its equations: method.md
   - 'The mode family: which line is the (1,0)': mode-family.md
+  - 'The gas, not the thermocouple: the probe model': probe.md
   - The simulator: simulator.md
   - pipeline.yaml and the stages: pipeline.md
   - Outputs: outputs.md
