@@ -110,10 +110,12 @@ stages:
       mass: filtered_mass.mass
       resonance: trapped_mass.mass       # lambda per cycle (c_p)
       engine: recording.engine
+      can: recording.can                 # the coolant: the chamber's wall
     params:
       R_J_per_kg_K: 286.0
       exhaust_stroke: first_law          # or eq3: the paper's polytrope carried into the exhaust stroke
-      wall_K: 480.0                      # the chamber's wall after EVO (an assumption, Heywood 12.1)
+      wall_above_coolant_K: 90.0         # the chamber's wall after EVO over the coolant (an assumption, Heywood 12.1)
+      wall_K: 450.0                      # ... without a coolant signal
       heat_loss_u_rel: 0.4               # Hohenberg's h after EVO, relative standard uncertainty
 
   residual_gas:                  # the gas the previous exhaust stroke left: p V / (R T) at EVC

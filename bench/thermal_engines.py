@@ -205,6 +205,8 @@ def main() -> None:
     ap.add_argument("--baseline", default=None, help="commit of the chain before this change (its executable: RESOTHERM_BASELINE)")
     ap.add_argument("--jobs", type=int, default=2, help="engines at once")
     ap.add_argument("--engines", type=int, default=None, help="only the first N of the list")
+    ap.add_argument("--names", default=None, help="development only: these engines (comma-separated) instead of a list, "
+                                                  "written to thermal-dev.json")
     ap.add_argument("--points", type=int, default=12)
     ap.add_argument("--settle-s", type=float, default=25.0)
     ap.add_argument("--window-s", type=float, default=5.0)
@@ -213,7 +215,9 @@ def main() -> None:
     ap.add_argument("--cal-window-s", type=float, default=10.0)
     ap.add_argument("--steps-hold-s", type=float, default=60.0)
     args = ap.parse_args()
-    engines = json.loads((HERE / "engine_lists.json").read_text())[args.list][: args.engines]
+    engines = (args.names.split(",") if args.names else json.loads((HERE / "engine_lists.json").read_text())[args.list])[: args.engines]
+    if args.names:
+        args.list = "dev"
     t0 = time.perf_counter()
     with cf.ProcessPoolExecutor(args.jobs) as pool:
         rows = list(pool.map(one_engine, engines, [args] * len(engines)))

@@ -354,9 +354,10 @@ def render_report(outputs: dict[str, Any], manifest: dict, plotly_src: str = "..
                                     f"EGR {_text(test.get('egr_mode'))})")),
                       ("cell / engine", _Raw(f"{_text(test.get('cell_id'))} / {_text(test.get('engine_id'))}")),
                       ("started at", test.get("started_at")), ("state", f"{calibrated}; {thermal}"),
+                      ("turbine-inlet probe", (summary.get("probe") or {}).get("installation")),
                       ("mean |error| model / LUT (steady, %)", f"{_num(summary.get('mean_abs_err_model_pct'))} / "
                                                                f"{_num(summary.get('mean_abs_err_lut_pct'))}"),
-                      ("MAE model against the thermocouple (K)", _num(summary.get("mae_model_K")))])
+                      ("MAE of the probe model against the thermocouple (K)", _num(summary.get("mae_model_K")))])
     body = [f"<h1>resotherm report: {escape(str(name))}</h1>", uncalibrated_banner(summary), head,
             "<h2>Pressure, in-cylinder temperature and the eq. 3 fit</h2>",
             '<div class="figs">' + "".join(figure_pressure(blocks, cycles, engine)) + "</div>",

@@ -24,7 +24,7 @@ from .physics import gas
 from .physics.geometry import EngineGeometry
 from .physics.resonance import gas_law_temperature_K, polytropic_temperature_K
 from .registry import Params, stage
-from .tables import array_column, by_row
+from .tables import COOLANT_DEGC, array_column, by_row, signal_at
 
 
 class TemperatureParams(Params):
@@ -32,8 +32,11 @@ class TemperatureParams(Params):
     min_pressure_bar: float = Field(0.2, gt=0.0, description="bins below this absolute pressure are not fitted")
     exhaust_stroke: Literal["first_law", "eq3"] = Field("first_law", description="the outlet temperature: the first law "
                                                         "after EVO, or the paper's eq. 3 polytrope")
-    wall_K: float = Field(480.0, gt=300.0, lt=900.0, description="the chamber's mean wall temperature after EVO, K: "
-                          "liner 400-450 K, head and piston 500-600 K (Heywood, section 12.1), an assumption")
+    wall_above_coolant_K: float = Field(90.0, ge=0.0, lt=400.0, description="the chamber's mean wall after EVO over the "
+                                        "coolant, K: liner 30-60 K above it, head and piston 150-250 K (Heywood, section "
+                                        "12.1), area-weighted; an assumption")
+    wall_K: float = Field(450.0, gt=300.0, lt=900.0, description="the chamber's mean wall where CAN has no coolant "
+                          "temperature, K (a warm engine's; an assumption)")
     heat_loss_u_rel: float = Field(0.4, ge=0.0, le=2.0, description="relative standard uncertainty of Hohenberg's h after "
                                    "EVO (a closed-cycle correlation used in the gas exchange)")
     lambda_default: float = Field(1.6, gt=1.0, lt=20.0, description="lambda where the cycle has none (c_p only)")
@@ -57,7 +60,7 @@ def polytropic_fit(p_Pa: np.ndarray, T_K: np.ndarray):
     return k1, k2
 
 
-def _rows(table: pl.DataFrame, engine: EngineGeometry | None, params: TemperatureParams) -> dict[str, np.ndarray]:
+def _rows(table: pl.DataFrame, engine: EngineGeometry | None, can: dict | None, params: TemperatureParams) -> dict[str, np.ndarray]:
     """Eq. 2, eq. 3 and the exhaust stroke for the cycles of ``table`` (the runner's chunk bounds the work arrays)."""
     offset = table["offset_bar"].to_numpy()[:, None]
     p_fit = (array_column(table["p_fit_raw_bar"]) - offset) * 1e5
@@ -76,7 +79,7 @@ def _rows(table: pl.DataFrame, engine: EngineGeometry | None, params: Temperatur
     rel_u = (table["mass_u_kg"] / table["mass_kg"]).to_numpy()
     out = {"t_cyl_evo_K": t_evo, "k1": k1, "k2": k2, "t_exh_cyl_eq3_K": t_eq3, "t_cyl_evo_u_K": t_evo * rel_u,
            "R_J_per_kg_K": np.full(table.height, params.R_J_per_kg_K)}
-    stroke = _exhaust_stroke(table, engine, offset, m, params)
+    stroke = _exhaust_stroke(table, engine, can, offset, m, params)
     if stroke is None or params.exhaust_stroke == "eq3":
         out.update(t_exh_cyl_K=t_eq3, t_exh_cyl_u_K=t_eq3 * rel_u, t_exh_massavg_K=np.full(table.height, np.nan),
                    t_exh_massavg_u_K=np.full(table.height, np.nan))
@@ -87,10 +90,10 @@ def _rows(table: pl.DataFrame, engine: EngineGeometry | None, params: Temperatur
     return out
 
 
-def _exhaust_stroke(table, engine, offset, m, params: TemperatureParams):
+def _exhaust_stroke(table, engine, can, offset, m, params: TemperatureParams):
     """The first law after EVO (``physics/exhaust_stroke.py``) from eq. 2 at the first bin: the exhaust window's mean,
     the outflow's mass-averaged temperature, and each one's part of the heat loss's uncertainty (the change for h
-    times 1 + ``heat_loss_u_rel``); None where the bins or the engine are missing."""
+    times 1 + ``heat_loss_u_rel``, to first order); None where the bins or the engine are missing."""
     if engine is None or "p_post_raw_bar" not in table.columns:
         return None
     ex_params = params.expansion or ExpansionParams()
@@ -106,31 +109,37 @@ def _exhaust_stroke(table, engine, offset, m, params: TemperatureParams):
     lam = table["lambda"].fill_null(params.lambda_default).fill_nan(params.lambda_default).to_numpy() \
         if "lambda" in table.columns else np.full(table.height, params.lambda_default)
     speed = table["speed_rpm"].to_numpy().astype(float)
+    coolant = signal_at(can, COOLANT_DEGC, table["t_s"].to_numpy()) if "t_s" in table.columns else None
+    wall = np.full(table.height, params.wall_K) if coolant is None else np.where(
+        np.isfinite(coolant), coolant + gas.ZERO_CELSIUS_K + params.wall_above_coolant_K, params.wall_K)
+    T, wall_part = xs.exhaust_stroke_K(p, V, T_evo, lam, speed, step, engine.bore_m, engine.stroke_m, wall,
+                                       params.R_J_per_kg_K)
+    # h times 1 + u: ln T moves by u times the wall's part (first order; the outflow's weights barely move)
+    T_hi = T * np.exp(params.heat_loss_u_rel * wall_part)
     results = []
-    for scale in (1.0, 1.0 + params.heat_loss_u_rel):
-        T = xs.exhaust_stroke_K(p, V, T_evo, lam, speed, step, engine.bore_m, engine.stroke_m, params.wall_K,
-                                params.R_J_per_kg_K, scale)
+    for temps in (T, T_hi):
         with np.errstate(invalid="ignore"):
-            window = by_row(np.nanmean, T[:, in_window]) if in_window.any() else np.full(table.height, np.nan)
-        results.append((window, xs.outflow_mean_K(p, V, T, params.R_J_per_kg_K)))
-    (w0, m0), (w_hi, m_hi) = results  # the temperatures fall nearly linearly with h over +-40 %
+            window = by_row(np.nanmean, temps[:, in_window]) if in_window.any() else np.full(table.height, np.nan)
+        results.append((window, xs.outflow_mean_K(p, V, temps, params.R_J_per_kg_K)))
+    (w0, m0), (w_hi, m_hi) = results
     return w0, m0, np.abs(w_hi - w0), np.abs(m_hi - m0)
 
 
-@stage("temperatures", kind="rows", params=TemperatureParams, inputs=("bins", "cycles", "mass", "resonance", "engine"),
+@stage("temperatures", kind="rows", params=TemperatureParams, inputs=("bins", "cycles", "mass", "resonance", "engine", "can"),
        outputs=("temperatures",), version="2", params_from={"expansion": "expansion"})
 def temperatures(bins: pl.DataFrame, cycles: pl.DataFrame, mass: pl.DataFrame, resonance: pl.DataFrame,
-                 engine: EngineGeometry | None, params: TemperatureParams) -> dict:
+                 engine: EngineGeometry | None, can: dict | None, params: TemperatureParams) -> dict:
     """Per cycle: ``t_cyl_evo_K`` (eq. 2 at the end of the fit window), ``k1``, ``k2``, the cylinder-outlet
     ``t_exh_cyl_K`` (the exhaust window's mean after EVO), ``t_exh_massavg_K`` (the outflow's), ``t_exh_cyl_eq3_K``
     (the paper's eq. 3) and their standard uncertainties (``*_u_K``: the mass's, and after EVO the heat loss's).
-    ``resonance``: the trapped-mass table, for each cycle's lambda (c_p)."""
-    table = cycles.select("cylinder", "cycle", "log_time_ns", "offset_bar", "speed_rpm").join(
+    ``resonance``: the trapped-mass table, for each cycle's lambda (c_p); ``can``: the coolant, for the chamber's
+    wall (``wall_above_coolant_K`` over it; ``wall_K`` without it)."""
+    table = cycles.select("cylinder", "cycle", "t_s", "log_time_ns", "offset_bar", "speed_rpm").join(
         bins, on=["cylinder", "log_time_ns"], how="left", maintain_order="left").join(
         mass.select("cylinder", "cycle", "mass_kg", "mass_u_kg"), on=["cylinder", "cycle"], how="left", maintain_order="left")
     if "lambda" in resonance.columns:
         table = table.join(resonance.select("cylinder", "cycle", "lambda"), on=["cylinder", "cycle"], how="left",
                            maintain_order="left")
     # row blocks: every quantity is per cycle, so blocks give the same numbers with a bounded working set
-    out = table.select("cylinder", "cycle").with_columns(*(pl.Series(k, v) for k, v in _rows(table, engine, params).items()))
+    out = table.select("cylinder", "cycle").with_columns(*(pl.Series(k, v) for k, v in _rows(table, engine, can, params).items()))
     return {"temperatures": out}

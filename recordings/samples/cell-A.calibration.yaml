@@ -1,14 +1,14 @@
-# resotherm calibration 331d946356d3d956
+# resotherm calibration 5491113bd83ae23a
 calibration_version: 2
-created_at: '2026-12-24T23:51:33+00:00'
+created_at: '2026-12-25T00:10:06+00:00'
 tool_version: 0.1.0
 engine_ids:
 - cell-A
 stage_params:
   trapped_mass:
-    k_b_factor: 1.262601
-    k_b_factor_u: 0.002857
-    k_b_point_u: 0.002226
+    k_b_factor: 1.262613
+    k_b_factor_u: 0.002865
+    k_b_point_u: 0.002268
   summary:
     calibration_reference: lab
   thermal_model:
@@ -27,44 +27,44 @@ stage_params:
     - 20.0
     - 25.0
     k_w1_map_W_per_K: &id001
-    - - 5.2321
-      - 128.2579
-      - 23.2277
-      - 11.6715
-      - 2.3948
+    - - 9.8976
+      - 177.1707
+      - 22.3687
+      - 11.2781
+      - 2.4634
       - 1.0
-    - - 182.0382
-      - 125.6215
-      - 144.6943
-      - 167.9692
-      - 8.9157
-      - 5.7502
-    - - 144.8218
-      - 68.2355
-      - 177.025
-      - 73.5897
-      - 336.7497
-      - 66.5969
-    - - 31.6057
-      - 168.1487
-      - 146.291
-      - 158.8673
-      - 81.3483
-      - 257.4403
-    - - 13.0418
-      - 42.0081
-      - 50.9366
-      - 56.8464
-      - 383.472
-      - 1273.4735
-    - - 4.5428
-      - 8.522
-      - 18.8671
-      - 71.458
-      - 629.8479
-      - 4999.9998
-    k_w2_W_per_K: 102.77395
-    k_wg: 3.732222
+    - - 199.8428
+      - 132.1202
+      - 170.4179
+      - 185.6953
+      - 10.7621
+      - 6.5616
+    - - 127.0969
+      - 81.4879
+      - 192.0081
+      - 78.7379
+      - 373.9832
+      - 78.1204
+    - - 32.2142
+      - 248.4458
+      - 159.4507
+      - 175.7378
+      - 94.1161
+      - 290.7881
+    - - 17.3429
+      - 58.6138
+      - 61.8096
+      - 62.5435
+      - 384.0327
+      - 1324.2416
+    - - 7.6083
+      - 12.085
+      - 23.4797
+      - 77.9114
+      - 628.2167
+      - 4999.9999
+    k_w2_W_per_K: 80.37505
+    k_wg: 6.1044916
     k_amb_per_s: 0.1
     map_speed_range_rpm: &id002
     - 999.9
@@ -72,7 +72,7 @@ stage_params:
     map_load_range_bar: &id003
     - -0.402
     - 16.434
-    model_u_K: 0.611
+    model_u_K: 0.615
     probe_model: physical
     calibrated: true
     probe:
@@ -81,7 +81,7 @@ stage_params:
       pipe_id_m: 0.0518866
       emissivity: 0.72
       h_scale: 1.15
-      capacity_factor: 0.579112
+      capacity_factor: 0.598422
       root_link: 0.289706
       wall_loss_scale: 1.0
       sheath_k_W_per_m_K: 12.0
@@ -131,7 +131,7 @@ stage_params:
       - 0.0
       - 0.0
       - 0.0
-      - 0.00210336
+      - 0.00229976
       - 0.0
       - 0.0
     - - 0.0
@@ -219,22 +219,22 @@ stage_params:
       - 171.465
 resonance:
   k_b_factor:
-    value: 1.262600568656355
+    value: 1.2626134269795388
     unit: '-'
     meaning: k_b = factor * 1.8412 (the (1,0) root)
   k_b_effective:
-    value: 2.3246796893215746
+    value: 2.324703363857676
     unit: '-'
   k_b_factor_u:
-    value: 0.0028569405281983064
+    value: 0.0028652323578814212
     unit: '-'
     meaning: 'relative standard uncertainty of k_b_factor: the windows'' standard
       error and the reference''s class, combined in quadrature'
-    scatter: 0.00111278770760583
-    reference: 0.0026313138732320363
-    mass_exponent: 2.106555137435465
+    scatter: 0.0011339097087985752
+    reference: 0.0026313124552099585
+    mass_exponent: 2.1065562726642693
   k_b_point_u:
-    value: 0.00222557541521166
+    value: 0.0022678194175971503
     unit: '-'
     meaning: 'relative standard deviation of the factor between operating points (the
       steady windows): part of every cycle''s mass uncertainty'
@@ -254,10 +254,10 @@ resonance:
   fit:
     cycles: 260
     windows: 4
-    residual_mad: 0.0069158764025021
-    window_ratio_std: 0.004711345747044229
-    factor_window_std: 0.0028100127848338452
-    residual_share_median: 0.027594368585115294
+    residual_mad: 0.007008256170271512
+    window_ratio_std: 0.00480126851915932
+    factor_window_std: 0.0028633792466230797
+    residual_share_median: 0.02766250403022171
   not_used:
     hot_film: 274
 volumetric_efficiency:
@@ -294,26 +294,26 @@ thermal:
     supported_load_bar: *id003
     outside: held at the edge of the supported range
   k_w2:
-    value: 102.77394512873633
+    value: 80.3750510647274
     unit: W/K/(kg/s)^0.8
-    relative_std: 0.23700744888204936
-    max_abs_correlation: 0.8919515109924505
+    relative_std: 0.2964355066616228
+    max_abs_correlation: 0.6984179680633821
     bounds:
     - 1.0
     - 5000.0
   k_wg:
-    value: 3.7322219659240092
+    value: 6.1044916278834265
     unit: 1/s/(kg/s)^0.8
-    relative_std: 0.4610771663494921
-    max_abs_correlation: 0.7433784579527127
+    relative_std: 0.535889191624705
+    max_abs_correlation: 0.5869386947624864
     bounds:
     - 0.0001
     - 10.0
   k_amb_per_s:
     value: 0.09999999999999998
     unit: 1/s
-    relative_std: 0.4252389129877259
-    max_abs_correlation: 0.7433784579530884
+    relative_std: 1.5398377505345422
+    max_abs_correlation: 0.8209491582555274
     bounds:
     - 1.0e-06
     - 0.1
@@ -379,9 +379,9 @@ thermal:
         from: 'held at its prior: the thermocouple cannot tell it from the manifold''s
           heat loss'
       capacity_factor:
-        value: 0.5791118089366226
+        value: 0.5984222961250006
         unit: '- (tip against a solid sheath)'
-        std: 0.045862449714643136
+        std: 0.04795586059627414
         std_kind: relative (log)
         prior: 0.45
         prior_std: 0.35
@@ -408,12 +408,12 @@ thermal:
     residual_weight: the residual's own rms and correlation time (n samples count
       as n step / (2 T))
   fit:
-    residual_rms_K: 0.6107837006736689
+    residual_rms_K: 0.6146345987409503
     samples: 142
     steady_windows_step1: 1
-    evaluations: 72
+    evaluations: 86
     status: '`ftol` termination condition is satisfied.'
-    seconds: 20.0
+    seconds: 16.27
     recordings:
     - cal-steady-closed
     - cal-steps
@@ -439,4 +439,4 @@ recordings:
   used: false
   why: EGR not closed
   sha256: 870a80f25f54422d20fe4902b27e752abb30755a9c92b59050dca851c034e208
-id: 331d946356d3d956
+id: 5491113bd83ae23a

@@ -39,39 +39,50 @@ def wall_area_m2(V_m3, bore_m: float):
 
 
 def exhaust_stroke_K(p_Pa, V_m3, T_evo_K, lambda_, speed_rpm, bin_deg: float, bore_m: float, stroke_m: float,
-                     T_wall_K: float, R_J_per_kg_K: float, h_scale: float = 1.0):
-    """The temperature of the gas in the cylinder over the bins after EVO, K (cycles along the first axis).
+                     T_wall_K, R_J_per_kg_K: float, h_scale: float = 1.0):
+    """The temperature of the gas in the cylinder over the bins after EVO, K (cycles along the first axis), and the
+    wall's accumulated part of ln T, the sensitivity of ln T to a relative change of h (<= 0).
 
-    ``p_Pa``, ``V_m3``: (cycles, bins) from EVO on, ``bin_deg`` apart; ``T_evo_K``, ``lambda_``, ``speed_rpm``: per
-    cycle. Integrated bin to bin with Heun's method (the heat loss at both ends of the step); a bin without a
-    pressure (NaN) stops the cycle's integration there (NaN after it). ``h_scale`` multiplies Hohenberg's h."""
+    ``p_Pa``, ``V_m3``: (cycles, bins) from EVO on, ``bin_deg`` apart; ``T_evo_K``, ``lambda_``, ``speed_rpm`` and
+    ``T_wall_K`` (a scalar or one per cycle): per cycle. Heun's method from bin to bin, its end-point evaluation
+    reused as the next step's start (the difference is second order in the step); everything that does not depend
+    on T (Hohenberg's p, V and piston-speed terms, the area, the step's duration) is computed once for all bins. A
+    bin without a pressure (NaN) stops the cycle's integration there (NaN after it). ``h_scale`` multiplies
+    Hohenberg's h."""
     p = np.asarray(p_Pa, dtype=float)
     V = np.broadcast_to(np.asarray(V_m3, dtype=float), p.shape)
-    lam = np.asarray(lambda_, dtype=float)
+    T = np.full(p.shape, np.nan)
+    wall_part = np.full(p.shape, np.nan)
+    if p.shape[1] == 0:
+        return T, wall_part
+    y = gas.burned_fraction_from_lambda(np.asarray(lambda_, dtype=float))
     n = np.asarray(speed_rpm, dtype=float)
     S_p = 2.0 * stroke_m * n / 60.0
     dt = bin_deg / (6.0 * np.maximum(n, 1.0))  # s per bin
-    T = np.full(p.shape, np.nan)
-    if p.shape[1] == 0:
-        return T
-    T[:, 0] = T_evo_K
+    T_w = np.broadcast_to(np.asarray(T_wall_K, dtype=float), n.shape)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        # d ln T per bin from the wall = G T^-0.4 (T - T_w) / c_p, G without T
+        G = (h_scale * HOHENBERG * V**-0.06 * (p * 1e-5) ** 0.8 * ((S_p + 1.4) ** 0.8)[:, None] * wall_area_m2(V, bore_m)
+             * R_J_per_kg_K * dt[:, None] / (p * V))
+        dlnp = np.diff(np.log(p), axis=1)
 
-    def rate(Tk, pk, Vk):
-        """d ln T per bin from the wall, without the pressure's part."""
-        cp = gas.cp_J_per_kg_K(Tk, lam)
-        h = h_scale * hohenberg_h_W_per_m2_K(pk, Tk, Vk, S_p)
-        return h * wall_area_m2(Vk, bore_m) * (Tk - T_wall_K) * R_J_per_kg_K * dt / (pk * Vk * cp)
+    def wall(Tk, k, cp):
+        return G[:, k] * np.maximum(Tk, 200.0) ** -0.4 * (Tk - T_w) / cp
 
-    for k in range(1, p.shape[1]):
-        T0, p0, p1 = T[:, k - 1], p[:, k - 1], p[:, k]
-        dlnp = np.log(p1 / p0)
-        with np.errstate(invalid="ignore"):
-            guess = T0 * np.exp(R_J_per_kg_K / gas.cp_J_per_kg_K(T0, lam) * dlnp - rate(T0, p0, V[:, k - 1]))
-            guess = np.maximum(guess, 250.0)
-            step = (0.5 * (R_J_per_kg_K / gas.cp_J_per_kg_K(T0, lam) + R_J_per_kg_K / gas.cp_J_per_kg_K(guess, lam)) * dlnp
-                    - 0.5 * (rate(T0, p0, V[:, k - 1]) + rate(guess, p1, V[:, k])))
-            T[:, k] = np.maximum(T0 * np.exp(step), 250.0)
-    return T
+    T[:, 0], wall_part[:, 0] = T_evo_K, 0.0
+    T0 = T[:, 0]
+    cp0 = gas.cp_mixture_J_per_kg_K(T0, y)
+    w0 = wall(T0, 0, cp0)
+    with np.errstate(invalid="ignore"):
+        for k in range(1, p.shape[1]):
+            guess = np.maximum(T0 * np.exp(R_J_per_kg_K / cp0 * dlnp[:, k - 1] - w0), 250.0)
+            cp1 = gas.cp_mixture_J_per_kg_K(guess, y)
+            w1 = wall(guess, k, cp1)
+            loss = 0.5 * (w0 + w1)
+            T0 = np.maximum(T0 * np.exp(0.5 * R_J_per_kg_K * (1.0 / cp0 + 1.0 / cp1) * dlnp[:, k - 1] - loss), 250.0)
+            T[:, k], wall_part[:, k] = T0, wall_part[:, k - 1] - loss
+            cp0, w0 = cp1, w1
+    return T, wall_part
 
 
 def outflow_mean_K(p_Pa, V_m3, T_K, R_J_per_kg_K: float):
