@@ -26,6 +26,8 @@ nav:
   - Scale and reliability: reliability.md
   - Benchmarks: benchmarks.md
   - Troubleshooting: troubleshooting.md
+  - 'Contract: the recording format': contracts/recording-format.md
+  - 'Contract: the output format': contracts/output-format.md
 validation:
   omitted_files: warn
   absolute_links: warn

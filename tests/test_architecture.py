@@ -72,6 +72,17 @@ def test_contract_copies_equal_the_cells_contract(name):
     assert (ROOT / "ingest" / "contract" / name).read_bytes() == (SHARED / name).read_bytes()
 
 
+@pytest.mark.parametrize("copy, original", [("ingest/contract/README.md", "recording-format/README.md"),
+                                             ("docs/contracts/recording-format.md", "recording-format/README.md"),
+                                             ("docs/contracts/output-format.md", "output-format/README.md")])
+def test_the_projects_copies_of_the_contracts_are_the_contracts(copy, original):
+    """A clone stands alone: the contracts' descriptions are in the project, and they are the documents as they stand."""
+    source = ROOT.parent / "shared" / original
+    if not source.exists():
+        pytest.skip(f"../shared/{original} is not beside this checkout")
+    assert (ROOT / copy).read_bytes() == source.read_bytes(), f"{copy} differs from ../shared/{original}: copy it again"
+
+
 def test_compiled_descriptor_set_matches_the_proto(tmp_path):
     """testcell.fds is what protoc makes of testcell.proto (regenerate: see ingest/contract.py)."""
     from google.protobuf import descriptor_pb2
