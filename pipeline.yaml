@@ -160,7 +160,7 @@ stages:
       engine: recording.engine
     params:
       grid_hz: 10.0
-      residual: gas_law                  # residual gas p_exh V_c / (R T) stays in the cylinder
+      residual: gas_law                  # the cycles' residual gas (residual_gas: p V / (R T) at EVC) stays in the cylinder
       outlet: massavg                    # the exhaust is driven by the outflow's mass-averaged temperature (window: 250-300 deg)
 
   thermal_model:                 # eq. 9-12: runners, manifold wall, manifold gas; the thermocouple through its probe's physics

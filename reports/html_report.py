@@ -264,6 +264,13 @@ def _counts_text(counts: dict | None) -> str:
     return ", ".join(f"{k.replace('_', ' ')} {v}" for k, v in (counts or {}).items()) or "-"
 
 
+def assumptions_text(items: list[dict] | None) -> str:
+    """summary.json's ``assumptions``, one clause each: what, the value used, on how many cycles or seconds, why."""
+    from resotherm.stages.summary import assumption_text
+
+    return "; ".join(assumption_text(a, long=True) for a in items or []) or "nothing"
+
+
 def quality_section(summary: dict, recording: dict) -> str:
     tc = summary.get("thermocouple") or {}
     status = tc.get("status", "absent")
@@ -279,8 +286,9 @@ def quality_section(summary: dict, recording: dict) -> str:
     family_text = (f"(1,0) k_eff {_num(family.get('k_eff_1_0'), '.3f')}, (2,0)/(1,0) {_num(family.get('ratio_2_0'), '.3f')}, "
                    f"read with it {_num(family.get('confirm_share'), '.3f')} of cycles, window "
                    f"{_num(window[0], '.0f')}-{_num(window[1], '.0f')} deg") if family else "-"
-    rows = [("cycles", summary.get("cycles")),
-            ("cycles used (own mass)", _num(summary.get("used_share"), ".3f")),
+    rows = [("cycles used (own mass)", _num(summary.get("used_share"), ".3f")),
+            ("cycles", summary.get("cycles")),
+            ("assumed or untested", assumptions_text(summary.get("assumptions"))),
             ("valid share (the resonance's verdict)", _num(summary.get("valid_share"), ".3f")),
             ("mode family", family_text),
             ("outlier share", _num(summary.get("outlier_share"), ".3f")),

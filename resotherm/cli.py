@@ -284,6 +284,17 @@ def _problems(res) -> list[dict]:
     return [{**p, "channel": None if p.get("channel") in (None, "-") else p["channel"]} for p in problems if isinstance(p, dict)]
 
 
+def _used_note(summary: dict) -> str:
+    """The share of cycles whose own mass was used, and what was assumed, counted (summary.json's ``used_share``
+    and ``assumptions``): the line leads with them."""
+    used, n = summary.get("used_share"), summary.get("cycles")
+    note = "" if used is None else f"; {100.0 * used:.1f} % of {n:,} cycles used"
+    from resotherm.stages.summary import assumption_text
+
+    items = [assumption_text(a) for a in summary.get("assumptions") or []]
+    return note + (f"; assumed or untested: {', '.join(items)} (summary.json: assumptions)" if items else "")
+
+
 def _calibration_note(res, calib: dict | None) -> str:
     """What the recording's figures are worth, after its console line: nothing when calibrated, else which part
     is not (from its summary.json; from the calibration given when the summary cannot be read), and whether the
@@ -296,17 +307,19 @@ def _calibration_note(res, calib: dict | None) -> str:
         probe = s.get("probe") or {}
         unknown = "; probe installation unknown (no probe sheet): the gas band is wider" if (
             probe.get("model") == "physical" and not probe.get("stated")) else ""
+        used = _used_note(s)
     except (OSError, ValueError):
-        unknown = ""
+        unknown = used = ""
         params = (calib or {}).get("stage_params") or {}
         resonance = calib is not None and "trapped_mass" in params
         thermal = bool((params.get("thermal_model") or {}).get("calibrated"))
     if resonance and thermal:
-        return unknown
+        return used + unknown
     if not resonance and not thermal:
-        return ("; UNCALIBRATED: k_b 1.8412 and the thermal defaults, errors far above the method's "
-                "(resotherm calibrate, then --calibration)") + unknown
-    return ("; thermal model UNCALIBRATED (thermocouple not judged)" if resonance else "; resonance UNCALIBRATED (k_b 1.8412)") + unknown
+        return used + ("; UNCALIBRATED: k_b 1.8412 and the thermal defaults, errors far above the method's "
+                       "(resotherm calibrate, then --calibration)") + unknown
+    return used + ("; thermal model UNCALIBRATED (thermocouple not judged)" if resonance else
+                   "; resonance UNCALIBRATED (k_b 1.8412)") + unknown
 
 
 @app.command()

@@ -165,8 +165,9 @@ class _Run:
 
 
 def _output_frame(value: Any) -> pl.DataFrame:
+    """A table as the output interface gives it: an unknown float is null, never NaN (the stages compute with NaN)."""
     if isinstance(value, pl.DataFrame):
-        return value
+        return value.with_columns(pl.col(pl.Float32, pl.Float64).fill_nan(None))
     raise TypeError(f"{type(value).__name__} is not a table")
 
 

@@ -103,7 +103,7 @@ class Pipeline:
             stages[name] = Stage(st.name, st.spec, st.inputs, params, st.line)
         if issues:
             raise PipelineError(issues)
-        return Pipeline(self.path, self.text_hash, linked(stages), self.outputs, self.order, self.warnings)
+        return Pipeline(self.path, self.text_hash, linked(stages, str(self.path)), self.outputs, self.order, self.warnings)
 
 
     def without_outputs(self, files: set[str]) -> "Pipeline":
@@ -259,18 +259,31 @@ def load(path: str | Path) -> Pipeline:
         raise PipelineError(issues)
     warnings = [Issue(file, stages[ref.split('.')[0]].line, 1, f"output {ref!r} is never used", "warning")
                 for ref in sorted(produced - used)]
-    return Pipeline(path, hashlib.sha256(text.encode()).hexdigest(), linked(stages), outputs, order, warnings)
+    return Pipeline(path, hashlib.sha256(text.encode()).hexdigest(), linked(stages, file), outputs, order, warnings)
 
 
-def linked(stages: dict[str, Stage]) -> dict[str, Stage]:
+def linked(stages: dict[str, Stage], file: str = "pipeline") -> dict[str, Stage]:
     """``stages`` with each ``params_from`` parameter set to the parameters of the stage that runs the named
-    function (left at its default when the pipeline has no such stage)."""
-    by_function = {st.spec.name: st for st in stages.values()}
-    out = dict(stages)
+    function. No such stage, or two of them, is an error at the linking stage's line (raises PipelineError): a
+    parameter left at its default there would silently differ from what the other stage ran with."""
+    by_function: dict[str, list[Stage]] = {}
+    for st in stages.values():
+        by_function.setdefault(st.spec.name, []).append(st)
+    out, issues = dict(stages), []
     for name, st in stages.items():
-        update = {param: by_function[fn].params for param, fn in st.spec.params_from if fn in by_function}
+        update = {}
+        for param, fn in st.spec.params_from:
+            found = by_function.get(fn, [])
+            if len(found) != 1:
+                which = "no stage runs it" if not found else f"stages {', '.join(s.name for s in found)} all run it"
+                issues.append(Issue(file, st.line, 1, f"stage {name}: its parameter {param!r} is the parameters of the "
+                                                      f"stage that runs function {fn!r}, and {which}"))
+                continue
+            update[param] = found[0].params
         if update:
             out[name] = Stage(st.name, st.spec, st.inputs, st.params.model_copy(update=update), st.line)
+    if issues:
+        raise PipelineError(issues)
     return out
 
 

@@ -21,6 +21,15 @@ import pyarrow.ipc as ipc
 from resotherm.stages.registry import FileOutput
 
 
+def nan_to_null(batch: pa.RecordBatch) -> pa.RecordBatch:
+    """The batch as the output interface gives it: a NaN in a float column (unknown) becomes null."""
+    import pyarrow.compute as pc
+
+    columns = [pc.if_else(pc.is_nan(c), pa.scalar(None, c.type), c) if pa.types.is_floating(c.type) else c
+               for c in batch.columns]
+    return pa.RecordBatch.from_arrays(columns, schema=batch.schema)
+
+
 class ArrowFile:
     """A per-cycle table stored as an Arrow IPC file (a spill or a cache entry), one record batch per pressure
     batch. :meth:`frame` maps it (for table stages: pages are read as they are used); :meth:`take` reads the
@@ -77,12 +86,12 @@ class ArrowFile:
             reader = ipc.open_file(source)
             if any(pa.types.is_fixed_size_list(f.type) and f.type.list_size == 0 for f in reader.schema):
                 # pyarrow encodes a zero-width per-cycle array (nothing per cycle) in a way polars does not read
-                self.frame().write_parquet(path)
+                self.frame().with_columns(pl.col(pl.Float32, pl.Float64).fill_nan(None)).write_parquet(path)
                 return
             with pq.ParquetWriter(str(path), reader.schema, compression="zstd") as writer:
                 held, size = [], 0
                 for i in range(reader.num_record_batches):
-                    held.append(reader.get_batch(i))
+                    held.append(nan_to_null(reader.get_batch(i)))
                     size += held[-1].nbytes
                     if size >= row_group_bytes or i == reader.num_record_batches - 1:
                         writer.write_table(pa.Table.from_batches(held))

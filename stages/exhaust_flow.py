@@ -1,8 +1,9 @@
 """The exhaust's inputs on a uniform time grid: mass flow, cylinder-outlet temperature and the CAN signals.
 
 Each cylinder's cycle leaves at its exhaust stroke: its trapped mass (after the filter), less the
-residual gas that stays (p_exh V_c / (R T), the gas law at exhaust closing, when ``residual`` is
-``gas_law``), and its outlet temperature (eq. 3) are held per cylinder from then on. On the grid:
+residual gas that stays (``mass_residual_kg``, the ``residual_gas`` stage's gas law at EVC, when ``residual`` is
+``gas_law``: computed there once for the EGR balance and here), and its outlet temperature are held per cylinder
+from then on. On the grid:
 m_dot = sum over cylinders of m n / 120 (4-stroke; ``../shared/method-notes.md``), T_exp the
 mass-weighted mean of the cylinders, and the CAN signals the thermal model and the look-up table
 need (coolant, ambient, intake thermocouple, lambda, torque, exhaust pressure, the turbine-inlet
@@ -19,7 +20,7 @@ import polars as pl
 from pydantic import Field
 
 from .physics import gas
-from .physics.geometry import EngineGeometry, clearance_volume_m3
+from .physics.geometry import EngineGeometry
 from .registry import Params, stage
 from .tables import (
     AMBIENT_DEGC,
@@ -35,7 +36,8 @@ from .tables import (
 
 class ExhaustFlowParams(Params):
     grid_hz: float = Field(10.0, gt=0.0, le=100.0, description="the time grid of temperatures.parquet")
-    residual: Literal["gas_law", "none"] = "gas_law"
+    residual: Literal["gas_law", "none"] = Field("gas_law", description="gas_law: the cycles' mass_residual_kg (the "
+                                                 "residual_gas stage) stays in the cylinder; none: all of it leaves")
     outlet: Literal["massavg", "window"] = Field("massavg", description="what drives the exhaust: the mass-averaged "
                                                  "temperature of the gas leaving the cylinder, or the exhaust window's mean "
                                                  "(the paper's; also where the outflow's is not computed)")
@@ -71,16 +73,20 @@ def fill_gaps(x: np.ndarray, default: float) -> np.ndarray:
 
 
 def _signal_K(can, signal, t, default):
+    """The signal in K on the grid, gaps held, and whether it was recorded at all (else ``default`` throughout)."""
     v = signal_at(can, signal, t)
-    return (np.full(t.shape, default) if v is None else fill_gaps(v + gas.ZERO_CELSIUS_K, default)), v is not None
+    recorded = v is not None and bool(np.isfinite(v).any())
+    return (fill_gaps(v + gas.ZERO_CELSIUS_K, default) if recorded else np.full(t.shape, default)), recorded
 
 
 @stage("exhaust_flow", kind="table", params=ExhaustFlowParams, inputs=("cycles", "can", "engine"), outputs=("series",),
-       version="2")
+       version="4")
 def exhaust_flow(cycles: pl.DataFrame, can: dict | None, engine: EngineGeometry, params: ExhaustFlowParams) -> dict:
     """``series``: on a uniform grid, ``t_s``, ``mdot_exh_kg_s``, ``t_exp_K`` (and ``t_exp_u_K``), ``speed_rpm``,
     ``imep_bar``, ``bmep_bar``, ``lambda``, ``t_cool_K``, ``t_amb_K``, ``t_int_K``, ``p_exh_Pa``,
-    ``t_turbine_measured_K`` (null without CAN) and ``inputs_held`` (true where no cylinder had exhausted yet)."""
+    ``t_turbine_measured_K`` (null without CAN), ``inputs_held`` (true where no cylinder had exhausted yet) and
+    ``inputs_assumed`` (the inputs the recording does not have, each with the default used: ``lambda=1.6``,
+    ``exhaust_pressure_Pa=110000``, ``coolant_K=363.15``, ``ambient_K=298.15``; null when all were recorded)."""
     ok = cycles.filter(pl.col("speed_rpm").is_finite() & (pl.col("speed_rpm") > 0))
     if ok.height == 0:
         return {"series": pl.DataFrame(schema={"t_s": pl.Float64})}
@@ -96,13 +102,17 @@ def exhaust_flow(cycles: pl.DataFrame, can: dict | None, engine: EngineGeometry,
     outflow = params.outlet == "massavg" and "t_exh_massavg_K" in ok.columns and bool(ok["t_exh_massavg_K"].is_finite().any())
     T, T_u = (hold("t_exh_massavg_K"), hold("t_exh_massavg_u_K")) if outflow else (T_win, hold("t_exh_cyl_u_K"))
     lam = lambda_at(can, t)
+    assumed = {} if np.isfinite(lam).any() else {"lambda": params.lambda_default}
     lam = fill_gaps(lam, params.lambda_default)
     p_exh = signal_at(can, EXHAUST_PRESSURE_KPA, t)
+    if p_exh is None or not np.isfinite(p_exh).any():
+        assumed["exhaust_pressure_Pa"] = params.exhaust_pressure_default_Pa
     p_exh = np.full(t.shape, params.exhaust_pressure_default_Pa) if p_exh is None else fill_gaps(p_exh * 1e3, params.exhaust_pressure_default_Pa)
     if params.residual == "gas_law":
-        R = gas.gas_constant_J_per_kg_K(gas.burned_fraction_from_lambda(lam))
-        V_c = clearance_volume_m3(engine.bore_m, engine.stroke_m, engine.compression_ratio)
-        m = m - p_exh[:, None] * V_c / (R[:, None] * T_win)  # each cylinder's residual at its own late exhaust-stroke temperature
+        if "mass_residual_kg" not in ok.columns:
+            raise ValueError("exhaust_flow: residual gas_law needs the cycles' mass_residual_kg (the residual_gas "
+                             "stage in cycle_table's inputs); or set exhaust_flow.residual: none")
+        m = m - hold("mass_residual_kg")  # each cylinder's own residual, held like its mass (a NaN keeps the last)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # grid rows before any cylinder has exhausted
         held = ~np.isfinite(m).any(axis=1) | ~np.isfinite(T).any(axis=1)
@@ -113,8 +123,10 @@ def exhaust_flow(cycles: pl.DataFrame, can: dict | None, engine: EngineGeometry,
         T_exp = fill_gaps(np.where(w.sum(axis=1) > 0, (w * np.nan_to_num(T)).sum(axis=1) / w.sum(axis=1), np.nanmean(T, axis=1)), np.nan)
         T_exp_u = fill_gaps(np.where(w.sum(axis=1) > 0, (w * np.nan_to_num(T_u)).sum(axis=1) / w.sum(axis=1), np.nan), np.nan)
         imep_grid = fill_gaps(np.nanmean(imep, axis=1), 0.0)
-    t_cool, _ = _signal_K(can, COOLANT_DEGC, t, params.coolant_default_K)
-    t_amb, _ = _signal_K(can, AMBIENT_DEGC, t, params.ambient_default_K)
+    t_cool, has_cool = _signal_K(can, COOLANT_DEGC, t, params.coolant_default_K)
+    t_amb, has_amb = _signal_K(can, AMBIENT_DEGC, t, params.ambient_default_K)
+    assumed.update({} if has_cool else {"coolant_K": params.coolant_default_K})
+    assumed.update({} if has_amb else {"ambient_K": params.ambient_default_K})
     t_int, has_int = _signal_K(can, INTAKE_TEMP_TC_DEGC, t, np.nan)
     measured = signal_at(can, TURBINE_INLET_DEGC, t)
     torque = signal_at(can, BRAKE_TORQUE_NM, t)
@@ -124,5 +136,8 @@ def exhaust_flow(cycles: pl.DataFrame, can: dict | None, engine: EngineGeometry,
         "imep_bar": imep_grid, "bmep_bar": bmep, "lambda": lam, "t_cool_K": t_cool, "t_amb_K": t_amb,
         "t_int_K": t_int if has_int else None, "p_exh_Pa": p_exh,
         "t_turbine_measured_K": None if measured is None else measured + gas.ZERO_CELSIUS_K, "inputs_held": held,
-    }, schema_overrides={"bmep_bar": pl.Float64, "t_int_K": pl.Float64, "t_turbine_measured_K": pl.Float64})
+        # what the recording does not have, at the value used instead ("lambda=1.6,coolant_K=363.15"; null: none)
+        "inputs_assumed": ",".join(f"{k}={v:g}" for k, v in assumed.items()) or None,
+    }, schema_overrides={"bmep_bar": pl.Float64, "t_int_K": pl.Float64, "t_turbine_measured_K": pl.Float64,
+                         "inputs_assumed": pl.String})
     return {"series": series}

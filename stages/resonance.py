@@ -47,7 +47,8 @@ from .cycle_metrics import spike_count
 from .physics.robust import nanmedian_rows
 from .registry import Params, stage
 
-_FS_GROUP = 0.04  # cycles whose sampling rates differ by < 4 % share one filter design
+_FS_GROUP = 0.04  # without notches, cycles whose sampling rates differ by < 4 % share one high-pass design
+_NOTCH_RESIDUAL = 0.01  # with notches, the groups are narrow enough that a line keeps at most 1 % of its amplitude
 
 
 class ResonanceParams(Params):
@@ -167,15 +168,28 @@ def zero_phase(sos: np.ndarray, zi: np.ndarray, x: np.ndarray) -> np.ndarray:
     return y[:, ::-1][:, edge:-edge]
 
 
+def notch_group_width(q: float, residual: float = _NOTCH_RESIDUAL) -> float:
+    """The width in ln(fs) of a group of rows that share one notch design, such that a line at the notch's frequency
+    in any row of the group keeps at most ``residual`` of its amplitude after the zero-phase pass.
+
+    A row's rate off the group's by a relative d puts the notch off the line by d; a second-order notch of quality
+    q then passes |H| = x / sqrt(1 + x^2) with x = 2 q d (near the notch), twice in a zero-phase pass: |H|^2 =
+    ``residual`` gives x, the group's half-width d = x / (2 q). At q 12: 0.84 % wide, where 4 % left 18.5 %."""
+    x = math.sqrt(residual / (1.0 - residual))
+    return 2.0 * x / (2.0 * q)
+
+
 def filtered_window(x: np.ndarray, fs_Hz: np.ndarray, cutoff_Hz: float, order: int, lines_Hz: list[float], q: float) -> np.ndarray:
     """Zero-phase Butterworth high-pass and notches at ``lines_Hz`` of each row (one sos cascade,
-    as scipy sosfiltfilt), designed per group of similar sampling rates."""
+    as scipy sosfiltfilt), designed per group of similar sampling rates: 4 % wide for the high-pass alone, which
+    does not mind, and :func:`notch_group_width` where there are notches, so that each notch sits on its line."""
     out = np.empty_like(x)
-    group = np.round(np.log(fs_Hz) / _FS_GROUP)
+    width = min(_FS_GROUP, notch_group_width(q)) if lines_Hz else _FS_GROUP
+    group = np.round(np.log(fs_Hz) / width)
     for g in np.unique(group):
         rows = group == g
-        fs = float(np.exp(g * _FS_GROUP))
-        notches = tuple(round(f0 / (0.5 * fs), 4) for f0 in lines_Hz if f0 < 0.45 * fs)
+        fs = float(np.exp(g * width))
+        notches = tuple(float(f"{f0 / (0.5 * fs):.6g}") for f0 in lines_Hz if f0 < 0.45 * fs)
         design = (order, round(min(cutoff_Hz / (0.5 * fs), 0.95), 4), notches, q)
         out[rows] = zero_phase(_cascade(*design), _initial_state(*design), x[rows])
     return out
@@ -295,7 +309,7 @@ def layout(batch, engine: EngineGeometry, params: ResonanceParams):
     return band, cand_hi, win_deg, win, ref, slice_n, hop
 
 
-@stage("resonance", kind="cycle", params=ResonanceParams, inputs=("batch", "engine"), outputs=("resonance",), version="4")
+@stage("resonance", kind="cycle", params=ResonanceParams, inputs=("batch", "engine"), outputs=("resonance",), version="5")
 def resonance(batch, engine: EngineGeometry, params: ResonanceParams) -> dict[str, np.ndarray]:
     """Per cycle: the candidate lines (Hz), their amplitudes, excitation ratios, slopes and per-slice
     frequencies (Hz), the raw pressure (bar) and volume (m^3) at the slice centres, the quality index and

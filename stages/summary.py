@@ -65,8 +65,61 @@ def mode_family(cycles: pl.DataFrame) -> dict | None:
             "window_deg": [_median(cycles["window_lo_deg"]), _median(cycles["window_hi_deg"])]}
 
 
+def assumptions(cycles: pl.DataFrame, temperatures: pl.DataFrame) -> list[dict]:
+    """What the run assumed, filled in or did not test, each counted: ``what``, the ``value`` used (where one was),
+    ``cycles`` (of ``of_cycles``) or ``seconds`` of the time series, and ``why``. Empty when nothing was."""
+    out, n = [], cycles.height
+    def count(mask) -> int:
+        return int(mask.fill_null(False).sum())
+    if "lambda_assumed" in cycles.columns and (k := count(cycles["lambda_assumed"])):
+        value = _median(cycles.filter(pl.col("lambda_assumed"))["lambda"]) if "lambda" in cycles.columns else None
+        out.append({"what": "lambda", "value": value, "cycles": k, "of_cycles": n,
+                    "why": "no lambda recorded at these cycles (c_p, gamma and the burned fraction at the assumed value)"})
+    if {"ve_raw", "mass_raw_kg"} <= set(cycles.columns):
+        k = count(cycles["mass_raw_kg"].is_finite() & ~cycles["ve_raw"].is_finite().fill_null(False))
+        if k:
+            out.append({"what": "volumetric_efficiency_test", "value": None, "cycles": k, "of_cycles": n,
+                        "why": "not applied: no intake pressure or temperature on CAN at these cycles"})
+    if {"k2", "mass_kg"} <= set(cycles.columns):
+        k = count(cycles["mass_kg"].is_finite() & ~cycles["k2"].is_finite().fill_null(False))
+        if k:
+            out.append({"what": "eq3_exponent", "value": None, "cycles": k, "of_cycles": n,
+                        "why": "eq. 3's fit gave no admissible k2 (outside temperatures.k2_range, or too few points): "
+                               "t_exh_cyl_eq3_K null, the residual gas at the outlet temperature"})
+    if "mass_ref_source" in cycles.columns:
+        for source, why in (("hot_film", "mass reference from the hot film and lambda (5 % class), not the laboratory "
+                                         "meters: 0x304 not valid at these cycles"),
+                            (None, "no mass reference at these cycles (neither laboratory meters nor hot film)")):
+            k = count(cycles["mass_ref_source"] == source) if source else count(cycles["mass_ref_source"].is_null())
+            if k:
+                out.append({"what": "mass_reference", "value": source, "cycles": k, "of_cycles": n, "why": why})
+    if "egr_fraction" in cycles.columns and (k := count(~cycles["egr_fraction"].is_finite().fill_null(False))):
+        out.append({"what": "egr_fraction", "value": None, "cycles": k, "of_cycles": n,
+                    "why": "unknown (null): it needs the laboratory-metered air and a calibrated k_b"})
+    if "inputs_assumed" in temperatures.columns and temperatures.height > 1:
+        t = temperatures["t_s"].to_numpy()
+        dt = float(np.median(np.diff(t))) if t.size > 1 else 0.0
+        for text, k in _counts(temperatures, "inputs_assumed").items():
+            for item in text.split(","):
+                name, _, value = item.partition("=")
+                out.append({"what": name, "value": float(value), "seconds": round(k * dt, 3),
+                            "why": "not recorded: the thermal model ran with the default"})
+    return out
+
+
+def assumption_text(a: dict, long: bool = False) -> str:
+    """One entry of ``assumptions`` as a clause: "lambda 1.6 on 343 cycles" (``long``: "... of 343 cycles: why")."""
+    v = a.get("value")
+    what = f"no {a['what']}" if v is None else f"{a['what']} {v:g}" if isinstance(v, float) else f"{a['what']} {v}"
+    if "cycles" in a:
+        where = f"{a['cycles']:,} of {a.get('of_cycles', 0):,} cycles" if long else f"{a['cycles']:,} cycles"
+    else:
+        where = f"{a.get('seconds', 0):.0f} s"
+    return f"{what} on {where}" + (f": {a.get('why', '')}" if long else "")
+
+
 @stage("summary", kind="table", params=SummaryParams, inputs=("cycles", "metadata", "info", "points", "errors", "thermocouple",
-                                                         "temperatures", "probe"), outputs=("summary",), version="5")
+                                                         "temperatures", "probe"), outputs=("summary",), version="6")
 def summary(cycles: pl.DataFrame, metadata: dict, info: dict, points: pl.DataFrame, errors: dict, thermocouple: dict,
             temperatures: pl.DataFrame, probe: dict, params: SummaryParams) -> dict:
     """Cycles seen, the valid and outlier shares, CAN gaps, calibration state, the error table's totals,
@@ -88,6 +141,7 @@ def summary(cycles: pl.DataFrame, metadata: dict, info: dict, points: pl.DataFra
         # the share of cycles whose own mass was used: neither the resonance's verdict nor the outlier tests rejected it
         "used_share": _share(cycles["invalid_reason"].is_null()) if "invalid_reason" in cycles.columns else None,
         "mode_family": mode_family(cycles),
+        "assumptions": assumptions(cycles, temperatures),
         "invalid_reasons": _counts(cycles, "invalid_reason"),  # why the outliers were (null: valid)
         "modes": _counts(cycles, "mode"),  # which chamber mode the tracked lines were read as
         "can_gaps": can.get("can_gaps"),

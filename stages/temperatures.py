@@ -40,11 +40,17 @@ class TemperatureParams(Params):
     heat_loss_u_rel: float = Field(0.4, ge=0.0, le=2.0, description="relative standard uncertainty of Hohenberg's h after "
                                    "EVO (a closed-cycle correlation used in the gas exchange)")
     lambda_default: float = Field(1.6, gt=1.0, lt=20.0, description="lambda where the cycle has none (c_p only)")
+    k2_range: tuple[float, float] = Field((1.05, 1.8), description="admissible exponent of eq. 3's fit; outside it the "
+                                          "cycle's k1, k2 and t_exh_cyl_eq3_K are null")
     expansion: Optional[ExpansionParams] = Field(None, description="the expansion stage's parameters, set by the pipeline")
 
 
-def polytropic_fit(p_Pa: np.ndarray, T_K: np.ndarray):
-    """Least squares of ln T on ln p per row (eq. 3): returns (k1, k2) with T = k1 p^((k2 - 1) / k2)."""
+def polytropic_fit(p_Pa: np.ndarray, T_K: np.ndarray, k2_range: tuple[float, float] = (1.05, 1.8)):
+    """Least squares of ln T on ln p per row (eq. 3): returns (k1, k2) with T = k1 p^((k2 - 1) / k2).
+
+    k2 = 1 / (1 - slope) has a pole at slope 1 and is negative beyond: a row whose exponent falls outside
+    ``k2_range`` (an expansion polytrope is 1.1-1.5; a fit on a burning or a noisy window gives anything) is NaN,
+    k1 with it, so that eq. 3 is not carried on with an absurd exponent."""
     x, y = np.log(p_Pa), np.log(T_K)
     ok = np.isfinite(x) & np.isfinite(y)
     w = ok.astype(float)
@@ -57,7 +63,8 @@ def polytropic_fit(p_Pa: np.ndarray, T_K: np.ndarray):
     k1 = np.exp(ym - slope * xm)
     with np.errstate(divide="ignore", invalid="ignore"):
         k2 = 1.0 / (1.0 - slope)
-    return k1, k2
+        ok = (slope < 1.0) & (k2 >= k2_range[0]) & (k2 <= k2_range[1])
+    return np.where(ok, k1, np.nan), np.where(ok, k2, np.nan)
 
 
 def _rows(table: pl.DataFrame, engine: EngineGeometry | None, can: dict | None, params: TemperatureParams) -> dict[str, np.ndarray]:
@@ -69,7 +76,7 @@ def _rows(table: pl.DataFrame, engine: EngineGeometry | None, can: dict | None, 
     m = table["mass_kg"].to_numpy()[:, None]
     p_fit = np.where(p_fit > params.min_pressure_bar * 1e5, p_fit, np.nan)
     T = gas_law_temperature_K(p_fit, V, m, params.R_J_per_kg_K)  # eq. 2
-    k1, k2 = polytropic_fit(p_fit, T)
+    k1, k2 = polytropic_fit(p_fit, T, params.k2_range)
     with np.errstate(invalid="ignore"):  # cycles without a mass yet: NaN
         t_eq3 = by_row(np.nanmean, polytropic_temperature_K(np.where(p_exh > 0, p_exh, np.nan), k1[:, None], k2[:, None])) \
             if p_exh.size else np.full(table.height, np.nan)
@@ -126,7 +133,7 @@ def _exhaust_stroke(table, engine, can, offset, m, params: TemperatureParams):
 
 
 @stage("temperatures", kind="rows", params=TemperatureParams, inputs=("bins", "cycles", "mass", "resonance", "engine", "can"),
-       outputs=("temperatures",), version="2", params_from={"expansion": "expansion"})
+       outputs=("temperatures",), version="3", params_from={"expansion": "expansion"})
 def temperatures(bins: pl.DataFrame, cycles: pl.DataFrame, mass: pl.DataFrame, resonance: pl.DataFrame,
                  engine: EngineGeometry | None, can: dict | None, params: TemperatureParams) -> dict:
     """Per cycle: ``t_cyl_evo_K`` (eq. 2 at the end of the fit window), ``k1``, ``k2``, the cylinder-outlet

@@ -155,7 +155,7 @@ def _overlaps(value, lo_factor, hi_factor, lo, hi):
 
 
 @stage("trapped_mass", kind="rows", params=TrappedMassParams, inputs=("resonance", "cycles", "can", "info", "engine"),
-       outputs=("mass",), version="4")
+       outputs=("mass",), version="5")
 def trapped_mass(resonance: pl.DataFrame, cycles: pl.DataFrame, can: dict, info: dict, engine: EngineGeometry,
                  params: TrappedMassParams, state: dict | None = None) -> dict:
     """Per cycle: ``mass_raw_kg`` (eq. 1, median over the window's slices of the line read with the family), its
@@ -182,7 +182,8 @@ def trapped_mass(resonance: pl.DataFrame, cycles: pl.DataFrame, can: dict, info:
     t_range = array_column(table["t_range_K"])
     t_s = table["t_s"].to_numpy()
     lam = lambda_at(can, t_s)
-    lam = np.where(np.isfinite(lam), np.clip(lam, 1.0, 20.0), params.lambda_default)
+    lambda_assumed = ~np.isfinite(lam)  # counted in the summary: "lambda 1.6 assumed on N cycles"
+    lam = np.where(lambda_assumed, params.lambda_default, np.clip(lam, 1.0, 20.0))
     offset = table["offset_bar"].to_numpy()
     rows = np.arange(n)
 
@@ -299,6 +300,7 @@ def trapped_mass(resonance: pl.DataFrame, cycles: pl.DataFrame, can: dict, info:
         pl.Series("mass_k_b_u_kg", 2.0 * u_k * m_pick),  # the part of it common to all cycles (k_b's uncertainty)
         pl.Series("t_res_K", t_pick),
         pl.Series("lambda", lam),
+        pl.Series("lambda_assumed", lambda_assumed),
         pl.Series("resonance_valid", valid),
         pl.Series("resonance_reason", reason.astype(str), dtype=pl.String).replace("", None),
         pl.Series("mode", mode.astype(str), dtype=pl.String).replace("", None),

@@ -154,3 +154,34 @@ def test_zero_phase_filter_equals_scipy_sosfiltfilt_bit_for_bit(kernel, monkeypa
         assert np.array_equal(R.zero_phase(sos, R._initial_state(*design), x), signal.sosfiltfilt(sos, x, axis=-1))
         compared += 1
     assert compared > 150
+
+
+@pytest.mark.parametrize("q", [6.0, 12.0, 30.0])
+def test_a_background_notch_takes_its_line_out_at_every_sampling_rate(q):
+    """Issue 35 item 4: the notch is designed per group of sampling rates; the groups are narrow enough that a line
+    at the notch keeps at most 1 % of its amplitude in every row (the 4 % groups left up to 18.5 % at q 12)."""
+    from resotherm.stages import resonance as res
+
+    f0 = 5_000.0
+    fs = np.linspace(50_000.0, 60_000.0, 97)  # a transient's spread of rates (per crank angle sampling)
+    n = 2_400
+    t = np.arange(n)[None, :] / fs[:, None]
+    x = np.sin(2 * np.pi * f0 * t + 0.3)
+    y = res.filtered_window(x, fs, 1_000.0, 4, [f0], q)
+    mid = slice(n // 4, 3 * n // 4)  # away from the edges' transients
+    kept = np.sqrt(2.0) * y[:, mid].std(axis=1)
+    assert kept.max() <= 0.0105, (kept.max(), fs[np.argmax(kept)])
+    # and a line 20 % away passes as the notch's own response says (analog second order, twice): the notch is on
+    # its line, not wider
+    z = res.filtered_window(np.sin(2 * np.pi * 1.2 * f0 * t), fs, 1_000.0, 4, [f0], q)
+    d = 0.5 * res.notch_group_width(q)  # how far a row's notch may sit off f0 (its group's rate, not its own)
+
+    def response(ratio):
+        w2 = ratio**2
+        return (1.0 - w2) ** 2 / ((1.0 - w2) ** 2 + w2 / q**2)
+
+    got = np.sqrt(2.0) * z[:, mid].std(axis=1)
+    assert (got >= 0.995 * response(1.2 / (1.0 + d))).all() and (got <= 1.005 * response(1.2 / (1.0 - d))).all()
+    # the design the width follows from: at the group's edge the residual is the stated one
+    x2 = (2 * q * d) ** 2
+    assert x2 / (1 + x2) == pytest.approx(res._NOTCH_RESIDUAL, rel=1e-9)

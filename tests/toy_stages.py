@@ -48,3 +48,13 @@ def worker_probe(batch, params) -> dict:
     import time
 
     return {"parent": np.array([os.getppid()]), "cpu_s": np.array([time.process_time()]), "n": np.array([len(batch)])}
+
+
+class LinkedParams(Params):
+    summed: ScaleParams = Field(default_factory=ScaleParams, description="the toy_sum stage's parameters (linked)")
+
+
+@stage("toy_linked", kind="table", params=LinkedParams, inputs=("total",), outputs=("scaled",), version="1",
+       params_from={"summed": "toy_sum"})
+def toy_linked(total: pl.DataFrame, params: LinkedParams) -> dict:
+    return {"scaled": total.with_columns((pl.col("total") / params.summed.scale).alias("scaled"))}
