@@ -1,8 +1,7 @@
 """The test-cell recording contract (version 1.2), as files shipped with the project.
 
-The contract belongs to the test cell (`../shared/recording-format/` in the
-steering repository); copies live in ``ingest/contract/`` so that nothing is
-read from outside the project at run time:
+The contract belongs to the test cell (its description: ``docs/contracts/recording-format.md``);
+copies live in ``ingest/contract/`` so that nothing is read from outside the project at run time:
 
 - ``testcell.proto``: protobuf schemas, and ``testcell.fds`` its compiled
   ``FileDescriptorSet`` (what an MCAP ``protobuf`` schema record carries), made with

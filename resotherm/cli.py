@@ -1,4 +1,4 @@
-"""The ``resotherm`` command line (interface: ``../shared/output-format/README.md``).
+"""The ``resotherm`` command line (interface: ``docs/contracts/output-format.md``).
 
 Exit status: 0 success, 1 when a recording failed, 2 for a usage or definition error.
 Errors are one line on stderr, ``error: <file>: <channel or stage>: <what is wrong>``;

@@ -1,6 +1,6 @@
 """``resotherm calibrate``: identify the engine's constants from reference recordings.
 
-The resonance calibration (the first paper's reference [28]; ``../shared/method-notes.md``):
+The resonance calibration (the first paper's reference [28]; the method notes (``docs/method.md``)):
 on steady windows of recordings with the EGR valve closed, the mass entering the engine is a
 valid reference (``resotherm.stages.sensor_mass``: ``mass_ref_kg``), and the effective Bessel constant
 k_b = factor * 1.8412 is chosen so that the median resonance mass over those windows equals it.

@@ -4,7 +4,7 @@ Each cylinder's cycle leaves at its exhaust stroke: its trapped mass (after the 
 residual gas that stays (``mass_residual_kg``, the ``residual_gas`` stage's gas law at EVC, when ``residual`` is
 ``gas_law``: computed there once for the EGR balance and here), and its outlet temperature are held per cylinder
 from then on. On the grid:
-m_dot = sum over cylinders of m n / 120 (4-stroke; ``../shared/method-notes.md``), T_exp the
+m_dot = sum over cylinders of m n / 120 (4-stroke; the method notes (``docs/method.md``)), T_exp the
 mass-weighted mean of the cylinders, and the CAN signals the thermal model and the look-up table
 need (coolant, ambient, intake thermocouple, lambda, torque, exhaust pressure, the turbine-inlet
 thermocouple), each held at the grid times. SI units; temperatures in K.

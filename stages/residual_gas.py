@@ -1,6 +1,6 @@
 """Residual gas per cycle from the pressure trace: what the previous exhaust stroke left in the cylinder.
 
-No meter sees it (``../shared/method-notes.md``, mass references), yet it is part of what the resonance
+No meter sees it (the method notes (``docs/method.md``), mass references), yet it is part of what the resonance
 weighs: 2-4 % of the trapped mass at high load, more at idle. At the previous cycle's EVC (the block
 starts at the gas-exchange TDC before its firing TDC, so EVC lies just after the block's start) the gas
 left is m_res = p V / (R T): the pegged pressure there, the cylinder volume at EVC (the clearance volume

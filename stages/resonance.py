@@ -1,6 +1,6 @@
 """The pressure resonance of each cycle: candidate lines, their per-slice frequencies, quality, excitation.
 
-First paper, section 2 step 1 (eq. 1 needs f_res); ``../shared/method-notes.md`` (its last sections)
+First paper, section 2 step 1 (eq. 1 needs f_res); the method notes (``docs/method.md``) (its last sections)
 for what measured traces of three engines add. Nothing here is a number in Hz: every default follows
 from the recording's engine metadata and physics, so that any bore, resolution and speed works.
 

@@ -1,6 +1,6 @@
 """The trapped mass from sensors: the paper's cross-check and the best reference the cell has.
 
-``mass_sensor_kg``, the paper's cross-check (first paper, section 4; ``../shared/method-notes.md``):
+``mass_sensor_kg``, the paper's cross-check (first paper, section 4; the method notes (``docs/method.md``)):
 m = m_air (1 + F_st / lambda), m_air per cylinder and cycle from the hot-film meter (whole engine,
 kg/h): MAF / 3600 * 120 / (n * cylinders). Null where the recording has no CAN or no valid lambda.
 

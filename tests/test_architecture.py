@@ -55,11 +55,13 @@ def test_readme_starts_with_the_two_commands_and_ci_runs_the_test_one():
 
 
 def test_nothing_reads_the_shared_folder_at_run_time():
-    for package in ("ingest", "stages", "recordings", "resotherm"):
+    for package in ("ingest", "stages", "recordings", "resotherm", "runner", "reports"):
         for path in (ROOT / package).rglob("*.py"):
             text = path.read_text()
             assert not re.search(r"['\"]\.\./shared", text), f"{path} refers to ../shared"
             assert "/work/" not in text, f"{path} holds a machine path"
+            # nor does a docstring send the reader there: a clone has no ../shared (issue 35 item 7)
+            assert "../shared" not in text, f"{path} points the reader to ../shared, which a clone does not have"
 
 
 SHARED = ROOT.parent / "shared" / "recording-format"

@@ -1,4 +1,4 @@
-"""A simulated recording follows the recording contract (``../shared/recording-format/README.md``).
+"""A simulated recording follows the recording contract (``docs/contracts/recording-format.md``).
 
 The reading side uses only what any consumer of the contract has: ``mcap`` (reader and
 stream reader), ``google.protobuf`` with the FileDescriptorSet found in the file's own schema

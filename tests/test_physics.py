@@ -42,7 +42,7 @@ def test_volume_derivative_matches_central_difference():
 
 @pytest.mark.parametrize(
     "cp, T, expected",
-    [  # check values of ../shared/method-notes.md, printed to 0.1 J/(kg K)
+    [  # check values of the method notes (docs/method.md), printed to 0.1 J/(kg K)
         (lambda T: gas.cv_air_J_per_kg_K(T) + gas.R_AIR_J_PER_KG_K, 300.0, 1001.7),
         (lambda T: gas.cv_air_J_per_kg_K(T) + gas.R_AIR_J_PER_KG_K, 1000.0, 1139.6),
         (lambda T: gas.cv_products_J_per_kg_K(T) + gas.R_PRODUCTS_J_PER_KG_K, 300.0, 1045.8),

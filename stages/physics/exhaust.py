@@ -17,7 +17,7 @@ def heat_exchanger_outlet_K(T_in_K, T_wall_K, k_W_per_K, mdot_kg_s, cp_J_per_kg_
     """Gas outlet temperature of a duct with wall temperature T_w, K (eq. 4, 9, 11).
 
     T_o = T_w + (T_i - T_w) exp(-k m_dot^-0.2 / c_p): the outlet lies between wall and
-    inlet temperature (``../shared/method-notes.md``: the printed "+" sign is wrong).
+    inlet temperature (the method notes (``docs/method.md``): the printed "+" sign is wrong).
     """
     mdot = np.maximum(np.asarray(mdot_kg_s, dtype=float), 1e-6)
     ntu = np.asarray(k_W_per_K) * mdot**-0.2 / np.asarray(cp_J_per_kg_K)

@@ -1,7 +1,7 @@
 """Gas properties of air / diesel combustion products after Lapuerta et al.
 
 Units: temperature in K, heat capacities and gas constants in J/(kg K).
-The correlations are those of ``../shared/method-notes.md`` (Lapuerta, Armas and
+The correlations are those of the method notes (``docs/method.md``) (Lapuerta, Armas and
 Hernandez, Applied Thermal Engineering 19, 1999), which the first paper uses for its
 Figure 3.
 """

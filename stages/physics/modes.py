@@ -8,7 +8,7 @@ root a line would need at a mass m,
 is the same in every slice of the expansion (the gas cools, f falls with it) and from cycle to cycle at any
 operating condition: it is the chamber's (its bowl moves it off the flat cylinder's roots), not the cycle's.
 A structural or transducer line holds its frequency while the gas cools, so its k_eff drifts through the
-stroke and moves with the load; noise keeps no k_eff at all. ``../shared/method-notes.md`` (its last
+stroke and moves with the load; noise keeps no k_eff at all. the method notes (``docs/method.md``) (its last
 section) says what measured traces show of this.
 
 The mass m here is the compression-stroke bracket's (``trapped_mass.mass_bracket_kg``), independent of the

@@ -3,7 +3,7 @@
 Draper's equation for the acoustic modes of a cylindrical chamber, its inversion to the
 trapped mass (eq. 1), the gas law (eq. 2) and the polytropic expansion (eq. 3) of
 "In-cylinder pressure based model for exhaust temperature estimation in internal
-combustion engines" (``../shared/papers/exhaust-temperature-from-pressure-resonance.txt``).
+combustion engines" (the first paper; ``docs/method.md``).
 """
 
 from __future__ import annotations
