@@ -88,12 +88,14 @@ def _rows(table: pl.DataFrame, engine: EngineGeometry | None, can: dict | None, 
            "R_J_per_kg_K": np.full(table.height, params.R_J_per_kg_K)}
     stroke = _exhaust_stroke(table, engine, can, offset, m, params)
     if stroke is None or params.exhaust_stroke == "eq3":
-        out.update(t_exh_cyl_K=t_eq3, t_exh_cyl_u_K=t_eq3 * rel_u, t_exh_massavg_K=np.full(table.height, np.nan),
-                   t_exh_massavg_u_K=np.full(table.height, np.nan))
+        nan = np.full(table.height, np.nan)
+        out.update(t_exh_cyl_K=t_eq3, t_exh_cyl_u_K=t_eq3 * rel_u, t_exh_massavg_K=nan, t_exh_massavg_u_K=nan,
+                   t_exh_end_K=nan, t_exh_end_u_K=nan)
         return out
-    window, massavg, window_u, massavg_u = stroke
+    window, massavg, end, window_u, massavg_u, end_u = stroke
     out.update(t_exh_cyl_K=window, t_exh_cyl_u_K=np.hypot(window * rel_u, window_u),
-               t_exh_massavg_K=massavg, t_exh_massavg_u_K=np.hypot(massavg * rel_u, massavg_u))
+               t_exh_massavg_K=massavg, t_exh_massavg_u_K=np.hypot(massavg * rel_u, massavg_u),
+               t_exh_end_K=end, t_exh_end_u_K=np.hypot(end * rel_u, end_u))
     return out
 
 
@@ -124,20 +126,24 @@ def _exhaust_stroke(table, engine, can, offset, m, params: TemperatureParams):
     # h times 1 + u: ln T moves by u times the wall's part (first order; the outflow's weights barely move)
     T_hi = T * np.exp(params.heat_loss_u_rel * wall_part)
     results = []
+    last = np.where(np.isfinite(T), np.arange(T.shape[1])[None, :], -1).max(axis=1)
+    rows = np.arange(T.shape[0])
     for temps in (T, T_hi):
         with np.errstate(invalid="ignore"):
             window = by_row(np.nanmean, temps[:, in_window]) if in_window.any() else np.full(table.height, np.nan)
-        results.append((window, xs.outflow_mean_K(p, V, temps, params.R_J_per_kg_K)))
-    (w0, m0), (w_hi, m_hi) = results
-    return w0, m0, np.abs(w_hi - w0), np.abs(m_hi - m0)
+        end = np.where(last >= 0, temps[rows, np.clip(last, 0, None)], np.nan)  # the gas the stroke leaves behind
+        results.append((window, xs.outflow_mean_K(p, V, temps, params.R_J_per_kg_K), end))
+    (w0, m0, e0), (w_hi, m_hi, e_hi) = results
+    return w0, m0, e0, np.abs(w_hi - w0), np.abs(m_hi - m0), np.abs(e_hi - e0)
 
 
 @stage("temperatures", kind="rows", params=TemperatureParams, inputs=("bins", "cycles", "mass", "resonance", "engine", "can"),
-       outputs=("temperatures",), version="3", params_from={"expansion": "expansion"})
+       outputs=("temperatures",), version="4", params_from={"expansion": "expansion"})
 def temperatures(bins: pl.DataFrame, cycles: pl.DataFrame, mass: pl.DataFrame, resonance: pl.DataFrame,
                  engine: EngineGeometry | None, can: dict | None, params: TemperatureParams) -> dict:
     """Per cycle: ``t_cyl_evo_K`` (eq. 2 at the end of the fit window), ``k1``, ``k2``, the cylinder-outlet
-    ``t_exh_cyl_K`` (the exhaust window's mean after EVO), ``t_exh_massavg_K`` (the outflow's), ``t_exh_cyl_eq3_K``
+    ``t_exh_cyl_K`` (the exhaust window's mean after EVO), ``t_exh_massavg_K`` (the outflow's), ``t_exh_end_K`` (the
+    gas the stroke leaves in the cylinder: its last bin, what the residual gas is), ``t_exh_cyl_eq3_K``
     (the paper's eq. 3) and their standard uncertainties (``*_u_K``: the mass's, and after EVO the heat loss's).
     ``resonance``: the trapped-mass table, for each cycle's lambda (c_p); ``can``: the coolant, for the chamber's
     wall (``wall_above_coolant_K`` over it; ``wall_K`` without it)."""

@@ -90,11 +90,17 @@ def test_the_calibration_reference_holds_the_residual_gas_the_meters_cannot_see(
     # state): the issue's +-20 % of the median, at the campaign's lowest and highest loads alike
     j = j.with_columns((pl.col("mass_residual_kg") / pl.col("residual_true_kg")).alias("ratio"))
     by_load = j.group_by("point_id").agg(pl.col("ratio").median(), pl.col("mass_true_kg").median().alias("m"),
-                                          (pl.col("residual_true_kg") / pl.col("mass_true_kg")).median().alias("share"))
+                                          (pl.col("residual_true_kg") / pl.col("mass_true_kg")).median().alias("share"),
+                                          (pl.col("mass_residual_u_kg") / pl.col("mass_residual_kg")).median().alias("u_rel"))
     lightest, heaviest = by_load.sort("m")[0], by_load.sort("m")[-1]
     assert lightest["share"][0] > heaviest["share"][0]  # more residual at light load
-    for point in (lightest, heaviest):
-        assert 0.8 <= point["ratio"][0] <= 1.2, by_load.sort("m")
+    # each point's median ratio inside the cycle's own stated 95 % band (the exhaust stroke's heat loss and the EVC
+    # pressure's uncertainty, stage residual_gas), and that band no wider than the +-20 % this test allowed before.
+    # Measured 2026-12-25: ratios 0.90-0.95 (0.82-0.92 with eq. 3's polytrope, blind to the stroke's heat loss), bands
+    # +-9.4 to +-15.3 %
+    for point in by_load.iter_rows(named=True):
+        assert abs(point["ratio"] - 1.0) <= 1.96 * point["u_rel"], by_load.sort("m")
+        assert 1.96 * point["u_rel"] <= 0.20, by_load.sort("m")
 
 
 def test_with_the_hot_film_the_stated_95_percent_interval_holds_the_mass_error(hot_film):
