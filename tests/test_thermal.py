@@ -315,19 +315,54 @@ def test_turbine_inlet_band_holds_the_true_gas_through_a_cold_start_wltp(cold_wl
     assert held.mean() >= 0.90, f"the band holds the true gas {100 * held.mean():.1f} % of the time"
 
 
-def test_ekf_follows_a_slow_change_of_the_runner_heat_transfer(identified):
-    """A runner fouling by 15 % halfway through (the model's own response as data): the EKF's factor moves to 1.15."""
-    engine, s, windows, ident = identified
+def _fouled_steps(engine, nusselt_factor: float, hold_s: float = 90.0, seed: int = 21):
+    """The simulator's exhaust over the steps test twice: the engine as it is, then (its walls and housing carried
+    on, not restarted) with every pipe's heat transfer times ``nusselt_factor`` (soot on the walls): the change
+    happens in the simulator's own physics (pipes, housing, probe), not in the estimator's model."""
+    from scipy.ndimage import uniform_filter1d
+
+    from resotherm.recordings.simulator.engine import Engine
+    from resotherm.recordings.simulator.exhaust import ExhaustState
+    from resotherm.recordings.simulator.exhaust_truth import _drive_exhaust
+    from resotherm.recordings.simulator.programme import DT_S, STEP_LEVELS
+
+    fouled = Engine(engine.name, engine.geometry, replace(engine.hidden, nusselt_scale=engine.hidden.nusselt_scale * nusselt_factor))
+    state, rng, parts = ExhaustState(engine.geometry.cylinders), np.random.default_rng(seed), []
+    t = np.arange(int(round(hold_s * len(STEP_LEVELS) / DT_S))) * DT_S
+    k = np.minimum((t // hold_s).astype(int), len(STEP_LEVELS) - 1)
+    n = uniform_filter1d(np.array([lv[0] for lv in STEP_LEVELS], float)[k], 50)
+    b = uniform_filter1d(np.array([lv[1] for lv in STEP_LEVELS], float)[k], 20)
+    for i, which in enumerate((engine, fouled)):
+        part = _drive_exhaust(which, state, t + i * t.size * DT_S, n, b, np.full(t.size, 363.0), np.full(t.size, 298.0), rng)
+        parts.append(part)
+    return {key: np.concatenate([p[key] for p in parts]) for key in parts[0] if np.ndim(parts[0][key]) == 1}
+
+
+def test_ekf_follows_a_change_of_the_exhaust_heat_transfer_and_its_gas_with_it(identified):
+    """The second paper's on-line adaptation, judged on the simulator: halfway through two passes of the steps test the
+    simulated exhaust's pipes lose 25 % of their heat transfer (its own Nusselt physics, walls carried on). The EKF's
+    factor on k_w1 stays near 1 before (the identification fits this engine) and falls after; and its adapted gas
+    ``t_ti_K`` is then nearer the simulator's **true gas** than the static model's (what the adaptation is for),
+    while before the change it is no worse than the static model's. Measured 2026-12-25: after the change the adapted
+    gas 11.5 K from the true gas, the static model's 14.3 K (what is left is the probe's part, which a factor on
+    k_w1 cannot carry)."""
+    engine, _, _, ident = identified
     c = ident.constants
-    fouled = Map2D(c.k_w1_map.x_nodes, c.k_w1_map.y_nodes, tuple(tuple(1.15 * v for v in row) for row in c.k_w1_map.values))
-    half = s["t_s"].size // 2
-    first = predict(s, c)["t_sensor_K"]
-    second = predict(s, replace(c, k_w1_map=fouled))["t_sensor_K"]
-    data = dict(s, t_measured_K=np.concatenate([first[:half], second[half:]]) + np.random.default_rng(4).normal(0.0, 0.5, s["t_s"].size))
-    out = ekf_k_w1_scale(data, c, q_log_per_s=1e-4, r_K2=0.25)
+    truth = _fouled_steps(engine, 0.75)
+    s = estimator_series(truth)
+    out = ekf_k_w1_scale(s, c, q_log_per_s=1e-4, r_K2=0.25)
     factor = np.exp(out["theta"])
-    assert np.median(factor[: factor.size // 2 - 60]) == pytest.approx(1.0, abs=0.02)
-    assert np.median(factor[-600:]) == pytest.approx(1.15, abs=0.03)
+    gas_true = np.interp(out["t_s"], truth["t_s"], truth["t_turbine_true_K"])
+    static = np.interp(out["t_s"], s["t_s"], predict(s, c)["t_ti_K"])
+    half = out["t_s"][-1] / 2.0
+    first = (out["t_s"] > 0.3 * half) & (out["t_s"] < half)  # settled, before the change
+    after = out["t_s"] > 1.3 * half  # settled after it
+    err = lambda est, sel: float(np.mean(np.abs(est[sel] - gas_true[sel])))  # noqa: E731
+    assert np.median(factor[first]) == pytest.approx(1.0, abs=0.1), np.median(factor[first])
+    assert np.median(factor[after]) < np.median(factor[first]) - 0.1, (np.median(factor[first]), np.median(factor[after]))
+    # 1 K: the thermocouple's quantisation and noise seen through a second of events, either way
+    assert err(out["t_ti_K"], first) <= err(static, first) + 1.0, (err(out["t_ti_K"], first), err(static, first))
+    assert err(out["t_ti_K"], after) <= err(static, after) - 1.0, (err(out["t_ti_K"], after), err(static, after))
 
 
 # ---------------------------------------------------------------- the pipeline's outputs
@@ -401,11 +436,15 @@ def test_exhaust_mass_flow_is_the_sum_of_the_cylinders_masses_times_n_over_120(t
     expected = 4 * cycles["mass_kg"].mean() * cycles["speed_rpm"].mean() / 120.0
     # 1 %: the grid holds each cylinder's last cycle, the window mean of cycles weighs them alike
     assert temps["mdot_exh_kg_s"].mean() == pytest.approx(expected, rel=0.01)
-    # the residual correction takes p_exh V_c / (R T) off each cylinder: a few percent, never more than a tenth
+    # the residual correction takes each cycle's own residual gas off (the residual_gas stage's mass_residual_kg, the one
+    # place it is computed), to the same 1 %; a few percent of the flow
     r = CliRunner().invoke(app, ["run", "recordings/samples/steady-2pt.mcap", "--out", str(tmp_path / "res"), "--no-cache",
                                  "--quiet", "--rrd", "none"])
     with_residual = inside(pl.read_parquet(tmp_path / "res" / "steady-2pt" / "temperatures.parquet"))["mdot_exh_kg_s"].mean()
-    assert 0.9 * expected < with_residual < expected
+    cycles = inside(pl.read_parquet(tmp_path / "res" / "steady-2pt" / "cycles.parquet"))
+    leaving = 4 * (cycles["mass_kg"] - cycles["mass_residual_kg"]).mean() * cycles["speed_rpm"].mean() / 120.0
+    assert with_residual == pytest.approx(leaving, rel=0.01)
+    assert 0.9 * expected < with_residual < 0.99 * expected
 
 
 @pytest.fixture(scope="module")
