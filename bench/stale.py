@@ -36,6 +36,7 @@ MEASURES = {
     "batch": PACKAGE + ["bench/batch.py"],
     "night*": PACKAGE + ["bench/night.py"],
     "first_run": PACKAGE + ["bench/first_run.py"],
+    "profile*": PACKAGE + ["bench/profile.py"],
 }
 DEFAULT = PACKAGE  # a result no pattern names: the whole package
 
