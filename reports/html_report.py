@@ -134,6 +134,9 @@ def figure_spectrogram(blocks: pl.DataFrame, cycles: pl.DataFrame) -> str:
     fig.add_trace({"type": "heatmap", "x": fg._arr(th), "y": fg._arr(f), "z": fg._arr(db, 4), "zmin": lo, "zmax": 0.0,
                    "colorscale": fg.colorscale("Viridis"), "colorbar": {"title": {"text": "dB re max"}}, "name": "|STFT|",
                    "hovertemplate": "%{x:.1f} deg, %{y:.2f} kHz: %{z:.1f} dB<extra></extra>"})
+    for notched in [float(v) for v in (row.get("notched_Hz") or []) if v is not None and np.isfinite(v)]:
+        fig.add_trace(fg.scatter(th, np.full(th.size, notched / 1e3), f"notched background line {notched / 1e3:.2f} kHz",
+                                 color="#bbbbbb", dash="dot"))
     line = row.get("line_Hz")
     if line and np.isfinite(line):
         fig.add_trace(fg.scatter(th, np.full(th.size, line / 1e3), f"tracked line {line / 1e3:.2f} kHz", color="#ff2d55",

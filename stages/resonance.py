@@ -220,6 +220,26 @@ def background_lines_Hz(x_ref: np.ndarray, fs_Hz: np.ndarray, band_Hz, count: in
     return lines
 
 
+_LINES_MEMO: list = []  # [samples array, key, lines, high-passed compression window]: the last batch's
+
+
+def compression_lines(batch, fs_Hz: np.ndarray, ref: np.ndarray, band_Hz, cutoff_Hz: float, params: ResonanceParams):
+    """The batch's background lines (:func:`background_lines_Hz` on its high-passed compression window) and that
+    window, high-passed without notches: what the resonance notches, and what ``trace_blocks`` must notch to show
+    what the resonance analysed. The last batch's answer is kept, held by the batch's own sample array (identity,
+    not a hash: the array stays alive while it is held, so no other batch can be taken for it), so that
+    ``trace_blocks``, run on the same batch after the resonance, does not filter the window again."""
+    key = (int(np.argmax(ref)), int(ref.sum()), tuple(band_Hz), cutoff_Hz, params.highpass_order, params.notch_q,
+           params.notch_background_lines, params.notch_prominence, fs_Hz.tobytes())
+    if _LINES_MEMO and _LINES_MEMO[0] is batch.samples and _LINES_MEMO[1] == key:
+        return _LINES_MEMO[2], _LINES_MEMO[3]
+    p_ref = np.nan_to_num(batch.samples[:, ref].astype(np.float64), copy=False)
+    xr = filtered_window(p_ref, fs_Hz, cutoff_Hz, params.highpass_order, [], params.notch_q)
+    lines = background_lines_Hz(xr, fs_Hz, band_Hz, params.notch_background_lines, params.notch_prominence)
+    _LINES_MEMO[:] = [batch.samples, key, lines, xr]
+    return lines, xr
+
+
 def stft_slices(x: np.ndarray, slice_samples: int, hop: int):
     """|STFT| of each row over slices that lie wholly inside it: (rows, freqs, slices), and the slice centres."""
     sft = _signal().ShortTimeFFT(_signal().windows.hann(slice_samples, sym=False), hop, fs=1.0)
@@ -322,11 +342,10 @@ def resonance(batch, engine: EngineGeometry, params: ResonanceParams) -> dict[st
     band, cand_hi, win_deg, win, ref, slice_n, hop = layout(batch, engine, params)
     cutoff = 0.7 * band[0]
     p_win = np.nan_to_num(p[:, win].astype(np.float64), copy=False)
-    p_ref = np.nan_to_num(p[:, ref].astype(np.float64), copy=False)
-    xr = filtered_window(p_ref, fs, cutoff, params.highpass_order, [], params.notch_q)
-    lines = background_lines_Hz(xr, fs, (band[0], cand_hi), params.notch_background_lines, params.notch_prominence)
+    lines, xr = compression_lines(batch, fs, ref, (band[0], cand_hi), cutoff, params)
     x = filtered_window(p_win, fs, cutoff, params.highpass_order, lines, params.notch_q)
     if lines:
+        p_ref = np.nan_to_num(p[:, ref].astype(np.float64), copy=False)
         xr = filtered_window(p_ref, fs, cutoff, params.highpass_order, lines, params.notch_q)
     spec, f_norm, centres = stft_slices(x, slice_n, hop)  # (n, F, S)
     spec_ref, _, _ = stft_slices(xr, slice_n, hop)

@@ -3,7 +3,8 @@
 The chain reduces every block to a few numbers; an engineer checking a result wants to see some
 blocks whole. This stage keeps every ``every_cycles``-th cycle of each cylinder (by the file's
 cycle counter; 1 keeps all, for ``--rrd full``): its samples, and the short-time spectrum of the
-resonance window (high-passed as the resonance stage does, Hann slices), as magnitudes up to
+resonance window (high-passed and notched at the batch's background lines as the resonance stage does, its window
+and overrides included, Hann slices), as magnitudes up to
 ``max_Hz`` (the resonance's candidate band). About 30 kB per kept block at 0.1 deg.
 """
 
@@ -14,7 +15,7 @@ from pydantic import Field
 
 from .physics.geometry import EngineGeometry
 from .registry import Params, stage
-from .resonance import ResonanceParams, filtered_window, layout, stft_slices
+from .resonance import ResonanceParams, compression_lines, filtered_window, layout, stft_slices
 
 
 class TraceBlocksParams(Params):
@@ -29,12 +30,13 @@ class TraceBlocksParams(Params):
 
 
 @stage("trace_blocks", kind="cycle", params=TraceBlocksParams, inputs=("batch", "engine"), outputs=("blocks",),
-       version="3", params_from={"resonance": "resonance"})
+       version="4", params_from={"resonance": "resonance"})
 def trace_blocks(batch, engine: EngineGeometry, params: TraceBlocksParams) -> dict[str, np.ndarray]:
     """Per kept cycle: ``cylinder``, ``log_time_ns``, ``samples_bar`` (raw), ``theta0_deg``, ``resolution_deg``, and
     the resonance window's spectrogram ``spectrogram`` (frequency x slice, flattened), its ``spec_f_Hz`` axis and
     ``spec_theta_deg`` slice centres (the frequency grid is the same for every block, ``spectrogram_bins`` from 0
-    to ``max_Hz``)."""
+    to ``max_Hz``), and ``notched_Hz``, the background lines the resonance notched in the block's batch (NaN-padded
+    to ``notch_background_lines``): the spectrogram is notched at them, as the resonance's is."""
     keep = np.flatnonzero(batch.cycle % params.every_cycles == 0)
     n = keep.size
     res = params.resonance if params.window_deg is None else params.resonance.model_copy(update={"window_deg": params.window_deg})
@@ -42,16 +44,23 @@ def trace_blocks(batch, engine: EngineGeometry, params: TraceBlocksParams) -> di
            "samples_bar": batch.samples[keep].astype(np.float32), "theta0_deg": np.full(n, batch.start_angle_deg),
            "resolution_deg": np.full(n, batch.resolution_deg)}
     theta = batch.theta_deg
+    width = res.notch_background_lines
     try:
-        band, cand_hi, _, win, _, slice_n, hop = layout(batch, engine, res)
+        band, cand_hi, _, win, ref, slice_n, hop = layout(batch, engine, res)
     except ValueError:
         return {**out, "spectrogram": np.zeros((n, 0), np.float32), "spec_bins": np.zeros(n, np.int64),
-                "spec_f_Hz": np.zeros((n, 0)), "spec_theta_deg": np.zeros((n, 0))}
+                "spec_f_Hz": np.zeros((n, 0)), "spec_theta_deg": np.zeros((n, 0)), "notched_Hz": np.full((n, width), np.nan)}
+    # the lines the resonance notched in this batch (found over all its cycles in its own compression window, as the
+    # resonance finds them, whatever window is shown here)
+    own = layout(batch, engine, params.resonance) if params.window_deg is not None else (band, cand_hi, None, None, ref)
+    lines, _ = compression_lines(batch, 1.0 / (batch.duration_s / batch.n_samples), own[4], (own[0][0], own[1]),
+                                 0.7 * own[0][0], params.resonance)
+    out["notched_Hz"] = np.broadcast_to(np.array(lines + [np.nan] * (width - len(lines))), (n, width)).copy()
     # a batch without a kept cycle still gives its columns their widths (one dummy row, then none)
     rows = keep if n else np.zeros(1, dtype=int)
     fs = 1.0 / (batch.duration_s[rows] / batch.n_samples)
     x = filtered_window(np.nan_to_num(batch.samples[rows][:, win].astype(np.float64)), fs, 0.7 * band[0],
-                        res.highpass_order, [], res.notch_q)
+                        res.highpass_order, lines, res.notch_q)
     spec, f_norm, centres = stft_slices(x, slice_n, hop)  # (n, F, S)
     max_Hz = params.max_Hz if params.max_Hz is not None else cand_hi
     # onto one frequency grid for every block (each block's bin spacing follows its own speed): linear interpolation

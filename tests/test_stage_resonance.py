@@ -185,3 +185,32 @@ def test_a_background_notch_takes_its_line_out_at_every_sampling_rate(q):
     # the design the width follows from: at the group's edge the residual is the stated one
     x2 = (2 * q * d) ** 2
     assert x2 / (1 + x2) == pytest.approx(res._NOTCH_RESIDUAL, rel=1e-9)
+
+
+def test_trace_blocks_shows_the_spectrum_the_resonance_analysed():
+    """Issue 35 item 3: the kept spectrogram is notched at the batch's background lines as the resonance notched them
+    (the samples carry one near 11.9 kHz), whether or not the resonance ran first on the batch; without the notch the
+    line stands out of it."""
+    from resotherm.stages import resonance as res_mod
+    from resotherm.stages.trace_blocks import TraceBlocksParams, trace_blocks
+
+    rec = Recording(SAMPLES_DIR / "steady-2pt.mcap")
+    batch = next(iter(rec.stream()))
+    engine = EngineGeometry.from_metadata(rec.metadata["engine"])
+    params = ResonanceParams()
+    tb = TraceBlocksParams(every_cycles=1, resonance=params)
+    analysed = resonance(batch, engine, params)
+    after = trace_blocks(batch, engine, tb)
+    res_mod._LINES_MEMO.clear()
+    alone = trace_blocks(batch, engine, tb)  # computed afresh: the same answer
+    notched = analysed["notched_Hz"][0]
+    assert np.isfinite(notched).sum() >= 1 and abs(np.nanmin(notched) - 11_885.0) < 50.0
+    np.testing.assert_array_equal(after["notched_Hz"], analysed["notched_Hz"][: after["notched_Hz"].shape[0]])
+    np.testing.assert_array_equal(after["spectrogram"], alone["spectrogram"])
+    plain = trace_blocks(batch, engine, TraceBlocksParams(every_cycles=1, resonance=params.model_copy(update={"notch_background_lines": 0})))
+    bins = int(after["spec_bins"][0])
+    f = after["spec_f_Hz"][0]
+    at = np.argmin(np.abs(f - np.nanmin(notched)))
+    level = lambda out: np.median(out["spectrogram"].reshape(out["spectrogram"].shape[0], bins, -1)[:, at, :])  # noqa: E731
+    # measured 0.24: what is left in the bin is the Hann slices' leakage of the band around the line, not the line
+    assert level(after) < 0.5 * level(plain), (level(after), level(plain))
