@@ -3,6 +3,7 @@
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 from typer.testing import CliRunner
 
@@ -138,8 +139,15 @@ def test_the_samples_run_with_their_calibration_by_default(tmp_path, sample_cach
     assert summaries["steady-2pt"]["thermocouple"]["status"] in ("ok", "drift", "failed")  # judged
     assert "UNCALIBRATED" not in result.stdout and "uncalibrated (no --calibration)" not in result.stdout
     assert str(SAMPLES_CALIBRATION) in result.stdout and "--uncalibrated" in result.stdout
-    # the method's size on the samples: a few percent on the steady points (uncalibrated: about 45 %)
-    assert summaries["steady-2pt"]["mean_abs_err_model_pct"] < 5.0
+    # the method's size on the samples: each steady point's model within the thermocouple's own tolerance, IEC 60584
+    # class 1 (1.5 K or 0.4 % of the reading in degC), not a loose 5 % (measured: 0.1 % mean, 0.15 % max; uncalibrated
+    # about 45 %)
+    import polars as pl
+
+    points = pl.read_parquet(tmp_path / "res" / "steady-2pt" / "points.parquet").drop_nulls(["model_K", "measured_K"])
+    assert points.height >= 2
+    tolerance = np.maximum(1.5, 0.004 * (points["measured_K"].to_numpy() - 273.15))
+    assert (np.abs(points["model_K"].to_numpy() - points["measured_K"].to_numpy()) <= tolerance).all(), points
     assert 'id="uncalibrated"' not in (tmp_path / "res" / "steady-2pt" / "report.html").read_text()
 
 
