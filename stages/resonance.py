@@ -28,8 +28,9 @@ Per block, vectorised over the cycles of a batch:
    the fixed lines notched), inside the (1,0) band, in [0, 1] (0 clean, 1 noise); a peak at the (2,0)/(1,0) ratio
    of the highest (the other strong mode of the same chamber) is not counted as the second.
 
-The per-slice raw (unpegged) mean pressures and volumes are returned too; the mass (eq. 1) is formed
-after pegging by ``resotherm.stages.trapped_mass``.
+The per-slice raw (unpegged) pressures and volumes are returned too, weighted as the slice's window weighs the
+samples (``slice_gas_means``: the gas the slice's spectrum saw); the mass (eq. 1) is formed after pegging by
+``resotherm.stages.trapped_mass``.
 """
 
 from __future__ import annotations
@@ -329,7 +330,7 @@ def layout(batch, engine: EngineGeometry, params: ResonanceParams):
     return band, cand_hi, win_deg, win, ref, slice_n, hop
 
 
-@stage("resonance", kind="cycle", params=ResonanceParams, inputs=("batch", "engine"), outputs=("resonance",), version="5")
+@stage("resonance", kind="cycle", params=ResonanceParams, inputs=("batch", "engine"), outputs=("resonance",), version="6")
 def resonance(batch, engine: EngineGeometry, params: ResonanceParams) -> dict[str, np.ndarray]:
     """Per cycle: the candidate lines (Hz), their amplitudes, excitation ratios, slopes and per-slice
     frequencies (Hz), the raw pressure (bar) and volume (m^3) at the slice centres, the quality index and
@@ -428,12 +429,13 @@ def resonance(batch, engine: EngineGeometry, params: ResonanceParams) -> dict[st
     second = np.where(far & in10, mean_full, 0.0).max(axis=1)
     quality = np.where(first > 0.0, np.clip(second / np.where(first > 0, first, 1.0), 0.0, 1.0), 1.0)
 
+    # the gas each slice's spectrum saw: pV weighted as the slice's window weighs the samples (a slice spans 10-40 deg,
+    # where p falls by a third: the centre's V times the mean p is not the mean pV the line's frequency follows)
     V_c = np.full(params.max_slices, np.nan)
-    V_c[:S] = engine.volume_m3(theta_c)
+    p_mean = np.full((n, params.max_slices), np.nan)
+    p_mean[:, :S], V_c[:S] = slice_gas_means(p_win, engine.volume_m3(theta[win]), centres, slice_n)
     th = np.full(params.max_slices, np.nan)
     th[:S] = theta_c
-    p_mean = np.full((n, params.max_slices), np.nan)
-    p_mean[:, :S] = _window_means(p_win, centres, slice_n)
     return {
         "cylinder": np.full(n, batch.cylinder, dtype=np.int64),
         "log_time_ns": batch.log_time_ns,
@@ -469,12 +471,19 @@ def _local_maxima(x: np.ndarray) -> np.ndarray:
     return peaks
 
 
-def _window_means(p: np.ndarray, centres: np.ndarray, width: int) -> np.ndarray:
-    """Mean of each row over ``width`` samples centred on each of ``centres`` (cumulative sums)."""
-    c = np.concatenate([np.zeros((p.shape[0], 1)), np.cumsum(np.nan_to_num(p), axis=1)], axis=1)
-    lo = np.clip(centres - width // 2, 0, p.shape[1])
-    hi = np.clip(centres + width - width // 2, 0, p.shape[1])
-    return (c[:, hi] - c[:, lo]) / (hi - lo)
+def slice_gas_means(p: np.ndarray, V_m3: np.ndarray, centres: np.ndarray, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """The gas of each slice as its spectrum weighs it: per row of ``p`` (bar) and slice centred on ``centres``
+    (``width`` samples, the slices' Hann window), the window-weighted mean volume V_s (m^3, the same for every row)
+    and the pressure p_s = sum(w p V) / sum(w V) (bar), so that p_s V_s is the window-weighted mean of p V (the
+    Draper frequency a slice reads follows sqrt(gamma p V / m) sample by sample) and (p_s - offset) V_s that of the
+    pegged pressure's. One matrix product over the slices."""
+    w = _signal().windows.hann(width, sym=False)
+    lo = centres - width // 2
+    M = np.zeros((p.shape[1], centres.size))
+    for s, a in enumerate(lo):  # a column per slice (at most max_slices)
+        M[max(a, 0) : a + width, s] = w[max(-a, 0) : width - max(a + width - p.shape[1], 0)]
+    V_s = (V_m3 @ M) / M.sum(axis=0)
+    return (np.nan_to_num(p) * V_m3[None, :]) @ M / (V_m3 @ M)[None, :], V_s
 
 
 def _slope(theta: np.ndarray, f: np.ndarray) -> np.ndarray:

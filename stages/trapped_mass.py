@@ -18,11 +18,15 @@ Which line is the mode is decided over the cycles of a condition, not cycle by c
 (``resotherm.stages.physics.modes``): each line's k_eff, the Bessel root it would need at the bracket's mass,
 slice by slice; an exponentially weighted histogram of the lines' k_eff over the cylinder's recent cycles
 (``family_cycles``); the (1,0) member the peak inside the admissible range that, with its (2,0) partner,
-explains most of it. The crank-angle window is the family's too: the slices where the recent cycles' member
-lines keep the family's k_eff (``window_tolerance``); the others are left out of the mass. Every cycle is
+explains most of it. The crank-angle window is the family's too: the longest run of slices where the recent
+cycles' member lines, pooled, stay within ``window_tolerance`` of the family's k_eff and keep it as a chamber mode
+keeps it (their pooled slope against the gas passes the members' own test: an early-distorted mode, low and rising
+until the bowl's effect fades, is left out where it rises; ``modes.flat_window``); the other slices are left out of
+the mass. Where the condition has no such run yet, the slices near the family's k_eff. Every cycle is
 then read with the family: its line within ``family_tolerance`` of the (1,0) member (else of the (2,0)
 partner, read with the family's measured ratio), found in enough of the window's slices and keeping its
-k_eff there (a line that does not follow the gas is not the mode). A cycle with an excited line that fits no
+k_eff there (a line that does not follow the gas is not the mode: its own slope over the window, or, where the
+gas changes too little there for one cycle to tell, the condition's pooled track). A cycle with an excited line that fits no
 member is ``mode_unconfirmed``, never read as another mode.
 
 A cycle is valid only if its line was excited (standing ``min_prominence`` above the window's own spectral
@@ -155,7 +159,7 @@ def _overlaps(value, lo_factor, hi_factor, lo, hi):
 
 
 @stage("trapped_mass", kind="rows", params=TrappedMassParams, inputs=("resonance", "cycles", "can", "info", "engine"),
-       outputs=("mass",), version="5")
+       outputs=("mass",), version="6")
 def trapped_mass(resonance: pl.DataFrame, cycles: pl.DataFrame, can: dict, info: dict, engine: EngineGeometry,
                  params: TrappedMassParams, state: dict | None = None) -> dict:
     """Per cycle: ``mass_raw_kg`` (eq. 1, median over the window's slices of the line read with the family), its
@@ -216,14 +220,17 @@ def trapped_mass(resonance: pl.DataFrame, cycles: pl.DataFrame, can: dict, info:
     # how each line follows the gas over the whole window (1: Draper's chamber mode, 0: a fixed line)
     gamma_pV = gamma * p_Pa * V
     beta_all, se_all = modes.gas_following(f_all, gamma_pV[:, None, :], params.min_gas_span)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        gas_x = 0.5 * np.log(np.where(gamma_pV > 0, gamma_pV, np.nan))  # what Draper's frequency follows, per slice
     family = {k: np.full(n, np.nan) for k in ("k10", "k20", "share")}
     window = np.zeros((n, S), dtype=bool)
+    flat = np.zeros(n, dtype=bool)
     cylinders = table["cylinder"].to_numpy()
     for cyl in np.unique(cylinders):
         at = np.flatnonzero(cylinders == cyl)
         memory = state.setdefault(int(cyl), {})
-        k10, k20, share, win = _family(k_all[at], beta_all[at], se_all[at], excited[at], log_lo[at], log_hi[at], params,
-                                       memory)
+        k10, k20, share, win, flat[at] = _family(k_all[at], beta_all[at], se_all[at], excited[at], log_lo[at],
+                                                 log_hi[at], gas_x[at], params, memory)
         family["k10"][at], family["k20"][at], family["share"][at], window[at] = k10, k20, share, win
 
     # every line read against the family, over the window's slices
@@ -237,12 +244,16 @@ def trapped_mass(resonance: pl.DataFrame, cycles: pl.DataFrame, can: dict, info:
     found = np.isfinite(np.where(window[:, None, :], f_all, np.nan)).sum(axis=2)
     in_window = window.sum(axis=1)
     enough = found >= params.min_slice_share * np.maximum(in_window, 1)[:, None]
-    # the gas-following test, over the window, or over every slice where the window is too short to tell
+    # the gas-following test, over the window. Where the gas changes too little there to tell (NaN): a window where the
+    # condition's pooled members follow the gas (``_family``) is the evidence itself (the slices left out of it are
+    # where an early-distorted mode rises against the gas); any other window is judged over every slice
     beta, se = modes.gas_following(np.where(window[:, None, :], f_all, np.nan), gamma_pV[:, None, :], params.min_gas_span)
-    beta, se = np.where(np.isfinite(beta), beta, beta_all), np.where(np.isfinite(beta), se, se_all)
-    # a member fails only where its slope is, beyond two standard errors, nearer a fixed line's 0 than Draper's 1 (or
-    # as far above); where the gas changed too little to tell (NaN), keeping its k_eff is all it can show
-    beta_ok = np.isnan(beta) | (np.abs(beta - 1.0) - 2.0 * se <= 1.0 - params.min_gas_following)
+    fallback = ~np.isfinite(beta) & ~flat[:, None]
+    beta, se = np.where(fallback, beta_all, beta), np.where(fallback, se_all, se)
+    # a member fails where its slope is, beyond two standard errors, nearer a fixed line's 0 than Draper's 1 (or as far
+    # above); where the cycle's own slope cannot tell (NaN), the condition's does: its pooled members follow the gas over
+    # the window (flat), or the line is not shown to be the mode
+    beta_ok = np.where(np.isnan(beta), flat[:, None], np.abs(beta - 1.0) - 2.0 * se <= 1.0 - params.min_gas_following)
     follows = (agree >= params.min_agree_share) & beta_ok
     beta_near = np.isnan(beta) | (np.abs(beta - 1.0) <= 1.0 - params.min_gas_following)  # the labels: its slope alone
     usable = member & (excited & enough & follows)[:, :, None]
@@ -333,7 +344,7 @@ def trapped_mass(resonance: pl.DataFrame, cycles: pl.DataFrame, can: dict, info:
     return {"mass": out}
 
 
-def _family(k_all, beta, se, excited, log_lo, log_hi, params: TrappedMassParams, memory: dict):
+def _family(k_all, beta, se, excited, log_lo, log_hi, gas_x, params: TrappedMassParams, memory: dict):
     """One cylinder's cycles in time order: the pooled family ((1,0) and (2,0) k_eff, the share it explains) and the
     window (slices where the recent members keep the family's k_eff), each cycle's decided from the evidence of
     its own and the earlier cycles (``memory`` carries it across chunks)."""
@@ -364,10 +375,17 @@ def _family(k_all, beta, se, excited, log_lo, log_hi, params: TrappedMassParams,
     counts, memory["count"] = modes.pooled(w, forget, memory.get("count"), seed)
     with np.errstate(invalid="ignore", divide="ignore"):
         mean_dev = sums / counts
-    window = (np.abs(mean_dev) <= np.log1p(params.window_tolerance)) & (counts > 0)
+    # the window: where the pooled members keep the family's k_eff as a chamber mode does (their slope against the gas
+    # within the members' own test); where no such run of slices is known yet, the slices near the family's k_eff,
+    # else all
+    window = modes.flat_window(np.where(counts > 0, mean_dev, np.nan), gas_x, np.log1p(params.window_tolerance),
+                               1.0 - params.min_gas_following)
+    flat = window.sum(axis=1) >= 2
+    near_family = (np.abs(mean_dev) <= np.log1p(params.window_tolerance)) & (counts > 0)
+    window[~flat] = near_family[~flat]
     narrow = window.sum(axis=1) < 2  # too few slices agree yet: the whole window
     window[narrow] = True
-    return k10, k20, share, window
+    return k10, k20, share, window, flat
 
 
 def _line_classes(lines, strong, excited, member, follows, read, c_pick, h_pick) -> np.ndarray:

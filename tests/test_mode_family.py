@@ -98,7 +98,11 @@ def test_a_line_that_does_not_follow_the_gas_is_never_valid():
     out = chain(batch, engine)
     assert not out["resonance_valid"].any()
     assert set(out["resonance_reason"].to_list()) <= {"not_gas_following", "mode_unconfirmed"}
-    assert (np.abs(out["line_gas_following"].to_numpy()) < 0.5).mean() > 0.8  # the slope of log f on log sqrt(gamma p V)
+    # the slope of log f on log sqrt(gamma p V): where a cycle's window holds enough of the gas's change to read it, a
+    # fixed line's is near 0; here (86 mm at 1,800 rpm, four slices, gamma p V 5.6 % apart) it holds too little, and
+    # the condition's pooled track, which keeps no window where it follows the gas, rejects the line
+    beta = out["line_gas_following"].to_numpy()
+    assert (np.abs(beta[np.isfinite(beta)]) < 0.5).all()
 
 
 def test_a_cycle_that_fits_no_member_of_the_family_is_mode_unconfirmed():
@@ -144,3 +148,33 @@ def test_a_cycle_with_missing_samples_in_its_window_is_invalid_with_its_reason()
     assert out["resonance_reason"][5] == "missing_samples" and not out["resonance_valid"][5]
     assert out["resonance_valid"][9]  # the resonance never read that sample
     assert out["resonance_valid"].mean() >= 0.9
+
+
+def test_a_chamber_modes_slope_against_the_gas_is_drapers_and_its_mass_does_not_move_with_speed():
+    """A slice spans 10-40 deg, where p falls by a third: the gas its spectrum saw is the window-weighted mean of p V,
+    not the centre's V times the mean p. With the latter the slope read 0.70 at 3,000 rpm and 0.95 at 1,000, and the
+    mass 8 % apart between the two speeds: now Draper's 1 within 0.05 at both, the masses within 0.5 %."""
+    engine = geometry(100.0)
+    masses = []
+    for rpm in (1000.0, 3000.0):
+        batch, m = trace(engine, 0.1, rpm, 30, a10=np.full(30, 0.5))
+        out = chain(batch, engine)
+        assert out["resonance_valid"].all()
+        assert abs(float(np.median(out["line_gas_following"].to_numpy())) - 1.0) < 0.05, rpm
+        masses.append(float(np.median(out["mass_raw_kg"].to_numpy())) / m)
+    assert abs(masses[1] / masses[0] - 1.0) < 0.005
+
+
+def test_the_window_is_where_the_pooled_mode_keeps_its_k_eff_as_the_gas_cools():
+    """An early-distorted mode: k_eff 12 % low and rising 3 % a slice, then flat (the bowl's effect faded), while the
+    gas cools 1 % a slice. The window is the flat run; a line fixed in Hz (its k_eff rises as the gas cools) keeps no
+    window; a run shorter than two slices is none."""
+    x = -0.01 * np.arange(10.0)[None, :]  # 0.5 log(gamma p V) per slice
+    rising = np.array([[-0.12, -0.09, -0.06, -0.03, 0.0, 0.0, 0.001, -0.001, 0.0, 0.0]])
+    window = modes.flat_window(rising, x, np.log1p(0.15), 0.5)
+    assert window[0].tolist() == [False] * 4 + [True] * 6
+    fixed = -(x - x.mean())  # keeps its frequency: k_eff = f / sqrt(gamma p V / m) moves against the gas
+    assert not modes.flat_window(fixed, x, np.log1p(0.15), 0.5).any()
+    lone = np.full((1, 10), np.nan)
+    lone[0, 4] = 0.0
+    assert not modes.flat_window(lone, x, np.log1p(0.15), 0.5).any()

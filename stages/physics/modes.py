@@ -184,3 +184,30 @@ def gas_following(f_Hz: np.ndarray, gamma_pV: np.ndarray, min_span: float):
     se = np.sqrt((residual * residual).sum(axis=-1) / np.maximum(n - 2, 1) / np.where(var > 0, var, np.inf))
     judged = (n >= 3) & (span >= min_span) & (var > 0)
     return np.where(judged, beta, np.nan), np.where(judged, se, np.nan)
+
+
+def flat_window(dev: np.ndarray, x: np.ndarray, near: float, slope_tolerance: float) -> np.ndarray:
+    """The crank-angle window where the mode holds, per row: the longest run of consecutive slices (the later one of
+    equal length) where the pooled members' log k_eff off the family's (``dev``, (rows, slices)) stays within
+    ``near`` of it and keeps it as a chamber mode keeps it: its spread over the run (max - min) at most
+    ``slope_tolerance`` times the gas's change over the run (``x`` = 0.5 log(gamma p V) per slice), i.e. the pooled
+    track's slope against the gas within ``slope_tolerance`` of Draper's 1, the test a member's own slope must pass.
+    An early-distorted mode (k_eff low and rising until the bowl's effect fades) is left out where it rises. Rows
+    where no run of two slices holds: no slice (``False``)."""
+    n, S = dev.shape
+    ok = np.isfinite(dev) & (np.abs(np.nan_to_num(dev, nan=np.inf)) <= near)
+    best_len, best_a = np.zeros(n, dtype=int), np.zeros(n, dtype=int)
+    for a in range(S):  # at most max_slices^2 / 2 runs, each vectorised over rows
+        alive = np.ones(n, dtype=bool)
+        hi, lo = np.full(n, -np.inf), np.full(n, np.inf)
+        for b in range(a, S):
+            alive &= ok[:, b]
+            if not alive.any():
+                break
+            hi, lo = np.maximum(hi, np.where(alive, dev[:, b], -np.inf)), np.minimum(lo, np.where(alive, dev[:, b], np.inf))
+            with np.errstate(invalid="ignore"):
+                good = alive & (hi - lo <= slope_tolerance * np.abs(x[:, b] - x[:, a]))
+            better = good & (b - a + 1 >= best_len)
+            best_len, best_a = np.where(better, b - a + 1, best_len), np.where(better, a, best_a)
+    s = np.arange(S)[None, :]
+    return (best_len[:, None] >= 2) & (s >= best_a[:, None]) & (s < (best_a + best_len)[:, None])
