@@ -400,18 +400,14 @@ def calibrated_samples(tmp_path_factory):
     return out
 
 
-@pytest.mark.parametrize("sample", [
-    "wltp-tipout",
-    pytest.param("steady-2pt", marks=pytest.mark.xfail(strict=True, reason=(
-        "measured 2026-12-25: gas 9.8 K from the true gas (9.7 K before the residual gas took the stroke's end temperature, 8.4 K before the exhaust stroke's wall followed the coolant): "
-        "10 s that start with the probe 100 K behind the gas, read through the samples' 71 s calibration campaign, whose "
-        "manifold constants sit at their bounds (k_amb 0.1 1/s)")))])
+@pytest.mark.parametrize("sample", ["wltp-tipout", "steady-2pt"])
 def test_the_whole_chain_estimates_the_gas_not_the_thermocouple_on_the_calibrated_samples(calibrated_samples, sample):
     """From the pressure recordings through the whole chain (the bundled samples and their calibration, made by
     resotherm calibrate on simulated recordings): the turbine-inlet estimate against the simulator's **true gas**
     within the first paper's 9.62 K, while the thermocouple itself is tens of kelvin from the gas (lagging a warm-up
-    and a tip-out, reading low by its installation) and the model of it within 3 K of it. Measured 2026-12-25: gas
-    6.3 K (wltp-tipout) and 9.8 K (steady-2pt); the thermocouple 110 K and 100 K off the gas; its model 1.2 and 0.6 K."""
+    and a tip-out, reading low by its installation) and the model of it within 3 K of it. Measured 2026-12-25 at 36a4179
+    (the slices' window-weighted gas): gas 6.4 K (wltp-tipout) and 9.0 K (steady-2pt, 9.8 K before, when it was a
+    strict xfail); the thermocouple 112 K and 100 K off the gas; its model 1.4 and 0.8 K."""
     t = pl.read_parquet(calibrated_samples / sample / "temperatures.parquet")
     truth = pl.read_parquet(SAMPLES / f"{sample}.truth-series.parquet").sort("t_s")
     j = t.join_asof(truth.select("t_s", "t_turbine_true_K"), on="t_s").drop_nulls(["t_turbine_model_K", "t_turbine_true_K"])

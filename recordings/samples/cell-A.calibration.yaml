@@ -1,14 +1,14 @@
-# resotherm calibration 5491113bd83ae23a
+# resotherm calibration 4b0a9ad77ae7019f
 calibration_version: 2
-created_at: '2026-12-25T00:10:06+00:00'
+created_at: '2026-12-25T04:17:09+00:00'
 tool_version: 0.1.0
 engine_ids:
 - cell-A
 stage_params:
   trapped_mass:
-    k_b_factor: 1.262613
-    k_b_factor_u: 0.002865
-    k_b_point_u: 0.002268
+    k_b_factor: 1.273892
+    k_b_factor_u: 0.002784
+    k_b_point_u: 0.001823
   summary:
     calibration_reference: lab
   thermal_model:
@@ -27,44 +27,44 @@ stage_params:
     - 20.0
     - 25.0
     k_w1_map_W_per_K: &id001
-    - - 9.8976
-      - 177.1707
-      - 22.3687
-      - 11.2781
-      - 2.4634
+    - - 9.4787
+      - 165.1056
+      - 21.2525
+      - 10.3404
+      - 2.3224
       - 1.0
-    - - 199.8428
-      - 132.1202
-      - 170.4179
-      - 185.6953
-      - 10.7621
-      - 6.5616
-    - - 127.0969
-      - 81.4879
-      - 192.0081
-      - 78.7379
-      - 373.9832
-      - 78.1204
-    - - 32.2142
-      - 248.4458
-      - 159.4507
-      - 175.7378
-      - 94.1161
-      - 290.7881
-    - - 17.3429
-      - 58.6138
-      - 61.8096
-      - 62.5435
-      - 384.0327
-      - 1324.2416
-    - - 7.6083
-      - 12.085
-      - 23.4797
-      - 77.9114
-      - 628.2167
-      - 4999.9999
-    k_w2_W_per_K: 80.37505
-    k_wg: 6.1044916
+    - - 175.3868
+      - 121.6578
+      - 156.2708
+      - 171.7779
+      - 9.4177
+      - 5.4721
+    - - 112.0169
+      - 71.1516
+      - 181.3115
+      - 85.9099
+      - 304.0486
+      - 59.5182
+    - - 28.9189
+      - 197.4382
+      - 144.4959
+      - 170.6674
+      - 86.8764
+      - 241.4181
+    - - 14.5563
+      - 47.8256
+      - 53.4512
+      - 57.8181
+      - 382.8364
+      - 1238.9458
+    - - 5.9716
+      - 9.9062
+      - 20.0913
+      - 71.046
+      - 613.7594
+      - 4999.8125
+    k_w2_W_per_K: 80.87392
+    k_wg: 5.9342627
     k_amb_per_s: 0.1
     map_speed_range_rpm: &id002
     - 999.9
@@ -72,7 +72,7 @@ stage_params:
     map_load_range_bar: &id003
     - -0.402
     - 16.434
-    model_u_K: 0.615
+    model_u_K: 0.63
     probe_model: physical
     calibrated: true
     probe:
@@ -81,7 +81,7 @@ stage_params:
       pipe_id_m: 0.0518866
       emissivity: 0.72
       h_scale: 1.15
-      capacity_factor: 0.598422
+      capacity_factor: 0.605539
       root_link: 0.289706
       wall_loss_scale: 1.0
       sheath_k_W_per_m_K: 12.0
@@ -131,7 +131,7 @@ stage_params:
       - 0.0
       - 0.0
       - 0.0
-      - 0.00229976
+      - 0.00295885
       - 0.0
       - 0.0
     - - 0.0
@@ -219,22 +219,22 @@ stage_params:
       - 171.465
 resonance:
   k_b_factor:
-    value: 1.2626134269795388
+    value: 1.2738921215587493
     unit: '-'
     meaning: k_b = factor * 1.8412 (the (1,0) root)
   k_b_effective:
-    value: 2.324703363857676
+    value: 2.3454695133916132
     unit: '-'
   k_b_factor_u:
-    value: 0.0028652323578814212
+    value: 0.0027835327534292643
     unit: '-'
     meaning: 'relative standard uncertainty of k_b_factor: the windows'' standard
       error and the reference''s class, combined in quadrature'
-    scatter: 0.0011339097087985752
-    reference: 0.0026313124552099585
-    mass_exponent: 2.1065562726642693
+    scatter: 0.0009113910999137958
+    reference: 0.0026300990195069506
+    mass_exponent: 2.1075281640541705
   k_b_point_u:
-    value: 0.0022678194175971503
+    value: 0.0018227821998275915
     unit: '-'
     meaning: 'relative standard deviation of the factor between operating points (the
       steady windows): part of every cycle''s mass uncertainty'
@@ -252,12 +252,12 @@ resonance:
     u_rel_meaning: 'relative standard uncertainty of the reference mass (lab: air
       and fuel weighted by their shares of the mass)'
   fit:
-    cycles: 260
+    cycles: 259
     windows: 4
-    residual_mad: 0.007008256170271512
-    window_ratio_std: 0.00480126851915932
-    factor_window_std: 0.0028633792466230797
-    residual_share_median: 0.02766250403022171
+    residual_mad: 0.006837945093889753
+    window_ratio_std: 0.0038529380508713516
+    factor_window_std: 0.0023220278836778947
+    residual_share_median: 0.03144007452797866
   not_used:
     hot_film: 274
 volumetric_efficiency:
@@ -294,26 +294,26 @@ thermal:
     supported_load_bar: *id003
     outside: held at the edge of the supported range
   k_w2:
-    value: 80.3750510647274
+    value: 80.87392072433074
     unit: W/K/(kg/s)^0.8
-    relative_std: 0.2964355066616228
-    max_abs_correlation: 0.6984179680633821
+    relative_std: 0.339441413062082
+    max_abs_correlation: 0.6914012103260523
     bounds:
     - 1.0
     - 5000.0
   k_wg:
-    value: 6.1044916278834265
+    value: 5.934262688468372
     unit: 1/s/(kg/s)^0.8
-    relative_std: 0.535889191624705
-    max_abs_correlation: 0.5869386947624864
+    relative_std: 0.6250219494740838
+    max_abs_correlation: 0.5987306398872815
     bounds:
     - 0.0001
     - 10.0
   k_amb_per_s:
     value: 0.09999999999999998
     unit: 1/s
-    relative_std: 1.5398377505345422
-    max_abs_correlation: 0.8209491582555274
+    relative_std: 1.7774297337848792
+    max_abs_correlation: 0.8241676723766737
     bounds:
     - 1.0e-06
     - 0.1
@@ -379,9 +379,9 @@ thermal:
         from: 'held at its prior: the thermocouple cannot tell it from the manifold''s
           heat loss'
       capacity_factor:
-        value: 0.5984222961250006
+        value: 0.6055391177794874
         unit: '- (tip against a solid sheath)'
-        std: 0.04795586059627414
+        std: 0.05439531393515811
         std_kind: relative (log)
         prior: 0.45
         prior_std: 0.35
@@ -408,12 +408,12 @@ thermal:
     residual_weight: the residual's own rms and correlation time (n samples count
       as n step / (2 T))
   fit:
-    residual_rms_K: 0.6146345987409503
+    residual_rms_K: 0.6296897485741308
     samples: 142
     steady_windows_step1: 1
-    evaluations: 86
+    evaluations: 61
     status: '`ftol` termination condition is satisfied.'
-    seconds: 16.27
+    seconds: 18.65
     recordings:
     - cal-steady-closed
     - cal-steps
@@ -429,7 +429,7 @@ recordings:
   used: true
   engine_id: cell-A
   windows: 4
-  cycles: 534
+  cycles: 533
   sha256: 7b3a7c38a472739f2407d705e8d47092527f02acf3300af656c775db3c506a58
 - recording: cal-steps
   used: false
@@ -439,4 +439,4 @@ recordings:
   used: false
   why: EGR not closed
   sha256: 870a80f25f54422d20fe4902b27e752abb30755a9c92b59050dca851c034e208
-id: 5491113bd83ae23a
+id: 4b0a9ad77ae7019f
