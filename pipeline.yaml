@@ -55,7 +55,8 @@ stages:
       min_slice_share: 0.25              # the line in a quarter of the window's slices
       family_cycles: 250.0               # the mode family is pooled over the cylinder's recent cycles (forgetting 1 - 1/250)
       family_tolerance: 0.10             # a line is the family's (1,0) or (2,0) within 10 % of its k_eff
-      window_tolerance: 0.05             # the window: slices where the members keep the family's k_eff
+      window_tolerance: 0.05             # the window: where the members keep the family's k_eff, flat as the gas cools
+      window_cycles: 1000.0              # ... pooled by crank angle over the cylinder's recent cycles (forgetting 1 - 1/1000)
       intake_heating_K: [-10.0, 100.0]   # gas at IVC against the CAN intake temperature
       intake_temperature_range_K: [275.0, 450.0]  # ... without CAN
 

@@ -36,7 +36,7 @@ class FilteredMassParams(Params):
     scatter_cycles: int = Field(25, ge=3, le=501, description="previous valid cycles whose relative deviations from "
                                 "the running median give the scatter (1.4826 x their median absolute value)")
     median_cycles: int = Field(9, ge=1, le=201, description="previous valid cycles in the running median")
-    ve_range: tuple[float, float] = Field((0.5, 1.4), description="plausible volumetric efficiency of the raw mass")
+    ve_range: tuple[float, float] = Field((0.5, 1.4), description="plausible volumetric efficiency of the mass (given the k_b the mass check allows)")
 
     @field_validator("ve_range")
     @classmethod
@@ -122,7 +122,7 @@ def _ratio(m, m_raw):
 
 
 @stage("filtered_mass", kind="rows", params=FilteredMassParams, inputs=("mass", "cycles", "can", "engine"),
-       outputs=("mass",), version="5")
+       outputs=("mass",), version="6")
 def filtered_mass(mass: pl.DataFrame, cycles: pl.DataFrame, can: dict, engine: EngineGeometry,
                   params: FilteredMassParams, state: dict | None = None) -> dict:
     """Per cycle: ``outlier``, ``invalid_reason`` (the resonance's reason, else ``spike``, ``jump`` or
@@ -137,6 +137,8 @@ def filtered_mass(mass: pl.DataFrame, cycles: pl.DataFrame, can: dict, engine: E
     rho = p_int / (gas.R_AIR_J_PER_KG_K * T_int)
     m_raw = table["mass_raw_kg"].to_numpy()
     ve = m_raw / (rho * engine.swept_volume_m3)
+    ve_lo, ve_hi = ((table[c].to_numpy() / (rho * engine.swept_volume_m3) if c in table.columns else ve)
+                    for c in ("mass_raw_lo_kg", "mass_raw_hi_kg"))
     cols = {k: np.empty(table.height) for k in ("m", "q", "f", "u")}
     outlier_all = np.zeros(table.height, dtype=bool)
     reasons = np.full(table.height, "", dtype=object)
@@ -157,7 +159,9 @@ def filtered_mass(mass: pl.DataFrame, cycles: pl.DataFrame, can: dict, engine: E
             deviation = np.abs(mr / np.where(ref_m > 0, ref_m, np.nan) - 1.0)
             own = table["mass_raw_u_kg"].to_numpy()[rows] / mr
         jump = deviation > jump_threshold(deviation, valid, own, memory, params)
-        implausible = np.isfinite(ve[rows]) & ((ve[rows] < params.ve_range[0]) | (ve[rows] > params.ve_range[1]))
+        # implausible where no k_b the mass check allows (uncalibrated: all of k_b_range, the raw mass being read with
+        # the flat chamber's root; calibrated: the calibration's band) brings the volumetric efficiency into ve_range
+        implausible = np.isfinite(ve[rows]) & ((ve_hi[rows] < params.ve_range[0]) | (ve_lo[rows] > params.ve_range[1]))
         spiked = spikes[rows] > 0
         jumped = np.nan_to_num(jump, nan=True).astype(bool)
         outlier = ~valid | jumped | implausible | spiked

@@ -473,17 +473,22 @@ def _local_maxima(x: np.ndarray) -> np.ndarray:
 
 def slice_gas_means(p: np.ndarray, V_m3: np.ndarray, centres: np.ndarray, width: int) -> tuple[np.ndarray, np.ndarray]:
     """The gas of each slice as its spectrum weighs it: per row of ``p`` (bar) and slice centred on ``centres``
-    (``width`` samples, the slices' Hann window), the window-weighted mean volume V_s (m^3, the same for every row)
-    and the pressure p_s = sum(w p V) / sum(w V) (bar), so that p_s V_s is the window-weighted mean of p V (the
-    Draper frequency a slice reads follows sqrt(gamma p V / m) sample by sample) and (p_s - offset) V_s that of the
-    pegged pressure's. One matrix product over the slices."""
+    (``width`` samples, the slices' Hann window w), the window-weighted mean volume V_s = sum(w V) / sum(w) (m^3, the
+    same for every row) and the pressure p_s = sum(w p V) / sum(w V) (bar), so that p_s V_s is the window-weighted mean
+    of p V (the Draper frequency a slice reads follows sqrt(gamma p V / m) sample by sample) and (p_s - offset) V_s that
+    of the pegged pressure's. A loop over the slices (at most ``max_slices``), each a weighted sum vectorised over rows
+    (numpy's own sums, not a BLAS product: the same bits in every process, whatever its BLAS threads)."""
     w = _signal().windows.hann(width, sym=False)
-    lo = centres - width // 2
-    M = np.zeros((p.shape[1], centres.size))
-    for s, a in enumerate(lo):  # a column per slice (at most max_slices)
-        M[max(a, 0) : a + width, s] = w[max(-a, 0) : width - max(a + width - p.shape[1], 0)]
-    V_s = (V_m3 @ M) / M.sum(axis=0)
-    return (np.nan_to_num(p) * V_m3[None, :]) @ M / (V_m3 @ M)[None, :], V_s
+    pv = np.nan_to_num(p) * V_m3[None, :]
+    p_s, V_s = np.empty((p.shape[0], centres.size)), np.empty(centres.size)
+    for s, c in enumerate(centres):
+        a = c - width // 2
+        lo, hi = max(a, 0), min(a + width, p.shape[1])
+        ws = w[lo - a : hi - a]
+        wv = ws * V_m3[lo:hi]
+        V_s[s] = wv.sum() / ws.sum()
+        p_s[:, s] = (pv[:, lo:hi] * ws).sum(axis=1) / wv.sum()
+    return p_s, V_s
 
 
 def _slope(theta: np.ndarray, f: np.ndarray) -> np.ndarray:

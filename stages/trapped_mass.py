@@ -55,6 +55,7 @@ from .registry import Params, stage
 from .tables import INTAKE_TEMP_DEGC, INTAKE_TEMP_TC_DEGC, array_column, by_row, lambda_at, signal_at
 
 MODES = ("1,0", "2,0")  # the family's members a line is read as
+ANGLE_BIN_DEG = 2.0  # the window's pooled track, by crank angle: bins finer than a slice's hop at any speed
 MEDIAN_SE_FACTOR = float(np.sqrt(np.pi / 2.0))  # standard error of a median over that of a mean, normal samples
 
 
@@ -101,6 +102,9 @@ class TrappedMassParams(Params):
                                    "family_tolerance of its median k_eff")
     window_tolerance: float = Field(0.05, gt=0.0, lt=0.3, description="a slice is in the window where the recent "
                                     "members' k_eff there is within this of the family's")
+    window_cycles: float = Field(1000.0, ge=1.0, le=100000.0, description="memory of the window's pooled track by crank "
+                                 "angle, cycles of the cylinder (where a bowl distorts the mode is the chamber's geometry, "
+                                 "not the operating point's: longer than the family's)")
     fixed_line_ratio: float = Field(2.0, ge=1.0, description="a line that is no member, with less expansion over "
                                     "compression energy than this, is labelled fixed (in every stroke)")
     min_family_cycles: float = Field(3.0, ge=0.0, description="the family's (1,0) member needs the pooled evidence "
@@ -159,7 +163,7 @@ def _overlaps(value, lo_factor, hi_factor, lo, hi):
 
 
 @stage("trapped_mass", kind="rows", params=TrappedMassParams, inputs=("resonance", "cycles", "can", "info", "engine"),
-       outputs=("mass",), version="6")
+       outputs=("mass",), version="7")
 def trapped_mass(resonance: pl.DataFrame, cycles: pl.DataFrame, can: dict, info: dict, engine: EngineGeometry,
                  params: TrappedMassParams, state: dict | None = None) -> dict:
     """Per cycle: ``mass_raw_kg`` (eq. 1, median over the window's slices of the line read with the family), its
@@ -222,6 +226,9 @@ def trapped_mass(resonance: pl.DataFrame, cycles: pl.DataFrame, can: dict, info:
     beta_all, se_all = modes.gas_following(f_all, gamma_pV[:, None, :], params.min_gas_span)
     with np.errstate(invalid="ignore", divide="ignore"):
         gas_x = 0.5 * np.log(np.where(gamma_pV > 0, gamma_pV, np.nan))  # what Draper's frequency follows, per slice
+    with np.errstate(invalid="ignore", divide="ignore"):
+        logV = np.log(np.where(V > 0, V, np.nan))
+    logV_bins = np.log(engine.volume_m3((np.arange(int(round(180.0 / ANGLE_BIN_DEG))) + 0.5) * ANGLE_BIN_DEG))
     family = {k: np.full(n, np.nan) for k in ("k10", "k20", "share")}
     window = np.zeros((n, S), dtype=bool)
     flat = np.zeros(n, dtype=bool)
@@ -230,7 +237,7 @@ def trapped_mass(resonance: pl.DataFrame, cycles: pl.DataFrame, can: dict, info:
         at = np.flatnonzero(cylinders == cyl)
         memory = state.setdefault(int(cyl), {})
         k10, k20, share, win, flat[at] = _family(k_all[at], beta_all[at], se_all[at], excited[at], log_lo[at],
-                                                 log_hi[at], gas_x[at], params, memory)
+                                                 log_hi[at], gas_x[at], theta[at], logV[at], logV_bins, params, memory)
         family["k10"][at], family["k20"][at], family["share"][at], window[at] = k10, k20, share, win
 
     # every line read against the family, over the window's slices
@@ -334,6 +341,8 @@ def trapped_mass(resonance: pl.DataFrame, cycles: pl.DataFrame, can: dict, info:
         pl.Series("window_lo_deg", window_deg[0]).fill_nan(None),
         pl.Series("window_hi_deg", window_deg[1]).fill_nan(None),
         pl.Series("fixed_lines_Hz", array_column(table["notched_Hz"]).reshape(n, -1)),  # in every stroke: notched
+        pl.Series("mass_raw_lo_kg", m_pick * k_lo_rel**2),  # the raw mass at the lowest and highest k_b the checks
+        pl.Series("mass_raw_hi_kg", m_pick * k_hi_rel**2),  # allow (uncalibrated: all of k_b_range)
         pl.Series("mass_bracket_lo_kg", bracket_lo),
         pl.Series("mass_bracket_hi_kg", bracket_hi),
         pl.Series("k_b", k_b),
@@ -344,7 +353,8 @@ def trapped_mass(resonance: pl.DataFrame, cycles: pl.DataFrame, can: dict, info:
     return {"mass": out}
 
 
-def _family(k_all, beta, se, excited, log_lo, log_hi, gas_x, params: TrappedMassParams, memory: dict):
+def _family(k_all, beta, se, excited, log_lo, log_hi, gas_x, theta, logV, logV_bins, params: TrappedMassParams,
+            memory: dict):
     """One cylinder's cycles in time order: the pooled family ((1,0) and (2,0) k_eff, the share it explains) and the
     window (slices where the recent members keep the family's k_eff), each cycle's decided from the evidence of
     its own and the earlier cycles (``memory`` carries it across chunks)."""
@@ -371,21 +381,55 @@ def _family(k_all, beta, se, excited, log_lo, log_hi, gas_x, params: TrappedMass
     dev = np.where(excited[:, :, None], dev, np.nan)
     w = np.isfinite(dev).sum(axis=1).astype(float)  # (n, S)
     total = np.nansum(dev, axis=1)
-    sums, memory["dev"] = modes.pooled(total, forget, memory.get("dev"), seed)
-    counts, memory["count"] = modes.pooled(w, forget, memory.get("count"), seed)
+    # pooled by crank angle (the slices are durations: their angles move with the speed), over the window's memory:
+    # where a bowl distorts the mode is the chamber's geometry, not the operating point's
+    A = int(round(180.0 / ANGLE_BIN_DEG))
+    b = np.floor(np.nan_to_num(theta, nan=-1.0) / ANGLE_BIN_DEG).astype(np.int64)
+    at = np.isfinite(theta) & (b >= 0) & (b < A)
+    flat_index = (np.arange(n)[:, None] * A + b)[at]
+
+    def by_angle(values):
+        return np.bincount(flat_index, weights=values[at], minlength=n * A).astype(float).reshape(n, A)
+
+    forget_w = 1.0 - 1.0 / params.window_cycles
+    sums, memory["dev"] = modes.pooled(by_angle(total), forget_w, memory.get("dev"), seed)
+    counts, memory["count"] = modes.pooled(by_angle(w), forget_w, memory.get("count"), seed)
+    # the gas's change along the stroke: each cycle's slope of 0.5 log(gamma p V) on log V, pooled, times log V
+    slope_x, memory["gas_slope"] = modes.pooled(np.nan_to_num(_slope_on(gas_x, logV)), forget_w, memory.get("gas_slope"),
+                                                seed)
+    slope_n, memory["gas_count"] = modes.pooled(np.isfinite(_slope_on(gas_x, logV)).astype(float), forget_w,
+                                                memory.get("gas_count"), seed)
     with np.errstate(invalid="ignore", divide="ignore"):
-        mean_dev = sums / counts
+        mean_dev = np.where(counts >= params.min_family_cycles, sums / counts, np.nan)
+        x_bins = (slope_x / slope_n)[:, None] * logV_bins[None, :]
+    cols = np.flatnonzero(np.isfinite(mean_dev).any(axis=0))  # the bins the window's slices reach
+    in_run = np.zeros((n, A), dtype=bool)
     # the window: where the pooled members keep the family's k_eff as a chamber mode does (their slope against the gas
-    # within the members' own test); where no such run of slices is known yet, the slices near the family's k_eff,
-    # else all
-    window = modes.flat_window(np.where(counts > 0, mean_dev, np.nan), gas_x, np.log1p(params.window_tolerance),
-                               1.0 - params.min_gas_following)
+    # within the members' own test); where no such run is known yet, the angles near the family's k_eff, else all
+    in_run[:, cols] = modes.flat_window(mean_dev[:, cols], x_bins[:, cols], np.log1p(params.window_tolerance),
+                                        1.0 - params.min_gas_following)
+    rows = np.broadcast_to(np.arange(n)[:, None], b.shape)
+    window = at & in_run[rows, np.clip(b, 0, A - 1)]
     flat = window.sum(axis=1) >= 2
-    near_family = (np.abs(mean_dev) <= np.log1p(params.window_tolerance)) & (counts > 0)
-    window[~flat] = near_family[~flat]
+    with np.errstate(invalid="ignore"):
+        near_family = np.abs(mean_dev) <= np.log1p(params.window_tolerance)
+    near = at & near_family[rows, np.clip(b, 0, A - 1)]
+    window[~flat] = near[~flat]
     narrow = window.sum(axis=1) < 2  # too few slices agree yet: the whole window
     window[narrow] = True
     return k10, k20, share, window, flat
+
+
+def _slope_on(y: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Least-squares slope of each row of ``y`` on ``x`` (same shape), over the finite pairs; NaN under two."""
+    ok = np.isfinite(y) & np.isfinite(x)
+    k = ok.sum(axis=1)
+    xm = np.where(ok, x, 0.0).sum(axis=1) / np.maximum(k, 1)
+    ym = np.where(ok, y, 0.0).sum(axis=1) / np.maximum(k, 1)
+    dx = np.where(ok, x - xm[:, None], 0.0)
+    var = (dx * dx).sum(axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where((k >= 2) & (var > 0), (dx * np.where(ok, y - ym[:, None], 0.0)).sum(axis=1) / var, np.nan)
 
 
 def _line_classes(lines, strong, excited, member, follows, read, c_pick, h_pick) -> np.ndarray:

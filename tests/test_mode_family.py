@@ -175,6 +175,9 @@ def test_the_window_is_where_the_pooled_mode_keeps_its_k_eff_as_the_gas_cools():
     assert window[0].tolist() == [False] * 4 + [True] * 6
     fixed = -(x - x.mean())  # keeps its frequency: k_eff = f / sqrt(gamma p V / m) moves against the gas
     assert not modes.flat_window(fixed, x, np.log1p(0.15), 0.5).any()
+    gaps = rising.copy()
+    gaps[0, [5, 7]] = np.nan  # angle bins no slice reached at this speed: skipped, not a break
+    assert modes.flat_window(gaps, x, np.log1p(0.15), 0.5)[0].tolist() == [False] * 4 + [True] * 6
     lone = np.full((1, 10), np.nan)
     lone[0, 4] = 0.0
     assert not modes.flat_window(lone, x, np.log1p(0.15), 0.5).any()

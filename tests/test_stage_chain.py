@@ -198,3 +198,33 @@ def test_the_running_median_starts_from_the_first_valid_mass_not_from_zeros():
     tail, h2 = running_reference(m[3:], valid[3:], h1, 9)
     np.testing.assert_array_equal(tail, ref[3:])
     np.testing.assert_array_equal(h2, history)
+
+
+def test_the_volumetric_efficiency_test_allows_for_the_k_b_the_mass_check_allows():
+    """Uncalibrated, the raw mass is read with the flat chamber's root, 0.50-1.0 of the truth as the chamber's k_b lies
+    anywhere in k_b_range: a raw volumetric efficiency of 0.45 is then a bowl, not an implausible cycle (on a declared
+    engine 40 % of the cycles were rejected so). Calibrated (the band 2 % wide), the same 0.45 is implausible."""
+    from resotherm.stages.filtered_mass import FilteredMassParams, filtered_mass
+    from resotherm.stages.physics import gas
+    from resotherm.stages.physics.geometry import EngineGeometry
+    from resotherm.stages.tables import INTAKE_TEMP_TC_DEGC
+
+    engine = EngineGeometry.from_metadata({"cylinders": "1", "bore_mm": "100", "stroke_mm": "110", "conrod_mm": "180",
+                                           "compression_ratio": "17", "firing_order": "1", "evo_deg": "135",
+                                           "ivc_deg": "-145"})
+    n = 40
+    rho = 1.5e5 / (gas.R_AIR_J_PER_KG_K * 320.0)
+    m = np.full(n, 0.45 * rho * engine.swept_volume_m3)  # raw ve 0.45
+    can = {INTAKE_TEMP_TC_DEGC[0]: pl.DataFrame({"t_s": [0.0, 100.0], INTAKE_TEMP_TC_DEGC[1]: [320.0 - gas.ZERO_CELSIUS_K] * 2})}
+    cycles = pl.DataFrame({"cylinder": [1] * n, "cycle": np.arange(n), "p_int_bar": [1.5] * n, "speed_rpm": [1500.0] * n,
+                           "spike_count": [0] * n})
+    reasons = {}
+    for label, (lo, hi) in {"uncalibrated": (1.0, (2.6 / BESSEL_10) ** 2), "calibrated": (0.98**2, 1.02**2)}.items():
+        mass = pl.DataFrame({"cylinder": [1] * n, "cycle": np.arange(n), "t_s": np.arange(n) * 0.08, "mass_raw_kg": m,
+                             "mass_raw_lo_kg": m * lo, "mass_raw_hi_kg": m * hi, "resonance_valid": [True] * n,
+                             "resonance_reason": [None] * n, "quality": [0.2] * n, "mass_raw_u_kg": m * 0.01,
+                             "spikes_in_window": [0] * n}, schema_overrides={"resonance_reason": pl.String})
+        out = filtered_mass(mass, cycles, can, engine, FilteredMassParams())["mass"]
+        reasons[label] = set(out["invalid_reason"].to_list())
+    assert reasons["uncalibrated"] == {None}
+    assert reasons["calibrated"] == {"volumetric_efficiency"}

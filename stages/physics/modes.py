@@ -187,27 +187,35 @@ def gas_following(f_Hz: np.ndarray, gamma_pV: np.ndarray, min_span: float):
 
 
 def flat_window(dev: np.ndarray, x: np.ndarray, near: float, slope_tolerance: float) -> np.ndarray:
-    """The crank-angle window where the mode holds, per row: the longest run of consecutive slices (the later one of
-    equal length) where the pooled members' log k_eff off the family's (``dev``, (rows, slices)) stays within
-    ``near`` of it and keeps it as a chamber mode keeps it: its spread over the run (max - min) at most
-    ``slope_tolerance`` times the gas's change over the run (``x`` = 0.5 log(gamma p V) per slice), i.e. the pooled
-    track's slope against the gas within ``slope_tolerance`` of Draper's 1, the test a member's own slope must pass.
-    An early-distorted mode (k_eff low and rising until the bowl's effect fades) is left out where it rises. Rows
-    where no run of two slices holds: no slice (``False``)."""
+    """The crank-angle window where the mode holds, per row: the longest run of consecutive bins (most bins with a
+    value; the later one of equal length) where the pooled members' log k_eff off the family's (``dev``, (rows, bins),
+    NaN where unknown: skipped, neither breaking a run nor counted) stays within ``near`` of it and keeps it as a
+    chamber mode keeps it: its spread over the run (max - min) at most ``slope_tolerance`` times the gas's change over
+    the run (``x`` = 0.5 log(gamma p V) per bin), i.e. the pooled track's slope against the gas within
+    ``slope_tolerance`` of Draper's 1, the test a member's own slope must pass. An early-distorted mode (k_eff low and
+    rising until the bowl's effect fades) is left out where it rises. A run starts and ends on a known bin; rows where
+    no run holds two known bins: no bin (``False``)."""
     n, S = dev.shape
-    ok = np.isfinite(dev) & (np.abs(np.nan_to_num(dev, nan=np.inf)) <= near)
-    best_len, best_a = np.zeros(n, dtype=int), np.zeros(n, dtype=int)
-    for a in range(S):  # at most max_slices^2 / 2 runs, each vectorised over rows
-        alive = np.ones(n, dtype=bool)
-        hi, lo = np.full(n, -np.inf), np.full(n, np.inf)
-        for b in range(a, S):
-            alive &= ok[:, b]
+    known = np.isfinite(dev) & np.isfinite(x)
+    ok = known & (np.abs(np.where(known, dev, 0.0)) <= near)
+    best_len, best_a, best_b = np.zeros(n, dtype=int), np.zeros(n, dtype=int), np.full(n, -1)
+    for a in range(S):  # at most bins^2 / 2 runs, each vectorised over rows
+        alive = ok[:, a].copy()
+        if not alive.any():
+            continue
+        hi, lo = np.where(alive, dev[:, a], -np.inf), np.where(alive, dev[:, a], np.inf)
+        length = alive.astype(int)
+        for b in range(a + 1, S):
+            alive &= ok[:, b] | ~known[:, b]  # an unknown bin is skipped
             if not alive.any():
                 break
-            hi, lo = np.maximum(hi, np.where(alive, dev[:, b], -np.inf)), np.minimum(lo, np.where(alive, dev[:, b], np.inf))
+            at = alive & known[:, b]
+            hi, lo = np.where(at, np.maximum(hi, dev[:, b]), hi), np.where(at, np.minimum(lo, dev[:, b]), lo)
+            length = length + at
             with np.errstate(invalid="ignore"):
-                good = alive & (hi - lo <= slope_tolerance * np.abs(x[:, b] - x[:, a]))
-            better = good & (b - a + 1 >= best_len)
-            best_len, best_a = np.where(better, b - a + 1, best_len), np.where(better, a, best_a)
+                good = at & (hi - lo <= slope_tolerance * np.abs(x[:, b] - x[:, a]))
+            better = good & (length >= best_len)
+            best_len, best_a, best_b = (np.where(better, length, best_len), np.where(better, a, best_a),
+                                        np.where(better, b, best_b))
     s = np.arange(S)[None, :]
-    return (best_len[:, None] >= 2) & (s >= best_a[:, None]) & (s < (best_a + best_len)[:, None])
+    return (best_len[:, None] >= 2) & (s >= best_a[:, None]) & (s <= best_b[:, None])
