@@ -1,6 +1,6 @@
-# resotherm calibration 4b0a9ad77ae7019f
+# resotherm calibration 196829a5d0b59338
 calibration_version: 2
-created_at: '2026-12-25T04:17:09+00:00'
+created_at: '2026-12-25T04:32:37+00:00'
 tool_version: 0.1.0
 engine_ids:
 - cell-A
@@ -27,44 +27,44 @@ stage_params:
     - 20.0
     - 25.0
     k_w1_map_W_per_K: &id001
-    - - 9.4787
-      - 165.1056
-      - 21.2525
-      - 10.3404
-      - 2.3224
+    - - 9.4925
+      - 165.1011
+      - 21.255
+      - 10.3215
+      - 2.3176
       - 1.0
-    - - 175.3868
-      - 121.6578
-      - 156.2708
-      - 171.7779
-      - 9.4177
-      - 5.4721
-    - - 112.0169
-      - 71.1516
-      - 181.3115
-      - 85.9099
-      - 304.0486
-      - 59.5182
-    - - 28.9189
-      - 197.4382
-      - 144.4959
-      - 170.6674
-      - 86.8764
-      - 241.4181
-    - - 14.5563
-      - 47.8256
-      - 53.4512
-      - 57.8181
-      - 382.8364
-      - 1238.9458
-    - - 5.9716
-      - 9.9062
-      - 20.0913
-      - 71.046
-      - 613.7594
-      - 4999.8125
-    k_w2_W_per_K: 80.87392
-    k_wg: 5.9342627
+    - - 175.3915
+      - 121.6583
+      - 156.269
+      - 171.778
+      - 9.4166
+      - 5.4617
+    - - 112.017
+      - 71.1502
+      - 181.3124
+      - 85.9079
+      - 304.0546
+      - 59.3725
+    - - 28.9801
+      - 197.4746
+      - 144.4958
+      - 170.6664
+      - 86.8609
+      - 241.0015
+    - - 14.7391
+      - 48.1765
+      - 53.6306
+      - 57.8472
+      - 382.7719
+      - 1237.9243
+    - - 6.1238
+      - 10.0702
+      - 20.2658
+      - 71.2707
+      - 614.1385
+      - 4999.9891
+    k_w2_W_per_K: 80.87324
+    k_wg: 5.9342447
     k_amb_per_s: 0.1
     map_speed_range_rpm: &id002
     - 999.9
@@ -81,7 +81,7 @@ stage_params:
       pipe_id_m: 0.0518866
       emissivity: 0.72
       h_scale: 1.15
-      capacity_factor: 0.605539
+      capacity_factor: 0.60554
       root_link: 0.289706
       wall_loss_scale: 1.0
       sheath_k_W_per_m_K: 12.0
@@ -131,7 +131,7 @@ stage_params:
       - 0.0
       - 0.0
       - 0.0
-      - 0.00295885
+      - 0.002959
       - 0.0
       - 0.0
     - - 0.0
@@ -219,22 +219,22 @@ stage_params:
       - 171.465
 resonance:
   k_b_factor:
-    value: 1.2738921215587493
+    value: 1.27389212155875
     unit: '-'
     meaning: k_b = factor * 1.8412 (the (1,0) root)
   k_b_effective:
-    value: 2.3454695133916132
+    value: 2.3454695133916146
     unit: '-'
   k_b_factor_u:
-    value: 0.0027835327534292643
+    value: 0.002783532753428985
     unit: '-'
     meaning: 'relative standard uncertainty of k_b_factor: the windows'' standard
       error and the reference''s class, combined in quadrature'
-    scatter: 0.0009113910999137958
-    reference: 0.0026300990195069506
-    mass_exponent: 2.1075281640541705
+    scatter: 0.000911391099913742
+    reference: 0.0026300990195066735
+    mass_exponent: 2.1075281640543926
   k_b_point_u:
-    value: 0.0018227821998275915
+    value: 0.001822782199827484
     unit: '-'
     meaning: 'relative standard deviation of the factor between operating points (the
       steady windows): part of every cycle''s mass uncertainty'
@@ -254,10 +254,10 @@ resonance:
   fit:
     cycles: 259
     windows: 4
-    residual_mad: 0.006837945093889753
-    window_ratio_std: 0.0038529380508713516
-    factor_window_std: 0.0023220278836778947
-    residual_share_median: 0.03144007452797866
+    residual_mad: 0.006837945093887778
+    window_ratio_std: 0.003852938050871038
+    factor_window_std: 0.002322027883677759
+    residual_share_median: 0.031440074527978625
   not_used:
     hot_film: 274
 volumetric_efficiency:
@@ -294,26 +294,26 @@ thermal:
     supported_load_bar: *id003
     outside: held at the edge of the supported range
   k_w2:
-    value: 80.87392072433074
+    value: 80.87323972428918
     unit: W/K/(kg/s)^0.8
-    relative_std: 0.339441413062082
-    max_abs_correlation: 0.6914012103260523
+    relative_std: 0.3392209481004612
+    max_abs_correlation: 0.6926544887085877
     bounds:
     - 1.0
     - 5000.0
   k_wg:
-    value: 5.934262688468372
+    value: 5.934244716159654
     unit: 1/s/(kg/s)^0.8
-    relative_std: 0.6250219494740838
-    max_abs_correlation: 0.5987306398872815
+    relative_std: 0.6183013175360044
+    max_abs_correlation: 0.5967489482143966
     bounds:
     - 0.0001
     - 10.0
   k_amb_per_s:
     value: 0.09999999999999998
     unit: 1/s
-    relative_std: 1.7774297337848792
-    max_abs_correlation: 0.8241676723766737
+    relative_std: 1.7772881220441952
+    max_abs_correlation: 0.8243787784428144
     bounds:
     - 1.0e-06
     - 0.1
@@ -379,9 +379,9 @@ thermal:
         from: 'held at its prior: the thermocouple cannot tell it from the manifold''s
           heat loss'
       capacity_factor:
-        value: 0.6055391177794874
+        value: 0.6055399494167262
         unit: '- (tip against a solid sheath)'
-        std: 0.05439531393515811
+        std: 0.05439671022314352
         std_kind: relative (log)
         prior: 0.45
         prior_std: 0.35
@@ -408,12 +408,12 @@ thermal:
     residual_weight: the residual's own rms and correlation time (n samples count
       as n step / (2 T))
   fit:
-    residual_rms_K: 0.6296897485741308
+    residual_rms_K: 0.6296913472013387
     samples: 142
     steady_windows_step1: 1
-    evaluations: 61
+    evaluations: 57
     status: '`ftol` termination condition is satisfied.'
-    seconds: 18.65
+    seconds: 22.49
     recordings:
     - cal-steady-closed
     - cal-steps
@@ -439,4 +439,4 @@ recordings:
   used: false
   why: EGR not closed
   sha256: 870a80f25f54422d20fe4902b27e752abb30755a9c92b59050dca851c034e208
-id: 4b0a9ad77ae7019f
+id: 196829a5d0b59338
