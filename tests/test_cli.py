@@ -125,10 +125,6 @@ def _sample_run(tmp_path, cache, *args):
         {s: json.loads((out / s / "manifest.json").read_text()) for s in stems}
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "measured 2026-12-25 at 36a4179 (issue 31's slice gas and family window, the samples' calibration regenerated: "
-    "k_b factor 1.2739, was 1.2626): steady-2pt's second point's modelled thermocouple 1.81 K from the measured "
-    "(0.86 K at the first), beyond IEC 60584 class 1's 1.5 K; before, both within it. Not loosened: said here"))
 def test_the_samples_run_with_their_calibration_by_default(tmp_path, sample_cache):
     import yaml
 
@@ -143,16 +139,25 @@ def test_the_samples_run_with_their_calibration_by_default(tmp_path, sample_cach
     assert summaries["steady-2pt"]["thermocouple"]["status"] in ("ok", "drift", "failed")  # judged
     assert "UNCALIBRATED" not in result.stdout and "uncalibrated (no --calibration)" not in result.stdout
     assert str(SAMPLES_CALIBRATION) in result.stdout and "--uncalibrated" in result.stdout
-    # the method's size on the samples: each steady point's model within the thermocouple's own tolerance, IEC 60584
-    # class 1 (1.5 K or 0.4 % of the reading in degC), not a loose 5 % (measured: 0.1 % mean, 0.15 % max; uncalibrated
-    # about 45 %)
+    assert 'id="uncalibrated"' not in (tmp_path / "res" / "steady-2pt" / "report.html").read_text()
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "measured 2026-12-25 at 43961a5 (issue 31's slice gas and window by crank angle, the samples' calibration "
+    "regenerated: k_b factor 1.2739, was 1.2626): steady-2pt's second point's modelled thermocouple 2.15 K from the "
+    "measured (0.54 K at the first; 1.81 and 0.86 K at 36a4179), beyond IEC 60584 class 1's 1.5 K; at 6557cee both "
+    "within it. Not loosened: said here"))
+def test_each_steady_sample_points_model_is_within_the_thermocouples_own_tolerance(tmp_path, sample_cache):
+    """The method's size on the samples: each steady point's model within the thermocouple's own tolerance, IEC 60584
+    class 1 (1.5 K or 0.4 % of the reading in degC), not a loose 5 % (measured at 6557cee: 0.1 % mean, 0.15 % max;
+    uncalibrated about 45 %)."""
     import polars as pl
 
+    _sample_run(tmp_path, sample_cache)
     points = pl.read_parquet(tmp_path / "res" / "steady-2pt" / "points.parquet").drop_nulls(["model_K", "measured_K"])
     assert points.height >= 2
     tolerance = np.maximum(1.5, 0.004 * (points["measured_K"].to_numpy() - 273.15))
     assert (np.abs(points["model_K"].to_numpy() - points["measured_K"].to_numpy()) <= tolerance).all(), points
-    assert 'id="uncalibrated"' not in (tmp_path / "res" / "steady-2pt" / "report.html").read_text()
 
 
 def test_uncalibrated_samples_say_so_per_recording_and_the_thermocouple_is_not_judged(tmp_path, sample_cache):
