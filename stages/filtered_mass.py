@@ -36,7 +36,8 @@ class FilteredMassParams(Params):
     scatter_cycles: int = Field(25, ge=3, le=501, description="previous valid cycles whose relative deviations from "
                                 "the running median give the scatter (1.4826 x their median absolute value)")
     median_cycles: int = Field(9, ge=1, le=201, description="previous valid cycles in the running median")
-    ve_range: tuple[float, float] = Field((0.5, 1.4), description="plausible volumetric efficiency of the mass (given the k_b the mass check allows)")
+    ve_range: tuple[float, float] = Field((0.5, 1.4), description="plausible volumetric efficiency of the mass "
+                                          "(given the k_b the mass check allows)")
 
     @field_validator("ve_range")
     @classmethod

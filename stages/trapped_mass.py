@@ -226,7 +226,6 @@ def trapped_mass(resonance: pl.DataFrame, cycles: pl.DataFrame, can: dict, info:
     beta_all, se_all = modes.gas_following(f_all, gamma_pV[:, None, :], params.min_gas_span)
     with np.errstate(invalid="ignore", divide="ignore"):
         gas_x = 0.5 * np.log(np.where(gamma_pV > 0, gamma_pV, np.nan))  # what Draper's frequency follows, per slice
-    with np.errstate(invalid="ignore", divide="ignore"):
         logV = np.log(np.where(V > 0, V, np.nan))
     logV_bins = np.log(engine.volume_m3((np.arange(int(round(180.0 / ANGLE_BIN_DEG))) + 0.5) * ANGLE_BIN_DEG))
     family = {k: np.full(n, np.nan) for k in ("k10", "k20", "share")}
@@ -355,9 +354,12 @@ def trapped_mass(resonance: pl.DataFrame, cycles: pl.DataFrame, can: dict, info:
 
 def _family(k_all, beta, se, excited, log_lo, log_hi, gas_x, theta, logV, logV_bins, params: TrappedMassParams,
             memory: dict):
-    """One cylinder's cycles in time order: the pooled family ((1,0) and (2,0) k_eff, the share it explains) and the
-    window (slices where the recent members keep the family's k_eff), each cycle's decided from the evidence of
-    its own and the earlier cycles (``memory`` carries it across chunks)."""
+    """One cylinder's cycles in time order: the pooled family ((1,0) and (2,0) k_eff, the share it explains), the
+    window (the cycle's slices inside the crank-angle run where the members, pooled by angle over ``window_cycles``,
+    keep the family's k_eff as the gas cools: ``modes.flat_window``) and whether that run was found (``flat``; else
+    the slices near the family's k_eff, else all), each cycle's decided from the evidence of its own and the earlier
+    cycles (``memory`` carries it across chunks). ``gas_x`` is 0.5 log(gamma p V) per slice, ``theta`` the slices'
+    centres (deg), ``logV`` their log volume and ``logV_bins`` that at the angle bins' centres (V in m^3)."""
     n, K, S = k_all.shape
     forget = 1.0 - 1.0 / params.family_cycles
     _, _, drift = modes.line_tracks(k_all, params.family_tolerance)
@@ -395,10 +397,10 @@ def _family(k_all, beta, se, excited, log_lo, log_hi, gas_x, theta, logV, logV_b
     sums, memory["dev"] = modes.pooled(by_angle(total), forget_w, memory.get("dev"), seed)
     counts, memory["count"] = modes.pooled(by_angle(w), forget_w, memory.get("count"), seed)
     # the gas's change along the stroke: each cycle's slope of 0.5 log(gamma p V) on log V, pooled, times log V
-    slope_x, memory["gas_slope"] = modes.pooled(np.nan_to_num(_slope_on(gas_x, logV)), forget_w, memory.get("gas_slope"),
+    gas_slope = _slope_on(gas_x, logV)
+    slope_x, memory["gas_slope"] = modes.pooled(np.nan_to_num(gas_slope), forget_w, memory.get("gas_slope"), seed)
+    slope_n, memory["gas_count"] = modes.pooled(np.isfinite(gas_slope).astype(float), forget_w, memory.get("gas_count"),
                                                 seed)
-    slope_n, memory["gas_count"] = modes.pooled(np.isfinite(_slope_on(gas_x, logV)).astype(float), forget_w,
-                                                memory.get("gas_count"), seed)
     with np.errstate(invalid="ignore", divide="ignore"):
         mean_dev = np.where(counts >= params.min_family_cycles, sums / counts, np.nan)
         x_bins = (slope_x / slope_n)[:, None] * logV_bins[None, :]

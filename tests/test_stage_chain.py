@@ -204,14 +204,13 @@ def test_the_volumetric_efficiency_test_allows_for_the_k_b_the_mass_check_allows
     """Uncalibrated, the raw mass is read with the flat chamber's root, 0.50-1.0 of the truth as the chamber's k_b lies
     anywhere in k_b_range: a raw volumetric efficiency of 0.45 is then a bowl, not an implausible cycle (on a declared
     engine 40 % of the cycles were rejected so). Calibrated (the band 2 % wide), the same 0.45 is implausible."""
+    from test_any_engine import geometry
+
     from resotherm.stages.filtered_mass import FilteredMassParams, filtered_mass
     from resotherm.stages.physics import gas
-    from resotherm.stages.physics.geometry import EngineGeometry
     from resotherm.stages.tables import INTAKE_TEMP_TC_DEGC
 
-    engine = EngineGeometry.from_metadata({"cylinders": "1", "bore_mm": "100", "stroke_mm": "110", "conrod_mm": "180",
-                                           "compression_ratio": "17", "firing_order": "1", "evo_deg": "135",
-                                           "ivc_deg": "-145"})
+    engine = geometry(100.0)
     n = 40
     rho = 1.5e5 / (gas.R_AIR_J_PER_KG_K * 320.0)
     m = np.full(n, 0.45 * rho * engine.swept_volume_m3)  # raw ve 0.45
