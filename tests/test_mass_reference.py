@@ -81,9 +81,9 @@ def test_with_laboratory_meters_the_cylinder_outlet_temperature_is_within_10_K_o
 
 
 @pytest.mark.xfail(strict=True, reason=(
-    "measured 2026-12-25 at 36a4179 and at 43961a5 (issue 31's slice gas and family window): one of six points' residual gas reads "
-    "0.904 of the truth, 9.6 % off against its 95 % band of 8.8 % (1.96 x 4.5 %); before, every point inside its "
-    "band. Not loosened: said here"))
+    "measured 2026-12-25 at 36a4179 and at 43961a5 (issue 31's slice gas and family window): one of six points' "
+    "residual gas reads 0.904 of the truth, 9.6 % off against its 95 % band of 8.8 % (1.96 x 4.5 %); before, every "
+    "point inside its band. Not loosened: said here"))
 def test_the_calibration_reference_holds_the_residual_gas_the_meters_cannot_see(lab):
     doc = yaml.safe_load((lab / "cal.yaml").read_text())
     share = doc["resonance"]["fit"].get("residual_share_median")

@@ -91,18 +91,22 @@ def test_a_steady_point_where_each_cycle_shows_part_of_the_family_reads_one_mass
     assert valid["mass_raw_kg"].median() / m_true == pytest.approx((BESSEL_10 / K_TRUE) ** 2, rel=0.06)
 
 
-def test_a_line_that_does_not_follow_the_gas_is_never_valid():
+@pytest.mark.parametrize("rpm", [1000.0, 1800.0])
+def test_a_line_that_does_not_follow_the_gas_is_never_valid(rpm):
     engine = geometry(86.0)
     # a combustion-excited line at the (1,0)'s mid-window frequency, held there while the gas cools
-    batch, _ = trace(engine, 0.2, 1800.0, 40, a10=0.6, chamber_follows=False)
+    batch, _ = trace(engine, 0.2, rpm, 40, a10=0.6, chamber_follows=False)
     out = chain(batch, engine)
     assert not out["resonance_valid"].any()
     assert set(out["resonance_reason"].to_list()) <= {"not_gas_following", "mode_unconfirmed"}
-    # the slope of log f on log sqrt(gamma p V): where a cycle's window holds enough of the gas's change to read it, a
-    # fixed line's is near 0; here (86 mm at 1,800 rpm, four slices, gamma p V 5.6 % apart) it holds too little, and
-    # the condition's pooled track, which keeps no window where it follows the gas, rejects the line
+    # the slope of log f on log sqrt(gamma p V): at 1,000 rpm each cycle's window holds enough of the gas's change to
+    # read it, and a fixed line's is near 0; at 1,800 rpm (four slices, gamma p V 5.6 % apart) one cycle cannot tell
+    # (NaN), and the condition's pooled track, which keeps no window where it follows the gas, rejects the line
     beta = out["line_gas_following"].to_numpy()
-    assert (np.abs(beta[np.isfinite(beta)]) < 0.5).all()
+    if rpm < 1500.0:
+        assert (np.abs(beta) < 0.5).mean() > 0.8
+    else:
+        assert np.isnan(beta).all()
 
 
 def test_a_cycle_that_fits_no_member_of_the_family_is_mode_unconfirmed():

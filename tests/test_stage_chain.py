@@ -214,7 +214,8 @@ def test_the_volumetric_efficiency_test_allows_for_the_k_b_the_mass_check_allows
     n = 40
     rho = 1.5e5 / (gas.R_AIR_J_PER_KG_K * 320.0)
     m = np.full(n, 0.45 * rho * engine.swept_volume_m3)  # raw ve 0.45
-    can = {INTAKE_TEMP_TC_DEGC[0]: pl.DataFrame({"t_s": [0.0, 100.0], INTAKE_TEMP_TC_DEGC[1]: [320.0 - gas.ZERO_CELSIUS_K] * 2})}
+    table, signal = INTAKE_TEMP_TC_DEGC
+    can = {table: pl.DataFrame({"t_s": [0.0, 100.0], signal: [320.0 - gas.ZERO_CELSIUS_K] * 2})}
     cycles = pl.DataFrame({"cylinder": [1] * n, "cycle": np.arange(n), "p_int_bar": [1.5] * n, "speed_rpm": [1500.0] * n,
                            "spike_count": [0] * n})
     reasons = {}
