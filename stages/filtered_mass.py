@@ -7,7 +7,9 @@ ones, or whose volumetric efficiency is implausible (when CAN gives intake press
 temperature). The jump test compares the cycle's raw mass per intake pressure with the running
 median of the previous ``median_cycles`` valid cycles' (eq. 16 scales the mass with the intake
 pressure too): a boost transient moves mass and pressure together and is not a jump, a spike or a
-misfire is. An outlier takes the previous valid mass scaled by the intake-pressure ratio (eq. 16)
+misfire is. The cycle after a misfire (or any cycle that did not fire) is not tested for a jump: the gas the
+misfire left behind is cold air, denser than a fired cycle's residual, and the next cycle truly traps a few
+percent more. An outlier takes the previous valid mass scaled by the intake-pressure ratio (eq. 16)
 and the previous quality index (eq. 17). The filter: m_f[k] = a m_f[k-1] + (1 - a) m[k] with
 a = I_q (eq. 18-19), a vectorised first-order recurrence.
 
@@ -36,6 +38,9 @@ class FilteredMassParams(Params):
     scatter_cycles: int = Field(25, ge=3, le=501, description="previous valid cycles whose relative deviations from "
                                 "the running median give the scatter (1.4826 x their median absolute value)")
     median_cycles: int = Field(9, ge=1, le=201, description="previous valid cycles in the running median")
+    unfired_imep_fraction: float = Field(0.25, ge=0.0, lt=1.0, description="a cycle whose IMEP is below this fraction "
+                                         "of the next one's did not fire: the next one's mass is not tested for a jump "
+                                         "(it traps the unfired cycle's cold residual)")
     ve_range: tuple[float, float] = Field((0.5, 1.4), description="plausible volumetric efficiency of the mass "
                                           "(given the k_b the mass check allows)")
 
@@ -84,6 +89,17 @@ def jump_threshold(deviation: np.ndarray, valid: np.ndarray, own_u: np.ndarray, 
     return np.where(seen & (sigma > 0), params.jump_sigmas * sigma, np.inf)
 
 
+def after_unfired(imep_bar: np.ndarray | None, memory: dict, params: FilteredMassParams) -> np.ndarray | bool:
+    """True for a cycle that follows one of the same cylinder whose IMEP was below ``unfired_imep_fraction`` of its
+    own (``memory`` carries the last IMEP across chunks); False without IMEP."""
+    if imep_bar is None or imep_bar.size == 0:
+        return False
+    previous = np.concatenate([[memory.get("last_imep", np.nan)], imep_bar[:-1]])
+    memory["last_imep"] = float(imep_bar[-1])
+    with np.errstate(invalid="ignore"):
+        return (imep_bar > 0.0) & (previous < params.unfired_imep_fraction * imep_bar)
+
+
 def reject_and_filter(m_raw, quality, outlier, p_int, u_raw, memory: dict, u_common=None):
     """Eq. 16-19 for one cylinder's cycles in order, continuing ``memory`` (updated): mass used, quality used,
     filtered mass and its standard uncertainty."""
@@ -123,14 +139,15 @@ def _ratio(m, m_raw):
 
 
 @stage("filtered_mass", kind="rows", params=FilteredMassParams, inputs=("mass", "cycles", "can", "engine"),
-       outputs=("mass",), version="6")
+       outputs=("mass",), version="7")
 def filtered_mass(mass: pl.DataFrame, cycles: pl.DataFrame, can: dict, engine: EngineGeometry,
                   params: FilteredMassParams, state: dict | None = None) -> dict:
     """Per cycle: ``outlier``, ``invalid_reason`` (the resonance's reason, else ``spike``, ``jump`` or
     ``volumetric_efficiency``; null for a valid cycle), ``mass_kg`` (after replacement and the IIR filter),
     ``quality_used``, ``ve_raw``."""
     state = {} if state is None else state  # None: the whole recording in one call
-    table = mass.join(cycles.select("cylinder", "cycle", "p_int_bar", "speed_rpm", "spike_count"),
+    extra = [c for c in ("imep_bar",) if c in cycles.columns]
+    table = mass.join(cycles.select("cylinder", "cycle", "p_int_bar", "speed_rpm", "spike_count", *extra),
                       on=["cylinder", "cycle"], maintain_order="left").sort(["cylinder", "cycle"], maintain_order=True)
     T_tc = signal_at(can, INTAKE_TEMP_TC_DEGC, table["t_s"].to_numpy())
     T_int = np.full(table.height, np.nan) if T_tc is None else T_tc + gas.ZERO_CELSIUS_K
@@ -159,7 +176,8 @@ def filtered_mass(mass: pl.DataFrame, cycles: pl.DataFrame, can: dict, engine: E
         with np.errstate(invalid="ignore", divide="ignore"):
             deviation = np.abs(mr / np.where(ref_m > 0, ref_m, np.nan) - 1.0)
             own = table["mass_raw_u_kg"].to_numpy()[rows] / mr
-        jump = deviation > jump_threshold(deviation, valid, own, memory, params)
+        jump = (deviation > jump_threshold(deviation, valid, own, memory, params)) & ~after_unfired(
+            table["imep_bar"].to_numpy()[rows] if "imep_bar" in table.columns else None, memory, params)
         # implausible where no k_b the mass check allows (uncalibrated: all of k_b_range, the raw mass being read with
         # the flat chamber's root; calibrated: the calibration's band) brings the volumetric efficiency into ve_range
         implausible = np.isfinite(ve[rows]) & ((ve_hi[rows] < params.ve_range[0]) | (ve_lo[rows] > params.ve_range[1]))

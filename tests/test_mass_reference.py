@@ -66,9 +66,10 @@ def test_with_laboratory_meters_the_calibrated_mass_is_within_2_percent_of_the_t
     assert per_cylinder.height == GEOMETRY["cylinders"] and (per_cylinder["e"] <= 0.02).all(), per_cylinder
 
 
-@pytest.mark.xfail(strict=True, reason="measured 2026-12-17: MAE 11.7-12.2 K, bias +11 K: eq. 2 goes as 1 / m and the "
-                   "lab-calibrated mass reads 1.0 % low, the lab air meter's hidden -0.9 % (inside its 1 % class) and the "
-                   "residual read 5 % low; the operating points' own k_b spread (-2.5 to +0.2 %) adds the scatter")
+@pytest.mark.xfail(strict=True, reason="measured 2026-12-25 (the exhaust stroke's heat transfer read from the "
+                   "expansion): the outlet's MAE within 10 K and its median +7.1 K, but the temperature at EVO's median "
+                   "+13.1 K: eq. 2 goes as 1 / m and the lab-calibrated mass reads about 1 % low (the lab air meter's "
+                   "hidden -0.9 %, inside its 1 % class); before (2026-12-17), outlet MAE 11.7-12.2 K, bias +11 K")
 def test_with_laboratory_meters_the_cylinder_outlet_temperature_is_within_10_K_of_the_truth(lab):
     """Issue 19's threshold for eq. 2-3: the cylinder-outlet temperature (the 250-300 deg mean of the expanding gas)
     and the temperature at EVO against the simulator's own in-cylinder temperature, per cycle: mean absolute error
@@ -80,10 +81,6 @@ def test_with_laboratory_meters_the_cylinder_outlet_temperature_is_within_10_K_o
     assert abs(d_exh.median()) <= 10.0 and abs(d_evo.median()) <= 10.0, (d_exh.median(), d_evo.median())
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "measured 2026-12-25 at 36a4179 and at 43961a5 (issue 31's slice gas and family window): one of six points' "
-    "residual gas reads 0.904 of the truth, 9.6 % off against its 95 % band of 8.8 % (1.96 x 4.5 %); before, every "
-    "point inside its band. Not loosened: said here"))
 def test_the_calibration_reference_holds_the_residual_gas_the_meters_cannot_see(lab):
     doc = yaml.safe_load((lab / "cal.yaml").read_text())
     share = doc["resonance"]["fit"].get("residual_share_median")

@@ -28,9 +28,11 @@ from resotherm.recordings.simulator.writer import SimulationOptions, simulate, t
 
 # sha256 of this recording's MCAP: the classic acoustics stay what they were before --acoustics came (efa9120). Issue 32
 # changed the simulator's exhaust (the probe installation and its sheet, Woschni's gas-exchange constant after EVO), not
-# its acoustics; the hash is this one since (before it: 3becce38e155...)
+# its acoustics; the hash is this one since (before it: 3becce38e155...). Issue 32's exhaust stroke then drew each
+# engine's gas-exchange heat transfer over Woschni's (the residual gas moves, and the trapped mass with it), again not
+# the acoustics (before it: 807b916e04fc...)
 CLASSIC_ARGS = dict(test="free", duration_s=2.0, engine="acoustic-probe", seed=3)
-CLASSIC_SHA256 = "807b916e04fc6e7103ae239f64db8efbf1d663b8c6f8016cec62803846c34bbb"
+CLASSIC_SHA256 = "29cf17fb8ce19014332729683e7fe53f2b9df32d3072ddc1162c7e5c2a00b366"
 SPEED = 2000.0
 DT = 0.1 / (6.0 * SPEED)  # s per sample at 0.1 deg
 

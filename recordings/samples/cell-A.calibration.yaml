@@ -1,14 +1,14 @@
-# resotherm calibration 196829a5d0b59338
+# resotherm calibration a64b50f7426bfab9
 calibration_version: 2
-created_at: '2026-12-25T04:32:37+00:00'
+created_at: '2026-12-25T06:19:20+00:00'
 tool_version: 0.1.0
 engine_ids:
 - cell-A
 stage_params:
   trapped_mass:
-    k_b_factor: 1.273892
-    k_b_factor_u: 0.002784
-    k_b_point_u: 0.001823
+    k_b_factor: 1.274952
+    k_b_factor_u: 0.002725
+    k_b_point_u: 0.001426
   summary:
     calibration_reference: lab
   thermal_model:
@@ -27,52 +27,52 @@ stage_params:
     - 20.0
     - 25.0
     k_w1_map_W_per_K: &id001
-    - - 9.4925
-      - 165.1011
-      - 21.255
-      - 10.3215
-      - 2.3176
-      - 1.0
-    - - 175.3915
-      - 121.6583
-      - 156.269
-      - 171.778
-      - 9.4166
-      - 5.4617
-    - - 112.017
-      - 71.1502
-      - 181.3124
-      - 85.9079
-      - 304.0546
-      - 59.3725
-    - - 28.9801
-      - 197.4746
-      - 144.4958
-      - 170.6664
-      - 86.8609
-      - 241.0015
-    - - 14.7391
-      - 48.1765
-      - 53.6306
-      - 57.8472
-      - 382.7719
-      - 1237.9243
-    - - 6.1238
-      - 10.0702
-      - 20.2658
-      - 71.2707
-      - 614.1385
-      - 4999.9891
-    k_w2_W_per_K: 80.87324
-    k_wg: 5.9342447
-    k_amb_per_s: 0.1
+    - - 1.0366
+      - 139.2941
+      - 40.9514
+      - 18.7691
+      - 3.4606
+      - 1.0014
+    - - 3.2992
+      - 110.9706
+      - 68.0603
+      - 136.2546
+      - 12.7838
+      - 12.2876
+    - - 143.4102
+      - 2.1474
+      - 170.9873
+      - 19.4471
+      - 381.4573
+      - 195.8633
+    - - 5.5923
+      - 2.4443
+      - 101.4615
+      - 146.3287
+      - 87.1561
+      - 553.4157
+    - - 1.2357
+      - 3.6064
+      - 18.2873
+      - 37.9588
+      - 297.0732
+      - 1804.8848
+    - - 1.0001
+      - 2.2974
+      - 5.1152
+      - 27.4264
+      - 381.7108
+      - 4825.6315
+    k_w2_W_per_K: 119.04625
+    k_wg: 2.7839417
+    k_amb_per_s: 0.0714497
     map_speed_range_rpm: &id002
     - 999.9
     - 2800.0
     map_load_range_bar: &id003
     - -0.402
-    - 16.434
-    model_u_K: 0.63
+    - 16.433
+    model_u_K: 0.728
     probe_model: physical
     calibrated: true
     probe:
@@ -81,7 +81,7 @@ stage_params:
       pipe_id_m: 0.0518866
       emissivity: 0.72
       h_scale: 1.15
-      capacity_factor: 0.60554
+      capacity_factor: 0.56968
       root_link: 0.289706
       wall_loss_scale: 1.0
       sheath_k_W_per_m_K: 12.0
@@ -131,7 +131,7 @@ stage_params:
       - 0.0
       - 0.0
       - 0.0
-      - 0.002959
+      - 0.00152087
       - 0.0
       - 0.0
     - - 0.0
@@ -175,66 +175,66 @@ stage_params:
     - 20.0
     - 24.0
     delta_T_K: &id005
-    - - 171.465
-      - 171.465
-      - 171.465
-      - 171.465
-      - 171.465
-      - 171.465
-      - 171.465
-    - - 171.465
-      - 171.465
-      - 171.465
-      - 171.465
-      - 171.465
-      - 171.465
-      - 171.465
-    - - 171.465
-      - 171.465
-      - 171.465
-      - 171.465
-      - 171.465
-      - 171.465
-      - 171.465
-    - - 171.465
-      - 171.465
-      - 171.465
-      - 171.465
-      - 171.465
-      - 171.465
-      - 171.465
-    - - 171.465
-      - 171.465
-      - 171.465
-      - 171.465
-      - 171.465
-      - 171.465
-      - 171.465
-    - - 171.465
-      - 171.465
-      - 171.465
-      - 171.465
-      - 171.465
-      - 171.465
-      - 171.465
+    - - 172.69
+      - 172.69
+      - 172.69
+      - 172.69
+      - 172.69
+      - 172.69
+      - 172.69
+    - - 172.69
+      - 172.69
+      - 172.69
+      - 172.69
+      - 172.69
+      - 172.69
+      - 172.69
+    - - 172.69
+      - 172.69
+      - 172.69
+      - 172.69
+      - 172.69
+      - 172.69
+      - 172.69
+    - - 172.69
+      - 172.69
+      - 172.69
+      - 172.69
+      - 172.69
+      - 172.69
+      - 172.69
+    - - 172.69
+      - 172.69
+      - 172.69
+      - 172.69
+      - 172.69
+      - 172.69
+      - 172.69
+    - - 172.69
+      - 172.69
+      - 172.69
+      - 172.69
+      - 172.69
+      - 172.69
+      - 172.69
 resonance:
   k_b_factor:
-    value: 1.27389212155875
+    value: 1.2749517259221508
     unit: '-'
     meaning: k_b = factor * 1.8412 (the (1,0) root)
   k_b_effective:
-    value: 2.3454695133916146
+    value: 2.3474204397601457
     unit: '-'
   k_b_factor_u:
-    value: 0.002783532753428985
+    value: 0.0027250127009151195
     unit: '-'
     meaning: 'relative standard uncertainty of k_b_factor: the windows'' standard
       error and the reference''s class, combined in quadrature'
-    scatter: 0.000911391099913742
-    reference: 0.0026300990195066735
-    mass_exponent: 2.1075281640543926
+    scatter: 0.000713127708449104
+    reference: 0.0026300462147252936
+    mass_exponent: 2.107570477973947
   k_b_point_u:
-    value: 0.001822782199827484
+    value: 0.001426255416898208
     unit: '-'
     meaning: 'relative standard deviation of the factor between operating points (the
       steady windows): part of every cycle''s mass uncertainty'
@@ -252,12 +252,12 @@ resonance:
     u_rel_meaning: 'relative standard uncertainty of the reference mass (lab: air
       and fuel weighted by their shares of the mass)'
   fit:
-    cycles: 259
+    cycles: 260
     windows: 4
-    residual_mad: 0.006837945093887778
-    window_ratio_std: 0.003852938050871038
-    factor_window_std: 0.002322027883677759
-    residual_share_median: 0.031440074527978625
+    residual_mad: 0.006877175868472831
+    window_ratio_std: 0.003014627448914614
+    factor_window_std: 0.0018184068053801869
+    residual_share_median: 0.032730676074110315
   not_used:
     hot_film: 274
 volumetric_efficiency:
@@ -294,26 +294,26 @@ thermal:
     supported_load_bar: *id003
     outside: held at the edge of the supported range
   k_w2:
-    value: 80.87323972428918
+    value: 119.04624681707277
     unit: W/K/(kg/s)^0.8
-    relative_std: 0.3392209481004612
-    max_abs_correlation: 0.6926544887085877
+    relative_std: 0.14596314383557393
+    max_abs_correlation: 0.6038953614984658
     bounds:
     - 1.0
     - 5000.0
   k_wg:
-    value: 5.934244716159654
+    value: 2.783941711910614
     unit: 1/s/(kg/s)^0.8
-    relative_std: 0.6183013175360044
-    max_abs_correlation: 0.5967489482143966
+    relative_std: 0.292040542831356
+    max_abs_correlation: 0.5860481125457699
     bounds:
     - 0.0001
     - 10.0
   k_amb_per_s:
-    value: 0.09999999999999998
+    value: 0.07144970055720945
     unit: 1/s
-    relative_std: 1.7772881220441952
-    max_abs_correlation: 0.8243787784428144
+    relative_std: 0.9126101876362774
+    max_abs_correlation: 0.9436330930011825
     bounds:
     - 1.0e-06
     - 0.1
@@ -379,9 +379,9 @@ thermal:
         from: 'held at its prior: the thermocouple cannot tell it from the manifold''s
           heat loss'
       capacity_factor:
-        value: 0.6055399494167262
+        value: 0.5696796032803206
         unit: '- (tip against a solid sheath)'
-        std: 0.05439671022314352
+        std: 0.038998320903518895
         std_kind: relative (log)
         prior: 0.45
         prior_std: 0.35
@@ -408,12 +408,12 @@ thermal:
     residual_weight: the residual's own rms and correlation time (n samples count
       as n step / (2 T))
   fit:
-    residual_rms_K: 0.6296913472013387
+    residual_rms_K: 0.7283445901437913
     samples: 142
     steady_windows_step1: 1
-    evaluations: 57
-    status: '`ftol` termination condition is satisfied.'
-    seconds: 22.49
+    evaluations: 36
+    status: '`xtol` termination condition is satisfied.'
+    seconds: 13.63
     recordings:
     - cal-steady-closed
     - cal-steps
@@ -423,20 +423,20 @@ thermal:
     unit: K
     windows: 1
     values: *id005
-    residual_rms_K: 1.7053025658242404e-13
+    residual_rms_K: 2.842170943040401e-14
 recordings:
 - recording: cal-steady-closed
   used: true
   engine_id: cell-A
   windows: 4
-  cycles: 533
-  sha256: 7b3a7c38a472739f2407d705e8d47092527f02acf3300af656c775db3c506a58
+  cycles: 534
+  sha256: 5985351c9d6f8a9f3d74536f9db4084e78776d770cd2b7daeb32cd8354856d10
 - recording: cal-steps
   used: false
   why: no steady window
-  sha256: 8f64301a1c5182dcb20a09c2c3773cf01424f399f30c87cbab589682b3ffe0ae
+  sha256: d91db56f91c250d12e345fec8432be7ad661b9edc06b083468adab80138e6425
 - recording: cal-wltp-overrun
   used: false
   why: EGR not closed
-  sha256: 870a80f25f54422d20fe4902b27e752abb30755a9c92b59050dca851c034e208
-id: 196829a5d0b59338
+  sha256: 939fe86200896b5c8fd7ad4297f9b92eb43069aa6dcbdc05409f3946f8e7aa75
+id: a64b50f7426bfab9

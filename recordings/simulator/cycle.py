@@ -14,7 +14,8 @@ p(theta), T(theta) and the exhaust outlet temperature:
   the crank angle) and iterated on gamma(T) and the heat loss;
 - after EVO a blow-down to the exhaust pressure; the gas left in the cylinder expands
   with dT/T = (R/c_p) dp/p minus its wall heat loss (Woschni with the gas-exchange constant: the valve flow
-  stirs the charge);
+  stirs the charge; times the engine's hidden ``gas_exchange_heat_scale``, 0.75-1.35, so that the gas exchange's
+  heat transfer is not tied to the closed cycle's by Woschni's ratio alone);
 - the gas-exchange strokes as smooth pressure levels near the manifold pressures.
 
 T(theta) = p V / (m R) holds by construction, with m the gas mass (air + EGR + residual +
@@ -350,7 +351,8 @@ def _solve(engine: Engine, x: CycleInputs, heat_loss: bool, step_deg: float, n_i
     A_post = area[post]
     for _ in range(2):
         cp = gas.cp_mixture_J_per_kg_K(T_post, y_post)
-        hw = woschni_h_W_per_m2_K(P_post, T_post, piston_speed, P_post, ref, g.bore_m, Vd, wall_scale, WOSCHNI_C1_GAS_EXCHANGE)
+        hw = woschni_h_W_per_m2_K(P_post, T_post, piston_speed, P_post, ref, g.bore_m, Vd,
+                                  wall_scale * h.gas_exchange_heat_scale, WOSCHNI_C1_GAS_EXCHANGE)
         loss = hw * A_post * R_post * (T_post - x.T_wall_K[:, None]) * dt_per_deg[:, None] / (P_post * V_post * cp)
         dlnT = (R_post / cp) * np.gradient(lnp, th_post, axis=-1) - loss
         T_post = T_evo[:, None] * np.exp(_cumtrapz(dlnT, th_post))

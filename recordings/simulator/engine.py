@@ -342,6 +342,9 @@ class Hidden:
     realistic: RealisticAcoustics = field(default_factory=RealisticAcoustics)
     # the turbine-inlet probe as installed and its sheet (drawn after everything above)
     probe: ProbeInstallation = field(default_factory=ProbeInstallation)
+    # the gas exchange's heat transfer over Woschni's (C1 = 6.18): his constant came from one engine's measurements,
+    # and measured blow-down heat fluxes differ from engine to engine by tens of percent (drawn after the probe)
+    gas_exchange_heat_scale: float = 1.0
 
 
 def engine_seed(name: str) -> int:
@@ -445,5 +448,6 @@ def hidden_constants(name: str) -> Hidden:
     )
     drawn["realistic"] = draw_realistic_acoustics(rng)  # drawn last: every constant above keeps its value
     drawn["probe"] = draw_probe(rng)  # after that
+    drawn["gas_exchange_heat_scale"] = float(np.exp(rng.uniform(np.log(0.75), np.log(1.35))))  # and after that
     drawn.pop("tc_diameter_mm")
     return Hidden(**drawn)

@@ -14,6 +14,16 @@ h = 130 V^-0.06 (p / bar)^0.8 T^-0.4 (S_p + 1.4)^0.8 W/(m^2 K) (V in m^3, S_p th
 Hohenberg, SAE 790825, 1979). The temperature of the gas that leaves, weighted by how much leaves
 (m = p V / (R T) falling from bin to bin), is what carries enthalpy into the exhaust: ``outflow_mean_K``.
 
+Hohenberg's correlation was fitted with the valves closed; after EVO the flow through the valve stirs the charge.
+Woschni's correlation says by how much: its characteristic gas velocity is C1 S_p with C1 = 2.28 from IVC to EVO
+and 6.18 in the gas exchange (Woschni, SAE 670931, 1967; Heywood eq. 12.19). Carried into Hohenberg's velocity
+term, S_p + 1.4 becomes 6.18 / 2.28 S_p + 1.4 after EVO (:func:`gas_exchange_factor`, 1.9-2.1 x h at 4-14 m/s).
+What level of heat transfer the engine has (its swirl, its deposits, the correlation's own error on it) is read
+from the trace: the closed expansion before EVO, where the mass is known and nothing burns any more, loses heat
+to the wall at a rate the first law shows; its ratio to Hohenberg's (:func:`expansion_heat_loss_terms`), pooled
+over the cylinder's recent cycles, scales the exhaust stroke's h. What the trace cannot show is how much more
+the valve flow stirs than Woschni's ratio says: that stays an assumption, with its uncertainty.
+
 SI units: Pa, m^3, m^2, K, s.
 """
 
@@ -24,6 +34,7 @@ import numpy as np
 from . import gas
 
 HOHENBERG = 130.0  # W/(m^2 K) with V in m^3, p in bar, T in K, S_p in m/s
+WOSCHNI_GAS_EXCHANGE_RATIO = 6.18 / 2.28  # Woschni's C1, gas exchange over compression and expansion
 
 
 def hohenberg_h_W_per_m2_K(p_Pa, T_K, V_m3, mean_piston_speed_m_s):
@@ -38,6 +49,53 @@ def wall_area_m2(V_m3, bore_m: float):
     return 0.5 * np.pi * bore_m**2 + 4.0 * np.asarray(V_m3, dtype=float) / bore_m
 
 
+def gas_exchange_factor(mean_piston_speed_m_s, velocity_ratio: float = WOSCHNI_GAS_EXCHANGE_RATIO):
+    """Hohenberg's h after EVO over its closed-cycle value at the same state: ((r S_p + 1.4) / (S_p + 1.4))^0.8,
+    r Woschni's gas-exchange velocity ratio (module docstring); S_p in m/s."""
+    S_p = np.asarray(mean_piston_speed_m_s, dtype=float)
+    return ((velocity_ratio * S_p + 1.4) / (S_p + 1.4)) ** 0.8
+
+
+def expansion_heat_loss_terms(p_Pa, V_m3, mass_kg, lambda_, speed_rpm, bin_deg: float, bore_m: float, stroke_m: float,
+                              T_wall_K, R_J_per_kg_K: float):
+    """What the closed expansion says of the engine's level of heat transfer against Hohenberg's, per cycle: the
+    numerator and denominator of the least-squares scale s (s = num / den; pooled over cycles, sum each).
+
+    ``p_Pa``, ``V_m3``: (cycles, bins) ``bin_deg`` apart with the valves closed and combustion over (eq. 3's fit
+    window); ``mass_kg`` (the filtered trapped mass), ``lambda_``, ``speed_rpm``, ``T_wall_K``: per cycle. With T =
+    p V / (m R) (eq. 2), the closed system's first law is d ln T = -(R / c_v) d ln V - s W, W Hohenberg's h A (T -
+    T_wall) R dt / (p V c_v) for s = 1; summed from the first bin, y_k = ln T_k + sum (R / c_v) d ln V = a - s W_k,
+    fitted for a and s by least squares over the bins (every bin counts, not only the end points: the resonance's
+    ripple in one bin's mean averages out). num = -sum (W - mean W)(y - mean y), den = sum (W - mean W)^2; a cycle
+    with a NaN bin or fewer than 4 bins gives 0, 0. Late combustion in the window would read as less heat lost."""
+    p = np.asarray(p_Pa, dtype=float)
+    V = np.broadcast_to(np.asarray(V_m3, dtype=float), p.shape)
+    n_cyc = p.shape[0]
+    if p.ndim != 2 or p.shape[1] < 4:
+        return np.zeros(n_cyc), np.zeros(n_cyc)
+    m = np.asarray(mass_kg, dtype=float)[:, None]
+    n = np.asarray(speed_rpm, dtype=float)
+    S_p = (2.0 * stroke_m * n / 60.0)[:, None]
+    dt = (bin_deg / (6.0 * np.maximum(n, 1.0)))[:, None]
+    T_w = np.broadcast_to(np.asarray(T_wall_K, dtype=float), n.shape)[:, None]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        T = p * V / (m * R_J_per_kg_K)
+        cv = gas.cp_mixture_J_per_kg_K(T, gas.burned_fraction_from_lambda(np.asarray(lambda_, dtype=float))[:, None]) \
+            - R_J_per_kg_K
+        loss = (hohenberg_h_W_per_m2_K(p, T, V, S_p) * wall_area_m2(V, bore_m) * (T - T_w) * R_J_per_kg_K * dt
+                / (p * V * cv))
+        step = 0.5 * (loss[:, 1:] + loss[:, :-1])  # trapezoid between bins
+        expand = 0.5 * (R_J_per_kg_K / cv[:, 1:] + R_J_per_kg_K / cv[:, :-1]) * np.diff(np.log(V), axis=1)
+        zero = np.zeros((n_cyc, 1))
+        W = np.concatenate([zero, np.cumsum(step, axis=1)], axis=1)
+        y = np.log(T) + np.concatenate([zero, np.cumsum(expand, axis=1)], axis=1)
+        dW = W - W.mean(axis=1, keepdims=True)
+        dy = y - y.mean(axis=1, keepdims=True)
+        num, den = -(dW * dy).sum(axis=1), (dW * dW).sum(axis=1)
+    ok = np.isfinite(num) & np.isfinite(den) & (den > 0)
+    return np.where(ok, num, 0.0), np.where(ok, den, 0.0)
+
+
 def exhaust_stroke_K(p_Pa, V_m3, T_evo_K, lambda_, speed_rpm, bin_deg: float, bore_m: float, stroke_m: float,
                      T_wall_K, R_J_per_kg_K: float, h_scale: float = 1.0):
     """The temperature of the gas in the cylinder over the bins after EVO, K (cycles along the first axis), and the
@@ -47,8 +105,8 @@ def exhaust_stroke_K(p_Pa, V_m3, T_evo_K, lambda_, speed_rpm, bin_deg: float, bo
     ``T_wall_K`` (a scalar or one per cycle): per cycle. Heun's method from bin to bin, its end-point evaluation
     reused as the next step's start (the difference is second order in the step); everything that does not depend
     on T (Hohenberg's p, V and piston-speed terms, the area, the step's duration) is computed once for all bins. A
-    bin without a pressure (NaN) stops the cycle's integration there (NaN after it). ``h_scale`` multiplies
-    Hohenberg's h."""
+    bin without a pressure (NaN) stops the cycle's integration there (NaN after it). ``h_scale`` (a scalar or one
+    per cycle) multiplies Hohenberg's h."""
     p = np.asarray(p_Pa, dtype=float)
     V = np.broadcast_to(np.asarray(V_m3, dtype=float), p.shape)
     T = np.full(p.shape, np.nan)
@@ -62,7 +120,7 @@ def exhaust_stroke_K(p_Pa, V_m3, T_evo_K, lambda_, speed_rpm, bin_deg: float, bo
     T_w = np.broadcast_to(np.asarray(T_wall_K, dtype=float), n.shape)
     with np.errstate(invalid="ignore", divide="ignore"):
         # d ln T per bin from the wall = G T^-0.4 (T - T_w) / c_p, G without T
-        G = (h_scale * HOHENBERG * V**-0.06 * (p * 1e-5) ** 0.8 * ((S_p + 1.4) ** 0.8)[:, None] * wall_area_m2(V, bore_m)
+        G = (np.broadcast_to(np.asarray(h_scale, dtype=float), n.shape)[:, None] * HOHENBERG * V**-0.06 * (p * 1e-5) ** 0.8 * ((S_p + 1.4) ** 0.8)[:, None] * wall_area_m2(V, bore_m)
              * R_J_per_kg_K * dt[:, None] / (p * V))
         dlnp = np.diff(np.log(p), axis=1)
 
