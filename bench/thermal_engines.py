@@ -1,6 +1,7 @@
 """Benchmark: the gas estimate against the true gas on engines never used in development (issue 32).
 
-For every engine of a declared list (``bench/engine_lists.json``, default ``thermal-holdout``), simulated once into
+For every engine of a declared list (``bench/engine_lists.json``, default ``thermal-holdout``; an entry is a name, the
+cell's geometry, or a name with its geometry, as the engines bench's), simulated once into
 ``bench/out/thermal/ENGINE/`` with ``bench/thermal.py``'s recordings (EGR-closed map points and steps to calibrate
 on; a held-out steady campaign with EGR nominal and a cold-start WLTP to judge on), three chains are calibrated and
 run on the same recordings:
@@ -48,6 +49,7 @@ import yaml  # noqa: E402
 
 write_result = runpy.run_path(str(HERE / "bench_results.py"))["write_result"]
 thermal = runpy.run_path(str(HERE / "thermal.py"))
+engines_bench = runpy.run_path(str(HERE / "engines.py"))
 OUT = HERE / "out" / "thermal"
 ROOT = HERE.parent
 RESOTHERM = str(Path(sys.executable).parent / "resotherm")
@@ -56,11 +58,17 @@ GOALS = {"wltp_gas_mae_K": 9.62, "wltp_gas_mae_median_K": 7.0, "steady_gas_mean_
 IMEP_BINS = {"< 3": (-1e9, 3.0), "3-6": (3.0, 6.0), "6-10": (6.0, 10.0), "> 10": (10.0, 1e9)}
 
 
-def simulate(d: Path, engine: str, args) -> None:
+def geometry_options(geo: list | None) -> list[str]:
+    """``resotherm simulate``'s geometry options for a list entry's (cylinders, bore, stroke, conrod (mm), compression
+    ratio, resolution, EVO, IVC (deg)), as the engines bench gives them; none for a bare name (the cell's geometry)."""
+    return [] if geo is None else engines_bench["geometry_options"](*geo)
+
+
+def simulate(d: Path, engine: str, geo: list | None, args) -> None:
     for name, options in thermal["recordings"](args).items():
         if not (d / f"{name}.mcap").exists():
             subprocess.run([RESOTHERM, "simulate", "--engine", engine, "--out", str(d / f"{name}.mcap"), "--quiet",
-                            "--jobs", "1", *options], check=True)
+                            "--jobs", "1", *geometry_options(geo), *options], check=True)
 
 
 def chain(d: Path, label: str, exe: str, cwd: Path, pipeline: Path | None) -> float:
@@ -134,24 +142,33 @@ def evaluate(d: Path, label: str) -> dict:
     return out
 
 
-def hidden_probe(engine: str) -> dict:
+def hidden_probe(engine: str, geo: list | None = None) -> dict:
     """The simulator's installation (the judge may read it; the estimator never does)."""
-    from resotherm.recordings.simulator.engine import Engine
+    from resotherm.recordings.simulator.engine import Engine, Geometry
     from resotherm.recordings.simulator.exhaust import layout
 
-    e = Engine(engine)
+    e = Engine(engine) if geo is None else Engine(engine, Geometry.build(
+        cylinders=geo[0], bore_mm=geo[1], stroke_mm=geo[2], conrod_mm=geo[3], compression_ratio=geo[4], evo_deg=geo[6],
+        ivc_deg=geo[7]))
     p = e.hidden.probe
     return {"sheath_m": p.diameter_mm * 1e-3, "immersion_m": p.immersion_mm * 1e-3, "pipe_id_m": float(layout(e).D_m),
             "emissivity": p.emissivity, "capacity_factor": p.capacity_factor, "sheath_k_W_per_m_K": p.sheath_W_per_m_K,
             "boss_length_m": p.boss_length_mm * 1e-3, "ageing_rel": p.ageing_rel, "sheet": p.sheet is not None}
 
 
-def one_engine(engine: str, args) -> dict:
+def one_engine(entry: str | list, args) -> dict:
+    """One list entry (a name, or [name, cylinders, bore, stroke, conrod, compression ratio, resolution, EVO, IVC])."""
+    engine, geo = (entry, None) if isinstance(entry, str) else (entry[0], list(entry[1:]))
     d = OUT / engine
     d.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    simulate(d, engine, args)
-    row = {"engine": engine, "simulate_s": time.perf_counter() - t0, "hidden_probe": hidden_probe(engine), "chains": {}}
+    simulate(d, engine, geo, args)
+    row = {"engine": engine, "simulate_s": time.perf_counter() - t0, "hidden_probe": hidden_probe(engine, geo), "chains": {}}
+    if geo is not None:
+        row.update(cylinders=geo[0], bore_mm=geo[1], resolution_deg=geo[5])
+    from resotherm.recordings.simulator.engine import hidden_constants
+    row["hidden_heat_transfer"] = {"woschni_scale": hidden_constants(engine).woschni_scale,
+                                   "gas_exchange_heat_scale": hidden_constants(engine).gas_exchange_heat_scale}
     no_sheet = d / "pipeline-no-sheet.yaml"
     text = (ROOT / "pipeline.yaml").read_text()
     no_sheet.write_text(text.replace("      probe_model: physical", "      probe_model: physical\n      read_probe_sheet: false"))
