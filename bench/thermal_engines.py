@@ -15,7 +15,9 @@ run on the same recordings:
 Per engine and chain: the gas estimate against the simulator's **true gas** over the WLTP (MAE, bias, the first
 300 s) and at the steady points (mean relative error); the thermocouple model against the **thermocouple**
 (WLTP MAE); the cylinder-outlet temperature against its truth (MAE, and by IMEP); the 95 % band's coverage of the
-true gas; and the probe parameters the calibration identified beside the simulator's hidden installation.
+true gas; and the probe parameters the calibration identified beside the simulator's hidden installation. To say
+where a gas error comes from: the thermocouple model's bias against the thermocouple, the modelled probe error's
+bias against the true one (the tip less the gas), and the modelled probe wall's bias against the simulator's.
 Goals (issue 32): WLTP gas MAE <= 9.62 K on every engine and <= 7 K median; steady mean <= 1.0 %; thermocouple
 model <= 7 K; cylinder outlet <= 10 K; coverage 90-98 % pooled, >= 85 % per engine. An engine that misses stays in
 the table with its miss.
@@ -98,8 +100,15 @@ def evaluate(d: Path, label: str) -> dict:
     res = d / label / "res"
     t = pl.read_parquet(res / "eval-wltp" / "temperatures.parquet")
     truth = pl.read_parquet(d / "eval-wltp.truth-series.parquet").sort("t_s")
-    j = t.join_asof(truth.select("t_s", "t_turbine_true_K", "t_turbine_thermocouple_K"), on="t_s")
+    walls = [c for c in ("t_probe_wall_true_K",) if c in truth.columns]  # in the truth since issue 32's second list
+    j = t.join_asof(truth.select("t_s", "t_turbine_true_K", "t_turbine_thermocouple_K", *walls), on="t_s")
     gas = (j["t_turbine_model_K"] - j["t_turbine_true_K"]).to_numpy()
+    # where the gas error comes from: the probe's steady-and-lag error as modelled against the true one (the
+    # thermocouple's tip less the gas), and the wall the probe radiates to against the simulator's
+    probe_error = ((j["t_turbine_sensor_model_K"] - j["t_turbine_model_K"])
+                   - (j["t_turbine_thermocouple_K"] - j["t_turbine_true_K"])).to_numpy()
+    wall_error = ((j["t_probe_wall_K"] - j["t_probe_wall_true_K"]).to_numpy()
+                  if walls and "t_probe_wall_K" in j.columns else np.full(j.height, np.nan))
     first = (j["t_s"] <= j["t_s"][0] + 300.0).to_numpy()
     sensor = (j["t_turbine_sensor_model_K"] - j["t_turbine_measured_K"]).to_numpy()
     u = j["t_turbine_model_u_K"].to_numpy() if "t_turbine_model_u_K" in j.columns else np.full(j.height, np.nan)
@@ -127,6 +136,8 @@ def evaluate(d: Path, label: str) -> dict:
     by_imep = {k: _mean(np.abs(d_exh[(imep > lo) & (imep <= hi)])) for k, (lo, hi) in IMEP_BINS.items()}
     out = {"wltp_gas_mae_K": _mean(np.abs(gas)), "wltp_gas_bias_K": _mean(gas),
            "wltp_gas_first_300_s_mae_K": _mean(np.abs(gas[first])), "wltp_sensor_mae_K": _mean(np.abs(sensor)),
+           "wltp_sensor_bias_K": _mean(sensor), "wltp_probe_error_bias_K": _mean(probe_error),
+           "wltp_probe_wall_bias_K": _mean(wall_error),
            "steady_gas_mean_pct": float(np.mean(rel)) if rel else None, "steady_gas_max_pct": float(np.max(rel)) if rel else None,
            "steady_points": len(rel), "cylinder_outlet_mae_K": _mean(np.abs(d_exh)), "cylinder_outlet_bias_K": _mean(d_exh),
            "cylinder_outlet_mae_by_imep_K": by_imep, "band_samples": int(ok.sum()), "band_held": held,

@@ -124,7 +124,6 @@ def test_a_worker_process_simulates_the_same_engine(tmp_path):
     (["--resolution-deg", "0.35"], "does not divide the 720 deg block"),
     (["--stroke-mm", "100", "--conrod-mm", "100"], "--conrod-mm 100 is outside"),
     (["--evc-deg", "10"], "--evc-deg 10 is outside"),
-    (["--test", "wltp", "--bore-mm", "104"], "--test wltp drives the cell's 1.5 l engine"),
 ])
 def test_geometry_options_out_of_range_end_in_one_line(tmp_path, args, message):
     out = tmp_path / "x.mcap"
@@ -246,3 +245,14 @@ def test_the_simulator_has_its_own_slider_crank_and_bessel_roots():
     banned = {"resotherm.stages.physics.geometry", "resotherm.stages.physics.resonance"}
     for path in sorted(SIMULATOR.glob("*.py")):
         assert not (_imports(path) & banned), path.name
+
+
+def test_a_wltp_of_another_engine_is_the_cars_bmep_at_the_cars_mean_piston_speed():
+    """The WLTC for any geometry: a vehicle matched to the engine (the cell car's BMEP trace, its engine speed times
+    the ratio of strokes); the cell's own engine keeps the car's trace exactly."""
+    from resotherm.recordings.simulator import programme
+
+    cell, truck = programme.build("wltp", duration_s=120.0), programme.build("wltp", duration_s=120.0, speed_scale=0.55)
+    np.testing.assert_array_equal(cell.bmep_bar, truck.bmep_bar)
+    np.testing.assert_allclose(truck.speed_rpm, 0.55 * cell.speed_rpm)
+    assert cell.cold_start and truck.cold_start and cell.speed_rpm.max() > 1500.0

@@ -9,7 +9,9 @@ messages that mark the steady measurement windows.
   of its Table 2; each point ramps, settles, then is held for a window between ``start``
   and ``end`` messages;
 - ``steps``: load and speed steps held for a while each (the thermal time constants);
-- ``wltp``: engine speed and torque of the WLTC class 3b through a vehicle model;
+- ``wltp``: engine speed and torque of the WLTC class 3b through a vehicle model (the cell's passenger car; another
+  engine drives a vehicle matched to it: the same BMEP and mean piston speed trace, its mass, drag and gearing
+  scaled with the engine);
 - ``free``: one constant point.
 
 The speeds are the cell engine's (1.5 l, 88.3 mm stroke) times ``speed_scale``, the ratio of strokes: every
@@ -223,10 +225,13 @@ def steps(hold_s: float, duration_s: float | None, speed_scale: float = 1.0) -> 
     return Programme(t, speed, bmep, _empty_settings(t.size))
 
 
-def wltp(duration_s: float | None) -> Programme:
+def wltp(duration_s: float | None, speed_scale: float = 1.0) -> Programme:
+    """The WLTC through the cell's passenger car; with ``speed_scale`` (another stroke) the vehicle matched to the
+    engine: the car's BMEP at the car's mean piston speed (the trace not rounded: it is continuous)."""
     op = vehicle.engine_operation(vehicle.WLTC_DURATION_S if duration_s is None else duration_s, DT_S)
     bmep = vehicle.bmep_from_torque_bar(op["brake_torque_Nm"])
-    return Programme(op["t_s"], op["engine_speed_rpm"], bmep, _empty_settings(op["t_s"].size), cold_start=True)
+    speed = op["engine_speed_rpm"] if speed_scale == 1.0 else op["engine_speed_rpm"] * speed_scale
+    return Programme(op["t_s"], speed, bmep, _empty_settings(op["t_s"].size), cold_start=True)
 
 
 def free(duration_s: float | None, speed_rpm: float, bmep_bar: float) -> Programme:
@@ -253,7 +258,7 @@ def build(test: str, *, egr_mode: str = "nominal", duration_s: float | None = No
     if test == "steps":
         return steps(120.0 if window_s is None else window_s, duration_s, speed_scale)
     if test == "wltp":
-        return wltp(duration_s)
+        return wltp(duration_s, speed_scale)
     if test == "free":
         speed = float(scaled_speed_rpm(FREE_SPEED_RPM, speed_scale)) if speed_rpm is None else speed_rpm
         return free(duration_s, speed, bmep_bar)

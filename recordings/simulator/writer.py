@@ -31,7 +31,7 @@ from resotherm.ingest import contract
 
 from . import can, programme
 from .cycle import CycleInputs, solve_cycles
-from .engine import REFERENCE, Engine, Geometry, probe_sheet
+from .engine import Engine, Geometry, probe_sheet
 from .exhaust import ExhaustState, exhaust_segment
 from .exhaust import layout as exhaust_layout
 from .faults import BASELINE_SPIKE_RATE, FaultSet, parse_faults
@@ -206,7 +206,7 @@ TRUTH_FROM_PHYSICS = ("mass_true_kg", "t_evo_true_K", "r_evo_J_per_kg_K", "t_exh
                       "mass_fuel_kg", "lambda", "soc_deg", "excitation_bar", "amplitude_window_bar", "poorly_excited", "spikes",
                       "f10_mid_Hz", *(f"f10_{a:g}deg_Hz" for a in TRUTH_ANGLES_DEG))
 SERIES_FROM_EXHAUST = ("t_turbine_true_K", "t_turbine_thermocouple_K", "mdot_exh_true_kg_s", "t_exp_true_K",
-                       "t_wall2_true_K", "t_st_true_K", "t_housing_true_K")
+                       "t_wall2_true_K", "t_st_true_K", "t_housing_true_K", "t_probe_wall_true_K")
 PRESSURE, CAN, AUTOMATION = 0, 1, 2  # message kinds, in this order at equal times
 
 
@@ -234,11 +234,6 @@ def engine_geometry(opt: SimulationOptions) -> Geometry:
     geometry = Geometry.build(cylinders=opt.cylinders, bore_mm=opt.bore_mm, stroke_mm=opt.stroke_mm,
                               conrod_mm=opt.conrod_mm, compression_ratio=opt.compression_ratio, evo_deg=opt.evo_deg,
                               ivc_deg=opt.ivc_deg, evc_deg=opt.evc_deg, ivo_deg=opt.ivo_deg)
-    if opt.test == "wltp" and (geometry.cylinders, geometry.bore_m, geometry.stroke_m) != (
-            REFERENCE.cylinders, REFERENCE.bore_m, REFERENCE.stroke_m):
-        raise ValueError("--test wltp drives the cell's 1.5 l engine through a passenger-car model: it needs "
-                         f"--cylinders {REFERENCE.cylinders} --bore-mm {REFERENCE.bore_m * 1e3:g} "
-                         f"--stroke-mm {REFERENCE.stroke_m * 1e3:g}")
     return geometry
 
 
