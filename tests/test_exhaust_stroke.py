@@ -82,3 +82,75 @@ def test_hohenberg_is_the_published_correlation():
     """h = 130 V^-0.06 (p / bar)^0.8 T^-0.4 (S_p + 1.4)^0.8 at one point, by hand."""
     h = xs.hohenberg_h_W_per_m2_K(30e5, 1200.0, 2e-4, 9.0)
     assert h == pytest.approx(130.0 * 2e-4**-0.06 * 30.0**0.8 * 1200.0**-0.4 * 10.4**0.8, rel=1e-12)
+
+
+# ------------------------------------------------------------ the engine's level of heat transfer, read from the trace
+def _simulated_cycles(name: str, gas_exchange_heat_scale: float, bore_mm: float = 73.5, stroke_mm: float = 88.3):
+    """Eight operating points (1,000-3,000 rpm, light to full load) of one simulated engine: its cycle solution, with
+    the hidden gas-exchange factor set (1: Woschni's own ratio, the estimator's assumption)."""
+    import dataclasses
+
+    from resotherm.recordings.simulator import cycle
+    from resotherm.recordings.simulator.engine import Engine, Geometry, hidden_constants
+
+    engine = Engine(name, Geometry.build(bore_mm=bore_mm, stroke_mm=stroke_mm), hidden_override=dataclasses.replace(
+        hidden_constants(name), gas_exchange_heat_scale=gas_exchange_heat_scale))
+    g, B = engine.geometry, 8
+    speed = np.array([1000, 1500, 2000, 2500, 1500, 2000, 2500, 3000.0]) * g.speed_scale
+    fuel = np.array([5, 10, 20, 30, 40, 45, 50, 40.0]) * 1e-6 * g.unit_size
+    x = cycle.CycleInputs(speed_rpm=speed, p_int_Pa=np.array([1.0, 1.1, 1.3, 1.6, 2.0, 2.3, 2.5, 2.3]) * 1e5,
+                          T_int_K=np.full(B, 310.0), egr_fraction=np.zeros(B), fuel_kg=fuel, soi_deg=np.full(B, -5.0),
+                          p_rail_Pa=np.full(B, 1e8), p_exh_Pa=np.array([1.1, 1.2, 1.5, 1.9, 2.3, 2.6, 2.9, 2.6]) * 1e5,
+                          T_wall_K=np.full(B, 450.0), misfire=np.zeros(B, bool))
+    return engine, speed, cycle.solve_cycles(engine, x)
+
+
+def _bins(sol, lo: float, hi: float, step: float, g):
+    th = sol.theta_deg
+    edges = np.arange(lo, hi + 1e-9, step)
+    means = np.stack([sol.p_Pa[:, (th >= a) & (th < b)].mean(axis=1) for a, b in zip(edges[:-1], edges[1:])], axis=1)
+    centres = 0.5 * (edges[1:] + edges[:-1])
+    return means, cylinder_volume_m3(centres, g.bore_m, g.stroke_m, g.conrod_m, g.compression_ratio), centres
+
+
+@pytest.mark.parametrize("name,bore,stroke", [("xs-a", 73.5, 88.3), ("xs-b", 73.5, 88.3), ("xs-c", 125.0, 140.0)])
+def test_the_closed_expansion_reads_the_engines_heat_transfer_and_the_outlet_follows(name, bore, stroke):
+    """On the simulator's own cycles (its Woschni, its NASA c_p: not the estimator's Hohenberg and Lapuerta) with the
+    true mass and pressure, and the gas exchange stirring as Woschni's ratio says (the hidden factor 1): the pooled
+    scale the closed expansion reads moves with the engine's hidden Woschni scale (their ratio 0.7-0.85: Hohenberg
+    and Woschni differ by that much on this chamber), and the first law after EVO with it lands the outlet window
+    within 15 K of the truth at every point (measured -8.8 to +3.6 K), where Hohenberg's closed-cycle h alone is more
+    than 15 K high at full load on an engine of high heat transfer. The hidden factor then moves the outlet, in the
+    direction of the gas exchange's own heat loss: the estimator cannot see it (the thermal bench measures it)."""
+    R, T_wall = 286.0, 453.0
+    engine, speed, sol = _simulated_cycles(name, 1.0, bore, stroke)
+    g = engine.geometry
+    p_fit, V_fit, _ = _bins(sol, g.evo_deg - 50.0, g.evo_deg, 1.0, g)
+    num, den = xs.expansion_heat_loss_terms(p_fit, V_fit[None, :], sol.mass_trapped_kg, sol.lambda_, speed, 1.0,
+                                            g.bore_m, g.stroke_m, T_wall, R)
+    scale = num.sum() / den.sum()
+    assert 0.7 <= scale / engine.hidden.woschni_scale <= 0.85, (scale, engine.hidden.woschni_scale)
+
+    def outlet(sol_, h_scale):
+        p, V, centres = _bins(sol_, g.evo_deg, 358.0, 2.0, g)
+        T_evo = p_fit[:, -1] * V_fit[-1] / (sol_.mass_trapped_kg * R)
+        T, _ = xs.exhaust_stroke_K(p, V[None, :], T_evo, sol_.lambda_, speed, 2.0, g.bore_m, g.stroke_m, T_wall, R,
+                                   h_scale)
+        return T[:, (centres >= 250.0) & (centres <= 300.0)].mean(axis=1) - sol_.T_exh_cyl_K
+
+    factor = xs.gas_exchange_factor(2.0 * g.stroke_m * speed / 60.0)
+    err = outlet(sol, scale * factor)
+    assert np.abs(err).max() <= 15.0, err
+    if engine.hidden.woschni_scale > 1.1:
+        assert outlet(sol, 1.0)[-4:].min() > 15.0
+    _, _, stirred = _simulated_cycles(name, 1.3, bore, stroke)
+    assert (outlet(stirred, scale * factor) > err + 3.0)[2:].all()  # more heat lost in truth: the estimate reads high
+
+
+def test_the_gas_exchange_factor_is_woschnis_velocity_ratio_in_hohenbergs_term():
+    """((6.18 / 2.28) S_p + 1.4)^0.8 / (S_p + 1.4)^0.8: 1 at rest, 1.9-2.1 at 4-14 m/s, and 1 for a ratio of 1."""
+    assert xs.gas_exchange_factor(0.0) == pytest.approx(1.0)
+    f = xs.gas_exchange_factor(np.array([4.0, 14.0]))
+    assert 1.85 <= f[0] < f[1] <= 2.15
+    assert xs.gas_exchange_factor(9.0, 1.0) == pytest.approx(1.0)
+    assert xs.gas_exchange_factor(9.0) == pytest.approx(((6.18 / 2.28) * 9.0 + 1.4) ** 0.8 / 10.4**0.8)
