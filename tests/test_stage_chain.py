@@ -143,6 +143,15 @@ def test_the_outlier_stage_flags_spikes_and_misfires_and_spares_clean_cycles(tmp
     assert j.filter(injected)["outlier"].mean() >= 0.95  # the 95 %
     clean = j.filter(~injected & ~pl.col("poorly_excited"))
     assert clean["outlier"].mean() <= 0.02  # and at most 2 % false positives, among them the cycles spiked elsewhere
+    # the cycle after a misfire traps the misfire's cold residual: truly more mass (median +3 % on this engine),
+    # which the raw mass follows; it is not a jump (before the rule, 6 of these 7 false positives were such cycles)
+    truth_mass = truth.sort("cylinder", "cycle").with_columns(
+        pl.col("misfire").shift(1).over("cylinder").fill_null(False).alias("after_misfire"),
+        (pl.col("mass_true_kg") / pl.col("mass_true_kg").median().over("cylinder")).alias("rel"))
+    after = clean.join(truth_mass.select("cylinder", "cycle", "after_misfire", "rel"), on=["cylinder", "cycle"]).filter(
+        pl.col("after_misfire"))
+    assert after.height >= 5 and after["rel"].median() > 1.02
+    assert (after["invalid_reason"].fill_null("") != "jump").all()
 
 
 def test_a_one_sample_spike_is_counted_and_the_resonance_is_not():
