@@ -102,6 +102,7 @@ stages:
       scatter_cycles: 25
       median_cycles: 9
       ve_range: [0.5, 1.4]
+      unfired_imep_fraction: 0.25        # the cycle after one below a quarter of its IMEP is not tested for a jump
 
   temperatures:                  # eq. 2, eq. 3, and the first law after EVO (the outlet temperature)
     function: temperatures
@@ -117,7 +118,11 @@ stages:
       exhaust_stroke: first_law          # or eq3: the paper's polytrope carried into the exhaust stroke
       wall_above_coolant_K: 90.0         # the chamber's wall after EVO over the coolant (an assumption, Heywood 12.1)
       wall_K: 450.0                      # ... without a coolant signal
-      heat_loss_u_rel: 0.4               # Hohenberg's h after EVO, relative standard uncertainty
+      heat_loss_u_rel: 0.4               # h after EVO, relative standard uncertainty (Woschni's gas-exchange ratio: assumed)
+      heat_transfer_cycles: 500.0        # the engine's heat-transfer level, read from the closed expansion, pooled per
+                                         # cylinder (forgetting 1 - 1/500); heat_transfer_scale: a number fixes it
+                                         # after EVO, S_p in Hohenberg's h times Woschni's 6.18 / 2.28
+                                         # (gas_exchange_velocity_ratio)
 
   residual_gas:                  # the gas the previous exhaust stroke left: p V / (R T) at EVC
     function: residual_gas

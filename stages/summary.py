@@ -96,6 +96,11 @@ def assumptions(cycles: pl.DataFrame, temperatures: pl.DataFrame) -> list[dict]:
     if "egr_fraction" in cycles.columns and (k := count(~cycles["egr_fraction"].is_finite().fill_null(False))):
         out.append({"what": "egr_fraction", "value": None, "cycles": k, "of_cycles": n,
                     "why": "unknown (null): it needs the laboratory-metered air and a calibrated k_b"})
+    if {"heat_transfer_cycles", "mass_kg"} <= set(cycles.columns) and (
+            k := count(cycles["mass_kg"].is_finite() & (cycles["heat_transfer_scale"] == 1.0))):
+        out.append({"what": "exhaust_heat_transfer_scale", "value": 1.0, "cycles": k, "of_cycles": n,
+                    "why": "Hohenberg's own level after EVO: the closed expansion had not yet been read on enough of the "
+                           "cylinder's cycles, or its pooled scale fell outside temperatures.heat_transfer_scale_range"})
     if "inputs_assumed" in temperatures.columns and temperatures.height > 1:
         t = temperatures["t_s"].to_numpy()
         dt = float(np.median(np.diff(t))) if t.size > 1 else 0.0
@@ -119,7 +124,7 @@ def assumption_text(a: dict, long: bool = False) -> str:
 
 
 @stage("summary", kind="table", params=SummaryParams, inputs=("cycles", "metadata", "info", "points", "errors", "thermocouple",
-                                                         "temperatures", "probe"), outputs=("summary",), version="6")
+                                                         "temperatures", "probe"), outputs=("summary",), version="7")
 def summary(cycles: pl.DataFrame, metadata: dict, info: dict, points: pl.DataFrame, errors: dict, thermocouple: dict,
             temperatures: pl.DataFrame, probe: dict, params: SummaryParams) -> dict:
     """Cycles seen, the valid and outlier shares, CAN gaps, calibration state, the error table's totals,
@@ -154,6 +159,9 @@ def summary(cycles: pl.DataFrame, metadata: dict, info: dict, points: pl.DataFra
         "can": has_can,
         "not_computed_without_can": not_done,
         "mass_kg_median": _median(cycles["mass_kg"]) if "mass_kg" in cycles.columns else None,
+        # the exhaust stroke's scale on Hohenberg's h, read from the closed expansion (temperatures stage)
+        "exhaust_heat_transfer_scale_median": _median(cycles["heat_transfer_scale"])
+        if "heat_transfer_scale" in cycles.columns else None,
         "thermal_calibrated": bool(temperatures["thermal_calibrated"].any())
         if "thermal_calibrated" in temperatures.columns and temperatures.height else False,
         "points": points.height,
