@@ -49,6 +49,19 @@ def test_every_assumption_is_counted_with_its_value():
                                               pl.lit(0.1).alias("egr_fraction")), temps.clear()) == []
 
 
+def test_the_exhaust_strokes_heat_transfer_at_hohenbergs_own_level_is_counted():
+    """Cycles whose exhaust stroke used Hohenberg's level (1: the closed expansion not yet read on 20 of the cylinder's
+    cycles, or its scale out of range) are counted as an assumption; those with the expansion's scale are not, nor a
+    cycle without a mass."""
+    cycles = _cycles().with_columns(pl.Series("heat_transfer_scale", [1.0] * 4 + [0.8] * 6),
+                                    pl.Series("heat_transfer_cycles", np.arange(10) * 6.0),
+                                    pl.Series("mass_kg", [np.nan] + [5e-4] * 9))
+    got = [a for a in assumptions(cycles, pl.DataFrame()) if a["what"] == "exhaust_heat_transfer_scale"]
+    assert [(a["value"], a["cycles"], a["of_cycles"]) for a in got] == [(1.0, 3, 10)]
+    assert not [a for a in assumptions(cycles.with_columns(pl.lit(0.8).alias("heat_transfer_scale")), pl.DataFrame())
+                if a["what"] == "exhaust_heat_transfer_scale"]
+
+
 def test_the_exhaust_flow_says_which_inputs_it_assumed():
     engine = EngineGeometry.from_metadata(ENGINE)
     n = 40
