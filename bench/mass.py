@@ -29,7 +29,8 @@ steady recordings: only the cycles inside the measurement windows):
 5. the per-cycle 95 % mass bands (mass_kg +- 1.96 mass_u_kg): share of valid cycles holding the truth (90-98 %);
 6. the WLTP's validity: share of the fired cycles (truth: fuel > 0, no misfire) rated resonance-valid and not an
    outlier (>= 73 %), by IMEP bin; false positives, cycles the truth calls clean (fired, well excited, no spike)
-   rated invalid or outlier (<= 2 %); on ``faulty``, injected spikes and misfires flagged as outliers (>= 95 %).
+   rated invalid or outlier (<= 2 %); on ``faulty``, misfires and spikes inside the resonance's window flagged as
+   outliers (>= 95 %).
 
 Writes ``bench/results/mass.json`` (command, commit, machine, figures) and exits 1 when a threshold is missed.
 Recordings are reused when they exist (delete ``bench/out/mass`` after a simulator change); ``--reuse`` (development)
@@ -164,7 +165,10 @@ def validity(frames: list[pl.DataFrame]) -> dict:
 
 
 def injected(j: pl.DataFrame) -> dict:
-    inj = (pl.col("spikes") > 0) | pl.col("misfire")
+    """Injected faults flagged as outliers: misfires, and spikes inside the resonance's analysis window (since issue
+    31 a spike elsewhere in the block leaves the cycle's resonance alone, and the cycle is rightly not an outlier)."""
+    in_window = pl.col("spikes_in_window") > 0 if "spikes_in_window" in j.columns else pl.col("spikes") > 0
+    inj = in_window | pl.col("misfire")
     flagged = j.filter(inj)
     clean = j.filter(~inj & ~pl.col("poorly_excited") & (pl.col("mass_fuel_kg") > 0))
     return {"injected": flagged.height, "flagged_share": float(flagged["outlier"].mean()) if flagged.height else None,
