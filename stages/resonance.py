@@ -45,7 +45,7 @@ from .physics import gas
 from .physics.geometry import EngineGeometry, piston_distance_m
 from .physics.resonance import BESSEL_10, BESSEL_20, admissible_band_Hz
 from .cycle_metrics import spike_count
-from .physics.robust import nanmedian_rows
+from .physics.robust import centred_pairs, nanmedian_rows
 from .registry import Params, stage
 
 _FS_GROUP = 0.04  # without notches, cycles whose sampling rates differ by < 4 % share one high-pass design
@@ -493,12 +493,6 @@ def slice_gas_means(p: np.ndarray, V_m3: np.ndarray, centres: np.ndarray, width:
 
 def _slope(theta: np.ndarray, f: np.ndarray) -> np.ndarray:
     """Least-squares slope of f against theta per row, ignoring NaN slices (Hz per deg)."""
-    ok = np.isfinite(f)
-    w = ok.astype(float)
-    n = w.sum(axis=1)
-    tm = (w * theta).sum(axis=1) / np.maximum(n, 1)
-    fm = np.where(ok, f, 0.0).sum(axis=1) / np.maximum(n, 1)
-    dt = (theta[None, :] - tm[:, None]) * w
-    num = (dt * (np.where(ok, f, 0.0) - fm[:, None])).sum(axis=1)
-    den = (dt * dt).sum(axis=1)
+    n, _, _, dt, df = centred_pairs(theta, f)
+    num, den = (dt * df).sum(axis=1), (dt * dt).sum(axis=1)
     return np.where((n >= 3) & (den > 0), num / np.where(den > 0, den, 1.0), np.nan)

@@ -24,6 +24,7 @@ from .physics import gas
 from .physics.geometry import EngineGeometry
 from .physics.recurrence import linear_recurrence
 from .physics.resonance import gas_law_temperature_K, polytropic_temperature_K
+from .physics.robust import centred_pairs
 from .registry import Params, stage
 from .tables import COOLANT_DEGC, array_column, by_row, signal_at
 
@@ -64,19 +65,13 @@ def polytropic_fit(p_Pa: np.ndarray, T_K: np.ndarray, k2_range: tuple[float, flo
     k2 = 1 / (1 - slope) has a pole at slope 1 and is negative beyond: a row whose exponent falls outside
     ``k2_range`` (an expansion polytrope is 1.1-1.5; a fit on a burning or a noisy window gives anything) is NaN,
     k1 with it, so that eq. 3 is not carried on with an absurd exponent."""
-    x, y = np.log(p_Pa), np.log(T_K)
-    ok = np.isfinite(x) & np.isfinite(y)
-    w = ok.astype(float)
-    n = w.sum(axis=1)
-    xm = np.where(ok, x, 0).sum(axis=1) / np.maximum(n, 1)
-    ym = np.where(ok, y, 0).sum(axis=1) / np.maximum(n, 1)
-    dx = np.where(ok, x - xm[:, None], 0.0)
-    slope = (dx * np.where(ok, y - ym[:, None], 0.0)).sum(axis=1) / np.where((dx * dx).sum(axis=1) > 0, (dx * dx).sum(axis=1), np.nan)
-    slope = np.where(n >= 3, slope, np.nan)
-    k1 = np.exp(ym - slope * xm)
     with np.errstate(divide="ignore", invalid="ignore"):
-        k2 = 1.0 / (1.0 - slope)
-        ok = (slope < 1.0) & (k2 >= k2_range[0]) & (k2 <= k2_range[1])
+        n, xm, ym, dx, dy = centred_pairs(np.log(p_Pa), np.log(T_K))
+        sxx = (dx * dx).sum(axis=1)
+        slope = np.where(n >= 3, (dx * dy).sum(axis=1) / np.where(sxx > 0, sxx, np.nan), np.nan)
+        k1 = np.exp(ym - slope * xm)
+        k2 = 1.0 / (1.0 - slope)  # a slope of 1 or more gives k2 infinite or negative: outside any k2_range
+        ok = (k2 >= k2_range[0]) & (k2 <= k2_range[1])
     return np.where(ok, k1, np.nan), np.where(ok, k2, np.nan)
 
 

@@ -50,7 +50,7 @@ from pydantic import Field, field_validator
 from .physics import gas, modes
 from .physics.geometry import EngineGeometry
 from .physics.resonance import BESSEL_10
-from .physics.robust import nanmedian_rows
+from .physics.robust import centred_pairs, nanmedian_rows
 from .registry import Params, stage
 from .tables import INTAKE_TEMP_DEGC, INTAKE_TEMP_TC_DEGC, array_column, by_row, lambda_at, signal_at
 
@@ -424,14 +424,10 @@ def _family(k_all, beta, se, excited, log_lo, log_hi, gas_x, theta, logV, logV_b
 
 def _slope_on(y: np.ndarray, x: np.ndarray) -> np.ndarray:
     """Least-squares slope of each row of ``y`` on ``x`` (same shape), over the finite pairs; NaN under two."""
-    ok = np.isfinite(y) & np.isfinite(x)
-    k = ok.sum(axis=1)
-    xm = np.where(ok, x, 0.0).sum(axis=1) / np.maximum(k, 1)
-    ym = np.where(ok, y, 0.0).sum(axis=1) / np.maximum(k, 1)
-    dx = np.where(ok, x - xm[:, None], 0.0)
+    k, _, _, dx, dy = centred_pairs(x, y)
     var = (dx * dx).sum(axis=1)
     with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where((k >= 2) & (var > 0), (dx * np.where(ok, y - ym[:, None], 0.0)).sum(axis=1) / var, np.nan)
+        return np.where((k >= 2) & (var > 0), (dx * dy).sum(axis=1) / var, np.nan)
 
 
 def _line_classes(lines, strong, excited, member, follows, read, c_pick, h_pick) -> np.ndarray:

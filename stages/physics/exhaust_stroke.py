@@ -32,6 +32,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import gas
+from .robust import centred_pairs
 
 HOHENBERG = 130.0  # W/(m^2 K) with V in m^3, p in bar, T in K, S_p in m/s
 WOSCHNI_GAS_EXCHANGE_RATIO = 6.18 / 2.28  # Woschni's C1, gas exchange over compression and expansion
@@ -89,10 +90,9 @@ def expansion_heat_loss_terms(p_Pa, V_m3, mass_kg, lambda_, speed_rpm, bin_deg: 
         zero = np.zeros((n_cyc, 1))
         W = np.concatenate([zero, np.cumsum(step, axis=1)], axis=1)
         y = np.log(T) + np.concatenate([zero, np.cumsum(expand, axis=1)], axis=1)
-        dW = W - W.mean(axis=1, keepdims=True)
-        dy = y - y.mean(axis=1, keepdims=True)
+        k, _, _, dW, dy = centred_pairs(W, y)
         num, den = -(dW * dy).sum(axis=1), (dW * dW).sum(axis=1)
-    ok = np.isfinite(num) & np.isfinite(den) & (den > 0)
+    ok = (k == W.shape[1]) & (den > 0)  # every bin known
     return np.where(ok, num, 0.0), np.where(ok, den, 0.0)
 
 

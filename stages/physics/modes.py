@@ -24,7 +24,7 @@ from __future__ import annotations
 import numpy as np
 
 from .recurrence import linear_recurrence
-from .robust import nanmedian_rows
+from .robust import centred_pairs, nanmedian_rows
 
 LOG_K_RANGE = (np.log(1.0), np.log(12.0))  # histogram of k_eff: from below every (1,0) root to above (3,0) of a deep bowl
 LOG_K_STEP = 0.01  # bins of 1 % in k_eff
@@ -172,11 +172,7 @@ def gas_following(f_Hz: np.ndarray, gamma_pV: np.ndarray, min_span: float):
     with np.errstate(invalid="ignore", divide="ignore"):
         x = np.broadcast_to(0.5 * np.log(np.where(gamma_pV > 0, gamma_pV, np.nan)), y.shape)
     ok = np.isfinite(x) & np.isfinite(y)
-    n = ok.sum(axis=-1)
-    xm = np.where(ok, x, 0.0).sum(axis=-1) / np.maximum(n, 1)
-    ym = np.where(ok, y, 0.0).sum(axis=-1) / np.maximum(n, 1)
-    dx = np.where(ok, x - xm[..., None], 0.0)
-    dy = np.where(ok, y - ym[..., None], 0.0)
+    n, _, _, dx, dy = centred_pairs(x, y)
     var = (dx * dx).sum(axis=-1)
     span = np.where(ok, x, -np.inf).max(axis=-1, initial=-np.inf) - np.where(ok, x, np.inf).min(axis=-1, initial=np.inf)
     beta = (dx * dy).sum(axis=-1) / np.where(var > 0, var, 1.0)

@@ -1,4 +1,5 @@
-"""Robust statistics of the rows of 2-D arrays (any unit: the result has the input's)."""
+"""Statistics of the rows of arrays: robust medians, and the centred pairs of a least-squares line (any unit: the
+result has the input's)."""
 
 from __future__ import annotations
 
@@ -23,3 +24,15 @@ def nanmedian_rows(x: np.ndarray) -> np.ndarray:
     low = np.where(count % 2 == 1, high, high - 1)  # a row of NaN only: -1, the last (NaN) value
     rows = np.arange(x.shape[0])
     return (s[rows, low] + s[rows, high]) / 2.0
+
+
+def centred_pairs(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """What a least-squares line of ``y`` on ``x`` needs along the last axis, over the pairs where both are finite:
+    their count n, the means of x and y over them, and x and y less their means (0 where a pair is missing), so that
+    the slope is sum(dx dy) / sum(dx^2) and the intercept y_mean - slope x_mean. ``x`` broadcasts to ``y``."""
+    x, y = np.broadcast_arrays(np.asarray(x, dtype=float), np.asarray(y, dtype=float))
+    ok = np.isfinite(x) & np.isfinite(y)
+    n = ok.sum(axis=-1)
+    x_mean = np.where(ok, x, 0.0).sum(axis=-1) / np.maximum(n, 1)
+    y_mean = np.where(ok, y, 0.0).sum(axis=-1) / np.maximum(n, 1)
+    return n, x_mean, y_mean, np.where(ok, x - x_mean[..., None], 0.0), np.where(ok, y - y_mean[..., None], 0.0)
