@@ -565,12 +565,16 @@ def calibrate(
     if thermal.get("identified"):
         tf = thermal["fit"]
         probe = thermal.get("probe")
-        lag = (f"probe capacity {probe['parameters']['capacity_factor']['value']:.2f} ({probe['installation']})" if probe
+        sheath = (f", sheath {1e3 * probe['parameters']['sheath_m']['value']:.1f} mm assumed (not on the sheet)"
+                  if probe and "sheath_m" in probe["assumed"] else "")
+        lag = (f"probe capacity {probe['parameters']['capacity_factor']['value']:.2f}{sheath} ({probe['installation']})" if probe
                else f"tau {thermal['tau_s']['value']:.2f} s")
         typer.echo(f"{out}: exhaust k_w2 {thermal['k_w2']['value']:.1f} W/K/(kg/s)^0.8, k_wg {thermal['k_wg']['value']:.4g}, "
                    f"k_amb {thermal['k_amb_per_s']['value']:.3g} 1/s, {lag}; "
                    f"thermocouple residual {tf['residual_rms_K']:.2f} K rms over {len(tf['recordings'])} recordings "
                    f"({tf['seconds']:.1f} s)" + (f"; LUT from {thermal['lut']['windows']} windows" if "lut" in thermal else ""))
+        for w in (probe or {}).get("warnings", []):
+            typer.echo(f"{out}: warning: probe {w}", err=True)
     else:
         typer.echo(f"{out}: exhaust thermal model not identified: {thermal.get('why', 'no thermocouple')}")
 

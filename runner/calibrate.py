@@ -334,22 +334,36 @@ def identify_thermal(pipeline: Pipeline, found: list) -> tuple[dict, dict]:
     return stage_params, section
 
 
+# an identified probe parameter this many prior standard deviations from its prior is said (``warnings``)
+PRIOR_WARNING_SD = 2.5
+
+
 def probe_section(ident, prior, sheet) -> dict:
     """The calibration file's account of the probe: each parameter's identified value, its standard deviation
-    (relative for the logarithmic ones), its prior and whether the thermocouple informed it or the prior holds it."""
+    (relative for the logarithmic ones), its prior, how many prior standard deviations it moved (``from_prior_sd``)
+    and whether the thermocouple informed it or the prior holds it; ``warnings`` for an identified one more than
+    :data:`PRIOR_WARNING_SD` from its prior (the sheet, or the prior, is then likely wrong)."""
     from resotherm.stages.physics import probe as pb
 
     sd = np.sqrt(np.clip(np.diag(ident.probe_cov), 0.0, None))
     units = {"sheath_m": "m", "immersion_m": "m (effective: with the sheath's conductivity)", "pipe_id_m": "m",
              "emissivity": "-", "h_scale": "- (on Hilpert's cross-flow Nusselt)", "capacity_factor": "- (tip against a solid sheath)",
-             "root_link": "- (root = wall - b (wall - ambient))", "wall_loss_scale": "- (the duct's outer loss at the probe)"}
+             "root_link": "- (root = wall - b (wall - ambient))", "wall_loss_scale": "- (the duct's outer loss at the probe)",
+             "wall_mass_scale": "- (the duct wall's heat capacity at the probe against a 6 mm steel pipe's)"}
     free = {k.removeprefix("probe.") for k in ident.std if k.startswith("probe.")}
+    x, x_prior = pb.to_vector(ident.constants.probe), pb.to_vector(prior.centre)
+    off = {k: float((x[i] - x_prior[i]) / prior.sd[k]) for i, k in enumerate(pb.IDENTIFIED) if prior.sd[k] > 0}
+    warnings = [f"{k} identified {off[k]:+.1f} prior standard deviations from its prior: the probe sheet's "
+                + ("junction or sheath" if k in ("capacity_factor", "sheath_m") else "installation")
+                + " may be wrong, or the probe is not the one the sheet describes"
+                for k in sorted(free) if abs(off.get(k, 0.0)) > PRIOR_WARNING_SD]
     return {
-        "sheet": sheet, "stated": list(prior.stated), "assumed": list(prior.assumed),
+        "sheet": sheet, "stated": list(prior.stated), "assumed": list(prior.assumed), "warnings": warnings,
         "installation": "from the probe sheet" if prior.sheet else "probe installation unknown: assumed, with wider priors",
         "parameters": {k: {"value": float(getattr(ident.constants.probe, k)), "unit": units[k],
                            "std": float(sd[i]), "std_kind": "absolute" if k in pb.LINEAR else "relative (log)",
                            "prior": float(getattr(prior.centre, k)), "prior_std": float(prior.sd[k]),
+                           "from_prior_sd": off.get(k),
                            "from": "identified on the thermocouple" if k in free else
                                    "held at its prior: the thermocouple cannot tell it from the manifold's heat loss"}
                        for i, k in enumerate(pb.IDENTIFIED)},

@@ -109,7 +109,7 @@ def probe_setup(params: ThermalModelParams, metadata: dict, engine: EngineGeomet
     prior = pb.prior(sheet, displacement)
     calibrated = bool(params.probe) and (params.probe_sheet or None) == (sheet or None)
     if calibrated:
-        probe, cov = pb.Probe(**params.probe), np.asarray(params.probe_cov, dtype=float)
+        probe, cov = pb.Probe(**params.probe), pb.completed_covariance(params.probe_cov, prior)
         source = "calibrated on recordings with this probe sheet"
     else:
         probe, cov = prior.centre, pb.prior_covariance(prior)
@@ -157,8 +157,8 @@ def thermal_model(series: pl.DataFrame, metadata: dict, engine: EngineGeometry |
             * np.clip((out["t_ti_K"] - out["t_wall2_K"]) / (out["t_st_K"] - out["t_wall2_K"]), 0.0, 1.0)
     check = None if s["t_measured_K"] is None else thermal.running_rms_K(
         out["t_sensor_K"] - s["t_measured_K"], thermal.time_step_s(s["t_s"]), params.check_window_s)
-    probe_u = None if probe is None else pb.error_u_K(out["t_ti_K"], out["t_probe_wall_K"], s["t_amb_K"], s["mdot_exh_kg_s"],
-                                                      probe, cov)
+    probe_u = None if probe is None else pb.error_u_K(out["t_ti_K"], s["t_amb_K"], s["mdot_exh_kg_s"], thermal.time_step_s(s["t_s"]),
+                                                      probe, cov, out.get("probe_wall_start_K"))
     u = thermal.turbine_inlet_u_K(series["t_exp_u_K"].to_numpy() * sens, out["t_ti_K"], params.model_u_K,
                                   params.thermocouple_u_rel if probe is None else params.wire_u_rel, check, probe_u)
     model = pl.DataFrame({"t_s": s["t_s"], "t_turbine_model_K": out["t_ti_K"], "t_turbine_sensor_model_K": out["t_sensor_K"],

@@ -98,21 +98,51 @@ def test_prior_is_tight_where_the_sheet_speaks_and_wide_where_it_is_silent():
     assert set(none.assumed) >= {"sheath_m", "immersion_m", "pipe_id_m", "root_link", "emissivity"}
     assert "sheath_m" not in full.assumed and "emissivity" in full.assumed  # the sheet never states it
     assert 0.03 < none.centre.pipe_id_m < 0.08  # the assumed bore of a 2 l engine's exhaust
-    args = (np.array([950.0]), np.array([800.0]), 298.0, np.array([0.03]))
+    args = (np.array([950.0]), 298.0, np.array([0.03]), 1.0)
     u_full = pb.error_u_K(*args, full.centre, pb.prior_covariance(full))[0]
     u_none = pb.error_u_K(*args, none.centre, pb.prior_covariance(none))[0]
     assert 0.5 < u_full < u_none
 
 
-def test_error_u_is_the_linear_propagation_of_one_parameter():
-    """One parameter's variance alone: u = |d reading / d x| sd, the derivative by its own finite difference."""
+def _error_K(T_g, mdot, q: pb.Probe) -> np.ndarray:
+    """The steady error (reading less gas) of installation ``q`` over a held gas, its duct wall settled."""
+    wall = pb.duct_wall_K(T_g, 298.0, mdot, 1.0, q)
+    return pb.steady_reading_K(T_g, wall, 298.0, mdot, q)[0] - T_g
+
+
+def test_error_u_of_one_parameter_is_its_larger_excursion_at_one_sd():
+    """One parameter's variance alone: u is the larger of the error's two changes at +- one standard deviation,
+    the duct wall recomputed for each (for the emissivity, nearly linear, the secant's derivative times sd)."""
+    T_g, mdot = np.array([950.0]), np.array([0.03])
+    for name, sd in (("emissivity", 0.1), ("sheath_m", 0.45), ("wall_loss_scale", 0.7)):
+        cov = np.zeros((len(pb.IDENTIFIED), len(pb.IDENTIFIED)))
+        i = pb.IDENTIFIED.index(name)
+        cov[i, i] = sd**2
+        x = pb.to_vector(P)
+        moved = [_error_K(T_g, mdot, pb.from_vector(x + s * sd * np.eye(len(x))[i], P)) - _error_K(T_g, mdot, P) for s in (1, -1)]
+        u = pb.error_u_K(T_g, 298.0, mdot, 1.0, P, cov)[0]
+        assert u == pytest.approx(max(abs(m[0]) for m in moved), rel=1e-6)
+        assert u > 0.3  # each moves the error: the wall's outer loss too (the wall is the one the sheath radiates to)
+    # the sheath: the error grows faster than linearly with d (the fin's cosh, the film's d^-0.5), so the
+    # thicker side's excursion is the larger
     cov = np.zeros((len(pb.IDENTIFIED), len(pb.IDENTIFIED)))
-    i = pb.IDENTIFIED.index("emissivity")
-    cov[i, i] = 0.1**2
-    args = (np.array([950.0]), np.array([800.0]), 298.0, np.array([0.03]))
-    lo = pb.steady_reading_K(*args, replace(P, emissivity=P.emissivity - 0.005))[0]
-    hi = pb.steady_reading_K(*args, replace(P, emissivity=P.emissivity + 0.005))[0]
-    assert pb.error_u_K(*args, P, cov)[0] == pytest.approx(abs(hi - lo)[0] / 0.01 * 0.1, rel=0.02)
+    cov[0, 0] = 0.45**2
+    thick, thin = (_error_K(T_g, mdot, replace(P, sheath_m=P.sheath_m * np.exp(s * 0.45))) - _error_K(T_g, mdot, P) for s in (1, -1))
+    assert abs(thick[0]) > abs(thin[0])
+
+
+def test_the_band_of_an_unstated_sheath_holds_a_probe_twice_as_thick():
+    """A sheet that leaves the sheath out (the prior: 3 mm, log sd 0.45): the 95 % band of the probe's error holds
+    the error of a 6 mm probe of the same installation (1.5 sd away) at idle, part and full load, and of a 1.5 mm
+    one. The first-order band at the prior (before) missed the 6 mm probe at part load: 32.8 K off, its 95 % half
+    width 31.7 K."""
+    sheet = {k: v for k, v in SHEET.items() if k != "turbine_inlet_sheath_mm"}
+    pr = pb.prior(sheet, 2.0e-3)
+    T_g, mdot = np.array([650.0, 850.0, 1000.0]), np.array([0.008, 0.04, 0.12])
+    u = pb.error_u_K(T_g, 298.0, mdot, 1.0, pr.centre, pb.prior_covariance(pr))
+    for d in (1.5e-3, 6.0e-3):
+        shift = _error_K(T_g, mdot, replace(pr.centre, sheath_m=d)) - _error_K(T_g, mdot, pr.centre)
+        assert np.all(np.abs(shift) <= 1.96 * u), (d, shift, u)
 
 
 def test_probe_sheet_parses_the_contract_and_names_what_it_ignores():
@@ -144,3 +174,29 @@ def test_simulated_installations_vary_around_their_sheets():
             assert abs(parsed["turbine_inlet_immersion_mm"] - p.immersion_mm) <= 3.0 + 1e-9 or p.immersion_mm == 3.0
         if "turbine_inlet_pipe_id_mm" in parsed:
             assert parsed["turbine_inlet_pipe_id_mm"] == 48.0
+
+
+def test_the_wall_the_probe_stands_in_counts_after_a_cold_start_and_not_at_a_steady_point():
+    """No sheet states the duct wall's mass (a thin runner, a cast manifold, a turbine housing's flange): after a cold
+    start (the wall at ambient, the gas held at 850 K) a wall three times or 0.4 times the assumed 6 mm pipe's
+    changes what the probe reads for minutes, by kelvin that the 95 % band holds; once the wall has settled it
+    changes nothing and the band's part from it is nil."""
+    n, dt = 3000, 1.0
+    T_g, mdot = np.full(n, 850.0), np.full(n, 0.03)
+    pr = pb.prior(SHEET, 2.0e-3)
+    assert "wall_mass_scale" in pr.assumed
+
+    def error(q):
+        wall = pb.duct_wall_K(T_g, 298.0, mdot, dt, q, T0_K=298.0)
+        return pb.steady_reading_K(T_g, wall, 298.0, mdot, q)[0] - T_g
+
+    only = np.zeros((len(pb.IDENTIFIED), len(pb.IDENTIFIED)))
+    i = pb.IDENTIFIED.index("wall_mass_scale")
+    only[i, i] = pr.sd["wall_mass_scale"] ** 2
+    u_wall = pb.error_u_K(T_g, 298.0, mdot, dt, pr.centre, only, T_wall0_K=298.0)
+    u_all = pb.error_u_K(T_g, 298.0, mdot, dt, pr.centre, pb.prior_covariance(pr), T_wall0_K=298.0)
+    for scale in (3.0, 0.4):
+        shift = error(replace(pr.centre, wall_mass_scale=scale)) - error(pr.centre)
+        assert np.abs(shift[60:600]).max() > 2.0  # it matters during the warm-up
+        assert np.all(np.abs(shift) <= 1.96 * u_all + 1e-9)
+    assert u_wall[60:600].max() > 2.0 and u_wall[-1] < 0.05  # and not once the wall has settled

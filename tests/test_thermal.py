@@ -309,7 +309,8 @@ def test_turbine_inlet_band_holds_the_true_gas_through_a_cold_start_wltp(cold_wl
     gas_T = truth["t_turbine_true_K"][::every][: s["t_s"].size]
     defaults = ThermalModelParams()  # the stage's own window and wire tolerance, not copies of them
     check = running_rms_K(out["t_sensor_K"] - s["t_measured_K"], time_step_s(s["t_s"]), defaults.check_window_s)
-    probe_u = pb.error_u_K(out["t_ti_K"], out["t_probe_wall_K"], s["t_amb_K"], s["mdot_exh_kg_s"], c.probe, identified[3].probe_cov)
+    probe_u = pb.error_u_K(out["t_ti_K"], s["t_amb_K"], s["mdot_exh_kg_s"], time_step_s(s["t_s"]), c.probe, identified[3].probe_cov,
+                           out["probe_wall_start_K"])
     u = turbine_inlet_u_K(0.0, out["t_ti_K"], identified[3].residual_rms_K, defaults.wire_u_rel, check, probe_u)
     held = np.abs(out["t_ti_K"] - gas_T) <= 1.96 * u
     assert held.mean() >= 0.90, f"the band holds the true gas {100 * held.mean():.1f} % of the time"

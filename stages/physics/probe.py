@@ -88,15 +88,18 @@ class Probe:
     capacity_factor: float = 1.0
     root_link: float = 0.2  # b: the root sits b (T_wall - T_amb) below the wall
     wall_loss_scale: float = 1.0  # the duct's outer loss at the probe against a bare steel pipe's (lagging, shields, a housing)
+    wall_mass_scale: float = 1.0  # the duct wall's heat capacity at the probe against :data:`WALL`'s 6 mm steel pipe's
     sheath_k_W_per_m_K: float = SHEATH_K_UNKNOWN_W_PER_M_K
 
 
 # the parameters with a prior, in fit coordinates (the calibration identifies those it frees, the rest stay at their
 # prior: ``thermal.identify``'s ``probe_free``); their covariance is carried in this order
-IDENTIFIED = ("sheath_m", "immersion_m", "pipe_id_m", "emissivity", "h_scale", "capacity_factor", "root_link", "wall_loss_scale")
+IDENTIFIED = ("sheath_m", "immersion_m", "pipe_id_m", "emissivity", "h_scale", "capacity_factor", "root_link", "wall_loss_scale",
+              "wall_mass_scale")
 LINEAR = ("emissivity", "root_link")  # fitted as they are; the others as logarithms
 BOUNDS = {"sheath_m": (0.5e-3, 12e-3), "immersion_m": (2e-3, 0.1), "pipe_id_m": (0.015, 0.3), "emissivity": (0.2, 0.98),
-          "h_scale": (0.5, 4.0), "capacity_factor": (0.15, 4.0), "root_link": (0.0, 0.9), "wall_loss_scale": (0.05, 10.0)}
+          "h_scale": (0.5, 4.0), "capacity_factor": (0.15, 4.0), "root_link": (0.0, 0.9), "wall_loss_scale": (0.05, 10.0),
+          "wall_mass_scale": (0.1, 20.0)}
 
 
 @dataclass(frozen=True)
@@ -143,6 +146,11 @@ def film_h_W_per_m2_K(mdot_kg_s, T_gas_K, p: Probe):
 # (Caton and Heywood 1981: 1.5-3 x the steady coefficient), the cell side natural convection 8 W/(m^2 K) and
 # radiation of oxidised steel (emissivity 0.8), a 6 mm steel wall (7850 kg/m^3, 500 J/(kg K))
 WALL = {"pulsation": 1.5, "outer_h_W_per_m2_K": 8.0, "emissivity": 0.8, "capacity_J_per_m2_K": 7850.0 * 500.0 * 0.006}
+# No sheet states the wall the probe stands in: a 3 mm fabricated runner, a 6-8 mm cast manifold, or the flange of a
+# turbine housing, whose iron warms over many minutes after a cold start: its heat capacity against the 6 mm pipe's,
+# log standard deviation 0.7 (a factor of 2 either side at one sd). It sets how fast the wall, and the sheath's
+# radiation and root with it, follow a warm-up; at a steady point it does not matter.
+WALL_MASS_LOG_SD = 0.7
 
 
 def duct_h_W_per_m2_K(mdot_kg_s, T_gas_K, p: Probe):
@@ -155,7 +163,8 @@ def duct_h_W_per_m2_K(mdot_kg_s, T_gas_K, p: Probe):
 
 def duct_wall_K(T_gas_K, T_amb_K, mdot_kg_s, dt_s: float, p: Probe, T0_K=None):
     """The duct's wall at the probe over a uniform grid, K: heated by the gas, losing to the cell by convection and
-    radiation (times ``wall_loss_scale``), with the heat capacity of :data:`WALL`'s steel; exact for coefficients
+    radiation (times ``wall_loss_scale``), with the heat capacity of :data:`WALL`'s steel (times ``wall_mass_scale``);
+    exact for coefficients
     held over a step, the radiation linearised at the steady wall of each step. ``T0_K``: the wall
     before the first step (None: the first step's steady wall)."""
     T_g = np.asarray(T_gas_K, dtype=float)
@@ -170,7 +179,7 @@ def duct_wall_K(T_gas_K, T_amb_K, mdot_kg_s, dt_s: float, p: Probe, T0_K=None):
     h_o = s * (WALL["outer_h_W_per_m2_K"] + es * (T_w**2 + T_a**2) * (T_w + T_a))
     if T_g.size == 0:
         return T_w
-    a = np.exp(-dt_s * (h_i + h_o) / WALL["capacity_J_per_m2_K"])
+    a = np.exp(-dt_s * (h_i + h_o) / (WALL["capacity_J_per_m2_K"] * p.wall_mass_scale))
     x0 = float(T_w[0]) if T0_K is None else float(T0_K)
     return linear_recurrence(a, (1.0 - a) * T_w, x0=x0)
 
@@ -270,7 +279,8 @@ def prior(sheet: dict | None, displacement_m3: float) -> Prior:
     the immersion's sd also carries the sheath conductivity's 25 % (m L ~ k^-1/2). Not stated: the sheath 3 mm
     (log sd 0.45), the immersion 20 mm (0.5), the bore from the engine (:func:`assumed_pipe_id_m`, 0.35), the boss
     30 mm. Never stated: the emissivity (by sheath material, :data:`EMISSIVITY`), the film's scale (:data:`H_SCALE`),
-    the capacity by junction (:data:`CAPACITY`), the duct's outer loss scale (1, log sd 0.7), the root link from
+    the capacity by junction (:data:`CAPACITY`), the duct's outer loss scale (1, log sd 0.7) and wall mass
+    (1, :data:`WALL_MASS_LOG_SD`), the root link from
     the boss as a fin, b = 1 - 1 / cosh(25 /m L_boss) with sd 0.5 b + 0.05 (+ 0.1 without a stated boss)."""
     s = {} if sheet is None else {k.removeprefix("turbine_inlet_"): v for k, v in sheet.items() if k.startswith("turbine_inlet_")}
     stated, assumed = [], []
@@ -302,28 +312,54 @@ def prior(sheet: dict | None, displacement_m3: float) -> Prior:
     centre = Probe(sheath_m=d * 1e-3, immersion_m=L * 1e-3, pipe_id_m=D * 1e-3, emissivity=eps, h_scale=H_SCALE[0],
                    capacity_factor=cap, root_link=b, sheath_k_W_per_m_K=SHEATH_K_W_PER_M_K.get(material, SHEATH_K_UNKNOWN_W_PER_M_K))
     sd = {"sheath_m": d_sd, "immersion_m": L_sd, "pipe_id_m": D_sd, "emissivity": eps_sd, "h_scale": H_SCALE[1],
-          "capacity_factor": cap_sd, "root_link": b_sd, "wall_loss_scale": 0.7}
-    assumed += [k for k in ("emissivity", "h_scale", "capacity_factor", "wall_loss_scale") if k not in assumed]
+          "capacity_factor": cap_sd, "root_link": b_sd, "wall_loss_scale": 0.7, "wall_mass_scale": WALL_MASS_LOG_SD}
+    assumed += [k for k in ("emissivity", "h_scale", "capacity_factor", "wall_loss_scale", "wall_mass_scale") if k not in assumed]
     return Prior(centre, sd, tuple(stated), tuple(assumed))
 
 
-def error_u_K(T_gas_K, T_wall_K, T_amb_K, mdot_kg_s, p: Probe, cov: np.ndarray) -> np.ndarray:
+def error_u_K(T_gas_K, T_amb_K, mdot_kg_s, dt_s: float, p: Probe, cov: np.ndarray, T_wall0_K=None) -> np.ndarray:
     """Standard uncertainty of the probe's steady error (reading less gas), K, from the covariance ``cov`` of its
-    identified parameters in fit coordinates (:data:`IDENTIFIED`): g' cov g, g by central differences."""
+    identified parameters in fit coordinates (:data:`IDENTIFIED`), over a uniform grid of step ``dt_s``.
+
+    The error is recomputed through the whole installation at one standard deviation either side of ``p`` along
+    each principal axis of ``cov`` (its eigenvectors: correlated parameters move together), the duct's wall
+    included (:func:`duct_wall_K` from ``T_wall0_K``: the bore and the outer loss move the wall the sheath radiates
+    to); each axis counts with the larger of its two excursions, and the axes add in quadrature. A first-order
+    propagation at ``p`` would miss that the error grows faster than linearly with the sheath's diameter and
+    the wall's deficit (conduction through cosh(m L), radiation through T^4) and would give the wall no weight."""
+    T_g = np.asarray(T_gas_K, dtype=float)
+    if T_g.size == 0:
+        return T_g.copy()
+
+    def error(q: Probe) -> np.ndarray:
+        wall = duct_wall_K(T_g, T_amb_K, mdot_kg_s, dt_s, q, T_wall0_K)
+        return steady_reading_K(T_g, wall, T_amb_K, mdot_kg_s, q)[0] - T_g
+
     x0 = to_vector(p)
     lo, hi = fit_bounds()
-    var = np.zeros(np.shape(np.asarray(T_gas_K, dtype=float)))
-    grads = []
-    for i in range(len(IDENTIFIED)):
-        step = 0.02 if IDENTIFIED[i] not in LINEAR else 0.01
-        up, dn = x0.copy(), x0.copy()
-        up[i], dn[i] = min(x0[i] + step, hi[i]), max(x0[i] - step, lo[i])
-        r_up = steady_reading_K(T_gas_K, T_wall_K, T_amb_K, mdot_kg_s, from_vector(up, p))[0]
-        r_dn = steady_reading_K(T_gas_K, T_wall_K, T_amb_K, mdot_kg_s, from_vector(dn, p))[0]
-        grads.append((r_up - r_dn) / max(up[i] - dn[i], 1e-12))
-    G = np.stack(grads, axis=-1)
-    var = np.einsum("...i,ij,...j->...", G, cov, G)
-    return np.sqrt(np.clip(var, 0.0, None))
+    lam, vec = np.linalg.eigh(0.5 * (np.asarray(cov, dtype=float) + np.asarray(cov, dtype=float).T))
+    e0 = error(p)
+    var = np.zeros(T_g.shape)
+    for l_i, v_i in zip(lam, vec.T):
+        if not (np.isfinite(l_i) and l_i > 1e-12):
+            continue
+        axis = np.sqrt(l_i) * v_i
+        worst = np.zeros(T_g.shape)
+        for sign in (1.0, -1.0):
+            q = from_vector(np.clip(x0 + sign * axis, lo, hi), p)
+            worst = np.fmax(worst, (error(q) - e0) ** 2)
+        var += worst
+    return np.sqrt(var)
+
+
+def completed_covariance(cov, pr: Prior) -> np.ndarray:
+    """``cov`` over the first parameters of :data:`IDENTIFIED` (a calibration file written before the later ones
+    existed), completed to all of them with the prior's variances for the rest (independent)."""
+    cov = np.asarray(cov, dtype=float)
+    full = prior_covariance(pr)
+    n = min(cov.shape[0], full.shape[0]) if cov.ndim == 2 else 0
+    full[:n, :n] = cov[:n, :n]
+    return full
 
 
 def prior_covariance(pr: Prior) -> np.ndarray:

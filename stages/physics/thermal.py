@@ -90,7 +90,8 @@ def predict(s: dict, c: ThermalConstants) -> dict[str, np.ndarray]:
     """The model over the series: T_st (eq. 9), T_w2 (eq. 10), T_ti (eq. 11) and the thermocouple's view of T_ti:
     the paper's first-order lag (eq. 13) or, with ``c.probe``, the probe's physics (``probe.reading_K``: film,
     radiation to the wall T_w2, conduction to the boss, a lag that follows the flow), whose steady reading less
-    the gas is ``probe_error_K`` and its time constant ``probe_tau_s``."""
+    the gas is ``probe_error_K`` and its time constant ``probe_tau_s``; ``probe_wall_start_K`` is its duct wall
+    before the first step (a float; None: the first step's steady wall)."""
     dt = time_step_s(s["t_s"])
     k_w1 = k_w1_at(c, s["speed_rpm"], s["load_bar"])
     if len(s["t_s"]) == 0:
@@ -107,7 +108,8 @@ def predict(s: dict, c: ThermalConstants) -> dict[str, np.ndarray]:
         return out
     # the duct's wall at the probe starts where the manifold's does (ambient after a cold start)
     r = pb.reading_K(T_ti, s["t_amb_K"], s["mdot_exh_kg_s"], dt, c.probe, T_tc0, T_wall0_K=T_w0)
-    out.update(t_sensor_K=r["t_probe_K"], probe_error_K=r["steady_K"] - T_ti, probe_tau_s=r["tau_s"], t_probe_wall_K=r["t_wall_K"])
+    out.update(t_sensor_K=r["t_probe_K"], probe_error_K=r["steady_K"] - T_ti, probe_tau_s=r["tau_s"], t_probe_wall_K=r["t_wall_K"],
+               probe_wall_start_K=T_w0)
     return out
 
 
