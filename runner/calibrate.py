@@ -308,7 +308,8 @@ def identify_thermal(pipeline: Pipeline, found: list) -> tuple[dict, dict]:
                         "outside": "held at the edge of the supported range"},
         **{k: {"value": getattr(c, k), "unit": units[k], "relative_std": ident.std[k],
                "max_abs_correlation": ident.correlation[k], "bounds": list(BOUNDS[k])} for k in scalars},
-        **({"probe": probe_section(ident, prior, sheet)} if physical else {}),
+        **({"probe": probe_section(ident, prior, sheet, [f[2] for f in found if f[2].get("t_measured_K") is not None])}
+           if physical else {}),
         "fit": {"residual_rms_K": ident.residual_rms_K, "samples": ident.samples, "steady_windows_step1": ident.step1_points,
                 "evaluations": ident.cost_evaluations, "status": ident.status, "seconds": round(seconds, 2),
                 "recordings": [f[0] for f in found]},
@@ -338,11 +339,13 @@ def identify_thermal(pipeline: Pipeline, found: list) -> tuple[dict, dict]:
 PRIOR_WARNING_SD = 2.5
 
 
-def probe_section(ident, prior, sheet) -> dict:
+def probe_section(ident, prior, sheet, series: list | None = None) -> dict:
     """The calibration file's account of the probe: each parameter's identified value, its standard deviation
     (relative for the logarithmic ones), its prior, how many prior standard deviations it moved (``from_prior_sd``)
     and whether the thermocouple informed it or the prior holds it; ``warnings`` for an identified one more than
-    :data:`PRIOR_WARNING_SD` from its prior (the sheet, or the prior, is then likely wrong)."""
+    :data:`PRIOR_WARNING_SD` from its prior (the sheet, or the prior, is then likely wrong); and where the sheet does
+    not state the sheath, ``sheath_from_lag``: the sheath the lag points at (``probe.sheath_from_lag`` over the
+    calibration's ``series``), reported, not applied."""
     from resotherm.stages.physics import probe as pb
 
     sd = np.sqrt(np.clip(np.diag(ident.probe_cov), 0.0, None))
@@ -353,12 +356,27 @@ def probe_section(ident, prior, sheet) -> dict:
     free = {k.removeprefix("probe.") for k in ident.std if k.startswith("probe.")}
     x, x_prior = pb.to_vector(ident.constants.probe), pb.to_vector(prior.centre)
     off = {k: float((x[i] - x_prior[i]) / prior.sd[k]) for i, k in enumerate(pb.IDENTIFIED) if prior.sd[k] > 0}
+    lag = None
+    if "sheath_m" in prior.assumed and series:
+        T = np.concatenate([s["t_measured_K"][::20] for s in series])
+        mdot = np.concatenate([s["mdot_exh_kg_s"][::20] for s in series])
+        split = pb.sheath_from_lag(prior, ident.constants.probe.capacity_factor,
+                                   pb.lag_sheath_exponent(T, mdot, ident.constants.probe))
+        lag = {"sheath_m": split.sheath_m, "log_sd": split.log_sd, "capacity_factor": split.capacity_factor,
+               "exponent": split.exponent, "applied": False,
+               "meaning": "the sheath the sheet does not state, as the thermocouple's lag points at it: the identified lag "
+                          "(tau ~ f_j d^n) split between the junction's capacity and the sheath by their priors; reported, "
+                          "not applied (the model keeps the assumed sheath, and its band the prior's spread)"}
     warnings = [f"{k} identified {off[k]:+.1f} prior standard deviations from its prior: the probe sheet's "
                 + ("junction or sheath" if k in ("capacity_factor", "sheath_m") else "installation")
                 + " may be wrong, or the probe is not the one the sheet describes"
+                + (f" (the lag points at a {1e3 * lag['sheath_m']:.1f} mm sheath with the sheet's junction, 95 % "
+                   f"{1e3 * lag['sheath_m'] * np.exp(-1.96 * lag['log_sd']):.1f}-"
+                   f"{1e3 * lag['sheath_m'] * np.exp(1.96 * lag['log_sd']):.1f} mm)" if lag and k == "capacity_factor" else "")
                 for k in sorted(free) if abs(off.get(k, 0.0)) > PRIOR_WARNING_SD]
     return {
         "sheet": sheet, "stated": list(prior.stated), "assumed": list(prior.assumed), "warnings": warnings,
+        **({"sheath_from_lag": lag} if lag else {}),
         "installation": "from the probe sheet" if prior.sheet else "probe installation unknown: assumed, with wider priors",
         "parameters": {k: {"value": float(getattr(ident.constants.probe, k)), "unit": units[k],
                            "std": float(sd[i]), "std_kind": "absolute" if k in pb.LINEAR else "relative (log)",

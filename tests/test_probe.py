@@ -200,3 +200,21 @@ def test_the_wall_the_probe_stands_in_counts_after_a_cold_start_and_not_at_a_ste
         assert np.abs(shift[60:600]).max() > 2.0  # it matters during the warm-up
         assert np.all(np.abs(shift) <= 1.96 * u_all + 1e-9)
     assert u_wall[60:600].max() > 2.0 and u_wall[-1] < 0.05  # and not once the wall has settled
+
+
+def test_the_lag_split_keeps_the_lag_and_leaves_a_stated_sheath_alone():
+    """``sheath_from_lag``: a stated sheath is not moved; an unstated one moves the way the lag's excess says, the
+    capacity taking the rest so that f_j d^n is the identified lag's; its spread is the two priors' along the ridge.
+    The exponent is the model's own d ln tau / d ln d, between 1 (radiation only) and 1.53 (film only, m = 0.466)."""
+    T, mdot = np.array([650.0, 850.0, 1000.0]), np.array([0.008, 0.04, 0.12])
+    n = pb.lag_sheath_exponent(T, mdot, P)
+    assert 1.0 < n < 1.54
+    stated = pb.prior(SHEET, 2.0e-3)
+    assert pb.sheath_from_lag(stated, 2.0, n).sheath_m == stated.centre.sheath_m
+    pr = pb.prior({k: v for k, v in SHEET.items() if k != "turbine_inlet_sheath_mm"}, 2.0e-3)
+    s_d, s_f = pr.sd["sheath_m"], pr.sd["capacity_factor"]
+    for fit in (0.4, 1.0, 2.5):
+        split = pb.sheath_from_lag(pr, fit, n)
+        assert np.sign(np.log(split.sheath_m / pr.centre.sheath_m)) == np.sign(np.log(fit / pr.centre.capacity_factor))
+        assert split.capacity_factor * split.sheath_m**n == pytest.approx(fit * pr.centre.sheath_m**n)
+        assert split.log_sd == pytest.approx((1 / s_d**2 + n**2 / s_f**2) ** -0.5)

@@ -531,3 +531,26 @@ def test_flat_or_implausible_thermocouple_is_reported_failed():
     assert thermocouple_check(broken, ThermocoupleParams())["thermocouple"]["status"] == "failed"
     assert thermocouple_check(table.with_columns(pl.col("t_turbine_sensor_model_K").alias("t_turbine_measured_K")),
                               ThermocoupleParams())["thermocouple"]["status"] == "ok"
+
+
+@pytest.mark.parametrize("name", ["thermal-test-engine-197", "thermal-test-engine-99"])
+def test_a_sheath_the_sheet_leaves_out_is_read_from_the_lag(name):
+    """Two engines whose probe sheets state the junction but not the sheath (a 6.1 mm exposed probe, a 1.5 mm grounded
+    one, assumed 3 mm): the lag identified with the sheath at 3 mm, split between the tip's capacity and the sheath by
+    their priors (``probe.sheath_from_lag``), puts the sheath at least half-way (in log) from 3 mm to the hidden
+    diameter, and its 95 % interval holds it."""
+    engine, truth, windows = exhaust_truth(name, seed=3)
+    s = estimator_series(truth)
+    prior = sheet_prior(engine)
+    assert "sheath_m" in prior.assumed and "junction" in prior.stated
+    initial = replace(constants(ThermalModelParams(speed_nodes_rpm=SPEEDS, load_nodes_bar=LOADS)), probe=prior.centre)
+    first = identify([s], [windows], SPEEDS, LOADS, initial, stride=10, probe_prior=prior)
+    n = pb.lag_sheath_exponent(s["t_measured_K"][::20], s["mdot_exh_kg_s"][::20], first.constants.probe)
+    assert 1.2 < n < 1.6
+    split = pb.sheath_from_lag(prior, first.constants.probe.capacity_factor, n)
+    hidden = engine.hidden.probe.diameter_mm * 1e-3
+    off = abs(np.log(split.sheath_m / hidden))
+    assert off <= 0.5 * abs(np.log(prior.centre.sheath_m / hidden)), (split, hidden)
+    assert off <= 1.96 * split.log_sd
+    # the lag is the one identified: the capacity takes the rest
+    assert split.capacity_factor * split.sheath_m**n == pytest.approx(first.constants.probe.capacity_factor * prior.centre.sheath_m**n)

@@ -352,6 +352,65 @@ def error_u_K(T_gas_K, T_amb_K, mdot_kg_s, dt_s: float, p: Probe, cov: np.ndarra
     return np.sqrt(var)
 
 
+def lag_sheath_exponent(T_gas_K, mdot_kg_s, p: Probe) -> float:
+    """d ln tau / d ln d of the tip's time constant (:func:`time_constant_s`), the median over the given conditions:
+    the capacity grows as d and the film as d^(m - 1) (Hilpert's m at each Reynolds number), radiation not at all,
+    so 1 + (1 - m) h / (h + h_rad), 1.3-1.5 in an exhaust. By central differences of 2 % on the model itself."""
+    T_g = np.ravel(np.asarray(T_gas_K, dtype=float))
+    mdot = np.ravel(np.asarray(mdot_kg_s, dtype=float))
+    ok = np.isfinite(T_g) & np.isfinite(mdot) & (mdot > 0)
+    if not ok.any():
+        return 1.4
+    T_g, mdot = T_g[ok], mdot[ok]
+
+    def log_tau(d: float) -> np.ndarray:
+        q = replace(p, sheath_m=d)
+        _, h, h_rad = steady_reading_K(T_g, T_g, T_g, mdot, q)  # wall and root at the gas: the lag alone
+        return np.log(time_constant_s(h, h_rad, q))
+
+    step = 0.02
+    return float(np.median((log_tau(p.sheath_m * np.exp(step)) - log_tau(p.sheath_m * np.exp(-step))) / (2.0 * step)))
+
+
+@dataclass(frozen=True)
+class LagSplit:
+    """An unstated sheath read from the identified lag (:func:`sheath_from_lag`)."""
+
+    sheath_m: float
+    capacity_factor: float
+    exponent: float  # d ln tau / d ln d
+    log_sd: float  # the sheath's posterior standard deviation (log) along the lag's ridge
+
+
+def sheath_from_lag(pr: Prior, capacity_fit: float, exponent: float) -> LagSplit:
+    """Where the sheet does not state the sheath, the lag the thermocouple shows, identified as a capacity factor
+    ``capacity_fit`` with the sheath at its assumed diameter, split between the tip's capacity and the sheath.
+
+    tau ~ f_j d^n (n = ``exponent``, :func:`lag_sheath_exponent`): the lag fixes ln f_j + n ln d and nothing else
+    (the steady error that could tell them apart is what the thermal model's k_corr map absorbs). Along that ridge
+    the maximum a posteriori point of the two priors (the junction's, :data:`CAPACITY`, and the unstated sheath's,
+    log sd 0.45) moves ln d by E n s_d^2 / (s_f^2 + n^2 s_d^2) and ln f_j by the rest of the excess
+    E = ln(f_fit / f_prior); the sheath's posterior log sd is (1 / s_d^2 + n^2 / s_f^2)^-1/2. A stated sheath is
+    returned as it is.
+
+    The calibration reports this split (it says which sheath the lag points at) but does not apply it: applied on a
+    development engine (a 5.9 mm exposed probe its sheet leaves out, read as 5.0 mm), against the same calibration
+    with the sheath freed in the joint fit (2.8 mm), the modelled probe error came 8 K nearer the truth and the steady
+    gas from 5.9 % to 3.8 %, but the thermal constants identified with it read the cold WLTP 9 K lower and the WLTP
+    gas went from 33 to 36 K off."""
+    c = pr.centre
+    s_d, s_f = pr.sd["sheath_m"], pr.sd["capacity_factor"]
+    if "sheath_m" not in pr.assumed:
+        return LagSplit(c.sheath_m, capacity_fit, exponent, s_d)
+    excess = float(np.log(capacity_fit / c.capacity_factor))
+    move = excess * exponent * s_d**2 / (s_f**2 + exponent**2 * s_d**2)
+    lo, hi = BOUNDS["sheath_m"]
+    d = float(np.clip(c.sheath_m * np.exp(move), lo, hi))
+    log_sd = float((1.0 / s_d**2 + exponent**2 / s_f**2) ** -0.5)
+    f = float(capacity_fit * (c.sheath_m / d) ** exponent)
+    return LagSplit(d, f, exponent, log_sd)
+
+
 def completed_covariance(cov, pr: Prior) -> np.ndarray:
     """``cov`` over the first parameters of :data:`IDENTIFIED` (a calibration file written before the later ones
     existed), completed to all of them with the prior's variances for the rest (independent)."""
