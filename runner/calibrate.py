@@ -356,12 +356,13 @@ def probe_section(ident, prior, sheet, series: list | None = None) -> dict:
     free = {k.removeprefix("probe.") for k in ident.std if k.startswith("probe.")}
     x, x_prior = pb.to_vector(ident.constants.probe), pb.to_vector(prior.centre)
     off = {k: float((x[i] - x_prior[i]) / prior.sd[k]) for i, k in enumerate(pb.IDENTIFIED) if prior.sd[k] > 0}
-    lag = None
+    lag = split = None
     if "sheath_m" in prior.assumed and series:
         T = np.concatenate([s["t_measured_K"][::20] for s in series])
         mdot = np.concatenate([s["mdot_exh_kg_s"][::20] for s in series])
-        split = pb.sheath_from_lag(prior, ident.constants.probe.capacity_factor,
-                                   pb.lag_sheath_exponent(T, mdot, ident.constants.probe))
+        n = pb.lag_sheath_exponent(T, mdot, ident.constants.probe)
+        split = pb.sheath_from_lag(prior, ident.constants.probe.capacity_factor, n) if np.isfinite(n) else None
+    if split is not None:
         lag = {"sheath_m": split.sheath_m, "log_sd": split.log_sd, "capacity_factor": split.capacity_factor,
                "exponent": split.exponent, "applied": False,
                "meaning": "the sheath the sheet does not state, as the thermocouple's lag points at it: the identified lag "

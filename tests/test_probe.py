@@ -218,3 +218,14 @@ def test_the_lag_split_keeps_the_lag_and_leaves_a_stated_sheath_alone():
         assert np.sign(np.log(split.sheath_m / pr.centre.sheath_m)) == np.sign(np.log(fit / pr.centre.capacity_factor))
         assert split.capacity_factor * split.sheath_m**n == pytest.approx(fit * pr.centre.sheath_m**n)
         assert split.log_sd == pytest.approx((1 / s_d**2 + n**2 / s_f**2) ** -0.5)
+
+
+def test_an_unknown_covariance_or_no_condition_gives_nan_not_a_number_made_up():
+    """A covariance with a NaN entry (a fit whose covariance could not be formed) makes the probe's band unknown, and
+    the lag's sheath exponent without one usable condition is NaN, not a typed-in value."""
+    pr = pb.prior(None, 2.0e-3)
+    cov = pb.prior_covariance(pr)
+    cov[5, 5] = np.nan
+    assert np.isnan(pb.error_u_K(np.array([800.0, 900.0]), 298.0, np.array([0.03, 0.05]), 1.0, pr.centre, cov)).all()
+    assert np.isnan(pb.lag_sheath_exponent(np.array([np.nan]), np.array([0.03]), pr.centre))
+    assert np.isnan(pb.lag_sheath_exponent(np.array([800.0]), np.array([0.0]), pr.centre))

@@ -326,10 +326,13 @@ def error_u_K(T_gas_K, T_amb_K, mdot_kg_s, dt_s: float, p: Probe, cov: np.ndarra
     included (:func:`duct_wall_K` from ``T_wall0_K``: the bore and the outer loss move the wall the sheath radiates
     to); each axis counts with the larger of its two excursions, and the axes add in quadrature. A first-order
     propagation at ``p`` would miss that the error grows faster than linearly with the sheath's diameter and
-    the wall's deficit (conduction through cosh(m L), radiation through T^4) and would give the wall no weight."""
+    the wall's deficit (conduction through cosh(m L), radiation through T^4) and would give the wall no weight.
+    A covariance with a non-finite entry (a fit whose covariance could not be formed) gives NaN: unknown, not a
+    number made from the rest."""
     T_g = np.asarray(T_gas_K, dtype=float)
-    if T_g.size == 0:
-        return T_g.copy()
+    cov = np.asarray(cov, dtype=float)
+    if T_g.size == 0 or not np.all(np.isfinite(cov)):
+        return np.full(T_g.shape, np.nan)
 
     def error(q: Probe) -> np.ndarray:
         wall = duct_wall_K(T_g, T_amb_K, mdot_kg_s, dt_s, q, T_wall0_K)
@@ -337,11 +340,11 @@ def error_u_K(T_gas_K, T_amb_K, mdot_kg_s, dt_s: float, p: Probe, cov: np.ndarra
 
     x0 = to_vector(p)
     lo, hi = fit_bounds()
-    lam, vec = np.linalg.eigh(0.5 * (np.asarray(cov, dtype=float) + np.asarray(cov, dtype=float).T))
+    lam, vec = np.linalg.eigh(0.5 * (cov + cov.T))
     e0 = error(p)
     var = np.zeros(T_g.shape)
     for l_i, v_i in zip(lam, vec.T):
-        if not (np.isfinite(l_i) and l_i > 1e-12):
+        if l_i <= 1e-12:
             continue
         axis = np.sqrt(l_i) * v_i
         worst = np.zeros(T_g.shape)
@@ -355,12 +358,13 @@ def error_u_K(T_gas_K, T_amb_K, mdot_kg_s, dt_s: float, p: Probe, cov: np.ndarra
 def lag_sheath_exponent(T_gas_K, mdot_kg_s, p: Probe) -> float:
     """d ln tau / d ln d of the tip's time constant (:func:`time_constant_s`), the median over the given conditions:
     the capacity grows as d and the film as d^(m - 1) (Hilpert's m at each Reynolds number), radiation not at all,
-    so 1 + (1 - m) h / (h + h_rad), 1.3-1.5 in an exhaust. By central differences of 2 % on the model itself."""
+    so 1 + (1 - m) h / (h + h_rad), 1.3-1.5 in an exhaust. By central differences of 2 % on the model itself;
+    NaN without one finite condition (a positive flow and a temperature)."""
     T_g = np.ravel(np.asarray(T_gas_K, dtype=float))
     mdot = np.ravel(np.asarray(mdot_kg_s, dtype=float))
     ok = np.isfinite(T_g) & np.isfinite(mdot) & (mdot > 0)
     if not ok.any():
-        return 1.4
+        return float("nan")
     T_g, mdot = T_g[ok], mdot[ok]
 
     def log_tau(d: float) -> np.ndarray:
