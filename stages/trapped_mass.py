@@ -56,6 +56,7 @@ from .tables import INTAKE_TEMP_DEGC, INTAKE_TEMP_TC_DEGC, array_column, by_row,
 
 MODES = ("1,0", "2,0")  # the family's members a line is read as
 ANGLE_BIN_DEG = 2.0  # the window's pooled track, by crank angle: bins finer than a slice's hop at any speed
+POOLED_SLOPE_SE_FLOOR = 0.02  # the pooled slope's error from the cycles' scatter, never below this
 MEDIAN_SE_FACTOR = float(np.sqrt(np.pi / 2.0))  # standard error of a median over that of a mean, normal samples
 
 
@@ -98,6 +99,9 @@ class TrappedMassParams(Params):
                                      "a member's lies within 1 - this of 1, give or take two standard errors")
     min_gas_span: float = Field(0.03, gt=0.0, le=0.5, description="the gas-following slope is judged only where "
                                 "log sqrt(gamma p V) changes by this much over the line's slices (else: all slices)")
+    slope_se_floor: float = Field(0.25, gt=0.0, le=1.0, description="the condition's pooled gas-following slope weighs "
+                                  "a cycle's by 1 / max(u, this)^2 (a short window's slope is noise-limited: a few "
+                                  "cycles with three clean slices do not outweigh the rest)")
     min_agree_share: float = Field(0.5, gt=0.0, le=1.0, description="share of a member's slices within "
                                    "family_tolerance of its median k_eff")
     window_tolerance: float = Field(0.05, gt=0.0, lt=0.3, description="a slice is in the window where the recent "
@@ -163,7 +167,7 @@ def _overlaps(value, lo_factor, hi_factor, lo, hi):
 
 
 @stage("trapped_mass", kind="rows", params=TrappedMassParams, inputs=("resonance", "cycles", "can", "info", "engine"),
-       outputs=("mass",), version="7")
+       outputs=("mass",), version="8")
 def trapped_mass(resonance: pl.DataFrame, cycles: pl.DataFrame, can: dict, info: dict, engine: EngineGeometry,
                  params: TrappedMassParams, state: dict | None = None) -> dict:
     """Per cycle: ``mass_raw_kg`` (eq. 1, median over the window's slices of the line read with the family), its
@@ -260,7 +264,25 @@ def trapped_mass(resonance: pl.DataFrame, cycles: pl.DataFrame, can: dict, info:
     # above); where the cycle's own slope cannot tell (NaN), the condition's does: its pooled members follow the gas over
     # the window (flat), or the line is not shown to be the mode
     beta_ok = np.where(np.isnan(beta), flat[:, None], np.abs(beta - 1.0) - 2.0 * se <= 1.0 - params.min_gas_following)
-    follows = (agree >= params.min_agree_share) & beta_ok
+    # the same test on the condition's slope at the line's k_eff, pooled over the cylinder's recent cycles: over a short
+    # window one cycle cannot tell a line fixed in Hz from the mode (0.2-0.5 uncertain), their pooled slope can
+    beta_pool = np.full((n, K), np.nan)
+    se_pool = np.full((n, K), np.nan)
+    excited_beta = np.where(excited, beta, np.nan)
+    for cyl in np.unique(cylinders):
+        at = np.flatnonzero(cylinders == cyl)
+        memory = state[int(cyl)]
+        evidence = modes.slope_evidence(k_med[at], excited_beta[at], se[at], params.smoothing_bins,
+                                        params.slope_se_floor)
+        forget = 1.0 - 1.0 / params.family_cycles
+        shape = evidence.shape
+        evidence, memory["slope"] = modes.pooled(evidence.reshape(shape[0], -1), forget, memory.get("slope"),
+                                                 params.seed_cycles)
+        evidence = evidence.reshape(shape)
+        beta_pool[at], se_pool[at] = modes.pooled_slope(evidence, k_med[at], 0.5 * params.family_tolerance,
+                                                        POOLED_SLOPE_SE_FLOOR)
+    pooled_ok = np.isnan(beta_pool) | (np.abs(beta_pool - 1.0) - 2.0 * se_pool <= 1.0 - params.min_gas_following)
+    follows = (agree >= params.min_agree_share) & beta_ok & pooled_ok
     beta_near = np.isnan(beta) | (np.abs(beta - 1.0) <= 1.0 - params.min_gas_following)  # the labels: its slope alone
     usable = member & (excited & enough & follows)[:, :, None]
     # the strongest usable (1,0) member, else the strongest usable (2,0) member
@@ -328,6 +350,8 @@ def trapped_mass(resonance: pl.DataFrame, cycles: pl.DataFrame, can: dict, info:
         pl.Series("line_drift", drift[rows, c_show]),
         pl.Series("line_gas_following", beta[rows, c_show]),
         pl.Series("line_gas_following_u", se[rows, c_show]),
+        pl.Series("line_gas_following_pooled", beta_pool[rows, c_show]),
+        pl.Series("line_gas_following_pooled_u", se_pool[rows, c_show]),
         pl.Series("line_agree_share", agree[rows, c_show]),
         pl.Series("lines_Hz", lines),
         pl.Series("lines_k_eff", k_med),

@@ -185,3 +185,42 @@ def test_the_window_is_where_the_pooled_mode_keeps_its_k_eff_as_the_gas_cools():
     lone = np.full((1, 10), np.nan)
     lone[0, 4] = 0.0
     assert not modes.flat_window(lone, x, np.log1p(0.15), 0.5).any()
+
+
+def test_a_fixed_line_just_above_the_mode_over_a_short_window_is_never_read_as_it():
+    """A structural line 12 % above the (1,0), three times as strong, on a 120 mm bore at 0.4 deg with EVO at 127 deg:
+    the window holds two to four slices, where one cycle's slope against the gas is 0.3-0.6 uncertain and a fixed
+    line passes its own test. The condition's slope at the line's k_eff, pooled over the cycles, reads it fixed: the
+    chain reads the (1,0) or nothing (before the pooled test: the fixed line on most valid cycles)."""
+    engine = geometry(120.0, evo_deg=127.0)
+    rng = np.random.default_rng(3)
+    n = 120
+    a10 = 0.25 * np.exp(0.5 * rng.standard_normal(n))  # a factor of three cycle to cycle
+    f_struct = 1.12 * f10_window_Hz(engine)
+    batch, _ = trace(engine, 0.4, 1550.0, n, a10=a10, structural=(f_struct, 0.75), seed=3)
+    out = chain(batch, engine)
+    valid = out.filter(pl.col("resonance_valid"))
+    on_struct = (np.abs(valid["line_Hz"].to_numpy() / f_struct - 1.0) < 0.04).mean() if valid.height else 0.0
+    assert on_struct <= 0.05
+    at_struct = out.filter((pl.col("line_Hz") / f_struct - 1.0).abs() < 0.04)
+    assert at_struct.height > 0 and not at_struct["resonance_valid"].any()
+    pooled = at_struct["line_gas_following_pooled"].drop_nans().drop_nulls().to_numpy()
+    assert pooled.size and np.median(pooled) < 0.3  # the fixed line's pooled slope: near a fixed line's 0
+
+
+def test_the_pooled_slope_tells_a_fixed_line_from_the_mode_that_one_cycle_cannot():
+    """Closed form: 300 cycles, each with a chamber mode at k_eff 2.0 (slope 1) and a fixed line at 2.3 (slope 0),
+    each cycle's slope 0.4 uncertain. Pooled by k_eff over the cycles (forgetting 1 - 1/250), each reads its own slope
+    to about 0.05 and its error from its own scatter; no slope where no line was."""
+    rng = np.random.default_rng(0)
+    n = 300
+    k = np.tile([2.0, 2.3, np.nan], (n, 1))
+    beta = np.stack([1.0 + 0.4 * rng.standard_normal(n), 0.4 * rng.standard_normal(n), np.full(n, np.nan)], axis=1)
+    se = np.full((n, 3), 0.4)
+    evidence = modes.slope_evidence(k, beta, se, 1.5, 0.25)
+    shape = evidence.shape
+    pooled, _ = modes.pooled(evidence.reshape(n, -1), 1.0 - 1.0 / 250.0)
+    mean, u = modes.pooled_slope(pooled.reshape(shape), np.tile([2.0, 2.3, 3.0], (n, 1)), 0.05, 0.02)
+    assert abs(mean[-1, 0] - 1.0) < 0.1 and abs(mean[-1, 1]) < 0.1
+    assert 0.02 <= u[-1, 0] <= 0.06 and 0.02 <= u[-1, 1] <= 0.06  # about 0.4 / sqrt(n_eff), n_eff ~ 130
+    assert np.isnan(mean[-1, 2]) and np.isnan(mean[0, 0])  # nothing at 3.0; one cycle is not a condition
