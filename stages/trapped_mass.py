@@ -30,7 +30,8 @@ gas changes too little there for one cycle to tell, the condition's pooled track
 member is ``mode_unconfirmed``, never read as another mode.
 
 A cycle is valid only if its line was excited (standing ``min_prominence`` above the window's own spectral
-floor, with ``min_excitation_ratio`` (1.5) times the energy at the mirrored compression angles), read with the family,
+floor, with ``min_excitation_ratio`` (1.5) times the energy at the mirrored compression angles, or
+``min_member_excitation_ratio`` (1.0) at the family's own k_eff), read with the family,
 and both its Draper temperature and its mass are possible: inside the admissible gas temperatures of the
 window and inside the bracket, given the k_b in use and its uncertainty (uncalibrated: the whole admissible
 range of k_b). ``resonance_reason`` says why not (``missing_samples``: the window holds NaN or infinite samples, which the
@@ -71,6 +72,8 @@ class TrappedMassParams(Params):
     gamma_iterations: int = Field(4, ge=1, le=20)
     min_excitation_ratio: float = Field(1.5, ge=0.0, description="expansion over compression energy at the line: a "
                                         "line combustion did not strengthen is the compression stroke's or the mount's")
+    min_member_excitation_ratio: float = Field(1.0, ge=0.0, description="... or this much, for a line at the family's "
+                                               "own k_eff (within half of family_tolerance): the pooled evidence names it")
     min_prominence: float = Field(2.0, ge=1.0, description="a line's amplitude over the window's own median spectral "
                                   "level in the band (6 dB), for a valid cycle")
     min_slice_share: float = Field(0.25, gt=0.0, le=1.0, description="share of the window's slices with the line "
@@ -167,7 +170,7 @@ def _overlaps(value, lo_factor, hi_factor, lo, hi):
 
 
 @stage("trapped_mass", kind="rows", params=TrappedMassParams, inputs=("resonance", "cycles", "can", "info", "engine"),
-       outputs=("mass",), version="8")
+       outputs=("mass",), version="9")
 def trapped_mass(resonance: pl.DataFrame, cycles: pl.DataFrame, can: dict, info: dict, engine: EngineGeometry,
                  params: TrappedMassParams, state: dict | None = None) -> dict:
     """Per cycle: ``mass_raw_kg`` (eq. 1, median over the window's slices of the line read with the family), its
@@ -251,6 +254,14 @@ def trapped_mass(resonance: pl.DataFrame, cycles: pl.DataFrame, can: dict, info:
     with np.errstate(invalid="ignore"):
         member = np.stack([np.abs(np.log(k_med / family["k10"][:, None])) <= tol,
                            np.abs(np.log(k_med / family["k20"][:, None])) <= tol], axis=2)  # (n, K, 2)
+    # a line at the family's own k_eff (within half the tolerance) is named by the condition's pooled evidence: it needs
+    # only to stand above the window's floor and not to be weaker after combustion than before (a cycle's excitation
+    # scatters by a factor of three, and a compression-stroke line or noise in the same band lifts the reference)
+    with np.errstate(invalid="ignore"):
+        at_family = (np.abs(np.log(k_med / family["k10"][:, None])) <= np.log1p(0.5 * params.family_tolerance)) | (
+            np.abs(np.log(k_med / family["k20"][:, None])) <= np.log1p(0.5 * params.family_tolerance))
+    excited = excited | (at_family & (excitation >= params.min_member_excitation_ratio)
+                         & (prominence >= params.min_prominence) & np.isfinite(lines) & np.isfinite(centre)[:, None])
     found = np.isfinite(np.where(window[:, None, :], f_all, np.nan)).sum(axis=2)
     in_window = window.sum(axis=1)
     enough = found >= params.min_slice_share * np.maximum(in_window, 1)[:, None]

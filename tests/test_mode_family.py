@@ -224,3 +224,31 @@ def test_the_pooled_slope_tells_a_fixed_line_from_the_mode_that_one_cycle_cannot
     assert abs(mean[-1, 0] - 1.0) < 0.1 and abs(mean[-1, 1]) < 0.1
     assert 0.02 <= u[-1, 0] <= 0.06 and 0.02 <= u[-1, 1] <= 0.06  # about 0.4 / sqrt(n_eff), n_eff ~ 130
     assert np.isnan(mean[-1, 2]) and np.isnan(mean[0, 0])  # nothing at 3.0; one cycle is not a condition
+
+
+def test_a_weakly_excited_line_at_the_familys_own_k_eff_is_read_and_by_its_ratio_alone_it_is_not():
+    """A third of the cycles carry, at the mirrored compression angles (before the pegging's window), a tone at the
+    (1,0)'s own frequency almost as strong as the mode after combustion (a compression-stroke line, noise in the band):
+    their excitation ratio is 1.0-1.4, below the 1.5 a line needs on its own. At the family's own k_eff the pooled
+    evidence names the line, and such a cycle is read, with the mass of the others; by the ratio alone it is not."""
+    engine = geometry(95.8)
+    n = 60
+    weak = np.arange(n) % 3 == 0
+    batch, _ = trace(engine, 0.1, 1600.0, n, a10=np.full(n, 0.5), seed=4)
+    theta = batch.start_angle_deg + batch.resolution_deg * np.arange(batch.samples.shape[1])
+    dt = batch.resolution_deg / (6.0 * 1600.0)
+    phase = np.random.default_rng(1).uniform(0.0, 2.0 * np.pi, (n, 1))
+    tone = 0.12 * np.sin(2 * np.pi * f10_window_Hz(engine) * dt * np.arange(theta.size)[None, :] + phase)
+    tone *= (theta > -140.0) & (theta < -101.0)
+    samples = batch.samples + np.where(weak[:, None], tone, 0.0).astype(np.float32)
+    batch = PressureBatch(1, batch.start_angle_deg, batch.resolution_deg, batch.cycle, batch.log_time_ns,
+                          batch.duration_s, batch.pegged, samples)
+    out = chain(batch, engine)
+    ratio = out["excitation_ratio"].to_numpy()
+    assert 1.0 <= np.median(ratio[weak]) < 1.5 <= np.median(ratio[~weak])  # the weak cycles fail the ratio on their own
+    assert out.filter(pl.Series(weak))["resonance_valid"].mean() >= 0.9
+    m = out["mass_raw_kg"].to_numpy()
+    assert np.median(m[weak]) / np.median(m[~weak]) == pytest.approx(1.0, abs=0.01)
+    strict = chain(batch, engine, min_member_excitation_ratio=1.5)  # the ratio alone: the weak cycles are lost
+    assert strict.filter(pl.Series(weak))["resonance_valid"].mean() <= 0.1
+    assert set(strict.filter(pl.Series(weak))["resonance_reason"].to_list()) == {"not_excited"}
