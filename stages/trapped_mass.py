@@ -105,6 +105,9 @@ class TrappedMassParams(Params):
     slope_se_floor: float = Field(0.25, gt=0.0, le=1.0, description="the condition's pooled gas-following slope weighs "
                                   "a cycle's by 1 / max(u, this)^2 (a short window's slope is noise-limited: a few "
                                   "cycles with three clean slices do not outweigh the rest)")
+    fixed_slope: float = Field(0.25, ge=0.0, lt=0.5, description="a line whose slope pooled over the condition lies "
+                               "within this of 0 keeps its frequency as a structural line does (one drifts 3 % while the "
+                               "gas cools 30-45 %: a slope of 0.1-0.2)")
     min_agree_share: float = Field(0.5, gt=0.0, le=1.0, description="share of a member's slices within "
                                    "family_tolerance of its median k_eff")
     window_tolerance: float = Field(0.05, gt=0.0, lt=0.3, description="a slice is in the window where the recent "
@@ -170,7 +173,7 @@ def _overlaps(value, lo_factor, hi_factor, lo, hi):
 
 
 @stage("trapped_mass", kind="rows", params=TrappedMassParams, inputs=("resonance", "cycles", "can", "info", "engine"),
-       outputs=("mass",), version="9")
+       outputs=("mass",), version="10")
 def trapped_mass(resonance: pl.DataFrame, cycles: pl.DataFrame, can: dict, info: dict, engine: EngineGeometry,
                  params: TrappedMassParams, state: dict | None = None) -> dict:
     """Per cycle: ``mass_raw_kg`` (eq. 1, median over the window's slices of the line read with the family), its
@@ -292,7 +295,7 @@ def trapped_mass(resonance: pl.DataFrame, cycles: pl.DataFrame, can: dict, info:
         evidence = evidence.reshape(shape)
         beta_pool[at], se_pool[at] = modes.pooled_slope(evidence, k_med[at], 0.5 * params.family_tolerance,
                                                         POOLED_SLOPE_SE_FLOOR)
-    pooled_ok = np.isnan(beta_pool) | (np.abs(beta_pool - 1.0) - 2.0 * se_pool <= 1.0 - params.min_gas_following)
+    pooled_ok = ~modes.keeps_its_frequency(beta_pool, se_pool, params.fixed_slope, 1.0 - params.min_gas_following)
     follows = (agree >= params.min_agree_share) & beta_ok & pooled_ok
     beta_near = np.isnan(beta) | (np.abs(beta - 1.0) <= 1.0 - params.min_gas_following)  # the labels: its slope alone
     usable = member & (excited & enough & follows)[:, :, None]

@@ -252,3 +252,12 @@ def test_a_weakly_excited_line_at_the_familys_own_k_eff_is_read_and_by_its_ratio
     strict = chain(batch, engine, min_member_excitation_ratio=1.5)  # the ratio alone: the weak cycles are lost
     assert strict.filter(pl.Series(weak))["resonance_valid"].mean() <= 0.1
     assert set(strict.filter(pl.Series(weak))["resonance_reason"].to_list()) == {"not_excited"}
+
+
+def test_a_pooled_slope_near_zero_is_a_fixed_line_and_one_rising_against_the_gas_is_not():
+    """The pooled test rejects what keeps its frequency, not what the bowl distorts: a slope of 0.1 known to 0.02 is a
+    structural line's; -1.0 (a mode whose frequency rises against the gas until the bowl's effect fades), Draper's 0.9,
+    and a slope of 0.2 known only to 0.3 (it may be Draper's) are not; NaN (nothing pooled) is not."""
+    beta = np.array([0.1, -0.15, -1.0, 0.9, 0.2, np.nan])
+    se = np.array([0.02, 0.03, 0.05, 0.02, 0.3, np.nan])
+    assert modes.keeps_its_frequency(beta, se, 0.25, 0.5).tolist() == [True, True, False, False, False, False]

@@ -194,6 +194,18 @@ def pooled_slope(evidence: np.ndarray, k_line: np.ndarray, tolerance: float, se_
     return mean, se
 
 
+def keeps_its_frequency(beta, se, fixed_slope: float, draper_tolerance: float) -> np.ndarray:
+    """Whether a line's pooled gas-following slope ``beta`` (standard error ``se``) shows a line that keeps its
+    frequency: it could be a fixed line's (within ``fixed_slope`` of 0, give or take two standard errors: a structural
+    line drifts 3 % while the gas cools 30-45 %) and cannot be Draper's (farther than ``draper_tolerance`` from 1,
+    beyond two standard errors). A chamber mode the bowl distorts rises against the gas (a slope well below 0) and is
+    not such a line; neither is a slope too uncertain to exclude Draper's. False where ``beta`` is NaN."""
+    with np.errstate(invalid="ignore"):
+        fixed_like = np.abs(beta) - 2.0 * se <= fixed_slope
+        not_draper = np.abs(beta - 1.0) - 2.0 * se > draper_tolerance
+    return np.isfinite(beta) & fixed_like & not_draper
+
+
 def _peak_near(H: np.ndarray, at: np.ndarray, lo: int, hi: int) -> np.ndarray:
     """Per row, the bin of the highest ``H`` from ``lo`` to ``hi`` bins off ``at``."""
     B = H.shape[1]
