@@ -57,6 +57,10 @@ from .tables import INTAKE_TEMP_DEGC, INTAKE_TEMP_TC_DEGC, array_column, by_row,
 
 MODES = ("1,0", "2,0")  # the family's members a line is read as
 ANGLE_BIN_DEG = 2.0  # the window's pooled track, by crank angle: bins finer than a slice's hop at any speed
+REPEAT_TOLERANCE = 0.02  # a line's k_eff or Hz repeats within this (one cycle's line is known to 1-3 %)
+REPEAT_MARGIN = 1.25  # ... and k_eff repeats clearly better than Hz when its evidence there is this many times more
+LINE_C_RANGE_M_PER_S = (300.0, 1100.0)  # speeds of sound of any chamber gas: the Hz histogram spans k_eff 1-12 of them
+HZ_BINS = int(np.ceil(np.log(12.0 * LINE_C_RANGE_M_PER_S[1] / LINE_C_RANGE_M_PER_S[0]) / 0.01)) + 1
 POOLED_SLOPE_SE_FLOOR = 0.02  # the pooled slope's error from the cycles' scatter, never below this
 MEDIAN_SE_FACTOR = float(np.sqrt(np.pi / 2.0))  # standard error of a median over that of a mean, normal samples
 
@@ -173,7 +177,7 @@ def _overlaps(value, lo_factor, hi_factor, lo, hi):
 
 
 @stage("trapped_mass", kind="rows", params=TrappedMassParams, inputs=("resonance", "cycles", "can", "info", "engine"),
-       outputs=("mass",), version="10")
+       outputs=("mass",), version="11")
 def trapped_mass(resonance: pl.DataFrame, cycles: pl.DataFrame, can: dict, info: dict, engine: EngineGeometry,
                  params: TrappedMassParams, state: dict | None = None) -> dict:
     """Per cycle: ``mass_raw_kg`` (eq. 1, median over the window's slices of the line read with the family), its
@@ -282,6 +286,9 @@ def trapped_mass(resonance: pl.DataFrame, cycles: pl.DataFrame, can: dict, info:
     # window one cycle cannot tell a line fixed in Hz from the mode (0.2-0.5 uncertain), their pooled slope can
     beta_pool = np.full((n, K), np.nan)
     se_pool = np.full((n, K), np.nan)
+    sharp_k, sharp_f = np.zeros((n, K)), np.zeros((n, K))
+    f_med = nanmedian_rows(np.where(window[:, None, :], f_all, np.nan).reshape(n * K, S)).reshape(n, K)
+    f_origin = float(np.log(LINE_C_RANGE_M_PER_S[0] / (np.pi * engine.bore_m)))  # the lowest line of k_eff 1
     excited_beta = np.where(excited, beta, np.nan)
     for cyl in np.unique(cylinders):
         at = np.flatnonzero(cylinders == cyl)
@@ -295,7 +302,15 @@ def trapped_mass(resonance: pl.DataFrame, cycles: pl.DataFrame, can: dict, info:
         evidence = evidence.reshape(shape)
         beta_pool[at], se_pool[at] = modes.pooled_slope(evidence, k_med[at], 0.5 * params.family_tolerance,
                                                         POOLED_SLOPE_SE_FLOOR)
-    pooled_ok = ~modes.keeps_its_frequency(beta_pool, se_pool, params.fixed_slope, 1.0 - params.min_gas_following)
+        # over the recent points, how repeatable each line's k_eff is against its frequency in Hz: a mode keeps its
+        # k_eff from point to point as the gas changes, a structural line its Hz; within one steady point they tie
+        sharp_k[at], sharp_f[at] = _repeatability(k_med[at], f_med[at], excited[at], f_origin, params,
+                                                  1.0 - 1.0 / params.window_cycles, memory)
+    # a line whose pooled slope keeps its frequency is the mode only if its k_eff repeats clearly better than its Hz
+    # (a tie, as within one steady point, does not show it)
+    k_repeats = sharp_k > REPEAT_MARGIN * sharp_f
+    pooled_ok = ~(modes.keeps_its_frequency(beta_pool, se_pool, params.fixed_slope, 1.0 - params.min_gas_following)
+                  & ~k_repeats)
     follows = (agree >= params.min_agree_share) & beta_ok & pooled_ok
     beta_near = np.isnan(beta) | (np.abs(beta - 1.0) <= 1.0 - params.min_gas_following)  # the labels: its slope alone
     usable = member & (excited & enough & follows)[:, :, None]
@@ -458,6 +473,20 @@ def _family(k_all, beta, se, excited, log_lo, log_hi, gas_x, theta, logV, logV_b
     narrow = window.sum(axis=1) < 2  # too few slices agree yet: the whole window
     window[narrow] = True
     return k10, k20, share, window, flat
+
+
+def _repeatability(k_line, f_line, excited, f_origin: float, params: TrappedMassParams, forget: float, memory: dict):
+    """Per line of one cylinder's cycles (time order): how tightly the recent excited lines cluster at its k_eff and at
+    its frequency (Hz): the peak of their pooled histograms (1 % bins, each line counting once, forgetting ``forget``:
+    the window's long memory, over several points; ``memory`` carries it across chunks) within 2 % of the line's value. A chamber mode's k_eff repeats from point to
+    point as the gas changes, a structural line's Hz; within one steady point the two tie."""
+    w = (excited & np.isfinite(k_line) & np.isfinite(f_line)).astype(float)
+    H_k = modes.line_evidence(k_line[:, :, None], w, params.smoothing_bins)
+    H_f = modes.line_evidence(f_line[:, :, None], w, params.smoothing_bins, f_origin, HZ_BINS)
+    H_k, memory["repeat_k"] = modes.pooled(H_k, forget, memory.get("repeat_k"), params.seed_cycles)
+    H_f, memory["repeat_f"] = modes.pooled(H_f, forget, memory.get("repeat_f"), params.seed_cycles)
+    return (modes.near_peak(H_k, k_line, REPEAT_TOLERANCE),
+            modes.near_peak(H_f, f_line, REPEAT_TOLERANCE, f_origin))
 
 
 def _slope_on(y: np.ndarray, x: np.ndarray) -> np.ndarray:

@@ -261,3 +261,25 @@ def test_a_pooled_slope_near_zero_is_a_fixed_line_and_one_rising_against_the_gas
     beta = np.array([0.1, -0.15, -1.0, 0.9, 0.2, np.nan])
     se = np.array([0.02, 0.03, 0.05, 0.02, 0.3, np.nan])
     assert modes.keeps_its_frequency(beta, se, 0.25, 0.5).tolist() == [True, True, False, False, False, False]
+
+
+def test_a_modes_k_eff_repeats_over_points_where_a_fixed_lines_hz_does():
+    """Two steady points, 60 cycles each, the gas 20 % hotter (in c) in the second: a chamber line keeps its k_eff (2.2,
+    1 % scatter) while its Hz moves with the gas; a structural line keeps its Hz (4,000 Hz, 0.5 % scatter) while its
+    k_eff moves. Within the first point the two measures tie for either line (neither shows a mode); in the second,
+    over the window's memory of 1,000 cycles, the chamber line's k_eff clusters clearly tighter than its Hz (by more
+    than REPEAT_MARGIN), the fixed line's not."""
+    from resotherm.stages.trapped_mass import REPEAT_MARGIN, TrappedMassParams, _repeatability
+
+    rng = np.random.default_rng(2)
+    n = 60
+    c = np.r_[np.full(n, 1.0), np.full(n, 1.2)]  # the speed of sound, relative
+    k_mode = 2.2 * np.exp(0.01 * rng.standard_normal(2 * n))
+    f_fixed = 4000.0 * np.exp(0.005 * rng.standard_normal(2 * n))
+    k = np.stack([k_mode, f_fixed / (2000.0 * c)], axis=1)  # (cycles, lines)
+    f = np.stack([k_mode * 2000.0 * c, f_fixed], axis=1)
+    sharp_k, sharp_f = _repeatability(k, f, np.ones((2 * n, 2), bool), float(np.log(1000.0)), TrappedMassParams(),
+                                      1.0 - 1.0 / 1000.0, {})
+    ratio = sharp_k / sharp_f
+    assert np.all(np.abs(np.log(ratio[20:n])) < np.log(REPEAT_MARGIN))  # a tie within one point
+    assert np.all(ratio[n + 20:, 0] > REPEAT_MARGIN) and np.all(ratio[n + 20:, 1] < 1.0)

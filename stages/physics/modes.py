@@ -71,11 +71,13 @@ def histogram_bins() -> np.ndarray:
     return np.arange(LOG_K_RANGE[0], LOG_K_RANGE[1] + 0.5 * LOG_K_STEP, LOG_K_STEP)
 
 
-def line_evidence(k: np.ndarray, weight: np.ndarray, smoothing_bins: float) -> np.ndarray:
+def line_evidence(k: np.ndarray, weight: np.ndarray, smoothing_bins: float, origin: float = LOG_K_RANGE[0],
+                  bins: int | None = None) -> np.ndarray:
     """(cycles, bins) evidence of one chunk of cycles: every slice of every line (``k``, (cycles, lines, slices),
     k_eff) adds its line's ``weight`` (cycles, lines; any sign) to the bin of its k_eff, the histogram then smoothed
-    by a Gaussian of ``smoothing_bins`` bins (the slices' frequency resolution)."""
-    centres = histogram_bins()
+    by a Gaussian of ``smoothing_bins`` bins (the slices' frequency resolution). ``origin`` and ``bins`` give another
+    histogram of 1 % bins from exp(``origin``) (a line's frequency in Hz, say); by default the k_eff histogram's."""
+    centres = histogram_bins() if bins is None else origin + LOG_K_STEP * np.arange(bins)
     n, B = k.shape[0], centres.size
     logk = np.log(np.where(k > 0, k, np.nan))
     w = np.broadcast_to(weight[:, :, None], k.shape)
@@ -166,6 +168,21 @@ def slope_evidence(k_line: np.ndarray, beta: np.ndarray, se: np.ndarray, smoothi
     b = np.clip(np.where(ok, beta, 0.0), *SLOPE_CLIP)
     k = k_line[:, :, None]
     return np.stack([line_evidence(k, x, smoothing_bins) for x in (w, w * b, w * b * b, w * w)], axis=1)
+
+
+def near_peak(H: np.ndarray, value: np.ndarray, tolerance: float, origin: float = LOG_K_RANGE[0]) -> np.ndarray:
+    """Per row of the pooled histogram ``H`` (cycles, bins of 1 % from exp(``origin``)) and each of its ``value``
+    (cycles, lines): the highest evidence within ``tolerance`` (relative) of the value, the height of the cluster the
+    value belongs to wherever in it the value lies; 0 where the value is NaN or outside."""
+    n, B = H.shape
+    half = max(1, int(round(np.log1p(tolerance) / LOG_K_STEP)))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        b = np.rint((np.log(value) - origin) / LOG_K_STEP)
+    ok = np.isfinite(b) & (b >= 0) & (b < B)
+    b = np.where(ok, b, 0).astype(np.int64)
+    cols = np.clip(b[:, :, None] + np.arange(-half, half + 1)[None, None, :], 0, B - 1)  # (n, lines, 2 half + 1)
+    peak = np.take_along_axis(H[:, None, :], cols, axis=2).max(axis=2)
+    return np.where(ok, peak, 0.0)
 
 
 def pooled_slope(evidence: np.ndarray, k_line: np.ndarray, tolerance: float, se_floor: float):
