@@ -293,15 +293,13 @@ def trapped_mass(resonance: pl.DataFrame, cycles: pl.DataFrame, can: dict, info:
     for cyl in np.unique(cylinders):
         at = np.flatnonzero(cylinders == cyl)
         memory = state[int(cyl)]
-        evidence = modes.slope_evidence(k_med[at], excited_beta[at], se[at], params.smoothing_bins,
-                                        params.slope_se_floor)
         forget = 1.0 - 1.0 / params.family_cycles
-        shape = evidence.shape
-        evidence, memory["slope"] = modes.pooled(evidence.reshape(shape[0], -1), forget, memory.get("slope"),
-                                                 params.seed_cycles)
-        evidence = evidence.reshape(shape)
-        beta_pool[at], se_pool[at] = modes.pooled_slope(evidence, k_med[at], 0.5 * params.family_tolerance,
-                                                        POOLED_SLOPE_SE_FLOOR)
+        sums = []  # one histogram at a time, binned by k_eff, pooled and summed near each line (memory: chunk-sized)
+        for i, q in enumerate(modes.slope_weights(excited_beta[at], se[at], params.slope_se_floor)):
+            H = modes.line_evidence(k_med[at][:, :, None], np.where(np.isfinite(k_med[at]), q, 0.0), params.smoothing_bins)
+            H, memory[f"slope{i}"] = modes.pooled(H, forget, memory.get(f"slope{i}"), params.seed_cycles)
+            sums.append(modes.near_sum(H, k_med[at], 0.5 * params.family_tolerance))
+        beta_pool[at], se_pool[at] = modes.pooled_slope(*sums, POOLED_SLOPE_SE_FLOOR)
         # over the recent points, how repeatable each line's k_eff is against its frequency in Hz: a mode keeps its
         # k_eff from point to point as the gas changes, a structural line its Hz; within one steady point they tie
         sharp_k[at], sharp_f[at] = _repeatability(k_med[at], f_med[at], excited[at], f_origin, params,
@@ -481,12 +479,12 @@ def _repeatability(k_line, f_line, excited, f_origin: float, params: TrappedMass
     the window's long memory, over several points; ``memory`` carries it across chunks) within 2 % of the line's value. A chamber mode's k_eff repeats from point to
     point as the gas changes, a structural line's Hz; within one steady point the two tie."""
     w = (excited & np.isfinite(k_line) & np.isfinite(f_line)).astype(float)
-    H_k = modes.line_evidence(k_line[:, :, None], w, params.smoothing_bins)
-    H_f = modes.line_evidence(f_line[:, :, None], w, params.smoothing_bins, f_origin, HZ_BINS)
-    H_k, memory["repeat_k"] = modes.pooled(H_k, forget, memory.get("repeat_k"), params.seed_cycles)
-    H_f, memory["repeat_f"] = modes.pooled(H_f, forget, memory.get("repeat_f"), params.seed_cycles)
-    return (modes.near_peak(H_k, k_line, REPEAT_TOLERANCE),
-            modes.near_peak(H_f, f_line, REPEAT_TOLERANCE, f_origin))
+    H, memory["repeat_k"] = modes.pooled(modes.line_evidence(k_line[:, :, None], w, params.smoothing_bins), forget,
+                                         memory.get("repeat_k"), params.seed_cycles)
+    sharp_k = modes.near_peak(H, k_line, REPEAT_TOLERANCE)
+    H, memory["repeat_f"] = modes.pooled(modes.line_evidence(f_line[:, :, None], w, params.smoothing_bins, f_origin,
+                                                             HZ_BINS), forget, memory.get("repeat_f"), params.seed_cycles)
+    return sharp_k, modes.near_peak(H, f_line, REPEAT_TOLERANCE, f_origin)
 
 
 def _slope_on(y: np.ndarray, x: np.ndarray) -> np.ndarray:

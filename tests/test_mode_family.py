@@ -217,10 +217,11 @@ def test_the_pooled_slope_tells_a_fixed_line_from_the_mode_that_one_cycle_cannot
     k = np.tile([2.0, 2.3, np.nan], (n, 1))
     beta = np.stack([1.0 + 0.4 * rng.standard_normal(n), 0.4 * rng.standard_normal(n), np.full(n, np.nan)], axis=1)
     se = np.full((n, 3), 0.4)
-    evidence = modes.slope_evidence(k, beta, se, 1.5, 0.25)
-    shape = evidence.shape
-    pooled, _ = modes.pooled(evidence.reshape(n, -1), 1.0 - 1.0 / 250.0)
-    mean, u = modes.pooled_slope(pooled.reshape(shape), np.tile([2.0, 2.3, 3.0], (n, 1)), 0.05, 0.02)
+    at = np.tile([2.0, 2.3, 3.0], (n, 1))
+    sums = [modes.near_sum(modes.pooled(modes.line_evidence(k[:, :, None], np.where(np.isfinite(k), q, 0.0), 1.5),
+                                        1.0 - 1.0 / 250.0)[0], at, 0.05)
+            for q in modes.slope_weights(beta, se, 0.25)]
+    mean, u = modes.pooled_slope(*sums, 0.02)
     assert abs(mean[-1, 0] - 1.0) < 0.1 and abs(mean[-1, 1]) < 0.1
     assert 0.02 <= u[-1, 0] <= 0.06 and 0.02 <= u[-1, 1] <= 0.06  # about 0.4 / sqrt(n_eff), n_eff ~ 130
     assert np.isnan(mean[-1, 2]) and np.isnan(mean[0, 0])  # nothing at 3.0; one cycle is not a condition

@@ -157,17 +157,28 @@ def decide_family(H: np.ndarray, log_k10_lo: np.ndarray, log_k10_hi: np.ndarray,
 SLOPE_CLIP = (-2.0, 3.0)  # a slice's line can jump to a neighbour: one cycle's slope counts at most this far out
 
 
-def slope_evidence(k_line: np.ndarray, beta: np.ndarray, se: np.ndarray, smoothing_bins: float, se_floor: float):
-    """(cycles, 4, bins) evidence of how the lines at each k_eff follow the gas, to pool over cycles: each line's
-    (``k_line`` (cycles, lines), its k_eff over the window) gas-following slope ``beta`` (clipped to SLOPE_CLIP) with
-    the weight w = 1 / max(``se``, ``se_floor``)^2 (a short window's slope is noise-limited; a floor keeps a few
-    cycles with three clean slices from outweighing the rest). The four rows are sum w, sum w beta, sum w beta^2 and
-    sum w^2, binned at the lines' k_eff; lines without a slope (NaN) add nothing."""
-    ok = np.isfinite(beta) & np.isfinite(se) & np.isfinite(k_line)
+def slope_weights(beta: np.ndarray, se: np.ndarray, se_floor: float) -> tuple[np.ndarray, ...]:
+    """What each line adds to the pooled gas-following slope: w, w beta, w beta^2 and w^2 (cycles, lines), with the
+    weight w = 1 / max(``se``, ``se_floor``)^2 (a short window's slope is noise-limited; a floor keeps a few cycles with
+    three clean slices from outweighing the rest) and ``beta`` clipped to SLOPE_CLIP; 0 where a line has no slope."""
+    ok = np.isfinite(beta) & np.isfinite(se)
     w = np.where(ok, 1.0 / np.square(np.maximum(np.nan_to_num(se), se_floor)), 0.0)
     b = np.clip(np.where(ok, beta, 0.0), *SLOPE_CLIP)
-    k = k_line[:, :, None]
-    return np.stack([line_evidence(k, x, smoothing_bins) for x in (w, w * b, w * b * b, w * w)], axis=1)
+    return w, w * b, w * b * b, w * w
+
+
+def near_sum(H: np.ndarray, value: np.ndarray, tolerance: float, origin: float = LOG_K_RANGE[0]) -> np.ndarray:
+    """Per row of the pooled histogram ``H`` (cycles, bins of 1 % from exp(``origin``)) and each of its ``value``
+    (cycles, lines): the evidence within ``tolerance`` (relative) of the value; 0 where the value is NaN or outside."""
+    n, B = H.shape
+    half = max(1, int(round(np.log1p(tolerance) / LOG_K_STEP)))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        b = np.rint((np.log(value) - origin) / LOG_K_STEP)
+    ok = np.isfinite(b) & (b >= 0) & (b < B)
+    b = np.where(ok, b, 0).astype(np.int64)
+    c = np.concatenate([np.zeros((n, 1)), np.cumsum(H, axis=1)], axis=1)
+    rows = np.arange(n)[:, None]
+    return np.where(ok, c[rows, np.clip(b + half + 1, 0, B)] - c[rows, np.clip(b - half, 0, B)], 0.0)
 
 
 def near_peak(H: np.ndarray, value: np.ndarray, tolerance: float, origin: float = LOG_K_RANGE[0]) -> np.ndarray:
@@ -185,26 +196,16 @@ def near_peak(H: np.ndarray, value: np.ndarray, tolerance: float, origin: float 
     return np.where(ok, peak, 0.0)
 
 
-def pooled_slope(evidence: np.ndarray, k_line: np.ndarray, tolerance: float, se_floor: float):
-    """The pooled gas-following slope at each line's k_eff and its standard error: the weighted mean of the recent
-    cycles' slopes (``evidence``, pooled (cycles, 4, bins) from :func:`slope_evidence`) within ``tolerance``
-    (relative) of the line's k_eff (``k_line``, (cycles, lines)), its error from their own weighted scatter over the
-    effective number of cycles (sum w)^2 / sum w^2. Over a short window one cycle's slope is 0.2-0.5 uncertain;
-    pooled over a condition's cycles, a line fixed in Hz reads 0 to a few hundredths. NaN where fewer than three
-    cycles' slopes were pooled there; the error is at least ``se_floor``."""
-    n, _, B = evidence.shape
-    half = max(1, int(round(np.log1p(tolerance) / LOG_K_STEP)))
-    with np.errstate(invalid="ignore", divide="ignore"):
-        b = np.rint((np.log(k_line) - LOG_K_RANGE[0]) / LOG_K_STEP)
-    ok = np.isfinite(b) & (b >= 0) & (b < B)
-    b = np.where(ok, b, 0).astype(np.int64)
-    lo, hi = np.clip(b - half, 0, B), np.clip(b + half + 1, 0, B)
-    rows = np.arange(n)[:, None]
-    c = np.concatenate([np.zeros((n, 4, 1)), np.cumsum(evidence, axis=2)], axis=2)
-    sw, swb, swb2, sww = (c[:, i][rows, hi] - c[:, i][rows, lo] for i in range(4))
+def pooled_slope(sw: np.ndarray, swb: np.ndarray, swb2: np.ndarray, sww: np.ndarray, se_floor: float):
+    """The pooled gas-following slope and its standard error from the recent cycles' sums near a line's k_eff (each
+    (cycles, lines): :func:`slope_weights` binned by k_eff, pooled, summed with :func:`near_sum`): the weighted mean of
+    the slopes, its error from their own weighted scatter over the effective number of cycles (sum w)^2 / sum w^2.
+    Over a short window one cycle's slope is 0.2-0.5 uncertain; pooled over a condition's cycles, a line fixed in Hz
+    reads 0 to a few hundredths. NaN where fewer than three cycles' slopes were pooled there; the error is at least
+    ``se_floor``."""
     with np.errstate(invalid="ignore", divide="ignore"):
         n_eff = np.where(sww > 0, sw * sw / sww, 0.0)
-        known = ok & (sw > 0) & (n_eff >= 3.0)
+        known = (sw > 0) & (n_eff >= 3.0)
         mean = np.where(known, swb / sw, np.nan)
         var = np.maximum(swb2 / sw - mean * mean, 0.0)
         se = np.where(known, np.maximum(np.sqrt(var / n_eff), se_floor), np.nan)
