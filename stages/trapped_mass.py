@@ -60,7 +60,7 @@ ANGLE_BIN_DEG = 2.0  # the window's pooled track, by crank angle: bins finer tha
 REPEAT_TOLERANCE = 0.02  # a line's k_eff or Hz repeats within this (one cycle's line is known to 1-3 %)
 REPEAT_MARGIN = 1.25  # ... and k_eff repeats clearly better than Hz when its evidence there is this many times more
 LINE_C_RANGE_M_PER_S = (300.0, 1100.0)  # speeds of sound of any chamber gas: the Hz histogram spans k_eff 1-12 of them
-HZ_BINS = int(np.ceil(np.log(12.0 * LINE_C_RANGE_M_PER_S[1] / LINE_C_RANGE_M_PER_S[0]) / 0.01)) + 1
+HZ_BINS = int(np.ceil(np.log(12.0 * LINE_C_RANGE_M_PER_S[1] / LINE_C_RANGE_M_PER_S[0]) / modes.LOG_K_STEP)) + 1
 POOLED_SLOPE_SE_FLOOR = 0.02  # the pooled slope's error from the cycles' scatter, never below this
 MEDIAN_SE_FACTOR = float(np.sqrt(np.pi / 2.0))  # standard error of a median over that of a mean, normal samples
 
@@ -258,15 +258,13 @@ def trapped_mass(resonance: pl.DataFrame, cycles: pl.DataFrame, can: dict, info:
     k_med, agree, drift = modes.line_tracks(k_win, params.family_tolerance)
     ratio = family["k20"] / family["k10"]
     tol = np.log1p(params.family_tolerance)
-    with np.errstate(invalid="ignore"):
-        member = np.stack([np.abs(np.log(k_med / family["k10"][:, None])) <= tol,
-                           np.abs(np.log(k_med / family["k20"][:, None])) <= tol], axis=2)  # (n, K, 2)
-    # a line at the family's own k_eff (within half the tolerance) is named by the condition's pooled evidence: it needs
-    # only to stand above the window's floor and not to be weaker after combustion than before (a cycle's excitation
-    # scatters by a factor of three, and a compression-stroke line or noise in the same band lifts the reference)
-    with np.errstate(invalid="ignore"):
-        at_family = (np.abs(np.log(k_med / family["k10"][:, None])) <= np.log1p(0.5 * params.family_tolerance)) | (
-            np.abs(np.log(k_med / family["k20"][:, None])) <= np.log1p(0.5 * params.family_tolerance))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        off_member = np.abs(np.log(k_med[:, :, None] / np.stack([family["k10"], family["k20"]], axis=1)[:, None, :]))
+        member = off_member <= tol  # (n, K, 2): within the tolerance of the (1,0) member, of the (2,0) partner
+        # a line at the family's own k_eff (within half the tolerance) is named by the condition's pooled evidence: it
+        # needs only to stand above the window's floor and not to be weaker after combustion than before (a cycle's
+        # excitation scatters by a factor of three; a compression-stroke line or noise in the band lifts the reference)
+        at_family = (off_member <= np.log1p(0.5 * params.family_tolerance)).any(axis=2)
     excited = excited | (at_family & (excitation >= params.min_member_excitation_ratio)
                          & (prominence >= params.min_prominence) & np.isfinite(lines) & np.isfinite(centre)[:, None])
     found = np.isfinite(np.where(window[:, None, :], f_all, np.nan)).sum(axis=2)
@@ -290,13 +288,13 @@ def trapped_mass(resonance: pl.DataFrame, cycles: pl.DataFrame, can: dict, info:
     f_med = nanmedian_rows(np.where(window[:, None, :], f_all, np.nan).reshape(n * K, S)).reshape(n, K)
     f_origin = float(np.log(LINE_C_RANGE_M_PER_S[0] / (np.pi * engine.bore_m)))  # the lowest line of k_eff 1
     excited_beta = np.where(excited, beta, np.nan)
+    forget = 1.0 - 1.0 / params.family_cycles
     for cyl in np.unique(cylinders):
         at = np.flatnonzero(cylinders == cyl)
         memory = state[int(cyl)]
-        forget = 1.0 - 1.0 / params.family_cycles
         sums = []  # one histogram at a time, binned by k_eff, pooled and summed near each line (memory: chunk-sized)
         for i, q in enumerate(modes.slope_weights(excited_beta[at], se[at], params.slope_se_floor)):
-            H = modes.line_evidence(k_med[at][:, :, None], np.where(np.isfinite(k_med[at]), q, 0.0), params.smoothing_bins)
+            H = modes.line_evidence(k_med[at][:, :, None], q, params.smoothing_bins)  # a NaN k_eff adds nothing
             H, memory[f"slope{i}"] = modes.pooled(H, forget, memory.get(f"slope{i}"), params.seed_cycles)
             sums.append(modes.near_sum(H, k_med[at], 0.5 * params.family_tolerance))
         beta_pool[at], se_pool[at] = modes.pooled_slope(*sums, POOLED_SLOPE_SE_FLOOR)
@@ -476,8 +474,9 @@ def _family(k_all, beta, se, excited, log_lo, log_hi, gas_x, theta, logV, logV_b
 def _repeatability(k_line, f_line, excited, f_origin: float, params: TrappedMassParams, forget: float, memory: dict):
     """Per line of one cylinder's cycles (time order): how tightly the recent excited lines cluster at its k_eff and at
     its frequency (Hz): the peak of their pooled histograms (1 % bins, each line counting once, forgetting ``forget``:
-    the window's long memory, over several points; ``memory`` carries it across chunks) within 2 % of the line's value. A chamber mode's k_eff repeats from point to
-    point as the gas changes, a structural line's Hz; within one steady point the two tie."""
+    the window's long memory, over several points; ``memory`` carries it across chunks) within 2 % of the line's
+    value. A chamber mode's k_eff repeats from point to point as the gas changes, a structural line's Hz; within one
+    steady point the two tie. ``f_origin`` is the log of the Hz histogram's first bin."""
     w = (excited & np.isfinite(k_line) & np.isfinite(f_line)).astype(float)
     H, memory["repeat_k"] = modes.pooled(modes.line_evidence(k_line[:, :, None], w, params.smoothing_bins), forget,
                                          memory.get("repeat_k"), params.seed_cycles)

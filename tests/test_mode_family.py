@@ -218,7 +218,7 @@ def test_the_pooled_slope_tells_a_fixed_line_from_the_mode_that_one_cycle_cannot
     beta = np.stack([1.0 + 0.4 * rng.standard_normal(n), 0.4 * rng.standard_normal(n), np.full(n, np.nan)], axis=1)
     se = np.full((n, 3), 0.4)
     at = np.tile([2.0, 2.3, 3.0], (n, 1))
-    sums = [modes.near_sum(modes.pooled(modes.line_evidence(k[:, :, None], np.where(np.isfinite(k), q, 0.0), 1.5),
+    sums = [modes.near_sum(modes.pooled(modes.line_evidence(k[:, :, None], q, 1.5),
                                         1.0 - 1.0 / 250.0)[0], at, 0.05)
             for q in modes.slope_weights(beta, se, 0.25)]
     mean, u = modes.pooled_slope(*sums, 0.02)

@@ -167,15 +167,20 @@ def slope_weights(beta: np.ndarray, se: np.ndarray, se_floor: float) -> tuple[np
     return w, w * b, w * b * b, w * w
 
 
+def _bins_of(value: np.ndarray, origin: float, bins: int):
+    """The 1 % bins (from exp(``origin``), ``bins`` of them) of ``value``, and where they exist (finite and inside)."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        b = np.rint((np.log(value) - origin) / LOG_K_STEP)
+    ok = np.isfinite(b) & (b >= 0) & (b < bins)
+    return np.where(ok, b, 0).astype(np.int64), ok
+
+
 def near_sum(H: np.ndarray, value: np.ndarray, tolerance: float, origin: float = LOG_K_RANGE[0]) -> np.ndarray:
     """Per row of the pooled histogram ``H`` (cycles, bins of 1 % from exp(``origin``)) and each of its ``value``
     (cycles, lines): the evidence within ``tolerance`` (relative) of the value; 0 where the value is NaN or outside."""
     n, B = H.shape
     half = max(1, int(round(np.log1p(tolerance) / LOG_K_STEP)))
-    with np.errstate(invalid="ignore", divide="ignore"):
-        b = np.rint((np.log(value) - origin) / LOG_K_STEP)
-    ok = np.isfinite(b) & (b >= 0) & (b < B)
-    b = np.where(ok, b, 0).astype(np.int64)
+    b, ok = _bins_of(value, origin, B)
     c = np.concatenate([np.zeros((n, 1)), np.cumsum(H, axis=1)], axis=1)
     rows = np.arange(n)[:, None]
     return np.where(ok, c[rows, np.clip(b + half + 1, 0, B)] - c[rows, np.clip(b - half, 0, B)], 0.0)
@@ -185,15 +190,11 @@ def near_peak(H: np.ndarray, value: np.ndarray, tolerance: float, origin: float 
     """Per row of the pooled histogram ``H`` (cycles, bins of 1 % from exp(``origin``)) and each of its ``value``
     (cycles, lines): the highest evidence within ``tolerance`` (relative) of the value, the height of the cluster the
     value belongs to wherever in it the value lies; 0 where the value is NaN or outside."""
-    n, B = H.shape
+    B = H.shape[1]
     half = max(1, int(round(np.log1p(tolerance) / LOG_K_STEP)))
-    with np.errstate(invalid="ignore", divide="ignore"):
-        b = np.rint((np.log(value) - origin) / LOG_K_STEP)
-    ok = np.isfinite(b) & (b >= 0) & (b < B)
-    b = np.where(ok, b, 0).astype(np.int64)
+    b, ok = _bins_of(value, origin, B)
     cols = np.clip(b[:, :, None] + np.arange(-half, half + 1)[None, None, :], 0, B - 1)  # (n, lines, 2 half + 1)
-    peak = np.take_along_axis(H[:, None, :], cols, axis=2).max(axis=2)
-    return np.where(ok, peak, 0.0)
+    return np.where(ok, np.take_along_axis(H[:, None, :], cols, axis=2).max(axis=2), 0.0)
 
 
 def pooled_slope(sw: np.ndarray, swb: np.ndarray, swb2: np.ndarray, sww: np.ndarray, se_floor: float):
