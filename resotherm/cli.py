@@ -569,7 +569,11 @@ def calibrate(
                   if probe and "sheath_m" in probe["assumed"] else "")
         lag = (f"probe capacity {probe['parameters']['capacity_factor']['value']:.2f}{sheath} ({probe['installation']})" if probe
                else f"tau {thermal['tau_s']['value']:.2f} s")
-        typer.echo(f"{out}: exhaust k_w2 {thermal['k_w2']['value']:.1f} W/K/(kg/s)^0.8, k_wg {thermal['k_wg']['value']:.4g}, "
+        level = thermal["k_w1_k_corr"].get("level") or {}
+        ports = (f" (the head's ports {level['prior']['value']:.0f}, step 1 {level['step1_eq14']:.0f})"
+                 if level.get("prior") else "")
+        level_text = f"k_w1 k_corr {level['at_steady_windows']:.1f} at the steady windows{ports}, " if level else ""
+        typer.echo(f"{out}: exhaust {level_text}k_w2 {thermal['k_w2']['value']:.1f} W/K/(kg/s)^0.8, k_wg {thermal['k_wg']['value']:.4g}, "
                    f"k_amb {thermal['k_amb_per_s']['value']:.3g} 1/s, {lag}; "
                    f"thermocouple residual {tf['residual_rms_K']:.2f} K rms over {len(tf['recordings'])} recordings "
                    f"({tf['seconds']:.1f} s)" + (f"; LUT from {thermal['lut']['windows']} windows" if "lut" in thermal else ""))

@@ -261,6 +261,18 @@ def probe_prior(found: list, read_sheet: bool = True):
     return pb.prior(sheet, engine.swept_volume_m3 * engine.cylinders), sheet
 
 
+def port_level(metadata: dict) -> dict | None:
+    """The level at which the calibration holds the k_w1 k_corr map (``thermal_model.port_level``) for the recording's
+    engine; None without a readable ``engine`` record."""
+    from resotherm.stages.physics.geometry import EngineGeometry
+    from resotherm.stages.thermal_model import port_level as of_engine
+
+    try:
+        return of_engine(EngineGeometry.from_metadata(metadata.get("engine", {})))
+    except ValueError:
+        return None
+
+
 def identify_thermal(pipeline: Pipeline, found: list) -> tuple[dict, dict]:
     """The thermal constants and the LUT from the recordings ``found``: (stage_params, the file's section)."""
     import time
@@ -275,9 +287,11 @@ def identify_thermal(pipeline: Pipeline, found: list) -> tuple[dict, dict]:
     physical = tparams.probe_model == "physical"
     prior, sheet = probe_prior(found, tparams.read_probe_sheet) if physical else (None, None)
     initial = constants(tparams) if prior is None else replace(constants(tparams), probe=prior.centre)
+    port = port_level(found[0][4]) if tparams.port_level and physical else None
     t0 = time.perf_counter()
     ident = identify([f[2] for f in found], [f[3] for f in found], tparams.speed_nodes_rpm, tparams.load_nodes_bar,
-                     initial, probe_prior=prior)
+                     initial, probe_prior=prior,
+                     k_w1_level=None if port is None else (port["value_W_per_K"], tparams.port_level_log_sd))
     seconds = time.perf_counter() - t0
     c = ident.constants
     stage_params = {THERMAL_STAGE: {
@@ -287,6 +301,8 @@ def identify_thermal(pipeline: Pipeline, found: list) -> tuple[dict, dict]:
         "map_speed_range_rpm": [round(float(v), 1) for v in c.map_speed_range_rpm],
         "map_load_range_bar": [round(float(v), 3) for v in c.map_load_range_bar],
         "model_u_K": round(float(ident.residual_rms_K), 3), "probe_model": tparams.probe_model, "calibrated": True}}
+    if port is not None and physical and np.isfinite(ident.coolant_K):
+        stage_params[THERMAL_STAGE]["calibration_coolant_K"] = round(ident.coolant_K, 2)
     if physical:
         stage_params[THERMAL_STAGE].update(
             probe={k: float(f"{v:.6g}") for k, v in pb.as_dict(c.probe).items()},
@@ -305,7 +321,8 @@ def identify_thermal(pipeline: Pipeline, found: list) -> tuple[dict, dict]:
                         "note": "only the product k_w1 k_corr(n, N) is identifiable; k_w1 alone is a normalisation",
                         "supported_speed_rpm": stage_params[THERMAL_STAGE]["map_speed_range_rpm"],
                         "supported_load_bar": stage_params[THERMAL_STAGE]["map_load_range_bar"],
-                        "outside": "held at the edge of the supported range"},
+                        "outside": "held at the edge of the supported range",
+                        "level": level_section(ident, port, tparams.port_level_log_sd)},
         **{k: {"value": getattr(c, k), "unit": units[k], "relative_std": ident.std[k],
                "max_abs_correlation": ident.correlation[k], "bounds": list(BOUNDS[k])} for k in scalars},
         **({"probe": probe_section(ident, prior, sheet, [f[2] for f in found if f[2].get("t_measured_K") is not None])}
@@ -333,6 +350,21 @@ def identify_thermal(pipeline: Pipeline, found: list) -> tuple[dict, dict]:
                           "windows": int(ok.sum()), "values": stage_params[LUT_STAGE]["delta_T_K"],
                           "residual_rms_K": float(np.sqrt(np.nanmean((fitted - m["dT"]) ** 2)))}
     return stage_params, section
+
+
+def level_section(ident, port: dict | None, log_sd: float) -> dict:
+    """The calibration file's account of the k_w1 k_corr map's level over the steady windows: as fitted, as the
+    paper's step 1 gave it, and the prior from the head's ports when there was one."""
+    out = {"unit": "W/K/(kg/s)^0.8", "at_steady_windows": round(ident.level_W_per_K, 3),
+           "step1_eq14": round(ident.step1_level_W_per_K, 3), "coolant_K": round(ident.coolant_K, 2)}
+    if port is None:
+        return {**out, "prior": None, "note": "the paper's step 1, then the joint fit"}
+    return {**out, "prior": {"value": round(port["value_W_per_K"], 3), "log_sd": log_sd,
+                             **{k: v for k, v in port.items() if k != "value_W_per_K"}},
+            "from_prior_sd": round(float(np.log(ident.level_W_per_K / port["value_W_per_K"]) / log_sd), 2),
+            "note": "pulled towards the head's exhaust ports (bore, cylinders, exhaust duty): a warm calibration can hardly "
+                    "tell heat lost to the coolant from heat lost to the cell; the level's uncertainty is in the band where "
+                    "the coolant departs from coolant_K"}
 
 
 # an identified probe parameter this many prior standard deviations from its prior is said (``warnings``)

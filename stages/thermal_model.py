@@ -28,6 +28,7 @@ from pydantic import Field
 from resotherm.ingest.contract import probe_sheet
 
 from .physics import exhaust as ex
+from .physics import gas
 from .physics import probe as pb
 from .physics import thermal
 from .physics.geometry import EngineGeometry
@@ -76,6 +77,13 @@ class ThermalModelParams(Params):
                                    "trusted): the installation is assumed, with the wider priors")
     wire_u_rel: float = Field(0.0043, ge=0.0, le=0.1, description="with the probe's physics, the wire's own error (tolerance "
                               "and ageing) relative to degC: IEC 60584-1 class 2, 0.75 %, as a uniform bound (/ sqrt 3)")
+    port_level: bool = Field(True, description="with the probe's physics, resotherm calibrate pulls the k_w1 k_corr map's "
+                             "level towards the head's exhaust ports (physics/exhaust.py PORT, from the bore, cylinders and "
+                             "valve events); false: the paper's step 1 alone (eq. 14: the whole steady drop to the coolant)")
+    port_level_log_sd: float = Field(ex.PORT["log_sd"], gt=0.0, description="that prior's log standard deviation, also "
+                                     "carried into the band where the coolant departs from the calibration's")
+    calibration_coolant_K: float | None = Field(None, description="the calibration's steady windows' mean coolant, K "
+                                                "(set by calibrate with the ports' prior)")
     calibrated: bool = Field(False, description="set by resotherm calibrate")
     adaptation: Literal["none", "ekf"] = "none"
     ekf_event_s: float = Field(1.0, gt=0.0)
@@ -95,6 +103,18 @@ def constants(params: ThermalModelParams) -> thermal.ThermalConstants:
         k_map = Map2D.constant(*nodes, params.k_w1_W_per_K)
     return thermal.ThermalConstants(k_map, params.k_w2_W_per_K, params.k_wg, params.k_amb_per_s, params.sensor_tau_s,
                                     params.sensor_gain, params.sensor_flow_exponent, params.cold_soak_K, params.map_speed_range_rpm, params.map_load_range_bar)
+
+
+def port_level(engine: EngineGeometry) -> dict:
+    """The k_w1 k_corr map's level for ``engine``'s exhaust ports (``exhaust.port_k_w1_W_per_K``), W/K/(kg/s)^0.8, and
+    what it came from: the bore, the cylinders and the exhaust duty (EVC - EVO) / 720 (EVC the expansion stage's
+    default where the metadata gives none)."""
+    from .expansion import ExpansionParams
+
+    evc = engine.evc_deg if engine.evc_deg is not None else ExpansionParams().evc_default_deg
+    duty = (evc - engine.evo_deg) / 720.0
+    return {"value_W_per_K": ex.port_k_w1_W_per_K(engine.bore_m, engine.cylinders, duty), "bore_m": engine.bore_m,
+            "cylinders": engine.cylinders, "exhaust_duty": round(duty, 4), "evc_stated": engine.evc_deg is not None}
 
 
 def probe_setup(params: ThermalModelParams, metadata: dict, engine: EngineGeometry | None) -> tuple[pb.Probe | None, np.ndarray | None, dict]:
@@ -134,7 +154,7 @@ def series_arrays(series: pl.DataFrame, load: str = "imep_bar") -> dict[str, np.
 
 
 @stage("thermal_model", kind="table", params=ThermalModelParams, inputs=("series", "metadata", "engine"), outputs=("model", "probe"),
-       version="4", imports=("scipy.ndimage",))  # thermal.running_rms_K's
+       version="5", imports=("scipy.ndimage",))  # thermal.running_rms_K's
 def thermal_model(series: pl.DataFrame, metadata: dict, engine: EngineGeometry | None, params: ThermalModelParams) -> dict:
     """``model``: ``t_s``, the gas ``t_turbine_model_K`` (eq. 11), ``t_turbine_sensor_model_K`` (that gas as its probe
     reads it: ``probe.reading_K``, or eq. 13), ``t_st_K``, ``t_wall2_K``, ``k_w1_eff``, the standard uncertainty
@@ -153,14 +173,17 @@ def thermal_model(series: pl.DataFrame, metadata: dict, engine: EngineGeometry |
     out = thermal.predict(s, c)
     # sensitivity of T_ti to T_exp at fixed wall: the product of the two nodes' exp(-NTU)
     with np.errstate(invalid="ignore", divide="ignore"):
-        sens = np.clip((out["t_st_K"] - s["t_cool_K"]) / (s["t_exp_K"] - s["t_cool_K"]), 0.0, 1.0) \
-            * np.clip((out["t_ti_K"] - out["t_wall2_K"]) / (out["t_st_K"] - out["t_wall2_K"]), 0.0, 1.0)
+        second = np.clip((out["t_ti_K"] - out["t_wall2_K"]) / (out["t_st_K"] - out["t_wall2_K"]), 0.0, 1.0)
+        sens = np.clip((out["t_st_K"] - s["t_cool_K"]) / (s["t_exp_K"] - s["t_cool_K"]), 0.0, 1.0) * second
+    coolant_u = None if params.calibration_coolant_K is None else second * ex.coolant_tie_u_K(
+        out["k_w1_eff"], s["mdot_exh_kg_s"], gas.cp_J_per_kg_K(s["t_exp_K"], s["lambda"]), s["t_cool_K"],
+        params.calibration_coolant_K, params.port_level_log_sd)
     check = None if s["t_measured_K"] is None else thermal.running_rms_K(
         out["t_sensor_K"] - s["t_measured_K"], thermal.time_step_s(s["t_s"]), params.check_window_s)
     probe_u = None if probe is None else pb.error_u_K(out["t_ti_K"], s["t_amb_K"], s["mdot_exh_kg_s"], thermal.time_step_s(s["t_s"]),
                                                       probe, cov, out.get("probe_wall_start_K"))
     u = thermal.turbine_inlet_u_K(series["t_exp_u_K"].to_numpy() * sens, out["t_ti_K"], params.model_u_K,
-                                  params.thermocouple_u_rel if probe is None else params.wire_u_rel, check, probe_u)
+                                  params.thermocouple_u_rel if probe is None else params.wire_u_rel, check, probe_u, coolant_u)
     model = pl.DataFrame({"t_s": s["t_s"], "t_turbine_model_K": out["t_ti_K"], "t_turbine_sensor_model_K": out["t_sensor_K"],
                           "t_st_K": out["t_st_K"], "t_wall2_K": out["t_wall2_K"], "k_w1_eff": out["k_w1_eff"],
                           "t_turbine_model_u_K": u,

@@ -38,7 +38,8 @@ from resotherm.stages.physics.thermal import (
     turbine_inlet_u_K,
     window_means,
 )
-from resotherm.stages.thermal_model import ThermalModelParams, constants
+from resotherm.stages.physics.geometry import EngineGeometry
+from resotherm.stages.thermal_model import ThermalModelParams, constants, port_level
 
 SAMPLES = Path(__file__).resolve().parent.parent / "recordings" / "samples"
 SPEEDS = (1000.0, 1500.0, 2000.0, 2500.0, 3000.0)
@@ -113,6 +114,33 @@ def test_turbine_inlet_band_adds_its_parts_in_quadrature():
             running_rms_K(r, dt, window)
 
 
+def test_the_head_ports_take_a_port_sized_share_of_the_drop():
+    """``exhaust.port_k_w1_W_per_K`` against what an exhaust port does: at 2,000 rpm and mid load a 2 l, 4-cylinder
+    diesel (86 mm bore, 0.04 kg/s, gas 800 K, coolant 360 K) loses 15-80 K in its head (port heat transfer 1.5-3 x
+    Dittus-Boelter, Caton and Heywood 1981; the paper's step 1 put 160 K on one of thermal-holdout-3's engines); k grows
+    as B^0.2 (h A ~ L D^-0.8 with L, D ~ B) and (C delta)^0.2 (the pulse flow)."""
+    k = ex.port_k_w1_W_per_K(0.086, 4, 235.0 / 720.0)
+    drop = (800.0 - 360.0) * (1.0 - np.exp(-k * 0.04**-0.2 / gas.cp_J_per_kg_K(800.0, 1.8)))
+    assert 15.0 <= drop <= 80.0
+    assert ex.port_k_w1_W_per_K(0.172, 4, 235.0 / 720.0) / k == pytest.approx(2.0**0.2)
+    assert ex.port_k_w1_W_per_K(0.086, 1, 235.0 / 720.0) / k == pytest.approx(4.0**-0.2)
+
+
+def test_the_coolant_ties_uncertainty_is_eq_9s_change_at_a_level_one_sd_away():
+    """``exhaust.coolant_tie_u_K``: with the level off by e^(+-u) (the other constants making up for it at the
+    calibration's coolant), eq. 9's sensitivity to the coolant, 1 - exp(-NTU), changes by exp(-NTU) - exp(-NTU e^(+-u));
+    the first-order band lies between the exact changes a standard deviation either side (11 % from each at 0.25), is
+    nil at the calibration's coolant and linear in the coolant's departure from it."""
+    k, mdot, cp, u = 50.0, 0.03, 1150.0, 0.25
+    ntu = k * mdot**-0.2 / cp
+    up, down = (60.0 * abs(np.exp(-ntu) - np.exp(-ntu * np.exp(sign * u))) for sign in (1.0, -1.0))
+    cold = ex.coolant_tie_u_K(k, mdot, cp, 300.0, 360.0, u)
+    assert down < cold < up
+    assert cold == pytest.approx(0.5 * (up + down), rel=0.02)
+    assert ex.coolant_tie_u_K(k, mdot, cp, 360.0, 360.0, u) == 0.0
+    assert ex.coolant_tie_u_K(k, mdot, cp, 330.0, 360.0, u) == pytest.approx(0.5 * cold)
+
+
 def test_bilinear_map_equals_scipy_inside_and_clamps_outside():
     rng = np.random.default_rng(0)
     values = rng.uniform(40.0, 90.0, (len(SPEEDS), len(LOADS)))
@@ -168,15 +196,28 @@ def sheet_prior(engine):
     return pb.prior(parsed, engine.geometry.swept_volume_m3 * engine.geometry.cylinders)
 
 
-@pytest.fixture(scope="module")
-def identified():
-    """The stage's defaults (the probe's physics, its prior from the engine's probe sheet), identified on the engine's
-    warm map points and steps."""
+def _identified(held_level: bool):
     engine, truth, windows = exhaust_truth("thermal-test-engine", seed=3)
     s = estimator_series(truth)
     prior = sheet_prior(engine)
     initial = replace(constants(ThermalModelParams(speed_nodes_rpm=SPEEDS, load_nodes_bar=LOADS)), probe=prior.centre)
-    return engine, s, windows, identify([s], [windows], SPEEDS, LOADS, initial, stride=10, probe_prior=prior)  # 1 s: half the cost of 0.5 s
+    level = (port_level(EngineGeometry.from_metadata(engine.geometry.metadata()))["value_W_per_K"],
+             ThermalModelParams().port_level_log_sd) if held_level else None
+    return engine, s, windows, identify([s], [windows], SPEEDS, LOADS, initial, stride=10, probe_prior=prior,  # 1 s: half the cost of 0.5 s
+                                        k_w1_level=level)
+
+
+@pytest.fixture(scope="module")
+def identified():
+    """The calibration's defaults (the probe's physics, its prior from the engine's probe sheet; the map's level
+    pulled towards the head's ports), identified on the engine's warm map points and steps."""
+    return _identified(held_level=True)
+
+
+@pytest.fixture(scope="module")
+def identified_paper_level():
+    """The same with the map's level as the paper's step 1 leaves it (eq. 14: the whole steady drop to the coolant)."""
+    return _identified(held_level=False)
 
 
 @pytest.fixture(scope="module")
@@ -228,6 +269,19 @@ def test_identified_model_fits_its_own_recording_better_than_a_held_out_one(iden
     own = criteria(s["t_s"], s["t_measured_K"], out["t_sensor_K"])
     assert own["correlation"] > 0.995
     assert own["mae_K"] <= held_out_errors(ident, held_out)["transient_mae_K"] + 0.5
+
+
+def test_the_ports_prior_yields_where_the_warm_data_tell(identified, identified_paper_level):
+    """The map's level pulled towards the head's ports (45 W/K/(kg/s)^0.8 here) decides only where the warm data
+    cannot: on this engine they can (the paper's fit moves step 1's 41 to 17; held at the ports, the thermocouple
+    residual went from 5.3 to 12.7 K). With the prior the level still lands more than two prior standard deviations
+    below the ports (measured 21), and the residual stays within 0.5 K of the paper's fit (5.5 against 5.3 K)."""
+    port = port_level(EngineGeometry.from_metadata(identified[0].geometry.metadata()))["value_W_per_K"]
+    with_prior, paper = identified[3], identified_paper_level[3]
+    assert paper.level_W_per_K < 0.5 * port  # the data speak here: this test means something
+    assert with_prior.level_W_per_K < port * np.exp(-2.0 * ThermalModelParams().port_level_log_sd)
+    assert with_prior.residual_rms_K <= paper.residual_rms_K + 0.5
+    assert with_prior.coolant_K == pytest.approx(paper.coolant_K) and 340.0 < with_prior.coolant_K < 380.0
 
 
 # ---------------------------------------------------------------- a shortened cold-start WLTP

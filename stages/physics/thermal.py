@@ -147,6 +147,9 @@ class Identification:
     status: str
     probe_cov: np.ndarray | None = None  # covariance of the probe's parameters in fit coordinates (probe.IDENTIFIED)
     probe_prior: pb.Prior | None = None
+    coolant_K: float = float("nan")  # the steady windows' mean coolant temperature
+    step1_level_W_per_K: float = float("nan")  # the map's level at the steady windows as step 1 (eq. 14) gives it
+    level_W_per_K: float = float("nan")  # ... and as the fit leaves it (the held level, when one was given)
 
 
 SCALARS = ("k_w2", "k_wg", "k_amb_per_s", "tau_s", "tau_flow_exponent")
@@ -162,7 +165,8 @@ RESIDUAL_SD_K, RESIDUAL_CORRELATION_S = 3.0, 30.0
 
 def identify(series: list[dict], steady: list[list[tuple[float, float]]], x_nodes, y_nodes, initial: ThermalConstants,
              smoothing: float = 1.0, stride: int = 5, probe_prior: pb.Prior | None = None,
-             probe_free: tuple[str, ...] = ("capacity_factor",)) -> Identification:
+             probe_free: tuple[str, ...] = ("capacity_factor",),
+             k_w1_level: tuple[float, float] | None = None) -> Identification:
     """Identify the thermal constants on recorded series against the thermocouple (first paper, section 4).
 
     Step 1 (the paper's): k_w1 k_corr per steady window of ``steady`` with the ambient loss neglected
@@ -185,6 +189,17 @@ def identify(series: list[dict], steady: list[list[tuple[float, float]]], x_node
     (:func:`correlation_time_s`: n samples count as n step / (2 T) independent ones), and the fit is repeated from
     where it stopped. The parameters' covariance (Gauss-Newton, the prior included) goes with the result: the band
     of the gas estimate carries the probe's part of it.
+
+    ``k_w1_level`` (with ``probe_prior``): a prior on the map's level, the geometric mean of k_w1 k_corr over the
+    steady windows, as (centre in W/K/(kg/s)^0.8, log standard deviation): the head's exhaust ports
+    (``exhaust.port_k_w1_W_per_K``). The paper's step 1 gives eq. 9 the whole steady drop (eq. 14), and a warm
+    calibration whose coolant stays within a few K can hardly tell heat lost to the coolant (eq. 9) from heat lost to
+    the cell (eq. 10): on five of the eight engines of thermal-holdout-3 the fit kept step 1's level and sent k_amb to
+    its lower bound, and holding the level at the ports moved the thermocouple residual by 0.1 K or less. The gas then
+    followed the coolant as if the whole exhaust were water-cooled, and a cold start (its coolant 60 K below the
+    calibration's) read it 10-15 K low for its first 1,000 s. Where the data do tell (on thermal-test-engine, held at
+    the ports the residual went from 5.3 to 12.7 K) they outweigh the prior. The level's uncertainty goes into the band
+    (``exhaust.coolant_tie_u_K``).
     """
     nx, ny = len(x_nodes), len(y_nodes)
     pts = [steady_k_w1(s, w) for s, w in zip(series, steady) if w]
@@ -206,10 +221,23 @@ def identify(series: list[dict], steady: list[list[tuple[float, float]]], x_node
                       map_load_range_bar=(float(np.min(load)), float(np.max(load))))
     scalars = SCALARS if probe_prior is None else PROBE_SCALARS
     n_map, n_sc = nx * ny, len(scalars)
+    nodes = (tuple(map(float, x_nodes)), tuple(map(float, y_nodes)))
+    at_windows = (np.clip(step1["speed_rpm"][good], *initial.map_speed_range_rpm),
+                  np.clip(step1["load_bar"][good], *initial.map_load_range_bar)) if good.any() else None
+
+    def level_of(log_map: np.ndarray) -> float:
+        """log of the map's geometric mean over the steady windows (its values are log k_w1 k_corr per node)."""
+        return float(np.log(Map2D(*nodes, tuple(tuple(r) for r in np.exp(log_map).reshape(nx, ny).tolist()))(*at_windows)).mean())
+
+    level = k_w1_level is not None and probe_prior is not None and good.sum() >= 3
+    log_map0 = np.log(np.clip(np.ravel(map0.values), 2.0, None))
+    step1_level = float(np.exp(level_of(log_map0))) if good.sum() >= 3 else float("nan")
+    if level:  # the fit starts from step 1's shape at the prior's level: where the data cannot tell, the start decides
+        log_map0 = log_map0 - np.log(step1_level) + np.log(k_w1_level[0])
     fwd = lambda k, v: v if k in LINEAR else np.log(v)  # noqa: E731
     lo = [np.log(BOUNDS["k_w1"][0])] * n_map + [fwd(k, BOUNDS[k][0]) for k in scalars]
     hi = [np.log(BOUNDS["k_w1"][1])] * n_map + [fwd(k, BOUNDS[k][1]) for k in scalars]
-    x0 = list(np.log(np.clip(np.ravel(map0.values), 2.0, None))) + [fwd(k, getattr(initial, k)) for k in scalars]
+    x0 = list(log_map0) + [fwd(k, getattr(initial, k)) for k in scalars]
     if probe_prior is not None:
         free = np.array([pb.IDENTIFIED.index(k) for k in probe_free], dtype=int)
         p_lo, p_hi = (b[free] for b in pb.fit_bounds())
@@ -246,6 +274,8 @@ def identify(series: list[dict], steady: list[list[tuple[float, float]]], x_node
             r = (predict(s, c)["t_sensor_K"] - s["t_measured_K"])[::stride]
             parts.append(w * r[np.isfinite(r)])
         parts.append(w * reg_weight * (D @ p[:n_map]))
+        if level:
+            parts.append(np.atleast_1d((level_of(p[:n_map]) - np.log(k_w1_level[0])) / k_w1_level[1]))
         if probe_prior is not None:
             parts.append((p[n_map + n_sc:] - x_prior[free]) / p_sd)
         return np.concatenate(parts)
@@ -266,9 +296,12 @@ def identify(series: list[dict], steady: list[list[tuple[float, float]]], x_node
         data_r = fit.fun[:n_data] / w
         rms = float(np.sqrt(np.mean(data_r**2)))
     c = constants(fit.x)
+    levels = {"coolant_K": float(np.nanmean(step1["t_cool_K"][good])) if good.any() else float("nan"),
+              "step1_level_W_per_K": step1_level,
+              "level_W_per_K": float(np.exp(level_of(np.log(np.ravel(c.k_w1_map.values))))) if good.any() else float("nan")}
     if probe_prior is None:
         std, corr = _parameter_statistics(fit.jac, rms, n_map)
-        return Identification(c, int(good.sum()), rms, n_data, std, corr, int(fit.nfev), fit.message)
+        return Identification(c, int(good.sum()), rms, n_data, std, corr, int(fit.nfev), fit.message, **levels)
     names = list(scalars) + [f"probe.{k}" for k in probe_free]
     cov = _covariance(fit.jac)
     std, corr = _statistics(cov, names, n_map)
@@ -276,7 +309,7 @@ def identify(series: list[dict], steady: list[list[tuple[float, float]]], x_node
     probe_cov = pb.prior_covariance(probe_prior)
     probe_cov[np.ix_(free, free)] = cov[n_map + n_sc:, n_map + n_sc:]
     return Identification(c, int(good.sum()), rms, n_data, std, corr, int(fit.nfev), fit.message,
-                          probe_cov=probe_cov, probe_prior=probe_prior)
+                          probe_cov=probe_cov, probe_prior=probe_prior, **levels)
 
 
 def correlation_time_s(residual: np.ndarray, step_s: float) -> float:
@@ -416,7 +449,7 @@ def running_rms_K(residual_K: np.ndarray, dt_s: float, window_s: float) -> np.nd
 
 
 def turbine_inlet_u_K(chain_u_K, t_ti_K, model_u_K: float, thermocouple_u_rel: float, check_rms_K=None,
-                      probe_u_K=None) -> np.ndarray:
+                      probe_u_K=None, coolant_u_K=None) -> np.ndarray:
     """Standard uncertainty of the modelled turbine-inlet gas temperature (eq. 11), K, three or four parts in quadrature.
 
     - ``chain_u_K``: the cylinder-outlet temperature's, carried through the model (its sensitivity to T_exp);
@@ -433,7 +466,9 @@ def turbine_inlet_u_K(chain_u_K, t_ti_K, model_u_K: float, thermocouple_u_rel: f
       of the modelled ``t_ti_K``, the best estimate of what the thermocouple would read at steady state.
       With the probe's physics (``probe_u_K`` given) the installation's error is modelled, and what stays is
       ``probe_u_K``, the uncertainty of that model's steady error from its identified parameters
-      (``probe.error_u_K``), and the wire's own tolerance and ageing as ``thermocouple_u_rel`` of degC.
+      (``probe.error_u_K``), and the wire's own tolerance and ageing as ``thermocouple_u_rel`` of degC;
+    - ``coolant_u_K``: where the calibration held the map's level at the head's ports, that level's uncertainty
+      where the coolant departs from the calibration's (``exhaust.coolant_tie_u_K``).
     """
     T = np.asarray(t_ti_K, dtype=float)
     model = np.full(T.shape, float(model_u_K))
@@ -441,4 +476,5 @@ def turbine_inlet_u_K(chain_u_K, t_ti_K, model_u_K: float, thermocouple_u_rel: f
         model = np.fmax(model, np.asarray(check_rms_K, dtype=float))
     reference = thermocouple_u_rel * np.abs(T - gas.ZERO_CELSIUS_K)
     probe = 0.0 if probe_u_K is None else np.asarray(probe_u_K, dtype=float)
-    return np.sqrt(np.asarray(chain_u_K, dtype=float) ** 2 + model**2 + reference**2 + probe**2)
+    coolant = 0.0 if coolant_u_K is None else np.asarray(coolant_u_K, dtype=float)
+    return np.sqrt(np.asarray(chain_u_K, dtype=float) ** 2 + model**2 + reference**2 + probe**2 + coolant**2)
