@@ -572,7 +572,8 @@ def calibrate(
         level = thermal["k_w1_k_corr"].get("level") or {}
         ports = (f" (the head's ports {level['prior']['value']:.0f}, step 1 {level['step1_eq14']:.0f})"
                  if level.get("prior") else "")
-        level_text = f"k_w1 k_corr {level['at_steady_windows']:.1f} at the steady windows{ports}, " if level else ""
+        level_text = (f"k_w1 k_corr {level['at_steady_windows']:.1f} at the steady windows{ports}, "
+                      if level.get("at_steady_windows") is not None else "")
         typer.echo(f"{out}: exhaust {level_text}k_w2 {thermal['k_w2']['value']:.1f} W/K/(kg/s)^0.8, k_wg {thermal['k_wg']['value']:.4g}, "
                    f"k_amb {thermal['k_amb_per_s']['value']:.3g} 1/s, {lag}; "
                    f"thermocouple residual {tf['residual_rms_K']:.2f} K rms over {len(tf['recordings'])} recordings "

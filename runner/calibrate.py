@@ -355,10 +355,13 @@ def identify_thermal(pipeline: Pipeline, found: list) -> tuple[dict, dict]:
 def level_section(ident, port: dict | None, log_sd: float) -> dict:
     """The calibration file's account of the k_w1 k_corr map's level over the steady windows: as fitted, as the
     paper's step 1 gave it, and the prior from the head's ports when there was one."""
-    out = {"unit": "W/K/(kg/s)^0.8", "at_steady_windows": round(ident.level_W_per_K, 3),
-           "step1_eq14": round(ident.step1_level_W_per_K, 3), "coolant_K": round(ident.coolant_K, 2)}
-    if port is None:
-        return {**out, "prior": None, "note": "the paper's step 1, then the joint fit"}
+    known = lambda v, digits: round(float(v), digits) if np.isfinite(v) else None  # noqa: E731  unknown: null, not NaN
+    out = {"unit": "W/K/(kg/s)^0.8", "at_steady_windows": known(ident.level_W_per_K, 3),
+           "step1_eq14": known(ident.step1_level_W_per_K, 3), "coolant_K": known(ident.coolant_K, 2)}
+    if port is None or ident.level_prior is None:
+        why = ("" if port is None else f"; the head's ports ({port['value_W_per_K']:.1f}) not used: fewer than 3 steady windows "
+                                       "gave step 1 a value")
+        return {**out, "prior": None, "note": "the paper's step 1, then the joint fit" + why}
     return {**out, "prior": {"value": round(port["value_W_per_K"], 3), "log_sd": log_sd,
                              **{k: v for k, v in port.items() if k != "value_W_per_K"}},
             "from_prior_sd": round(float(np.log(ident.level_W_per_K / port["value_W_per_K"]) / log_sd), 2),

@@ -1,6 +1,6 @@
-# resotherm calibration a64b50f7426bfab9
+# resotherm calibration fd61c4ae4d830199
 calibration_version: 2
-created_at: '2026-12-25T06:19:20+00:00'
+created_at: '2026-12-25T14:38:26+00:00'
 tool_version: 0.1.0
 engine_ids:
 - cell-A
@@ -27,45 +27,45 @@ stage_params:
     - 20.0
     - 25.0
     k_w1_map_W_per_K: &id001
-    - - 1.0366
-      - 139.2941
-      - 40.9514
-      - 18.7691
-      - 3.4606
-      - 1.0014
-    - - 3.2992
-      - 110.9706
-      - 68.0603
-      - 136.2546
-      - 12.7838
-      - 12.2876
-    - - 143.4102
-      - 2.1474
-      - 170.9873
-      - 19.4471
-      - 381.4573
-      - 195.8633
-    - - 5.5923
-      - 2.4443
-      - 101.4615
-      - 146.3287
-      - 87.1561
-      - 553.4157
-    - - 1.2357
-      - 3.6064
-      - 18.2873
-      - 37.9588
-      - 297.0732
-      - 1804.8848
-    - - 1.0001
-      - 2.2974
-      - 5.1152
-      - 27.4264
-      - 381.7108
-      - 4825.6315
-    k_w2_W_per_K: 119.04625
-    k_wg: 2.7839417
-    k_amb_per_s: 0.0714497
+    - - 1.0268
+      - 139.2966
+      - 38.814
+      - 18.7952
+      - 3.4686
+      - 1.0
+    - - 3.7436
+      - 111.3164
+      - 67.5321
+      - 136.8541
+      - 12.7744
+      - 12.2693
+    - - 145.9259
+      - 2.5866
+      - 172.6876
+      - 18.0162
+      - 388.2993
+      - 195.7408
+    - - 5.5256
+      - 2.4075
+      - 101.657
+      - 147.7954
+      - 86.0413
+      - 555.058
+    - - 1.2365
+      - 3.6037
+      - 18.2813
+      - 37.4654
+      - 300.0278
+      - 1827.2054
+    - - 1.0
+      - 2.2931
+      - 5.0993
+      - 27.4416
+      - 385.8252
+      - 4962.1801
+    k_w2_W_per_K: 119.19932
+    k_wg: 2.7964435
+    k_amb_per_s: 0.0696283
     map_speed_range_rpm: &id002
     - 999.9
     - 2800.0
@@ -75,18 +75,21 @@ stage_params:
     model_u_K: 0.728
     probe_model: physical
     calibrated: true
+    calibration_coolant_K: 361.61
     probe:
       sheath_m: 0.0045
       immersion_m: 0.036
       pipe_id_m: 0.0518866
       emissivity: 0.72
       h_scale: 1.15
-      capacity_factor: 0.56968
+      capacity_factor: 0.569433
       root_link: 0.289706
       wall_loss_scale: 1.0
+      wall_mass_scale: 1.0
       sheath_k_W_per_m_K: 12.0
     probe_cov:
     - - 0.0009
+      - 0.0
       - 0.0
       - 0.0
       - 0.0
@@ -102,9 +105,11 @@ stage_params:
       - 0.0
       - 0.0
       - 0.0
+      - 0.0
     - - 0.0
       - 0.0
       - 0.1225
+      - 0.0
       - 0.0
       - 0.0
       - 0.0
@@ -118,6 +123,7 @@ stage_params:
       - 0.0
       - 0.0
       - 0.0
+      - 0.0
     - - 0.0
       - 0.0
       - 0.0
@@ -126,12 +132,14 @@ stage_params:
       - 0.0
       - 0.0
       - 0.0
+      - 0.0
     - - 0.0
       - 0.0
       - 0.0
       - 0.0
       - 0.0
-      - 0.00152087
+      - 0.00154388
+      - 0.0
       - 0.0
       - 0.0
     - - 0.0
@@ -142,7 +150,18 @@ stage_params:
       - 0.0
       - 0.0379678
       - 0.0
+      - 0.0
     - - 0.0
+      - 0.0
+      - 0.0
+      - 0.0
+      - 0.0
+      - 0.0
+      - 0.0
+      - 0.49
+      - 0.0
+    - - 0.0
+      - 0.0
       - 0.0
       - 0.0
       - 0.0
@@ -257,7 +276,7 @@ resonance:
     residual_mad: 0.006877175868472831
     window_ratio_std: 0.003014627448914614
     factor_window_std: 0.0018184068053801869
-    residual_share_median: 0.032730676074110315
+    residual_share_median: 0.0327306760741103
   not_used:
     hot_film: 274
 volumetric_efficiency:
@@ -293,27 +312,35 @@ thermal:
     supported_speed_rpm: *id002
     supported_load_bar: *id003
     outside: held at the edge of the supported range
+    level:
+      unit: W/K/(kg/s)^0.8
+      at_steady_windows: 103.425
+      step1_eq14: null
+      coolant_K: 361.61
+      prior: null
+      note: 'the paper''s step 1, then the joint fit; the head''s ports (44.9) not
+        used: fewer than 3 steady windows gave step 1 a value'
   k_w2:
-    value: 119.04624681707277
+    value: 119.19931835286708
     unit: W/K/(kg/s)^0.8
-    relative_std: 0.14596314383557393
-    max_abs_correlation: 0.6038953614984658
+    relative_std: 0.1507635358886521
+    max_abs_correlation: 0.6142695106385446
     bounds:
     - 1.0
     - 5000.0
   k_wg:
-    value: 2.783941711910614
+    value: 2.7964435435975497
     unit: 1/s/(kg/s)^0.8
-    relative_std: 0.292040542831356
-    max_abs_correlation: 0.5860481125457699
+    relative_std: 0.2918863219093545
+    max_abs_correlation: 0.5931441043058611
     bounds:
     - 0.0001
     - 10.0
   k_amb_per_s:
-    value: 0.07144970055720945
+    value: 0.06962833369028261
     unit: 1/s
-    relative_std: 0.9126101876362774
-    max_abs_correlation: 0.9436330930011825
+    relative_std: 0.9287895817020843
+    max_abs_correlation: 0.9423666729226552
     bounds:
     - 1.0e-06
     - 0.1
@@ -331,6 +358,8 @@ thermal:
     - h_scale
     - capacity_factor
     - wall_loss_scale
+    - wall_mass_scale
+    warnings: []
     installation: from the probe sheet
     parameters:
       sheath_m:
@@ -340,6 +369,7 @@ thermal:
         std_kind: relative (log)
         prior: 0.0045000000000000005
         prior_std: 0.03
+        from_prior_sd: 0.0
         from: 'held at its prior: the thermocouple cannot tell it from the manifold''s
           heat loss'
       immersion_m:
@@ -349,6 +379,7 @@ thermal:
         std_kind: relative (log)
         prior: 0.036000000000000004
         prior_std: 0.16007810593582122
+        from_prior_sd: 0.0
         from: 'held at its prior: the thermocouple cannot tell it from the manifold''s
           heat loss'
       pipe_id_m:
@@ -358,6 +389,7 @@ thermal:
         std_kind: relative (log)
         prior: 0.051886647935592486
         prior_std: 0.35
+        from_prior_sd: 0.0
         from: 'held at its prior: the thermocouple cannot tell it from the manifold''s
           heat loss'
       emissivity:
@@ -367,6 +399,7 @@ thermal:
         std_kind: absolute
         prior: 0.72
         prior_std: 0.09
+        from_prior_sd: 0.0
         from: 'held at its prior: the thermocouple cannot tell it from the manifold''s
           heat loss'
       h_scale:
@@ -376,15 +409,17 @@ thermal:
         std_kind: relative (log)
         prior: 1.15
         prior_std: 0.25
+        from_prior_sd: 0.0
         from: 'held at its prior: the thermocouple cannot tell it from the manifold''s
           heat loss'
       capacity_factor:
-        value: 0.5696796032803206
+        value: 0.5694330359318501
         unit: '- (tip against a solid sheath)'
-        std: 0.038998320903518895
+        std: 0.03929225770313679
         std_kind: relative (log)
         prior: 0.45
         prior_std: 0.35
+        from_prior_sd: 0.6725531692691155
         from: identified on the thermocouple
       root_link:
         value: 0.28970646860145155
@@ -393,6 +428,7 @@ thermal:
         std_kind: absolute
         prior: 0.28970646860145155
         prior_std: 0.19485323430072576
+        from_prior_sd: 0.0
         from: 'held at its prior: the thermocouple cannot tell it from the manifold''s
           heat loss'
       wall_loss_scale:
@@ -402,18 +438,30 @@ thermal:
         std_kind: relative (log)
         prior: 1.0
         prior_std: 0.7
+        from_prior_sd: 0.0
+        from: 'held at its prior: the thermocouple cannot tell it from the manifold''s
+          heat loss'
+      wall_mass_scale:
+        value: 1.0
+        unit: '- (the duct wall''s heat capacity at the probe against a 6 mm steel
+          pipe''s)'
+        std: 0.7
+        std_kind: relative (log)
+        prior: 1.0
+        prior_std: 0.7
+        from_prior_sd: 0.0
         from: 'held at its prior: the thermocouple cannot tell it from the manifold''s
           heat loss'
     sheath_k_W_per_m_K: 12.0
     residual_weight: the residual's own rms and correlation time (n samples count
       as n step / (2 T))
   fit:
-    residual_rms_K: 0.7283445901437913
+    residual_rms_K: 0.7278137161716898
     samples: 142
     steady_windows_step1: 1
-    evaluations: 36
+    evaluations: 40
     status: '`xtol` termination condition is satisfied.'
-    seconds: 13.63
+    seconds: 48.17
     recordings:
     - cal-steady-closed
     - cal-steps
@@ -439,4 +487,4 @@ recordings:
   used: false
   why: EGR not closed
   sha256: 939fe86200896b5c8fd7ad4297f9b92eb43069aa6dcbdc05409f3946f8e7aa75
-id: a64b50f7426bfab9
+id: fd61c4ae4d830199

@@ -149,7 +149,8 @@ class Identification:
     probe_prior: pb.Prior | None = None
     coolant_K: float = float("nan")  # the steady windows' mean coolant temperature
     step1_level_W_per_K: float = float("nan")  # the map's level at the steady windows as step 1 (eq. 14) gives it
-    level_W_per_K: float = float("nan")  # ... and as the fit leaves it (the held level, when one was given)
+    level_W_per_K: float = float("nan")  # ... and as the fit leaves it
+    level_prior: tuple[float, float] | None = None  # the prior on that level the fit used (None: none, or too few windows)
 
 
 SCALARS = ("k_w2", "k_wg", "k_amb_per_s", "tau_s", "tau_flow_exponent")
@@ -298,7 +299,8 @@ def identify(series: list[dict], steady: list[list[tuple[float, float]]], x_node
     c = constants(fit.x)
     levels = {"coolant_K": float(np.nanmean(step1["t_cool_K"][good])) if good.any() else float("nan"),
               "step1_level_W_per_K": step1_level,
-              "level_W_per_K": float(np.exp(level_of(np.log(np.ravel(c.k_w1_map.values))))) if good.any() else float("nan")}
+              "level_W_per_K": float(np.exp(level_of(np.log(np.ravel(c.k_w1_map.values))))) if good.any() else float("nan"),
+              "level_prior": k_w1_level if level else None}
     if probe_prior is None:
         std, corr = _parameter_statistics(fit.jac, rms, n_map)
         return Identification(c, int(good.sum()), rms, n_data, std, corr, int(fit.nfev), fit.message, **levels)
