@@ -195,8 +195,8 @@ def identify(series: list[dict], steady: list[list[tuple[float, float]]], x_node
     steady windows, as (centre in W/K/(kg/s)^0.8, log standard deviation): the head's exhaust ports
     (``exhaust.port_k_w1_W_per_K``). The paper's step 1 gives eq. 9 the whole steady drop (eq. 14), and a warm
     calibration whose coolant stays within a few K can hardly tell heat lost to the coolant (eq. 9) from heat lost to
-    the cell (eq. 10): on five of the eight engines of thermal-holdout-3 the fit kept step 1's level and sent k_amb to
-    its lower bound, and holding the level at the ports moved the thermocouple residual by 0.1 K or less. The gas then
+    the cell (eq. 10): on five of the eight engines of thermal-holdout-3 the fit sent k_amb to its lower bound, and
+    holding the level at the ports moved the thermocouple residual by -0.1 to +0.55 K on six of them. The gas then
     followed the coolant as if the whole exhaust were water-cooled, and a cold start (its coolant 60 K below the
     calibration's) read it 10-15 K low for its first 1,000 s. Where the data do tell (on thermal-test-engine, held at
     the ports the residual went from 5.3 to 12.7 K) they outweigh the prior. The level's uncertainty goes into the band
@@ -469,8 +469,9 @@ def turbine_inlet_u_K(chain_u_K, t_ti_K, model_u_K: float, thermocouple_u_rel: f
       With the probe's physics (``probe_u_K`` given) the installation's error is modelled, and what stays is
       ``probe_u_K``, the uncertainty of that model's steady error from its identified parameters
       (``probe.error_u_K``), and the wire's own tolerance and ageing as ``thermocouple_u_rel`` of degC;
-    - ``coolant_u_K``: where the calibration held the map's level at the head's ports, that level's uncertainty
-      where the coolant departs from the calibration's (``exhaust.coolant_tie_u_K``).
+    - ``coolant_u_K``: the uncertainty of the map's level (the split of the steady drop between the coolant and the
+      cell, pulled towards the head's ports by the calibration) where the coolant departs from the calibration's
+      (``exhaust.coolant_tie_u_K``).
     """
     T = np.asarray(t_ti_K, dtype=float)
     model = np.full(T.shape, float(model_u_K))
