@@ -262,8 +262,8 @@ def probe_prior(found: list, read_sheet: bool = True):
 
 
 def port_level(metadata: dict) -> dict | None:
-    """The level at which the calibration holds the k_w1 k_corr map (``thermal_model.port_level``) for the recording's
-    engine; None without a readable ``engine`` record."""
+    """The level towards which the calibration pulls the k_w1 k_corr map (``thermal_model.port_level``) for the
+    recording's engine; None without a readable ``engine`` record."""
     from resotherm.stages.physics.geometry import EngineGeometry
     from resotherm.stages.thermal_model import port_level as of_engine
 
@@ -301,7 +301,7 @@ def identify_thermal(pipeline: Pipeline, found: list) -> tuple[dict, dict]:
         "map_speed_range_rpm": [round(float(v), 1) for v in c.map_speed_range_rpm],
         "map_load_range_bar": [round(float(v), 3) for v in c.map_load_range_bar],
         "model_u_K": round(float(ident.residual_rms_K), 3), "probe_model": tparams.probe_model, "calibrated": True}}
-    if port is not None and physical and np.isfinite(ident.coolant_K):
+    if port is not None and np.isfinite(ident.coolant_K):
         stage_params[THERMAL_STAGE]["calibration_coolant_K"] = round(ident.coolant_K, 2)
     if physical:
         stage_params[THERMAL_STAGE].update(

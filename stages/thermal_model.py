@@ -28,7 +28,6 @@ from pydantic import Field
 from resotherm.ingest.contract import probe_sheet
 
 from .physics import exhaust as ex
-from .physics import gas
 from .physics import probe as pb
 from .physics import thermal
 from .physics.geometry import EngineGeometry
@@ -173,11 +172,11 @@ def thermal_model(series: pl.DataFrame, metadata: dict, engine: EngineGeometry |
     out = thermal.predict(s, c)
     # sensitivity of T_ti to T_exp at fixed wall: the product of the two nodes' exp(-NTU)
     with np.errstate(invalid="ignore", divide="ignore"):
+        first = np.clip((out["t_st_K"] - s["t_cool_K"]) / (s["t_exp_K"] - s["t_cool_K"]), 0.0, 1.0)
         second = np.clip((out["t_ti_K"] - out["t_wall2_K"]) / (out["t_st_K"] - out["t_wall2_K"]), 0.0, 1.0)
-        sens = np.clip((out["t_st_K"] - s["t_cool_K"]) / (s["t_exp_K"] - s["t_cool_K"]), 0.0, 1.0) * second
+    sens = first * second
     coolant_u = None if params.calibration_coolant_K is None else second * ex.coolant_tie_u_K(
-        out["k_w1_eff"], s["mdot_exh_kg_s"], gas.cp_J_per_kg_K(s["t_exp_K"], s["lambda"]), s["t_cool_K"],
-        params.calibration_coolant_K, params.port_level_log_sd)
+        first, s["t_cool_K"], params.calibration_coolant_K, params.port_level_log_sd)
     check = None if s["t_measured_K"] is None else thermal.running_rms_K(
         out["t_sensor_K"] - s["t_measured_K"], thermal.time_step_s(s["t_s"]), params.check_window_s)
     probe_u = None if probe is None else pb.error_u_K(out["t_ti_K"], s["t_amb_K"], s["mdot_exh_kg_s"], thermal.time_step_s(s["t_s"]),

@@ -133,12 +133,16 @@ def test_the_coolant_ties_uncertainty_is_eq_9s_change_at_a_level_one_sd_away():
     nil at the calibration's coolant and linear in the coolant's departure from it."""
     k, mdot, cp, u = 50.0, 0.03, 1150.0, 0.25
     ntu = k * mdot**-0.2 / cp
+    # eq. 9 at 800 K gas and 300 K coolant gives the outlet share the stage hands over
+    T_st = ex.heat_exchanger_outlet_K(800.0, 300.0, k, mdot, cp)
+    share = (T_st - 300.0) / (800.0 - 300.0)
     up, down = (60.0 * abs(np.exp(-ntu) - np.exp(-ntu * np.exp(sign * u))) for sign in (1.0, -1.0))
-    cold = ex.coolant_tie_u_K(k, mdot, cp, 300.0, 360.0, u)
+    cold = ex.coolant_tie_u_K(share, 300.0, 360.0, u)
     assert down < cold < up
     assert cold == pytest.approx(0.5 * (up + down), rel=0.02)
-    assert ex.coolant_tie_u_K(k, mdot, cp, 360.0, 360.0, u) == 0.0
-    assert ex.coolant_tie_u_K(k, mdot, cp, 330.0, 360.0, u) == pytest.approx(0.5 * cold)
+    assert ex.coolant_tie_u_K(share, 360.0, 360.0, u) == 0.0
+    assert ex.coolant_tie_u_K(share, 330.0, 360.0, u) == pytest.approx(0.5 * cold)
+    assert ex.coolant_tie_u_K(0.0, 300.0, 360.0, u) == 0.0 and np.isnan(ex.coolant_tie_u_K(np.nan, 300.0, 360.0, u))
 
 
 def test_bilinear_map_equals_scipy_inside_and_clamps_outside():
@@ -272,7 +276,7 @@ def test_identified_model_fits_its_own_recording_better_than_a_held_out_one(iden
 
 
 def test_the_ports_prior_yields_where_the_warm_data_tell(identified, identified_paper_level):
-    """The map's level pulled towards the head's ports (45 W/K/(kg/s)^0.8 here) decides only where the warm data
+    """The map's level pulled towards the head's ports (43.5 W/K/(kg/s)^0.8 here) decides only where the warm data
     cannot: on this engine they can (the paper's fit moves step 1's 41 to 17; held at the ports, the thermocouple
     residual went from 5.3 to 12.7 K). With the prior the level still lands more than two prior standard deviations
     below the ports (measured 21), and the residual stays within 0.5 K of the paper's fit (5.5 against 5.3 K)."""
@@ -320,12 +324,12 @@ def test_identified_model_follows_the_thermocouple_through_a_cold_start_wltp(col
     """A cold start (coolant, walls, housing and thermocouple at ambient; the model's states from the recording:
     :func:`cold_start`, the first reading) the identification never saw, driven by the WLTC's speed and BMEP with
     fuel cuts in overrun. Against the thermocouple, over 600 s and over the first 300 s alone (the warm-up, where a
-    WLTP is won or lost; judged like the rest): MAE within the first paper's WLTP 9.62 K, correlation >= 0.99, and
-    IAE / duration = MAE (within 1 %).
+    WLTP is won or lost; judged like the rest): MAE within the first paper's WLTP 9.62 K and correlation >= 0.99.
 
-    Measured 2026-12 (seeds 11-13 alike): MAE 5.9 K over 600 s, 5.2 K over the first 300 s; correlation 0.998 both
-    (the warm look-up table: MAE 65 K and 84 K, correlation 0.83 and 0.92). The model reads below the thermocouple
-    all along: by 10.6 K in the first minute, then 2.8-5 K in minutes 2-6 and 6.5-7.9 K in minutes 7-10. Its gas
+    Measured 2026-12-25 with the ports' prior on the map's level: MAE 5.7 K over 600 s, 6.8 K over the first 300 s,
+    correlation 0.995 and 0.998 (2026-12, the paper's level, seeds 11-13 alike: 5.9 and 5.2 K, 0.998 both)
+    (the warm look-up table: MAE 65 K and 84 K, correlation 0.83 and 0.92). With the paper's level the model read
+    below the thermocouple all along: by 10.6 K in the first minute, then 2.8-5 K in minutes 2-6 and 6.5-7.9 K in minutes 7-10. Its gas
     is 6-44 K below the true gas and its wall 28-85 K above the true manifold wall: calibrated on a thermocouple
     that reads low by radiation and lag (56 K in the first minute against cold walls, +4 to -24 K per minute after),
     eq. 9-13's single wall node stands for the runners, collector and a housing that warms over many minutes."""
@@ -342,7 +346,9 @@ def test_identified_model_follows_the_thermocouple_through_a_cold_start_wltp(col
 def test_identified_gas_follows_the_true_gas_through_a_cold_start_wltp(cold_wltp, until_s):
     """The gas estimate, not the probe's reading: against the simulator's true turbine-inlet gas the MAE is within
     the first paper's 9.62 K (which it measured against its thermocouple), over 600 s and over the first 300 s.
-    Measured 2026-12-24: 4.7 K and 7.4 K (bias +4.0 and +6.8 K); the probe reads 0-60 K below the gas."""
+    Measured 2026-12-25 with the ports' prior on the map's level: 6.6 K both (bias +0.3 and +4.6 K); with the paper's
+    level, 4.7 and 7.4 K (bias +4.0 and +6.8 K): on this engine the warm data move the level away from the ports (see
+    above), and the prior costs it 1.9 K over 600 s. The probe reads 0-60 K below the gas."""
     truth, s, out, lut, c = cold_wltp
     every = truth["t_s"].size // s["t_s"].size
     sel = s["t_s"] < until_s

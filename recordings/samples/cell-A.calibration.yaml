@@ -1,6 +1,6 @@
-# resotherm calibration fd61c4ae4d830199
+# resotherm calibration 77295a602f88c6f5
 calibration_version: 2
-created_at: '2026-12-25T14:38:26+00:00'
+created_at: '2026-12-25T16:26:43+00:00'
 tool_version: 0.1.0
 engine_ids:
 - cell-A
@@ -318,7 +318,7 @@ thermal:
       step1_eq14: null
       coolant_K: 361.61
       prior: null
-      note: 'the paper''s step 1, then the joint fit; the head''s ports (44.9) not
+      note: 'the paper''s step 1, then the joint fit; the head''s ports (43.5) not
         used: fewer than 3 steady windows gave step 1 a value'
   k_w2:
     value: 119.19931835286708
@@ -461,7 +461,7 @@ thermal:
     steady_windows_step1: 1
     evaluations: 40
     status: '`xtol` termination condition is satisfied.'
-    seconds: 48.17
+    seconds: 25.19
     recordings:
     - cal-steady-closed
     - cal-steps
@@ -487,4 +487,4 @@ recordings:
   used: false
   why: EGR not closed
   sha256: 939fe86200896b5c8fd7ad4297f9b92eb43069aa6dcbdc05409f3946f8e7aa75
-id: fd61c4ae4d830199
+id: 77295a602f88c6f5

@@ -101,35 +101,39 @@ def heat_exchanger_constant(T_in_K, T_out_K, T_wall_K, mdot_kg_s, cp_J_per_kg_K)
         return np.where((ratio > 0) & (ratio < 1), -np.log(ratio) * cp_J_per_kg_K * np.asarray(mdot_kg_s) ** 0.2, np.nan)
 
 
-# The water-cooled exhaust port of eq. 9, from the engine's geometry: the level at which the calibration holds the
-# k_w1 k_corr map (its warm data cannot tell heat lost to the coolant from heat lost to the cell; ``thermal.identify``).
-# Port bore 0.35 B (the exhaust valves' throat, two valves merged),
-# length 1.0 B (valve seat to the head's exhaust face); Dittus-Boelter (gas cooled, n = 0.3) at 700 K, times 2 for the
-# pulsating, developing port flow (Caton and Heywood 1981 measured 1.5-3 x the steady coefficient in an exhaust port);
-# log standard deviation 0.25: the enhancement 1.5-3 (log sd 0.18, its range as 2 sd) and the length 0.8-1.3 B (0.12).
-PORT = {"bore_share": 0.35, "length_share": 1.0, "enhancement": 2.0, "T_K": 700.0, "mu_Pa_s": 3.3e-5,
-        "k_W_per_m_K": 0.052, "prandtl": 0.7, "log_sd": 0.25}
+# The water-cooled exhaust port of eq. 9, from the engine's geometry: the level towards which the calibration pulls
+# the k_w1 k_corr map (its warm data can hardly tell heat lost to the coolant from heat lost to the cell;
+# ``thermal.identify``). Port bore 0.35 B (the exhaust valves' throat, two valves merged), length 1.0 B (valve seat to
+# the head's exhaust face); Dittus-Boelter (gas cooled, n = 0.3) with the gas's properties at 700 K
+# (``probe.viscosity_Pa_s``, ``probe.conductivity_W_per_m_K``), times 2 for the pulsating, developing port flow (Caton
+# and Heywood 1981 measured 1.5-3 x the steady coefficient in an exhaust port); log standard deviation 0.25: the
+# enhancement 1.5-3 (log sd 0.18, its range as 2 sd) and the length 0.8-1.3 B (0.12).
+PORT = {"bore_share": 0.35, "length_share": 1.0, "enhancement": 2.0, "T_K": 700.0, "log_sd": 0.25}
 
 
 def port_k_w1_W_per_K(bore_m: float, cylinders: int, exhaust_duty: float) -> float:
     """k of eq. 5 and 9 for the cylinder head's exhaust ports alone, W/K/(kg/s)^0.8 (:data:`PORT`).
 
     Each of the C ports carries its cylinder's gas during the exhaust event only (duty delta, (EVC - EVO) / 720), at
-    m_dot / (C delta); Dittus-Boelter's h A grows as that flow's 0.8th power, so the NTU of eq. 9, k m_dot^-0.2 / c_p,
-    is the pulse's when k = K_port (C delta)^0.2 with h A = K_port m_pulse^0.8."""
+    m_dot / (C delta); Dittus-Boelter's h A = 0.023 Pr^0.3 k_g pi L (4 / (pi mu))^0.8 D^-0.8 m_pulse^0.8 = K_port
+    m_pulse^0.8, so the NTU of eq. 9, k m_dot^-0.2 / c_p, is the pulse's when k = K_port (C delta)^0.2."""
+    from .probe import PRANDTL, conductivity_W_per_m_K, viscosity_Pa_s
+
     D, L = PORT["bore_share"] * bore_m, PORT["length_share"] * bore_m
-    K = (0.023 * PORT["prandtl"] ** 0.3 * PORT["k_W_per_m_K"] * np.pi * L * (4.0 / (np.pi * PORT["mu_Pa_s"])) ** 0.8
-         * D**-0.8 * PORT["enhancement"])
+    mu, k_g = float(viscosity_Pa_s(PORT["T_K"])), float(conductivity_W_per_m_K(PORT["T_K"]))
+    K = 0.023 * PRANDTL**0.3 * k_g * np.pi * L * (4.0 / (np.pi * mu)) ** 0.8 * D**-0.8 * PORT["enhancement"]
     return float(K * (cylinders * np.clip(exhaust_duty, 0.1, 1.0)) ** 0.2)
 
 
-
-def coolant_tie_u_K(k_w1_eff, mdot_kg_s, cp_J_per_kg_K, T_cool_K, T_cool_calibration_K: float, log_sd: float):
-    """The standard uncertainty that the ports' level (:data:`PORT`, held by the calibration) carries into T_st, K.
+def coolant_tie_u_K(outlet_share, T_cool_K, T_cool_calibration_K: float, log_sd: float):
+    """The standard uncertainty that the map's level (the split of the steady drop between the coolant and the cell)
+    carries into T_st, K, from eq. 9's outlet share e^-NTU = (T_st - T_cool) / (T_exp - T_cool).
 
     At the calibration's coolant the other constants make up for a level off by a factor e^u; at another coolant the
     part of eq. 9's drop that follows the coolant is off by d(1 - e^-NTU) = NTU e^-NTU u per kelvin of the difference
-    (first order, NTU = k m_dot^-0.2 / c_p): nothing on a warm engine, a few K in a cold start. Not reduced by what
-    eq. 10-11 pass on (an overestimate of at most a few per cent)."""
-    ntu = np.asarray(k_w1_eff) * np.maximum(np.asarray(mdot_kg_s, dtype=float), 1e-6) ** -0.2 / np.asarray(cp_J_per_kg_K)
-    return log_sd * ntu * np.exp(-ntu) * np.abs(np.asarray(T_cool_K, dtype=float) - T_cool_calibration_K)
+    (first order): nothing on a warm engine, a few K in a cold start. NaN where the share is unknown."""
+    e = np.asarray(outlet_share, dtype=float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ntu_e = np.where(e > 0.0, -np.log(e) * e, 0.0)  # NTU e^-NTU, 0 as e -> 0
+    ntu_e = np.where(np.isfinite(e), ntu_e, np.nan)
+    return log_sd * ntu_e * np.abs(np.asarray(T_cool_K, dtype=float) - T_cool_calibration_K)
